@@ -1,0 +1,158 @@
+"""The canonical in-memory unit: one LiDAR sweep as columnar numpy arrays.
+
+Every source yields :class:`Frame` objects, every processing step maps Frames to
+Frames and every view is written from Frames read back from the store. Points
+are one row per return; the column names and dtypes are those of the on-disk
+point schema (``schemas/points.schema.json``), minus ``recording`` which lives
+on the Frame itself.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from collections.abc import Mapping
+
+    import numpy.typing as npt
+
+#: Canonical point columns and their dtypes, in store order (``recording`` excluded).
+POINT_COLUMNS: dict[str, np.dtype[Any]] = {
+    "frame": np.dtype(np.uint32),
+    "ring": np.dtype(np.uint16),
+    "column": np.dtype(np.uint16),
+    "echo": np.dtype(np.uint8),
+    "t_ns": np.dtype(np.int64),
+    "x": np.dtype(np.float32),
+    "y": np.dtype(np.float32),
+    "z": np.dtype(np.float32),
+    "range_mm": np.dtype(np.uint32),
+    "intensity": np.dtype(np.float32),
+    "reflectivity": np.dtype(np.uint16),
+    "ambient": np.dtype(np.uint16),
+    "label": np.dtype(np.uint8),
+    "label_source": np.dtype(np.uint8),
+}
+
+#: Optional point columns that steps may add; written when present.
+OPTIONAL_POINT_COLUMNS: dict[str, np.dtype[Any]] = {
+    "prelabel_score": np.dtype(np.float32),
+}
+
+#: Value of ``ring``/``column`` when a source cannot know it (unorganized clouds).
+UNKNOWN_INDEX = 0xFFFF
+
+LABEL_NONDUST = 0
+LABEL_DUST = 1
+LABEL_UNLABELED = 255
+
+SOURCE_NONE = 0
+SOURCE_PRELABEL = 1
+SOURCE_MANUAL = 2
+SOURCE_SIMULATION = 3
+
+IDENTITY_POSE: npt.NDArray[np.float64] = np.eye(4, dtype=np.float64)
+IDENTITY_POSE.setflags(write=False)
+
+
+def _all_columns() -> dict[str, np.dtype[Any]]:
+    return {**POINT_COLUMNS, **OPTIONAL_POINT_COLUMNS}
+
+
+@dataclass(frozen=True, slots=True)
+class Frame:
+    """One sweep: per-point columns plus the frame's identity, time span and pose.
+
+    ``points`` maps column name to a 1-D array; all arrays have the same length
+    and the canonical dtype. ``frame`` is the 0-based index within the
+    recording; the per-point ``frame`` column is derived from it when written.
+    ``frame_id`` is the sensor's own sweep counter (Ouster ``frame_id``, the
+    message sequence for bags); ``coord_frame`` names the coordinate frame the
+    points are in. ``pose`` is the 4x4 sensor-to-world transform at ``t_start_ns`` (identity for
+    a static sensor). ``attrs`` carries per-frame facts such as ``deskewed``.
+    """
+
+    recording: str
+    frame: int
+    frame_id: int
+    t_start_ns: int
+    t_end_ns: int
+    points: Mapping[str, npt.NDArray[Any]]
+    pose: npt.NDArray[np.float64] = field(default_factory=lambda: IDENTITY_POSE.copy())
+    complete: bool = True
+    coord_frame: str = "os_sensor"
+    attrs: Mapping[str, str] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        lengths = {name: len(values) for name, values in self.points.items()}
+        if len(set(lengths.values())) > 1:
+            msg = f"frame {self.recording}#{self.frame}: point columns differ in length: {lengths}"
+            raise ValueError(msg)
+        known = _all_columns()
+        for name, values in self.points.items():
+            expected = known.get(name)
+            if expected is not None and values.dtype != expected:
+                msg = f"frame {self.recording}#{self.frame}: column {name} is {values.dtype}, expected {expected}"
+                raise ValueError(msg)
+        if self.pose.shape != (4, 4):
+            msg = f"frame {self.recording}#{self.frame}: pose must be 4x4, got {self.pose.shape}"
+            raise ValueError(msg)
+
+    @property
+    def n_points(self) -> int:
+        """Number of points (returns) in the frame."""
+        for values in self.points.values():
+            return len(values)
+        return 0
+
+    def select(self, mask: npt.NDArray[np.bool_] | npt.NDArray[np.intp]) -> Frame:
+        """Keep the points chosen by a boolean mask or index array."""
+        return replace(self, points={name: values[mask] for name, values in self.points.items()})
+
+    def with_points(self, **columns: npt.NDArray[Any]) -> Frame:
+        """Return a copy with columns added or replaced."""
+        return replace(self, points={**self.points, **columns})
+
+    def with_meta(
+        self,
+        *,
+        recording: str | None = None,
+        frame: int | None = None,
+        pose: npt.NDArray[np.float64] | None = None,
+        attrs: Mapping[str, str] | None = None,
+    ) -> Frame:
+        """Return a copy with identity, pose or attributes changed."""
+        return replace(
+            self,
+            recording=self.recording if recording is None else recording,
+            frame=self.frame if frame is None else frame,
+            pose=self.pose if pose is None else pose,
+            attrs=self.attrs if attrs is None else attrs,
+        )
+
+
+def empty_points(n_points: int = 0) -> dict[str, npt.NDArray[Any]]:
+    """Canonical point columns of length ``n_points`` (labels set to unlabeled)."""
+    columns = {name: np.zeros(n_points, dtype=dtype) for name, dtype in POINT_COLUMNS.items()}
+    del columns["frame"]
+    columns["label"][:] = LABEL_UNLABELED
+    return columns
+
+
+def make_points(n_points: int, **values: npt.ArrayLike) -> dict[str, npt.NDArray[Any]]:
+    """Canonical point columns filled from ``values`` (cast to the canonical dtypes).
+
+    Columns not given are zero, except ``label`` which defaults to unlabeled.
+    """
+    columns = empty_points(n_points)
+    known = _all_columns()
+    for name, given in values.items():
+        dtype = known.get(name)
+        if dtype is None:
+            msg = f"unknown point column {name!r}"
+            raise ValueError(msg)
+        columns[name] = np.asarray(given).astype(dtype, copy=False).reshape(n_points)
+    return columns

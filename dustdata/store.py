@@ -1,0 +1,390 @@
+"""The canonical on-disk store: ``frames.parquet`` plus a hive-partitioned ``points/``.
+
+Layout of a store directory::
+
+    frames.parquet                               one row per frame
+    points/recording=<name>/part-00000.parquet   one row per return
+
+The ``recording`` point column is the hive partition key: it is not repeated
+inside the files (pyarrow refuses to merge a file column with the partition
+field), and :func:`open_points` exposes it as a dictionary-encoded string.
+All writes go to a temporary name and are renamed when complete, so a reader
+never sees half a file and an interrupted write can simply be repeated.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import uuid
+from contextlib import contextmanager, suppress
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.dataset as ds
+import pyarrow.parquet as pq
+
+from dustdata.errors import StoreError
+from dustdata.frame import OPTIONAL_POINT_COLUMNS, POINT_COLUMNS, Frame
+
+if TYPE_CHECKING:
+    from collections.abc import Iterable, Iterator, Sequence
+
+FRAMES_FILE = "frames.parquet"
+POINTS_DIR = "points"
+PART_NAME = "part-00000.parquet"
+
+#: Rows per Parquet row group: large enough for fast scans, small enough to stream.
+ROW_GROUP_POINTS = 1 << 20
+
+_ARROW_TYPES: dict[str, pa.DataType] = {
+    "uint8": pa.uint8(),
+    "uint16": pa.uint16(),
+    "uint32": pa.uint32(),
+    "int64": pa.int64(),
+    "float32": pa.float32(),
+}
+
+POINT_FIELD_DOCS: dict[str, str] = {
+    "recording": "recording name (hive partition key, not stored inside the files)",
+    "frame": "0-based frame index within the recording",
+    "ring": "beam row in the vendor's order (0 = top); 65535 = unknown",
+    "column": "destaggered image column; (ring, column) indexes the vendor's destaggered range image; 65535 = unknown",
+    "echo": "0 = first return, 1 = second return",
+    "t_ns": "timestamp of the measurement column the point was measured in, ns",
+    "x": "metres, sensor frame",
+    "y": "metres, sensor frame",
+    "z": "metres, sensor frame",
+    "range_mm": "range as decoded, millimetres",
+    "intensity": "signal photons where the profile has SIGNAL, else reflectivity",
+    "reflectivity": "calibrated reflectivity as decoded",
+    "ambient": "near-IR photons",
+    "label": "0 nondust, 1 dust, 255 unlabeled",
+    "label_source": "0 none, 1 pre-label, 2 manual, 3 simulation ground truth",
+    "prelabel_score": "optional: dust score of the pre-labeler in [0, 1]",
+}
+
+
+def _point_field(name: str, dtype: np.dtype[Any]) -> pa.Field:
+    return pa.field(name, _ARROW_TYPES[dtype.name], nullable=False, metadata={"doc": POINT_FIELD_DOCS[name]})
+
+
+#: Schema of the point files (without the ``recording`` partition key).
+POINTS_SCHEMA = pa.schema([_point_field(name, dtype) for name, dtype in POINT_COLUMNS.items()])
+
+#: Optional point fields, appended in this order when a frame carries them.
+OPTIONAL_POINT_FIELDS = [_point_field(name, dtype) for name, dtype in OPTIONAL_POINT_COLUMNS.items()]
+
+FRAMES_SCHEMA = pa.schema(
+    [
+        pa.field("recording", pa.string(), nullable=False, metadata={"doc": "recording name"}),
+        pa.field("frame", pa.uint32(), nullable=False, metadata={"doc": "0-based frame index within the recording"}),
+        pa.field("frame_id", pa.uint32(), nullable=False, metadata={"doc": "the sensor's sweep counter"}),
+        pa.field("coord_frame", pa.string(), nullable=False, metadata={"doc": "coordinate frame of the points"}),
+        pa.field("t_start_ns", pa.int64(), nullable=False, metadata={"doc": "first measurement column time, ns"}),
+        pa.field("t_end_ns", pa.int64(), nullable=False, metadata={"doc": "last measurement column time, ns"}),
+        pa.field("n_points", pa.uint32(), nullable=False, metadata={"doc": "points of the frame in points/"}),
+        pa.field("complete", pa.bool_(), nullable=False, metadata={"doc": "every column of the sweep arrived"}),
+        pa.field(
+            "pose",
+            pa.list_(pa.float64(), 16),
+            nullable=False,
+            metadata={"doc": "sensor-to-world 4x4 transform, row-major, metres"},
+        ),
+        pa.field("attrs", pa.string(), nullable=False, metadata={"doc": "JSON object of per-frame facts"}),
+    ]
+)
+
+
+def schema_to_json(schema: pa.Schema) -> dict[str, Any]:
+    """Describe an Arrow schema as a JSON document (what ``schemas/`` holds)."""
+    fields = []
+    for schema_field in schema:
+        meta = schema_field.metadata or {}
+        fields.append(
+            {
+                "name": schema_field.name,
+                "type": str(schema_field.type),
+                "nullable": schema_field.nullable,
+                "doc": meta.get(b"doc", b"").decode(),
+            }
+        )
+    return {"fields": fields}
+
+
+def points_schema_json() -> dict[str, Any]:
+    """The point schema as documented: partition key first, then file fields."""
+    described = schema_to_json(pa.schema([*POINTS_SCHEMA, *OPTIONAL_POINT_FIELDS]))
+    key = {
+        "name": "recording",
+        "type": "dictionary<values=string, indices=int32, ordered=0>",
+        "nullable": False,
+        "doc": POINT_FIELD_DOCS["recording"],
+        "partition_key": True,
+    }
+    for described_field in described["fields"]:
+        if described_field["name"] in OPTIONAL_POINT_COLUMNS:
+            described_field["optional"] = True
+    described["fields"].insert(0, key)
+    return described
+
+
+def frame_row(frame: Frame) -> dict[str, Any]:
+    """The ``frames.parquet`` row of a frame."""
+    return {
+        "recording": frame.recording,
+        "frame": frame.frame,
+        "frame_id": frame.frame_id,
+        "coord_frame": frame.coord_frame,
+        "t_start_ns": frame.t_start_ns,
+        "t_end_ns": frame.t_end_ns,
+        "n_points": frame.n_points,
+        "complete": frame.complete,
+        "pose": [float(value) for value in np.asarray(frame.pose, dtype=np.float64).reshape(16)],
+        "attrs": json.dumps(dict(frame.attrs), sort_keys=True),
+    }
+
+
+def _tmp_name(path: Path) -> Path:
+    return path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}")
+
+
+@contextmanager
+def atomic_path(path: Path) -> Iterator[Path]:
+    """Yield a temporary sibling of ``path``; rename it onto ``path`` on success."""
+    tmp = _tmp_name(path)
+    try:
+        yield tmp
+        if path.is_dir() and tmp.is_dir():
+            shutil.rmtree(path)
+        tmp.replace(path)
+    except BaseException:
+        if tmp.is_dir():
+            shutil.rmtree(tmp, ignore_errors=True)
+        else:
+            with suppress(FileNotFoundError):
+                tmp.unlink()
+        raise
+
+
+def _write_options() -> dict[str, Any]:
+    # lz4 keeps writing above 20 M points/s; statistics only where filters use them.
+    return {
+        "compression": "lz4",
+        "use_dictionary": False,
+        "write_statistics": ["frame", "ring", "column", "echo", "label"],
+        "store_schema": False,
+    }
+
+
+def _frame_batch(frame: Frame, schema: pa.Schema) -> pa.RecordBatch:
+    arrays: list[pa.Array] = []
+    for schema_field in schema:
+        if schema_field.name == "frame":
+            values = np.full(frame.n_points, frame.frame, dtype=np.uint32)
+        else:
+            values = frame.points[schema_field.name]
+        arrays.append(pa.array(values, type=schema_field.type))
+    return pa.RecordBatch.from_arrays(arrays, schema=schema)
+
+
+def points_schema_for(frame: Frame) -> pa.Schema:
+    """The file schema for frames shaped like ``frame`` (optional columns it carries)."""
+    extra = [opt for opt in OPTIONAL_POINT_FIELDS if opt.name in frame.points]
+    return pa.schema([*POINTS_SCHEMA, *extra])
+
+
+@dataclass
+class RecordingWriter:
+    """Streams the frames of one recording into its partition file.
+
+    Frames are buffered until a row group is full, so memory stays bounded by
+    one row group whatever the recording's length. :meth:`close` renames the
+    finished file into place and returns the frame rows for ``frames.parquet``.
+    """
+
+    store: Path
+    recording: str
+    rows: list[dict[str, Any]] = field(default_factory=list)
+    _writer: pq.ParquetWriter | None = None
+    _schema: pa.Schema | None = None
+    _tmp: Path | None = None
+    _pending: list[pa.RecordBatch] = field(default_factory=list)
+    _pending_points: int = 0
+
+    @property
+    def partition(self) -> Path:
+        """Directory of this recording's point files."""
+        return self.store / POINTS_DIR / f"recording={self.recording}"
+
+    def add(self, frame: Frame) -> None:
+        """Append one frame (its ``recording`` must match)."""
+        if frame.recording != self.recording:
+            msg = f"{self.store}: frame of {frame.recording!r} written into recording {self.recording!r}"
+            raise StoreError(msg)
+        if self._schema is None:
+            self._schema = points_schema_for(frame)
+        self._pending.append(_frame_batch(frame, self._schema))
+        self._pending_points += frame.n_points
+        self.rows.append(frame_row(frame))
+        if self._pending_points >= ROW_GROUP_POINTS:
+            self._flush()
+
+    def _open(self) -> pq.ParquetWriter:
+        if self._writer is None:
+            assert self._schema is not None
+            self.partition.mkdir(parents=True, exist_ok=True)
+            self._tmp = _tmp_name(self.partition / PART_NAME)
+            self._writer = pq.ParquetWriter(self._tmp, self._schema, **_write_options())
+        return self._writer
+
+    def _flush(self) -> None:
+        if not self._pending:
+            return
+        table = pa.Table.from_batches(self._pending)
+        self._open().write_table(table, row_group_size=max(table.num_rows, 1))
+        self._pending = []
+        self._pending_points = 0
+
+    def close(self) -> list[dict[str, Any]]:
+        """Finish the file, rename it into place, return the frame rows."""
+        if self._schema is None:
+            self._schema = POINTS_SCHEMA
+        self._flush()
+        writer = self._open()
+        writer.close()
+        assert self._tmp is not None
+        self._tmp.replace(self.partition / PART_NAME)
+        self._writer = None
+        return self.rows
+
+    def abort(self) -> None:
+        """Drop the unfinished file."""
+        if self._writer is not None:
+            with suppress(Exception):
+                self._writer.close()
+            self._writer = None
+        if self._tmp is not None:
+            with suppress(FileNotFoundError):
+                self._tmp.unlink()
+
+    def __enter__(self) -> RecordingWriter:
+        return self
+
+    def __exit__(self, exc_type: object, exc: object, tb: object) -> None:
+        if exc_type is not None:
+            self.abort()
+
+
+def frames_table(rows: Sequence[dict[str, Any]]) -> pa.Table:
+    """The ``frames.parquet`` table of rows, sorted by (recording, frame)."""
+    ordered = sorted(rows, key=lambda row: (row["recording"], row["frame"]))
+    return pa.Table.from_pylist(ordered, schema=FRAMES_SCHEMA)
+
+
+def write_frames(store: Path, rows: Sequence[dict[str, Any]]) -> None:
+    """Write ``frames.parquet`` atomically."""
+    target = store / FRAMES_FILE
+    with atomic_path(target) as tmp:
+        pq.write_table(frames_table(rows), tmp, compression="zstd", store_schema=False)
+
+
+def write_recording(store: Path, recording: str, frames: Iterable[Frame]) -> list[dict[str, Any]]:
+    """Stream ``frames`` into the partition of ``recording``; return its frame rows."""
+    with RecordingWriter(store, recording) as writer:
+        for frame in frames:
+            writer.add(frame)
+        return writer.close()
+
+
+@contextmanager
+def new_store(out: Path) -> Iterator[Path]:
+    """Build a store in a temporary directory and rename it onto ``out`` when done.
+
+    On any error nothing is left behind at ``out`` (an existing store there is
+    only replaced once the new one is complete).
+    """
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(out) as tmp:
+        tmp.mkdir()
+        (tmp / POINTS_DIR).mkdir()
+        yield tmp
+
+
+def read_frames(store: Path) -> pa.Table:
+    """The ``frames.parquet`` table of a store."""
+    path = Path(store) / FRAMES_FILE
+    if not path.is_file():
+        msg = f"{store}: not a dustdata store (no {FRAMES_FILE})"
+        raise StoreError(msg)
+    return pq.read_table(path)
+
+
+def open_points(store: Path) -> ds.Dataset:
+    """The point dataset with ``recording`` as a dictionary-encoded partition column."""
+    points = Path(store) / POINTS_DIR
+    if not points.is_dir():
+        msg = f"{store}: not a dustdata store (no {POINTS_DIR}/)"
+        raise StoreError(msg)
+    return ds.dataset(points, format="parquet", partitioning=ds.HivePartitioning.discover(infer_dictionary=True))
+
+
+def iter_frames(store: Path, recording: str) -> Iterator[Frame]:
+    """Read one recording back as Frames in frame order, one row group at a time."""
+    store = Path(store)
+    frames = read_frames(store).filter(pa.compute.equal(pa.compute.field("recording"), recording))
+    rows = sorted(frames.to_pylist(), key=lambda row: row["frame"])
+    part = store / POINTS_DIR / f"recording={recording}" / PART_NAME
+    if not part.is_file():
+        msg = f"{part}: missing point file of recording {recording!r}"
+        raise StoreError(msg)
+    chunks = _frame_chunks(pq.ParquetFile(part))
+    pending = next(chunks, None)
+    for row in rows:
+        if pending is not None and pending[0] == row["frame"]:
+            yield _frame_from(row, pending[1])
+            pending = next(chunks, None)
+        else:
+            yield _frame_from(row, None)
+
+
+def _frame_chunks(parquet: pq.ParquetFile) -> Iterator[tuple[int, dict[str, np.ndarray[Any, Any]]]]:
+    """Split a point file into per-frame column dicts, in file order."""
+    carry: dict[str, np.ndarray[Any, Any]] | None = None
+    for group in range(parquet.num_row_groups):
+        table = parquet.read_row_group(group)
+        columns = {name: table.column(name).to_numpy() for name in table.column_names}
+        if carry is not None:
+            columns = {name: np.concatenate([carry[name], columns[name]]) for name in columns}
+        frame_index = columns["frame"]
+        bounds = np.flatnonzero(np.diff(frame_index)) + 1
+        starts = [0, *bounds.tolist()]
+        ends = [*bounds.tolist(), len(frame_index)]
+        for start, end in zip(starts[:-1], ends[:-1], strict=True):
+            yield int(frame_index[start]), {name: values[start:end] for name, values in columns.items()}
+        carry = {name: values[starts[-1] : ends[-1]] for name, values in columns.items()}
+    if carry is not None and len(carry["frame"]):
+        yield int(carry["frame"][0]), carry
+
+
+def _frame_from(row: dict[str, Any], columns: dict[str, np.ndarray[Any, Any]] | None) -> Frame:
+    if columns is None:
+        points = {name: np.zeros(0, dtype=dtype) for name, dtype in POINT_COLUMNS.items() if name != "frame"}
+    else:
+        points = {name: values for name, values in columns.items() if name != "frame"}
+    return Frame(
+        recording=row["recording"],
+        frame=row["frame"],
+        frame_id=row["frame_id"],
+        t_start_ns=row["t_start_ns"],
+        t_end_ns=row["t_end_ns"],
+        points=points,
+        pose=np.asarray(row["pose"], dtype=np.float64).reshape(4, 4),
+        complete=row["complete"],
+        coord_frame=row["coord_frame"],
+        attrs=json.loads(row["attrs"]),
+    )
