@@ -3,12 +3,17 @@
 from __future__ import annotations
 
 import sys
+import warnings
 from pathlib import Path
+from typing import TYPE_CHECKING, TextIO
 
 import click
 
 from dustdata import __version__
 from dustdata.errors import DustdataError
+
+if TYPE_CHECKING:
+    from collections.abc import Sequence
 
 EXIT_BAD_INPUT = 2
 
@@ -43,10 +48,23 @@ def ingest(path: Path, meta: Path | None, out: Path, name: str | None, partial: 
     click.echo(summary.describe())
 
 
-def main() -> None:
+def _one_line_warning(
+    message: Warning | str,
+    category: type[Warning],
+    filename: str,
+    lineno: int,
+    file: TextIO | None = None,
+    line: str | None = None,
+) -> None:
+    del category, filename, lineno, file, line
+    click.echo(f"dustdata: warning: {message}", err=True)
+
+
+def main(argv: Sequence[str] | None = None) -> None:
     """Entry point: bad input becomes one line on stderr and exit code 2."""
+    warnings.showwarning = _one_line_warning
     try:
-        cli.main(standalone_mode=False)
+        status = cli.main(args=argv, standalone_mode=False, prog_name="dustdata")
     except DustdataError as error:
         click.echo(f"dustdata: error: {error}", err=True)
         sys.exit(EXIT_BAD_INPUT)
@@ -56,6 +74,8 @@ def main() -> None:
     except click.ClickException as error:
         error.show()
         sys.exit(error.exit_code)
+    # Commands signal failure by raising click.exceptions.Exit(code), returned here.
+    sys.exit(status if isinstance(status, int) else 0)
 
 
 if __name__ == "__main__":

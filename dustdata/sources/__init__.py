@@ -33,7 +33,7 @@ def open_source(path: Path, *, meta: Path | None = None, **options: Any) -> Sour
         from dustdata.sources.rosbag import BagSource  # noqa: PLC0415 - optional heavy import
 
         return BagSource(path, meta=meta, **options)
-    from dustdata.sources.ouster import PcapSource  # noqa: PLC0415
+    from dustdata.sources.ouster_pcap import PcapSource  # noqa: PLC0415
 
     unknown = {key: value for key, value in options.items() if value is not None}
     if unknown:

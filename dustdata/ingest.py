@@ -1,0 +1,72 @@
+"""``dustdata ingest``: one recording into a one-recording store, unfiltered."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from dustdata.progress import Progress
+from dustdata.sources import open_source
+from dustdata.store import RecordingWriter, new_store, write_frames
+
+if TYPE_CHECKING:
+    from collections.abc import Iterable, Iterator
+
+    from dustdata.frame import Frame
+
+
+@dataclass(frozen=True)
+class IngestSummary:
+    """Counts of what an ingest wrote."""
+
+    store: Path
+    recording: str
+    frames: int
+    incomplete: int
+    points: int
+    duration_s: float
+
+    def describe(self) -> str:
+        """One line for the terminal."""
+        return (
+            f"{self.store}: recording {self.recording}: {self.frames} frames "
+            f"({self.incomplete} incomplete), {self.points} points, {self.duration_s:.3f} s"
+        )
+
+
+def _counted(frames: Iterable[Frame], progress: Progress) -> Iterator[Frame]:
+    for frame in frames:
+        progress.update(1, frame.n_points)
+        yield frame
+
+
+def ingest_recording(
+    path: Path,
+    out: Path,
+    *,
+    meta: Path | None = None,
+    name: str | None = None,
+    keep_partial: bool = False,
+    **options: Any,
+) -> IngestSummary:
+    """Decode ``path`` into a new store at ``out`` (replaced only once complete)."""
+    path = Path(path)
+    source = open_source(path, meta=meta, **options)
+    recording = name or path.stem
+    with new_store(Path(out)) as tmp, Progress(f"ingest {recording}") as progress:
+        with RecordingWriter(tmp, recording) as writer:
+            for frame in _counted(source.frames(recording, keep_partial=keep_partial), progress):
+                writer.add(frame)
+            rows = writer.close()
+        write_frames(tmp, rows)
+    starts = [row["t_start_ns"] for row in rows]
+    ends = [row["t_end_ns"] for row in rows]
+    return IngestSummary(
+        store=Path(out),
+        recording=recording,
+        frames=len(rows),
+        incomplete=sum(not row["complete"] for row in rows),
+        points=sum(row["n_points"] for row in rows),
+        duration_s=(max(ends) - min(starts)) / 1e9 if rows else 0.0,
+    )

@@ -1,0 +1,170 @@
+"""Ouster PCAP source: a capture file plus its metadata JSON, yielding Frames.
+
+Lidar packets are the UDP datagrams sent to the metadata's ``udp_port_lidar``;
+when the metadata names no port, datagrams of exactly the lidar packet size
+are taken. Everything else (IMU packets, foreign traffic) is ignored.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from dustdata.errors import MetadataError
+from dustdata.sources.ouster import (
+    PacketFormat,
+    SensorInfo,
+    SweepStats,
+    frames_from_packets,
+    parse_metadata,
+    sweeps_from_packets,
+)
+from dustdata.sources.pcap import CaptureStats, iter_datagrams
+
+if TYPE_CHECKING:
+    from collections.abc import Iterator
+
+    from dustdata.frame import Frame
+
+
+def default_metadata_path(capture: Path) -> Path:
+    """The metadata JSON conventionally stored beside a capture."""
+    return capture.with_suffix(".json")
+
+
+@dataclass
+class PacketCounts:
+    """What a capture holds, gathered while selecting lidar packets."""
+
+    lidar: int = 0
+    wrong_size: int = 0
+    other_ports: dict[int, int] = field(default_factory=dict)
+    other_sizes: dict[int, int] = field(default_factory=dict)
+
+
+class PcapSource:
+    """An Ouster capture (pcap/pcapng) with the metadata of the sensor that made it."""
+
+    def __init__(self, path: Path, *, meta: Path | None = None) -> None:
+        """Open ``path``; ``meta`` defaults to the JSON file beside it."""
+        self.path = Path(path)
+        self.meta_path = Path(meta) if meta is not None else default_metadata_path(self.path)
+        if not self.meta_path.exists():
+            raise MetadataError(f"{self.meta_path}: metadata file not found (pass --meta)")
+        self.info: SensorInfo = parse_metadata(self.meta_path)
+        self.format = PacketFormat(self.info)
+        self.capture_stats = CaptureStats()
+        self.sweep_stats = SweepStats()
+        self.counts = PacketCounts()
+
+    def input_files(self) -> list[Path]:
+        """The capture and its metadata."""
+        return [self.path, self.meta_path]
+
+    def lidar_packets(self) -> Iterator[tuple[int, bytes]]:
+        """(capture time ns, payload) of every lidar packet, in capture order."""
+        self.capture_stats = CaptureStats()
+        self.counts = PacketCounts()
+        port = self.info.udp_port_lidar
+        size = self.format.size
+        counts = self.counts
+        other_ports = counts.other_ports
+        other_sizes = counts.other_sizes
+        for datagram in iter_datagrams(self.path, self.capture_stats):
+            if port is None:
+                if len(datagram.payload) != size:
+                    other_ports[datagram.dst_port] = other_ports.get(datagram.dst_port, 0) + 1
+                    other_sizes[len(datagram.payload)] = other_sizes.get(len(datagram.payload), 0) + 1
+                    continue
+            elif datagram.dst_port != port:
+                other_ports[datagram.dst_port] = other_ports.get(datagram.dst_port, 0) + 1
+                continue
+            elif len(datagram.payload) != size:
+                counts.wrong_size += 1
+                other_sizes[len(datagram.payload)] = other_sizes.get(len(datagram.payload), 0) + 1
+                continue
+            counts.lidar += 1
+            yield datagram.timestamp_ns, datagram.payload
+        self._check_counts()
+
+    def _check_counts(self) -> None:
+        counts = self.counts
+        if counts.lidar:
+            if counts.wrong_size:
+                warnings.warn(
+                    f"{self.path}: skipped {counts.wrong_size} packets of the wrong size for {self.info.profile.name}",
+                    stacklevel=3,
+                )
+            return
+        port = self.info.udp_port_lidar
+        if counts.wrong_size or (port is None and counts.other_sizes):
+            raise MetadataError(
+                f"{self.path}: no lidar packet has the {self.format.size} bytes that {self.meta_path.name} "
+                f"implies ({self.info.profile.name}, {self.info.pixels_per_column} beams): "
+                f"metadata of another sensor or mode (sizes seen: {self._sizes_seen()})"
+            )
+        seen = ", ".join(f"{key} ({value})" for key, value in sorted(self.counts.other_ports.items())) or "none"
+        where = f"on UDP port {port}" if port is not None else f"of {self.format.size} bytes"
+        raise MetadataError(f"{self.path}: no lidar packets {where}; UDP ports seen: {seen}")
+
+    def _sizes_seen(self) -> str:
+        return ", ".join(f"{size} B x {count}" for size, count in sorted(self.counts.other_sizes.items()))
+
+    def _check_identity(self, packet: bytes) -> None:
+        header = self.format.packet_header(packet)
+        expected_sn = self.info.prod_sn
+        if header and expected_sn.isdigit() and header.get("prod_sn") not in (0, int(expected_sn)):
+            raise MetadataError(
+                f"{self.path}: packets come from sensor sn {header['prod_sn']}, "
+                f"{self.meta_path.name} describes sn {expected_sn}: metadata of another sensor"
+            )
+
+    def _checked_packets(self) -> Iterator[tuple[int, bytes]]:
+        first = True
+        for timestamp, packet in self.lidar_packets():
+            if first:
+                self._check_identity(packet)
+                first = False
+            yield timestamp, packet
+
+    def frames(self, recording: str, *, keep_partial: bool = False) -> Iterator[Frame]:
+        """The capture's sweeps as Frames (partial first/last sweeps dropped unless asked)."""
+        self.sweep_stats = SweepStats()
+        yield from frames_from_packets(
+            self.info, self._checked_packets(), recording, keep_partial=keep_partial, stats=self.sweep_stats
+        )
+
+    def describe(self) -> str:
+        """What ``dustdata info`` prints: sensor, profile, mode, sweeps, duration, packets."""
+        stats = SweepStats()
+        first_ns: int | None = None
+        last_ns = 0
+        packets = (packet for _, packet in self._checked_packets())
+        for sweep in sweeps_from_packets(self.info, packets, keep_partial=True, stats=stats):
+            times = sweep.timestamp[sweep.valid]
+            if len(times):
+                first_ns = int(times.min()) if first_ns is None else min(first_ns, int(times.min()))
+                last_ns = max(last_ns, int(times.max()))
+        duration_s = 0.0 if first_ns is None else (last_ns - first_ns) / 1e9
+        info = self.info
+        capture = self.capture_stats
+        lines = [
+            f"file:       {self.path}",
+            f"metadata:   {self.meta_path}",
+            f"sensor:     {info.prod_line} (sn {info.prod_sn})",
+            f"firmware:   {info.firmware}",
+            f"profile:    {info.profile.name}{' (dual return)' if info.profile.dual else ''}",
+            f"mode:       {info.lidar_mode} ({info.pixels_per_column} beams x {info.columns_per_frame} columns, "
+            f"window {info.column_window[0]}-{info.column_window[1]})",
+            f"sweeps:     {stats.sweeps} ({stats.incomplete} incomplete)",
+            f"duration:   {duration_s:.3f} s",
+            f"packets:    {self.counts.lidar} lidar of {info.packet_size} bytes, "
+            f"{sum(self.counts.other_ports.values())} other, {self.counts.wrong_size} of the wrong size",
+            f"dropped:    {stats.duplicates} duplicate, {stats.late} late packets; "
+            f"{capture.incomplete_fragments} incomplete IP fragment sets",
+        ]
+        if capture.truncated:
+            lines.append("warning:    capture ends inside a record (truncated)")
+        return "\n".join(lines)
