@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 import warnings
 from pathlib import Path
-from typing import TYPE_CHECKING, TextIO
+from typing import TYPE_CHECKING, Any, TextIO
 
 import click
 
@@ -13,9 +13,25 @@ from dustdata import __version__
 from dustdata.errors import DustdataError
 
 if TYPE_CHECKING:
-    from collections.abc import Sequence
+    from collections.abc import Callable, Sequence
 
 EXIT_BAD_INPUT = 2
+
+_BAG_OPTIONS = (
+    click.option("--points-topic", help="ROS bag: PointCloud2 or lidar packet topic (default: detected)"),
+    click.option("--second-return-topic", help="ROS bag: second-return cloud topic (default: <points>2)"),
+    click.option("--odometry-topic", help="ROS bag: Odometry topic or /tf; 'none' ignores odometry"),
+    click.option("--time-source", type=click.Choice(["header", "receive"]), help="ROS bag: stamps or receive time"),
+    click.option("--strict", is_flag=True, default=None, help="ROS bag: fail on frames outside the odometry"),
+    click.option("--deskew", is_flag=True, default=None, help="ROS bag: motion-compensate each sweep"),
+)
+
+
+def _bag_options(command: Callable[..., None]) -> Callable[..., None]:
+    """Add the ROS bag options; they arrive as keyword options for ``open_source`` (None = default)."""
+    for option in reversed(_BAG_OPTIONS):
+        command = option(command)
+    return command
 
 
 @click.group()
@@ -27,11 +43,12 @@ def cli() -> None:
 @cli.command()
 @click.argument("path", type=click.Path(path_type=Path))
 @click.option("--meta", type=click.Path(path_type=Path), help="Ouster metadata JSON (default: PATH with .json)")
-def info(path: Path, meta: Path | None) -> None:
+@_bag_options
+def info(path: Path, meta: Path | None, **bag_options: Any) -> None:
     """Print what a recording holds: sensor, profile, sweeps, duration, packets."""
     from dustdata.sources import open_source  # noqa: PLC0415 - keep start-up fast
 
-    click.echo(open_source(path, meta=meta).describe())
+    click.echo(open_source(path, meta=meta, **bag_options).describe())
 
 
 @cli.command()
@@ -40,12 +57,36 @@ def info(path: Path, meta: Path | None) -> None:
 @click.option("--out", required=True, type=click.Path(path_type=Path), help="store directory to create")
 @click.option("--name", help="recording name (default: file stem)")
 @click.option("--partial", is_flag=True, help="keep partial first/last sweeps")
-def ingest(path: Path, meta: Path | None, out: Path, name: str | None, partial: bool) -> None:
+@_bag_options
+def ingest(path: Path, meta: Path | None, out: Path, name: str | None, partial: bool, **bag_options: Any) -> None:
     """Write a one-recording store: every return with range > 0, both echoes."""
     from dustdata.ingest import ingest_recording  # noqa: PLC0415
 
-    summary = ingest_recording(path, out, meta=meta, name=name, keep_partial=partial)
+    summary = ingest_recording(path, out, meta=meta, name=name, keep_partial=partial, **bag_options)
     click.echo(summary.describe())
+
+
+@cli.command()
+@click.argument("config", type=click.Path(path_type=Path))
+@click.option("--out", required=True, type=click.Path(path_type=Path), help="dataset directory (created or updated)")
+@click.option("--jobs", type=click.IntRange(min=1), help="parallel recordings (default: cores)")
+@click.option("--executor", type=click.Choice(["local", "ray"]), default="local", show_default=True)
+@click.option("--ray-address", help="Ray cluster address (default: start a local Ray instance)")
+@click.option("--force", is_flag=True, help="rebuild recordings even when they are up to date")
+@click.option("--keep-going/--fail-fast", default=True, show_default=True, help="go on after a failed recording")
+def build(
+    config: Path, out: Path, *, jobs: int | None, executor: str, ray_address: str | None, force: bool, keep_going: bool
+) -> None:
+    """Build the labeled dataset CONFIG describes into OUT."""
+    from dustdata.build import build_dataset  # noqa: PLC0415
+
+    result = build_dataset(
+        config, out, jobs=jobs, executor=executor, ray_address=ray_address, force=force, fail_fast=not keep_going
+    )
+    click.echo(result.describe())
+    if not result.ok:
+        click.echo(f"dustdata: error: {len(result.failed)} recording(s) failed", err=True)
+        raise click.exceptions.Exit(1)
 
 
 def _one_line_warning(

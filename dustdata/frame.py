@@ -81,7 +81,7 @@ class Frame:
     t_start_ns: int
     t_end_ns: int
     points: Mapping[str, npt.NDArray[Any]]
-    pose: npt.NDArray[np.float64] = field(default_factory=lambda: IDENTITY_POSE.copy())
+    pose: npt.NDArray[np.float64] = field(default_factory=IDENTITY_POSE.copy)
     complete: bool = True
     coord_frame: str = "os_sensor"
     attrs: Mapping[str, str] = field(default_factory=dict)

@@ -20,10 +20,11 @@ import uuid
 from contextlib import contextmanager, suppress
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Self
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.dataset as ds
 import pyarrow.parquet as pq
 
@@ -68,7 +69,7 @@ POINT_FIELD_DOCS: dict[str, str] = {
 }
 
 
-def _point_field(name: str, dtype: np.dtype[Any]) -> pa.Field:
+def _point_field(name: str, dtype: np.dtype[Any]) -> pa.Field[Any]:
     return pa.field(name, _ARROW_TYPES[dtype.name], nullable=False, metadata={"doc": POINT_FIELD_DOCS[name]})
 
 
@@ -78,25 +79,24 @@ POINTS_SCHEMA = pa.schema([_point_field(name, dtype) for name, dtype in POINT_CO
 #: Optional point fields, appended in this order when a frame carries them.
 OPTIONAL_POINT_FIELDS = [_point_field(name, dtype) for name, dtype in OPTIONAL_POINT_COLUMNS.items()]
 
-FRAMES_SCHEMA = pa.schema(
-    [
-        pa.field("recording", pa.string(), nullable=False, metadata={"doc": "recording name"}),
-        pa.field("frame", pa.uint32(), nullable=False, metadata={"doc": "0-based frame index within the recording"}),
-        pa.field("frame_id", pa.uint32(), nullable=False, metadata={"doc": "the sensor's sweep counter"}),
-        pa.field("coord_frame", pa.string(), nullable=False, metadata={"doc": "coordinate frame of the points"}),
-        pa.field("t_start_ns", pa.int64(), nullable=False, metadata={"doc": "first measurement column time, ns"}),
-        pa.field("t_end_ns", pa.int64(), nullable=False, metadata={"doc": "last measurement column time, ns"}),
-        pa.field("n_points", pa.uint32(), nullable=False, metadata={"doc": "points of the frame in points/"}),
-        pa.field("complete", pa.bool_(), nullable=False, metadata={"doc": "every column of the sweep arrived"}),
-        pa.field(
-            "pose",
-            pa.list_(pa.float64(), 16),
-            nullable=False,
-            metadata={"doc": "sensor-to-world 4x4 transform, row-major, metres"},
-        ),
-        pa.field("attrs", pa.string(), nullable=False, metadata={"doc": "JSON object of per-frame facts"}),
-    ]
-)
+_FRAME_FIELDS: list[pa.Field[Any]] = [
+    pa.field("recording", pa.string(), nullable=False, metadata={"doc": "recording name"}),
+    pa.field("frame", pa.uint32(), nullable=False, metadata={"doc": "0-based frame index within the recording"}),
+    pa.field("frame_id", pa.uint32(), nullable=False, metadata={"doc": "the sensor's sweep counter"}),
+    pa.field("coord_frame", pa.string(), nullable=False, metadata={"doc": "coordinate frame of the points"}),
+    pa.field("t_start_ns", pa.int64(), nullable=False, metadata={"doc": "first measurement column time, ns"}),
+    pa.field("t_end_ns", pa.int64(), nullable=False, metadata={"doc": "last measurement column time, ns"}),
+    pa.field("n_points", pa.uint32(), nullable=False, metadata={"doc": "points of the frame in points/"}),
+    pa.field("complete", pa.bool_(), nullable=False, metadata={"doc": "every column of the sweep arrived"}),
+    pa.field(
+        "pose",
+        pa.list_(pa.float64(), 16),
+        nullable=False,
+        metadata={"doc": "sensor-to-world 4x4 transform, row-major, metres"},
+    ),
+    pa.field("attrs", pa.string(), nullable=False, metadata={"doc": "JSON object of per-frame facts"}),
+]
+FRAMES_SCHEMA = pa.schema(_FRAME_FIELDS)
 
 
 def schema_to_json(schema: pa.Schema) -> dict[str, Any]:
@@ -170,18 +170,27 @@ def atomic_path(path: Path) -> Iterator[Path]:
         raise
 
 
-def _write_options() -> dict[str, Any]:
-    # lz4 keeps writing above 20 M points/s; statistics only where filters use them.
+def _write_options(schema: pa.Schema) -> dict[str, Any]:
+    """Parquet settings for point files.
+
+    Integer columns compress several-fold with lz4 at little cost; the float
+    columns (coordinates, intensity) barely compress and are written plain,
+    which keeps writing well above 20 M points/s. Statistics only where
+    readers filter.
+    """
     return {
-        "compression": "lz4",
+        "compression": {
+            schema_field.name: "none" if pa.types.is_floating(schema_field.type) else "lz4" for schema_field in schema
+        },
         "use_dictionary": False,
-        "write_statistics": ["frame", "ring", "column", "echo", "label"],
+        "write_statistics": ["frame", "echo", "label"],
+        "write_batch_size": 1 << 16,
         "store_schema": False,
     }
 
 
 def _frame_batch(frame: Frame, schema: pa.Schema) -> pa.RecordBatch:
-    arrays: list[pa.Array] = []
+    arrays: list[pa.Array[Any]] = []
     for schema_field in schema:
         if schema_field.name == "frame":
             values = np.full(frame.n_points, frame.frame, dtype=np.uint32)
@@ -238,13 +247,13 @@ class RecordingWriter:
             assert self._schema is not None
             self.partition.mkdir(parents=True, exist_ok=True)
             self._tmp = _tmp_name(self.partition / PART_NAME)
-            self._writer = pq.ParquetWriter(self._tmp, self._schema, **_write_options())
+            self._writer = pq.ParquetWriter(self._tmp, self._schema, **_write_options(self._schema))
         return self._writer
 
     def _flush(self) -> None:
         if not self._pending:
             return
-        table = pa.Table.from_batches(self._pending)
+        table = pa.Table.from_batches(self._pending).combine_chunks()
         self._open().write_table(table, row_group_size=max(table.num_rows, 1))
         self._pending = []
         self._pending_points = 0
@@ -271,7 +280,7 @@ class RecordingWriter:
             with suppress(FileNotFoundError):
                 self._tmp.unlink()
 
-    def __enter__(self) -> RecordingWriter:
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, exc_type: object, exc: object, tb: object) -> None:
@@ -336,7 +345,7 @@ def open_points(store: Path) -> ds.Dataset:
 def iter_frames(store: Path, recording: str) -> Iterator[Frame]:
     """Read one recording back as Frames in frame order, one row group at a time."""
     store = Path(store)
-    frames = read_frames(store).filter(pa.compute.equal(pa.compute.field("recording"), recording))
+    frames = read_frames(store).filter(pc.field("recording") == recording)
     rows = sorted(frames.to_pylist(), key=lambda row: row["frame"])
     part = store / POINTS_DIR / f"recording={recording}" / PART_NAME
     if not part.is_file():

@@ -27,7 +27,9 @@ def run(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str, 
     return int(exit_info.value.code or 0), captured.out, captured.err
 
 
-def lidar_capture(path: Path, frame_ids: list[int], *, mtu: int | None = 1500, extra: list[Datagram] | None = None) -> Path:
+def lidar_capture(
+    path: Path, frame_ids: list[int], *, mtu: int | None = 1500, extra: list[Datagram] | None = None
+) -> Path:
     info, packets = real_packets(DUAL_STEM)
     datagrams = [
         Datagram(1_700_000_000_000_000_000 + index * 1_562_500, 7502, 7502, packet)
@@ -72,7 +74,9 @@ def test_ingest_is_deterministic(tmp_path: Path, capsys) -> None:
     outputs = []
     for name in ("a", "b"):
         run(["ingest", str(capture), "--meta", str(META), "--out", str(tmp_path / name), "--name", "rec"], capsys)
-        outputs.append(sorted((p.relative_to(tmp_path / name), p.read_bytes()) for p in (tmp_path / name).rglob("*.parquet")))
+        outputs.append(
+            sorted((p.relative_to(tmp_path / name), p.read_bytes()) for p in (tmp_path / name).rglob("*.parquet"))
+        )
     assert outputs[0] == outputs[1]
 
 
@@ -122,7 +126,13 @@ def test_truncated_final_record_ingests_what_is_whole(tmp_path: Path, capsys) ->
 def test_no_lidar_packets_on_port(tmp_path: Path, capsys) -> None:
     capture = tmp_path / "imu.pcap"
     write_capture(capture, [Datagram(0, 7503, 7503, b"\x00" * 48)] * 5)
-    _assert_bad(["ingest", str(capture), "--meta", str(META)], capsys, tmp_path / "o", "imu.pcap", "no lidar packets on UDP port 7502")
+    _assert_bad(
+        ["ingest", str(capture), "--meta", str(META)],
+        capsys,
+        tmp_path / "o",
+        "imu.pcap",
+        "no lidar packets on UDP port 7502",
+    )
 
 
 def test_metadata_of_another_sensor(tmp_path: Path, capsys) -> None:

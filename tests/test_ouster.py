@@ -34,7 +34,7 @@ HEADER_DTYPES = {
 
 
 def md5(array: np.ndarray) -> str:
-    return hashlib.md5(np.ascontiguousarray(array).tobytes()).hexdigest()  # noqa: S324 - the vendor's digest
+    return hashlib.md5(np.ascontiguousarray(array).tobytes()).hexdigest()
 
 
 @pytest.mark.parametrize("stem", OUSTER_STEMS)
@@ -43,7 +43,9 @@ def test_packet_digest_matches_vendor(stem: str) -> None:
     digest = json.loads((OUSTER_DATA / f"{stem}_digest.json").read_text())["packet_hash"]
     packet_format = PacketFormat(info)
     buffer = np.frombuffer(b"".join(packets), dtype=np.uint8).reshape(len(packets), -1)
-    ours = {name: md5(values.astype(HEADER_DTYPES[name])) for name, values in packet_format.column_headers(buffer).items()}
+    ours = {
+        name: md5(values.astype(HEADER_DTYPES[name])) for name, values in packet_format.column_headers(buffer).items()
+    }
     # The vendor's per-packet field arrays are (pixels, columns): transpose ours.
     ours |= {name: md5(values.transpose(0, 2, 1)) for name, values in packet_format.pixel_fields(buffer).items()}
     assert set(digest) <= set(ours)
@@ -62,7 +64,7 @@ def test_scan_digest_matches_vendor(stem: str) -> None:
             "TIMESTAMP": md5(sweep.timestamp.astype(np.uint64)),
             "STATUS": md5(sweep.status.astype(np.uint64)),
             "MEASUREMENT_ID": md5(sweep.measurement_id.astype(np.uint16)),
-        } | {name: md5(image) for name, image in sweep.fields.items()}
+        } | {name: md5(sweep.image(name)) for name in sweep.field_names}
         # ENCODER_COUNT is deprecated and not checked by the vendor either.
         compared = {name: value for name, value in expected.items() if name != "ENCODER_COUNT"}
         assert {name: ours[name] for name in compared} == compared
@@ -119,7 +121,24 @@ def _nested_from_legacy(legacy: dict) -> dict:
             "beam_altitude_angles": legacy["beam_altitude_angles"],
             "beam_azimuth_angles": legacy["beam_azimuth_angles"],
             "lidar_origin_to_beam_origin_mm": legacy["lidar_origin_to_beam_origin_mm"],
-            "beam_to_lidar_transform": [1, 0, 0, legacy["lidar_origin_to_beam_origin_mm"], 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1],
+            "beam_to_lidar_transform": [
+                1,
+                0,
+                0,
+                legacy["lidar_origin_to_beam_origin_mm"],
+                0,
+                1,
+                0,
+                0,
+                0,
+                0,
+                1,
+                0,
+                0,
+                0,
+                0,
+                1,
+            ],
         },
         "lidar_intrinsics": {"lidar_to_sensor_transform": legacy["lidar_to_sensor_transform"]},
         "config_params": {
@@ -151,7 +170,11 @@ def test_every_lidar_mode_parses(mode: str) -> None:
     document = _legacy_document()
     columns = LIDAR_MODES[mode][0]
     document["lidar_mode"] = mode
-    document["data_format"] = {**document["data_format"], "columns_per_frame": columns, "column_window": [0, columns - 1]}
+    document["data_format"] = {
+        **document["data_format"],
+        "columns_per_frame": columns,
+        "column_window": [0, columns - 1],
+    }
     info = parse_metadata_text(json.dumps(document), "m.json")
     assert info.columns_per_frame == columns
     assert info.frequency_hz == LIDAR_MODES[mode][1]
@@ -243,8 +266,8 @@ def test_out_of_order_and_duplicate_packets() -> None:
     assert stats.duplicates == 16
     for ours, expected in zip(sweeps, reference, strict=True):
         assert ours.complete
-        for name in expected.fields:
-            np.testing.assert_array_equal(ours.fields[name], expected.fields[name])
+        for name in expected.field_names:
+            np.testing.assert_array_equal(ours.image(name), expected.image(name))
 
 
 def test_dropped_packets_leave_invalid_columns_not_garbage() -> None:

@@ -18,12 +18,13 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from dustdata.errors import MetadataError, PacketError
-from dustdata.frame import LABEL_UNLABELED, Frame
+from dustdata.frame import LABEL_UNLABELED, POINT_COLUMNS, Frame
 from dustdata.sources.ouster_profiles import (
     FRAME_ID_MODULUS,
     LIDAR_MODES,
     PACKET_HEADER_FIELDS,
     PROFILES,
+    PixelField,
     Profile,
     header_field,
     packet_size,
@@ -314,12 +315,17 @@ class PacketFormat:
             + profile.column_footer_bytes()
         )
 
+    @property
+    def frame_id_bytes(self) -> slice:
+        """Where a packet keeps its sweep counter (byte-aligned in every header type)."""
+        if self.profile.header == "legacy":
+            return slice(10, 12)  # first column header's frame id
+        offset, width = PACKET_HEADER_FIELDS[self.info.header_type]["frame_id"]  # type: ignore[index]
+        return slice(offset // 8, (offset + width) // 8)
+
     def frame_id(self, packet: bytes | memoryview) -> int:
         """The sweep counter of a packet, read without decoding the rest."""
-        if self.profile.header == "legacy":
-            return int.from_bytes(packet[10:12], "little")
-        offset, width = PACKET_HEADER_FIELDS[self.info.header_type]["frame_id"]  # type: ignore[index]
-        return header_field(packet, offset, width)
+        return int.from_bytes(packet[self.frame_id_bytes], "little")
 
     def packet_header(self, packet: bytes | memoryview) -> dict[str, int]:
         """Packet header fields (empty for LEGACY packets, which have none)."""
@@ -358,35 +364,48 @@ class PacketFormat:
     def pixel_fields(
         self, packets: npt.NDArray[np.uint8], names: Iterable[str] | None = None
     ) -> dict[str, npt.NDArray[Any]]:
-        """Pixel fields, each shaped (packets, columns_per_packet, pixels_per_column)."""
+        """Pixel fields, each shaped (packets, columns_per_packet, pixels_per_column).
+
+        Each field is read through a strided view straight out of the packet
+        bytes: byte-aligned 8/16-bit fields in one pass, others as 32-bit
+        words shifted and masked (every field of every profile lies inside
+        one little-endian 32-bit word).
+        """
         profile = self.profile
-        header = profile.column_header_bytes()
-        pixels = self._columns(packets)[:, :, header : header + self.info.pixels_per_column * profile.pixel_bytes]
-        pixels = pixels.reshape(len(packets), self.info.columns_per_packet, self.info.pixels_per_column, -1)
+        info = self.info
+        packets = np.ascontiguousarray(packets)
+        base = profile.packet_header_bytes() + profile.column_header_bytes()
+        shape = (len(packets), info.columns_per_packet, info.pixels_per_column)
+        strides = (self.size, self.column_bytes, profile.pixel_bytes)
         wanted = profile.field_names if names is None else tuple(names)
         decoded: dict[str, npt.NDArray[Any]] = {}
         for name in wanted:
             pixel_field = profile.field(name)
             if pixel_field is None:
                 continue
-            decoded[name] = _extract(pixels, pixel_field.offset, pixel_field.width, pixel_field.shift).astype(
-                pixel_field.dtype
+            aligned = pixel_field.offset % 8 == 0 and pixel_field.width in (8, 16) and not pixel_field.shift
+            word_bytes = pixel_field.width // 8 if aligned else 4
+            start = base + (pixel_field.offset // 8 if aligned else 4 * (pixel_field.offset // 32))
+            view: npt.NDArray[Any] = np.ndarray(
+                shape, dtype=f"<u{word_bytes}", buffer=packets.data, offset=start, strides=strides
             )
+            if aligned:
+                decoded[name] = view.astype(pixel_field.dtype)
+            else:
+                decoded[name] = _extract(view, pixel_field)
         return decoded
 
 
-def _extract(pixels: npt.NDArray[np.uint8], offset: int, width: int, shift: int) -> npt.NDArray[np.uint64]:
-    """Bit field ``offset``/``width`` of little-endian pixel words, vectorized."""
-    first = offset // 8
-    count = (offset % 8 + width + 7) // 8
-    chunk = pixels[..., first : first + count].astype(np.uint64)
-    word = chunk[..., 0].copy()
-    for index in range(1, count):
-        word |= chunk[..., index] << np.uint64(8 * index)
-    value = (word >> np.uint64(offset % 8)) & np.uint64((1 << width) - 1)
-    if shift:
-        value <<= np.uint64(shift)
-    return value
+def _extract(word: npt.NDArray[np.uint32], pixel_field: PixelField) -> npt.NDArray[Any]:
+    """One bit field out of little-endian 32-bit pixel words."""
+    bit = pixel_field.offset % 32
+    if bit:
+        word = word >> np.uint32(bit)
+    if bit + pixel_field.width < 32:
+        word = word & np.uint32(pixel_field.mask)
+    if pixel_field.shift:
+        word = word << np.uint32(pixel_field.shift)
+    return np.ascontiguousarray(word, dtype=pixel_field.dtype)
 
 
 # --------------------------------------------------------------------------- sweeps
@@ -394,22 +413,36 @@ def _extract(pixels: npt.NDArray[np.uint8], offset: int, width: int, shift: int)
 
 @dataclass
 class RawSweep:
-    """One sweep in the sensor's staggered layout (rows = beams, columns = measurement id)."""
+    """One sweep in the sensor's staggered layout.
+
+    ``columns`` holds each pixel field as it arrives, (W, H): measurement id
+    by beam. :meth:`image` gives the vendor's (H, W) staggered image.
+    """
 
     frame_id: int
     timestamp: npt.NDArray[np.uint64]  # (W,)
     measurement_id: npt.NDArray[np.uint16]  # (W,)
     status: npt.NDArray[np.uint32]  # (W,)
     received: npt.NDArray[np.bool_]  # (W,) a packet carried this column
-    fields: dict[str, npt.NDArray[Any]]  # name -> (H, W)
+    columns: dict[str, npt.NDArray[Any]]  # name -> (W, H)
     packets: int
     duplicates: int
     complete: bool
 
     @property
+    def field_names(self) -> tuple[str, ...]:
+        """Decoded pixel fields."""
+        return tuple(self.columns)
+
+    def image(self, name: str) -> npt.NDArray[Any]:
+        """The (H, W) staggered image of a field, as the vendor lays it out."""
+        return np.ascontiguousarray(self.columns[name].T)
+
+    @property
     def valid(self) -> npt.NDArray[np.bool_]:
         """Columns that arrived and whose status marks them valid."""
-        return self.received & ((self.status & 1) == 1)
+        valid: npt.NDArray[np.bool_] = self.received & ((self.status & 1) == 1)
+        return valid
 
 
 @dataclass
@@ -426,25 +459,22 @@ class SweepStats:
     foreign: int = 0
 
 
-class SweepAssembler:
-    """Groups lidar packets into sweeps by frame id.
+class PacketGrouper:
+    """Groups lidar packets into sweeps by frame id (cheap: packets are only peeked at).
 
     Handles 16/32-bit frame-id wrap-around, packets out of order across one
-    sweep boundary, duplicates (the first copy wins) and dropped packets (their
-    columns stay not received and carry no returns).
+    sweep boundary and late packets of sweeps already closed (counted, dropped).
     """
 
-    def __init__(self, info: SensorInfo, *, keep_partial: bool = False, stats: SweepStats | None = None) -> None:
-        """Prepare batching for ``info``'s packets."""
-        self.info = info
-        self.format = PacketFormat(info)
-        self.keep_partial = keep_partial
-        self.stats = stats if stats is not None else SweepStats()
+    def __init__(self, info: SensorInfo, stats: SweepStats) -> None:
+        """Prepare grouping for ``info``'s packets."""
+        packet_format = PacketFormat(info)
+        self.stats = stats
+        self._size = packet_format.size
+        self._frame_id_bytes = packet_format.frame_id_bytes
         self._modulus = FRAME_ID_MODULUS[info.header_type]  # type: ignore[index]
         self._open: dict[int, list[bytes]] = {}
         self._newest: int | None = None
-        self._emitted_any = False
-        self._held: RawSweep | None = None
         self._closed_below: int | None = None
 
     def _unwrap(self, frame_id: int) -> int:
@@ -454,13 +484,13 @@ class SweepAssembler:
         delta = (frame_id - self._newest + half) % self._modulus - half
         return self._newest + delta
 
-    def push(self, packet: bytes) -> Iterator[RawSweep]:
-        """Add one lidar packet; yield sweeps that can no longer receive packets."""
-        if len(packet) != self.format.size:
+    def push(self, packet: bytes) -> Iterator[tuple[int, list[bytes]]]:
+        """Add one packet; yield (frame id, packets) of sweeps that can no longer grow."""
+        if len(packet) != self._size:
             self.stats.wrong_size += 1
             return
         self.stats.packets += 1
-        sequence = self._unwrap(self.format.frame_id(packet))
+        sequence = self._unwrap(int.from_bytes(packet[self._frame_id_bytes], "little"))
         if self._closed_below is not None and sequence < self._closed_below:
             self.stats.late += 1
             return
@@ -469,37 +499,63 @@ class SweepAssembler:
             self._newest = sequence
             # Keep the previous sweep open for stragglers; close anything older.
             for closed in sorted(key for key in self._open if key < sequence - 1):
-                yield from self._emit(closed)
+                yield self._close(closed)
 
-    def finish(self) -> Iterator[RawSweep]:
-        """Close every open sweep (end of capture)."""
+    def finish(self) -> Iterator[tuple[int, list[bytes]]]:
+        """Close every open sweep (end of stream)."""
         for closed in sorted(self._open):
-            yield from self._emit(closed)
-        if self._held is not None:
-            held, self._held = self._held, None
+            yield self._close(closed)
+
+    def _close(self, sequence: int) -> tuple[int, list[bytes]]:
+        self._closed_below = sequence + 1
+        return sequence % self._modulus, self._open.pop(sequence)
+
+    def groups(self, packets: Iterable[bytes]) -> Iterator[tuple[int, list[bytes]]]:
+        """All sweeps' packet groups of a stream, in order."""
+        for packet in packets:
+            yield from self.push(packet)
+        yield from self.finish()
+
+
+class SweepAssembler:
+    """Decodes packet groups into staggered sweeps and applies the partial-sweep policy.
+
+    Duplicates (the first copy wins) and dropped packets (their columns stay
+    not received and carry no returns) are handled here; the first and last
+    sweeps of a stream are dropped when partial unless ``keep_partial``.
+    """
+
+    def __init__(self, info: SensorInfo, *, keep_partial: bool = False, stats: SweepStats | None = None) -> None:
+        """Prepare decoding for ``info``'s packets."""
+        self.info = info
+        self.format = PacketFormat(info)
+        self.keep_partial = keep_partial
+        self.stats = stats if stats is not None else SweepStats()
+        self._field_names = tuple(name for name in info.profile.field_names if not name.startswith(("RAW32", "FLAGS")))
+
+    def sweeps(self, groups: Iterable[tuple[int, list[bytes]]]) -> Iterator[RawSweep]:
+        """Sweeps of a stream of packet groups; the newest is held back until the next arrives."""
+        held: RawSweep | None = None
+        first = True
+        for frame_id, packets in groups:
+            sweep = self._assemble(frame_id, packets)
+            if held is not None:
+                if not (first and not held.complete and not self.keep_partial):
+                    yield self._count(held)
+                else:
+                    self.stats.dropped_partial += 1
+                first = False
+            held = sweep
+        if held is not None:
             if held.complete or self.keep_partial:
-                self.stats.sweeps += 1
-                self.stats.incomplete += int(not held.complete)
-                yield held
+                yield self._count(held)
             else:
                 self.stats.dropped_partial += 1
 
-    def _emit(self, sequence: int) -> Iterator[RawSweep]:
-        packets = self._open.pop(sequence)
-        self._closed_below = sequence + 1
-        sweep = self._assemble(sequence % self._modulus, packets)
-        # The newest finished sweep is held back: only at the end do we know it was the last.
-        previous, self._held = self._held, sweep
-        if previous is None:
-            return
-        first = not self._emitted_any
-        self._emitted_any = True
-        if first and not previous.complete and not self.keep_partial:
-            self.stats.dropped_partial += 1
-            return
+    def _count(self, sweep: RawSweep) -> RawSweep:
         self.stats.sweeps += 1
-        self.stats.incomplete += int(not previous.complete)
-        yield previous
+        self.stats.incomplete += int(not sweep.complete)
+        return sweep
 
     def _assemble(self, frame_id: int, packets: list[bytes]) -> RawSweep:
         info = self.info
@@ -514,25 +570,31 @@ class SweepAssembler:
                 "metadata of another sensor or mode"
             )
         flat_measurement = measurement.reshape(-1)
-        _, first_index = np.unique(flat_measurement, return_index=True)
-        duplicates = len(flat_measurement) - len(first_index)
+        names = self._field_names
+        decoded = self.format.pixel_fields(buffer, names)
+        if len(flat_measurement) == width and np.array_equal(flat_measurement, np.arange(width)):
+            # The common case: every column once, in order. No scatter needed.
+            duplicates = 0
+            timestamp = headers["TIMESTAMP"].reshape(-1).astype(np.uint64)
+            status = headers["STATUS"].reshape(-1).astype(np.uint32)
+            received = np.ones(width, dtype=bool)
+            fields = {name: values.reshape(width, height) for name, values in decoded.items()}
+        else:
+            _, first_index = np.unique(flat_measurement, return_index=True)
+            duplicates = len(flat_measurement) - len(first_index)
+            columns = flat_measurement[first_index]
+            timestamp = np.zeros(width, dtype=np.uint64)
+            status = np.zeros(width, dtype=np.uint32)
+            received = np.zeros(width, dtype=bool)
+            timestamp[columns] = headers["TIMESTAMP"].reshape(-1)[first_index]
+            status[columns] = headers["STATUS"].reshape(-1)[first_index]
+            received[columns] = True
+            fields = {}
+            for name, values in decoded.items():
+                image = np.zeros((width, height), dtype=values.dtype)
+                image[columns] = values.reshape(-1, height)[first_index]
+                fields[name] = image
         self.stats.duplicates += duplicates
-        keep = np.zeros(len(flat_measurement), dtype=bool)
-        keep[first_index] = True
-        columns = flat_measurement[keep]
-        timestamp = np.zeros(width, dtype=np.uint64)
-        status = np.zeros(width, dtype=np.uint32)
-        received = np.zeros(width, dtype=bool)
-        timestamp[columns] = headers["TIMESTAMP"].reshape(-1)[keep]
-        status[columns] = headers["STATUS"].reshape(-1)[keep]
-        received[columns] = True
-        fields: dict[str, npt.NDArray[Any]] = {}
-        for name, values in self.format.pixel_fields(buffer).items():
-            if name.startswith("RAW32") or name.startswith("FLAGS"):
-                continue
-            image = np.zeros((height, width), dtype=values.dtype)
-            image[:, columns] = values.reshape(-1, height)[keep].T
-            fields[name] = image
         complete = bool(received[info.window_columns].all())
         return RawSweep(
             frame_id=frame_id,
@@ -540,7 +602,7 @@ class SweepAssembler:
             measurement_id=np.arange(width, dtype=np.uint16),
             status=status,
             received=received,
-            fields=fields,
+            columns=fields,
             packets=len(packets),
             duplicates=duplicates,
             complete=complete,
@@ -583,14 +645,17 @@ class XYZLut:
             ],
             axis=-1,
         )
-        offset = np.stack(
-            [
-                np.broadcast_to(beam_to_lidar[0, 3] * np.cos(encoder)[None, :], angle.shape),
-                np.broadcast_to(beam_to_lidar[0, 3] * np.sin(encoder)[None, :], angle.shape),
-                np.broadcast_to(np.full((1, width), beam_to_lidar[2, 3]), angle.shape),
-            ],
-            axis=-1,
-        ) - direction * beam_offset_mm
+        offset = (
+            np.stack(
+                [
+                    np.broadcast_to(beam_to_lidar[0, 3] * np.cos(encoder)[None, :], angle.shape),
+                    np.broadcast_to(beam_to_lidar[0, 3] * np.sin(encoder)[None, :], angle.shape),
+                    np.broadcast_to(np.full((1, width), beam_to_lidar[2, 3]), angle.shape),
+                ],
+                axis=-1,
+            )
+            - direction * beam_offset_mm
+        )
         rotation = info.lidar_to_sensor_transform[:3, :3]
         translation = info.lidar_to_sensor_transform[:3, 3]
         direction = direction @ rotation.T
@@ -615,75 +680,100 @@ def destagger(info: SensorInfo, image: npt.NDArray[Any]) -> npt.NDArray[Any]:
 
 @dataclass(frozen=True)
 class FrameBuilder:
-    """Turns staggered sweeps into Frames: destagger, mask zero ranges, XYZ."""
+    """Turns staggered sweeps into Frames: destagger, mask zero ranges, XYZ.
+
+    Everything per sensor is precomputed as flat arrays in the destaggered
+    image's row-major order, so a sweep costs a handful of gathers.
+    """
 
     info: SensorInfo
-    index: npt.NDArray[np.int64]
-    direction: npt.NDArray[np.float32]
-    offset: npt.NDArray[np.float32]
+    gather: npt.NDArray[np.intp]  # destaggered pixel -> index into a flat (W, H) sweep field
+    measurement: npt.NDArray[np.intp]  # destaggered pixel -> measurement id
+    ring: npt.NDArray[np.uint16]
+    column: npt.NDArray[np.uint16]
+    geometry: tuple[npt.NDArray[np.float32], ...]  # unit direction x, y, z and offset x, y, z (metres)
 
     @classmethod
     def from_info(cls, info: SensorInfo) -> FrameBuilder:
         """Precompute the destaggered look-up tables of a sensor."""
         lut = XYZLut.from_info(info)
         index = destagger_index(info)
-        direction = np.take_along_axis(lut.direction, index[:, :, None], axis=1).astype(np.float32)
-        offset = np.take_along_axis(lut.offset, index[:, :, None], axis=1).astype(np.float32)
-        return cls(info=info, index=index, direction=direction, offset=offset)
+        height, width = index.shape
+        rings = np.broadcast_to(np.arange(height)[:, None], index.shape)
+        direction = np.take_along_axis(lut.direction, index[:, :, None], axis=1).reshape(-1, 3)
+        offset = np.take_along_axis(lut.offset, index[:, :, None], axis=1).reshape(-1, 3)
+        return cls(
+            info=info,
+            gather=(index * height + rings).reshape(-1).astype(np.intp),
+            measurement=index.reshape(-1).astype(np.intp),
+            ring=rings.reshape(-1).astype(np.uint16),
+            column=np.broadcast_to(np.arange(width)[None, :], index.shape).reshape(-1).astype(np.uint16),
+            geometry=tuple(
+                np.ascontiguousarray(table[:, axis], dtype=np.float32)
+                for table in (direction, offset)
+                for axis in range(3)
+            ),
+        )
 
     def build(self, sweep: RawSweep, recording: str, frame: int) -> Frame:
-        """The Frame of one sweep: every return with range > 0 of both echoes."""
+        """The Frame of one sweep: every return with range > 0 of both echoes.
+
+        Points are ordered by echo, then row-major over the destaggered image.
+        Output columns are allocated once and filled echo by echo in place.
+        """
         info = self.info
-        index = self.index
-        valid = sweep.valid[index]
-        timestamp = sweep.timestamp[index]
         echoes = [("RANGE", "REFLECTIVITY", "SIGNAL")]
         if info.profile.dual:
             echoes.append(("RANGE2", "REFLECTIVITY2", "SIGNAL2"))
-        near_ir = np.take_along_axis(sweep.fields["NEAR_IR"], index, axis=1)
-        rings = np.broadcast_to(np.arange(info.pixels_per_column, dtype=np.uint16)[:, None], index.shape)
-        image_columns = np.broadcast_to(np.arange(info.columns_per_frame, dtype=np.uint16)[None, :], index.shape)
-        parts: list[dict[str, npt.NDArray[Any]]] = []
-        for echo, (range_name, reflectivity_name, signal_name) in enumerate(echoes):
-            range_mm = np.take_along_axis(sweep.fields[range_name], index, axis=1)
-            mask = valid & (range_mm > 0)
-            selected_range = range_mm[mask]
-            reflectivity = np.take_along_axis(sweep.fields[reflectivity_name], index, axis=1)[mask].astype(np.uint16)
-            if signal_name in sweep.fields:
-                intensity = np.take_along_axis(sweep.fields[signal_name], index, axis=1)[mask].astype(np.float32)
+        valid_columns = sweep.valid
+        pixel_valid = valid_columns[self.measurement] if not valid_columns.all() else None
+        images: list[npt.NDArray[np.uint32]] = []
+        selected: list[npt.NDArray[np.intp]] = []
+        for range_name, _, _ in echoes:
+            range_image = sweep.columns[range_name].reshape(-1)[self.gather]
+            keep = range_image > 0
+            if pixel_valid is not None:
+                keep &= pixel_valid
+            images.append(range_image)
+            selected.append(np.flatnonzero(keep))
+        count = sum(len(pixels) for pixels in selected)
+        points = {name: np.empty(count, dtype=dtype) for name, dtype in POINT_COLUMNS.items() if name != "frame"}
+        near_ir = sweep.columns["NEAR_IR"].reshape(-1)
+        timestamp = sweep.timestamp.astype(np.int64)
+        start = 0
+        for echo, ((_, reflectivity_name, signal_name), range_image, pixels) in enumerate(
+            zip(echoes, images, selected, strict=True)
+        ):
+            span = slice(start, start + len(pixels))
+            start = span.stop
+            source = self.gather[pixels]
+            np.take(range_image, pixels, out=points["range_mm"][span])
+            if 2 * len(pixels) > len(range_image):
+                # Dense returns: XYZ over the whole image beats gathering six tables per point.
+                range_m = range_image.astype(np.float32) * np.float32(0.001)
+                for axis, name in enumerate("xyz"):
+                    np.take(range_m * self.geometry[axis] + self.geometry[axis + 3], pixels, out=points[name][span])
             else:
-                intensity = reflectivity.astype(np.float32)
-            range_m = selected_range.astype(np.float32) * np.float32(0.001)
-            xyz = range_m[:, None] * self.direction[mask] + self.offset[mask]
-            count = len(selected_range)
-            parts.append(
-                {
-                    "ring": rings[mask],
-                    "column": image_columns[mask],
-                    "echo": np.full(count, echo, dtype=np.uint8),
-                    "t_ns": timestamp[mask].astype(np.int64),
-                    "x": np.ascontiguousarray(xyz[:, 0]),
-                    "y": np.ascontiguousarray(xyz[:, 1]),
-                    "z": np.ascontiguousarray(xyz[:, 2]),
-                    "range_mm": selected_range.astype(np.uint32),
-                    "intensity": intensity,
-                    "reflectivity": reflectivity,
-                    "ambient": near_ir[mask].astype(np.uint16),
-                }
-            )
-        points = {name: np.concatenate([part[name] for part in parts]) for name in parts[0]}
-        count = len(points["range_mm"])
-        points["label"] = np.full(count, LABEL_UNLABELED, dtype=np.uint8)
-        points["label_source"] = np.zeros(count, dtype=np.uint8)
-        times = sweep.timestamp[sweep.valid]
-        start = int(times.min()) if len(times) else 0
-        end = int(times.max()) if len(times) else 0
+                range_m = points["range_mm"][span].astype(np.float32) * np.float32(0.001)
+                for axis, name in enumerate("xyz"):
+                    points[name][span] = range_m * self.geometry[axis][pixels] + self.geometry[axis + 3][pixels]
+            points["reflectivity"][span] = sweep.columns[reflectivity_name].reshape(-1)[source]
+            intensity_name = signal_name if signal_name in sweep.columns else reflectivity_name
+            points["intensity"][span] = sweep.columns[intensity_name].reshape(-1)[source]
+            points["ambient"][span] = near_ir[source]
+            np.take(self.ring, pixels, out=points["ring"][span])
+            np.take(self.column, pixels, out=points["column"][span])
+            np.take(timestamp, self.measurement[pixels], out=points["t_ns"][span])
+            points["echo"][span] = echo
+        points["label"][:] = LABEL_UNLABELED
+        points["label_source"][:] = 0
+        times = sweep.timestamp[valid_columns]
         return Frame(
             recording=recording,
             frame=frame,
             frame_id=sweep.frame_id,
-            t_start_ns=start,
-            t_end_ns=end,
+            t_start_ns=int(times.min()) if len(times) else 0,
+            t_end_ns=int(times.max()) if len(times) else 0,
             points=points,
             complete=sweep.complete,
             coord_frame="os_sensor",
@@ -699,23 +789,18 @@ def frames_from_packets(
     stats: SweepStats | None = None,
 ) -> Iterator[Frame]:
     """Decode (receive time, lidar packet) pairs into Frames, sweep by sweep."""
-    assembler = SweepAssembler(info, keep_partial=keep_partial, stats=stats)
+    stats = stats if stats is not None else SweepStats()
+    groups = PacketGrouper(info, stats).groups(packet for _, packet in packets)
     builder = FrameBuilder.from_info(info)
-    index = 0
-    for _, packet in packets:
-        for sweep in assembler.push(packet):
-            yield builder.build(sweep, recording, index)
-            index += 1
-    for sweep in assembler.finish():
+    sweeps = SweepAssembler(info, keep_partial=keep_partial, stats=stats).sweeps(groups)
+    for index, sweep in enumerate(sweeps):
         yield builder.build(sweep, recording, index)
-        index += 1
 
 
 def sweeps_from_packets(
     info: SensorInfo, packets: Iterable[bytes], *, keep_partial: bool = False, stats: SweepStats | None = None
 ) -> Iterator[RawSweep]:
     """Staggered sweeps of a packet stream (what the vendor digests hash)."""
-    assembler = SweepAssembler(info, keep_partial=keep_partial, stats=stats)
-    for packet in packets:
-        yield from assembler.push(packet)
-    yield from assembler.finish()
+    stats = stats if stats is not None else SweepStats()
+    groups = PacketGrouper(info, stats).groups(packets)
+    return SweepAssembler(info, keep_partial=keep_partial, stats=stats).sweeps(groups)

@@ -156,14 +156,20 @@ class PcapSource:
             f"sensor:     {info.prod_line} (sn {info.prod_sn})",
             f"firmware:   {info.firmware}",
             f"profile:    {info.profile.name}{' (dual return)' if info.profile.dual else ''}",
-            f"mode:       {info.lidar_mode} ({info.pixels_per_column} beams x {info.columns_per_frame} columns, "
-            f"window {info.column_window[0]}-{info.column_window[1]})",
+            (
+                f"mode:       {info.lidar_mode} ({info.pixels_per_column} beams x {info.columns_per_frame} columns, "
+                f"window {info.column_window[0]}-{info.column_window[1]})"
+            ),
             f"sweeps:     {stats.sweeps} ({stats.incomplete} incomplete)",
             f"duration:   {duration_s:.3f} s",
-            f"packets:    {self.counts.lidar} lidar of {info.packet_size} bytes, "
-            f"{sum(self.counts.other_ports.values())} other, {self.counts.wrong_size} of the wrong size",
-            f"dropped:    {stats.duplicates} duplicate, {stats.late} late packets; "
-            f"{capture.incomplete_fragments} incomplete IP fragment sets",
+            (
+                f"packets:    {self.counts.lidar} lidar of {info.packet_size} bytes, "
+                f"{sum(self.counts.other_ports.values())} other, {self.counts.wrong_size} of the wrong size"
+            ),
+            (
+                f"dropped:    {stats.duplicates} duplicate, {stats.late} late packets; "
+                f"{capture.incomplete_fragments} incomplete IP fragment sets"
+            ),
         ]
         if capture.truncated:
             lines.append("warning:    capture ends inside a record (truncated)")
