@@ -217,6 +217,7 @@ class RecordingWriter:
 
     store: Path
     recording: str
+    row_group_points: int = ROW_GROUP_POINTS
     rows: list[dict[str, Any]] = field(default_factory=list)
     _writer: pq.ParquetWriter | None = None
     _schema: pa.Schema | None = None
@@ -239,7 +240,7 @@ class RecordingWriter:
         self._pending.append(_frame_batch(frame, self._schema))
         self._pending_points += frame.n_points
         self.rows.append(frame_row(frame))
-        if self._pending_points >= ROW_GROUP_POINTS:
+        if self._pending_points >= self.row_group_points:
             self._flush()
 
     def _open(self) -> pq.ParquetWriter:
@@ -397,3 +398,27 @@ def _frame_from(row: dict[str, Any], columns: dict[str, np.ndarray[Any, Any]] | 
         coord_frame=row["coord_frame"],
         attrs=json.loads(row["attrs"]),
     )
+
+
+def schema_documents() -> dict[str, dict[str, Any]]:
+    """The JSON documents kept in ``schemas/`` (checked against the code by a test)."""
+    return {
+        "points.schema.json": {
+            "title": "dustdata point files: points/recording=<name>/part-*.parquet",
+            **points_schema_json(),
+        },
+        "frames.schema.json": {"title": "dustdata frames.parquet", **schema_to_json(FRAMES_SCHEMA)},
+    }
+
+
+def write_schema_documents(directory: Path) -> None:
+    """Regenerate the schema documents (``python -m dustdata.store schemas``)."""
+    for name, document in schema_documents().items():
+        with atomic_path(Path(directory) / name) as tmp:
+            tmp.write_text(json.dumps(document, indent=2) + "\n", encoding="utf-8")
+
+
+if __name__ == "__main__":
+    import sys
+
+    write_schema_documents(Path(sys.argv[1] if len(sys.argv) > 1 else "schemas"))
