@@ -122,9 +122,20 @@ def parse_metadata_text(text: str, origin: str) -> SensorInfo:
         raise MetadataError(f"{origin}: metadata is not JSON: {error.msg} at line {error.lineno}") from None
     if not isinstance(document, dict):
         raise MetadataError(f"{origin}: metadata is not a JSON object")
-    if "sensor_info" in document or "lidar_data_format" in document:
-        return _parse_nested(document, origin)
-    return _parse_legacy(document, origin)
+    try:
+        if "sensor_info" in document or "lidar_data_format" in document:
+            return _parse_nested(document, origin)
+        return _parse_legacy(document, origin)
+    except (TypeError, ValueError, AttributeError, IndexError, KeyError, OverflowError) as error:
+        # A value of the wrong type somewhere the checks below do not name: still one line.
+        raise MetadataError(f"{origin}: malformed metadata: {error}") from None
+
+
+def _positive_int(mapping: Mapping[str, Any], key: str, origin: str, where: str) -> int:
+    value = _require(mapping, key, origin, where)
+    if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+        raise MetadataError(f"{origin}: malformed metadata: {where}{key} must be a positive integer, not {value!r}")
+    return value
 
 
 def _parse_nested(document: dict[str, Any], origin: str) -> SensorInfo:
@@ -223,9 +234,11 @@ def _build(
     profile = PROFILES.get(str(profile_name))
     if profile is None:
         raise MetadataError(f"{origin}: unsupported udp_profile_lidar {profile_name!r} (known: {', '.join(PROFILES)})")
-    pixels = int(_require(data_format, "pixels_per_column", origin, format_where))
-    columns = int(_require(data_format, "columns_per_frame", origin, format_where))
-    per_packet = int(_require(data_format, "columns_per_packet", origin, format_where))
+    if not isinstance(data_format, dict):
+        raise MetadataError(f"{origin}: malformed metadata: {format_where.rstrip('.')} is not an object")
+    pixels = _positive_int(data_format, "pixels_per_column", origin, format_where)
+    columns = _positive_int(data_format, "columns_per_frame", origin, format_where)
+    per_packet = _positive_int(data_format, "columns_per_packet", origin, format_where)
     window = data_format.get("column_window", [0, columns - 1])
     if columns != mode_columns:
         raise MetadataError(f"{origin}: columns_per_frame {columns} disagrees with lidar_mode {lidar_mode}")
@@ -259,8 +272,12 @@ def _build(
         profile = Profile(profile.name, profile.pixel_bytes, profile.fields, "fusa", profile.dual)
     try:
         window_pair = (int(window[0]), int(window[1]))
-    except (TypeError, ValueError, IndexError):
+    except (TypeError, ValueError, IndexError, KeyError):
         raise MetadataError(f"{origin}: {format_where}column_window must be [first, last]") from None
+    if not (0 <= window_pair[0] < columns and 0 <= window_pair[1] < columns):
+        raise MetadataError(f"{origin}: {format_where}column_window {list(window_pair)} outside 0..{columns - 1}")
+    if not np.all(np.isfinite(altitude_deg)) or not np.all(np.isfinite(azimuth_deg)):
+        raise MetadataError(f"{origin}: beam angle tables hold non-finite values")
     return SensorInfo(
         origin=origin,
         prod_line=prod_line,
