@@ -17,3 +17,16 @@ DUAL_STEM = "OS-0-32-U1_v2.2.0_1024x10"
 def shared_data() -> Path:
     assert SHARED_DATA.is_dir(), f"test data missing at {SHARED_DATA}"
     return SHARED_DATA
+
+
+@pytest.fixture(scope="session")
+def ouster_python() -> Path:
+    """The interpreter of the separate ouster-sdk venv (CI installs it; never skipped there)."""
+    import os  # noqa: PLC0415
+
+    candidate = Path(os.environ.get("OUSTER_PYTHON", "/work/ouster-venv/bin/python"))
+    if not candidate.exists():
+        if os.environ.get("CI"):
+            pytest.fail(f"CI must provide ouster-sdk: {candidate} missing (see .ci/run)")
+        pytest.skip(f"ouster-sdk interpreter {candidate} not present (set OUSTER_PYTHON)")
+    return candidate

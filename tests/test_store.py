@@ -40,12 +40,16 @@ def frame(index: int, n_points: int, recording: str = "rec", **extra) -> Frame:
     )
     pose = np.eye(4)
     pose[:3, 3] = [index, 2 * index, 0.5]
-    return Frame(recording, index, 1000 + index, index * 100, index * 100 + 99, points, pose=pose, attrs={"k": str(index)})
+    return Frame(
+        recording, index, 1000 + index, index * 100, index * 100 + 99, points, pose=pose, attrs={"k": str(index)}
+    )
 
 
 def test_schema_documents_match_code() -> None:
     for name, document in schema_documents().items():
-        assert json.loads((SCHEMAS / name).read_text()) == document, f"regenerate with python -m dustdata.store schemas ({name})"
+        assert json.loads((SCHEMAS / name).read_text()) == document, (
+            f"regenerate with python -m dustdata.store schemas ({name})"
+        )
 
 
 def test_round_trip_many_row_groups(tmp_path: Path) -> None:
@@ -81,7 +85,11 @@ def test_hive_dataset_and_frames_table(tmp_path: Path) -> None:
     assert counts == {"a": 15, "b": 7}
     assert str(open_points(tmp_path / "s").schema.field("recording").type).startswith("dictionary")
     frames = read_frames(tmp_path / "s").to_pylist()
-    assert [(row["recording"], row["frame"], row["n_points"]) for row in frames] == [("a", 0, 10), ("a", 1, 5), ("b", 0, 7)]
+    assert [(row["recording"], row["frame"], row["n_points"]) for row in frames] == [
+        ("a", 0, 10),
+        ("a", 1, 5),
+        ("b", 0, 7),
+    ]
     assert len(frames[0]["pose"]) == 16
 
 
@@ -118,7 +126,9 @@ def test_same_frames_same_bytes(tmp_path: Path) -> None:
     for name in ("x", "y"):
         with new_store(tmp_path / name) as tmp:
             write_frames(tmp, write_recording(tmp, "rec", [frame(i, 100) for i in range(3)]))
-        outputs.append([(tmp_path / name / rel).read_bytes() for rel in (FRAMES_FILE, f"points/recording=rec/{PART_NAME}")])
+        outputs.append(
+            [(tmp_path / name / rel).read_bytes() for rel in (FRAMES_FILE, f"points/recording=rec/{PART_NAME}")]
+        )
     assert outputs[0] == outputs[1]
 
 
