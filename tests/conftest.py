@@ -22,7 +22,7 @@ def shared_data() -> Path:
 @pytest.fixture(scope="session")
 def ouster_python() -> Path:
     """The interpreter of the separate ouster-sdk venv (CI installs it; never skipped there)."""
-    import os  # noqa: PLC0415
+    import os
 
     candidate = Path(os.environ.get("OUSTER_PYTHON", "/work/ouster-venv/bin/python"))
     if not candidate.exists():

@@ -96,4 +96,8 @@ def test_mutated_metadata(key, value) -> None:
     try:
         parse_metadata_text(json.dumps(document), "fuzz.json")
     except DustdataError as error:
-        assert str(error).startswith("fuzz.json: ")
+        message = str(error)
+    else:
+        return
+    assert message.startswith("fuzz.json: ")
+    assert "\n" not in message
