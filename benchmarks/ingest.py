@@ -28,12 +28,12 @@ if TYPE_CHECKING:
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 
-from ouster_util import real_packets, stream  # noqa: E402
-
 from dustdata.sources.ouster import frames_from_packets  # noqa: E402
 from dustdata.sources.ouster_pcap import PcapSource  # noqa: E402
 from dustdata.sources.pcap import Datagram, write_capture  # noqa: E402
 from dustdata.store import RecordingWriter, new_store, write_frames  # noqa: E402
+
+from ouster_util import real_packets, stream  # noqa: E402
 
 STEM = "OS-0-32-U1_v2.2.0_1024x10"
 META = ROOT.parent / "shared" / "data" / "ouster" / f"{STEM}.json"

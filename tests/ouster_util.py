@@ -4,10 +4,10 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
-from conftest import OUSTER_DATA
-
 from dustdata.sources.ouster import SensorInfo, parse_metadata
 from dustdata.sources.pcap import iter_datagrams
+
+from conftest import OUSTER_DATA
 
 if TYPE_CHECKING:
     from collections.abc import Sequence

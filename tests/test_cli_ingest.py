@@ -9,12 +9,13 @@ import numpy as np
 import pyarrow.dataset as ds
 import pyarrow.parquet as pq
 import pytest
-from conftest import DUAL_STEM, OUSTER_DATA
-from ouster_util import real_packets, stream
 
 from dustdata.cli import main
 from dustdata.sources.pcap import Datagram, iter_datagrams, write_capture
 from dustdata.store import FRAMES_FILE, iter_frames
+
+from conftest import DUAL_STEM, OUSTER_DATA
+from ouster_util import real_packets, stream
 
 CAPTURE = OUSTER_DATA / f"{DUAL_STEM}.pcap"
 META = OUSTER_DATA / f"{DUAL_STEM}.json"

@@ -9,8 +9,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import DUAL_STEM, OUSTER_DATA, OUSTER_STEMS
-from ouster_util import real_packets, stream
 
 from dustdata.errors import MetadataError
 from dustdata.sources.ouster import (
@@ -22,6 +20,9 @@ from dustdata.sources.ouster import (
     sweeps_from_packets,
 )
 from dustdata.sources.ouster_profiles import LIDAR_MODES, PROFILES
+
+from conftest import DUAL_STEM, OUSTER_DATA, OUSTER_STEMS
+from ouster_util import real_packets, stream
 
 FIXTURES = Path(__file__).resolve().parent / "fixtures" / "ouster_xyz"
 HEADER_DTYPES = {

@@ -5,13 +5,14 @@ from __future__ import annotations
 import json
 
 import numpy as np
-from conftest import DUAL_STEM, OUSTER_DATA, OUSTER_STEMS
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from ouster_util import real_packets
 
 from dustdata.errors import DustdataError
 from dustdata.sources.ouster import frames_from_packets, parse_metadata_text
+
+from conftest import DUAL_STEM, OUSTER_DATA, OUSTER_STEMS
+from ouster_util import real_packets
 
 PACKETS = {stem: real_packets(stem) for stem in OUSTER_STEMS}
 FUZZ = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])

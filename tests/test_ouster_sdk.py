@@ -7,11 +7,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import DUAL_STEM, OUSTER_DATA
-from ouster_util import real_packets, stream
 
 from dustdata.sources.ouster_pcap import PcapSource
 from dustdata.sources.pcap import Datagram, write_capture
+
+from conftest import DUAL_STEM, OUSTER_DATA
+from ouster_util import real_packets, stream
 
 SDK_DUMP = r"""
 import sys

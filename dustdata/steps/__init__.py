@@ -1,0 +1,3 @@
+"""Processing steps: pure functions over Frames."""
+
+from __future__ import annotations
