@@ -1,0 +1,594 @@
+"""Read captures (classic libpcap and pcapng) of UDP sensor streams as datagrams.
+
+Lidars such as Ouster's stream UDP, and recordings of them are captures of
+those datagrams. Decoding speed is bound by per-record overhead, so the link,
+IPv4 and UDP headers are parsed with ``struct.unpack_from`` in the buffers the
+container walk (:mod:`dustdata.sources.pcap_containers`) reads, instead of
+building packet objects, and IPv4 fragments are reassembled here (captures
+made without jumbo frames split every lidar packet in six). Memory stays
+bounded by the read chunk and the number of pending reassemblies, never by
+the capture length. Writing captures lives in :mod:`dustdata.sources.pcap_write`
+and is re-exported here.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+from dustdata.sources.pcap_containers import PcapFile, Records, open_capture, pcap_records, pcapng_records
+from dustdata.sources.pcap_format import (
+    ETHER_IPV4,
+    ETHER_IPV4_UDP,
+    ETHERTYPE_IPV4,
+    ETHERTYPE_VLANS,
+    IP_FLAG_MF,
+    IP_FRAGMENT_BITS,
+    IP_MAX_BYTES,
+    IP_PROTO_UDP,
+    IPV4,
+    LINKTYPE_ETHERNET,
+    LINKTYPE_IPV4,
+    LINKTYPE_LINUX_SLL,
+    LINKTYPE_LINUX_SLL2,
+    LINKTYPE_LOOP,
+    LINKTYPE_NULL,
+    LINKTYPE_RAW,
+    PCAP_HEADER_BYTES,
+    SUPPORTED_LINKTYPES,
+    U16,
+    UDP,
+)
+from dustdata.sources.pcap_write import ipv4_checksum, write_capture, write_records
+
+if TYPE_CHECKING:
+    from collections.abc import Callable, Iterator
+    from pathlib import Path
+
+__all__ = [
+    "LINKTYPE_ETHERNET",
+    "LINKTYPE_IPV4",
+    "LINKTYPE_LINUX_SLL",
+    "LINKTYPE_LINUX_SLL2",
+    "LINKTYPE_LOOP",
+    "LINKTYPE_NULL",
+    "LINKTYPE_RAW",
+    "MAX_PENDING_REASSEMBLIES",
+    "REASSEMBLY_TIMEOUT_NS",
+    "SUPPORTED_LINKTYPES",
+    "CaptureStats",
+    "Datagram",
+    "ipv4_checksum",
+    "iter_capture_records",
+    "iter_datagrams",
+    "write_capture",
+    "write_records",
+]
+
+#: IPv4 datagrams being reassembled at once; the oldest is dropped beyond this.
+MAX_PENDING_REASSEMBLIES = 64
+#: A fragment set older than this (capture time) is dropped, as a host's stack would.
+REASSEMBLY_TIMEOUT_NS = 30_000_000_000
+
+
+@dataclass(frozen=True, slots=True)
+class Datagram:
+    """One UDP datagram as captured.
+
+    ``timestamp_ns`` is the capture time of the record that completed it (the
+    last fragment to arrive), in nanoseconds since the epoch.
+    """
+
+    timestamp_ns: int
+    src_port: int
+    dst_port: int
+    payload: bytes
+
+
+@dataclass
+class CaptureStats:
+    """Counts filled in while a capture is read, for reports and sanity checks."""
+
+    records: int = 0
+    udp_datagrams: int = 0
+    fragments: int = 0
+    reassembled: int = 0
+    incomplete_fragments: int = 0
+    non_udp: int = 0
+    truncated: bool = False
+    bytes_read: int = 0
+    #: IPv4/UDP records whose headers contradict their length (cut by snaplen, corrupt) - dropped
+    malformed: int = 0
+
+
+def _datagram_constructor() -> Callable[[int, int, int, bytes], Datagram]:
+    """Build Datagrams by setting their slots directly.
+
+    A frozen dataclass's ``__init__`` goes through ``object.__setattr__`` per
+    field; setting the slot descriptors is 2.6x faster, which matters at
+    hundreds of thousands of datagrams per second.
+    """
+    new = object.__new__
+    slots = Datagram.__dict__
+    set_timestamp = slots["timestamp_ns"].__set__
+    set_src_port = slots["src_port"].__set__
+    set_dst_port = slots["dst_port"].__set__
+    set_payload = slots["payload"].__set__
+
+    def construct(timestamp_ns: int, src_port: int, dst_port: int, payload: bytes) -> Datagram:
+        datagram = new(Datagram)
+        set_timestamp(datagram, timestamp_ns)
+        set_src_port(datagram, src_port)
+        set_dst_port(datagram, dst_port)
+        set_payload(datagram, payload)
+        return datagram
+
+    return construct
+
+
+def iter_datagrams(path: Path, stats: CaptureStats | None = None) -> Iterator[Datagram]:
+    """Yield the UDP datagrams of a capture in the order they became complete.
+
+    Opens and checks the file at once, so a missing or foreign file raises
+    :class:`CaptureError` here rather than at the first ``next``.
+    """
+    stats = stats if stats is not None else CaptureStats()
+    capture = open_capture(path, stats, only_supported_links=True)
+    if isinstance(capture, PcapFile):
+        return _pcap_datagrams(capture)
+    return _datagrams(pcapng_records(capture), stats)
+
+
+def iter_capture_records(path: Path, stats: CaptureStats | None = None) -> Iterator[tuple[int, int, bytes]]:
+    """Yield every record as ``(timestamp_ns, linktype, frame bytes)``, whatever its link layer."""
+    stats = stats if stats is not None else CaptureStats()
+    capture = open_capture(path, stats, only_supported_links=False)
+    records = pcap_records(capture) if isinstance(capture, PcapFile) else pcapng_records(capture)
+    return _copied_records(records, stats)
+
+
+def _copied_records(records: Records, stats: CaptureStats) -> Iterator[tuple[int, int, bytes]]:
+    for ts, linktype, buf, start, end in records:
+        stats.records += 1
+        yield ts, linktype, buf[start:end]
+
+
+def _pcap_datagrams(capture: PcapFile) -> Iterator[Datagram]:
+    """Yield the datagrams of a classic pcap file.
+
+    The same as ``_datagrams(pcap_records(capture))`` (which pcapng files
+    take), only faster still (1.15x on fragmented captures): classic pcap is
+    the common case, and here the record walk and the two fast paths are one
+    loop, and a run of in-order fragments is followed through the next
+    records of the buffer directly.
+    """
+    chunks, stats = capture.chunks, capture.chunks.stats
+    reassembler = _Reassembler(stats)
+    general = reassembler.datagram
+    pending = reassembler.pending
+    new_datagram = _datagram_constructor()
+    unpack_header = capture.unpack_record_header
+    unpack_frame = ETHER_IPV4_UDP.unpack_from
+    ns_per_unit, linktype, limit = capture.ns_per_unit, capture.linktype, capture.record_limit
+    ethernet = linktype == LINKTYPE_ETHERNET
+    pos = PCAP_HEADER_BYTES
+    with chunks.file:
+        while True:
+            buf = chunks.data
+            size = len(buf)
+            needed = 0
+            while pos + 16 <= size:
+                sec, frac, incl_len, _orig_len = unpack_header(buf, pos)
+                if incl_len > limit:
+                    raise capture.corrupt(pos, incl_len)
+                start = pos + 16
+                end = start + incl_len
+                if end > size:
+                    needed = end
+                    break
+                if ethernet and start + 40 <= end:
+                    (
+                        ethertype,
+                        version_ihl,
+                        total_len,
+                        ident,
+                        flags_offset,
+                        proto,
+                        addresses,
+                        src_port,
+                        dst_port,
+                        udp_len,
+                    ) = unpack_frame(buf, start + 12)
+                    if (
+                        ethertype == ETHERTYPE_IPV4
+                        and version_ihl == 0x45
+                        and proto == IP_PROTO_UDP
+                        and 28 <= total_len <= incl_len - 14
+                    ):
+                        fragment_bits = flags_offset & IP_FRAGMENT_BITS
+                        if fragment_bits == 0 and 8 <= udp_len <= total_len - 20:
+                            stats.records += 1
+                            stats.udp_datagrams += 1
+                            pos = end
+                            yield new_datagram(
+                                sec * 1_000_000_000 + frac * ns_per_unit,
+                                src_port,
+                                dst_port,
+                                buf[start + 42 : start + 34 + udp_len],
+                            )
+                            continue
+                        if (
+                            fragment_bits == IP_FLAG_MF
+                            and (total_len - 20) % 8 == 0
+                            and (not pending or (addresses, ident) not in pending)  # else merge as usual
+                        ):
+                            parts = [buf[start + 42 : start + 14 + total_len]]
+                            run = _in_order_run(buf, end, size, parts, capture, addresses, ident, total_len - 20)
+                            if run is not None:
+                                pos, count, sec, frac = run
+                                stats.records += count
+                                stats.fragments += count
+                                payload = b"".join(parts)
+                                if 8 <= udp_len <= len(payload) + 8:
+                                    stats.reassembled += 1
+                                    stats.udp_datagrams += 1
+                                    yield new_datagram(
+                                        sec * 1_000_000_000 + frac * ns_per_unit,
+                                        src_port,
+                                        dst_port,
+                                        payload if udp_len == len(payload) + 8 else payload[: udp_len - 8],
+                                    )
+                                else:
+                                    stats.malformed += 1
+                                continue
+                pos = end
+                datagram = general(sec * 1_000_000_000 + frac * ns_per_unit, linktype, buf, start, end)
+                if datagram is not None:
+                    yield datagram
+            if not chunks.refill(pos, needed):
+                break
+            pos = 0
+    reassembler.finish()
+
+
+def _in_order_run(
+    buf: bytes,
+    pos: int,
+    size: int,
+    parts: list[bytes],
+    capture: PcapFile,
+    addresses: bytes,
+    ident: int,
+    expected: int,
+) -> tuple[int, int, int, int] | None:
+    """Follow a first IPv4 fragment through the next records while they continue it in order.
+
+    Appends each fragment's data to ``parts``. Returns where the run ended,
+    how many records it took and the last one's time fields once a last
+    fragment completes it; None when anything else comes first (another
+    packet, a gap, the end of the buffer), leaving the records to the
+    general path.
+    """
+    unpack_header = capture.unpack_record_header
+    unpack_frame = ETHER_IPV4.unpack_from
+    limit = capture.record_limit
+    count = 1
+    while pos + 16 <= size:
+        sec, frac, incl_len, _orig_len = unpack_header(buf, pos)
+        start = pos + 16
+        end = start + incl_len
+        if incl_len > limit or end > size or start + 34 > end:
+            return None
+        ethertype, version_ihl, total_len, frame_ident, flags_offset, proto, frame_addresses = unpack_frame(
+            buf, start + 12
+        )
+        length = total_len - 20
+        if (
+            ethertype != ETHERTYPE_IPV4
+            or version_ihl != 0x45
+            or proto != IP_PROTO_UDP
+            or frame_ident != ident
+            or frame_addresses != addresses
+            or (flags_offset & 0x1FFF) * 8 != expected
+            or not 0 <= length <= incl_len - 34
+            or expected + length > IP_MAX_BYTES - 20
+        ):
+            return None
+        parts.append(buf[start + 34 : start + 34 + length])
+        count += 1
+        pos = end
+        expected += length
+        if not flags_offset & IP_FLAG_MF:
+            return pos, count, sec, frac
+        if length == 0 or length % 8:
+            return None
+    return None
+
+
+def _ipv4_start(linktype: int, buf: bytes, start: int, end: int) -> int:
+    """Return where the IPv4 header of a frame starts, or -1 when it carries no IPv4."""
+    if linktype == LINKTYPE_ETHERNET:
+        type_at, header_end = start + 12, start + 14
+    elif linktype == LINKTYPE_LINUX_SLL:
+        type_at, header_end = start + 14, start + 16
+    elif linktype == LINKTYPE_LINUX_SLL2:
+        type_at, header_end = start, start + 20
+    elif linktype == LINKTYPE_RAW:
+        return start if end > start and buf[start] >> 4 == 4 else -1
+    elif linktype == LINKTYPE_IPV4:
+        return start
+    elif linktype in (LINKTYPE_NULL, LINKTYPE_LOOP):
+        family = buf[start : start + 4] if start + 4 <= end else b""
+        return start + 4 if family in (b"\x02\x00\x00\x00", b"\x00\x00\x00\x02") else -1
+    else:
+        return -1
+    if header_end > end:
+        return -1
+    ethertype = U16.unpack_from(buf, type_at)[0]
+    while ethertype in ETHERTYPE_VLANS and header_end + 4 <= end:
+        ethertype = U16.unpack_from(buf, header_end + 2)[0]
+        header_end += 4
+    return header_end if ethertype == ETHERTYPE_IPV4 else -1
+
+
+@dataclass(slots=True)
+class _FragmentSet:
+    """Fragments of one IPv4 datagram received so far.
+
+    Fragments nearly always arrive in order, so they are appended to ``parts``
+    while each starts where the previous ended; the first one that does not
+    moves everything to ``pieces`` (by byte offset) and holes are checked there.
+    """
+
+    first_ts: int
+    parts: list[bytes]
+    next_offset: int = 0  # end of the in-order prefix; -1 once out of order
+    pieces: dict[int, bytes] | None = None
+    received: int = 0  # bytes in pieces (overlaps counted twice)
+    total: int = -1  # payload length, known once the last fragment arrived
+
+    def add_out_of_order(self, offset: int, data: bytes, *, last: bool) -> bytes | None:
+        """Store a fragment; return the whole IP payload once nothing is missing."""
+        pieces = self.pieces
+        if pieces is None:
+            pieces = self.pieces = {}
+            start = 0
+            for part in self.parts:
+                pieces[start] = part
+                start += len(part)
+            self.received = start
+            self.parts = []
+            self.next_offset = -1
+        previous = pieces.get(offset)
+        if previous is not None:
+            self.received -= len(previous)
+        pieces[offset] = data
+        self.received += len(data)
+        if last:
+            self.total = offset + len(data)
+        if self.total < 0 or self.received < self.total:
+            return None
+        return self._assemble(pieces)
+
+    def _assemble(self, pieces: dict[int, bytes]) -> bytes | None:
+        parts: list[bytes] = []
+        covered = 0
+        for offset in sorted(pieces):
+            if offset > covered:
+                return None  # a hole
+            piece = pieces[offset]
+            piece_end = offset + len(piece)
+            if piece_end > covered:
+                parts.append(piece[covered - offset :] if offset < covered else piece)
+                covered = piece_end
+            if covered >= self.total:
+                break
+        if covered < self.total:
+            return None
+        whole = b"".join(parts)
+        return whole if len(whole) == self.total else whole[: self.total]
+
+
+class _Reassembler:
+    """The general path: link, IPv4 and UDP headers record by record, and fragment reassembly."""
+
+    def __init__(self, stats: CaptureStats) -> None:
+        self.stats = stats
+        self.pending: dict[tuple[bytes, int], _FragmentSet] = {}
+        self.new_datagram = _datagram_constructor()
+
+    def finish(self) -> None:
+        """Count the fragment sets still waiting at the end of the capture as incomplete."""
+        self.stats.incomplete_fragments += len(self.pending)
+        self.pending.clear()
+
+    def datagram(self, ts: int, linktype: int, buf: bytes, start: int, end: int) -> Datagram | None:
+        """Parse one record; return the datagram it carries or completes, if any."""
+        stats = self.stats
+        stats.records += 1
+        if linktype == LINKTYPE_ETHERNET and buf[start + 12 : start + 14] == b"\x08\x00":
+            ip = start + 14  # the common case, inlined: untagged Ethernet
+        else:
+            ip = _ipv4_start(linktype, buf, start, end)
+        header = IPV4.unpack_from(buf, ip) if 0 <= ip <= end - 20 else None
+        if header is None or header[0] >> 4 != 4 or header[4] != IP_PROTO_UDP:
+            stats.non_udp += 1
+            return None
+        version_ihl, total_len, ident, flags_offset, _proto, addresses = header
+        data = ip + (version_ihl & 0x0F) * 4
+        ip_end = ip + total_len  # drops Ethernet padding and FCS
+        if data < ip + 20 or ip_end < data or ip_end > end:
+            stats.malformed += 1
+            return None
+        if flags_offset & IP_FRAGMENT_BITS:
+            return self._fragment(ts, (addresses, ident), flags_offset, buf[data:ip_end])
+        return self._udp(ts, buf, data, ip_end)
+
+    def _udp(self, ts: int, buf: bytes, start: int, end: int) -> Datagram | None:
+        """The datagram of a UDP header and payload in ``buf[start:end]``, honouring the UDP length."""
+        if start + 8 <= end:
+            src_port, dst_port, udp_len = UDP.unpack_from(buf, start)
+            if 8 <= udp_len <= end - start:
+                self.stats.udp_datagrams += 1
+                return self.new_datagram(ts, src_port, dst_port, buf[start + 8 : start + udp_len])
+        self.stats.malformed += 1
+        return None
+
+    def _fragment(self, ts: int, key: tuple[bytes, int], flags_offset: int, data: bytes) -> Datagram | None:
+        """Add an IPv4 fragment to its set; return the datagram once the set is complete."""
+        stats = self.stats
+        stats.fragments += 1
+        offset = (flags_offset & 0x1FFF) * 8
+        last = not flags_offset & IP_FLAG_MF
+        length = len(data)
+        if offset + length > IP_MAX_BYTES - 20 or (not last and (length == 0 or length % 8)):
+            stats.malformed += 1
+            return None
+        pending = self.pending
+        fragment_set = pending.get(key)
+        if fragment_set is None:
+            if pending:
+                _evict(pending, ts, stats)
+            fragment_set = pending[key] = _FragmentSet(ts, [])
+        if offset == fragment_set.next_offset:  # in order
+            fragment_set.parts.append(data)
+            fragment_set.next_offset = offset + length
+            whole = b"".join(fragment_set.parts) if last else None
+        else:
+            whole = fragment_set.add_out_of_order(offset, data, last=last)
+        if whole is None:
+            return None
+        del pending[key]
+        datagram = self._udp(ts, whole, 0, len(whole))
+        if datagram is not None:
+            stats.reassembled += 1
+        return datagram
+
+
+def _datagrams(records: Records, stats: CaptureStats) -> Iterator[Datagram]:
+    """Turn link-layer records into UDP datagrams, reassembling IPv4 fragments.
+
+    The two cases that make up nearly every sensor capture are inlined: an
+    untagged Ethernet IPv4/UDP packet, and a run of IPv4 fragments arriving
+    in order, which is gathered outside the pending sets (1.2x faster on
+    fragmented captures). Any other record goes to the general path, after
+    the run in progress is handed over to it.
+    """
+    reassembler = _Reassembler(stats)
+    general = reassembler.datagram
+    pending = reassembler.pending
+    new_datagram = _datagram_constructor()
+    unpack_frame = ETHER_IPV4_UDP.unpack_from
+    run: _Run | None = None
+    try:
+        for ts, linktype, buf, start, end in records:
+            if linktype == LINKTYPE_ETHERNET and start + 40 <= end:
+                (
+                    ethertype,
+                    version_ihl,
+                    total_len,
+                    ident,
+                    flags_offset,
+                    proto,
+                    addresses,
+                    src_port,
+                    dst_port,
+                    udp_len,
+                ) = unpack_frame(buf, start + 12)
+                if (
+                    ethertype == ETHERTYPE_IPV4
+                    and version_ihl == 0x45
+                    and proto == IP_PROTO_UDP
+                    and 28 <= total_len <= end - start - 14
+                ):
+                    fragment_bits = flags_offset & IP_FRAGMENT_BITS
+                    length = total_len - 20
+                    if fragment_bits == 0:
+                        if 8 <= udp_len <= length:
+                            stats.records += 1
+                            stats.udp_datagrams += 1
+                            yield new_datagram(ts, src_port, dst_port, buf[start + 42 : start + 34 + udp_len])
+                            continue
+                    elif run is not None and ident == run.ident and addresses == run.addresses:
+                        last = not flags_offset & IP_FLAG_MF
+                        received = run.received
+                        if (
+                            (flags_offset & 0x1FFF) * 8 == received
+                            and (last or length % 8 == 0)
+                            and received + length <= IP_MAX_BYTES - 20
+                        ):
+                            stats.records += 1
+                            stats.fragments += 1
+                            run.parts.append(buf[start + 34 : start + 14 + total_len])
+                            run.received = received + length
+                            if last:
+                                datagram = run.datagram(ts, new_datagram, stats)
+                                run = None
+                                if datagram is not None:
+                                    yield datagram
+                            continue
+                    elif fragment_bits == IP_FLAG_MF and length % 8 == 0 and (addresses, ident) not in pending:
+                        if run is not None:
+                            run.hand_over(reassembler)
+                        stats.records += 1
+                        stats.fragments += 1
+                        first_data = buf[start + 42 : start + 14 + total_len]
+                        run = _Run(addresses, ident, ts, length, [first_data], src_port, dst_port, udp_len)
+                        continue
+            if run is not None:
+                run.hand_over(reassembler)
+                run = None
+            datagram = general(ts, linktype, buf, start, end)
+            if datagram is not None:
+                yield datagram
+        if run is not None:
+            run.hand_over(reassembler)
+        reassembler.finish()
+    finally:
+        records.close()
+
+
+@dataclass(slots=True)
+class _Run:
+    """IPv4 fragments of one datagram that have so far arrived in order, back to back."""
+
+    addresses: bytes
+    ident: int
+    first_ts: int
+    received: int  # IP payload bytes so far, the UDP header included
+    parts: list[bytes]  # the data after the UDP header, fragment by fragment
+    src_port: int
+    dst_port: int
+    udp_len: int
+
+    def datagram(
+        self, ts: int, new_datagram: Callable[[int, int, int, bytes], Datagram], stats: CaptureStats
+    ) -> Datagram | None:
+        """The datagram of the completed run, honouring the UDP length."""
+        payload = b"".join(self.parts)
+        if not 8 <= self.udp_len <= len(payload) + 8:
+            stats.malformed += 1
+            return None
+        stats.reassembled += 1
+        stats.udp_datagrams += 1
+        if self.udp_len < len(payload) + 8:
+            payload = payload[: self.udp_len - 8]
+        return new_datagram(ts, self.src_port, self.dst_port, payload)
+
+    def hand_over(self, reassembler: _Reassembler) -> None:
+        """Give an interrupted run to the general path as the pending set it would have made."""
+        self.parts[0] = UDP.pack(self.src_port, self.dst_port, self.udp_len) + b"\x00\x00" + self.parts[0]
+        pending = reassembler.pending
+        if pending:
+            _evict(pending, self.first_ts, reassembler.stats)
+        pending[self.addresses, self.ident] = _FragmentSet(self.first_ts, self.parts, next_offset=self.received)
+
+
+def _evict(pending: dict[tuple[bytes, int], _FragmentSet], now_ns: int, stats: CaptureStats) -> None:
+    """Make room for a new fragment set: drop the oldest beyond the bound or the timeout."""
+    while pending:
+        oldest_key = next(iter(pending))
+        if len(pending) < MAX_PENDING_REASSEMBLIES and now_ns - pending[oldest_key].first_ts <= REASSEMBLY_TIMEOUT_NS:
+            return
+        del pending[oldest_key]
+        stats.incomplete_fragments += 1
