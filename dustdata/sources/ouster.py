@@ -697,34 +697,36 @@ def destagger(info: SensorInfo, image: npt.NDArray[Any]) -> npt.NDArray[Any]:
 
 @dataclass(frozen=True)
 class FrameBuilder:
-    """Turns staggered sweeps into Frames: destagger, mask zero ranges, XYZ.
+    """Turns staggered sweeps into Frames: mask zero ranges, XYZ, destaggered indices.
 
-    Everything per sensor is precomputed as flat arrays in the destaggered
-    image's row-major order, so a sweep costs a handful of gathers.
+    Sweep fields are flat (W, H) arrays in arrival order (measurement column,
+    then beam). Points keep that order, which is the order they were measured
+    in; per-pixel tables give each one its destaggered (ring, column) and its
+    XYZ ray, so a sweep costs one gather per output column.
     """
 
     info: SensorInfo
-    gather: npt.NDArray[np.intp]  # destaggered pixel -> index into a flat (W, H) sweep field
-    measurement: npt.NDArray[np.intp]  # destaggered pixel -> measurement id
+    measurement: npt.NDArray[np.intp]  # flat pixel -> measurement id (its column's timestamp)
     ring: npt.NDArray[np.uint16]
-    column: npt.NDArray[np.uint16]
-    geometry: tuple[npt.NDArray[np.float32], ...]  # unit direction x, y, z and offset x, y, z (metres)
+    column: npt.NDArray[np.uint16]  # flat pixel -> destaggered image column
+    geometry: tuple[npt.NDArray[np.float32], ...]  # unit direction x, y, z (per mm), offset x, y, z (metres)
 
     @classmethod
     def from_info(cls, info: SensorInfo) -> FrameBuilder:
-        """Precompute the destaggered look-up tables of a sensor."""
+        """Precompute the per-pixel look-up tables of a sensor."""
         lut = XYZLut.from_info(info)
-        index = destagger_index(info)
-        height, width = index.shape
-        rings = np.broadcast_to(np.arange(height)[:, None], index.shape)
-        direction = np.take_along_axis(lut.direction, index[:, :, None], axis=1).reshape(-1, 3)
-        offset = np.take_along_axis(lut.offset, index[:, :, None], axis=1).reshape(-1, 3)
+        height, width = info.pixels_per_column, info.columns_per_frame
+        measurement = np.repeat(np.arange(width), height)
+        ring = np.tile(np.arange(height), width)
+        column = (measurement + info.pixel_shift_by_row[ring]) % width
+        # The LUT is (H, W, 3) staggered: transpose to the (W, H) arrival layout.
+        direction = lut.direction.transpose(1, 0, 2).reshape(-1, 3) / 1000.0
+        offset = lut.offset.transpose(1, 0, 2).reshape(-1, 3)
         return cls(
             info=info,
-            gather=(index * height + rings).reshape(-1).astype(np.intp),
-            measurement=index.reshape(-1).astype(np.intp),
-            ring=rings.reshape(-1).astype(np.uint16),
-            column=np.broadcast_to(np.arange(width)[None, :], index.shape).reshape(-1).astype(np.uint16),
+            measurement=measurement.astype(np.intp),
+            ring=ring.astype(np.uint16),
+            column=column.astype(np.uint16),
             geometry=tuple(
                 np.ascontiguousarray(table[:, axis], dtype=np.float32)
                 for table in (direction, offset)
@@ -735,49 +737,49 @@ class FrameBuilder:
     def build(self, sweep: RawSweep, recording: str, frame: int) -> Frame:
         """The Frame of one sweep: every return with range > 0 of both echoes.
 
-        Points are ordered by echo, then row-major over the destaggered image.
-        Output columns are allocated once and filled echo by echo in place.
+        Points are ordered by echo, then as measured (column by column, beams
+        top to bottom). Output columns are allocated once and filled in place.
         """
         info = self.info
         echoes = [("RANGE", "REFLECTIVITY", "SIGNAL")]
         if info.profile.dual:
             echoes.append(("RANGE2", "REFLECTIVITY2", "SIGNAL2"))
         valid_columns = sweep.valid
-        pixel_valid = valid_columns[self.measurement] if not valid_columns.all() else None
-        images: list[npt.NDArray[np.uint32]] = []
+        height = info.pixels_per_column
+        pixel_valid = None if valid_columns.all() else np.repeat(valid_columns, height)
+        ranges: list[npt.NDArray[np.uint32]] = []
         selected: list[npt.NDArray[np.intp]] = []
         for range_name, _, _ in echoes:
-            range_image = sweep.columns[range_name].reshape(-1)[self.gather]
-            keep = range_image > 0
+            range_flat = sweep.columns[range_name].reshape(-1)
+            keep = range_flat > 0
             if pixel_valid is not None:
                 keep &= pixel_valid
-            images.append(range_image)
+            ranges.append(range_flat)
             selected.append(np.flatnonzero(keep))
         count = sum(len(pixels) for pixels in selected)
         points = {name: np.empty(count, dtype=dtype) for name, dtype in POINT_COLUMNS.items() if name != "frame"}
         near_ir = sweep.columns["NEAR_IR"].reshape(-1)
         timestamp = sweep.timestamp.astype(np.int64)
         start = 0
-        for echo, ((_, reflectivity_name, signal_name), range_image, pixels) in enumerate(
-            zip(echoes, images, selected, strict=True)
+        for echo, ((_, reflectivity_name, signal_name), range_flat, pixels) in enumerate(
+            zip(echoes, ranges, selected, strict=True)
         ):
             span = slice(start, start + len(pixels))
             start = span.stop
-            source = self.gather[pixels]
-            np.take(range_image, pixels, out=points["range_mm"][span])
-            if 2 * len(pixels) > len(range_image):
+            np.take(range_flat, pixels, out=points["range_mm"][span])
+            if 2 * len(pixels) > len(range_flat):
                 # Dense returns: XYZ over the whole image beats gathering six tables per point.
-                range_m = range_image.astype(np.float32) * np.float32(0.001)
+                range_f = range_flat.astype(np.float32)
                 for axis, name in enumerate("xyz"):
-                    np.take(range_m * self.geometry[axis] + self.geometry[axis + 3], pixels, out=points[name][span])
+                    np.take(range_f * self.geometry[axis] + self.geometry[axis + 3], pixels, out=points[name][span])
             else:
-                range_m = points["range_mm"][span].astype(np.float32) * np.float32(0.001)
+                range_f = points["range_mm"][span].astype(np.float32)
                 for axis, name in enumerate("xyz"):
-                    points[name][span] = range_m * self.geometry[axis][pixels] + self.geometry[axis + 3][pixels]
-            points["reflectivity"][span] = sweep.columns[reflectivity_name].reshape(-1)[source]
+                    points[name][span] = range_f * self.geometry[axis][pixels] + self.geometry[axis + 3][pixels]
+            points["reflectivity"][span] = sweep.columns[reflectivity_name].reshape(-1)[pixels]
             intensity_name = signal_name if signal_name in sweep.columns else reflectivity_name
-            points["intensity"][span] = sweep.columns[intensity_name].reshape(-1)[source]
-            points["ambient"][span] = near_ir[source]
+            points["intensity"][span] = sweep.columns[intensity_name].reshape(-1)[pixels]
+            points["ambient"][span] = near_ir[pixels]
             np.take(self.ring, pixels, out=points["ring"][span])
             np.take(self.column, pixels, out=points["column"][span])
             np.take(timestamp, self.measurement[pixels], out=points["t_ns"][span])
