@@ -1,29 +1,143 @@
-"""``make demo``: the longest chain that exists, on built-in demo data.
+"""``make demo``: simulate ``uchile-mini`` into a fresh folder and run the longest chain that exists.
 
-Until the simulator lands this ingests the real OS0-32 dual-return capture in
-``../shared/data/ouster/`` and prints its summary.
+``python -m dustdata.demo --out demo-out`` writes ``OUT/sim`` (raw recordings,
+ground truth, ``dataset.toml``) and then builds the dataset into
+``OUT/dataset`` with :func:`dustdata.build.build_dataset`, or, where the build
+is not available, ingests each recording into ``OUT/stores/<name>``. It ends
+with a per-subset summary.
 """
 
 from __future__ import annotations
 
-import argparse
+import importlib
+import importlib.util
+import shutil
+import sys
+import time
+import tomllib
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
-from dustdata.ingest import ingest_recording
-from dustdata.sources import open_source
+import click
 
-SHARED = Path(__file__).resolve().parents[2] / "shared" / "data" / "ouster"
-CAPTURE = SHARED / "OS-0-32-U1_v2.2.0_1024x10.pcap"
+from dustdata.errors import DustdataError
+
+if TYPE_CHECKING:
+    from dustdata.simulate.writer import RecordingReport, SimulationReport
+
+#: Marks a folder the demo made, so a rerun may replace it (and nothing else).
+MARKER = ".dustdata-demo"
+#: What demo folders hold (``store`` is what the demo wrote before the simulator existed).
+DEMO_ENTRIES = {MARKER, "sim", "dataset", "stores", "store"}
+
+
+def fresh_folder(out: Path) -> None:
+    """Make ``out`` empty: replace an earlier demo's folder, refuse anything else that is not empty."""
+    if out.exists():
+        if not out.is_dir():
+            raise DustdataError(f"{out}: exists and is not a folder; choose another --out")
+        entries = {entry.name for entry in out.iterdir()}
+        if entries and ((out / MARKER).exists() or entries <= DEMO_ENTRIES):
+            shutil.rmtree(out)
+        elif entries:
+            raise DustdataError(f"{out}: exists and is not an earlier demo output; choose another --out")
+    out.mkdir(parents=True, exist_ok=True)
+    (out / MARKER).write_text("written by python -m dustdata.demo; safe to delete\n", encoding="utf-8")
+
+
+def _print_recording(report: RecordingReport) -> None:
+    role = "reference" if report.clean else f"dust {report.dust_share:6.2%}"
+    click.echo(
+        f"  {report.name:12s} {report.sweeps:4d} sweeps {report.returns:10,d} returns  {role}  ({report.seconds:.1f} s)"
+    )
+
+
+def _build(config: Path, out: Path) -> str | None:
+    """Build with ``dustdata.build.build_dataset`` when it exists; its table, or None."""
+    if importlib.util.find_spec("dustdata.build") is None:
+        return None
+    module = importlib.import_module("dustdata.build")
+    build_dataset = getattr(module, "build_dataset", None)
+    if build_dataset is None:
+        return None
+    result: Any = build_dataset(config, out)
+    if not result.ok:
+        raise DustdataError(f"the build failed:\n{result.describe()}")
+    return str(result.describe())
+
+
+def _ingest_each(sim: Path, stores: Path) -> str:
+    """Ingest every recording of the simulated config into its own store."""
+    from dustdata.ingest import ingest_recording  # noqa: PLC0415 - the fallback chain only
+
+    config = tomllib.loads((sim / "dataset.toml").read_text(encoding="utf-8"))
+    lines = []
+    for recording in config["recordings"]:
+        options = {
+            key: recording[key] for key in ("points_topic", "second_return_topic", "odometry_topic") if key in recording
+        }
+        meta = sim / recording["meta"] if "meta" in recording else None
+        summary = ingest_recording(
+            sim / recording["path"], stores / recording["name"], meta=meta, name=recording["name"], **options
+        )
+        lines.append(summary.describe())
+    return "\n".join(lines)
+
+
+def subset_table(report: SimulationReport) -> str:
+    """Per-subset summary of the simulated ground truth."""
+    lines = [f"{'subset':12s} {'recordings':>10s} {'sweeps':>7s} {'returns':>12s} {'true dust':>9s}"]
+    for name, row in report.subsets().items():
+        lines.append(
+            f"{name:12s} {int(row['recordings']):10d} {int(row['sweeps']):7d} {int(row['returns']):12,d} "
+            f"{row['dust_share']:9.2%}"
+        )
+    return "\n".join(lines)
+
+
+def run_demo(out: Path, *, seed: int = 0, preset: str = "uchile-mini", scale: float = 1.0) -> None:
+    """Simulate, build (or ingest), then print the per-subset summary."""
+    from dustdata.simulate.writer import simulate  # noqa: PLC0415 - heavy, after argument parsing
+
+    started = time.monotonic()
+    fresh_folder(out)
+    sim = out / "sim"
+    click.echo(f"simulating {preset} (seed {seed}) into {sim}")
+    report = simulate(sim, preset=preset, seed=seed, scale=scale, progress=_print_recording)
+    simulated = time.monotonic()
+    click.echo(f"simulated in {simulated - started:.1f} s")
+    built = _build(sim / "dataset.toml", out / "dataset")
+    if built is None:
+        click.echo("dustdata.build is not available: ingesting each recording instead")
+        built = _ingest_each(sim, out / "stores")
+    click.echo(built)
+    click.echo(f"processed in {time.monotonic() - simulated:.1f} s")
+    click.echo("")
+    click.echo("simulated ground truth per subset (all sweeps, lead-ins included):")
+    click.echo(subset_table(report))
+    click.echo(f"demo done in {time.monotonic() - started:.1f} s: {out}")
+
+
+@click.command()
+@click.option("--out", type=click.Path(path_type=Path), default=Path("demo-out"), show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--preset", default="uchile-mini", show_default=True)
+@click.option("--scale", type=click.FloatRange(0, 1, min_open=True), default=1.0, show_default=True)
+def demo(out: Path, seed: int, preset: str, scale: float) -> None:
+    """Simulate uchile-mini and build it end to end."""
+    run_demo(out, seed=seed, preset=preset, scale=scale)
 
 
 def main() -> None:
-    """Ingest the demo capture into ``--out`` and print what it holds."""
-    parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--out", type=Path, default=Path("demo-out"))
-    args = parser.parse_args()
-    print(open_source(CAPTURE).describe())  # noqa: T201 - the demo's output
-    summary = ingest_recording(CAPTURE, args.out / "store")
-    print(summary.describe())  # noqa: T201
+    """Entry point: bad input becomes one line on stderr and exit code 2."""
+    try:
+        demo.main(standalone_mode=False)
+    except DustdataError as error:
+        click.echo(f"dustdata demo: error: {error}", err=True)
+        sys.exit(2)
+    except click.ClickException as error:
+        error.show()
+        sys.exit(error.exit_code)
 
 
 if __name__ == "__main__":

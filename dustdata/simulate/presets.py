@@ -1,0 +1,200 @@
+"""Presets: which recordings to simulate, shaped like UCHILE-Dust's five subsets.
+
+``uchile-mini`` is small enough to simulate and build in about two minutes;
+``uchile-full-scale`` has the paper's 58 recordings and ~14,000 sweeps (subset
+sizes and split targets approximating its Table 3) for benchmarks.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import Literal
+
+from dustdata.errors import DustdataError
+
+RawFormat = Literal["pcap", "rosbag1", "mcap", "sqlite3"]
+SubsetKind = Literal["static", "moving"]
+
+DUAL = "RNG19_RFL8_SIG16_NIR16_DUAL"
+SINGLE = "RNG19_RFL8_SIG16_NIR16"
+
+
+@dataclass(frozen=True)
+class SensorSpec:
+    """OS0 beams, lidar mode and UDP profile."""
+
+    beams: int = 32
+    mode: str = "512x10"
+    profile: str = DUAL
+
+
+@dataclass(frozen=True)
+class SubsetSpec:
+    """A subset: its scene, kind, split target and how much dust a release carries."""
+
+    name: str
+    kind: SubsetKind
+    scene: str
+    split: tuple[int, int, int]
+    release_mass: float
+    short: str
+
+
+@dataclass(frozen=True)
+class RecordingSpec:
+    """One recording to simulate.
+
+    ``reference`` names a clean recording of the same scene; without it the
+    first ``lead_in_s`` seconds are the dust-free reference. ``clean``
+    recordings have no dust and serve as references only.
+    """
+
+    name: str
+    subset: str
+    sensor: SensorSpec
+    duration_s: float
+    lead_in_s: float = 2.0
+    releases: int = 2
+    person: bool = False
+    raw_format: RawFormat = "pcap"
+    reference: str | None = None
+    clean: bool = False
+
+    @property
+    def file_stem(self) -> str:
+        """File name stem of the raw recording (``int1-r01`` -> ``int1_r01``)."""
+        return self.name.replace("-", "_")
+
+
+@dataclass(frozen=True)
+class Preset:
+    """A named set of subsets and recordings."""
+
+    name: str
+    subsets: tuple[SubsetSpec, ...]
+    recordings: tuple[RecordingSpec, ...]
+
+    def subset(self, name: str) -> SubsetSpec:
+        """The subset called ``name``."""
+        for subset in self.subsets:
+            if subset.name == name:
+                return subset
+        raise KeyError(name)
+
+    def recording(self, name: str) -> RecordingSpec:
+        """The recording called ``name``."""
+        for recording in self.recordings:
+            if recording.name == name:
+                return recording
+        raise KeyError(name)
+
+    def scaled(self, scale: float) -> Preset:
+        """Every recording cut to ``scale`` of its length (lead-ins and references keep their share)."""
+        if not 0 < scale <= 1:
+            raise DustdataError(f"--scale must be in (0, 1], got {scale}")
+        recordings = tuple(
+            replace(
+                recording,
+                duration_s=max(recording.duration_s * scale, 1.0),
+                lead_in_s=min(recording.lead_in_s, max(recording.duration_s * scale * 0.2, 0.3)),
+                releases=max(1, round(recording.releases * scale)),
+            )
+            for recording in self.recordings
+        )
+        return replace(self, recordings=recordings)
+
+
+SUBSETS = (
+    SubsetSpec("interior-1", "static", "lab-room", (82, 9, 9), 18.0, "int1"),
+    SubsetSpec("interior-2", "static", "lab-hall", (80, 10, 10), 36.0, "int2"),
+    SubsetSpec("exterior-1", "static", "courtyard", (75, 10, 15), 60.0, "ext1"),
+    SubsetSpec("exterior-2", "static", "open-yard", (75, 10, 15), 11.0, "ext2"),
+    SubsetSpec("caren", "moving", "open-field", (70, 15, 15), 10.0, "caren"),
+)
+
+
+def _mini() -> Preset:
+    wide = SensorSpec(32, "1024x10", DUAL)
+    narrow = SensorSpec(32, "512x10", DUAL)
+    single = SensorSpec(32, "512x10", SINGLE)
+    dense = SensorSpec(128, "512x10", DUAL)
+    recordings = (
+        RecordingSpec("int1-r01", "interior-1", wide, 8.0, person=True),
+        RecordingSpec("int1-r02", "interior-1", narrow, 8.0),
+        RecordingSpec("int1-r03", "interior-1", single, 6.0, lead_in_s=0.5, reference="int1-clean"),
+        RecordingSpec("int1-clean", "interior-1", single, 3.0, lead_in_s=3.0, releases=0, clean=True),
+        RecordingSpec("int2-r01", "interior-2", dense, 5.0, releases=1),
+        RecordingSpec("int2-r02", "interior-2", narrow, 8.0, person=True),
+        RecordingSpec("ext1-r01", "exterior-1", narrow, 10.0, person=True, releases=3),
+        RecordingSpec("ext1-r02", "exterior-1", wide, 6.0, lead_in_s=0.5, reference="ext1-clean"),
+        RecordingSpec("ext1-clean", "exterior-1", wide, 3.0, lead_in_s=3.0, releases=0, clean=True),
+        RecordingSpec("ext2-r01", "exterior-2", narrow, 8.0),
+        RecordingSpec("ext2-r02", "exterior-2", single, 6.0, person=True),
+        RecordingSpec("caren-r01", "caren", narrow, 8.0, raw_format="rosbag1", reference="caren-clean"),
+        RecordingSpec("caren-r02", "caren", narrow, 8.0, raw_format="mcap", reference="caren-clean"),
+        RecordingSpec("caren-r03", "caren", narrow, 6.0, raw_format="sqlite3", reference="caren-clean", releases=1),
+        RecordingSpec("caren-clean", "caren", narrow, 8.0, lead_in_s=8.0, releases=0, raw_format="mcap", clean=True),
+    )
+    return Preset("uchile-mini", SUBSETS, recordings)
+
+
+#: Recordings and sweeps per subset of the full-scale preset: 58 recordings, 14,158 sweeps once the
+#: shortest are lengthened to 15 s (UCHILE-Dust: 14,117 point clouds).
+FULL_SCALE_SIZES = {
+    "interior-1": (14, 3230),
+    "interior-2": (12, 2740),
+    "exterior-1": (12, 2930),
+    "exterior-2": (10, 2350),
+    "caren": (10, 2540),
+}
+_CAREN_FORMATS: tuple[RawFormat, ...] = ("rosbag1", "mcap", "sqlite3")
+
+
+def _full_scale() -> Preset:
+    sensor = SensorSpec(32, "1024x10", DUAL)
+    recordings: list[RecordingSpec] = []
+    for subset in SUBSETS:
+        count, sweeps = FULL_SCALE_SIZES[subset.name]
+        weights = [1.0 + (index * 7 % 5) * 0.5 for index in range(count)]
+        total_s = sweeps / 10.0
+        moving = subset.kind == "moving"
+        for index, weight in enumerate(weights):
+            duration = min(max(total_s * weight / sum(weights), 15.0), 120.0)
+            recordings.append(
+                RecordingSpec(
+                    f"{subset.short}-r{index + 1:02d}",
+                    subset.name,
+                    sensor,
+                    round(duration, 1),
+                    releases=max(1, round(duration / 10.0)),
+                    person=index % 3 == 1,
+                    raw_format=_CAREN_FORMATS[index % 3] if moving else "pcap",
+                    reference=f"{subset.short}-clean" if moving else None,
+                )
+            )
+        if moving:
+            longest = max(recording.duration_s for recording in recordings if recording.subset == subset.name)
+            recordings.append(
+                RecordingSpec(
+                    f"{subset.short}-clean",
+                    subset.name,
+                    sensor,
+                    longest,
+                    lead_in_s=longest,
+                    releases=0,
+                    raw_format="mcap",
+                    clean=True,
+                )
+            )
+    return Preset("uchile-full-scale", SUBSETS, tuple(recordings))
+
+
+PRESETS = {"uchile-mini": _mini, "uchile-full-scale": _full_scale}
+
+
+def get_preset(name: str) -> Preset:
+    """The preset called ``name``."""
+    factory = PRESETS.get(name)
+    if factory is None:
+        raise DustdataError(f"unknown preset {name!r} (known: {', '.join(PRESETS)})")
+    return factory()
