@@ -89,6 +89,21 @@ def build(
         raise click.exceptions.Exit(1)
 
 
+@cli.command()
+@click.argument("out", type=click.Path(path_type=Path))
+@click.option("--preset", default="uchile-mini", show_default=True, help="uchile-mini or uchile-full-scale")
+@click.option("--seed", type=int, default=0, show_default=True, help="same seed, same bytes")
+@click.option("--scale", type=click.FloatRange(0, 1, min_open=True), default=1.0, help="share of each recording")
+def simulate(out: Path, preset: str, seed: int, scale: float) -> None:
+    """Simulate dusty recordings with ground truth and their dataset.toml into OUT."""
+    from dustdata.simulate.writer import simulate as run_simulation  # noqa: PLC0415
+
+    def progress(recording: Any) -> None:
+        click.echo(f"  {recording.name}: {recording.sweeps} sweeps, {recording.dust_share:.1%} dust", err=True)
+
+    click.echo(run_simulation(out, preset=preset, seed=seed, scale=scale, progress=progress).describe())
+
+
 def _one_line_warning(
     message: Warning | str,
     category: type[Warning],

@@ -37,3 +37,7 @@ class OdometryError(DustdataError):
 
 class ConfigError(DustdataError):
     """A dataset config file is invalid."""
+
+
+class BuildError(DustdataError):
+    """A dataset build cannot start or a recording cannot be built."""

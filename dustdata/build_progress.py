@@ -1,0 +1,70 @@
+"""Per-recording progress bars for ``dustdata build`` (rich; only on a terminal).
+
+Workers put ``(recording, frames, finished)`` tuples on the queue this yields;
+a thread in the main process draws them as one bar per recording with its
+frames/s. Pool workers get a manager queue (picklable), in-process builds a
+plain one.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+import time
+from contextlib import contextmanager
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from collections.abc import Iterator
+
+
+@contextmanager
+def progress_sink(*, enabled: bool, pool: bool) -> Iterator[Any]:
+    """A queue workers report frames to, drawn as rich bars on a terminal; ``None`` otherwise."""
+    if not enabled:
+        yield None
+        return
+    import multiprocessing  # noqa: PLC0415
+
+    from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn  # noqa: PLC0415
+
+    manager = multiprocessing.get_context("spawn").Manager() if pool else None
+    sink: Any = manager.Queue() if manager is not None else queue.SimpleQueue()
+    columns = (
+        SpinnerColumn(),
+        TextColumn("{task.description}"),
+        TextColumn("{task.completed:.0f} frames"),
+        TextColumn("{task.fields[rate]}"),
+        TimeElapsedColumn(),
+    )
+    stop = threading.Event()
+    with Progress(*columns, transient=False) as bars:
+        bar_ids: dict[str, Any] = {}
+        starts: dict[str, float] = {}
+
+        def drain() -> None:
+            while not stop.is_set() or not sink.empty():
+                try:
+                    name, frames, finished = sink.get(timeout=0.1)
+                except (queue.Empty, EOFError, OSError):
+                    continue
+                if name not in bar_ids:
+                    bar_ids[name] = bars.add_task(name, total=None, rate="")
+                    starts[name] = time.monotonic()
+                bars.advance(bar_ids[name], frames)
+                done = bars.tasks[bar_ids[name]].completed
+                if finished:
+                    bars.update(bar_ids[name], total=done)  # stops the spinner and the clock
+                    continue
+                rate = done / max(time.monotonic() - starts[name], 1e-6)
+                bars.update(bar_ids[name], rate=f"{rate:.1f} frames/s")
+
+        drainer = threading.Thread(target=drain, daemon=True)
+        drainer.start()
+        try:
+            yield sink
+        finally:
+            stop.set()
+            drainer.join(timeout=5)
+            if manager is not None:
+                manager.shutdown()

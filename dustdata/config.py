@@ -1,0 +1,387 @@
+"""The dataset config (TOML): loading, validation and per-recording effective settings.
+
+The file is checked against ``schemas/config.schema.json``; every error names
+the file and the key path (``recordings[2].reference.frames``). Processing
+parameters are resolved defaults -> subset -> recording into one
+:class:`RecordingConfig` per recording, whose :meth:`RecordingConfig.effective`
+JSON form (paths relative to the config file) is what incremental rebuilds hash.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tomllib
+from dataclasses import asdict, dataclass, fields
+from importlib import resources
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Literal
+
+import jsonschema
+
+from dustdata.errors import ConfigError
+from dustdata.steps.extract import parse_frame_slice
+
+if TYPE_CHECKING:
+    from collections.abc import Mapping, Sequence
+
+SubsetKind = Literal["static", "moving"]
+EchoMode = Literal["first", "second", "merge"]
+PrelabelMethod = Literal["auto", "range_image", "map"]
+
+#: Keys of [defaults] that subsets and recordings may override.
+PARAM_KEYS = (
+    "min_range_m",
+    "max_range_m",
+    "echoes",
+    "echo_tolerance_mm",
+    "crop_box",
+    "deskew",
+    "time_source",
+    "strict",
+    "prelabel",
+)
+#: Options handed to bag sources (topics come from the recording or its reference).
+BAG_TOPIC_KEYS = ("points_topic", "second_return_topic", "odometry_topic")
+
+
+def config_schema() -> dict[str, Any]:
+    """The JSON schema every config must satisfy (shipped inside the package)."""
+    text = resources.files("dustdata").joinpath("schemas/config.schema.json").read_text(encoding="utf-8")
+    schema: dict[str, Any] = json.loads(text)
+    return schema
+
+
+@dataclass(frozen=True, slots=True)
+class CropBox:
+    """Axis-aligned box in the sensor frame whose points are dropped (the robot body)."""
+
+    min_xyz: tuple[float, float, float]
+    max_xyz: tuple[float, float, float]
+
+
+@dataclass(frozen=True, slots=True)
+class PrelabelParams:
+    """Pre-labeling parameters (meaning and defaults in ``docs/prelabel.md``)."""
+
+    method: PrelabelMethod = "auto"
+    # static sensor: range image reference
+    margin_abs_m: float = 0.2
+    margin_rel: float = 0.03
+    surface_quantile: float = 0.1
+    neighbourhood: tuple[int, int] = (1, 1)
+    min_return_fraction: float = 0.1
+    unseen_score: float = 0.9
+    max_reference_frames: int = 32
+    # moving sensor: reference map in the world frame
+    voxel_m: float = 0.05
+    zeta_m: float = 0.2
+    delta: int = 1
+    observed_voxel_m: float = 0.5
+    ray_stride: int = 8
+    unobserved_score: float = 0.5
+
+    def resolved_method(self, kind: SubsetKind) -> Literal["range_image", "map"]:
+        """The method a subset of ``kind`` uses: ``auto`` is range image when static."""
+        if self.method == "auto":
+            return "range_image" if kind == "static" else "map"
+        return self.method
+
+
+@dataclass(frozen=True, slots=True)
+class Params:
+    """Processing parameters of one recording after defaults/subset/recording overrides."""
+
+    min_range_m: float = 0.3
+    max_range_m: float = 50.0
+    echoes: EchoMode = "merge"
+    echo_tolerance_mm: float = 50.0
+    crop_box: CropBox | None = None
+    deskew: bool | None = None
+    time_source: str | None = None
+    strict: bool | None = None
+    prelabel: PrelabelParams = PrelabelParams()
+
+
+@dataclass(frozen=True, slots=True)
+class SourceSpec:
+    """Where a recording's sweeps come from and which of them to use."""
+
+    path: Path
+    meta: Path | None
+    frames: str
+    topics: tuple[tuple[str, str], ...] = ()
+
+    def selection(self) -> slice:
+        """The frame slice (validated at load time)."""
+        return parse_frame_slice(self.frames)
+
+
+@dataclass(frozen=True, slots=True)
+class SubsetConfig:
+    """One subset: a kind of recording and a target split."""
+
+    name: str
+    kind: SubsetKind
+    split: tuple[float, float, float] | None
+
+
+@dataclass(frozen=True, slots=True)
+class RecordingConfig:
+    """Everything needed to build one recording, with absolute paths."""
+
+    name: str
+    subset: str
+    kind: SubsetKind
+    source: SourceSpec
+    reference: SourceSpec
+    truth: Path | None
+    params: Params
+    config_dir: Path
+
+    def effective(self) -> dict[str, Any]:
+        """JSON form of the settings that determine this recording's output.
+
+        Paths are relative to the config file so that moving the dataset
+        directory does not invalidate built recordings.
+        """
+        return {
+            "name": self.name,
+            "subset": self.subset,
+            "kind": self.kind,
+            "source": self._spec_json(self.source),
+            "reference": self._spec_json(self.reference),
+            "truth": self.relative(self.truth),
+            "params": _params_json(self.params),
+        }
+
+    def effective_sha256(self) -> str:
+        """Hash of :meth:`effective` (canonical JSON)."""
+        return hashlib.sha256(canonical_json(self.effective()).encode()).hexdigest()
+
+    def relative(self, path: Path | None) -> str | None:
+        """``path`` relative to the config file's directory, POSIX style."""
+        if path is None:
+            return None
+        return Path(os.path.relpath(path, self.config_dir)).as_posix()
+
+    def _spec_json(self, spec: SourceSpec) -> dict[str, Any]:
+        return {
+            "path": self.relative(spec.path),
+            "meta": self.relative(spec.meta),
+            "frames": spec.frames,
+            "topics": dict(spec.topics),
+        }
+
+
+@dataclass(frozen=True, slots=True)
+class DatasetConfig:
+    """A validated config file."""
+
+    path: Path
+    name: str
+    version: str
+    license: str | None
+    description: str | None
+    subsets: tuple[SubsetConfig, ...]
+    recordings: tuple[RecordingConfig, ...]
+    sha256: str
+
+    def subset(self, name: str) -> SubsetConfig:
+        """The subset called ``name``."""
+        for subset in self.subsets:
+            if subset.name == name:
+                return subset
+        raise KeyError(name)
+
+
+def canonical_json(value: Any) -> str:
+    """Deterministic JSON (sorted keys, no whitespace) for hashing."""
+    return json.dumps(value, sort_keys=True, separators=(",", ":"), allow_nan=False)
+
+
+def key_path(parts: Sequence[str | int]) -> str:
+    """``["recordings", 2, "frames"]`` -> ``recordings[2].frames``."""
+    text = ""
+    for part in parts:
+        if isinstance(part, int):
+            text += f"[{part}]"
+        else:
+            text += f".{part}" if text else str(part)
+    return text or "<top level>"
+
+
+def load_config(path: Path) -> DatasetConfig:
+    """Read, validate and resolve a dataset config.
+
+    Raises:
+        ConfigError: the file is missing, is not TOML, or breaks the schema or
+            a cross-reference rule; the message names the file and key path.
+    """
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as error:
+        raise ConfigError(f"{path}: cannot read config: {error.strerror or error}") from error
+    try:
+        document = tomllib.loads(data.decode("utf-8"))
+    except (UnicodeDecodeError, tomllib.TOMLDecodeError) as error:
+        raise ConfigError(f"{path}: not valid TOML: {error}") from error
+    validate_document(document, path)
+    return _resolve(document, path, hashlib.sha256(data).hexdigest())
+
+
+def validate_document(document: Mapping[str, Any], path: Path) -> None:
+    """Check ``document`` against the schema; raise on the first error (by key path)."""
+    validator = jsonschema.Draft202012Validator(config_schema())
+    errors = sorted(validator.iter_errors(document), key=lambda error: (len(error.absolute_path), _sort_key(error)))
+    if errors:
+        error = errors[0]
+        raise ConfigError(f"{path}: {key_path(list(error.absolute_path))}: {_message(error)}")
+
+
+def _sort_key(error: jsonschema.ValidationError) -> str:
+    return canonical_json([str(part) for part in error.absolute_path]) + error.message
+
+
+def _message(error: jsonschema.ValidationError) -> str:
+    if error.validator == "additionalProperties":
+        return f"unknown key ({error.message})"
+    if error.validator == "pattern" and error.absolute_path and error.absolute_path[-1] == "frames":
+        return f"{error.instance!r} is not python slice syntax (e.g. '20:', '0:20', ':-5', '::2')"
+    return error.message
+
+
+def _resolve(document: Mapping[str, Any], path: Path, sha256: str) -> DatasetConfig:
+    config_dir = path.resolve().parent
+    subsets: dict[str, SubsetConfig] = {}
+    subset_params: dict[str, dict[str, Any]] = {}
+    for index, raw in enumerate(document["subsets"]):
+        where = f"subsets[{index}]"
+        if raw["name"] in subsets:
+            raise ConfigError(f"{path}: {where}.name: subset {raw['name']!r} is defined twice")
+        split = raw.get("split")
+        if split is not None and abs(sum(split) - 100) > 1e-6:
+            raise ConfigError(f"{path}: {where}.split: percentages sum to {sum(split):g}, not 100")
+        subsets[raw["name"]] = SubsetConfig(
+            name=raw["name"], kind=raw["kind"], split=None if split is None else (split[0], split[1], split[2])
+        )
+        subset_params[raw["name"]] = {key: raw[key] for key in PARAM_KEYS if key in raw}
+    defaults = dict(document.get("defaults", {}))
+    recordings: list[RecordingConfig] = []
+    seen: set[str] = set()
+    for index, raw in enumerate(document["recordings"]):
+        where = f"recordings[{index}]"
+        name = raw["name"]
+        if name in seen:
+            raise ConfigError(f"{path}: {where}.name: recording {name!r} is defined twice")
+        seen.add(name)
+        subset = subsets.get(raw["subset"])
+        if subset is None:
+            raise ConfigError(f"{path}: {where}.subset: no subset named {raw['subset']!r} (known: {sorted(subsets)})")
+        merged = _merge(defaults, subset_params[subset.name], {key: raw[key] for key in PARAM_KEYS if key in raw})
+        params = _params(merged, path, where)
+        _check_frames(raw, path, where)
+        source = SourceSpec(
+            path=config_dir / raw["path"],
+            meta=None if "meta" not in raw else config_dir / raw["meta"],
+            frames=raw.get("frames", ":"),
+            topics=tuple((key, raw[key]) for key in BAG_TOPIC_KEYS if key in raw),
+        )
+        recordings.append(
+            RecordingConfig(
+                name=name,
+                subset=subset.name,
+                kind=subset.kind,
+                source=source,
+                reference=_reference(raw, source, config_dir),
+                truth=None if "truth" not in raw else config_dir / raw["truth"],
+                params=params,
+                config_dir=config_dir,
+            )
+        )
+    dataset = document["dataset"]
+    return DatasetConfig(
+        path=path,
+        name=dataset["name"],
+        version=dataset["version"],
+        license=dataset.get("license"),
+        description=dataset.get("description"),
+        subsets=tuple(subsets.values()),
+        recordings=tuple(recordings),
+        sha256=sha256,
+    )
+
+
+def _check_frames(raw: Mapping[str, Any], path: Path, where: str) -> None:
+    candidates = [("frames", raw.get("frames")), ("reference.frames", raw["reference"].get("frames"))]
+    for key, text in candidates:
+        if text is None:
+            continue
+        try:
+            parse_frame_slice(text)
+        except ValueError as error:
+            raise ConfigError(f"{path}: {where}.{key}: {error}") from error
+
+
+def _reference(raw: Mapping[str, Any], source: SourceSpec, config_dir: Path) -> SourceSpec:
+    reference = raw["reference"]
+    if "path" not in reference:
+        return SourceSpec(path=source.path, meta=source.meta, frames=reference.get("frames", ":"), topics=source.topics)
+    topics = dict(source.topics)
+    topics.update({key: reference[key] for key in BAG_TOPIC_KEYS if key in reference})
+    return SourceSpec(
+        path=config_dir / reference["path"],
+        meta=None if "meta" not in reference else config_dir / reference["meta"],
+        frames=reference.get("frames", ":"),
+        topics=tuple(sorted(topics.items())),
+    )
+
+
+def _merge(*layers: Mapping[str, Any]) -> dict[str, Any]:
+    """Later layers win; the ``prelabel`` table merges key by key."""
+    merged: dict[str, Any] = {}
+    prelabel: dict[str, Any] = {}
+    for layer in layers:
+        for key, value in layer.items():
+            if key == "prelabel":
+                prelabel.update(value)
+            else:
+                merged[key] = value
+    merged["prelabel"] = prelabel
+    return merged
+
+
+def _params(merged: Mapping[str, Any], path: Path, where: str) -> Params:
+    values = dict(merged)
+    prelabel_values = dict(values.pop("prelabel"))
+    if "neighbourhood" in prelabel_values:
+        rings, columns = prelabel_values["neighbourhood"]
+        prelabel_values["neighbourhood"] = (int(rings), int(columns))
+    crop = values.pop("crop_box", None)
+    params = Params(**values, prelabel=PrelabelParams(**prelabel_values))
+    if crop is not None:
+        box = CropBox(min_xyz=tuple(crop["min"]), max_xyz=tuple(crop["max"]))
+        if any(low >= high for low, high in zip(box.min_xyz, box.max_xyz, strict=True)):
+            raise ConfigError(f"{path}: {where}.crop_box: min must be below max on every axis")
+        params = _replace_crop(params, box)
+    if params.min_range_m >= params.max_range_m:
+        raise ConfigError(
+            f"{path}: {where}.max_range_m: {params.max_range_m:g} is not above min_range_m {params.min_range_m:g}"
+        )
+    return params
+
+
+def _replace_crop(params: Params, box: CropBox) -> Params:
+    values = {field.name: getattr(params, field.name) for field in fields(params)}
+    values["crop_box"] = box
+    return Params(**values)
+
+
+def _params_json(params: Params) -> dict[str, Any]:
+    values = asdict(params)
+    values["prelabel"]["neighbourhood"] = list(params.prelabel.neighbourhood)
+    if params.crop_box is not None:
+        values["crop_box"] = {"min": list(params.crop_box.min_xyz), "max": list(params.crop_box.max_xyz)}
+    return values

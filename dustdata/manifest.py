@@ -1,0 +1,206 @@
+"""Build summaries and the dataset-level ``manifest.json``.
+
+The manifest records what a build was made from (config hash, tool version,
+input file hashes) and what it holds (per-recording and per-subset counts,
+pre-label quality where ground truth was given). It holds no wall-clock
+times and no absolute paths, so rebuilding the same inputs gives the same bytes.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from dustdata import __version__
+from dustdata.frame import LABEL_DUST, LABEL_NONDUST, LABEL_UNLABELED, SOURCE_MANUAL
+from dustdata.store import atomic_path
+
+if TYPE_CHECKING:
+    from collections.abc import Iterable, Sequence
+    from pathlib import Path
+
+    import numpy.typing as npt
+
+    from dustdata.config import DatasetConfig
+    from dustdata.frame import Frame
+
+MANIFEST_FILE = "manifest.json"
+MANIFEST_FORMAT = "dustdata-build/1"
+
+
+@dataclass(slots=True)
+class TruthCounts:
+    """Confusion counts of the pre-labels against ground truth (dust positive)."""
+
+    true_positive: int = 0
+    false_positive: int = 0
+    false_negative: int = 0
+    true_negative: int = 0
+
+    def add(self, predicted: npt.NDArray[np.bool_], actual: npt.NDArray[np.bool_]) -> None:
+        """Count one frame's points."""
+        self.true_positive += int(np.count_nonzero(predicted & actual))
+        self.false_positive += int(np.count_nonzero(predicted & ~actual))
+        self.false_negative += int(np.count_nonzero(~predicted & actual))
+        self.true_negative += int(np.count_nonzero(~predicted & ~actual))
+
+    def merged(self, other: TruthCounts) -> TruthCounts:
+        """Sum of two counts."""
+        return TruthCounts(
+            self.true_positive + other.true_positive,
+            self.false_positive + other.false_positive,
+            self.false_negative + other.false_negative,
+            self.true_negative + other.true_negative,
+        )
+
+    @property
+    def precision(self) -> float | None:
+        """Of the points pre-labeled dust, the fraction that is dust."""
+        predicted = self.true_positive + self.false_positive
+        return self.true_positive / predicted if predicted else None
+
+    @property
+    def recall(self) -> float | None:
+        """Of the dust points, the fraction pre-labeled dust."""
+        actual = self.true_positive + self.false_negative
+        return self.true_positive / actual if actual else None
+
+    @property
+    def f1(self) -> float | None:
+        """Harmonic mean of precision and recall."""
+        precision, recall = self.precision, self.recall
+        if precision is None or recall is None or precision + recall == 0:
+            return None
+        return 2 * precision * recall / (precision + recall)
+
+    def to_json(self) -> dict[str, Any]:
+        """Counts plus rounded scores."""
+        scores = {"precision": self.precision, "recall": self.recall, "f1": self.f1}
+        return {**asdict(self), **{key: None if value is None else round(value, 6) for key, value in scores.items()}}
+
+
+@dataclass(slots=True)
+class RecordingSummary:
+    """What one recording contributed to the dataset."""
+
+    name: str
+    subset: str
+    kind: str
+    fingerprint: str
+    effective_config_sha256: str
+    inputs: list[dict[str, Any]]
+    frames: int = 0
+    points: int = 0
+    dust: int = 0
+    nondust: int = 0
+    unlabeled: int = 0
+    manual: int = 0
+    echoes: list[int] = field(default_factory=lambda: [0, 0])
+    truth: TruthCounts | None = None
+
+    def add(self, frame: Frame) -> None:
+        """Count one written frame."""
+        label = frame.points["label"]
+        self.frames += 1
+        self.points += frame.n_points
+        self.dust += int(np.count_nonzero(label == LABEL_DUST))
+        self.nondust += int(np.count_nonzero(label == LABEL_NONDUST))
+        self.unlabeled += int(np.count_nonzero(label == LABEL_UNLABELED))
+        self.manual += int(np.count_nonzero(frame.points["label_source"] == SOURCE_MANUAL))
+        counts = np.bincount(np.minimum(frame.points["echo"], 1), minlength=2)
+        self.echoes = [self.echoes[0] + int(counts[0]), self.echoes[1] + int(counts[1])]
+
+    def to_json(self) -> dict[str, Any]:
+        """JSON form (also what the per-recording state file stores)."""
+        values = asdict(self)
+        values["truth"] = None if self.truth is None else self.truth.to_json()
+        return values
+
+    @classmethod
+    def from_json(cls, values: dict[str, Any]) -> RecordingSummary:
+        """Inverse of :meth:`to_json`."""
+        values = dict(values)
+        truth = values.pop("truth")
+        summary = cls(**values)
+        if truth is not None:
+            summary.truth = TruthCounts(
+                truth["true_positive"], truth["false_positive"], truth["false_negative"], truth["true_negative"]
+            )
+        return summary
+
+
+@dataclass(slots=True)
+class SubsetSummary:
+    """Totals of one subset."""
+
+    name: str
+    kind: str
+    recordings: int = 0
+    frames: int = 0
+    points: int = 0
+    dust: int = 0
+    truth: TruthCounts | None = None
+
+    @property
+    def dust_percent(self) -> float:
+        """Share of points labeled dust, percent."""
+        return 100.0 * self.dust / self.points if self.points else 0.0
+
+    def to_json(self) -> dict[str, Any]:
+        """JSON form for the manifest."""
+        return {
+            "name": self.name,
+            "kind": self.kind,
+            "recordings": self.recordings,
+            "frames": self.frames,
+            "points": self.points,
+            "dust": self.dust,
+            "dust_percent": round(self.dust_percent, 4),
+            "truth": None if self.truth is None else self.truth.to_json(),
+        }
+
+
+def subset_summaries(config: DatasetConfig, recordings: Iterable[RecordingSummary]) -> list[SubsetSummary]:
+    """Per-subset totals in config order."""
+    subsets = {subset.name: SubsetSummary(subset.name, subset.kind) for subset in config.subsets}
+    for summary in recordings:
+        subset = subsets[summary.subset]
+        subset.recordings += 1
+        subset.frames += summary.frames
+        subset.points += summary.points
+        subset.dust += summary.dust
+        if summary.truth is not None:
+            subset.truth = summary.truth if subset.truth is None else subset.truth.merged(summary.truth)
+    return list(subsets.values())
+
+
+def manifest_document(
+    config: DatasetConfig, recordings: Sequence[RecordingSummary], failed: Sequence[str]
+) -> dict[str, Any]:
+    """The manifest of a build (recordings sorted by name)."""
+    ordered = sorted(recordings, key=lambda summary: summary.name)
+    return {
+        "format": MANIFEST_FORMAT,
+        "dustdata_version": __version__,
+        "dataset": {
+            "name": config.name,
+            "version": config.version,
+            "license": config.license,
+            "description": config.description,
+        },
+        "config": {"file": config.path.name, "sha256": config.sha256},
+        "subsets": [subset.to_json() for subset in subset_summaries(config, ordered)],
+        "recordings": [summary.to_json() for summary in ordered],
+        "failed": sorted(failed),
+    }
+
+
+def write_manifest(out: Path, document: dict[str, Any]) -> Path:
+    """Write ``manifest.json`` atomically (sorted keys, two-space indent)."""
+    path = out / MANIFEST_FILE
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(document, indent=2, sort_keys=True) + "\n", encoding="utf-8")
+    return path

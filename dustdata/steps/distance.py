@@ -1,0 +1,38 @@
+"""Distance filtering: the range window and the robot-body crop box.
+
+Returns nearer than ``min_range_m`` are the sensor window and mount, beyond
+``max_range_m`` they are too sparse to label; a crop box in the sensor frame
+removes the vehicle carrying a moving sensor.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+if TYPE_CHECKING:
+    import numpy.typing as npt
+
+    from dustdata.config import CropBox
+    from dustdata.frame import Frame
+
+
+def distance_mask(
+    frame: Frame, min_range_m: float, max_range_m: float, crop_box: CropBox | None
+) -> npt.NDArray[np.bool_]:
+    """True for points inside the range window and outside the crop box."""
+    range_mm = frame.points["range_mm"]
+    keep = (range_mm >= round(min_range_m * 1000.0)) & (range_mm <= round(max_range_m * 1000.0))
+    if crop_box is not None:
+        inside = np.ones(frame.n_points, dtype=bool)
+        for axis, low, high in zip("xyz", crop_box.min_xyz, crop_box.max_xyz, strict=True):
+            values = frame.points[axis]
+            inside &= (values >= low) & (values <= high)
+        keep &= ~inside
+    return keep
+
+
+def filter_distance(frame: Frame, min_range_m: float, max_range_m: float, crop_box: CropBox | None) -> Frame:
+    """Drop points outside ``[min_range_m, max_range_m]`` or inside ``crop_box``."""
+    return frame.select(distance_mask(frame, min_range_m, max_range_m, crop_box))

@@ -1,0 +1,94 @@
+"""Frame extraction: the config's ``frames`` slice over a stream of sweeps.
+
+Sources stream sweeps, so the slice is applied without knowing the length:
+a negative stop delays frames by ``-stop``, a negative start keeps only the
+last ``-start`` frames; either way at most a few frames are held. Kept
+frames are renumbered from 0 and remember their source index in
+``attrs["source_frame"]`` (ground truth and reference frames are keyed by it).
+"""
+
+from __future__ import annotations
+
+import itertools
+import re
+from collections import deque
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from collections.abc import Iterable, Iterator
+
+    from dustdata.frame import Frame
+
+SOURCE_FRAME_ATTR = "source_frame"
+
+_SLICE = re.compile(r"^\s*(-?\d*)\s*(?::\s*(-?\d*)\s*(?::\s*(\d*)\s*)?)?$")
+
+
+def parse_frame_slice(text: str) -> slice:
+    """Parse python slice syntax (``"20:"``, ``"0:20"``, ``":-5"``, ``"::2"``, ``"7"``).
+
+    A single index selects one frame. Steps must be positive.
+
+    Raises:
+        ValueError: the text is not a slice with a positive step.
+    """
+    match = _SLICE.match(text)
+    if match is None or (":" not in text and not match.group(1)):
+        raise ValueError(f"{text!r} is not python slice syntax (e.g. '20:', '0:20', ':-5', '::2')")
+    start_text, stop_text, step_text = match.groups()
+    start = int(start_text) if start_text else None
+    if ":" not in text:
+        assert start is not None
+        return slice(start, None if start == -1 else start + 1, 1)
+    stop = int(stop_text) if stop_text else None
+    step = int(step_text) if step_text else 1
+    if step < 1:
+        raise ValueError(f"{text!r}: the slice step must be a positive integer")
+    return slice(start, stop, step)
+
+
+def select_frames(frames: Iterable[Frame], selection: slice) -> Iterator[Frame]:
+    """Yield the complete frames ``selection`` picks, renumbered from 0.
+
+    Incomplete sweeps are skipped before slicing, so indices count complete
+    sweeps as the source yields them.
+    """
+    complete = (frame for frame in frames if frame.complete)
+    picked = _slice_stream(complete, selection)
+    for index, frame in enumerate(picked):
+        attrs = {**frame.attrs, SOURCE_FRAME_ATTR: str(frame.frame)}
+        yield frame.with_meta(frame=index, attrs=attrs)
+
+
+def source_frame(frame: Frame) -> int:
+    """The frame's index in its source (before the slice renumbered it)."""
+    return int(frame.attrs.get(SOURCE_FRAME_ATTR, frame.frame))
+
+
+def _slice_stream(items: Iterator[Frame], selection: slice) -> Iterator[Frame]:
+    start, stop, step = selection.start, selection.stop, selection.step or 1
+    if (start is None or start >= 0) and (stop is None or stop >= 0):
+        yield from itertools.islice(items, start, stop, step)
+        return
+    if start is not None and start < 0:
+        tail: deque[Frame] = deque(maxlen=-start)
+        count = 0
+        for item in items:
+            tail.append(item)
+            count += 1
+        first = count - len(tail)
+        wanted = range(*selection.indices(count))
+        for index in wanted:
+            if index >= first:
+                yield tail[index - first]
+        return
+    # start >= 0 and stop < 0: an item is known to be before the stop once -stop more arrived.
+    begin = start or 0
+    lag = -stop
+    pending: deque[tuple[int, Frame]] = deque()
+    for index, item in enumerate(items):
+        pending.append((index, item))
+        if len(pending) > lag:
+            held_index, held = pending.popleft()
+            if held_index >= begin and (held_index - begin) % step == 0:
+                yield held

@@ -1,0 +1,173 @@
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from dustdata.config import PrelabelParams
+from dustdata.frame import LABEL_DUST, LABEL_NONDUST, LABEL_UNLABELED, SOURCE_NONE, SOURCE_PRELABEL, Frame, make_points
+from dustdata.steps.distance import filter_distance
+from dustdata.steps.echoes import merge_echoes
+from dustdata.steps.prelabel import MovingReference, StaticReference, prelabel_moving, prelabel_static
+
+import build_scene
+
+PARAMS = PrelabelParams()
+
+
+def scene_frames(**spec: object) -> list[tuple[Frame, np.ndarray]]:
+    full = {**build_scene.DEFAULT_SPEC, **spec}
+    frames = []
+    for index in range(full["frames"]):  # type: ignore[call-overload]
+        points, truth, pose = build_scene.sweep(full, index)
+        frame = Frame("r", index, index, 0, 1, points, pose=pose)
+        frames.append((frame, truth))
+    return frames
+
+
+def prepared(frame: Frame, truth: np.ndarray) -> tuple[Frame, np.ndarray]:
+    """Merge + distance filter, keeping the truth aligned via a row index column."""
+    tagged = frame.with_points(t_ns=np.arange(frame.n_points, dtype=np.int64))
+    kept = filter_distance(merge_echoes(tagged, "merge", 50), 0.3, 50.0, None)
+    return kept, truth[kept.points["t_ns"]]
+
+
+def precision_recall(predicted: np.ndarray, actual: np.ndarray) -> tuple[float, float]:
+    tp = np.count_nonzero(predicted & actual)
+    return tp / max(np.count_nonzero(predicted), 1), tp / max(np.count_nonzero(actual), 1)
+
+
+def test_static_prelabel_finds_dust_in_front_of_the_reference() -> None:
+    reference = StaticReference.build(
+        (frame for frame, _ in scene_frames(frames=6, seed=7, dust_probability=0.0)), PARAMS
+    )
+    assert reference.shape == (16, 256)
+    assert np.isfinite(reference.surface_m).all()
+    predicted, actual, second_at_surface = [], [], []
+    for frame, truth in scene_frames(frames=4, seed=8, dust_radius=1.4):
+        kept, kept_truth = prepared(frame, truth)
+        labeled = prelabel_static(kept, reference, PARAMS)
+        label = labeled.points["label"]
+        score = labeled.points["prelabel_score"]
+        assert score.dtype == np.float32
+        assert ((score >= 0) & (score <= 1)).all()
+        assert (labeled.points["label_source"] == SOURCE_PRELABEL).all()
+        assert ((score > 0.5) == (label == LABEL_DUST)).all()
+        predicted.append(label == LABEL_DUST)
+        actual.append(kept_truth == LABEL_DUST)
+        second_at_surface.append(label[(labeled.points["echo"] == 1) & (kept_truth == LABEL_NONDUST)])
+    precision, recall = precision_recall(np.concatenate(predicted), np.concatenate(actual))
+    assert np.concatenate(actual).sum() > 100
+    assert precision >= 0.95
+    assert recall >= 0.95
+    second = np.concatenate(second_at_surface)
+    assert len(second) > 50
+    assert (second == LABEL_NONDUST).all()
+
+
+def grid_frame(ranges_m: np.ndarray, echo: int = 0) -> Frame:
+    rings, columns = ranges_m.shape
+    ring, column = np.meshgrid(np.arange(rings), np.arange(columns), indexing="ij")
+    valid = ranges_m.ravel() > 0
+    points = make_points(
+        int(valid.sum()),
+        ring=ring.ravel()[valid],
+        column=column.ravel()[valid],
+        echo=np.full(int(valid.sum()), echo),
+        range_mm=np.rint(ranges_m.ravel()[valid] * 1000),
+    )
+    return Frame("r", 0, 0, 0, 1, points)
+
+
+def test_depth_edges_do_not_light_up_with_a_neighbourhood() -> None:
+    surface = np.full((8, 32), 8.0)
+    surface[:, :10] = 2.0
+    jitter = grid_frame(np.where(np.arange(32) == 10, 2.0, 0.0)[np.newaxis].repeat(8, axis=0))
+    with_window = prelabel_static(jitter, StaticReference.build([grid_frame(surface)], PARAMS), PARAMS)
+    assert (with_window.points["label"] == LABEL_NONDUST).all()
+    no_window = replace(PARAMS, neighbourhood=(0, 0))
+    without = prelabel_static(jitter, StaticReference.build([grid_frame(surface)], no_window), no_window)
+    assert (without.points["label"] == LABEL_DUST).all()
+
+
+def test_returns_where_the_reference_saw_nothing_are_dust_candidates() -> None:
+    surface = np.full((8, 32), 5.0)
+    surface[:3] = 0.0  # rings 0-2 never returned in the reference
+    reference = StaticReference.build([grid_frame(surface)] * 3, PARAMS)
+    assert not np.isfinite(reference.surface_m[:2]).any()
+    assert np.isfinite(reference.surface_m[2:]).all()  # ring 2 borrows ring 3's surface
+    assert (reference.return_fraction[:3] == 0).all()
+    probe = grid_frame(np.full((8, 32), 3.0))
+    labeled = prelabel_static(probe, reference, PARAMS)
+    unseen = labeled.points["ring"] < 2
+    assert (labeled.points["label"][unseen] == LABEL_DUST).all()
+    assert np.allclose(labeled.points["prelabel_score"][unseen], PARAMS.unseen_score)
+    cautious = replace(PARAMS, unseen_score=0.5)
+    relabeled = prelabel_static(probe, reference, cautious)
+    assert (relabeled.points["label"][unseen] == LABEL_UNLABELED).all()
+    assert (relabeled.points["label_source"][unseen] == SOURCE_NONE).all()
+
+
+def test_reference_surface_is_robust_to_a_rare_outlier() -> None:
+    frames = [grid_frame(np.full((2, 4), 5.0)) for _ in range(19)] + [grid_frame(np.full((2, 4), 1.0))]
+    reference = StaticReference.build(frames, replace(PARAMS, neighbourhood=(0, 0)))
+    assert np.allclose(reference.pixel_surface_m, 5.0)
+
+
+def test_reference_frames_are_decimated_to_bound_memory() -> None:
+    frames = (grid_frame(np.full((2, 4), 5.0 + index)) for index in range(40))
+    reference = StaticReference.build(frames, replace(PARAMS, max_reference_frames=4))
+    assert reference.n_frames <= 8
+
+
+def test_moving_prelabel_against_a_world_map() -> None:
+    clean = scene_frames(frames=12, seed=11, speed_m_s=0.5, dust_probability=0.0)
+    reference = MovingReference.build((filter_distance(frame, 0.3, 50.0, None) for frame, _ in clean), PARAMS)
+    assert len(reference.map_points) > 1000
+    predicted, actual, unlabeled = [], [], 0
+    for frame, truth in scene_frames(frames=12, seed=12, speed_m_s=0.5, dust_radius=1.4):
+        kept, kept_truth = prepared(frame, truth)
+        labeled = prelabel_moving(kept, reference, PARAMS)
+        score = labeled.points["prelabel_score"]
+        assert ((score >= 0) & (score <= 1)).all()
+        predicted.append(labeled.points["label"] == LABEL_DUST)
+        actual.append(kept_truth == LABEL_DUST)
+        unlabeled += int(np.count_nonzero(labeled.points["label"] == LABEL_UNLABELED))
+    precision, recall = precision_recall(np.concatenate(predicted), np.concatenate(actual))
+    assert np.concatenate(actual).sum() > 100
+    assert precision >= 0.9
+    assert recall >= 0.9
+    assert unlabeled < 0.01 * sum(len(p) for p in predicted)
+
+
+def test_moving_unobserved_space_gets_a_low_confidence_score() -> None:
+    clean = scene_frames(frames=3, seed=11, dust_probability=0.0)
+    reference = MovingReference.build((frame for frame, _ in clean), PARAMS)
+    wall = reference.map_points[0]
+    probe = Frame(
+        "r",
+        0,
+        0,
+        0,
+        1,
+        make_points(
+            3, x=[30.0, -2.5, wall[0]], y=[0.0, 1.5, wall[1]], z=[0.0, 0.3, wall[2]], range_mm=[30000, 2900, 1]
+        ),
+    )
+    labeled = prelabel_moving(probe, reference, PARAMS)
+    # behind the wall: never observed; in the open room: observed free space; on a wall: the map.
+    assert labeled.points["label"].tolist() == [LABEL_UNLABELED, LABEL_DUST, LABEL_NONDUST]
+    assert labeled.points["prelabel_score"][0] == pytest.approx(PARAMS.unobserved_score)
+    assert labeled.points["prelabel_score"][1] == pytest.approx(1.0)
+    assert labeled.points["prelabel_score"][2] < 0.5
+
+
+def test_moving_delta_requires_that_many_map_points() -> None:
+    single = Frame("r", 0, 0, 0, 1, make_points(1, x=[1.0], range_mm=[1000]))
+    probe = Frame("r", 0, 0, 0, 1, make_points(1, x=[1.01], range_mm=[1010]))
+    params = replace(PARAMS, voxel_m=0.01)
+    reference = MovingReference.build([single], params)
+    assert prelabel_moving(probe, reference, params).points["label"][0] == LABEL_NONDUST
+    strict = replace(params, delta=2)
+    assert prelabel_moving(probe, reference, strict).points["label"][0] == LABEL_DUST

@@ -1,0 +1,115 @@
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from dustdata.config import CropBox
+from dustdata.frame import UNKNOWN_INDEX, Frame, make_points
+from dustdata.steps.distance import filter_distance
+from dustdata.steps.echoes import merge_echoes
+from dustdata.steps.extract import SOURCE_FRAME_ATTR, parse_frame_slice, select_frames, source_frame
+
+
+def frame_of(index: int = 0, complete: bool = True, **columns: object) -> Frame:
+    n = len(next(iter(columns.values())))  # type: ignore[arg-type]
+    return Frame(
+        recording="r",
+        frame=index,
+        frame_id=index,
+        t_start_ns=0,
+        t_end_ns=1,
+        points=make_points(n, **columns),  # type: ignore[arg-type]
+        complete=complete,
+    )
+
+
+@pytest.mark.parametrize(
+    ("text", "expected"),
+    [
+        ("20:", slice(20, None, 1)),
+        ("0:20", slice(0, 20, 1)),
+        (":-5", slice(None, -5, 1)),
+        ("::2", slice(None, None, 2)),
+        (" 3 : 9 : 3 ", slice(3, 9, 3)),
+        (":", slice(None, None, 1)),
+        ("7", slice(7, 8, 1)),
+        ("-1", slice(-1, None, 1)),
+    ],
+)
+def test_parse_frame_slice(text: str, expected: slice) -> None:
+    assert parse_frame_slice(text) == expected
+
+
+@pytest.mark.parametrize("text", ["", "a:", "1:2:0", "1:2:-1", "1:2:3:4", "1.5:"])
+def test_parse_frame_slice_rejects(text: str) -> None:
+    with pytest.raises(ValueError, match="slice"):
+        parse_frame_slice(text)
+
+
+bounds = st.one_of(st.none(), st.integers(-12, 12))
+
+
+@given(start=bounds, stop=bounds, step=st.integers(1, 4), length=st.integers(0, 10))
+def test_select_frames_matches_python_slicing(start: int | None, stop: int | None, step: int, length: int) -> None:
+    frames = [frame_of(index, range_mm=[1000]) for index in range(length)]
+    picked = list(select_frames(iter(frames), slice(start, stop, step)))
+    expected = list(range(length))[start:stop:step]
+    assert [source_frame(frame) for frame in picked] == expected
+    assert [frame.frame for frame in picked] == list(range(len(expected)))
+
+
+def test_select_frames_skips_incomplete_sweeps_before_slicing() -> None:
+    frames = [frame_of(0, complete=False, range_mm=[1])] + [frame_of(index, range_mm=[1]) for index in range(1, 5)]
+    picked = list(select_frames(iter(frames), parse_frame_slice("1:")))
+    assert [frame.attrs[SOURCE_FRAME_ATTR] for frame in picked] == ["2", "3", "4"]
+
+
+def test_merge_drops_repeated_second_returns_and_zero_ranges() -> None:
+    frame = frame_of(
+        ring=[0, 0, 1, 1, 2, 2, 3, UNKNOWN_INDEX, UNKNOWN_INDEX],
+        column=[5, 5, 5, 5, 5, 5, 5, UNKNOWN_INDEX, UNKNOWN_INDEX],
+        echo=[0, 1, 0, 1, 0, 1, 1, 0, 1],
+        range_mm=[4000, 4030, 4000, 6000, 0, 7000, 8000, 3000, 3001],
+    )
+    merged = merge_echoes(frame, "merge", tolerance_mm=50)
+    # (0,5) second repeats first -> dropped; (1,5) distinct -> kept; (2,5) first is empty -> second kept;
+    # (3,5) lone second kept; unorganized points cannot be paired -> kept.
+    assert merged.points["range_mm"].tolist() == [4000, 4000, 6000, 7000, 8000, 3000, 3001]
+    tight = merge_echoes(frame, "merge", tolerance_mm=10)
+    assert 4030 in tight.points["range_mm"].tolist()
+    assert merge_echoes(frame, "first", 50).points["range_mm"].tolist() == [4000, 4000, 3000]
+    assert merge_echoes(frame, "second", 50).points["range_mm"].tolist() == [4030, 6000, 7000, 8000, 3001]
+
+
+def test_merge_is_vectorized_over_large_frames() -> None:
+    rng = np.random.default_rng(0)
+    pixels = 131072
+    ranges = rng.integers(1000, 50000, pixels)
+    repeat = rng.random(pixels) < 0.5
+    second = np.where(repeat, ranges + 10, ranges + 5000)
+    ring = np.tile(np.arange(128), 1024)
+    column = np.repeat(np.arange(1024), 128)
+    frame = frame_of(
+        ring=np.concatenate([ring, ring]),
+        column=np.concatenate([column, column]),
+        echo=np.concatenate([np.zeros(pixels), np.ones(pixels)]),
+        range_mm=np.concatenate([ranges, second]),
+    )
+    merged = merge_echoes(frame, "merge", 50)
+    assert merged.n_points == pixels + int((~repeat).sum())
+
+
+def test_filter_distance_range_window_and_crop_box() -> None:
+    frame = frame_of(
+        x=[0.1, 1.0, 0.0, -0.5, 60.0],
+        y=[0.0, 0.0, 2.0, 0.0, 0.0],
+        z=[0.0, 0.0, 0.0, 0.0, 0.0],
+        range_mm=[100, 1000, 2000, 500, 60000],
+    )
+    kept = filter_distance(frame, 0.3, 50.0, None)
+    assert kept.points["range_mm"].tolist() == [1000, 2000, 500]
+    box = CropBox(min_xyz=(-1.0, -0.2, -0.2), max_xyz=(0.0, 0.2, 0.2))
+    cropped = filter_distance(frame, 0.3, 50.0, box)
+    assert cropped.points["range_mm"].tolist() == [1000, 2000]
