@@ -2,21 +2,17 @@
 
 ``python -m dustdata.demo --out demo-out`` writes ``OUT/sim`` (raw recordings,
 ground truth, ``dataset.toml``) and then builds the dataset into
-``OUT/dataset`` with :func:`dustdata.build.build_dataset`, or, where the build
-is not available, ingests each recording into ``OUT/stores/<name>``. It ends
-with a per-subset summary.
+``OUT/dataset`` with :func:`dustdata.build.build_dataset`. It ends with a
+per-subset summary.
 """
 
 from __future__ import annotations
 
-import importlib
-import importlib.util
 import shutil
 import sys
 import time
-import tomllib
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import click
 
@@ -27,8 +23,8 @@ if TYPE_CHECKING:
 
 #: Marks a folder the demo made, so a rerun may replace it (and nothing else).
 MARKER = ".dustdata-demo"
-#: What demo folders hold (``store`` is what the demo wrote before the simulator existed).
-DEMO_ENTRIES = {MARKER, "sim", "dataset", "stores", "store"}
+#: What demo folders hold (``store`` is what the first demo, before the simulator, wrote).
+DEMO_ENTRIES = {MARKER, "sim", "dataset", "store"}
 
 
 def fresh_folder(out: Path) -> None:
@@ -52,36 +48,14 @@ def _print_recording(report: RecordingReport) -> None:
     )
 
 
-def _build(config: Path, out: Path) -> str | None:
-    """Build with ``dustdata.build.build_dataset`` when it exists; its table, or None."""
-    if importlib.util.find_spec("dustdata.build") is None:
-        return None
-    module = importlib.import_module("dustdata.build")
-    build_dataset = getattr(module, "build_dataset", None)
-    if build_dataset is None:
-        return None
-    result: Any = build_dataset(config, out)
+def _build(config: Path, out: Path) -> str:
+    """Build the simulated dataset; its per-subset table."""
+    from dustdata.build import build_dataset  # noqa: PLC0415 - heavy, after argument parsing
+
+    result = build_dataset(config, out)
     if not result.ok:
         raise DustdataError(f"the build failed:\n{result.describe()}")
-    return str(result.describe())
-
-
-def _ingest_each(sim: Path, stores: Path) -> str:
-    """Ingest every recording of the simulated config into its own store."""
-    from dustdata.ingest import ingest_recording  # noqa: PLC0415 - the fallback chain only
-
-    config = tomllib.loads((sim / "dataset.toml").read_text(encoding="utf-8"))
-    lines = []
-    for recording in config["recordings"]:
-        options = {
-            key: recording[key] for key in ("points_topic", "second_return_topic", "odometry_topic") if key in recording
-        }
-        meta = sim / recording["meta"] if "meta" in recording else None
-        summary = ingest_recording(
-            sim / recording["path"], stores / recording["name"], meta=meta, name=recording["name"], **options
-        )
-        lines.append(summary.describe())
-    return "\n".join(lines)
+    return result.describe()
 
 
 def subset_table(report: SimulationReport) -> str:
@@ -96,7 +70,7 @@ def subset_table(report: SimulationReport) -> str:
 
 
 def run_demo(out: Path, *, seed: int = 0, preset: str = "uchile-mini", scale: float = 1.0) -> None:
-    """Simulate, build (or ingest), then print the per-subset summary."""
+    """Simulate, build, then print the per-subset summary."""
     from dustdata.simulate.writer import simulate  # noqa: PLC0415 - heavy, after argument parsing
 
     started = time.monotonic()
@@ -106,11 +80,7 @@ def run_demo(out: Path, *, seed: int = 0, preset: str = "uchile-mini", scale: fl
     report = simulate(sim, preset=preset, seed=seed, scale=scale, progress=_print_recording)
     simulated = time.monotonic()
     click.echo(f"simulated in {simulated - started:.1f} s")
-    built = _build(sim / "dataset.toml", out / "dataset")
-    if built is None:
-        click.echo("dustdata.build is not available: ingesting each recording instead")
-        built = _ingest_each(sim, out / "stores")
-    click.echo(built)
+    click.echo(_build(sim / "dataset.toml", out / "dataset"))
     click.echo(f"processed in {time.monotonic() - simulated:.1f} s")
     click.echo("")
     click.echo("simulated ground truth per subset (all sweeps, lead-ins included):")
