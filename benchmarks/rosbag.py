@@ -6,6 +6,10 @@ Each bag holds organized 48-byte-point clouds on /ouster/points and /ouster/poin
 return, same stamps) plus 50 Hz odometry and a static transform. "raw" iterates the
 same messages with AnyReader without deserializing them; "BagSource" decodes, pairs
 echoes, drops invalid points and interpolates poses. Target: at least half the ceiling.
+BagSource reads the storages with its own readers (dustdata.sources.bagstorage: no
+per-message copies, reused buffers, sqlite3 memory-mapped); "its own reads alone" is
+the rate of those reads without decoding, to tell reading gains from decoding costs.
+Best of --repeat runs each.
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dustdata.sources.bagstorage import fast_messages, map_sqlite
 from dustdata.sources.bagwrite import open_bag, ouster_points
 from dustdata.sources.rosbag import BagSource, open_reader
 
@@ -72,6 +77,19 @@ def raw_rate(path: Path) -> tuple[float, int, int]:
     return time.perf_counter() - start, count, size
 
 
+def fast_rate(path: Path) -> float:
+    """Seconds of iterating the same messages with BagSource's own storage reads (no decoding)."""
+    paths = sorted(path.glob("*.bag")) if path.is_dir() and not (path / "metadata.yaml").exists() else [path]
+    start = time.perf_counter()
+    with open_reader(paths, str(path)) as reader:
+        map_sqlite(reader)
+        connections = [c for c in reader.connections if c.topic in {"/ouster/points", "/ouster/points2"}]
+        fast = fast_messages(reader, connections)
+        for _ in reader.messages(connections=connections) if fast is None else fast:
+            pass
+    return time.perf_counter() - start
+
+
 def source_rate(path: Path) -> tuple[float, int, int, float]:
     """Seconds, frames and points of BagSource.frames (open included), and the seconds of opening."""
     start = time.perf_counter()
@@ -90,7 +108,7 @@ def main() -> None:
     parser.add_argument("--rows", type=int, default=32)
     parser.add_argument("--columns", type=int, default=1024)
     parser.add_argument("--storage", nargs="+", default=["rosbag1", "mcap", "sqlite3"])
-    parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--repeat", type=int, default=5)
     args = parser.parse_args()
     print(f"{args.frames} frames of {args.rows}x{args.columns} dual return (48-byte points)")
     with tempfile.TemporaryDirectory() as scratch:
@@ -99,11 +117,13 @@ def main() -> None:
             write_bag(path, storage, args.frames, args.rows, args.columns)
             raw_s, messages, size = min(raw_rate(path) for _ in range(args.repeat))
             src_s, frames, points, open_s = min(source_rate(path) for _ in range(args.repeat))
+            own_s = min(fast_rate(path) for _ in range(args.repeat))
             raw_frames = messages / 2 / raw_s
             print(
                 f"{storage:8s} raw AnyReader: {raw_frames:8.1f} frames/s ({size / raw_s / 1e6:7.0f} MB/s)   "
                 f"BagSource: {frames / src_s:8.1f} frames/s, {points / src_s / 1e6:6.2f} M points/s   "
-                f"= {frames / src_s / raw_frames:.0%} of the ceiling (opening + odometry {open_s:.3f} s)"
+                f"= {frames / src_s / raw_frames:.0%} of the ceiling (opening + odometry {open_s:.3f} s; "
+                f"its own reads alone {messages / 2 / own_s:.0f} frames/s)"
             )
 
 

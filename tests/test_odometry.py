@@ -238,3 +238,19 @@ def test_transform_into_keeps_world_positions():
     np.testing.assert_allclose(_world(moved), _world(frame), atol=2e-5 * 20)
     relative = invert_pose(later.pose) @ frame.pose
     assert np.linalg.norm(relative[:3, 3]) > 0.05  # the two frames really differ
+
+
+def test_single_time_pose_matches_the_vectorized_path():
+    times = np.arange(0, 2_000_000_000, 100_000_000, dtype=np.int64)
+    angles = np.linspace(0, 3.0, len(times))
+    translations = np.stack([np.cos(angles), np.sin(angles), angles], axis=1)
+    quaternions = np.stack([np.zeros_like(angles), np.zeros_like(angles), np.sin(angles / 2), np.cos(angles / 2)], 1)
+    trajectory = Trajectory.from_arrays(times, translations, quaternions, origin="t").with_tail(
+        pose_matrix([0.1, 0.2, 0.3], [0, 0, np.sin(0.2), np.cos(0.2)])
+    )
+    query = np.linspace(times[0], times[-1], 57).astype(np.int64)
+    vectorized = trajectory.pose_at(query)
+    for when, expected in zip(query, vectorized, strict=True):
+        np.testing.assert_allclose(trajectory.pose_at(int(when)), expected, atol=1e-12)
+    with pytest.raises(OdometryError, match="no pose at"):
+        trajectory.pose_at(int(times[-1]) + 1)

@@ -169,3 +169,21 @@ def test_beam_table_recovers_ring_and_column_of_an_unorganized_ouster_cloud():
     assert np.mean(derived["column"] == p["column"]) > 0.9999
     unknown = cloud_points(message(without_ring), origin="x")
     assert set(unknown["ring"]) == set(unknown["column"]) == {UNKNOWN_INDEX}
+
+
+def test_pair_built_in_one_pass_equals_the_concatenated_clouds():
+    from dustdata.sources.pointcloud2 import build_columns, select_points
+
+    first, second = organized_cloud(), organized_cloud()
+    second["x"][:, ::2] = np.nan
+    second["y"][1, 1] = np.inf  # found on the gathered records, not by the screen
+    one = cloud_points(message(first), origin="x", time_shift_ns=5)
+    two = cloud_points(message(second), origin="x", echo=1, time_shift_ns=7)
+    pair = build_columns(
+        [(select_points(message(first), origin="x"), 0, 5), (select_points(message(second), origin="x"), 1, 7)]
+    )
+    assert list(pair) == list(one)
+    for name in one:
+        np.testing.assert_array_equal(pair[name], np.concatenate([one[name], two[name]]))
+        assert pair[name].dtype == one[name].dtype
+    assert len(two["x"]) == np.isfinite(second["x"]).sum() - 1

@@ -545,3 +545,59 @@ def test_prefetch_keeps_order_propagates_errors_and_stops_early():
     count = len(produced)
     assert count < 10
     assert len(produced) == count
+
+
+# ---------------------------------------------------------------- fast storage reads and wire parsing
+
+
+@pytest.mark.parametrize("storage", ["rosbag1", "sqlite3", "mcap", "tf"])
+@pytest.mark.parametrize("indexed", [False, True])
+def test_fast_storage_reads_yield_what_anyreader_yields(bags, storage, indexed):
+    from dustdata.sources.bagstorage import fast_messages, map_sqlite
+
+    path = bags[storage][0]
+    with open_reader([path], str(path)) as reader:
+        map_sqlite(reader)
+        for topics in ({"/ouster/points", "/ouster/points2"}, {"/odom", "/tf", "/tf_static"}):
+            connections = [c for c in reader.connections if c.topic in topics]
+            fast = fast_messages(reader, connections, indexed=indexed)
+            assert fast is not None
+            views = list(fast)  # every view kept alive: buffer reuse must not overwrite any
+            expected = [(c.topic, t, bytes(raw)) for c, t, raw in reader.messages(connections=connections)]
+            assert [(c.topic, t, bytes(raw)) for c, t, raw in views] == expected
+        assert fast_messages(reader, []) is None  # AnyReader's "every topic" stays with rosbags
+
+
+@pytest.mark.parametrize("storage", ["rosbag1", "sqlite3", "mcap", "tf"])
+def test_wire_parsers_agree_with_the_generic_deserializer(bags, storage):
+    from dustdata.sources.rosbag import _WIRE_PARSERS
+
+    path = bags[storage][0]
+    with open_reader([path], str(path)) as reader:
+        seen = set()
+        for connection, _, raw in reader.messages():
+            parsers = _WIRE_PARSERS.get(connection.msgtype)
+            if parsers is None:
+                continue
+            parse, same = parsers
+            wire = parse(raw, ros2=reader.is2)
+            assert wire is not None
+            assert same(wire, reader.deserialize(raw, connection.msgtype))
+            seen.add(connection.msgtype)
+        assert seen >= {"sensor_msgs/msg/PointCloud2", "tf2_msgs/msg/TFMessage"}  # clouds, /tf_static (and /tf)
+        assert ("nav_msgs/msg/Odometry" in seen) == (storage != "tf")
+        assert parse(b"\x00\x01\x00\x00\x01", ros2=reader.is2) is None  # truncated: the caller falls back
+
+
+def test_first_pass_reuses_the_opening_reader_and_sources_pickle(bags):
+    import pickle
+
+    path, stamps, _ = bags["mcap"]
+    source = BagSource(path)
+    assert source._kept is not None
+    first = [frame.t_start_ns for frame in source.frames("m")]
+    assert source._kept is None  # handed to the first pass, closed with it
+    again = [frame.t_start_ns for frame in source.frames("m")]
+    assert first == again == stamps.tolist()
+    copy = pickle.loads(pickle.dumps(BagSource(path)))
+    assert [frame.t_start_ns for frame in copy.frames("m")] == first

@@ -15,6 +15,7 @@ when one is given (:class:`BeamTable`); otherwise the index is ``UNKNOWN_INDEX``
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cache
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -52,12 +53,20 @@ class PointFieldSpec:
     count: int = 1
 
 
+#: Layouts already built, by field list, point step and byte order (every cloud of a topic shares one).
+_DTYPES: dict[tuple[tuple[tuple[str, int, int, int], ...], int, bool], np.dtype[np.void]] = {}
+
+
 def cloud_dtype(fields: Sequence[Any], point_step: int, *, bigendian: bool, origin: str) -> np.dtype[np.void]:
     """Structured dtype of one point: named fields at their offsets, ``itemsize`` = ``point_step``.
 
     Raises:
         BagError: unknown datatype, a field outside the point, or a repeated name.
     """
+    key = (tuple((str(e.name), int(e.offset), int(e.datatype), int(e.count)) for e in fields), point_step, bigendian)
+    cached = _DTYPES.get(key)
+    if cached is not None:
+        return cached
     order = ">" if bigendian else "<"
     names: list[str] = []
     formats: list[Any] = []
@@ -77,7 +86,13 @@ def cloud_dtype(fields: Sequence[Any], point_step: int, *, bigendian: bool, orig
         names.append(entry.name)
         formats.append(base if count == 1 else (base, (count,)))
         offsets.append(int(entry.offset))
-    return np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": point_step})
+    dtype: np.dtype[np.void] = np.dtype(
+        {"names": names, "formats": formats, "offsets": offsets, "itemsize": point_step}
+    )
+    if len(_DTYPES) >= 64:
+        _DTYPES.clear()
+    _DTYPES[key] = dtype
+    return dtype
 
 
 def cloud_array(message: Any, *, origin: str) -> npt.NDArray[np.void]:
@@ -169,74 +184,98 @@ class BeamTable:
         return rows.astype(np.uint16), column.astype(np.uint16)
 
 
-@dataclass(frozen=True)
-class _Valid:
-    """The valid points of a cloud, gathered once into contiguous records.
+#: Valid points are copied out in blocks of this many: one block's gathered records stay
+#: in the CPU cache while every column is read from them.
+BLOCK_POINTS = 16384
 
-    One gather of whole records is cheaper than masking every field of the
-    strided message view; calling it with a field name returns that field.
+
+@dataclass(frozen=True)
+class ValidPoints:
+    """The valid points of one cloud, found but not copied: the message's points and their flat indices.
+
+    ``flat`` views the message bytes (a copy only when rows carry padding); the canonical
+    columns are built by :func:`build_columns`, for one cloud or for a pair of returns.
+    Unless ``checked``, the index was screened on x and range only (two passes over the
+    message bytes instead of four) and y and z are tested on the gathered records.
     """
 
-    records: npt.NDArray[Any]
+    flat: npt.NDArray[np.void]
     index: npt.NDArray[np.intp]
+    height: int
     width: int
-    organized: bool
+    stamp_ns: int
+    names: frozenset[str]
+    checked: bool = True
 
-    @classmethod
-    def of(cls, array: npt.NDArray[Any], mask: npt.NDArray[np.bool_]) -> _Valid:
-        """Gather the records where ``mask`` is set, in row-major order."""
-        index = np.flatnonzero(mask)
-        flat = array.reshape(-1)  # a copy only when rows carry padding
-        return cls(np.take(flat, index), index, array.shape[1], array.shape[0] > 1)
+    def __len__(self) -> int:
+        return len(self.index)
 
-    def subset(self, keep: npt.NDArray[np.bool_]) -> _Valid:
-        """Only the gathered records where ``keep`` is set."""
-        return _Valid(self.records[keep], self.index[keep], self.width, self.organized)
-
-    def __call__(self, name: str) -> npt.NDArray[Any]:
-        selected: npt.NDArray[Any] = _first(self.records, name)
-        return selected
+    @property
+    def organized(self) -> bool:
+        """Rows are beams (``height`` > 1): ring and column come from the point's position."""
+        return self.height > 1
 
 
-def _point_times(pick: _Valid, names: set[str], stamp_ns: int, n_points: int) -> npt.NDArray[np.int64]:
-    """Absolute per-point times (ns) in the header stamp's clock."""
-    if "time_sec" in names and "time_nsec" in names:
-        seconds = pick("time_sec").astype(np.int64)
-        absolute: npt.NDArray[np.int64] = seconds * _NS_PER_S + pick("time_nsec").astype(np.int64)
-        return absolute
-    for name in ("t", "time", "time_offset", "timestamp"):
-        if name not in names:
-            continue
-        values = pick(name)
-        offset: npt.NDArray[np.int64]
-        if values.dtype.kind in "iu":
-            offset = values.astype(np.int64)
-        else:
-            offset = np.rint(values.astype(np.float64) * _NS_PER_S).astype(np.int64)
-        return offset if name == "timestamp" else offset + stamp_ns
-    return np.full(n_points, stamp_ns, dtype=np.int64)
+def select_points(message: Any, *, origin: str) -> ValidPoints:
+    """The points of a PointCloud2 with finite coordinates and a return (range > 0, or not at the origin).
 
-
-def _range_mm(pick: _Valid, names: set[str], x: Any, y: Any, z: Any) -> npt.NDArray[np.uint32]:
-    if "range" in names:
-        values = pick("range")
-        if values.dtype.kind in "iu":
-            ranges: npt.NDArray[np.uint32] = values.astype(np.uint32)
-            return ranges
-        metres = values.astype(np.float64)
+    Raises:
+        BagError: the cloud has no x, y, z or its bytes do not match its layout.
+    """
+    array = cloud_array(message, origin=origin)
+    names = frozenset(array.dtype.names or ())
+    if not {"x", "y", "z"} <= names:
+        raise BagError(f"{origin}: cloud has no x, y, z fields (fields: {sorted(names)})")
+    stamp_ns = int(message.header.stamp.sec) * _NS_PER_S + int(message.header.stamp.nanosec)
+    x = _first(array, "x")
+    valid = np.isfinite(x)
+    if "range" in names:  # a NaN point has a zero range: y and z are left to the gathered records
+        valid &= _first(array, "range") > 0
     else:
-        metres = np.sqrt(x.astype(np.float64) ** 2 + y.astype(np.float64) ** 2 + z.astype(np.float64) ** 2)
-    millimetres: npt.NDArray[np.uint32] = np.rint(np.clip(metres * 1000.0, 0, 2**32 - 1)).astype(np.uint32)
-    return millimetres
+        y, z = _first(array, "y"), _first(array, "z")
+        valid &= np.isfinite(y)
+        valid &= np.isfinite(z)
+        valid &= (x != 0) | (y != 0) | (z != 0)
+    height, width = array.shape
+    flat = array.reshape(-1)
+    return ValidPoints(flat, np.flatnonzero(valid), height, width, stamp_ns, names, checked="range" not in names)
 
 
-def _cast(values: npt.NDArray[Any], dtype: np.dtype[Any]) -> npt.NDArray[Any]:
-    if dtype.kind in "iu" and values.dtype.kind == "f":
-        info = np.iinfo(dtype)
-        clipped: npt.NDArray[Any] = np.rint(np.clip(values, info.min, info.max)).astype(dtype)
-        return clipped
-    cast: npt.NDArray[Any] = np.ascontiguousarray(values, dtype=dtype)
-    return cast
+def build_columns(
+    parts: Sequence[tuple[ValidPoints, int, int]], *, beam_table: BeamTable | None = None
+) -> dict[str, npt.NDArray[Any]]:
+    """Canonical point columns (without ``frame``) of ``(points, echo, time_shift_ns)`` parts, concatenated.
+
+    Each column is allocated once for all parts and filled in place, so a first and a
+    second return become one frame without an intermediate copy.
+    """
+    n_points = sum(len(valid) for valid, _, _ in parts)
+    points: dict[str, npt.NDArray[Any]] = {
+        "x": np.empty(n_points, np.float32),
+        "y": np.empty(n_points, np.float32),
+        "z": np.empty(n_points, np.float32),
+        "t_ns": np.empty(n_points, np.int64),
+        "range_mm": np.empty(n_points, np.uint32),
+        "echo": np.empty(n_points, np.uint8),
+        "label": np.full(n_points, LABEL_UNLABELED, dtype=np.uint8),
+        "label_source": np.zeros(n_points, dtype=np.uint8),
+    }
+    for column in FIELD_ALIASES:
+        points[column] = np.empty(n_points, POINT_COLUMNS[column])
+    points["ring"] = np.empty(n_points, np.uint16)
+    points["column"] = np.empty(n_points, np.uint16)
+    start = 0
+    invalid: list[npt.NDArray[np.intp]] = []
+    for valid, echo, time_shift_ns in parts:
+        stop = start + len(valid)
+        points["echo"][start:stop] = echo
+        _fill(points, valid, start, time_shift_ns, beam_table, invalid)
+        start = stop
+    if invalid:
+        keep = np.ones(n_points, dtype=bool)
+        keep[np.concatenate(invalid)] = False
+        points = {name: values[keep] for name, values in points.items()}
+    return points
 
 
 def cloud_points(
@@ -256,56 +295,151 @@ def cloud_points(
     Raises:
         BagError: the cloud has no x, y, z or its bytes do not match its layout.
     """
-    array = cloud_array(message, origin=origin)
-    names = set(array.dtype.names or ())
-    if not {"x", "y", "z"} <= names:
-        raise BagError(f"{origin}: cloud has no x, y, z fields (fields: {sorted(names)})")
-    stamp_ns = int(message.header.stamp.sec) * _NS_PER_S + int(message.header.stamp.nanosec)
-    # Two passes: a cheap screen over the strided message view (x and range), then
-    # the full test over the gathered records, which are far fewer bytes to touch.
-    screen = np.isfinite(_first(array, "x"))
+    return build_columns([(select_points(message, origin=origin), echo, time_shift_ns)], beam_table=beam_table)
+
+
+def _fill(
+    points: dict[str, npt.NDArray[Any]],
+    valid: ValidPoints,
+    start: int,
+    time_shift_ns: int,
+    beam_table: BeamTable | None,
+    invalid: list[npt.NDArray[np.intp]],
+) -> None:
+    """Write one cloud's columns into ``points[start : start + len(valid)]``, a block of records at a time.
+
+    Positions (in ``points``) of screened points whose y or z is not finite go to ``invalid``.
+    """
+    names = valid.names
+    sources = _sources(names)
+    index = valid.index
+    void = np.dtype((np.void, valid.flat.dtype.itemsize))
+    packed = valid.flat.view(void)
+    scratch = np.empty(min(BLOCK_POINTS, len(index)), dtype=void)
+    for low in range(0, len(index), BLOCK_POINTS):
+        block = index[low : low + BLOCK_POINTS]
+        count = len(block)
+        np.take(packed, block, out=scratch[:count], mode="clip")  # indices are in range; "clip" skips a buffer
+        records = scratch[:count].view(valid.flat.dtype)
+        a, b = start + low, start + low + count
+        x, y, z = _first(records, "x"), _first(records, "y"), _first(records, "z")
+        for name, values in (("x", x), ("y", y), ("z", z)):
+            np.copyto(points[name][a:b], values, casting="unsafe")
+        if not valid.checked:  # on the contiguous copies when they hold the same values
+            finite = np.isfinite(points["y"][a:b] if y.dtype == np.float32 else y)
+            finite &= np.isfinite(points["z"][a:b] if z.dtype == np.float32 else z)
+            if not finite.all():
+                invalid.append(a + np.flatnonzero(~finite))
+        _times_into(points["t_ns"][a:b], records, names, valid.stamp_ns, time_shift_ns)
+        _range_into(points["range_mm"][a:b], records, names, (x, y, z))
+        for column, source in sources:
+            if source is None:
+                points[column][a:b] = 0
+            else:
+                _cast_into(points[column][a:b], _first(records, source))
+    stop = start + len(index)
+    if valid.organized:
+        rings, columns = _index_grids(valid.height, valid.width)
+        np.take(rings, index, out=points["ring"][start:stop], mode="clip")
+        np.take(columns, index, out=points["column"][start:stop], mode="clip")
+    else:
+        rings_found, columns_found = _ring_column(np.take(valid.flat, index), names, beam_table)
+        points["ring"][start:stop], points["column"][start:stop] = rings_found, columns_found
+
+
+@cache
+def _sources(names: frozenset[str]) -> tuple[tuple[str, str | None], ...]:
+    """Canonical column -> the cloud field it is read from (None: zeros), for a cloud's field names."""
+    return tuple(
+        (column, next((alias for alias in aliases if alias in names), None))
+        for column, aliases in FIELD_ALIASES.items()
+    )
+
+
+def _times_into(
+    out: npt.NDArray[np.int64], records: npt.NDArray[Any], names: frozenset[str], stamp_ns: int, shift_ns: int
+) -> None:
+    """Absolute per-point times (ns) in the header stamp's clock, plus ``shift_ns``."""
+    if "time_sec" in names and "time_nsec" in names:
+        np.copyto(out, _first(records, "time_sec"), casting="unsafe")
+        out *= np.int64(_NS_PER_S)
+        out += _first(records, "time_nsec").astype(np.int64)
+        out += np.int64(shift_ns)
+        return
+    for name in ("t", "time", "time_offset", "timestamp"):
+        if name not in names:
+            continue
+        values = _first(records, name)
+        if values.dtype.kind in "iu":
+            np.copyto(out, values, casting="unsafe")
+        else:
+            np.copyto(out, np.rint(values.astype(np.float64) * _NS_PER_S), casting="unsafe")
+        base = shift_ns if name == "timestamp" else stamp_ns + shift_ns
+        if base:
+            out += np.int64(base)
+        return
+    out[:] = stamp_ns + shift_ns
+
+
+def _range_into(
+    out: npt.NDArray[np.uint32],
+    records: npt.NDArray[Any],
+    names: frozenset[str],
+    xyz: tuple[npt.NDArray[Any], npt.NDArray[Any], npt.NDArray[Any]],
+) -> None:
     if "range" in names:
-        screen &= _first(array, "range") > 0
-    pick = _Valid.of(array, screen)
-    px, py, pz = pick("x"), pick("y"), pick("z")
-    valid = np.isfinite(py) & np.isfinite(pz)
-    if "range" not in names:
-        valid &= (px != 0) | (py != 0) | (pz != 0)
-    if not valid.all():
-        pick = pick.subset(valid)
-        px, py, pz = pick("x"), pick("y"), pick("z")
-    n_points = len(px)
-    points: dict[str, npt.NDArray[Any]] = {
-        "x": px.astype(np.float32),
-        "y": py.astype(np.float32),
-        "z": pz.astype(np.float32),
-        "t_ns": _point_times(pick, names, stamp_ns, n_points) + np.int64(time_shift_ns),
-        "range_mm": _range_mm(pick, names, px, py, pz),
-        "echo": np.full(n_points, echo, dtype=np.uint8),
-        "label": np.full(n_points, LABEL_UNLABELED, dtype=np.uint8),
-        "label_source": np.zeros(n_points, dtype=np.uint8),
-    }
-    for column, aliases in FIELD_ALIASES.items():
-        source = next((alias for alias in aliases if alias in names), None)
-        dtype = POINT_COLUMNS[column]
-        points[column] = np.zeros(n_points, dtype) if source is None else _cast(pick(source), dtype)
-    points["ring"], points["column"] = _ring_column(pick, names, (px, py, pz), beam_table)
-    return points
+        values = _first(records, "range")
+        if values.dtype.kind in "iu":
+            np.copyto(out, values, casting="unsafe")
+            return
+        metres = values.astype(np.float64)
+    else:
+        x, y, z = (values.astype(np.float64) for values in xyz)
+        metres = np.sqrt(x**2 + y**2 + z**2)
+    np.copyto(out, np.rint(np.clip(metres * 1000.0, 0, 2**32 - 1)), casting="unsafe")
+
+
+def _cast(values: npt.NDArray[Any], dtype: np.dtype[Any]) -> npt.NDArray[Any]:
+    out = np.empty(len(values), dtype)
+    _cast_into(out, values)
+    return out
+
+
+def _cast_into(out: npt.NDArray[Any], values: npt.NDArray[Any]) -> None:
+    """``values`` into ``out``; floats going to integers are rounded and clipped to the integer range."""
+    if out.dtype.kind in "iu" and values.dtype.kind == "f":
+        info = np.iinfo(out.dtype)
+        np.copyto(out, np.rint(np.clip(values, info.min, info.max)), casting="unsafe")
+    else:
+        np.copyto(out, values, casting="unsafe")
+
+
+_GRIDS: dict[tuple[int, int], tuple[npt.NDArray[np.uint16], npt.NDArray[np.uint16]]] = {}
+
+
+def _index_grids(height: int, width: int) -> tuple[npt.NDArray[np.uint16], npt.NDArray[np.uint16]]:
+    """Row and column (uint16) of every flat index of a ``height`` x ``width`` cloud, built once per shape."""
+    grids = _GRIDS.get((height, width))
+    if grids is None:
+        rows, columns = np.divmod(np.arange(height * width, dtype=np.intp), max(width, 1))
+        grids = rows.astype(np.uint16), columns.astype(np.uint16)
+        for grid in grids:
+            grid.setflags(write=False)
+        if len(_GRIDS) >= 8:
+            _GRIDS.clear()
+        _GRIDS[(height, width)] = grids
+    return grids
 
 
 def _ring_column(
-    pick: _Valid,
-    names: set[str],
-    xyz: tuple[npt.NDArray[Any], npt.NDArray[Any], npt.NDArray[Any]],
-    beam_table: BeamTable | None,
+    records: npt.NDArray[Any], names: frozenset[str], beam_table: BeamTable | None
 ) -> tuple[npt.NDArray[np.uint16], npt.NDArray[np.uint16]]:
-    if pick.organized:
-        rows, columns = np.divmod(pick.index, pick.width)
-        return rows.astype(np.uint16), columns.astype(np.uint16)
-    n_points = len(xyz[0])
+    """Ring and column of an unorganized cloud's valid records: ``ring`` field, beam table or unknown."""
+    n_points = len(records)
     unknown = np.full(n_points, UNKNOWN_INDEX, dtype=np.uint16)
-    ring = _cast(pick("ring"), np.dtype(np.uint16)) if "ring" in names else None
+    ring = _cast(_first(records, "ring"), np.dtype(np.uint16)) if "ring" in names else None
     if beam_table is not None:
+        xyz = _first(records, "x"), _first(records, "y"), _first(records, "z")
         return beam_table.ring_column(*xyz, ring)
     if ring is not None:
         return ring, unknown

@@ -10,13 +10,22 @@ Each frame's pose is ``world <- sensor`` at ``t_start_ns`` from the bag's odomet
 (:mod:`dustdata.sources.bagposes`); frames outside the odometry span are dropped with a
 warning (an error with ``strict``). Lidar and odometry stamps on different clocks are an
 error that points to ``time_source="receive"`` (the bag's receive time for both).
+
+Reading speed: message bytes come through :mod:`dustdata.sources.bagstorage` where it
+can (single ROS 1 bags, MCAP, sqlite3: no per-message copies, sparse topics through the
+index), clouds, odometry and transforms are parsed from their bytes
+(:mod:`dustdata.sources.cloudwire`), a pair of returns becomes one frame in one pass
+(:func:`~dustdata.sources.pointcloud2.build_columns`), and the reader opened for the
+bag's metadata and odometry serves the first pass over the lidar data.
 """
 
 from __future__ import annotations
 
 import warnings
-from contextlib import closing, contextmanager
+import weakref
+from contextlib import ExitStack, closing, contextmanager
 from dataclasses import dataclass, replace
+from functools import cache
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -26,25 +35,36 @@ from rosbags.highlevel import AnyReader
 from dustdata.errors import BagError, ConfigError, DustdataError, MetadataError, OdometryError
 from dustdata.frame import Frame
 from dustdata.sources.bagposes import BagTrajectory, build_trajectory, stamp_ns
+from dustdata.sources.bagstorage import fast_messages, map_sqlite
 from dustdata.sources.bagtopics import (
     CLOUD_TYPE,
     NO_ODOMETRY,
+    ODOMETRY_TYPE,
     TF_STATIC_TOPIC,
+    TF_TYPE,
     TopicPlan,
     plan_topics,
     topic_listing,
 )
-from dustdata.sources.cloudwire import parse_pointcloud2, same_cloud
-from dustdata.sources.pointcloud2 import BeamTable, cloud_points
+from dustdata.sources.cloudwire import (
+    parse_odometry,
+    parse_pointcloud2,
+    parse_tf,
+    same_cloud,
+    same_odometry,
+    same_tf,
+)
+from dustdata.sources.pointcloud2 import BeamTable, ValidPoints, build_columns, select_points
 from dustdata.sources.prefetch import prefetched
 from dustdata.sources.rosmsgs import register_missing, typestore_for
 from dustdata.steps.odometry import deskew as deskew_frame
 
 if TYPE_CHECKING:
-    from collections.abc import Generator, Iterable, Iterator, Sequence
+    from collections.abc import Callable, Generator, Iterable, Iterator, Sequence
 
     import numpy.typing as npt
     from rosbags.interfaces import Connection
+    from rosbags.typesys.store import Typestore
 
     from dustdata.sources.ouster import SensorInfo
 
@@ -93,35 +113,83 @@ def _one_line(error: BaseException) -> str:
 
 @dataclass(frozen=True)
 class _Cloud:
-    """One decoded cloud waiting to become a frame."""
+    """One cloud waiting to become a frame: its valid points are found, their columns not yet built."""
 
     stamp_ns: int
     receive_ns: int
     seq: int
     coord_frame: str
-    points: dict[str, npt.NDArray[Any]]
+    valid: ValidPoints
+
+    @property
+    def time_shift_ns(self) -> int:
+        """Receive minus stamp time (added to the point times when the receive time is the clock)."""
+        return self.receive_ns - self.stamp_ns
+
+
+_WIRE_PARSERS: dict[str, tuple[Callable[..., Any], Callable[[Any, object], bool]]] = {
+    CLOUD_TYPE: (parse_pointcloud2, same_cloud),
+    ODOMETRY_TYPE: (parse_odometry, same_odometry),
+    TF_TYPE: (parse_tf, same_tf),
+}
+
+
+@cache
+def _reference_store(*, ros2: bool) -> Typestore:
+    """The standard message definitions the wire parsers implement (read only)."""
+    return typestore_for(ros2=ros2)
+
+
+def _definitions(store: Typestore, msgtype: str) -> dict[str, Any]:
+    """``msgtype``'s field definitions and those of every type it nests."""
+    found: dict[str, Any] = {}
+    todo = [msgtype]
+    while todo:
+        name = todo.pop()
+        if name in found or name not in store.fielddefs:
+            continue
+        found[name] = store.fielddefs[name]
+        stack: list[Any] = [found[name]]
+        while stack:
+            item = stack.pop()
+            if isinstance(item, str):
+                todo.append(item)
+            elif isinstance(item, tuple | list):
+                stack.extend(item)
+    return found
 
 
 class _WireReader:
-    """Deserializes messages, reading PointCloud2 from its bytes without copying the points.
+    """Deserializes messages, reading PointCloud2 (points not copied) and Odometry from their bytes.
 
-    The first cloud is also deserialized generically; if the two disagree (an unusual
-    definition in the bag), every cloud goes through the generic deserializer.
+    A type whose definitions in the bag are the standard ones is read by the wire
+    parser; otherwise its first message is also deserialized generically, and if the
+    two disagree (an unusual definition) every message of the type goes through the
+    generic deserializer. The verdicts are kept for the source's later passes.
     """
 
     def __init__(self, *, ros2: bool) -> None:
         self.ros2 = ros2
-        self.trusted: bool | None = None
+        self.trusted: dict[str, bool] = {}
 
-    def read(self, reader: AnyReader, raw: bytes, msgtype: str) -> Any:
-        if msgtype != CLOUD_TYPE or self.trusted is False:
-            return reader.deserialize(raw, msgtype)
-        cloud = parse_pointcloud2(raw, ros2=self.ros2)
-        if self.trusted is None:
-            message = reader.deserialize(raw, msgtype)
-            self.trusted = cloud is not None and same_cloud(cloud, message)
+    def read(self, reader: AnyReader, raw: bytes | memoryview, msgtype: str) -> Any:
+        parsers = _WIRE_PARSERS.get(msgtype)
+        trusted = self.trusted.get(msgtype)
+        if parsers is None or trusted is False:
+            return reader.deserialize(bytes(raw) if isinstance(raw, memoryview) else raw, msgtype)
+        parse, same = parsers
+        wire = parse(raw, ros2=self.ros2)
+        if trusted is None:
+            standard = _definitions(reader.typestore, msgtype) == _definitions(
+                _reference_store(ros2=self.ros2), msgtype
+            )
+            if standard and wire is not None:
+                self.trusted[msgtype] = True
+                return wire
+            message = reader.deserialize(bytes(raw), msgtype)
+            self.trusted[msgtype] = wire is not None and same(wire, message)
             return message
-        return cloud if cloud is not None else reader.deserialize(raw, msgtype)
+        return wire if wire is not None else reader.deserialize(bytes(raw), msgtype)
 
 
 class BagSource:
@@ -157,8 +225,13 @@ class BagSource:
         self.base_to_sensor = None if base_to_sensor is None else _matrix(base_to_sensor, self.origin)
         self.paths = bag_paths(self.path)
         self.first_cloud_offset_ns: int | None = None
-        with open_reader(self.paths, self.origin) as reader:
+        self._lidar_read = 0
+        stack = ExitStack()
+        reader = stack.enter_context(open_reader(self.paths, self.origin))
+        try:
+            map_sqlite(reader)
             self.ros2 = reader.is2
+            self._wire = _WireReader(ros2=reader.is2)
             self.topics = {topic: info.msgtype or "" for topic, info in reader.topics.items()}
             self.counts = {topic: info.msgcount for topic, info in reader.topics.items()}
             self.start_ns, self.end_ns = int(reader.start_time), int(reader.end_time)
@@ -176,8 +249,36 @@ class BagSource:
             first = self._first_cloud(reader)
             self.sensor_frame = "os_sensor" if first is None else str(first.header.frame_id)
             self.trajectory: BagTrajectory | None = self._read_trajectory(reader)
+        except BaseException:
+            stack.close()
+            raise
         if self.deskew and self.trajectory is None:
+            stack.close()
             raise OdometryError(f"{self.origin}: deskew needs odometry, and the bag has none in use")
+        # The first pass over the lidar data reuses this reader: opening one costs as much as reading many frames.
+        self._kept: tuple[ExitStack, AnyReader] | None = (stack, reader)
+        self._release = weakref.finalize(self, stack.close)
+
+    def __getstate__(self) -> dict[str, Any]:
+        """Picklable state: without the reader kept open from opening."""
+        state = self.__dict__.copy()
+        state["_kept"] = None
+        state.pop("_release", None)
+        return state
+
+    @contextmanager
+    def _reader(self) -> Iterator[AnyReader]:
+        """The reader kept open from opening the source (the first time), else a newly opened one."""
+        kept, self._kept = self._kept, None
+        if kept is None:
+            with open_reader(self.paths, self.origin) as reader:
+                map_sqlite(reader)
+                yield reader
+            return
+        self._release.detach()
+        stack, reader = kept
+        with stack:
+            yield reader
 
     # ------------------------------------------------------------------ opening
 
@@ -200,29 +301,49 @@ class BagSource:
                 )
 
     def _messages(
-        self, reader: AnyReader, connections: list[Connection], *, prefetch: bool = False
+        self,
+        reader: AnyReader,
+        connections: list[Connection],
+        *,
+        prefetch: bool = False,
+        sparse: bool = False,
+        select: bool = False,
     ) -> Generator[tuple[Connection, int, Any], None, None]:
         """Deserialized messages in receive-time order; read errors name the bag.
 
-        With ``prefetch`` the bag is read in a background thread while the caller
-        decodes; close this generator before closing ``reader``.
+        With ``prefetch`` the bag is read and deserialized in a background thread while
+        the caller decodes; close this generator before closing ``reader``. ``sparse``
+        topics (a small part of the bag's bytes) are read through the bag's message index.
+        With ``select`` each message is a PointCloud2 and comes as ``(message, its valid
+        points)``: finding them touches every byte of the cloud, which is cheapest right
+        where the bytes were just read (in the background thread with ``prefetch``).
         """
-        raw_items = reader.messages(connections=connections)
-        iterator = prefetched(raw_items) if prefetch else raw_items
-        wire = _WireReader(ros2=reader.is2)
+        fast = fast_messages(reader, connections, indexed=sparse)
+        raw_items: Iterator[tuple[Connection, int, bytes | memoryview]] = (
+            reader.messages(connections=connections) if fast is None else fast
+        )
+        wire = self._wire
+
+        def decoded() -> Iterator[tuple[Connection, int, Any]]:
+            for connection, receive_ns, raw in raw_items:
+                message = wire.read(reader, raw, connection.msgtype)
+                if select:
+                    message = (message, select_points(message, origin=f"{self.origin}:{connection.topic}"))
+                yield connection, int(receive_ns), message
+
+        iterator = prefetched(decoded()) if prefetch else decoded()
         try:
             while True:
                 try:
                     item = next(iterator, None)
                     if item is None:
                         return
-                    connection, receive_ns, raw = item
-                    message = wire.read(reader, raw, connection.msgtype)
+                    connection, receive_ns, message = item
                 except DustdataError:
                     raise
                 except Exception as error:  # noqa: BLE001 - corrupt chunks fail in struct, zlib, lz4, ...
                     raise BagError(f"{self.origin}: corrupt or unreadable bag: {_one_line(error)}") from None
-                yield connection, int(receive_ns), message
+                yield connection, receive_ns, message
         finally:
             close = getattr(iterator, "close", None)
             if close is not None:
@@ -235,7 +356,7 @@ class BagSource:
             return parse_metadata(self.meta)
         if self.plan.metadata is None:
             return None
-        for _, _, message in self._messages(reader, self._connections(reader, self.plan.metadata)):
+        for _, _, message in self._messages(reader, self._connections(reader, self.plan.metadata), sparse=True):
             origin = f"{self.origin}:{self.plan.metadata}"
             if self.plan.packets is not None:
                 return parse_metadata_text(str(message.data), origin=origin)
@@ -263,7 +384,7 @@ class BagSource:
         static: list[Any] = []
         poses: list[tuple[int, Any]] = []
         for connection, receive, message in self._messages(
-            reader, self._connections(reader, plan.odometry, static_topic)
+            reader, self._connections(reader, plan.odometry, static_topic), sparse=True
         ):
             if connection.topic == plan.odometry:
                 poses.append((receive, message))
@@ -290,6 +411,12 @@ class BagSource:
             files.extend(sorted(item for item in path.iterdir() if item.is_file()) if path.is_dir() else [path])
         return files
 
+    def progress_fraction(self) -> float | None:
+        """Share of the bag's lidar messages read so far by :meth:`frames`; None when the bag has no count."""
+        topic = self.plan.points or self.plan.packets
+        total = self.counts.get(topic, 0) if topic is not None else 0
+        return min(self._lidar_read / total, 1.0) if total else None
+
     def odometry_span(self) -> tuple[int, int] | None:
         """First and last odometry time (in the frames' clock), or None without odometry."""
         return None if self.trajectory is None else self.trajectory.trajectory.span
@@ -307,44 +434,39 @@ class BagSource:
 
     # ------------------------------------------------------------------ clouds
 
-    def _decode(self, connection: Connection, receive_ns: int, message: Any, echo: int, index: int) -> _Cloud:
+    def _decode(self, receive_ns: int, message: Any, valid: ValidPoints, index: int) -> _Cloud:
         stamp = stamp_ns(message.header.stamp)
-        shift = receive_ns - stamp if self.time_source == "receive" else 0
-        points = cloud_points(
-            message,
-            origin=f"{self.origin}:{connection.topic}",
-            echo=echo,
-            time_shift_ns=shift,
-            beam_table=self.beam_table,
-        )
         seq = index if self.ros2 else int(message.header.seq)  # ROS 2 headers carry no sequence number
-        return _Cloud(stamp, receive_ns, seq, str(message.header.frame_id), points)
+        return _Cloud(stamp, receive_ns, seq, str(message.header.frame_id), valid)
 
     def _cloud_frames(self, recording: str) -> Iterator[tuple[Frame, int]]:
         first_topic, second_topic = self.plan.points, self.plan.second_return
         dual = second_topic is not None
         counts = {first_topic: 0, second_topic: 0}
+        self._lidar_read = 0
         pending: list[tuple[int, _Cloud]] = []
-        with open_reader(self.paths, self.origin) as reader:
+        with self._reader() as reader:
             connections = self._connections(reader, first_topic, second_topic)
-            with closing(self._messages(reader, connections, prefetch=True)) as messages:
-                for connection, receive_ns, message in messages:
+            # Read in this thread: with a background reader (prefetch) the two threads mostly wait for each
+            # other's GIL and caches (measured slower on two loaded cores); the reads release the GIL anyway.
+            with closing(self._messages(reader, connections, select=True)) as messages:
+                for connection, receive_ns, (message, valid) in messages:
                     echo = 0 if connection.topic == first_topic else 1
-                    pending.append(
-                        (echo, self._decode(connection, receive_ns, message, echo, counts[connection.topic]))
-                    )
+                    pending.append((echo, self._decode(receive_ns, message, valid, counts[connection.topic])))
                     counts[connection.topic] += 1
+                    self._lidar_read = counts[first_topic]
                     for first, second in _pair_returns(pending, dual=dual, final=False):
                         yield self._frame(recording, first, second, paired=dual)
         for first, second in _pair_returns(pending, dual=dual, final=True):
             yield self._frame(recording, first, second, paired=dual)
 
     def _frame(self, recording: str, first: _Cloud, second: _Cloud | None, *, paired: bool) -> tuple[Frame, int]:
-        points = first.points
-        if second is not None:
-            points = {name: np.concatenate([points[name], second.points[name]]) for name in points}
+        receive = self.time_source == "receive"
+        clouds = [first] if second is None else [first, second]
+        parts = [(cloud.valid, echo, cloud.time_shift_ns if receive else 0) for echo, cloud in enumerate(clouds)]
+        points = build_columns(parts, beam_table=self.beam_table)
         times = points["t_ns"]
-        shift = first.receive_ns - first.stamp_ns if self.time_source == "receive" else 0
+        shift = first.time_shift_ns if receive else 0
         start = int(times.min()) if len(times) else first.stamp_ns + shift
         end = int(times.max()) if len(times) else first.stamp_ns + shift
         attrs = {"source": "rosbag", "topic": str(self.plan.points), "time_source": self.time_source}
@@ -369,13 +491,15 @@ class BagSource:
 
         assert self.sensor_info is not None
         last_receive = [0]
+        self._lidar_read = 0
 
         def packets(reader: AnyReader) -> Iterable[tuple[int, bytes]]:
             for _, receive_ns, message in self._messages(reader, self._connections(reader, self.plan.packets)):
                 last_receive[0] = receive_ns
+                self._lidar_read += 1
                 yield receive_ns, np.asarray(message.buf, dtype=np.uint8).tobytes()
 
-        with open_reader(self.paths, self.origin) as reader:
+        with self._reader() as reader:
             for frame in frames_from_packets(self.sensor_info, packets(reader), recording, keep_partial=keep_partial):
                 # The sweep closes on the next sweep's first packet: its receive time stands for the sweep end.
                 offset = frame.t_end_ns - last_receive[0]

@@ -10,6 +10,7 @@ never extrapolated: a time outside the span is an error.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Any
 
@@ -190,6 +191,8 @@ class Trajectory:
             OdometryError: a time lies outside the odometry span.
         """
         t = np.asarray(times_ns, dtype=np.int64)
+        if t.ndim == 0 and self.times_ns[0] <= t <= self.times_ns[-1]:
+            return self._pose_at_one(int(t))
         flat = t.reshape(-1)
         if not np.all(self.covers(flat)):
             outside = flat[~self.covers(flat)]
@@ -210,6 +213,35 @@ class Trajectory:
             single: FloatArray = poses[0]
             return single
         return poses.reshape(*t.shape, 4, 4)
+
+    def _pose_at_one(self, time_ns: int) -> FloatArray:
+        """:meth:`pose_at` of one time inside the span, in scalar arithmetic (a frame's pose, once per frame)."""
+        times = self.times_ns
+        index = min(max(int(np.searchsorted(times, time_ns, side="right")) - 1, 0), len(times) - 2)
+        t0 = int(times[index])
+        fraction = float(time_ns - t0) / float(int(times[index + 1]) - t0)
+        a, b = self.translations[index].tolist(), self.translations[index + 1].tolist()
+        translation = [a[axis] + fraction * (b[axis] - a[axis]) for axis in range(3)]
+        q0, q1 = self.quaternions[index].tolist(), self.quaternions[index + 1].tolist()
+        angle = math.acos(min(max(sum(u * v for u, v in zip(q0, q1, strict=True)), -1.0), 1.0))
+        if angle < _SLERP_MIN_ANGLE:
+            w0, w1 = 1.0 - fraction, fraction
+        else:
+            sin_angle = math.sin(angle)
+            w0, w1 = math.sin((1.0 - fraction) * angle) / sin_angle, math.sin(fraction * angle) / sin_angle
+        q = [w0 * u + w1 * v for u, v in zip(q0, q1, strict=True)]
+        norm = math.sqrt(sum(value * value for value in q))
+        x, y, z, w = (value / norm for value in q)
+        pose = np.array(
+            [
+                [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w), translation[0]],
+                [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w), translation[1]],
+                [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y), translation[2]],
+                [0.0, 0.0, 0.0, 1.0],
+            ]
+        )
+        result: FloatArray = pose @ self.tail
+        return result
 
 
 def _stamp_ns(stamp: Any) -> int:
