@@ -499,10 +499,10 @@ def _build(
             summary.add(final)
             writer.add(final)
             if task.progress is not None:
-                task.progress.put((recording.name, 1, False))
+                task.progress.put((recording.name, 1, final.n_points, source.progress_fraction(), False))
         rows = writer.close()
     if task.progress is not None:
-        task.progress.put((recording.name, 0, True))
+        task.progress.put((recording.name, 0, 0, 1.0, True))
     state = {
         "tool": __version__,
         "fingerprint": summary.fingerprint,

@@ -1,8 +1,9 @@
 """Per-recording progress bars for ``dustdata build`` (rich; only on a terminal).
 
-Workers put ``(recording, frames, finished)`` tuples on the queue this yields;
-a thread in the main process draws them as one bar per recording with its
-frames/s. Pool workers get a manager queue (picklable), in-process builds a
+Workers put ``(recording, frames, points, fraction, finished)`` tuples on the
+queue this yields; a thread in the main process draws them as one bar per
+recording with its frames/s, points/s and ETA (from the share of the input
+consumed). Pool workers get a manager queue (picklable), in-process builds a
 plain one.
 """
 
@@ -13,6 +14,8 @@ import threading
 import time
 from contextlib import contextmanager
 from typing import TYPE_CHECKING, Any
+
+from dustdata.progress import eta_text
 
 if TYPE_CHECKING:
     from collections.abc import Iterator
@@ -41,23 +44,27 @@ def progress_sink(*, enabled: bool, pool: bool) -> Iterator[Any]:
     with Progress(*columns, transient=False) as bars:
         bar_ids: dict[str, Any] = {}
         starts: dict[str, float] = {}
+        points: dict[str, int] = {}
 
         def drain() -> None:
             while not stop.is_set() or not sink.empty():
                 try:
-                    name, frames, finished = sink.get(timeout=0.1)
+                    name, frames, n_points, fraction, finished = sink.get(timeout=0.1)
                 except (queue.Empty, EOFError, OSError):
                     continue
                 if name not in bar_ids:
                     bar_ids[name] = bars.add_task(name, total=None, rate="")
                     starts[name] = time.monotonic()
+                    points[name] = 0
                 bars.advance(bar_ids[name], frames)
+                points[name] += n_points
                 done = bars.tasks[bar_ids[name]].completed
                 if finished:
                     bars.update(bar_ids[name], total=done)  # stops the spinner and the clock
                     continue
-                rate = done / max(time.monotonic() - starts[name], 1e-6)
-                bars.update(bar_ids[name], rate=f"{rate:.1f} frames/s")
+                elapsed = max(time.monotonic() - starts[name], 1e-6)
+                rate = f"{done / elapsed:.1f} frames/s, {points[name] / elapsed / 1e6:.2f} M points/s"
+                bars.update(bar_ids[name], rate=rate + eta_text(elapsed, fraction))
 
         drainer = threading.Thread(target=drain, daemon=True)
         drainer.start()

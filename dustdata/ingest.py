@@ -14,6 +14,7 @@ if TYPE_CHECKING:
     from collections.abc import Iterable, Iterator
 
     from dustdata.frame import Frame
+    from dustdata.sources.base import Source
 
 
 @dataclass(frozen=True)
@@ -35,9 +36,9 @@ class IngestSummary:
         )
 
 
-def _counted(frames: Iterable[Frame], progress: Progress) -> Iterator[Frame]:
+def _counted(frames: Iterable[Frame], progress: Progress, source: Source) -> Iterator[Frame]:
     for frame in frames:
-        progress.update(1, frame.n_points)
+        progress.update(1, frame.n_points, source.progress_fraction())
         yield frame
 
 
@@ -56,7 +57,7 @@ def ingest_recording(
     recording = name or path.stem
     with new_store(Path(out)) as tmp, Progress(f"ingest {recording}") as progress:
         with RecordingWriter(tmp, recording) as writer:
-            for frame in _counted(source.frames(recording, keep_partial=keep_partial), progress):
+            for frame in _counted(source.frames(recording, keep_partial=keep_partial), progress, source):
                 writer.add(frame)
             rows = writer.close()
         write_frames(tmp, rows)

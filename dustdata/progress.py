@@ -18,20 +18,29 @@ def interactive(stream: TextIO | None = None) -> bool:
     return bool(target.isatty()) and not os.environ.get("CI")
 
 
+def eta_text(elapsed_s: float, fraction: float | None) -> str:
+    """``", ETA 12 s"`` from the time spent and the share done; empty when unknown."""
+    if fraction is None or fraction <= 0.0:
+        return ""
+    remaining = elapsed_s * max(1.0 - fraction, 0.0) / fraction
+    return f", ETA {remaining:.0f} s"
+
+
 @dataclass
 class Progress:
     """A one-line progress meter for a stream of frames.
 
-    ``total`` is the expected frame count when known (for the ETA). Draws at
-    most ten times a second and only when :func:`interactive` says so.
+    The ETA comes from the share of the input consumed (``fraction`` passed to
+    :meth:`update`, e.g. bytes read of a capture). Draws at most ten times a
+    second and only when :func:`interactive` says so.
     """
 
     label: str
-    total: int | None = None
     stream: TextIO = field(default_factory=lambda: sys.stderr)
     enabled: bool | None = None
     frames: int = 0
     points: int = 0
+    fraction: float | None = None
     _start: float = field(default_factory=time.monotonic)
     _drawn: float = 0.0
 
@@ -40,10 +49,12 @@ class Progress:
         if self.enabled is None:
             self.enabled = interactive(self.stream)
 
-    def update(self, frames: int = 1, points: int = 0) -> None:
-        """Count finished frames and their points."""
+    def update(self, frames: int = 1, points: int = 0, fraction: float | None = None) -> None:
+        """Count finished frames and their points; ``fraction`` is the share of input consumed."""
         self.frames += frames
         self.points += points
+        if fraction is not None:
+            self.fraction = fraction
         now = time.monotonic()
         if self.enabled and now - self._drawn >= 0.1:
             self._drawn = now
@@ -51,15 +62,10 @@ class Progress:
 
     def _draw(self, now: float) -> None:
         elapsed = max(now - self._start, 1e-9)
-        rate = self.frames / elapsed
-        text = f"\r{self.label}: {self.frames}"
-        if self.total:
-            text += f"/{self.total} frames"
-            if rate > 0:
-                text += f", ETA {max(self.total - self.frames, 0) / rate:.0f} s"
-        else:
-            text += " frames"
-        text += f", {rate:.1f} frames/s, {self.points / elapsed / 1e6:.2f} M points/s"
+        text = (
+            f"\r{self.label}: {self.frames} frames, {self.frames / elapsed:.1f} frames/s, "
+            f"{self.points / elapsed / 1e6:.2f} M points/s{eta_text(elapsed, self.fraction)}"
+        )
         self.stream.write(text + "\x1b[K")
         self.stream.flush()
 

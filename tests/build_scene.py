@@ -146,6 +146,9 @@ class SceneSource:
     def input_files(self) -> list[Path]:
         return [self.path]
 
+    def progress_fraction(self) -> float | None:
+        return None
+
 
 def open_scene(path: Path, *, meta: Path | None = None, **options: Any) -> SceneSource:
     """The opener build tests hand to ``build_dataset``."""

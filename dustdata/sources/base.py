@@ -32,3 +32,7 @@ class Source(Protocol):
     def input_files(self) -> list[Path]:
         """Files whose bytes determine the frames (hashed into manifests)."""
         ...
+
+    def progress_fraction(self) -> float | None:
+        """Share of the input consumed so far by ``frames`` (for ETAs); None when unknown."""
+        ...

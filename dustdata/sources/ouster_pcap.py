@@ -58,10 +58,16 @@ class PcapSource:
         self.capture_stats = CaptureStats()
         self.sweep_stats = SweepStats()
         self.counts = PacketCounts()
+        self._size = self.path.stat().st_size if self.path.is_file() else 0
 
     def input_files(self) -> list[Path]:
         """The capture and its metadata."""
         return [self.path, self.meta_path]
+
+    def progress_fraction(self) -> float | None:
+        """Bytes of the capture read so far, as a share of its size."""
+        size = self._size
+        return min(self.capture_stats.bytes_read / size, 1.0) if size else None
 
     def lidar_packets(self) -> Iterator[tuple[int, bytes]]:
         """(capture time ns, payload) of every lidar packet, in capture order."""
