@@ -47,8 +47,15 @@ def cli() -> None:
 def info(path: Path, meta: Path | None, **bag_options: Any) -> None:
     """Print what a recording holds: sensor, profile, sweeps, duration, packets."""
     from dustdata.sources import open_source  # noqa: PLC0415 - keep start-up fast
+    from dustdata.sources.bagtopics import NoLidarError  # noqa: PLC0415
 
-    click.echo(open_source(path, meta=meta, **bag_options).describe())
+    try:
+        click.echo(open_source(path, meta=meta, **bag_options).describe())
+    except NoLidarError:
+        # Nothing to ingest, but a bag's topics are still worth listing.
+        from dustdata.sources.rosbag import describe_topics  # noqa: PLC0415
+
+        click.echo(describe_topics(path))
 
 
 @cli.command()

@@ -190,3 +190,21 @@ def test_fragmented_roundtrip_matches_jumbo(tmp_path: Path) -> None:
     jumbo = lidar_capture(tmp_path / "j.pcap", [1, 2], mtu=None)
     fragmented = lidar_capture(tmp_path / "f.pcap", [1, 2], mtu=1500)
     assert [d.payload for d in iter_datagrams(jumbo)] == [d.payload for d in iter_datagrams(fragmented)]
+
+
+def test_info_lists_topics_of_a_bag_without_lidar(capsys) -> None:
+    from conftest import ROSBAG_DATA
+
+    code, stdout, _ = run(["info", str(ROSBAG_DATA / "odometry_imu.bag")], capsys)
+    assert code == 0
+    assert "/jackal_velocity_controller/odom" in stdout
+    assert "nav_msgs/msg/Odometry" in stdout
+    assert "lidar: none" in stdout
+
+
+def test_ingest_of_a_bag_without_lidar_fails_cleanly(tmp_path: Path, capsys) -> None:
+    from conftest import ROSBAG_DATA
+
+    _assert_bad(
+        ["ingest", str(ROSBAG_DATA / "odometry_imu.bag")], capsys, tmp_path / "o", "odometry_imu.bag", "no point clouds"
+    )

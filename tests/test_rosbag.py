@@ -519,34 +519,6 @@ def test_cloud_with_inconsistent_layout_fails_mid_stream_and_writes_nothing(tmp_
     assert not (tmp_path / "store").exists()
 
 
-def test_prefetch_keeps_order_propagates_errors_and_stops_early():
-    from dustdata.sources.prefetch import prefetched
-
-    assert list(prefetched(range(100), depth=3)) == list(range(100))
-
-    def failing():
-        yield 1
-        raise ValueError("bad chunk")
-
-    stream = prefetched(failing())
-    assert next(stream) == 1
-    with pytest.raises(ValueError, match="bad chunk"):
-        next(stream)
-    produced = []
-
-    def endless():
-        for value in range(10**9):
-            produced.append(value)
-            yield value
-
-    early = prefetched(endless(), depth=2)
-    assert next(early) == 0
-    early.close()  # joins the producer thread
-    count = len(produced)
-    assert count < 10
-    assert len(produced) == count
-
-
 # ---------------------------------------------------------------- fast storage reads and wire parsing
 
 

@@ -46,6 +46,10 @@ class TopicPlan:
     odometry_type: str | None
 
 
+class NoLidarError(BagError):
+    """The bag holds no lidar data: it cannot be ingested, but it can still be described."""
+
+
 def topic_listing(topics: Mapping[str, str]) -> str:
     """``/a (type), /b (type)`` for error messages."""
     return ", ".join(f"{name} ({msgtype})" for name, msgtype in sorted(topics.items())) or "none"
@@ -146,7 +150,7 @@ def plan_topics(
         points = _pick_points(topics, second, origin)
         packets = None if points is not None else _pick_packets(topics, origin)
     if points is None and packets is None:
-        raise BagError(
+        raise NoLidarError(
             f"{origin}: no point clouds ({CLOUD_TYPE}) or Ouster lidar packets; topics: {topic_listing(topics)}"
         )
     if points is not None and second is None and topics.get(points + "2") == CLOUD_TYPE:

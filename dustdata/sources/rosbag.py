@@ -55,12 +55,11 @@ from dustdata.sources.cloudwire import (
     same_tf,
 )
 from dustdata.sources.pointcloud2 import BeamTable, ValidPoints, build_columns, select_points
-from dustdata.sources.prefetch import prefetched
 from dustdata.sources.rosmsgs import register_missing, typestore_for
 from dustdata.steps.odometry import deskew as deskew_frame
 
 if TYPE_CHECKING:
-    from collections.abc import Callable, Generator, Iterable, Iterator, Sequence
+    from collections.abc import Callable, Generator, Iterable, Iterator, Mapping, Sequence
 
     import numpy.typing as npt
     from rosbags.interfaces import Connection
@@ -305,18 +304,16 @@ class BagSource:
         reader: AnyReader,
         connections: list[Connection],
         *,
-        prefetch: bool = False,
         sparse: bool = False,
         select: bool = False,
     ) -> Generator[tuple[Connection, int, Any], None, None]:
         """Deserialized messages in receive-time order; read errors name the bag.
 
-        With ``prefetch`` the bag is read and deserialized in a background thread while
-        the caller decodes; close this generator before closing ``reader``. ``sparse``
-        topics (a small part of the bag's bytes) are read through the bag's message index.
-        With ``select`` each message is a PointCloud2 and comes as ``(message, its valid
-        points)``: finding them touches every byte of the cloud, which is cheapest right
-        where the bytes were just read (in the background thread with ``prefetch``).
+        Close this generator before closing ``reader``. ``sparse`` topics (a small part
+        of the bag's bytes) are read through the bag's message index. With ``select``
+        each message is a PointCloud2 and comes as ``(message, its valid points)``:
+        finding them touches every byte of the cloud, which is cheapest right where the
+        bytes were just read. (A background reading thread was measured slower here.)
         """
         fast = fast_messages(reader, connections, indexed=sparse)
         raw_items: Iterator[tuple[Connection, int, bytes | memoryview]] = (
@@ -331,7 +328,7 @@ class BagSource:
                     message = (message, select_points(message, origin=f"{self.origin}:{connection.topic}"))
                 yield connection, int(receive_ns), message
 
-        iterator = prefetched(decoded()) if prefetch else decoded()
+        iterator = decoded()
         try:
             while True:
                 try:
@@ -563,20 +560,15 @@ class BagSource:
 
     def describe(self) -> str:
         """Topics with types, counts and rates, the time span, and what will be read."""
-        duration_s = max(self.end_ns - self.start_ns, 0) / 1e9
-        kind = "ROS 2" if self.ros2 else "ROS 1"
-        lines = [
-            f"{self.path}: {kind} bag, {len(self.input_files())} file(s)",
-            f"  time span: {self.start_ns} .. {self.end_ns} ns ({duration_s:.3f} s), {sum(self.counts.values())} msgs",
-            "  topics:",
-        ]
-        width = max((len(topic) for topic in self.topics), default=0)
-        for topic, msgtype in sorted(self.topics.items()):
-            count = self.counts.get(topic, 0)
-            rate = f"{count / duration_s:8.2f} Hz" if duration_s > 0 else "       - Hz"
-            lines.append(f"    {topic:<{width}}  {count:7d}  {rate}  {msgtype}")
-        lines.extend(self._describe_plan(self.plan))
-        return "\n".join(lines)
+        listing = topic_lines(
+            self.path,
+            ros2=self.ros2,
+            files=len(self.input_files()),
+            topics=self.topics,
+            counts=self.counts,
+            span_ns=(self.start_ns, self.end_ns),
+        )
+        return "\n".join([*listing, *self._describe_plan(self.plan)])
 
     def _describe_plan(self, plan: TopicPlan) -> list[str]:
         if plan.points is not None:
@@ -599,6 +591,47 @@ class BagSource:
                 lines.append("  clocks: lidar and odometry stamps differ; ingest needs --time-source receive")
         lines.append(f"  time source: {self.time_source}")
         return lines
+
+
+def topic_lines(
+    path: Path,
+    *,
+    ros2: bool,
+    files: int,
+    topics: Mapping[str, str],
+    counts: Mapping[str, int],
+    span_ns: tuple[int, int],
+) -> list[str]:
+    """The bag part of ``dustdata info``: kind, time span, and every topic with count, rate and type."""
+    start_ns, end_ns = span_ns
+    duration_s = max(end_ns - start_ns, 0) / 1e9
+    kind = "ROS 2" if ros2 else "ROS 1"
+    lines = [
+        f"{path}: {kind} bag, {files} file(s)",
+        f"  time span: {start_ns} .. {end_ns} ns ({duration_s:.3f} s), {sum(counts.values())} msgs",
+        "  topics:",
+    ]
+    width = max((len(topic) for topic in topics), default=0)
+    for topic, msgtype in sorted(topics.items()):
+        count = counts.get(topic, 0)
+        rate = f"{count / duration_s:8.2f} Hz" if duration_s > 0 else "       - Hz"
+        lines.append(f"    {topic:<{width}}  {count:7d}  {rate}  {msgtype}")
+    return lines
+
+
+def describe_topics(path: Path) -> str:
+    """``dustdata info`` for a bag without lidar data: its topics, and that nothing can be ingested."""
+    paths = bag_paths(Path(path))
+    with open_reader(paths, str(path)) as reader:
+        listing = topic_lines(
+            Path(path),
+            ros2=reader.is2,
+            files=len(paths),
+            topics={topic: info.msgtype or "" for topic, info in reader.topics.items()},
+            counts={topic: info.msgcount for topic, info in reader.topics.items()},
+            span_ns=(int(reader.start_time), int(reader.end_time)),
+        )
+    return "\n".join([*listing, "  lidar: none (no point clouds or Ouster packets: nothing to ingest)"])
 
 
 def _pair_returns(
