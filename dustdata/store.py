@@ -34,6 +34,8 @@ from dustdata.frame import OPTIONAL_POINT_COLUMNS, POINT_COLUMNS, Frame
 if TYPE_CHECKING:
     from collections.abc import Iterable, Iterator, Sequence
 
+    import numpy.typing as npt
+
 FRAMES_FILE = "frames.parquet"
 POINTS_DIR = "points"
 PART_NAME = "part-00000.parquet"
@@ -189,15 +191,21 @@ def _write_options(schema: pa.Schema) -> dict[str, Any]:
     }
 
 
-def _frame_batch(frame: Frame, schema: pa.Schema) -> pa.RecordBatch:
-    arrays: list[pa.Array[Any]] = []
-    for schema_field in schema:
-        if schema_field.name == "frame":
-            values = np.full(frame.n_points, frame.frame, dtype=np.uint32)
-        else:
-            values = frame.points[schema_field.name]
-        arrays.append(pa.array(values, type=schema_field.type))
-    return pa.RecordBatch.from_arrays(arrays, schema=schema)
+def _frame_columns(frame: Frame, schema: pa.Schema) -> list[npt.NDArray[Any]]:
+    """The frame's columns in file order, ``frame`` index included."""
+    return [
+        np.full(frame.n_points, frame.frame, dtype=np.uint32)
+        if schema_field.name == "frame"
+        else frame.points[schema_field.name]
+        for schema_field in schema
+    ]
+
+
+def _row_group(pending: list[list[npt.NDArray[Any]]], schema: pa.Schema) -> pa.Table:
+    """One contiguous table from buffered frames: one copy per column, then zero-copy to Arrow."""
+    columns = [np.concatenate([frame[index] for frame in pending]) for index in range(len(schema))]
+    arrays = [pa.array(values, type=schema_field.type) for values, schema_field in zip(columns, schema, strict=True)]
+    return pa.Table.from_arrays(arrays, schema=schema)
 
 
 def points_schema_for(frame: Frame) -> pa.Schema:
@@ -222,7 +230,7 @@ class RecordingWriter:
     _writer: pq.ParquetWriter | None = None
     _schema: pa.Schema | None = None
     _tmp: Path | None = None
-    _pending: list[pa.RecordBatch] = field(default_factory=list)
+    _pending: list[list[npt.NDArray[Any]]] = field(default_factory=list)
     _pending_points: int = 0
 
     @property
@@ -237,7 +245,7 @@ class RecordingWriter:
             raise StoreError(msg)
         if self._schema is None:
             self._schema = points_schema_for(frame)
-        self._pending.append(_frame_batch(frame, self._schema))
+        self._pending.append(_frame_columns(frame, self._schema))
         self._pending_points += frame.n_points
         self.rows.append(frame_row(frame))
         if self._pending_points >= self.row_group_points:
@@ -254,10 +262,11 @@ class RecordingWriter:
     def _flush(self) -> None:
         if not self._pending:
             return
-        table = pa.Table.from_batches(self._pending).combine_chunks()
-        self._open().write_table(table, row_group_size=max(table.num_rows, 1))
+        assert self._schema is not None
+        table = _row_group(self._pending, self._schema)
         self._pending = []
         self._pending_points = 0
+        self._open().write_table(table, row_group_size=max(table.num_rows, 1))
 
     def close(self) -> list[dict[str, Any]]:
         """Finish the file, rename it into place, return the frame rows."""
