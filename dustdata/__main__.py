@@ -4,4 +4,5 @@ from __future__ import annotations
 
 from dustdata.cli import main
 
-main()
+if __name__ == "__main__":  # child processes import this module under another name
+    main()
