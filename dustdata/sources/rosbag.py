@@ -550,7 +550,7 @@ class BagSource:
             if not kept:
                 raise OdometryError(
                     f"{self.origin}: no lidar frame lies within the odometry span {first}..{last} ns of "
-                    f"{bag_trajectory.topic} ({dropped} frames)"
+                    f"{bag_trajectory.topic} ({dropped} frames); without poses: --odometry-topic none"
                 )
             warnings.warn(
                 f"{self.origin}: dropped {dropped} frames outside the odometry span {first}..{last} ns", stacklevel=2
