@@ -34,7 +34,6 @@ from dustdata.frame import OPTIONAL_POINT_COLUMNS, POINT_COLUMNS, Frame
 if TYPE_CHECKING:
     from collections.abc import Iterable, Iterator, Sequence
 
-    import numpy.typing as npt
 
 FRAMES_FILE = "frames.parquet"
 POINTS_DIR = "points"
@@ -172,17 +171,18 @@ def atomic_path(path: Path) -> Iterator[Path]:
         raise
 
 
-def _write_options(schema: pa.Schema) -> dict[str, Any]:
-    """Parquet settings for point files.
+#: Columns worth compressing: indices, times and labels shrink several-fold with lz4 at
+#: little cost. Measured values (coordinates, range, intensity, reflectivity, near-IR) are
+#: noisy, barely compress and are written plain, which keeps writing above 20 M points/s.
+COMPRESSED_POINT_COLUMNS = frozenset({"frame", "ring", "column", "echo", "t_ns", "label", "label_source"})
 
-    Integer columns compress several-fold with lz4 at little cost; the float
-    columns (coordinates, intensity) barely compress and are written plain,
-    which keeps writing well above 20 M points/s. Statistics only where
-    readers filter.
-    """
+
+def _write_options(schema: pa.Schema) -> dict[str, Any]:
+    """Parquet settings for point files (statistics only where readers filter)."""
     return {
         "compression": {
-            schema_field.name: "none" if pa.types.is_floating(schema_field.type) else "lz4" for schema_field in schema
+            schema_field.name: "lz4" if schema_field.name in COMPRESSED_POINT_COLUMNS else "none"
+            for schema_field in schema
         },
         "use_dictionary": False,
         "write_statistics": ["frame", "echo", "label"],
@@ -191,21 +191,18 @@ def _write_options(schema: pa.Schema) -> dict[str, Any]:
     }
 
 
-def _frame_columns(frame: Frame, schema: pa.Schema) -> list[npt.NDArray[Any]]:
-    """The frame's columns in file order, ``frame`` index included."""
-    return [
-        np.full(frame.n_points, frame.frame, dtype=np.uint32)
-        if schema_field.name == "frame"
-        else frame.points[schema_field.name]
+def _frame_batch(frame: Frame, schema: pa.Schema) -> pa.RecordBatch:
+    """The frame's points as one record batch in file order (zero-copy from its columns)."""
+    arrays = [
+        pa.array(
+            np.full(frame.n_points, frame.frame, dtype=np.uint32)
+            if schema_field.name == "frame"
+            else frame.points[schema_field.name],
+            type=schema_field.type,
+        )
         for schema_field in schema
     ]
-
-
-def _row_group(pending: list[list[npt.NDArray[Any]]], schema: pa.Schema) -> pa.Table:
-    """One contiguous table from buffered frames: one copy per column, then zero-copy to Arrow."""
-    columns = [np.concatenate([frame[index] for frame in pending]) for index in range(len(schema))]
-    arrays = [pa.array(values, type=schema_field.type) for values, schema_field in zip(columns, schema, strict=True)]
-    return pa.Table.from_arrays(arrays, schema=schema)
+    return pa.RecordBatch.from_arrays(arrays, schema=schema)
 
 
 def points_schema_for(frame: Frame) -> pa.Schema:
@@ -230,7 +227,7 @@ class RecordingWriter:
     _writer: pq.ParquetWriter | None = None
     _schema: pa.Schema | None = None
     _tmp: Path | None = None
-    _pending: list[list[npt.NDArray[Any]]] = field(default_factory=list)
+    _pending: list[pa.RecordBatch] = field(default_factory=list)
     _pending_points: int = 0
 
     @property
@@ -245,7 +242,7 @@ class RecordingWriter:
             raise StoreError(msg)
         if self._schema is None:
             self._schema = points_schema_for(frame)
-        self._pending.append(_frame_columns(frame, self._schema))
+        self._pending.append(_frame_batch(frame, self._schema))
         self._pending_points += frame.n_points
         self.rows.append(frame_row(frame))
         if self._pending_points >= self.row_group_points:
@@ -262,8 +259,8 @@ class RecordingWriter:
     def _flush(self) -> None:
         if not self._pending:
             return
-        assert self._schema is not None
-        table = _row_group(self._pending, self._schema)
+        # One row group from the buffered frames' batches; no concatenating copy.
+        table = pa.Table.from_batches(self._pending)
         self._pending = []
         self._pending_points = 0
         self._open().write_table(table, row_group_size=max(table.num_rows, 1))
