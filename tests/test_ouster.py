@@ -75,7 +75,7 @@ def test_scan_digest_matches_vendor(stem: str) -> None:
 def test_xyz_matches_vendor_lut_to_a_millimetre(stem: str) -> None:
     info, packets = real_packets(stem)
     reference = np.load(FIXTURES / f"{stem}.npz")
-    (frame,) = frames_from_packets(info, ((0, packet) for packet in packets), "r")
+    (frame,) = frames_from_packets(info, packets, "r")
     points = frame.points
     names = ["RANGE", "RANGE2"] if info.profile.dual else ["RANGE"]
     for echo, name in enumerate(names):
@@ -91,7 +91,7 @@ def test_xyz_matches_vendor_lut_to_a_millimetre(stem: str) -> None:
 
 def test_frame_columns_and_times() -> None:
     info, packets = real_packets(DUAL_STEM)
-    (frame,) = frames_from_packets(info, ((0, packet) for packet in packets), "rec")
+    (frame,) = frames_from_packets(info, packets, "rec")
     points = frame.points
     assert set(np.unique(points["echo"])) == {0, 1}
     assert points["range_mm"].min() > 0
@@ -160,8 +160,8 @@ def test_nested_and_legacy_metadata_decode_alike() -> None:
     assert flat.profile == nested.profile
     np.testing.assert_array_equal(flat.beam_to_lidar_transform, nested.beam_to_lidar_transform)
     _, packets = real_packets(DUAL_STEM)
-    (a,) = frames_from_packets(flat, ((0, p) for p in packets), "r")
-    (b,) = frames_from_packets(nested, ((0, p) for p in packets), "r")
+    (a,) = frames_from_packets(flat, packets, "r")
+    (b,) = frames_from_packets(nested, packets, "r")
     for name in a.points:
         np.testing.assert_array_equal(a.points[name], b.points[name])
 
@@ -275,7 +275,7 @@ def test_dropped_packets_leave_invalid_columns_not_garbage() -> None:
     info, packets = real_packets(DUAL_STEM)
     data = stream(info, packets, [1, 2, 3])
     del data[64 + 10]  # sweep 2 loses columns 160..175
-    frames = list(frames_from_packets(info, ((0, p) for p in data), "r"))
+    frames = list(frames_from_packets(info, data, "r"))
     assert [f.complete for f in frames] == [True, False, True]
     missing = frames[1]
     shift = info.pixel_shift_by_row[missing.points["ring"]]

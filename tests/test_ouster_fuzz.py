@@ -20,7 +20,7 @@ FUZZ = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCh
 
 def decode_all(info, packets) -> int:
     try:
-        frames = list(frames_from_packets(info, ((0, p) for p in packets), "fuzz", keep_partial=True))
+        frames = list(frames_from_packets(info, packets, "fuzz", keep_partial=True))
     except DustdataError:
         return -1
     for frame in frames:

@@ -90,7 +90,7 @@ def test_capture_decodes_to_what_was_encoded_for_every_profile(tmp_path: Path, p
     info = plan.sensor.info
     expected = [profile_fields(info, sweep) for sweep in sweeps]
     # digest style: every staggered field of every sweep hashes as the encoded image does
-    raw = [packet for _, packet in PcapSource(capture, meta=meta).lidar_packets()]
+    raw = list(PcapSource(capture, meta=meta).lidar_packets())
     decoded = list(sweeps_from_packets(info, raw))
     assert len(decoded) == len(sweeps) == 4
     for sweep, images, raw_sweep in zip(sweeps, expected, decoded, strict=True):

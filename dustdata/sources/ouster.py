@@ -801,15 +801,15 @@ class FrameBuilder:
 
 def frames_from_packets(
     info: SensorInfo,
-    packets: Iterable[tuple[int, bytes]],
+    packets: Iterable[bytes],
     recording: str,
     *,
     keep_partial: bool = False,
     stats: SweepStats | None = None,
 ) -> Iterator[Frame]:
-    """Decode (receive time, lidar packet) pairs into Frames, sweep by sweep."""
+    """Decode a stream of lidar packets into Frames, sweep by sweep."""
     stats = stats if stats is not None else SweepStats()
-    groups = PacketGrouper(info, stats).groups(packet for _, packet in packets)
+    groups = PacketGrouper(info, stats).groups(packets)
     builder = FrameBuilder.from_info(info)
     sweeps = SweepAssembler(info, keep_partial=keep_partial, stats=stats).sweeps(groups)
     for index, sweep in enumerate(sweeps):

@@ -69,8 +69,11 @@ class PcapSource:
         size = self._size
         return min(self.capture_stats.bytes_read / size, 1.0) if size else None
 
-    def lidar_packets(self) -> Iterator[tuple[int, bytes]]:
-        """(capture time ns, payload) of every lidar packet, in capture order."""
+    def lidar_packets(self) -> Iterator[bytes]:
+        """Payload of every lidar packet, in capture order; the first is checked against the metadata.
+
+        Capture timestamps are not kept: sweeps carry the sensor's own per-column times.
+        """
         self.capture_stats = CaptureStats()
         self.counts = PacketCounts()
         port = self.info.udp_port_lidar
@@ -78,21 +81,26 @@ class PcapSource:
         counts = self.counts
         other_ports = counts.other_ports
         other_sizes = counts.other_sizes
+        lidar = 0
         for datagram in iter_datagrams(self.path, self.capture_stats):
+            payload = datagram.payload
             if port is None:
-                if len(datagram.payload) != size:
+                if len(payload) != size:
                     other_ports[datagram.dst_port] = other_ports.get(datagram.dst_port, 0) + 1
-                    other_sizes[len(datagram.payload)] = other_sizes.get(len(datagram.payload), 0) + 1
+                    other_sizes[len(payload)] = other_sizes.get(len(payload), 0) + 1
                     continue
             elif datagram.dst_port != port:
                 other_ports[datagram.dst_port] = other_ports.get(datagram.dst_port, 0) + 1
                 continue
-            elif len(datagram.payload) != size:
+            elif len(payload) != size:
                 counts.wrong_size += 1
-                other_sizes[len(datagram.payload)] = other_sizes.get(len(datagram.payload), 0) + 1
+                other_sizes[len(payload)] = other_sizes.get(len(payload), 0) + 1
                 continue
-            counts.lidar += 1
-            yield datagram.timestamp_ns, datagram.payload
+            if not lidar:
+                self._check_identity(payload)
+            lidar += 1
+            counts.lidar = lidar
+            yield payload
         self._check_counts()
 
     def _check_counts(self) -> None:
@@ -127,19 +135,11 @@ class PcapSource:
                 f"{self.meta_path.name} describes sn {expected_sn}: metadata of another sensor"
             )
 
-    def _checked_packets(self) -> Iterator[tuple[int, bytes]]:
-        first = True
-        for timestamp, packet in self.lidar_packets():
-            if first:
-                self._check_identity(packet)
-                first = False
-            yield timestamp, packet
-
     def frames(self, recording: str, *, keep_partial: bool = False) -> Iterator[Frame]:
         """The capture's sweeps as Frames (partial first/last sweeps dropped unless asked)."""
         self.sweep_stats = SweepStats()
         yield from frames_from_packets(
-            self.info, self._checked_packets(), recording, keep_partial=keep_partial, stats=self.sweep_stats
+            self.info, self.lidar_packets(), recording, keep_partial=keep_partial, stats=self.sweep_stats
         )
 
     def describe(self) -> str:
@@ -147,8 +147,7 @@ class PcapSource:
         stats = SweepStats()
         first_ns: int | None = None
         last_ns = 0
-        packets = (packet for _, packet in self._checked_packets())
-        for sweep in sweeps_from_packets(self.info, packets, keep_partial=True, stats=stats):
+        for sweep in sweeps_from_packets(self.info, self.lidar_packets(), keep_partial=True, stats=stats):
             times = sweep.timestamp[sweep.valid]
             if len(times):
                 first_ns = int(times.min()) if first_ns is None else min(first_ns, int(times.min()))

@@ -490,11 +490,11 @@ class BagSource:
         last_receive = [0]
         self._lidar_read = 0
 
-        def packets(reader: AnyReader) -> Iterable[tuple[int, bytes]]:
+        def packets(reader: AnyReader) -> Iterable[bytes]:
             for _, receive_ns, message in self._messages(reader, self._connections(reader, self.plan.packets)):
                 last_receive[0] = receive_ns
                 self._lidar_read += 1
-                yield receive_ns, np.asarray(message.buf, dtype=np.uint8).tobytes()
+                yield np.asarray(message.buf, dtype=np.uint8).tobytes()
 
         with self._reader() as reader:
             for frame in frames_from_packets(self.sensor_info, packets(reader), recording, keep_partial=keep_partial):
