@@ -123,22 +123,27 @@ def _one_line_warning(
     click.echo(f"dustdata: warning: {message}", err=True)
 
 
-def main(argv: Sequence[str] | None = None) -> None:
-    """Entry point: bad input becomes one line on stderr and exit code 2."""
+def run(command: click.Command, argv: Sequence[str] | None, prog_name: str) -> None:
+    """Run a click command: bad input becomes one line on stderr and exit code 2."""
     warnings.showwarning = _one_line_warning
     try:
-        status = cli.main(args=argv, standalone_mode=False, prog_name="dustdata")
+        status = command.main(args=argv, standalone_mode=False, prog_name=prog_name)
     except DustdataError as error:
-        click.echo(f"dustdata: error: {error}", err=True)
+        click.echo(f"{prog_name}: error: {error}", err=True)
         sys.exit(EXIT_BAD_INPUT)
     except click.exceptions.Abort:
-        click.echo("dustdata: aborted", err=True)
+        click.echo(f"{prog_name}: aborted", err=True)
         sys.exit(130)
     except click.ClickException as error:
         error.show()
         sys.exit(error.exit_code)
     # Commands signal failure by raising click.exceptions.Exit(code), returned here.
     sys.exit(status if isinstance(status, int) else 0)
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    """The ``dustdata`` entry point."""
+    run(cli, argv, "dustdata")
 
 
 if __name__ == "__main__":

@@ -9,7 +9,6 @@ per-subset summary.
 from __future__ import annotations
 
 import shutil
-import sys
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -54,7 +53,8 @@ def _build(config: Path, out: Path) -> str:
 
     result = build_dataset(config, out)
     if not result.ok:
-        raise DustdataError(f"the build failed:\n{result.describe()}")
+        click.echo(result.describe())
+        raise DustdataError(f"{out}: the build failed for {len(result.failed)} recording(s)")
     return result.describe()
 
 
@@ -99,15 +99,10 @@ def demo(out: Path, seed: int, preset: str, scale: float) -> None:
 
 
 def main() -> None:
-    """Entry point: bad input becomes one line on stderr and exit code 2."""
-    try:
-        demo.main(standalone_mode=False)
-    except DustdataError as error:
-        click.echo(f"dustdata demo: error: {error}", err=True)
-        sys.exit(2)
-    except click.ClickException as error:
-        error.show()
-        sys.exit(error.exit_code)
+    """Entry point: bad input becomes one line on stderr and exit code 2, as for ``dustdata``."""
+    from dustdata.cli import run  # noqa: PLC0415 - the CLI module only for its error handling
+
+    run(demo, None, "dustdata demo")
 
 
 if __name__ == "__main__":

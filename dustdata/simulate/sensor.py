@@ -32,9 +32,6 @@ REAL_METADATA = {
     128: "OS-0-128-U1_v2.3.0_1024x10.json",
 }
 
-#: Profiles the simulator writes (UCHILE-Dust used the dual-return one).
-SIMULATED_PROFILES = ("RNG19_RFL8_SIG16_NIR16_DUAL", "RNG19_RFL8_SIG16_NIR16")
-
 
 def default_data_dir() -> Path:
     """``<project root>/../shared/data/ouster``, where the real OS0 metadata lives."""

@@ -16,7 +16,6 @@ if TYPE_CHECKING:
 
     from dustdata.sources.base import Source
 
-PCAP_SUFFIXES = {".pcap", ".pcapng", ".cap"}
 BAG_SUFFIXES = {".bag", ".mcap", ".db3"}
 
 

@@ -473,7 +473,6 @@ class SweepStats:
     sweeps: int = 0
     incomplete: int = 0
     dropped_partial: int = 0
-    foreign: int = 0
 
 
 class PacketGrouper:
