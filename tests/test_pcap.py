@@ -13,7 +13,7 @@ import dpkt
 import pytest
 
 from dustdata.errors import CaptureError
-from dustdata.sources import pcap, pcap_containers
+from dustdata.sources import pcap, pcap_batch, pcap_containers
 from dustdata.sources.pcap import (
     CaptureStats,
     Datagram,
@@ -618,16 +618,26 @@ def test_unsupported_link_type_records_are_still_listed(tmp_path: Path) -> None:
     assert list(iter_capture_records(path)) == [(T0 // 1000 * 1000, 189, b"\1\2\3")]
 
 
-def test_memory_does_not_grow_with_capture_length(tmp_path: Path) -> None:
+@pytest.mark.parametrize("fmt", ["pcap", "pcapng"])
+def test_memory_does_not_grow_with_capture_length(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, fmt: Literal["pcap", "pcapng"]
+) -> None:
+    """Traced memory peaks the same for 10 and 40 sweeps: reading is windowed (small windows here)."""
+    monkeypatch.setattr(pcap_batch, "WINDOW_RECORDS", 128)
+    monkeypatch.setattr(pcap_batch, "RELEASE_BYTES", 1 << 20)
     sweep = list(iter_datagrams(OS0_32))
-    path = tmp_path / "long.pcap"
-    write_capture(path, [Datagram(T0 + i, d.src_port, d.dst_port, d.payload) for i in range(20) for d in sweep])
-    assert path.stat().st_size > 10_000_000
-    tracemalloc.start()
-    try:
-        count = sum(1 for _ in iter_datagrams(path))
-        _, peak = tracemalloc.get_traced_memory()
-    finally:
-        tracemalloc.stop()
-    assert count == 20 * 74
-    assert peak < 4 * pcap_containers.READ_CHUNK_BYTES + 200_000
+    peaks = []
+    for sweeps in (10, 40):
+        path = tmp_path / f"{sweeps}.{fmt}"
+        datagrams = [Datagram(T0 + i, d.src_port, d.dst_port, d.payload) for i in range(sweeps) for d in sweep]
+        write_capture(path, datagrams, fmt=fmt)
+        tracemalloc.start()
+        try:
+            count = sum(1 for _ in iter_datagrams(path))
+            _, peak = tracemalloc.get_traced_memory()
+        finally:
+            tracemalloc.stop()
+        assert count == sweeps * 74
+        peaks.append(peak)
+    assert peaks[1] < 1.05 * peaks[0] + 64_000, peaks
+    assert peaks[0] < 8_000_000, peaks  # a window, or a batch of datagrams

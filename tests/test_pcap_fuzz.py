@@ -13,7 +13,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from dustdata.errors import CaptureError
-from dustdata.sources import pcap, pcap_containers
+from dustdata.sources import pcap, pcap_batch, pcap_containers
 from dustdata.sources.pcap import CaptureStats, Datagram, iter_capture_records, iter_datagrams, write_capture
 
 SETTINGS = settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -183,7 +183,7 @@ NOISE = [
 def test_fast_paths_match_the_general_path(
     datagrams: list[tuple[int, int, int]], rng: random.Random, damage: int
 ) -> None:
-    """Classic pcap's fused loop, pcapng's inlined runs and the general path alone agree on everything."""
+    """Classic pcap's windowed numpy path (any window size), pcapng's inlined runs and the general path agree."""
     frames = [frame for ident, size, step in datagrams for frame in fragment_frames(ident, bytes([ident]) * size, step)]
     for _ in range(damage):  # reorder, duplicate or drop a frame, or slip in another packet
         if not frames:
@@ -199,12 +199,17 @@ def test_fast_paths_match_the_general_path(
         else:
             frames.insert(index, rng.choice(NOISE))
     results = []
+    window = pcap_batch.WINDOW_RECORDS
     with tempfile.TemporaryDirectory() as tmp:
-        for fmt in ("pcap-ns", "pcapng"):
+        for fmt, window_records in (("pcap-ns", window), ("pcap-ns", 3), ("pcapng", window)):
             path = Path(tmp) / fmt
             records = [(1_000 * index, frame) for index, frame in enumerate(frames)]
             pcap.write_records(path, records, linktype=pcap.LINKTYPE_ETHERNET, fmt=fmt)
             stats = CaptureStats()
-            results.append((list(iter_datagrams(path, stats)), replace(stats, bytes_read=0)))
+            pcap_batch.WINDOW_RECORDS = window_records  # tiny windows: runs cut at window ends
+            try:
+                results.append((list(iter_datagrams(path, stats)), replace(stats, bytes_read=0)))
+            finally:
+                pcap_batch.WINDOW_RECORDS = window
         oracle, oracle_stats = general_path_only(Path(tmp) / "pcap-ns")
-    assert results[0] == results[1] == (oracle, replace(oracle_stats, bytes_read=0))
+    assert results[0] == results[1] == results[2] == (oracle, replace(oracle_stats, bytes_read=0))

@@ -9,6 +9,7 @@ they are destaggered and turned into points.
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 from dataclasses import dataclass, field
@@ -18,7 +19,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from dustdata.errors import MetadataError, PacketError
-from dustdata.frame import LABEL_UNLABELED, POINT_COLUMNS, Frame
+from dustdata.frame import LABEL_UNLABELED, Frame
 from dustdata.sources.ouster_profiles import (
     FRAME_ID_MODULUS,
     LIDAR_MODES,
@@ -34,6 +35,12 @@ if TYPE_CHECKING:
     from collections.abc import Iterable, Iterator, Mapping
 
     import numpy.typing as npt
+
+#: Key of a point's own range word among the pixel words gathered for it.
+RANGE_WORD = -1
+
+#: One lidar packet's bytes: a copy, or a view of a mapped capture.
+Packet = bytes | memoryview
 
 
 @dataclass(frozen=True)
@@ -340,11 +347,11 @@ class PacketFormat:
         offset, width = PACKET_HEADER_FIELDS[self.info.header_type]["frame_id"]  # type: ignore[index]
         return slice(offset // 8, (offset + width) // 8)
 
-    def frame_id(self, packet: bytes | memoryview) -> int:
+    def frame_id(self, packet: Packet) -> int:
         """The sweep counter of a packet, read without decoding the rest."""
         return int.from_bytes(packet[self.frame_id_bytes], "little")
 
-    def packet_header(self, packet: bytes | memoryview) -> dict[str, int]:
+    def packet_header(self, packet: Packet) -> dict[str, int]:
         """Packet header fields (empty for LEGACY packets, which have none)."""
         if self.profile.header == "legacy":
             return {}
@@ -428,12 +435,82 @@ def _extract(word: npt.NDArray[np.uint32], pixel_field: PixelField) -> npt.NDArr
 # --------------------------------------------------------------------------- sweeps
 
 
+@dataclass(frozen=True)
+class PixelLayout:
+    """Where a sweep buffer keeps each column and each pixel, in bytes.
+
+    ``packets`` is a sweep's packets back to back as they arrived; when every
+    column came once and in order (nearly always) it is decoded in place.
+    ``columns`` holds one column record per measurement id, zeros where none
+    arrived; any other sweep is scattered into it. Pixels are numbered in
+    arrival order, ``measurement id * beams + beam``.
+    """
+
+    name: str
+    column_offset: npt.NDArray[np.intp]  # (W,) where each column's header starts
+    pixel_offset: npt.NDArray[np.intp]  # (W * H,) where each pixel starts
+
+    @classmethod
+    def of(cls, info: SensorInfo, name: str) -> PixelLayout:
+        """The ``packets`` or ``columns`` layout of a sensor's sweeps."""
+        packet_format = PacketFormat(info)
+        profile = info.profile
+        measurement = np.arange(info.columns_per_frame, dtype=np.intp)
+        if name == "packets":
+            packet, slot = np.divmod(measurement, info.columns_per_packet)
+            column_offset = (
+                packet * packet_format.size + profile.packet_header_bytes() + slot * packet_format.column_bytes
+            )
+        else:
+            column_offset = measurement * packet_format.column_bytes
+        beam_offset = profile.column_header_bytes() + np.arange(info.pixels_per_column) * profile.pixel_bytes
+        pixel_offset = (column_offset[:, None] + beam_offset[None, :]).reshape(-1)
+        return cls(name=name, column_offset=column_offset, pixel_offset=pixel_offset.astype(np.intp))
+
+
+def gather_field(
+    data: npt.NDArray[np.uint8], pixel_offset: npt.NDArray[np.intp], pixel_field: PixelField
+) -> npt.NDArray[Any]:
+    """One pixel field of the pixels that start ``pixel_offset`` bytes into ``data``.
+
+    A gather reads only the pixels asked for (second returns are sparse).
+    Byte-aligned 8/16-bit fields are read as such, others as their 32-bit word
+    shifted and masked: every field of every profile lies inside one
+    little-endian 32-bit word. ``data`` must hold whole 32-bit words.
+    """
+    byte = pixel_field.offset // 8
+    raw: npt.NDArray[Any]
+    if pixel_field.offset % 8 == 0 and pixel_field.width == 8:
+        raw = data.take(pixel_offset + byte)
+    elif pixel_field.offset % 8 == 0 and pixel_field.width == 16:
+        raw = data.view("<u2").take((pixel_offset + byte) >> 1)
+    else:
+        raw = data.view("<u4").take((pixel_offset + 4 * (pixel_field.offset // 32)) >> 2)
+        _bits(raw, pixel_field)
+        return raw.astype(pixel_field.dtype, copy=False)
+    values = raw.astype(pixel_field.dtype, copy=False)
+    if pixel_field.shift:
+        values <<= pixel_field.shift
+    return values
+
+
+def _bits(word: npt.NDArray[np.uint32], pixel_field: PixelField) -> None:
+    """Turn 32-bit pixel words into one field's values, in place."""
+    bit = pixel_field.offset % 32
+    if bit:
+        word >>= np.uint32(bit)
+    if bit + pixel_field.width < 32:
+        word &= np.uint32(pixel_field.mask)
+    if pixel_field.shift:
+        word <<= np.uint32(pixel_field.shift)
+
+
 @dataclass
 class RawSweep:
-    """One sweep in the sensor's staggered layout.
+    """One sweep in the sensor's staggered layout: its bytes, decoded on demand.
 
-    ``columns`` holds each pixel field as it arrives, (W, H): measurement id
-    by beam. :meth:`image` gives the vendor's (H, W) staggered image.
+    :attr:`columns` gives each pixel field as it arrives, (W, H): measurement
+    id by beam; :meth:`image` the vendor's (H, W) staggered image.
     """
 
     frame_id: int
@@ -441,25 +518,48 @@ class RawSweep:
     measurement_id: npt.NDArray[np.uint16]  # (W,)
     status: npt.NDArray[np.uint32]  # (W,)
     received: npt.NDArray[np.bool_]  # (W,) a packet carried this column
-    columns: dict[str, npt.NDArray[Any]]  # name -> (W, H)
+    data: npt.NDArray[np.uint8]  # the sweep's bytes, laid out as ``layout`` says
+    layout: PixelLayout
+    profile: Profile
     packets: int
     duplicates: int
     complete: bool
 
     @property
     def field_names(self) -> tuple[str, ...]:
-        """Decoded pixel fields."""
-        return tuple(self.columns)
+        """Decodable pixel fields (raw words and flags left out)."""
+        return tuple(name for name in self.profile.field_names if not name.startswith(("RAW32", "FLAGS")))
+
+    def field(self, name: str) -> npt.NDArray[Any]:
+        """One pixel field, (W, H) in arrival order; zeros where no packet came."""
+        pixel_field = self.profile.field(name)
+        if pixel_field is None:
+            msg = f"profile {self.profile.name} has no field {name}"
+            raise KeyError(msg)
+        return gather_field(self.data, self.layout.pixel_offset, pixel_field).reshape(len(self.timestamp), -1)
+
+    @property
+    def columns(self) -> dict[str, npt.NDArray[Any]]:
+        """Every decodable field, (W, H) each."""
+        return {name: self.field(name) for name in self.field_names}
 
     def image(self, name: str) -> npt.NDArray[Any]:
         """The (H, W) staggered image of a field, as the vendor lays it out."""
-        return np.ascontiguousarray(self.columns[name].T)
+        return np.ascontiguousarray(self.field(name).T)
 
     @property
     def valid(self) -> npt.NDArray[np.bool_]:
         """Columns that arrived and whose status marks them valid."""
         valid: npt.NDArray[np.bool_] = self.received & ((self.status & 1) == 1)
         return valid
+
+
+@dataclass(frozen=True)
+class PacketBlock:
+    """A sweep's packets already back to back in one buffer (as a read-ahead process delivers them)."""
+
+    data: npt.NDArray[np.uint8]
+    count: int
 
 
 @dataclass
@@ -489,7 +589,7 @@ class PacketGrouper:
         self._size = packet_format.size
         self._frame_id_bytes = packet_format.frame_id_bytes
         self._modulus = FRAME_ID_MODULUS[info.header_type]  # type: ignore[index]
-        self._open: dict[int, list[bytes]] = {}
+        self._open: dict[int, list[Packet]] = {}
         self._newest: int | None = None
         self._closed_below: int | None = None
 
@@ -500,7 +600,7 @@ class PacketGrouper:
         delta = (frame_id - self._newest + half) % self._modulus - half
         return self._newest + delta
 
-    def push(self, packet: bytes) -> Iterator[tuple[int, list[bytes]]]:
+    def push(self, packet: Packet) -> Iterator[tuple[int, list[Packet]]]:
         """Add one packet; yield (frame id, packets) of sweeps that can no longer grow."""
         if len(packet) != self._size:
             self.stats.wrong_size += 1
@@ -517,19 +617,38 @@ class PacketGrouper:
             for closed in sorted(key for key in self._open if key < sequence - 1):
                 yield self._close(closed)
 
-    def finish(self) -> Iterator[tuple[int, list[bytes]]]:
+    def finish(self) -> Iterator[tuple[int, list[Packet]]]:
         """Close every open sweep (end of stream)."""
         for closed in sorted(self._open):
             yield self._close(closed)
 
-    def _close(self, sequence: int) -> tuple[int, list[bytes]]:
+    def _close(self, sequence: int) -> tuple[int, list[Packet]]:
         self._closed_below = sequence + 1
         return sequence % self._modulus, self._open.pop(sequence)
 
-    def groups(self, packets: Iterable[bytes]) -> Iterator[tuple[int, list[bytes]]]:
-        """All sweeps' packet groups of a stream, in order."""
+    def groups(self, packets: Iterable[Packet]) -> Iterator[tuple[int, list[Packet]]]:
+        """All sweeps' packet groups of a stream, in order.
+
+        :meth:`push` inlined for the common case, a packet of the newest
+        sweep: a generator per packet would cost more than the rest.
+        """
+        size, frame_id_bytes, stats = self._size, self._frame_id_bytes, self.stats
+        current: list[Packet] | None = None
+        current_id = -1
+        from_bytes = int.from_bytes
         for packet in packets:
+            if (
+                current is not None
+                and len(packet) == size
+                and from_bytes(packet[frame_id_bytes], "little") == current_id
+            ):
+                stats.packets += 1
+                current.append(packet)
+                continue
             yield from self.push(packet)
+            newest = self._newest
+            current = self._open.get(newest) if newest is not None else None
+            current_id = newest % self._modulus if newest is not None else -1
         yield from self.finish()
 
 
@@ -547,9 +666,11 @@ class SweepAssembler:
         self.format = PacketFormat(info)
         self.keep_partial = keep_partial
         self.stats = stats if stats is not None else SweepStats()
-        self._field_names = tuple(name for name in info.profile.field_names if not name.startswith(("RAW32", "FLAGS")))
+        self._packets_layout = PixelLayout.of(info, "packets")
+        self._columns_layout = PixelLayout.of(info, "columns")
+        self._in_order = np.arange(info.columns_per_frame, dtype=np.intp)
 
-    def sweeps(self, groups: Iterable[tuple[int, list[bytes]]]) -> Iterator[RawSweep]:
+    def sweeps(self, groups: Iterable[tuple[int, list[Packet] | PacketBlock]]) -> Iterator[RawSweep]:
         """Sweeps of a stream of packet groups; the newest is held back until the next arrives."""
         held: RawSweep | None = None
         first = True
@@ -573,56 +694,81 @@ class SweepAssembler:
         self.stats.incomplete += int(not sweep.complete)
         return sweep
 
-    def _assemble(self, frame_id: int, packets: list[bytes]) -> RawSweep:
+    def _assemble(self, frame_id: int, packets: list[Packet] | PacketBlock) -> RawSweep:
         info = self.info
-        width, height = info.columns_per_frame, info.pixels_per_column
-        buffer = np.frombuffer(b"".join(packets), dtype=np.uint8).reshape(len(packets), self.format.size)
-        headers = self.format.column_headers(buffer)
-        measurement = headers["MEASUREMENT_ID"].astype(np.int64)
-        in_range = measurement < width
-        if not in_range.all():
+        width = info.columns_per_frame
+        if isinstance(packets, PacketBlock):
+            data, count = packets.data, packets.count
+        else:
+            data, count = np.frombuffer(b"".join(packets), dtype=np.uint8), len(packets)
+        arrival = self._arrival_offsets(count)
+        measurement = data.view("<u2").take((arrival + 8) >> 1).astype(np.intp)
+        if len(measurement) and int(measurement.max()) >= width:
             raise PacketError(
                 f"{info.origin}: measurement id {int(measurement.max())} >= columns_per_frame {width}: "
                 "metadata of another sensor or mode"
             )
-        flat_measurement = measurement.reshape(-1)
-        names = self._field_names
-        decoded = self.format.pixel_fields(buffer, names)
-        if len(flat_measurement) == width and np.array_equal(flat_measurement, np.arange(width)):
-            # The common case: every column once, in order. No scatter needed.
-            duplicates = 0
-            timestamp = headers["TIMESTAMP"].reshape(-1).astype(np.uint64)
-            status = headers["STATUS"].reshape(-1).astype(np.uint32)
-            received = np.ones(width, dtype=bool)
-            fields = {name: values.reshape(width, height) for name, values in decoded.items()}
+        words = data.view("<u4")
+        timestamp = words.take(arrival >> 2).astype(np.uint64) | (
+            words.take((arrival >> 2) + 1).astype(np.uint64) << np.uint64(32)
+        )
+        if info.profile.header == "legacy":
+            status = words.take((arrival + self.format.column_bytes - 4) >> 2)
         else:
-            _, first_index = np.unique(flat_measurement, return_index=True)
-            duplicates = len(flat_measurement) - len(first_index)
-            columns = flat_measurement[first_index]
-            timestamp = np.zeros(width, dtype=np.uint64)
-            status = np.zeros(width, dtype=np.uint32)
+            status = data.view("<u2").take((arrival + 10) >> 1).astype(np.uint32)
+        if len(measurement) == width and np.array_equal(measurement, self._in_order):
+            # The common case: every column once, in order. Decoded in place.
+            layout, duplicates = self._packets_layout, 0
+            received = np.ones(width, dtype=bool)
+        else:
+            layout = self._columns_layout
+            _, first_index = np.unique(measurement, return_index=True)
+            duplicates = len(measurement) - len(first_index)
+            present = measurement[first_index]
+            column_bytes = self.format.column_bytes
+            columns = np.zeros((width, column_bytes), dtype=np.uint8)
+            arrived = np.ndarray(
+                (count, info.columns_per_packet, column_bytes),
+                dtype=np.uint8,
+                buffer=data,
+                offset=info.profile.packet_header_bytes(),
+                strides=(self.format.size, column_bytes, 1),
+            )
+            columns[present] = arrived[np.divmod(first_index, info.columns_per_packet)]
+            data = columns.reshape(-1)
             received = np.zeros(width, dtype=bool)
-            timestamp[columns] = headers["TIMESTAMP"].reshape(-1)[first_index]
-            status[columns] = headers["STATUS"].reshape(-1)[first_index]
-            received[columns] = True
-            fields = {}
-            for name, values in decoded.items():
-                image = np.zeros((width, height), dtype=values.dtype)
-                image[columns] = values.reshape(-1, height)[first_index]
-                fields[name] = image
+            received[present] = True
+            scattered_time = np.zeros(width, dtype=np.uint64)
+            scattered_time[present] = timestamp[first_index]
+            scattered_status = np.zeros(width, dtype=np.uint32)
+            scattered_status[present] = status[first_index]
+            timestamp, status = scattered_time, scattered_status
         self.stats.duplicates += duplicates
-        complete = bool(received[info.window_columns].all())
         return RawSweep(
             frame_id=frame_id,
             timestamp=timestamp,
             measurement_id=np.arange(width, dtype=np.uint16),
-            status=status,
+            status=status.astype(np.uint32, copy=False),
             received=received,
-            columns=fields,
-            packets=len(packets),
+            data=data,
+            layout=layout,
+            profile=info.profile,
+            packets=count,
             duplicates=duplicates,
-            complete=complete,
+            complete=bool(received[info.window_columns].all()),
         )
+
+    def _arrival_offsets(self, packets: int) -> npt.NDArray[np.intp]:
+        """Where the columns of ``packets`` packets start in their joined bytes."""
+        in_order = self._packets_layout.column_offset
+        columns = packets * self.info.columns_per_packet
+        if columns <= len(in_order):
+            return in_order[:columns]
+        packet, slot = np.divmod(np.arange(columns, dtype=np.intp), self.info.columns_per_packet)
+        offsets: npt.NDArray[np.intp] = (
+            packet * self.format.size + self.info.profile.packet_header_bytes() + slot * self.format.column_bytes
+        )
+        return offsets
 
 
 # --------------------------------------------------------------------------- geometry
@@ -695,96 +841,172 @@ def destagger(info: SensorInfo, image: npt.NDArray[Any]) -> npt.NDArray[Any]:
 
 
 @dataclass(frozen=True)
-class FrameBuilder:
-    """Turns staggered sweeps into Frames: mask zero ranges, XYZ, destaggered indices.
+class _EchoFields:
+    """The pixel fields one return is read from."""
 
-    Sweep fields are flat (W, H) arrays in arrival order (measurement column,
-    then beam). Points keep that order, which is the order they were measured
-    in; per-pixel tables give each one its destaggered (ring, column) and its
-    XYZ ray, so a sweep costs one gather per output column.
+    range: PixelField
+    reflectivity: PixelField
+    intensity: PixelField  # SIGNAL where the profile has it, else reflectivity
+
+
+@dataclass(frozen=True)
+class _LayoutTables:
+    """Per-return gather tables of one sweep layout, (E * W * H,) each."""
+
+    range_word: npt.NDArray[np.intp]  # 32-bit word holding the range
+    pixel_word: npt.NDArray[np.intp]  # first 32-bit word of the pixel
+
+
+@dataclass(frozen=True)
+class FrameBuilder:
+    """Turns staggered sweeps into Frames: drop zero ranges, XYZ, destaggered indices.
+
+    A sweep's returns are numbered ``echo * W * H + measurement id * H + beam``.
+    Per-return tables give each one its destaggered (ring, column), its
+    column's timestamp, its XYZ ray and where its bytes are, so a sweep costs
+    one range pass over the image, then one gather per output column over the
+    returns kept. Points keep that numbering's order: by echo, then as
+    measured (column by column, beams top to bottom).
     """
 
     info: SensorInfo
-    measurement: npt.NDArray[np.intp]  # flat pixel -> measurement id (its column's timestamp)
+    echoes: tuple[_EchoFields, ...]
+    near_ir: PixelField
+    measurement: npt.NDArray[np.intp]  # return -> measurement id (its column's timestamp)
     ring: npt.NDArray[np.uint16]
-    column: npt.NDArray[np.uint16]  # flat pixel -> destaggered image column
+    column: npt.NDArray[np.uint16]  # return -> destaggered image column
     geometry: tuple[npt.NDArray[np.float32], ...]  # unit direction x, y, z (per mm), offset x, y, z (metres)
+    layouts: Mapping[str, _LayoutTables]
 
     @classmethod
     def from_info(cls, info: SensorInfo) -> FrameBuilder:
-        """Precompute the per-pixel look-up tables of a sensor."""
+        """Precompute the per-return look-up tables of a sensor."""
+        profile = info.profile
+        echoes = [("RANGE", "REFLECTIVITY", "SIGNAL")]
+        if profile.dual:
+            echoes.append(("RANGE2", "REFLECTIVITY2", "SIGNAL2"))
+        echo_fields = tuple(
+            _EchoFields(
+                range=_field(profile, range_name),
+                reflectivity=_field(profile, reflectivity_name),
+                intensity=profile.field(signal_name) or _field(profile, reflectivity_name),
+            )
+            for range_name, reflectivity_name, signal_name in echoes
+        )
+        repeat = len(echo_fields)
         lut = XYZLut.from_info(info)
         height, width = info.pixels_per_column, info.columns_per_frame
-        measurement = np.repeat(np.arange(width), height)
+        measurement = np.repeat(np.arange(width, dtype=np.intp), height)
         ring = np.tile(np.arange(height), width)
         column = (measurement + info.pixel_shift_by_row[ring]) % width
         # The LUT is (H, W, 3) staggered: transpose to the (W, H) arrival layout.
         direction = lut.direction.transpose(1, 0, 2).reshape(-1, 3) / 1000.0
         offset = lut.offset.transpose(1, 0, 2).reshape(-1, 3)
+        layouts = {}
+        for name in ("packets", "columns"):
+            pixel_offset = PixelLayout.of(info, name).pixel_offset
+            layouts[name] = _LayoutTables(
+                range_word=np.concatenate(
+                    [(pixel_offset + 4 * (echo.range.offset // 32)) >> 2 for echo in echo_fields]
+                ).astype(np.intp),
+                pixel_word=np.tile(pixel_offset >> 2, repeat),
+            )
         return cls(
             info=info,
-            measurement=measurement.astype(np.intp),
-            ring=ring.astype(np.uint16),
-            column=column.astype(np.uint16),
+            echoes=echo_fields,
+            near_ir=_field(profile, "NEAR_IR"),
+            measurement=np.tile(measurement, repeat),
+            ring=np.tile(ring, repeat).astype(np.uint16),
+            column=np.tile(column, repeat).astype(np.uint16),
             geometry=tuple(
-                np.ascontiguousarray(table[:, axis], dtype=np.float32)
+                np.tile(np.ascontiguousarray(table[:, axis], dtype=np.float32), repeat)
                 for table in (direction, offset)
                 for axis in range(3)
             ),
+            layouts=layouts,
         )
 
     def build(self, sweep: RawSweep, recording: str, frame: int) -> Frame:
-        """The Frame of one sweep: every return with range > 0 of both echoes.
-
-        Points are ordered by echo, then as measured (column by column, beams
-        top to bottom). Output columns are allocated once and filled in place.
-        """
-        info = self.info
-        echoes = [("RANGE", "REFLECTIVITY", "SIGNAL")]
-        if info.profile.dual:
-            echoes.append(("RANGE2", "REFLECTIVITY2", "SIGNAL2"))
+        """The Frame of one sweep: every return with range > 0 of both echoes."""
+        tables = self.layouts[sweep.layout.name]
+        height = self.info.pixels_per_column
+        words = sweep.data.view("<u4")
+        pixels = len(sweep.timestamp) * height
+        range_words = words.take(tables.range_word)
+        first_range = self.echoes[0].range
+        if all(_same_bits(fields.range, first_range) for fields in self.echoes):
+            ranges = _word_field(range_words, first_range)
+        else:
+            ranges = np.concatenate(
+                [
+                    _word_field(range_words[echo * pixels : (echo + 1) * pixels], fields.range)
+                    for echo, fields in enumerate(self.echoes)
+                ]
+            )
+        keep = ranges != 0
         valid_columns = sweep.valid
-        height = info.pixels_per_column
-        pixel_valid = None if valid_columns.all() else np.repeat(valid_columns, height)
-        ranges: list[npt.NDArray[np.uint32]] = []
-        selected: list[npt.NDArray[np.intp]] = []
-        for range_name, _, _ in echoes:
-            range_flat = sweep.columns[range_name].reshape(-1)
-            keep = range_flat > 0
-            if pixel_valid is not None:
-                keep &= pixel_valid
-            ranges.append(range_flat)
-            selected.append(np.flatnonzero(keep))
-        count = sum(len(pixels) for pixels in selected)
-        points = {name: np.empty(count, dtype=dtype) for name, dtype in POINT_COLUMNS.items() if name != "frame"}
-        near_ir = sweep.columns["NEAR_IR"].reshape(-1)
-        timestamp = sweep.timestamp.astype(np.int64)
-        start = 0
-        for echo, ((_, reflectivity_name, signal_name), range_flat, pixels) in enumerate(
-            zip(echoes, ranges, selected, strict=True)
-        ):
-            span = slice(start, start + len(pixels))
-            start = span.stop
-            np.take(range_flat, pixels, out=points["range_mm"][span])
-            if 2 * len(pixels) > len(range_flat):
-                # Dense returns: XYZ over the whole image beats gathering six tables per point.
-                range_f = range_flat.astype(np.float32)
-                for axis, name in enumerate("xyz"):
-                    np.take(range_f * self.geometry[axis] + self.geometry[axis + 3], pixels, out=points[name][span])
-            else:
-                range_f = points["range_mm"][span].astype(np.float32)
-                for axis, name in enumerate("xyz"):
-                    points[name][span] = range_f * self.geometry[axis][pixels] + self.geometry[axis + 3][pixels]
-            points["reflectivity"][span] = sweep.columns[reflectivity_name].reshape(-1)[pixels]
-            intensity_name = signal_name if signal_name in sweep.columns else reflectivity_name
-            points["intensity"][span] = sweep.columns[intensity_name].reshape(-1)[pixels]
-            points["ambient"][span] = near_ir[pixels]
-            np.take(self.ring, pixels, out=points["ring"][span])
-            np.take(self.column, pixels, out=points["column"][span])
-            np.take(timestamp, self.measurement[pixels], out=points["t_ns"][span])
-            points["echo"][span] = echo
-        points["label"][:] = LABEL_UNLABELED
-        points["label_source"][:] = 0
+        if not valid_columns.all():
+            keep &= np.tile(np.repeat(valid_columns, height), len(self.echoes))
+        selected = np.flatnonzero(keep)
+        bounds = [0, *np.searchsorted(selected, pixels * np.arange(1, len(self.echoes) + 1)).tolist()]
+        spans = [slice(start, stop) for start, stop in itertools.pairwise(bounds)]
+        count = len(selected)
+        range_mm = ranges.take(selected)
+        range_f = range_mm.astype(np.float32)
+        xyz = []
+        for axis in range(3):
+            values = self.geometry[axis].take(selected)
+            values *= range_f
+            values += self.geometry[axis + 3].take(selected)
+            xyz.append(values)
+        # Other fields come from the 32-bit words they lie in: a point's range word, gathered above,
+        # or another word of its pixel, gathered once for every field in it.
+        pixel_word = tables.pixel_word.take(selected)
+        point_words: dict[int, npt.NDArray[np.uint32]] = {RANGE_WORD: range_words.take(selected)}
+
+        def field_values(pixel_field: PixelField, fields: _EchoFields, span: slice) -> npt.NDArray[Any]:
+            word = pixel_field.offset // 32
+            if word == fields.range.offset // 32:
+                return _word_field(point_words[RANGE_WORD][span], pixel_field)
+            if word not in point_words:
+                point_words[word] = words.take(pixel_word + word)
+            return _word_field(point_words[word][span], pixel_field)
+
+        reflectivity = np.empty(count, dtype=np.uint16)
+        intensity = np.empty(count, dtype=np.float32)
+        ambient = np.empty(count, dtype=np.uint16)
+        echo_index = np.empty(count, dtype=np.uint8)
+        for echo, (fields, span) in enumerate(zip(self.echoes, spans, strict=True)):
+            reflectivity[span] = field_values(fields.reflectivity, fields, span)
+            intensity[span] = (
+                reflectivity[span]
+                if fields.intensity is fields.reflectivity
+                else field_values(fields.intensity, fields, span)
+            )
+            ambient[span] = field_values(self.near_ir, fields, span)
+            echo_index[span] = echo
+        timestamp = np.tile(sweep.timestamp.astype(np.int64), len(self.echoes))
+        if height & (height - 1) == 0:  # always, for Ouster sensors: the beam is in the low bits
+            ring = (selected & (height - 1)).astype(np.uint16)
+            t_ns = timestamp.take(selected >> (height.bit_length() - 1))
+        else:
+            ring = self.ring.take(selected)
+            t_ns = timestamp.take(selected // height)
+        points: dict[str, npt.NDArray[Any]] = {
+            "ring": ring,
+            "column": self.column.take(selected),
+            "echo": echo_index,
+            "t_ns": t_ns,
+            "x": xyz[0],
+            "y": xyz[1],
+            "z": xyz[2],
+            "range_mm": range_mm,
+            "intensity": intensity,
+            "reflectivity": reflectivity,
+            "ambient": ambient,
+            "label": np.full(count, LABEL_UNLABELED, dtype=np.uint8),
+            "label_source": np.zeros(count, dtype=np.uint8),
+        }
         times = sweep.timestamp[valid_columns]
         return Frame(
             recording=recording,
@@ -798,9 +1020,39 @@ class FrameBuilder:
         )
 
 
+def _same_bits(one: PixelField, other: PixelField) -> bool:
+    """Whether two fields sit at the same bits of their words and decode alike."""
+    return (one.offset % 32, one.width, one.shift, one.dtype) == (
+        other.offset % 32,
+        other.width,
+        other.shift,
+        other.dtype,
+    )
+
+
+def _word_field(words: npt.NDArray[np.uint32], pixel_field: PixelField) -> npt.NDArray[Any]:
+    """One field's values out of the 32-bit words it lies in (a new array)."""
+    bit = pixel_field.offset % 32
+    shifted: npt.NDArray[np.uint32] = words >> np.uint32(bit) if bit else words
+    if bit + pixel_field.width < 32:
+        shifted = shifted & np.uint32(pixel_field.mask)
+    values: npt.NDArray[Any] = shifted.astype(pixel_field.dtype)
+    if pixel_field.shift:
+        values <<= pixel_field.shift
+    return values
+
+
+def _field(profile: Profile, name: str) -> PixelField:
+    pixel_field = profile.field(name)
+    if pixel_field is None:
+        msg = f"profile {profile.name} has no {name} field"
+        raise MetadataError(msg)
+    return pixel_field
+
+
 def frames_from_packets(
     info: SensorInfo,
-    packets: Iterable[bytes],
+    packets: Iterable[Packet],
     recording: str,
     *,
     keep_partial: bool = False,
@@ -809,6 +1061,18 @@ def frames_from_packets(
     """Decode a stream of lidar packets into Frames, sweep by sweep."""
     stats = stats if stats is not None else SweepStats()
     groups = PacketGrouper(info, stats).groups(packets)
+    return frames_from_groups(info, groups, recording, keep_partial=keep_partial, stats=stats)
+
+
+def frames_from_groups(
+    info: SensorInfo,
+    groups: Iterable[tuple[int, list[Packet] | PacketBlock]],
+    recording: str,
+    *,
+    keep_partial: bool = False,
+    stats: SweepStats | None = None,
+) -> Iterator[Frame]:
+    """Decode sweeps' packet groups (:meth:`PacketGrouper.groups`) into Frames."""
     builder = FrameBuilder.from_info(info)
     sweeps = SweepAssembler(info, keep_partial=keep_partial, stats=stats).sweeps(groups)
     for index, sweep in enumerate(sweeps):
@@ -816,7 +1080,7 @@ def frames_from_packets(
 
 
 def sweeps_from_packets(
-    info: SensorInfo, packets: Iterable[bytes], *, keep_partial: bool = False, stats: SweepStats | None = None
+    info: SensorInfo, packets: Iterable[Packet], *, keep_partial: bool = False, stats: SweepStats | None = None
 ) -> Iterator[RawSweep]:
     """Staggered sweeps of a packet stream (what the vendor digests hash)."""
     stats = stats if stats is not None else SweepStats()

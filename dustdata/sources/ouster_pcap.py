@@ -12,21 +12,29 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+import numpy as np
+
 from dustdata.errors import MetadataError
 from dustdata.sources.ouster import (
     PacketFormat,
+    PacketGrouper,
     SensorInfo,
     SweepStats,
+    frames_from_groups,
     frames_from_packets,
     parse_metadata,
     sweeps_from_packets,
 )
-from dustdata.sources.pcap import CaptureStats, iter_datagrams
+from dustdata.sources.pcap import CaptureStats, iter_datagram_batches
+from dustdata.sources.readahead import read_ahead, reader_process_available
 
 if TYPE_CHECKING:
     from collections.abc import Iterator
 
+    import numpy.typing as npt
+
     from dustdata.frame import Frame
+    from dustdata.sources.pcap_batch import Payload
 
 
 def default_metadata_path(capture: Path) -> Path:
@@ -47,9 +55,14 @@ class PacketCounts:
 class PcapSource:
     """An Ouster capture (pcap/pcapng) with the metadata of the sensor that made it."""
 
-    def __init__(self, path: Path, *, meta: Path | None = None) -> None:
-        """Open ``path``; ``meta`` defaults to the JSON file beside it."""
+    def __init__(self, path: Path, *, meta: Path | None = None, reader_process: bool | None = None) -> None:
+        """Open ``path``; ``meta`` defaults to the JSON file beside it.
+
+        ``reader_process``: read in a forked child while decoding (None: when
+        there is a spare core and no other thread).
+        """
         self.path = Path(path)
+        self.reader_process = reader_process
         self.meta_path = Path(meta) if meta is not None else default_metadata_path(self.path)
         if not self.meta_path.exists():
             raise MetadataError(f"{self.meta_path}: metadata file not found (pass --meta)")
@@ -69,38 +82,39 @@ class PcapSource:
         size = self._size
         return min(self.capture_stats.bytes_read / size, 1.0) if size else None
 
-    def lidar_packets(self) -> Iterator[bytes]:
+    def lidar_packets(self) -> Iterator[Payload]:
         """Payload of every lidar packet, in capture order; the first is checked against the metadata.
 
-        Capture timestamps are not kept: sweeps carry the sensor's own per-column times.
+        Packets are selected a batch of datagrams at a time, by port (or by
+        size when the metadata names no port). Capture timestamps are not
+        kept: sweeps carry the sensor's own per-column times.
         """
         self.capture_stats = CaptureStats()
         self.counts = PacketCounts()
         port = self.info.udp_port_lidar
         size = self.format.size
         counts = self.counts
-        other_ports = counts.other_ports
-        other_sizes = counts.other_sizes
-        lidar = 0
-        for datagram in iter_datagrams(self.path, self.capture_stats):
-            payload = datagram.payload
+        for batch in iter_datagram_batches(self.path, self.capture_stats):
+            right_size = batch.length == size
             if port is None:
-                if len(payload) != size:
-                    other_ports[datagram.dst_port] = other_ports.get(datagram.dst_port, 0) + 1
-                    other_sizes[len(payload)] = other_sizes.get(len(payload), 0) + 1
-                    continue
-            elif datagram.dst_port != port:
-                other_ports[datagram.dst_port] = other_ports.get(datagram.dst_port, 0) + 1
+                lidar = right_size
+                _tally(counts.other_ports, batch.dst_port[~lidar])
+                _tally(counts.other_sizes, batch.length[~lidar])
+            else:
+                on_port = batch.dst_port == port
+                lidar = on_port & right_size
+                _tally(counts.other_ports, batch.dst_port[~on_port])
+                wrong_size = batch.length[on_port & ~right_size]
+                counts.wrong_size += len(wrong_size)
+                _tally(counts.other_sizes, wrong_size)
+            indices = np.flatnonzero(lidar)
+            if not len(indices):
                 continue
-            elif len(payload) != size:
-                counts.wrong_size += 1
-                other_sizes[len(payload)] = other_sizes.get(len(payload), 0) + 1
-                continue
-            if not lidar:
-                self._check_identity(payload)
-            lidar += 1
-            counts.lidar = lidar
-            yield payload
+            payloads = batch.payloads(indices)
+            if not counts.lidar:
+                self._check_identity(payloads[0])
+            counts.lidar += len(payloads)
+            yield from payloads
         self._check_counts()
 
     def _check_counts(self) -> None:
@@ -126,7 +140,7 @@ class PcapSource:
     def _sizes_seen(self) -> str:
         return ", ".join(f"{size} B x {count}" for size, count in sorted(self.counts.other_sizes.items()))
 
-    def _check_identity(self, packet: bytes) -> None:
+    def _check_identity(self, packet: Payload) -> None:
         header = self.format.packet_header(packet)
         expected_sn = self.info.prod_sn
         if header and expected_sn.isdigit() and header.get("prod_sn") not in (0, int(expected_sn)):
@@ -136,11 +150,37 @@ class PcapSource:
             )
 
     def frames(self, recording: str, *, keep_partial: bool = False) -> Iterator[Frame]:
-        """The capture's sweeps as Frames (partial first/last sweeps dropped unless asked)."""
+        """The capture's sweeps as Frames (partial first/last sweeps dropped unless asked).
+
+        With a spare core (and ``reader_process`` not False), a forked child
+        reads and batches the packets while this process decodes.
+        """
         self.sweep_stats = SweepStats()
-        yield from frames_from_packets(
-            self.info, self.lidar_packets(), recording, keep_partial=keep_partial, stats=self.sweep_stats
+        use_reader = self.reader_process if self.reader_process is not None else reader_process_available()
+        if not use_reader:
+            yield from frames_from_packets(
+                self.info, self.lidar_packets(), recording, keep_partial=keep_partial, stats=self.sweep_stats
+            )
+            return
+        sweep_stats = self.sweep_stats
+        groups = read_ahead(
+            lambda: PacketGrouper(self.info, sweep_stats).groups(self.lidar_packets()),
+            slot_bytes=self.info.packets_per_frame * self.format.size,
+            progress=lambda: self.capture_stats.bytes_read,
+            report=lambda: (self.capture_stats, self.counts, sweep_stats),
+            on_progress=self._reader_progress,
+            on_report=self._reader_report,
         )
+        yield from frames_from_groups(self.info, groups, recording, keep_partial=keep_partial, stats=sweep_stats)
+
+    def _reader_progress(self, bytes_read: int) -> None:
+        self.capture_stats.bytes_read = bytes_read
+
+    def _reader_report(self, report: tuple[CaptureStats, PacketCounts, SweepStats]) -> None:
+        """Take over the counts the reader process gathered."""
+        self.capture_stats, self.counts, grouped = report
+        for name in ("packets", "wrong_size", "late"):
+            setattr(self.sweep_stats, name, getattr(grouped, name))
 
     def describe(self) -> str:
         """What ``dustdata info`` prints: sensor, profile, mode, sweeps, duration, packets."""
@@ -179,3 +219,10 @@ class PcapSource:
         if capture.truncated:
             lines.append("warning:    capture ends inside a record (truncated)")
         return "\n".join(lines)
+
+
+def _tally(counts: dict[int, int], values: npt.NDArray[np.int64]) -> None:
+    """Add how often each value occurs to ``counts``."""
+    if len(values):
+        for value, times in zip(*np.unique(values, return_counts=True), strict=True):
+            counts[int(value)] = counts.get(int(value), 0) + int(times)

@@ -16,9 +16,18 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
-from dustdata.sources.pcap_containers import PcapFile, Records, open_capture, pcap_records, pcapng_records
+import numpy as np
+
+from dustdata.sources.pcap_batch import LINK_LAYOUTS, DatagramBatch, Payload, map_capture, mapped_batches
+from dustdata.sources.pcap_containers import (
+    PcapFile,
+    ReadableBuffer,
+    Records,
+    open_capture,
+    pcap_records,
+    pcapng_records,
+)
 from dustdata.sources.pcap_format import (
-    ETHER_IPV4,
     ETHER_IPV4_UDP,
     ETHERTYPE_IPV4,
     ETHERTYPE_VLANS,
@@ -34,7 +43,6 @@ from dustdata.sources.pcap_format import (
     LINKTYPE_LOOP,
     LINKTYPE_NULL,
     LINKTYPE_RAW,
-    PCAP_HEADER_BYTES,
     SUPPORTED_LINKTYPES,
     U16,
     UDP,
@@ -126,17 +134,52 @@ def _datagram_constructor() -> Callable[[int, int, int, bytes], Datagram]:
     return construct
 
 
-def iter_datagrams(path: Path, stats: CaptureStats | None = None) -> Iterator[Datagram]:
-    """Yield the UDP datagrams of a capture in the order they became complete.
+def iter_datagram_batches(path: Path, stats: CaptureStats | None = None) -> Iterator[DatagramBatch]:
+    """Yield the UDP datagrams of a capture in batches, in the order they became complete.
 
+    Classic pcap files are memory-mapped and parsed a window of records at a
+    time (:mod:`dustdata.sources.pcap_batch`); payloads of unfragmented
+    datagrams are then views of the file, valid while they are referenced.
     Opens and checks the file at once, so a missing or foreign file raises
     :class:`CaptureError` here rather than at the first ``next``.
     """
     stats = stats if stats is not None else CaptureStats()
     capture = open_capture(path, stats, only_supported_links=True)
     if isinstance(capture, PcapFile):
-        return _pcap_datagrams(capture)
-    return _datagrams(pcapng_records(capture), stats)
+        if capture.linktype in LINK_LAYOUTS and (data := map_capture(capture)) is not None:
+            reassembler = _Reassembler(stats)
+            return mapped_batches(capture, data, reassembler.datagram, reassembler.pending, reassembler.finish)
+        return _batched(_datagrams(pcap_records(capture), stats))
+    return _batched(_datagrams(pcapng_records(capture), stats))
+
+
+def iter_datagrams(path: Path, stats: CaptureStats | None = None) -> Iterator[Datagram]:
+    """Yield the UDP datagrams of a capture one by one, in the order they became complete.
+
+    Opens and checks the file at once, like :func:`iter_datagram_batches`.
+    """
+    return _unbatched(iter_datagram_batches(path, stats))
+
+
+def _batched(datagrams: Iterator[Datagram], size: int = 256) -> Iterator[DatagramBatch]:
+    rows: list[tuple[int, int, int, Payload]] = []
+    for datagram in datagrams:
+        rows.append((datagram.timestamp_ns, datagram.src_port, datagram.dst_port, datagram.payload))
+        if len(rows) == size:
+            yield DatagramBatch.of(rows)
+            rows = []
+    if rows:
+        yield DatagramBatch.of(rows)
+
+
+def _unbatched(batches: Iterator[DatagramBatch]) -> Iterator[Datagram]:
+    new_datagram = _datagram_constructor()
+    for batch in batches:
+        payloads = batch.payloads(np.arange(len(batch)))
+        for timestamp_ns, src_port, dst_port, payload in zip(
+            batch.timestamp_ns.tolist(), batch.src_port.tolist(), batch.dst_port.tolist(), payloads, strict=True
+        ):
+            yield new_datagram(timestamp_ns, src_port, dst_port, bytes(payload))
 
 
 def iter_capture_records(path: Path, stats: CaptureStats | None = None) -> Iterator[tuple[int, int, bytes]]:
@@ -153,159 +196,7 @@ def _copied_records(records: Records, stats: CaptureStats) -> Iterator[tuple[int
         yield ts, linktype, buf[start:end]
 
 
-def _pcap_datagrams(capture: PcapFile) -> Iterator[Datagram]:
-    """Yield the datagrams of a classic pcap file.
-
-    The same as ``_datagrams(pcap_records(capture))`` (which pcapng files
-    take), only faster still (1.15x on fragmented captures): classic pcap is
-    the common case, and here the record walk and the two fast paths are one
-    loop, and a run of in-order fragments is followed through the next
-    records of the buffer directly.
-    """
-    chunks, stats = capture.chunks, capture.chunks.stats
-    reassembler = _Reassembler(stats)
-    general = reassembler.datagram
-    pending = reassembler.pending
-    new_datagram = _datagram_constructor()
-    unpack_header = capture.unpack_record_header
-    unpack_frame = ETHER_IPV4_UDP.unpack_from
-    ns_per_unit, linktype, limit = capture.ns_per_unit, capture.linktype, capture.record_limit
-    ethernet = linktype == LINKTYPE_ETHERNET
-    pos = PCAP_HEADER_BYTES
-    with chunks.file:
-        while True:
-            buf = chunks.data
-            size = len(buf)
-            needed = 0
-            while pos + 16 <= size:
-                sec, frac, incl_len, _orig_len = unpack_header(buf, pos)
-                if incl_len > limit:
-                    raise capture.corrupt(pos, incl_len)
-                start = pos + 16
-                end = start + incl_len
-                if end > size:
-                    needed = end
-                    break
-                if ethernet and start + 40 <= end:
-                    (
-                        ethertype,
-                        version_ihl,
-                        total_len,
-                        ident,
-                        flags_offset,
-                        proto,
-                        addresses,
-                        src_port,
-                        dst_port,
-                        udp_len,
-                    ) = unpack_frame(buf, start + 12)
-                    if (
-                        ethertype == ETHERTYPE_IPV4
-                        and version_ihl == 0x45
-                        and proto == IP_PROTO_UDP
-                        and 28 <= total_len <= incl_len - 14
-                    ):
-                        fragment_bits = flags_offset & IP_FRAGMENT_BITS
-                        if fragment_bits == 0 and 8 <= udp_len <= total_len - 20:
-                            stats.records += 1
-                            stats.udp_datagrams += 1
-                            pos = end
-                            yield new_datagram(
-                                sec * 1_000_000_000 + frac * ns_per_unit,
-                                src_port,
-                                dst_port,
-                                buf[start + 42 : start + 34 + udp_len],
-                            )
-                            continue
-                        if (
-                            fragment_bits == IP_FLAG_MF
-                            and (total_len - 20) % 8 == 0
-                            and (not pending or (addresses, ident) not in pending)  # else merge as usual
-                        ):
-                            parts = [buf[start + 42 : start + 14 + total_len]]
-                            run = _in_order_run(buf, end, size, parts, capture, addresses, ident, total_len - 20)
-                            if run is not None:
-                                pos, count, sec, frac = run
-                                stats.records += count
-                                stats.fragments += count
-                                payload = b"".join(parts)
-                                if 8 <= udp_len <= len(payload) + 8:
-                                    stats.reassembled += 1
-                                    stats.udp_datagrams += 1
-                                    yield new_datagram(
-                                        sec * 1_000_000_000 + frac * ns_per_unit,
-                                        src_port,
-                                        dst_port,
-                                        payload if udp_len == len(payload) + 8 else payload[: udp_len - 8],
-                                    )
-                                else:
-                                    stats.malformed += 1
-                                continue
-                pos = end
-                datagram = general(sec * 1_000_000_000 + frac * ns_per_unit, linktype, buf, start, end)
-                if datagram is not None:
-                    yield datagram
-            if not chunks.refill(pos, needed):
-                break
-            pos = 0
-    reassembler.finish()
-
-
-def _in_order_run(
-    buf: bytes,
-    pos: int,
-    size: int,
-    parts: list[bytes],
-    capture: PcapFile,
-    addresses: bytes,
-    ident: int,
-    expected: int,
-) -> tuple[int, int, int, int] | None:
-    """Follow a first IPv4 fragment through the next records while they continue it in order.
-
-    Appends each fragment's data to ``parts``. Returns where the run ended,
-    how many records it took and the last one's time fields once a last
-    fragment completes it; None when anything else comes first (another
-    packet, a gap, the end of the buffer), leaving the records to the
-    general path.
-    """
-    unpack_header = capture.unpack_record_header
-    unpack_frame = ETHER_IPV4.unpack_from
-    limit = capture.record_limit
-    count = 1
-    while pos + 16 <= size:
-        sec, frac, incl_len, _orig_len = unpack_header(buf, pos)
-        start = pos + 16
-        end = start + incl_len
-        if incl_len > limit or end > size or start + 34 > end:
-            return None
-        ethertype, version_ihl, total_len, frame_ident, flags_offset, proto, frame_addresses = unpack_frame(
-            buf, start + 12
-        )
-        length = total_len - 20
-        if (
-            ethertype != ETHERTYPE_IPV4
-            or version_ihl != 0x45
-            or proto != IP_PROTO_UDP
-            or frame_ident != ident
-            or frame_addresses != addresses
-            or (flags_offset & 0x1FFF) * 8 != expected
-            or not 0 <= length <= incl_len - 34
-            or expected + length > IP_MAX_BYTES - 20
-        ):
-            return None
-        parts.append(buf[start + 34 : start + 34 + length])
-        count += 1
-        pos = end
-        expected += length
-        if not flags_offset & IP_FLAG_MF:
-            return pos, count, sec, frac
-        if length == 0 or length % 8:
-            return None
-    return None
-
-
-def _ipv4_start(linktype: int, buf: bytes, start: int, end: int) -> int:
+def _ipv4_start(linktype: int, buf: ReadableBuffer, start: int, end: int) -> int:
     """Return where the IPv4 header of a frame starts, or -1 when it carries no IPv4."""
     if linktype == LINKTYPE_ETHERNET:
         type_at, header_end = start + 12, start + 14
@@ -402,7 +293,7 @@ class _Reassembler:
         self.stats.incomplete_fragments += len(self.pending)
         self.pending.clear()
 
-    def datagram(self, ts: int, linktype: int, buf: bytes, start: int, end: int) -> Datagram | None:
+    def datagram(self, ts: int, linktype: int, buf: ReadableBuffer, start: int, end: int) -> Datagram | None:
         """Parse one record; return the datagram it carries or completes, if any."""
         stats = self.stats
         stats.records += 1
@@ -424,7 +315,7 @@ class _Reassembler:
             return self._fragment(ts, (addresses, ident), flags_offset, buf[data:ip_end])
         return self._udp(ts, buf, data, ip_end)
 
-    def _udp(self, ts: int, buf: bytes, start: int, end: int) -> Datagram | None:
+    def _udp(self, ts: int, buf: ReadableBuffer, start: int, end: int) -> Datagram | None:
         """The datagram of a UDP header and payload in ``buf[start:end]``, honouring the UDP length."""
         if start + 8 <= end:
             src_port, dst_port, udp_len = UDP.unpack_from(buf, start)

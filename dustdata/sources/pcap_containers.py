@@ -9,6 +9,7 @@ multi-MiB reads.
 
 from __future__ import annotations
 
+import mmap
 import struct
 import warnings
 from collections.abc import Callable, Generator
@@ -43,6 +44,9 @@ READ_CHUNK_BYTES = 128 << 10  # small enough to stay in cache while parsed: 2x f
 MAX_RECORD_BYTES = 256 << 10
 #: Upper bound for any record or block, whatever the snaplen claims.
 HARD_MAX_RECORD_BYTES = 64 << 20
+
+#: What record headers are read from: a chunk of the file, or the whole file mapped.
+ReadableBuffer = bytes | mmap.mmap
 
 # A record as the container walkers hand it on: (timestamp_ns, linktype, buffer, start, end).
 # The buffer is only valid until the next record is requested.
@@ -88,7 +92,7 @@ class PcapFile:
     linktype: int
     snaplen: int
     record_limit: int = field(init=False)  # beyond the snaplen and 256 KiB a length field is corrupt
-    unpack_record_header: Callable[[bytes, int], tuple[int, int, int, int]] = field(init=False)
+    unpack_record_header: Callable[[ReadableBuffer, int], tuple[int, int, int, int]] = field(init=False)
 
     def __post_init__(self) -> None:
         self.record_limit = min(max(MAX_RECORD_BYTES, self.snaplen), HARD_MAX_RECORD_BYTES)

@@ -1,0 +1,501 @@
+"""Classic pcap files read a window of records at a time: the walk in Python, the headers in numpy.
+
+A sensor capture is hundreds of thousands of near-identical records: UDP
+datagrams, or the IPv4 fragments of one datagram back to back. Per record,
+Python can afford little more than following the length fields, so the file is
+memory-mapped, a window of records is walked to find where each starts, and
+every link, IPv4 and UDP header of the window is then parsed and checked with
+numpy at once. Unfragmented datagrams and in-order fragment runs are
+recognised there; payloads are handed out as views of the mapping, so a lidar
+packet is copied once, when its sweep is joined. Any record that is anything
+else (a VLAN tag, IP options, fragments out of order, a malformed header) goes
+through the general record-by-record path of :mod:`dustdata.sources.pcap`, in
+capture order, with the same counts.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import mmap
+import warnings
+from dataclasses import dataclass, fields, replace
+from typing import TYPE_CHECKING, Literal
+
+import numpy as np
+
+from dustdata.sources.pcap_format import (
+    ETHERTYPE_IPV4,
+    IP_FLAG_MF,
+    IP_FRAGMENT_BITS,
+    IP_MAX_BYTES,
+    IP_PROTO_UDP,
+    LINKTYPE_ETHERNET,
+    LINKTYPE_IPV4,
+    LINKTYPE_LINUX_SLL,
+    LINKTYPE_LINUX_SLL2,
+    LINKTYPE_RAW,
+    PCAP_HEADER_BYTES,
+)
+
+if TYPE_CHECKING:
+    from collections.abc import Callable, Iterator, Mapping
+
+    import numpy.typing as npt
+
+    from dustdata.sources.pcap import CaptureStats, Datagram
+    from dustdata.sources.pcap_containers import PcapFile
+
+    #: The general path: parses one record (timestamp, linktype, buffer, start, end), keeping the reassembly state.
+    General = Callable[[int, int, mmap.mmap, int, int], Datagram | None]
+
+#: A payload as handed out: a view of the mapped file, or the bytes of a reassembled datagram.
+Payload = bytes | memoryview
+
+#: Records walked and parsed together.
+WINDOW_RECORDS = 2048
+#: Mapped pages behind the read position are given back every this many bytes, so memory stays flat.
+RELEASE_BYTES = 16 << 20
+#: Bytes of each record parsed with numpy: record header, link header, IPv4 and UDP headers.
+HEAD_BYTES = 64
+
+#: Link types with a fixed header: (where the ethertype is, or None; where the IPv4 header starts).
+LINK_LAYOUTS: dict[int, tuple[int | None, int]] = {
+    LINKTYPE_ETHERNET: (12, 14),
+    LINKTYPE_LINUX_SLL: (14, 16),
+    LINKTYPE_LINUX_SLL2: (0, 20),
+    LINKTYPE_RAW: (None, 0),
+    LINKTYPE_IPV4: (None, 0),
+}
+
+
+class DatagramBatch:
+    """UDP datagrams in the order they became complete: headers as columns, payloads on demand."""
+
+    __slots__ = ("_payloads", "dst_port", "length", "src_port", "timestamp_ns")
+
+    def __init__(
+        self,
+        timestamp_ns: npt.NDArray[np.int64],
+        src_port: npt.NDArray[np.int64],
+        dst_port: npt.NDArray[np.int64],
+        length: npt.NDArray[np.int64],
+        payloads: Callable[[npt.NDArray[np.intp]], list[Payload]],
+    ) -> None:
+        """Columns of ``len(timestamp_ns)`` datagrams; ``payloads`` materializes chosen ones."""
+        self.timestamp_ns = timestamp_ns
+        self.src_port = src_port
+        self.dst_port = dst_port
+        self.length = length
+        self._payloads = payloads
+
+    def __len__(self) -> int:
+        """Number of datagrams."""
+        return len(self.timestamp_ns)
+
+    def payloads(self, indices: npt.NDArray[np.intp]) -> list[Payload]:
+        """The payloads of the datagrams at ``indices``, in that order."""
+        return self._payloads(indices) if len(indices) else []
+
+    @classmethod
+    def of(cls, rows: list[tuple[int, int, int, Payload]]) -> DatagramBatch:
+        """A batch of datagrams given one by one: (timestamp, source port, destination port, payload)."""
+        columns = np.array([row[:3] for row in rows], dtype=np.int64).reshape(-1, 3)
+        payloads = [row[3] for row in rows]
+        return cls(
+            columns[:, 0],
+            columns[:, 1],
+            columns[:, 2],
+            np.array([len(payload) for payload in payloads], dtype=np.int64),
+            lambda indices: [payloads[index] for index in indices.tolist()],
+        )
+
+
+@dataclass
+class _Window:
+    """The headers of a window of records, parsed and classified: one entry per record."""
+
+    offset: npt.NDArray[np.int64]  # where the record (its pcap header) starts
+    incl_len: npt.NDArray[np.int64]
+    timestamp_ns: npt.NDArray[np.int64]
+    fast: npt.NDArray[np.bool_]  # an unfragmented datagram, or part of a clean in-order fragment run
+    run: npt.NDArray[np.bool_]  # part of a clean fragment run
+    leader: npt.NDArray[np.intp]  # first record of the datagram, or of the fragment train (else itself)
+    last: npt.NDArray[np.intp]  # last record of the same
+    completes: npt.NDArray[np.bool_]  # a fast record that completes its datagram
+    key: npt.NDArray[np.uint64]  # source and destination address
+    ident: npt.NDArray[np.int64]
+    src_port: npt.NDArray[np.int64]
+    dst_port: npt.NDArray[np.int64]
+    length: npt.NDArray[np.int64]  # payload bytes of the datagram a leader starts
+    piece_start: npt.NDArray[np.int64]  # file offsets of the payload bytes a fast record carries
+    piece_end: npt.NDArray[np.int64]
+    open_end: bool  # the last record is a fragment with more to come
+
+    def head(self, count: int) -> _Window:
+        """The first ``count`` records (a whole number of datagrams)."""
+        arrays = {item.name: getattr(self, item.name)[:count] for item in fields(self) if item.name != "open_end"}
+        return replace(self, **arrays)
+
+
+def map_capture(capture: PcapFile) -> mmap.mmap | None:
+    """The capture file mapped into memory, or None when it cannot be (a pipe, an empty file)."""
+    try:
+        return mmap.mmap(capture.chunks.file.fileno(), 0, access=mmap.ACCESS_READ)
+    except (OSError, ValueError):
+        return None
+
+
+def mapped_batches(
+    capture: PcapFile,
+    data: mmap.mmap,
+    general: General,
+    pending: Mapping[tuple[bytes, int], object],
+    finish: Callable[[], None],
+) -> Iterator[DatagramBatch]:
+    """Datagram batches of a mapped classic pcap file whose link type is in :data:`LINK_LAYOUTS`.
+
+    ``general`` parses a record the slow way; ``pending`` is its reassembly
+    state (fragment sets by addresses and id); ``finish`` ends it.
+    """
+    chunks = capture.chunks
+    stats = chunks.stats
+    size = len(data)
+    view = memoryview(data)
+    bytes_view = np.frombuffer(data, dtype=np.uint8)
+    head_type = _head_dtype(capture)
+    byteorder: Literal["little", "big"] = "little" if capture.order == "<" else "big"
+    from_bytes = int.from_bytes
+    released = 0
+    pos = PCAP_HEADER_BYTES
+    try:
+        while True:
+            # The walk only follows lengths; they are checked below, all at once.
+            offsets: list[int] = []
+            append = offsets.append
+            walk = pos
+            for _ in range(WINDOW_RECORDS):
+                if walk + 16 > size:
+                    break
+                append(walk)
+                walk += 16 + from_bytes(data[walk + 8 : walk + 12], byteorder)
+            error, whole = _check_lengths(capture, offsets, walk, size)
+            if whole < len(offsets):
+                walk = offsets[whole]
+                del offsets[whole:]
+            if offsets:
+                window = _parse(bytes_view, offsets, head_type, capture)
+                if len(offsets) == WINDOW_RECORDS and window.open_end and window.leader[-1] > 0:
+                    # The window ends inside a fragment train: leave it to the next window, whole.
+                    walk = offsets[int(window.leader[-1])]
+                    window = window.head(int(window.leader[-1]))
+                yield from _emit(window, view, bytes_view, data, general, pending, capture)
+                pos = walk
+                stats.bytes_read = pos
+            if error is not None:
+                raise error
+            if not offsets:
+                if pos < size:
+                    stats.truncated = True
+                    warnings.warn(
+                        f"{chunks.path}: truncated final record at byte {pos}; ingesting what is whole", stacklevel=3
+                    )
+                break
+            if pos - released > RELEASE_BYTES:
+                released = (pos - RELEASE_BYTES // 2) & ~(mmap.PAGESIZE - 1)
+                data.madvise(mmap.MADV_DONTNEED, 0, released)
+        finish()
+    finally:
+        del bytes_view
+        view.release()
+        with contextlib.suppress(BufferError):  # payload views still alive: unmapped with the last of them
+            data.close()
+        chunks.file.close()
+
+
+def _check_lengths(capture: PcapFile, offsets: list[int], walk_end: int, size: int) -> tuple[Exception | None, int]:
+    """How many walked records are whole, and the error of a length field that cannot be true, if any.
+
+    A record longer than the limit is corruption (raised once the records
+    before it are out); one that runs past the end of the file is the
+    truncated last record.
+    """
+    if not offsets:
+        return None, 0
+    starts = np.array(offsets, dtype=np.int64)
+    ends = np.append(starts[1:], walk_end)
+    lengths = ends - starts - 16
+    too_long = np.flatnonzero(lengths > capture.record_limit)
+    if len(too_long):
+        first = int(too_long[0])
+        return capture.corrupt(offsets[first], int(lengths[first])), first
+    return None, len(offsets) - int(walk_end > size)
+
+
+def _head_dtype(capture: PcapFile) -> np.dtype[np.void]:
+    """The head of one record as parsed: pcap record header, then the IPv4 and UDP fields."""
+    order = capture.order
+    ethertype_at, ip_at = LINK_LAYOUTS[capture.linktype]
+    ip = 16 + ip_at
+    fields: list[tuple[str, str, int]] = [
+        ("sec", f"{order}u4", 0),
+        ("frac", f"{order}u4", 4),
+        ("incl_len", f"{order}u4", 8),
+        ("version_ihl", "u1", ip),
+        ("total_len", ">u2", ip + 2),
+        ("ident", ">u2", ip + 4),
+        ("flags_offset", ">u2", ip + 6),
+        ("proto", "u1", ip + 9),
+        ("addresses", ">u8", ip + 12),
+        ("src_port", ">u2", ip + 20),
+        ("dst_port", ">u2", ip + 22),
+        ("udp_len", ">u2", ip + 24),
+    ]
+    if ethertype_at is not None:
+        fields.append(("ethertype", ">u2", 16 + ethertype_at))
+    return np.dtype(
+        {
+            "names": [name for name, _, _ in fields],
+            "formats": [fmt for _, fmt, _ in fields],
+            "offsets": [offset for _, _, offset in fields],
+            "itemsize": HEAD_BYTES,
+        }
+    )
+
+
+def _parse(
+    bytes_view: npt.NDArray[np.uint8], offsets: list[int], head_type: np.dtype[np.void], capture: PcapFile
+) -> _Window:
+    """Parse and classify the heads of a window of records.
+
+    Fast records follow exactly the rules of the general path: an IPv4 header
+    without options carrying UDP, within the record; unfragmented with a
+    sane UDP length, or a fragment run that starts at offset 0, continues
+    record after record with the same addresses and id where the previous
+    fragment ended (multiples of 8 bytes), and ends with a last fragment,
+    the UDP length fitting what it carries.
+    """
+    ethertype_at, ip_at = LINK_LAYOUTS[capture.linktype]
+    offset = np.array(offsets, dtype=np.int64)
+    count = len(offset)
+    index = np.arange(count)
+    head = _heads(bytes_view, offset).view(head_type).reshape(count)
+    incl_len = head["incl_len"].astype(np.int64)
+    total_len = head["total_len"].astype(np.int64)
+    flags_offset = head["flags_offset"].astype(np.int64)
+    udp_len = head["udp_len"].astype(np.int64)
+    ipv4 = (
+        (head["version_ihl"] == 0x45)
+        & (head["proto"] == IP_PROTO_UDP)
+        & (incl_len >= ip_at + 20)
+        & (total_len >= 20)
+        & (ip_at + total_len <= incl_len)
+    )
+    if ethertype_at is not None:
+        ipv4 &= head["ethertype"] == ETHERTYPE_IPV4
+    data_len = total_len - 20
+    fragment = (flags_offset & IP_FRAGMENT_BITS) != 0
+    more = (flags_offset & IP_FLAG_MF) != 0
+    fragment_offset = (flags_offset & 0x1FFF) * 8
+    simple = ipv4 & ~fragment & (udp_len >= 8) & (udp_len <= data_len)
+    piece = (
+        ipv4
+        & fragment
+        & (fragment_offset + data_len <= IP_MAX_BYTES - 20)
+        & (~more | ((data_len > 0) & (data_len % 8 == 0)))
+    )
+    key = head["addresses"].astype(np.uint64)
+    ident = head["ident"].astype(np.int64)
+    follows = np.zeros(count, dtype=bool)
+    follows[1:] = (
+        piece[1:]
+        & piece[:-1]
+        & more[:-1]
+        & (key[1:] == key[:-1])
+        & (ident[1:] == ident[:-1])
+        & (fragment_offset[1:] == fragment_offset[:-1] + data_len[:-1])
+        & (fragment_offset[1:] > 0)
+    )
+    leaders = np.flatnonzero(~follows)
+    block = np.cumsum(~follows) - 1
+    lasts = np.append(leaders[1:] - 1, count - 1)
+    run_bytes = np.add.reduceat(data_len, leaders)
+    clean = (
+        piece[leaders]
+        & more[leaders]
+        & (fragment_offset[leaders] == 0)
+        & ~more[lasts]
+        & (lasts > leaders)
+        & (udp_len[leaders] >= 8)
+        & (udp_len[leaders] <= run_bytes)
+    )
+    run = clean[block]
+    leader = leaders[block]
+    last = lasts[block]
+    fast = simple | run
+    first = leader == index
+    ip_data = offset + 16 + ip_at + 20
+    piece_start = ip_data + np.where(first, 8, 0)
+    piece_end = np.where(simple, ip_data + udp_len, ip_data + data_len)
+    timestamp_ns = head["sec"].astype(np.int64) * 1_000_000_000 + head["frac"].astype(np.int64) * capture.ns_per_unit
+    return _Window(
+        offset=offset,
+        incl_len=incl_len,
+        timestamp_ns=timestamp_ns,
+        fast=fast,
+        run=run,
+        leader=leader,
+        last=last,
+        completes=fast & (last == index),
+        key=key,
+        ident=ident,
+        src_port=head["src_port"].astype(np.int64),
+        dst_port=head["dst_port"].astype(np.int64),
+        length=udp_len - 8,
+        piece_start=piece_start,
+        piece_end=piece_end,
+        open_end=bool(piece[-1] and more[-1]),
+    )
+
+
+def _heads(bytes_view: npt.NDArray[np.uint8], offset: npt.NDArray[np.int64]) -> npt.NDArray[np.uint8]:
+    """The first :data:`HEAD_BYTES` of each record, (records, HEAD_BYTES), zero-padded at the end of the file.
+
+    Rows of a sliding-window view copy in one fancy index, 10x faster than a
+    gather with a per-byte index.
+    """
+    rows = np.zeros((len(offset), HEAD_BYTES), dtype=np.uint8)
+    fits = offset <= len(bytes_view) - HEAD_BYTES
+    if len(bytes_view) >= HEAD_BYTES:
+        rows[fits] = np.lib.stride_tricks.sliding_window_view(bytes_view, HEAD_BYTES)[offset[fits]]
+    for index in np.flatnonzero(~fits).tolist():
+        tail = bytes_view[int(offset[index]) :]
+        rows[index, : len(tail)] = tail
+    return rows
+
+
+def _emit(
+    window: _Window,
+    view: memoryview,
+    bytes_view: npt.NDArray[np.uint8],
+    data: mmap.mmap,
+    general: General,
+    pending: Mapping[tuple[bytes, int], object],
+    capture: PcapFile,
+) -> Iterator[DatagramBatch]:
+    """The window's datagrams in capture order: fast stretches as batches, other records one by one."""
+    stats = capture.chunks.stats
+    linktype = capture.linktype
+    count = len(window.offset)
+    slow = np.flatnonzero(~window.fast).tolist()
+    slow.append(count)
+    rows: list[tuple[int, int, int, Payload]] = []
+    next_slow = 0
+    start = 0
+    while start < count:
+        while slow[next_slow] < start:
+            next_slow += 1
+        stop = slow[next_slow]
+        slow_until = stop  # records [stop, slow_until] take the general path
+        if pending and stop > start:
+            conflict = _pending_run(window, start, stop, pending)
+            if conflict is not None:
+                stop, slow_until = conflict
+        if stop > start:
+            if rows:
+                yield DatagramBatch.of(rows)
+                rows = []
+            yield _fast_batch(window, view, bytes_view, start, stop, stats)
+        for record in range(stop, min(slow_until, count - 1) + 1):
+            begin = int(window.offset[record]) + 16
+            datagram = general(
+                int(window.timestamp_ns[record]), linktype, data, begin, begin + int(window.incl_len[record])
+            )
+            if datagram is not None:
+                rows.append((datagram.timestamp_ns, datagram.src_port, datagram.dst_port, datagram.payload))
+        start = slow_until + 1
+    if rows:
+        yield DatagramBatch.of(rows)
+
+
+def _pending_run(
+    window: _Window, start: int, stop: int, pending: Mapping[tuple[bytes, int], object]
+) -> tuple[int, int] | None:
+    """The first fragment run in records [start, stop) whose datagram the general path is already collecting."""
+    keys = {(int.from_bytes(addresses, "big"), ident) for addresses, ident in pending}
+    leaders = np.flatnonzero(window.run[start:stop] & (window.leader[start:stop] == np.arange(start, stop))) + start
+    for leader in leaders.tolist():
+        if (int(window.key[leader]), int(window.ident[leader])) in keys:
+            return leader, int(window.last[leader])
+    return None
+
+
+def _fast_batch(
+    window: _Window, view: memoryview, bytes_view: npt.NDArray[np.uint8], start: int, stop: int, stats: CaptureStats
+) -> DatagramBatch:
+    """The datagrams completed by fast records [start, stop)."""
+    done = np.flatnonzero(window.completes[start:stop]) + start
+    leader = window.leader[done]
+    stats.records += stop - start
+    stats.udp_datagrams += len(done)
+    stats.fragments += int(np.count_nonzero(window.run[start:stop]))
+    stats.reassembled += int(np.count_nonzero(leader != done))
+
+    def payloads(indices: npt.NDArray[np.intp]) -> list[Payload]:
+        firsts, lasts = leader[indices], done[indices]
+        if (firsts == lasts).all():
+            return [
+                view[begin:end]
+                for begin, end in zip(
+                    window.piece_start[firsts].tolist(), window.piece_end[firsts].tolist(), strict=True
+                )
+            ]
+        reassembled = _reassemble_alike(window, bytes_view, firsts, lasts)
+        if reassembled is not None:
+            return reassembled
+        return [
+            _reassemble(window, view, first, last) for first, last in zip(firsts.tolist(), lasts.tolist(), strict=True)
+        ]
+
+    return DatagramBatch(
+        window.timestamp_ns[done], window.src_port[leader], window.dst_port[leader], window.length[leader], payloads
+    )
+
+
+def _reassemble(window: _Window, view: memoryview, first: int, last: int) -> bytes:
+    """One datagram from its fragment run, records [first, last]."""
+    begins = window.piece_start[first : last + 1].tolist()
+    ends = window.piece_end[first : last + 1].tolist()
+    joined = b"".join([view[begin:end] for begin, end in zip(begins, ends, strict=True)])
+    wanted = int(window.length[first])
+    return joined if len(joined) == wanted else joined[:wanted]
+
+
+def _reassemble_alike(
+    window: _Window, bytes_view: npt.NDArray[np.uint8], firsts: npt.NDArray[np.intp], lasts: npt.NDArray[np.intp]
+) -> list[Payload] | None:
+    """Datagrams fragmented alike (a sensor's packets at one MTU), reassembled with a few numpy copies.
+
+    Each fragment's bytes are one row of a sliding-window view, so all are
+    gathered in one fancy index and joined column block by column block,
+    instead of slicing and joining fragment by fragment. None when the
+    datagrams are not fragmented alike.
+    """
+    pieces = lasts - firsts + 1
+    if not (pieces == pieces[0]).all():
+        return None
+    records = firsts[:, None] + np.arange(int(pieces[0]))
+    begins = window.piece_start[records]
+    sizes = window.piece_end[records] - begins
+    width = int(sizes[0].max())
+    total = int(sizes[0].sum())
+    if (
+        not (sizes == sizes[0]).all()
+        or not (window.length[firsts] == total).all()
+        or int(begins.max()) + width > len(bytes_view)
+    ):
+        return None
+    rows = np.lib.stride_tricks.sliding_window_view(bytes_view, width)[begins.reshape(-1)]
+    rows = rows.reshape(len(firsts), len(sizes[0]), width)
+    joined = np.concatenate([rows[:, piece, :size] for piece, size in enumerate(sizes[0].tolist())], axis=1)
+    flat = joined.reshape(-1).data
+    return [flat[offset : offset + total] for offset in range(0, len(firsts) * total, total)]
