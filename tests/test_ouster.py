@@ -265,10 +265,18 @@ def test_out_of_order_and_duplicate_packets() -> None:
     reference, _ = _sweeps(info, ordered)
     assert [s.frame_id for s in sweeps] == [10, 11, 12]
     assert stats.duplicates == 16
+    assert [s.layout.name for s in sweeps] == ["columns", "packets", "packets"]  # the duplicate is scattered
     for ours, expected in zip(sweeps, reference, strict=True):
         assert ours.complete
         for name in expected.field_names:
             np.testing.assert_array_equal(ours.image(name), expected.image(name))
+    # Frames built from the scattered layout equal those decoded in place.
+    for ours_frame, expected_frame in zip(
+        frames_from_packets(info, shuffled, "r"), frames_from_packets(info, ordered, "r"), strict=True
+    ):
+        assert ours_frame.n_points == expected_frame.n_points > 0
+        for name, values in expected_frame.points.items():
+            np.testing.assert_array_equal(ours_frame.points[name], values, err_msg=name)
 
 
 def test_dropped_packets_leave_invalid_columns_not_garbage() -> None:

@@ -10,10 +10,12 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Literal, cast
 
 import dpkt
+import numpy as np
 import pytest
+from test_pcap_fuzz import general_path_only
 
 from dustdata.errors import CaptureError
-from dustdata.sources import pcap, pcap_batch, pcap_containers
+from dustdata.sources import pcap, pcap_batch
 from dustdata.sources.pcap import (
     CaptureStats,
     Datagram,
@@ -641,3 +643,42 @@ def test_memory_does_not_grow_with_capture_length(
         peaks.append(peak)
     assert peaks[1] < 1.05 * peaks[0] + 64_000, peaks
     assert peaks[0] < 8_000_000, peaks  # a window, or a batch of datagrams
+
+
+def test_fragment_runs_of_a_batch_reassemble_like_the_general_path(tmp_path: Path) -> None:
+    """Lidar-sized datagrams at one MTU, IMU packets between them: payloads equal the original."""
+    rng = random.Random(3)
+    lidar = [Datagram(T0 + i, 7502, 7502, rng.randbytes(8448)) for i in range(40)]
+    imu = [Datagram(T0 + 100 + i, 7503, 7503, rng.randbytes(48)) for i in range(5)]
+    datagrams = lidar[:10] + imu[:2] + lidar[10:25] + imu[2:] + lidar[25:]
+    path = tmp_path / "f.pcap"
+    write_capture(path, datagrams, mtu=1500)
+    stats = CaptureStats()
+    lidar_payloads: list[bytes] = []
+    for batch in pcap.iter_datagram_batches(path, stats):
+        chosen = np.flatnonzero(batch.dst_port == 7502)
+        lidar_payloads += [bytes(payload) for payload in batch.payloads(chosen)]
+    assert lidar_payloads == [d.payload for d in lidar]
+    assert stats.reassembled == 40
+    assert [d.payload for d in iter_datagrams(path)] == [d.payload for d in datagrams]
+
+
+def test_reassembly_honours_a_udp_length_shorter_than_the_fragments(tmp_path: Path) -> None:
+    """A run carrying more than its UDP length says is cut to the UDP length, as the general path does."""
+    rng = random.Random(4)
+    datagrams = [Datagram(T0 + i, 9, 9, rng.randbytes(size)) for i, size in enumerate([8448, 3000, 8448, 2000])]
+    path = tmp_path / "mixed.pcap"
+    write_capture(path, datagrams, mtu=1500)
+    data = bytearray(path.read_bytes())
+    # The second datagram's first fragment starts after the first datagram's six records.
+    first_fragment = 24 + sum(16 + 1514 for _ in range(5)) + 16 + 14 + 20 + (8448 + 8 - 5 * 1480)
+    assert data[first_fragment + 16 + 14 + 9] == 17  # its IPv4 protocol: UDP
+    udp_len_at = first_fragment + 16 + 14 + 20 + 4
+    data[udp_len_at : udp_len_at + 2] = (2000 + 8).to_bytes(2, "big")
+    path.write_bytes(bytes(data))
+    expected = [d.payload for d in datagrams]
+    expected[1] = expected[1][:2000]
+    payloads = [bytes(p) for batch in pcap.iter_datagram_batches(path) for p in batch.payloads(np.arange(len(batch)))]
+    assert payloads == expected
+    oracle, _ = general_path_only(path)
+    assert [d.payload for d in oracle] == expected

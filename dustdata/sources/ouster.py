@@ -9,7 +9,6 @@ they are destaggered and turned into points.
 
 from __future__ import annotations
 
-import itertools
 import json
 import math
 from dataclasses import dataclass, field
@@ -19,7 +18,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from dustdata.errors import MetadataError, PacketError
-from dustdata.frame import LABEL_UNLABELED, Frame
+from dustdata.frame import LABEL_UNLABELED, POINT_COLUMNS, Frame
+from dustdata.sources import kernels
 from dustdata.sources.ouster_profiles import (
     FRAME_ID_MODULUS,
     LIDAR_MODES,
@@ -35,9 +35,6 @@ if TYPE_CHECKING:
     from collections.abc import Iterable, Iterator, Mapping
 
     import numpy.typing as npt
-
-#: Key of a point's own range word among the pixel words gathered for it.
-RANGE_WORD = -1
 
 #: One lidar packet's bytes: a copy, or a view of a mapped capture.
 Packet = bytes | memoryview
@@ -449,23 +446,42 @@ class PixelLayout:
     name: str
     column_offset: npt.NDArray[np.intp]  # (W,) where each column's header starts
     pixel_offset: npt.NDArray[np.intp]  # (W * H,) where each pixel starts
+    # The same as a strided (W / columns per packet, columns per packet, H) array of pixels:
+    shape: tuple[int, int, int]
+    strides: tuple[int, int, int]
 
     @classmethod
     def of(cls, info: SensorInfo, name: str) -> PixelLayout:
         """The ``packets`` or ``columns`` layout of a sensor's sweeps."""
         packet_format = PacketFormat(info)
         profile = info.profile
-        measurement = np.arange(info.columns_per_frame, dtype=np.intp)
+        width, per_packet = info.columns_per_frame, info.columns_per_packet
+        measurement = np.arange(width, dtype=np.intp)
         if name == "packets":
-            packet, slot = np.divmod(measurement, info.columns_per_packet)
-            column_offset = (
-                packet * packet_format.size + profile.packet_header_bytes() + slot * packet_format.column_bytes
-            )
+            packet, slot = np.divmod(measurement, per_packet)
+            block_bytes = packet_format.size
+            column_offset = packet * block_bytes + profile.packet_header_bytes() + slot * packet_format.column_bytes
         else:
+            block_bytes = per_packet * packet_format.column_bytes
             column_offset = measurement * packet_format.column_bytes
         beam_offset = profile.column_header_bytes() + np.arange(info.pixels_per_column) * profile.pixel_bytes
         pixel_offset = (column_offset[:, None] + beam_offset[None, :]).reshape(-1)
-        return cls(name=name, column_offset=column_offset, pixel_offset=pixel_offset.astype(np.intp))
+        return cls(
+            name=name,
+            column_offset=column_offset,
+            pixel_offset=pixel_offset.astype(np.intp),
+            shape=(width // per_packet, per_packet, info.pixels_per_column),
+            strides=(block_bytes, packet_format.column_bytes, profile.pixel_bytes),
+        )
+
+    def words(self, data: npt.NDArray[np.uint8], word: int) -> npt.NDArray[np.uint32]:
+        """The ``word``-th 32-bit word of every pixel, as a strided view of ``data`` (arrival order)."""
+        if self.shape[0] * self.shape[1] != len(self.column_offset):  # columns not a whole number of packets
+            return data.view("<u4").take((self.pixel_offset >> 2) + word).reshape(-1, 1, self.shape[2])
+        view: npt.NDArray[np.uint32] = np.ndarray(
+            self.shape, dtype="<u4", buffer=data, offset=int(self.pixel_offset[0]) + 4 * word, strides=self.strides
+        )
+        return view
 
 
 def gather_field(
@@ -552,14 +568,6 @@ class RawSweep:
         """Columns that arrived and whose status marks them valid."""
         valid: npt.NDArray[np.bool_] = self.received & ((self.status & 1) == 1)
         return valid
-
-
-@dataclass(frozen=True)
-class PacketBlock:
-    """A sweep's packets already back to back in one buffer (as a read-ahead process delivers them)."""
-
-    data: npt.NDArray[np.uint8]
-    count: int
 
 
 @dataclass
@@ -670,7 +678,7 @@ class SweepAssembler:
         self._columns_layout = PixelLayout.of(info, "columns")
         self._in_order = np.arange(info.columns_per_frame, dtype=np.intp)
 
-    def sweeps(self, groups: Iterable[tuple[int, list[Packet] | PacketBlock]]) -> Iterator[RawSweep]:
+    def sweeps(self, groups: Iterable[tuple[int, list[Packet]]]) -> Iterator[RawSweep]:
         """Sweeps of a stream of packet groups; the newest is held back until the next arrives."""
         held: RawSweep | None = None
         first = True
@@ -694,13 +702,10 @@ class SweepAssembler:
         self.stats.incomplete += int(not sweep.complete)
         return sweep
 
-    def _assemble(self, frame_id: int, packets: list[Packet] | PacketBlock) -> RawSweep:
+    def _assemble(self, frame_id: int, packets: list[Packet]) -> RawSweep:
         info = self.info
         width = info.columns_per_frame
-        if isinstance(packets, PacketBlock):
-            data, count = packets.data, packets.count
-        else:
-            data, count = np.frombuffer(b"".join(packets), dtype=np.uint8), len(packets)
+        data, count = np.frombuffer(b"".join(packets), dtype=np.uint8), len(packets)
         arrival = self._arrival_offsets(count)
         measurement = data.view("<u2").take((arrival + 8) >> 1).astype(np.intp)
         if len(measurement) and int(measurement.max()) >= width:
@@ -850,14 +855,6 @@ class _EchoFields:
 
 
 @dataclass(frozen=True)
-class _LayoutTables:
-    """Per-return gather tables of one sweep layout, (E * W * H,) each."""
-
-    range_word: npt.NDArray[np.intp]  # 32-bit word holding the range
-    pixel_word: npt.NDArray[np.intp]  # first 32-bit word of the pixel
-
-
-@dataclass(frozen=True)
 class FrameBuilder:
     """Turns staggered sweeps into Frames: drop zero ranges, XYZ, destaggered indices.
 
@@ -870,13 +867,10 @@ class FrameBuilder:
     """
 
     info: SensorInfo
-    echoes: tuple[_EchoFields, ...]
-    near_ir: PixelField
-    measurement: npt.NDArray[np.intp]  # return -> measurement id (its column's timestamp)
-    ring: npt.NDArray[np.uint16]
-    column: npt.NDArray[np.uint16]  # return -> destaggered image column
-    geometry: tuple[npt.NDArray[np.float32], ...]  # unit direction x, y, z (per mm), offset x, y, z (metres)
-    layouts: Mapping[str, _LayoutTables]
+    spec: npt.NDArray[np.int64]  # (echo, range/reflectivity/intensity/near-IR, word/bit/mask/shift)
+    column: npt.NDArray[np.uint16]  # pixel -> destaggered image column
+    geometry: npt.NDArray[np.float32]  # (W * H, 8): unit direction x, y, z (per mm), offset x, y, z (metres), 0, 0
+    pixel_word: Mapping[str, npt.NDArray[np.intp]]  # per layout: pixel -> its first 32-bit word
 
     @classmethod
     def from_info(cls, info: SensorInfo) -> FrameBuilder:
@@ -893,7 +887,6 @@ class FrameBuilder:
             )
             for range_name, reflectivity_name, signal_name in echoes
         )
-        repeat = len(echo_fields)
         lut = XYZLut.from_info(info)
         height, width = info.pixels_per_column, info.columns_per_frame
         measurement = np.repeat(np.arange(width, dtype=np.intp), height)
@@ -902,144 +895,86 @@ class FrameBuilder:
         # The LUT is (H, W, 3) staggered: transpose to the (W, H) arrival layout.
         direction = lut.direction.transpose(1, 0, 2).reshape(-1, 3) / 1000.0
         offset = lut.offset.transpose(1, 0, 2).reshape(-1, 3)
-        layouts = {}
-        for name in ("packets", "columns"):
-            pixel_offset = PixelLayout.of(info, name).pixel_offset
-            layouts[name] = _LayoutTables(
-                range_word=np.concatenate(
-                    [(pixel_offset + 4 * (echo.range.offset // 32)) >> 2 for echo in echo_fields]
-                ).astype(np.intp),
-                pixel_word=np.tile(pixel_offset >> 2, repeat),
-            )
+        near_ir = _field(profile, "NEAR_IR")
+        spec = [
+            [
+                _field_spec(fields.range),
+                _field_spec(fields.reflectivity),
+                _field_spec(fields.intensity),
+                _field_spec(near_ir),
+            ]
+            for fields in echo_fields
+        ]
         return cls(
             info=info,
-            echoes=echo_fields,
-            near_ir=_field(profile, "NEAR_IR"),
-            measurement=np.tile(measurement, repeat),
-            ring=np.tile(ring, repeat).astype(np.uint16),
-            column=np.tile(column, repeat).astype(np.uint16),
-            geometry=tuple(
-                np.tile(np.ascontiguousarray(table[:, axis], dtype=np.float32), repeat)
-                for table in (direction, offset)
-                for axis in range(3)
-            ),
-            layouts=layouts,
+            spec=np.array(spec, dtype=np.int64),
+            column=column.astype(np.uint16),
+            geometry=np.concatenate([direction, offset, np.zeros((len(direction), 2))], axis=1, dtype=np.float32),
+            pixel_word={name: PixelLayout.of(info, name).pixel_offset >> 2 for name in ("packets", "columns")},
         )
 
     def build(self, sweep: RawSweep, recording: str, frame: int) -> Frame:
-        """The Frame of one sweep: every return with range > 0 of both echoes."""
-        tables = self.layouts[sweep.layout.name]
+        """The Frame of one sweep: every return with range > 0 of both echoes.
+
+        Returns are taken in the order (echo, measurement id, beam), which is
+        the order they were measured in; two compiled passes
+        (:mod:`dustdata.sources.kernels`) decode the ranges, then write the points.
+        """
         height = self.info.pixels_per_column
         words = sweep.data.view("<u4")
-        pixels = len(sweep.timestamp) * height
-        range_words = words.take(tables.range_word)
-        first_range = self.echoes[0].range
-        if all(_same_bits(fields.range, first_range) for fields in self.echoes):
-            ranges = _word_field(range_words, first_range)
-        else:
-            ranges = np.concatenate(
-                [
-                    _word_field(range_words[echo * pixels : (echo + 1) * pixels], fields.range)
-                    for echo, fields in enumerate(self.echoes)
-                ]
-            )
-        keep = ranges != 0
-        valid_columns = sweep.valid
-        if not valid_columns.all():
-            keep &= np.tile(np.repeat(valid_columns, height), len(self.echoes))
-        selected = np.flatnonzero(keep)
-        bounds = [0, *np.searchsorted(selected, pixels * np.arange(1, len(self.echoes) + 1)).tolist()]
-        spans = [slice(start, stop) for start, stop in itertools.pairwise(bounds)]
-        count = len(selected)
-        range_mm = ranges.take(selected)
-        range_f = range_mm.astype(np.float32)
-        xyz = []
-        for axis in range(3):
-            values = self.geometry[axis].take(selected)
-            values *= range_f
-            values += self.geometry[axis + 3].take(selected)
-            xyz.append(values)
-        # Other fields come from the 32-bit words they lie in: a point's range word, gathered above,
-        # or another word of its pixel, gathered once for every field in it.
-        pixel_word = tables.pixel_word.take(selected)
-        point_words: dict[int, npt.NDArray[np.uint32]] = {RANGE_WORD: range_words.take(selected)}
-
-        def field_values(pixel_field: PixelField, fields: _EchoFields, span: slice) -> npt.NDArray[Any]:
-            word = pixel_field.offset // 32
-            if word == fields.range.offset // 32:
-                return _word_field(point_words[RANGE_WORD][span], pixel_field)
-            if word not in point_words:
-                point_words[word] = words.take(pixel_word + word)
-            return _word_field(point_words[word][span], pixel_field)
-
-        reflectivity = np.empty(count, dtype=np.uint16)
-        intensity = np.empty(count, dtype=np.float32)
-        ambient = np.empty(count, dtype=np.uint16)
-        echo_index = np.empty(count, dtype=np.uint8)
-        for echo, (fields, span) in enumerate(zip(self.echoes, spans, strict=True)):
-            reflectivity[span] = field_values(fields.reflectivity, fields, span)
-            intensity[span] = (
-                reflectivity[span]
-                if fields.intensity is fields.reflectivity
-                else field_values(fields.intensity, fields, span)
-            )
-            ambient[span] = field_values(self.near_ir, fields, span)
-            echo_index[span] = echo
-        timestamp = np.tile(sweep.timestamp.astype(np.int64), len(self.echoes))
-        if height & (height - 1) == 0:  # always, for Ouster sensors: the beam is in the low bits
-            ring = (selected & (height - 1)).astype(np.uint16)
-            t_ns = timestamp.take(selected >> (height.bit_length() - 1))
-        else:
-            ring = self.ring.take(selected)
-            t_ns = timestamp.take(selected // height)
+        pixel_word = self.pixel_word[sweep.layout.name]
+        selected = np.empty(len(self.spec) * len(pixel_word) + 1, dtype=np.intp)
+        counts = np.zeros(len(self.spec), dtype=np.intp)
+        count = kernels.select_returns(words, pixel_word, sweep.valid, self.spec, height, selected, counts)
+        xyz = np.empty((3, count), dtype=np.float32)
         points: dict[str, npt.NDArray[Any]] = {
-            "ring": ring,
-            "column": self.column.take(selected),
-            "echo": echo_index,
-            "t_ns": t_ns,
+            name: np.empty(count, dtype=POINT_COLUMNS[name])
+            for name in ("ring", "column", "echo", "t_ns", "range_mm", "intensity", "reflectivity", "ambient")
+        }
+        kernels.fill_points(
+            words,
+            pixel_word,
+            selected,
+            counts,
+            self.spec,
+            height,
+            height.bit_length() - 1 if height & (height - 1) == 0 else -1,
+            self.geometry,
+            self.column,
+            sweep.timestamp.astype(np.int64),
+            points["ring"],
+            points["column"],
+            points["echo"],
+            points["t_ns"],
+            xyz,
+            points["range_mm"],
+            points["intensity"],
+            points["reflectivity"],
+            points["ambient"],
+        )
+        points |= {
             "x": xyz[0],
             "y": xyz[1],
             "z": xyz[2],
-            "range_mm": range_mm,
-            "intensity": intensity,
-            "reflectivity": reflectivity,
-            "ambient": ambient,
             "label": np.full(count, LABEL_UNLABELED, dtype=np.uint8),
             "label_source": np.zeros(count, dtype=np.uint8),
         }
-        times = sweep.timestamp[valid_columns]
+        times = sweep.timestamp[sweep.valid]
         return Frame(
             recording=recording,
             frame=frame,
             frame_id=sweep.frame_id,
             t_start_ns=int(times.min()) if len(times) else 0,
             t_end_ns=int(times.max()) if len(times) else 0,
-            points=points,
+            points={name: points[name] for name in POINT_COLUMNS if name != "frame"},
             complete=sweep.complete,
             coord_frame="os_sensor",
         )
 
 
-def _same_bits(one: PixelField, other: PixelField) -> bool:
-    """Whether two fields sit at the same bits of their words and decode alike."""
-    return (one.offset % 32, one.width, one.shift, one.dtype) == (
-        other.offset % 32,
-        other.width,
-        other.shift,
-        other.dtype,
-    )
-
-
-def _word_field(words: npt.NDArray[np.uint32], pixel_field: PixelField) -> npt.NDArray[Any]:
-    """One field's values out of the 32-bit words it lies in (a new array)."""
-    bit = pixel_field.offset % 32
-    shifted: npt.NDArray[np.uint32] = words >> np.uint32(bit) if bit else words
-    if bit + pixel_field.width < 32:
-        shifted = shifted & np.uint32(pixel_field.mask)
-    values: npt.NDArray[Any] = shifted.astype(pixel_field.dtype)
-    if pixel_field.shift:
-        values <<= pixel_field.shift
-    return values
+def _field_spec(pixel_field: PixelField) -> tuple[int, int, int, int]:
+    """A field as the kernels read it: 32-bit word within the pixel, bit offset, mask, left shift."""
+    return pixel_field.offset // 32, pixel_field.offset % 32, pixel_field.mask, pixel_field.shift
 
 
 def _field(profile: Profile, name: str) -> PixelField:
@@ -1061,18 +996,6 @@ def frames_from_packets(
     """Decode a stream of lidar packets into Frames, sweep by sweep."""
     stats = stats if stats is not None else SweepStats()
     groups = PacketGrouper(info, stats).groups(packets)
-    return frames_from_groups(info, groups, recording, keep_partial=keep_partial, stats=stats)
-
-
-def frames_from_groups(
-    info: SensorInfo,
-    groups: Iterable[tuple[int, list[Packet] | PacketBlock]],
-    recording: str,
-    *,
-    keep_partial: bool = False,
-    stats: SweepStats | None = None,
-) -> Iterator[Frame]:
-    """Decode sweeps' packet groups (:meth:`PacketGrouper.groups`) into Frames."""
     builder = FrameBuilder.from_info(info)
     sweeps = SweepAssembler(info, keep_partial=keep_partial, stats=stats).sweeps(groups)
     for index, sweep in enumerate(sweeps):

@@ -17,16 +17,13 @@ import numpy as np
 from dustdata.errors import MetadataError
 from dustdata.sources.ouster import (
     PacketFormat,
-    PacketGrouper,
     SensorInfo,
     SweepStats,
-    frames_from_groups,
     frames_from_packets,
     parse_metadata,
     sweeps_from_packets,
 )
 from dustdata.sources.pcap import CaptureStats, iter_datagram_batches
-from dustdata.sources.readahead import read_ahead, reader_process_available
 
 if TYPE_CHECKING:
     from collections.abc import Iterator
@@ -55,14 +52,9 @@ class PacketCounts:
 class PcapSource:
     """An Ouster capture (pcap/pcapng) with the metadata of the sensor that made it."""
 
-    def __init__(self, path: Path, *, meta: Path | None = None, reader_process: bool | None = None) -> None:
-        """Open ``path``; ``meta`` defaults to the JSON file beside it.
-
-        ``reader_process``: read in a forked child while decoding (None: when
-        there is a spare core and no other thread).
-        """
+    def __init__(self, path: Path, *, meta: Path | None = None) -> None:
+        """Open ``path``; ``meta`` defaults to the JSON file beside it."""
         self.path = Path(path)
-        self.reader_process = reader_process
         self.meta_path = Path(meta) if meta is not None else default_metadata_path(self.path)
         if not self.meta_path.exists():
             raise MetadataError(f"{self.meta_path}: metadata file not found (pass --meta)")
@@ -150,37 +142,11 @@ class PcapSource:
             )
 
     def frames(self, recording: str, *, keep_partial: bool = False) -> Iterator[Frame]:
-        """The capture's sweeps as Frames (partial first/last sweeps dropped unless asked).
-
-        With a spare core (and ``reader_process`` not False), a forked child
-        reads and batches the packets while this process decodes.
-        """
+        """The capture's sweeps as Frames (partial first/last sweeps dropped unless asked)."""
         self.sweep_stats = SweepStats()
-        use_reader = self.reader_process if self.reader_process is not None else reader_process_available()
-        if not use_reader:
-            yield from frames_from_packets(
-                self.info, self.lidar_packets(), recording, keep_partial=keep_partial, stats=self.sweep_stats
-            )
-            return
-        sweep_stats = self.sweep_stats
-        groups = read_ahead(
-            lambda: PacketGrouper(self.info, sweep_stats).groups(self.lidar_packets()),
-            slot_bytes=self.info.packets_per_frame * self.format.size,
-            progress=lambda: self.capture_stats.bytes_read,
-            report=lambda: (self.capture_stats, self.counts, sweep_stats),
-            on_progress=self._reader_progress,
-            on_report=self._reader_report,
+        yield from frames_from_packets(
+            self.info, self.lidar_packets(), recording, keep_partial=keep_partial, stats=self.sweep_stats
         )
-        yield from frames_from_groups(self.info, groups, recording, keep_partial=keep_partial, stats=sweep_stats)
-
-    def _reader_progress(self, bytes_read: int) -> None:
-        self.capture_stats.bytes_read = bytes_read
-
-    def _reader_report(self, report: tuple[CaptureStats, PacketCounts, SweepStats]) -> None:
-        """Take over the counts the reader process gathered."""
-        self.capture_stats, self.counts, grouped = report
-        for name in ("packets", "wrong_size", "late"):
-            setattr(self.sweep_stats, name, getattr(grouped, name))
 
     def describe(self) -> str:
         """What ``dustdata info`` prints: sensor, profile, mode, sweeps, duration, packets."""

@@ -19,10 +19,11 @@ import contextlib
 import mmap
 import warnings
 from dataclasses import dataclass, fields, replace
-from typing import TYPE_CHECKING, Literal
+from typing import TYPE_CHECKING
 
 import numpy as np
 
+from dustdata.sources import kernels
 from dustdata.sources.pcap_format import (
     ETHERTYPE_IPV4,
     IP_FLAG_MF,
@@ -69,7 +70,12 @@ LINK_LAYOUTS: dict[int, tuple[int | None, int]] = {
 
 
 class DatagramBatch:
-    """UDP datagrams in the order they became complete: headers as columns, payloads on demand."""
+    """UDP datagrams in the order they became complete: headers as columns, payloads on demand.
+
+    Ask for payloads while the batch is the iterator's latest: the mapping they
+    are cut from is released when the iteration ends. Payloads already taken
+    stay valid as long as they are referenced.
+    """
 
     __slots__ = ("_payloads", "dst_port", "length", "src_port", "timestamp_ns")
 
@@ -163,37 +169,32 @@ def mapped_batches(
     view = memoryview(data)
     bytes_view = np.frombuffer(data, dtype=np.uint8)
     head_type = _head_dtype(capture)
-    byteorder: Literal["little", "big"] = "little" if capture.order == "<" else "big"
-    from_bytes = int.from_bytes
+    little_endian = capture.order == "<"
+    scratch = np.empty(WINDOW_RECORDS, dtype=np.int64)
+    heads = np.empty((WINDOW_RECORDS, HEAD_BYTES), dtype=np.uint8)
     released = 0
     pos = PCAP_HEADER_BYTES
     try:
         while True:
-            # The walk only follows lengths; they are checked below, all at once.
-            offsets: list[int] = []
-            append = offsets.append
-            walk = pos
-            for _ in range(WINDOW_RECORDS):
-                if walk + 16 > size:
-                    break
-                append(walk)
-                walk += 16 + from_bytes(data[walk + 8 : walk + 12], byteorder)
+            # The walk only follows lengths (compiled); they are checked below, all at once.
+            walked, walk = kernels.walk_records(bytes_view, pos, capture.record_limit, little_endian, scratch, heads)
+            offsets = scratch[:walked].copy()
             error, whole = _check_lengths(capture, offsets, walk, size)
             if whole < len(offsets):
-                walk = offsets[whole]
-                del offsets[whole:]
-            if offsets:
-                window = _parse(bytes_view, offsets, head_type, capture)
-                if len(offsets) == WINDOW_RECORDS and window.open_end and window.leader[-1] > 0:
+                walk = int(offsets[whole])
+                offsets = offsets[:whole]
+            if len(offsets):
+                window = _parse(heads[: len(offsets)], offsets, head_type, capture)
+                if len(offsets) == len(scratch) and window.open_end and window.leader[-1] > 0:
                     # The window ends inside a fragment train: leave it to the next window, whole.
-                    walk = offsets[int(window.leader[-1])]
+                    walk = int(offsets[window.leader[-1]])
                     window = window.head(int(window.leader[-1]))
                 yield from _emit(window, view, bytes_view, data, general, pending, capture)
                 pos = walk
                 stats.bytes_read = pos
             if error is not None:
                 raise error
-            if not offsets:
+            if not len(offsets):
                 if pos < size:
                     stats.truncated = True
                     warnings.warn(
@@ -212,22 +213,22 @@ def mapped_batches(
         chunks.file.close()
 
 
-def _check_lengths(capture: PcapFile, offsets: list[int], walk_end: int, size: int) -> tuple[Exception | None, int]:
+def _check_lengths(
+    capture: PcapFile, offsets: npt.NDArray[np.int64], walk_end: int, size: int
+) -> tuple[Exception | None, int]:
     """How many walked records are whole, and the error of a length field that cannot be true, if any.
 
     A record longer than the limit is corruption (raised once the records
     before it are out); one that runs past the end of the file is the
     truncated last record.
     """
-    if not offsets:
+    if not len(offsets):
         return None, 0
-    starts = np.array(offsets, dtype=np.int64)
-    ends = np.append(starts[1:], walk_end)
-    lengths = ends - starts - 16
+    lengths = np.append(offsets[1:], walk_end) - offsets - 16
     too_long = np.flatnonzero(lengths > capture.record_limit)
     if len(too_long):
         first = int(too_long[0])
-        return capture.corrupt(offsets[first], int(lengths[first])), first
+        return capture.corrupt(int(offsets[first]), int(lengths[first])), first
     return None, len(offsets) - int(walk_end > size)
 
 
@@ -263,7 +264,10 @@ def _head_dtype(capture: PcapFile) -> np.dtype[np.void]:
 
 
 def _parse(
-    bytes_view: npt.NDArray[np.uint8], offsets: list[int], head_type: np.dtype[np.void], capture: PcapFile
+    rows: npt.NDArray[np.uint8],
+    offsets: npt.NDArray[np.int64],
+    head_type: np.dtype[np.void],
+    capture: PcapFile,
 ) -> _Window:
     """Parse and classify the heads of a window of records.
 
@@ -275,10 +279,10 @@ def _parse(
     the UDP length fitting what it carries.
     """
     ethertype_at, ip_at = LINK_LAYOUTS[capture.linktype]
-    offset = np.array(offsets, dtype=np.int64)
+    offset = offsets
     count = len(offset)
     index = np.arange(count)
-    head = _heads(bytes_view, offset).view(head_type).reshape(count)
+    head = rows.view(head_type).reshape(count)
     incl_len = head["incl_len"].astype(np.int64)
     total_len = head["total_len"].astype(np.int64)
     flags_offset = head["flags_offset"].astype(np.int64)
@@ -357,22 +361,6 @@ def _parse(
     )
 
 
-def _heads(bytes_view: npt.NDArray[np.uint8], offset: npt.NDArray[np.int64]) -> npt.NDArray[np.uint8]:
-    """The first :data:`HEAD_BYTES` of each record, (records, HEAD_BYTES), zero-padded at the end of the file.
-
-    Rows of a sliding-window view copy in one fancy index, 10x faster than a
-    gather with a per-byte index.
-    """
-    rows = np.zeros((len(offset), HEAD_BYTES), dtype=np.uint8)
-    fits = offset <= len(bytes_view) - HEAD_BYTES
-    if len(bytes_view) >= HEAD_BYTES:
-        rows[fits] = np.lib.stride_tricks.sliding_window_view(bytes_view, HEAD_BYTES)[offset[fits]]
-    for index in np.flatnonzero(~fits).tolist():
-        tail = bytes_view[int(offset[index]) :]
-        rows[index, : len(tail)] = tail
-    return rows
-
-
 def _emit(
     window: _Window,
     view: memoryview,
@@ -442,32 +430,32 @@ def _fast_batch(
 
     def payloads(indices: npt.NDArray[np.intp]) -> list[Payload]:
         firsts, lasts = leader[indices], done[indices]
-        if (firsts == lasts).all():
-            return [
-                view[begin:end]
-                for begin, end in zip(
-                    window.piece_start[firsts].tolist(), window.piece_end[firsts].tolist(), strict=True
-                )
-            ]
-        reassembled = _reassemble_alike(window, bytes_view, firsts, lasts)
-        if reassembled is not None:
-            return reassembled
-        return [
-            _reassemble(window, view, first, last) for first, last in zip(firsts.tolist(), lasts.tolist(), strict=True)
-        ]
+        if (firsts == lasts).all():  # unfragmented: views of the file, no copy
+            begins, ends = window.piece_start[firsts].tolist(), window.piece_end[firsts].tolist()
+            return [view[begin:end] for begin, end in zip(begins, ends, strict=True)]
+        return _reassemble(window, bytes_view, firsts, lasts)
 
     return DatagramBatch(
         window.timestamp_ns[done], window.src_port[leader], window.dst_port[leader], window.length[leader], payloads
     )
 
 
-def _reassemble(window: _Window, view: memoryview, first: int, last: int) -> bytes:
-    """One datagram from its fragment run, records [first, last]."""
-    begins = window.piece_start[first : last + 1].tolist()
-    ends = window.piece_end[first : last + 1].tolist()
-    joined = b"".join([view[begin:end] for begin, end in zip(begins, ends, strict=True)])
-    wanted = int(window.length[first])
-    return joined if len(joined) == wanted else joined[:wanted]
+def _reassemble(
+    window: _Window, bytes_view: npt.NDArray[np.uint8], firsts: npt.NDArray[np.intp], lasts: npt.NDArray[np.intp]
+) -> list[Payload]:
+    """Datagrams from records [first, last] each, cut to their UDP length."""
+    alike = _reassemble_alike(window, bytes_view, firsts, lasts)
+    if alike is not None:
+        return alike
+    payloads: list[Payload] = []
+    view = bytes_view.data
+    for first, last in zip(firsts.tolist(), lasts.tolist(), strict=True):
+        begins = window.piece_start[first : last + 1].tolist()
+        ends = window.piece_end[first : last + 1].tolist()
+        joined = b"".join([view[begin:end] for begin, end in zip(begins, ends, strict=True)])
+        wanted = int(window.length[first])
+        payloads.append(joined if len(joined) == wanted else joined[:wanted])
+    return payloads
 
 
 def _reassemble_alike(
@@ -475,10 +463,10 @@ def _reassemble_alike(
 ) -> list[Payload] | None:
     """Datagrams fragmented alike (a sensor's packets at one MTU), reassembled with a few numpy copies.
 
-    Each fragment's bytes are one row of a sliding-window view, so all are
-    gathered in one fancy index and joined column block by column block,
-    instead of slicing and joining fragment by fragment. None when the
-    datagrams are not fragmented alike.
+    The n-th fragments of all the datagrams are rows of one sliding-window
+    view, copied out in one fancy index; the blocks are then joined side by
+    side, instead of slicing and joining fragment by fragment (4x slower).
+    None when the datagrams are not fragmented alike.
     """
     pieces = lasts - firsts + 1
     if not (pieces == pieces[0]).all():
@@ -486,16 +474,16 @@ def _reassemble_alike(
     records = firsts[:, None] + np.arange(int(pieces[0]))
     begins = window.piece_start[records]
     sizes = window.piece_end[records] - begins
-    width = int(sizes[0].max())
     total = int(sizes[0].sum())
-    if (
-        not (sizes == sizes[0]).all()
-        or not (window.length[firsts] == total).all()
-        or int(begins.max()) + width > len(bytes_view)
-    ):
+    if not (sizes == sizes[0]).all() or not (window.length[firsts] == total).all():
         return None
-    rows = np.lib.stride_tricks.sliding_window_view(bytes_view, width)[begins.reshape(-1)]
-    rows = rows.reshape(len(firsts), len(sizes[0]), width)
-    joined = np.concatenate([rows[:, piece, :size] for piece, size in enumerate(sizes[0].tolist())], axis=1)
+    joined = np.concatenate(
+        [
+            np.lib.stride_tricks.sliding_window_view(bytes_view, size)[begins[:, piece]]
+            for piece, size in enumerate(sizes[0].tolist())
+            if size
+        ],
+        axis=1,
+    )
     flat = joined.reshape(-1).data
     return [flat[offset : offset + total] for offset in range(0, len(firsts) * total, total)]
