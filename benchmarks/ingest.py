@@ -4,11 +4,12 @@ Builds the capture by repeating the shared OS0-32 dual-return sweep with
 advancing frame ids, then prints (not asserts):
 - sweeps/s decoding to Frames with XYZ (ours), next to ouster-sdk 1.0.1 reading
   the same file with its XYZ look-up table when /work/ouster-venv (or
-  $OUSTER_PYTHON) has it;
+  $OUSTER_PYTHON) has it; each is the best of --runs runs, as the machine's
+  speed drifts from run to run;
 - points/s writing the Parquet store;
 - peak RSS of ingesting a short and a long capture (must not grow with length).
 
-Usage: .venv/bin/python benchmarks/ingest.py [--mb 100]
+Usage: .venv/bin/python benchmarks/ingest.py [--mb 100] [--runs 3]
 """
 
 from __future__ import annotations
@@ -71,6 +72,15 @@ def build_capture(path: Path, sweeps: int, mtu: int | None) -> None:
     write_capture(path, datagrams(), mtu=mtu)
 
 
+def warm_up() -> float:
+    """Decode the shared one-sweep capture once: compiles the kernels, or loads them from numba's cache."""
+    start = time.perf_counter()
+    source = PcapSource(META.with_suffix(".pcap"), meta=META)
+    for _ in frames_from_packets(source.info, source.lidar_packets(), "warm-up", keep_partial=True):
+        pass
+    return time.perf_counter() - start
+
+
 def decode_rate(capture: Path) -> tuple[int, float, int]:
     source = PcapSource(capture, meta=META)
     start = time.perf_counter()
@@ -80,6 +90,23 @@ def decode_rate(capture: Path) -> tuple[int, float, int]:
         frames += 1
         points += frame.n_points
     return frames, time.perf_counter() - start, points
+
+
+def sdk_decode_rate(capture: Path, runs: int) -> float | str:
+    """ouster-sdk's best sweeps/s over ``runs`` runs, or why there is none."""
+    sdk = Path(os.environ.get("OUSTER_PYTHON", "/work/ouster-venv/bin/python"))
+    if not sdk.exists():
+        return "not available (set OUSTER_PYTHON)"
+    best = 0.0
+    for _ in range(runs):
+        result = subprocess.run(
+            [str(sdk), "-c", SDK_SCRIPT, str(capture), str(META)], capture_output=True, text=True, check=False
+        )
+        if result.returncode != 0:
+            return f"failed: {result.stderr.strip().splitlines()[-1]}"
+        sdk_sweeps, sdk_seconds = result.stdout.split()[-2:]
+        best = max(best, int(sdk_sweeps) / float(sdk_seconds))
+    return best
 
 
 def write_rate(capture: Path, out: Path) -> tuple[int, float]:
@@ -106,33 +133,27 @@ def peak_rss_ingest(capture: Path, out: Path) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--mb", type=float, default=100.0)
+    parser.add_argument("--runs", type=int, default=3, help="best of this many decodes, ours and the SDK's")
     args = parser.parse_args()
     sweeps = int(args.mb * 1e6 / (64 * 8490)) + 1
+    print(f"first decode (kernels compiled, or loaded from numba's cache): {warm_up():.2f} s, not counted below")
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
         for label, mtu in (("jumbo", None), ("fragmented (MTU 1500)", 1500)):
             capture = tmp / f"big-{mtu}.pcap"
             build_capture(capture, sweeps, mtu)
             size_mb = capture.stat().st_size / 1e6
-            frames, seconds, points = decode_rate(capture)
+            runs = [decode_rate(capture) for _ in range(args.runs)]
+            frames, seconds, points = min(runs, key=lambda run: run[1])
             print(f"capture {label}: {size_mb:.0f} MB, {frames} sweeps")
             rate = points / seconds / 1e6
-            print(f"  dustdata decode+XYZ: {frames / seconds:8.0f} sweeps/s  ({rate:.1f} M points/s)")
-            sdk = Path(os.environ.get("OUSTER_PYTHON", "/work/ouster-venv/bin/python"))
-            if sdk.exists():
-                result = subprocess.run(
-                    [str(sdk), "-c", SDK_SCRIPT, str(capture), str(META)],
-                    capture_output=True,
-                    text=True,
-                    check=False,
-                )
-                if result.returncode == 0:
-                    sdk_sweeps, sdk_seconds = result.stdout.split()[-2:]
-                    print(f"  ouster-sdk 1.0.1   : {int(sdk_sweeps) / float(sdk_seconds):8.0f} sweeps/s")
-                else:
-                    print(f"  ouster-sdk failed: {result.stderr.strip().splitlines()[-1]}")
+            ours = frames / seconds
+            print(f"  dustdata decode+XYZ: {ours:8.0f} sweeps/s  ({rate:.1f} M points/s)")
+            sdk_rate = sdk_decode_rate(capture, args.runs)
+            if isinstance(sdk_rate, float):
+                print(f"  ouster-sdk 1.0.1   : {sdk_rate:8.0f} sweeps/s  (dustdata at {ours / sdk_rate:.2f}x)")
             else:
-                print("  ouster-sdk: not available (set OUSTER_PYTHON)")
+                print(f"  ouster-sdk: {sdk_rate}")
             if mtu is None:
                 points_written, write_seconds = write_rate(capture, tmp / "store")
                 print(f"  store write: {points_written / write_seconds / 1e6:.1f} M points/s")

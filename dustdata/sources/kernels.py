@@ -1,15 +1,16 @@
 """Compiled loops for the two hot spots of capture decoding: walking records and building points.
 
-Everywhere else dustdata vectorizes with numpy. Here numpy costs a full pass
-over memory per output column: a sweep of a 32-beam dual-return sensor is
-65,536 returns in, 13 columns out, and the passes, not the arithmetic, bound
-the decode at 0.9x of the vendor SDK on a two-core machine. One numba loop per
-sweep reads each pixel once and writes each point once (1.6x faster, timed by
-hand). The results are bit-identical to the numpy formulation they replace:
-the same float32 operations in the same order, no fast-math. Walking a
-capture's records is a pointer chase that numpy cannot vectorize at all.
+Everywhere else dustdata vectorizes with numpy. Here numpy costs one pass over
+memory per output column: a sweep of a 32-beam dual-return sensor is 65,536
+returns in and 13 columns out, and those passes, not the arithmetic, kept the
+decode slower than the vendor SDK on a two-core machine. One loop per sweep
+reads each pixel once and writes each point once (about 1.5x faster than the
+numpy version, timed by hand), with bit-identical results: the same float32
+operations in the same order, no fast-math. Walking a capture's records is a
+pointer chase, which numpy cannot vectorize at all.
 
-Kernels are compiled on first use and cached on disk beside this module.
+The loops use numba; they compile on first use (about a second) and are
+cached on disk beside this module.
 """
 
 from __future__ import annotations

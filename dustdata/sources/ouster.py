@@ -446,42 +446,23 @@ class PixelLayout:
     name: str
     column_offset: npt.NDArray[np.intp]  # (W,) where each column's header starts
     pixel_offset: npt.NDArray[np.intp]  # (W * H,) where each pixel starts
-    # The same as a strided (W / columns per packet, columns per packet, H) array of pixels:
-    shape: tuple[int, int, int]
-    strides: tuple[int, int, int]
 
     @classmethod
     def of(cls, info: SensorInfo, name: str) -> PixelLayout:
         """The ``packets`` or ``columns`` layout of a sensor's sweeps."""
         packet_format = PacketFormat(info)
         profile = info.profile
-        width, per_packet = info.columns_per_frame, info.columns_per_packet
-        measurement = np.arange(width, dtype=np.intp)
+        measurement = np.arange(info.columns_per_frame, dtype=np.intp)
         if name == "packets":
-            packet, slot = np.divmod(measurement, per_packet)
-            block_bytes = packet_format.size
-            column_offset = packet * block_bytes + profile.packet_header_bytes() + slot * packet_format.column_bytes
+            packet, slot = np.divmod(measurement, info.columns_per_packet)
+            column_offset = (
+                packet * packet_format.size + profile.packet_header_bytes() + slot * packet_format.column_bytes
+            )
         else:
-            block_bytes = per_packet * packet_format.column_bytes
             column_offset = measurement * packet_format.column_bytes
         beam_offset = profile.column_header_bytes() + np.arange(info.pixels_per_column) * profile.pixel_bytes
         pixel_offset = (column_offset[:, None] + beam_offset[None, :]).reshape(-1)
-        return cls(
-            name=name,
-            column_offset=column_offset,
-            pixel_offset=pixel_offset.astype(np.intp),
-            shape=(width // per_packet, per_packet, info.pixels_per_column),
-            strides=(block_bytes, packet_format.column_bytes, profile.pixel_bytes),
-        )
-
-    def words(self, data: npt.NDArray[np.uint8], word: int) -> npt.NDArray[np.uint32]:
-        """The ``word``-th 32-bit word of every pixel, as a strided view of ``data`` (arrival order)."""
-        if self.shape[0] * self.shape[1] != len(self.column_offset):  # columns not a whole number of packets
-            return data.view("<u4").take((self.pixel_offset >> 2) + word).reshape(-1, 1, self.shape[2])
-        view: npt.NDArray[np.uint32] = np.ndarray(
-            self.shape, dtype="<u4", buffer=data, offset=int(self.pixel_offset[0]) + 4 * word, strides=self.strides
-        )
-        return view
+        return cls(name=name, column_offset=column_offset, pixel_offset=pixel_offset.astype(np.intp))
 
 
 def gather_field(
@@ -858,12 +839,10 @@ class _EchoFields:
 class FrameBuilder:
     """Turns staggered sweeps into Frames: drop zero ranges, XYZ, destaggered indices.
 
-    A sweep's returns are numbered ``echo * W * H + measurement id * H + beam``.
-    Per-return tables give each one its destaggered (ring, column), its
-    column's timestamp, its XYZ ray and where its bytes are, so a sweep costs
-    one range pass over the image, then one gather per output column over the
-    returns kept. Points keep that numbering's order: by echo, then as
-    measured (column by column, beams top to bottom).
+    Per-pixel tables give each return its destaggered image column, its XYZ
+    ray and where its bytes are in either sweep layout; the field specs say
+    where each field sits in the pixel words. Points are ordered by echo,
+    then as measured (column by column, beams top to bottom).
     """
 
     info: SensorInfo
@@ -874,7 +853,7 @@ class FrameBuilder:
 
     @classmethod
     def from_info(cls, info: SensorInfo) -> FrameBuilder:
-        """Precompute the per-return look-up tables of a sensor."""
+        """Precompute the per-pixel look-up tables of a sensor."""
         profile = info.profile
         echoes = [("RANGE", "REFLECTIVITY", "SIGNAL")]
         if profile.dual:
@@ -918,7 +897,7 @@ class FrameBuilder:
 
         Returns are taken in the order (echo, measurement id, beam), which is
         the order they were measured in; two compiled passes
-        (:mod:`dustdata.sources.kernels`) decode the ranges, then write the points.
+        (:mod:`dustdata.sources.kernels`) list the returns kept, then write their points.
         """
         height = self.info.pixels_per_column
         words = sweep.data.view("<u4")

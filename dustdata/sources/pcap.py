@@ -1,13 +1,15 @@
 """Read captures (classic libpcap and pcapng) of UDP sensor streams as datagrams.
 
 Lidars such as Ouster's stream UDP, and recordings of them are captures of
-those datagrams. Decoding speed is bound by per-record overhead, so the link,
-IPv4 and UDP headers are parsed with ``struct.unpack_from`` in the buffers the
-container walk (:mod:`dustdata.sources.pcap_containers`) reads, instead of
-building packet objects, and IPv4 fragments are reassembled here (captures
-made without jumbo frames split every lidar packet in six). Memory stays
-bounded by the read chunk and the number of pending reassemblies, never by
-the capture length. Writing captures lives in :mod:`dustdata.sources.pcap_write`
+those datagrams; captures made without jumbo frames split every lidar packet
+into six IPv4 fragments, reassembled here. Classic pcap files with a
+fixed-size link header are read in windows of records by
+:mod:`dustdata.sources.pcap_batch`; pcapng files, and records that path does
+not take, go record by record with the headers parsed by
+``struct.unpack_from`` in the buffers the container walk
+(:mod:`dustdata.sources.pcap_containers`) reads. Memory stays bounded by the
+window or read chunk and the number of pending reassemblies, never by the
+capture length. Writing captures lives in :mod:`dustdata.sources.pcap_write`
 and is re-exported here.
 """
 
@@ -66,8 +68,10 @@ __all__ = [
     "SUPPORTED_LINKTYPES",
     "CaptureStats",
     "Datagram",
+    "DatagramBatch",
     "ipv4_checksum",
     "iter_capture_records",
+    "iter_datagram_batches",
     "iter_datagrams",
     "write_capture",
     "write_records",

@@ -1,16 +1,17 @@
-"""Classic pcap files read a window of records at a time: the walk in Python, the headers in numpy.
+"""Classic pcap files read a window of records at a time: the walk compiled, the headers in numpy.
 
 A sensor capture is hundreds of thousands of near-identical records: UDP
 datagrams, or the IPv4 fragments of one datagram back to back. Per record,
-Python can afford little more than following the length fields, so the file is
-memory-mapped, a window of records is walked to find where each starts, and
-every link, IPv4 and UDP header of the window is then parsed and checked with
-numpy at once. Unfragmented datagrams and in-order fragment runs are
-recognised there; payloads are handed out as views of the mapping, so a lidar
-packet is copied once, when its sweep is joined. Any record that is anything
-else (a VLAN tag, IP options, fragments out of order, a malformed header) goes
-through the general record-by-record path of :mod:`dustdata.sources.pcap`, in
-capture order, with the same counts.
+Python can afford less than following the length fields, so the file is
+memory-mapped, a window of records is walked by a compiled loop
+(:func:`dustdata.sources.kernels.walk_records`), and every link, IPv4 and UDP
+header of the window is then parsed and checked with numpy at once.
+Unfragmented datagrams and in-order fragment runs are recognised there;
+unfragmented payloads are views of the mapping, so a lidar packet is copied
+once, when its sweep is joined. Any record that is anything else (a VLAN tag,
+IP options, fragments out of order, a malformed header) goes through the
+general record-by-record path of :mod:`dustdata.sources.pcap`, in capture
+order, with the same counts.
 """
 
 from __future__ import annotations
