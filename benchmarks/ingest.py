@@ -4,8 +4,8 @@ Builds the capture by repeating the shared OS0-32 dual-return sweep with
 advancing frame ids, then prints (not asserts):
 - sweeps/s decoding to Frames with XYZ (ours), next to ouster-sdk 1.0.1 reading
   the same file with its XYZ look-up table when /work/ouster-venv (or
-  $OUSTER_PYTHON) has it; each is the best of --runs runs, as the machine's
-  speed drifts from run to run;
+  $OUSTER_PYTHON) has it: each in a fresh interpreter, the two alternated,
+  best of --runs runs each, as the machine's speed drifts from run to run;
 - points/s writing the Parquet store;
 - peak RSS of ingesting a short and a long capture (must not grow with length).
 
@@ -72,6 +72,25 @@ def build_capture(path: Path, sweeps: int, mtu: int | None) -> None:
     write_capture(path, datagrams(), mtu=mtu)
 
 
+OURS_SCRIPT = r"""
+import sys, time
+from pathlib import Path
+from dustdata.sources.ouster import frames_from_packets
+from dustdata.sources.ouster_pcap import PcapSource
+meta = Path(sys.argv[2])
+warm = PcapSource(meta.with_suffix(".pcap"), meta=meta)  # kernels loaded before the clock starts
+for _ in frames_from_packets(warm.info, warm.lidar_packets(), "warm-up", keep_partial=True):
+    pass
+source = PcapSource(Path(sys.argv[1]), meta=meta)
+start = time.perf_counter()
+sweeps = points = 0
+for frame in frames_from_packets(source.info, source.lidar_packets(), "bench", keep_partial=True):
+    sweeps += 1
+    points += frame.n_points
+print(sweeps, points, time.perf_counter() - start)
+"""
+
+
 def warm_up() -> float:
     """Decode the shared one-sweep capture once: compiles the kernels, or loads them from numba's cache."""
     start = time.perf_counter()
@@ -82,31 +101,26 @@ def warm_up() -> float:
 
 
 def decode_rate(capture: Path) -> tuple[int, float, int]:
-    source = PcapSource(capture, meta=META)
-    start = time.perf_counter()
-    frames = 0
-    points = 0
-    for frame in frames_from_packets(source.info, source.lidar_packets(), "bench", keep_partial=True):
-        frames += 1
-        points += frame.n_points
-    return frames, time.perf_counter() - start, points
+    """(sweeps, seconds, points) of one decode in a fresh interpreter, as the SDK's is timed."""
+    result = subprocess.run(
+        [sys.executable, "-c", OURS_SCRIPT, str(capture), str(META)], capture_output=True, text=True, check=True
+    )
+    sweeps, points, seconds = result.stdout.split()[-3:]
+    return int(sweeps), float(seconds), int(points)
 
 
-def sdk_decode_rate(capture: Path, runs: int) -> float | str:
-    """ouster-sdk's best sweeps/s over ``runs`` runs, or why there is none."""
+def sdk_decode_rate(capture: Path) -> float | str:
+    """ouster-sdk's sweeps/s, or why there is none."""
     sdk = Path(os.environ.get("OUSTER_PYTHON", "/work/ouster-venv/bin/python"))
     if not sdk.exists():
         return "not available (set OUSTER_PYTHON)"
-    best = 0.0
-    for _ in range(runs):
-        result = subprocess.run(
-            [str(sdk), "-c", SDK_SCRIPT, str(capture), str(META)], capture_output=True, text=True, check=False
-        )
-        if result.returncode != 0:
-            return f"failed: {result.stderr.strip().splitlines()[-1]}"
-        sdk_sweeps, sdk_seconds = result.stdout.split()[-2:]
-        best = max(best, int(sdk_sweeps) / float(sdk_seconds))
-    return best
+    result = subprocess.run(
+        [str(sdk), "-c", SDK_SCRIPT, str(capture), str(META)], capture_output=True, text=True, check=False
+    )
+    if result.returncode != 0:
+        return f"failed: {result.stderr.strip().splitlines()[-1]}"
+    sdk_sweeps, sdk_seconds = result.stdout.split()[-2:]
+    return int(sdk_sweeps) / float(sdk_seconds)
 
 
 def write_rate(capture: Path, out: Path) -> tuple[int, float]:
@@ -143,20 +157,26 @@ def main() -> None:
             capture = tmp / f"big-{mtu}.pcap"
             build_capture(capture, sweeps, mtu)
             size_mb = capture.stat().st_size / 1e6
-            runs = [decode_rate(capture) for _ in range(args.runs)]
+            os.sync()  # the capture's write-back would slow whichever decode comes first
+            runs, sdk_runs = [], []
+            for _ in range(args.runs):  # alternated, so that drifts in the machine's speed hit both
+                runs.append(decode_rate(capture))
+                sdk_runs.append(sdk_decode_rate(capture))
             frames, seconds, points = min(runs, key=lambda run: run[1])
             print(f"capture {label}: {size_mb:.0f} MB, {frames} sweeps")
             rate = points / seconds / 1e6
             ours = frames / seconds
             print(f"  dustdata decode+XYZ: {ours:8.0f} sweeps/s  ({rate:.1f} M points/s)")
-            sdk_rate = sdk_decode_rate(capture, args.runs)
-            if isinstance(sdk_rate, float):
+            sdk_rates = [value for value in sdk_runs if isinstance(value, float)]
+            if sdk_rates:
+                sdk_rate = max(sdk_rates)
                 print(f"  ouster-sdk 1.0.1   : {sdk_rate:8.0f} sweeps/s  (dustdata at {ours / sdk_rate:.2f}x)")
             else:
-                print(f"  ouster-sdk: {sdk_rate}")
+                print(f"  ouster-sdk: {sdk_runs[0]}")
             if mtu is None:
-                points_written, write_seconds = write_rate(capture, tmp / "store")
-                print(f"  store write: {points_written / write_seconds / 1e6:.1f} M points/s")
+                writes = [write_rate(capture, tmp / f"store-{run}") for run in range(args.runs)]
+                points_written, write_seconds = min(writes, key=lambda write: write[1])
+                print(f"  store write: {points_written / write_seconds / 1e6:.1f} M points/s (best of {args.runs})")
             capture.unlink()
         short, long = tmp / "short.pcap", tmp / "long.pcap"
         build_capture(short, 50, 1500)
