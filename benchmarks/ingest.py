@@ -75,16 +75,15 @@ def build_capture(path: Path, sweeps: int, mtu: int | None) -> None:
 OURS_SCRIPT = r"""
 import sys, time
 from pathlib import Path
-from dustdata.sources.ouster import frames_from_packets
 from dustdata.sources.ouster_pcap import PcapSource
 meta = Path(sys.argv[2])
 warm = PcapSource(meta.with_suffix(".pcap"), meta=meta)  # kernels loaded before the clock starts
-for _ in frames_from_packets(warm.info, warm.lidar_packets(), "warm-up", keep_partial=True):
+for _ in warm.frames("warm-up", keep_partial=True):
     pass
 source = PcapSource(Path(sys.argv[1]), meta=meta)
 start = time.perf_counter()
 sweeps = points = 0
-for frame in frames_from_packets(source.info, source.lidar_packets(), "bench", keep_partial=True):
+for frame in source.frames("bench", keep_partial=True):
     sweeps += 1
     points += frame.n_points
 print(sweeps, points, time.perf_counter() - start)
@@ -95,7 +94,7 @@ def warm_up() -> float:
     """Decode the shared one-sweep capture once: compiles the kernels, or loads them from numba's cache."""
     start = time.perf_counter()
     source = PcapSource(META.with_suffix(".pcap"), meta=META)
-    for _ in frames_from_packets(source.info, source.lidar_packets(), "warm-up", keep_partial=True):
+    for _ in source.frames("warm-up", keep_partial=True):
         pass
     return time.perf_counter() - start
 

@@ -146,6 +146,7 @@ def _spec(spec: npt.NDArray[np.int64], echo: int, row: int) -> tuple[int, np.uin
 def walk_records(
     data: npt.NDArray[np.uint8],
     start: int,
+    max_bytes: int,
     limit: int,
     little_endian: bool,
     offsets: npt.NDArray[np.int64],
@@ -155,8 +156,9 @@ def walk_records(
 
     Fills ``offsets`` with where each record starts and ``heads`` with its
     first ``heads.shape[1]`` bytes (zeros past the end of the file), while
-    they are in the cache. Stops when ``offsets`` is full or fewer than 16
-    bytes are left; the last record may run past the end (truncated) or
+    they are in the cache. Stops when ``offsets`` is full, ``max_bytes`` are
+    behind or fewer than 16 bytes are left; the last record may run past the
+    end (truncated) or
     claim more than ``limit`` bytes (corrupt): the caller checks, with the
     lengths the offsets imply.
     """
@@ -164,7 +166,7 @@ def walk_records(
     head_bytes = heads.shape[1]
     position = start
     count = 0
-    while count < offsets.shape[0] and position + 16 <= size:
+    while count < offsets.shape[0] and position + 16 <= size and position - start < max_bytes:
         at = position + 8
         if little_endian:
             length = (np.int64(data[at]) | (np.int64(data[at + 1]) << 8) | (np.int64(data[at + 2]) << 16)) | (

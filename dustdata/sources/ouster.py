@@ -594,12 +594,19 @@ class PacketGrouper:
         if len(packet) != self._size:
             self.stats.wrong_size += 1
             return
-        self.stats.packets += 1
-        sequence = self._unwrap(int.from_bytes(packet[self._frame_id_bytes], "little"))
+        yield from self.push_run(packet, 1)
+
+    def push_run(self, run: Packet, count: int) -> Iterator[tuple[int, list[Packet]]]:
+        """Add ``count`` packets of one sweep, back to back in ``run``; as :meth:`push` for each.
+
+        A sweep's packet list then holds such runs; the assembler joins them.
+        """
+        self.stats.packets += count
+        sequence = self._unwrap(int.from_bytes(run[self._frame_id_bytes], "little"))
         if self._closed_below is not None and sequence < self._closed_below:
-            self.stats.late += 1
+            self.stats.late += count
             return
-        self._open.setdefault(sequence, []).append(packet)
+        self._open.setdefault(sequence, []).append(run)
         if self._newest is None or sequence > self._newest:
             self._newest = sequence
             # Keep the previous sweep open for stragglers; close anything older.
@@ -638,6 +645,12 @@ class PacketGrouper:
             newest = self._newest
             current = self._open.get(newest) if newest is not None else None
             current_id = newest % self._modulus if newest is not None else -1
+        yield from self.finish()
+
+    def groups_of_runs(self, runs: Iterable[tuple[Packet, int]]) -> Iterator[tuple[int, list[Packet]]]:
+        """All sweeps' packet groups of a stream of runs: (packets of one sweep back to back, how many)."""
+        for run, count in runs:
+            yield from self.push_run(run, count)
         yield from self.finish()
 
 
@@ -686,7 +699,9 @@ class SweepAssembler:
     def _assemble(self, frame_id: int, packets: list[Packet]) -> RawSweep:
         info = self.info
         width = info.columns_per_frame
-        data, count = np.frombuffer(b"".join(packets), dtype=np.uint8), len(packets)
+        # One run of packets (all of a sweep, copied together by the reader) needs no join.
+        data = np.frombuffer(packets[0] if len(packets) == 1 else b"".join(packets), dtype=np.uint8)
+        count = len(data) // self.format.size
         arrival = self._arrival_offsets(count)
         measurement = data.view("<u2").take((arrival + 8) >> 1).astype(np.intp)
         if len(measurement) and int(measurement.max()) >= width:
@@ -975,6 +990,18 @@ def frames_from_packets(
     """Decode a stream of lidar packets into Frames, sweep by sweep."""
     stats = stats if stats is not None else SweepStats()
     groups = PacketGrouper(info, stats).groups(packets)
+    return frames_from_groups(info, groups, recording, keep_partial=keep_partial, stats=stats)
+
+
+def frames_from_groups(
+    info: SensorInfo,
+    groups: Iterable[tuple[int, list[Packet]]],
+    recording: str,
+    *,
+    keep_partial: bool = False,
+    stats: SweepStats | None = None,
+) -> Iterator[Frame]:
+    """Decode sweeps' packet groups (from :class:`PacketGrouper`) into Frames."""
     builder = FrameBuilder.from_info(info)
     sweeps = SweepAssembler(info, keep_partial=keep_partial, stats=stats).sweeps(groups)
     for index, sweep in enumerate(sweeps):

@@ -7,6 +7,7 @@ are taken. Everything else (IMU packets, foreign traffic) is ignored.
 
 from __future__ import annotations
 
+import itertools
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,9 +18,10 @@ import numpy as np
 from dustdata.errors import MetadataError
 from dustdata.sources.ouster import (
     PacketFormat,
+    PacketGrouper,
     SensorInfo,
     SweepStats,
-    frames_from_packets,
+    frames_from_groups,
     parse_metadata,
     sweeps_from_packets,
 )
@@ -77,14 +79,28 @@ class PcapSource:
     def lidar_packets(self) -> Iterator[Payload]:
         """Payload of every lidar packet, in capture order; the first is checked against the metadata.
 
+        Capture timestamps are not kept: sweeps carry the sensor's own per-column times.
+        """
+        size = self.format.size
+        for run, count in self.lidar_runs():
+            if count == 1:
+                yield run
+            else:
+                yield from (run[index * size : (index + 1) * size] for index in range(count))
+
+    def lidar_runs(self) -> Iterator[tuple[Payload, int]]:
+        """Lidar packets as runs: (packets back to back, how many), all of a run from one sweep.
+
         Packets are selected a batch of datagrams at a time, by port (or by
-        size when the metadata names no port). Capture timestamps are not
-        kept: sweeps carry the sensor's own per-column times.
+        size when the metadata names no port), and copied out of the capture
+        together; a run is the packets of a batch that share a frame id, so a
+        sweep is one or two runs and needs no further join.
         """
         self.capture_stats = CaptureStats()
         self.counts = PacketCounts()
         port = self.info.udp_port_lidar
         size = self.format.size
+        frame_id_bytes = self.format.frame_id_bytes
         counts = self.counts
         for batch in iter_datagram_batches(self.path, self.capture_stats):
             right_size = batch.length == size
@@ -102,11 +118,24 @@ class PcapSource:
             indices = np.flatnonzero(lidar)
             if not len(indices):
                 continue
-            payloads = batch.payloads(indices)
+            block = batch.block(indices)
+            if block is None:
+                payloads = batch.payloads(indices)
+                if not counts.lidar:
+                    self._check_identity(payloads[0])
+                counts.lidar += len(payloads)
+                yield from ((payload, 1) for payload in payloads)
+                continue
             if not counts.lidar:
-                self._check_identity(payloads[0])
-            counts.lidar += len(payloads)
-            yield from payloads
+                self._check_identity(block[0].data)
+            counts.lidar += len(block)
+            frame_ids = block[:, frame_id_bytes].astype(np.uint32)
+            frame_ids <<= (8 * np.arange(frame_ids.shape[1], dtype=np.uint32))[None, :]
+            sweep_of = frame_ids.sum(axis=1, dtype=np.uint64)
+            cuts = [0, *(np.flatnonzero(sweep_of[1:] != sweep_of[:-1]) + 1).tolist(), len(block)]
+            flat = block.reshape(-1).data
+            for start, stop in itertools.pairwise(cuts):
+                yield flat[start * size : stop * size], stop - start
         self._check_counts()
 
     def _check_counts(self) -> None:
@@ -144,9 +173,8 @@ class PcapSource:
     def frames(self, recording: str, *, keep_partial: bool = False) -> Iterator[Frame]:
         """The capture's sweeps as Frames (partial first/last sweeps dropped unless asked)."""
         self.sweep_stats = SweepStats()
-        yield from frames_from_packets(
-            self.info, self.lidar_packets(), recording, keep_partial=keep_partial, stats=self.sweep_stats
-        )
+        groups = PacketGrouper(self.info, self.sweep_stats).groups_of_runs(self.lidar_runs())
+        yield from frames_from_groups(self.info, groups, recording, keep_partial=keep_partial, stats=self.sweep_stats)
 
     def describe(self) -> str:
         """What ``dustdata info`` prints: sensor, profile, mode, sweeps, duration, packets."""

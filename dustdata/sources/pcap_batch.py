@@ -53,8 +53,11 @@ if TYPE_CHECKING:
 #: A payload as handed out: a view of the mapped file, or the bytes of a reassembled datagram.
 Payload = bytes | memoryview
 
-#: Records walked and parsed together.
+#: Records walked and parsed together, at most.
 WINDOW_RECORDS = 2048
+#: Bytes of capture a window covers, at most: what a batch's payloads are copied into then stays small
+#: enough for the allocator to reuse (a window of jumbo packets would otherwise be a 17 MB copy).
+WINDOW_BYTES = 4 << 20
 #: Mapped pages behind the read position are given back every this many bytes, so memory stays flat.
 RELEASE_BYTES = 16 << 20
 #: Bytes of each record parsed with numpy: record header, link header, IPv4 and UDP headers.
@@ -78,7 +81,7 @@ class DatagramBatch:
     stay valid as long as they are referenced.
     """
 
-    __slots__ = ("_payloads", "dst_port", "length", "src_port", "timestamp_ns")
+    __slots__ = ("_block", "_payloads", "dst_port", "length", "src_port", "timestamp_ns")
 
     def __init__(
         self,
@@ -87,13 +90,15 @@ class DatagramBatch:
         dst_port: npt.NDArray[np.int64],
         length: npt.NDArray[np.int64],
         payloads: Callable[[npt.NDArray[np.intp]], list[Payload]],
+        block: Callable[[npt.NDArray[np.intp]], npt.NDArray[np.uint8] | None] | None = None,
     ) -> None:
-        """Columns of ``len(timestamp_ns)`` datagrams; ``payloads`` materializes chosen ones."""
+        """Columns of ``len(timestamp_ns)`` datagrams; ``payloads`` (and ``block``) materialize chosen ones."""
         self.timestamp_ns = timestamp_ns
         self.src_port = src_port
         self.dst_port = dst_port
         self.length = length
         self._payloads = payloads
+        self._block = block
 
     def __len__(self) -> int:
         """Number of datagrams."""
@@ -102,6 +107,16 @@ class DatagramBatch:
     def payloads(self, indices: npt.NDArray[np.intp]) -> list[Payload]:
         """The payloads of the datagrams at ``indices``, in that order."""
         return self._payloads(indices) if len(indices) else []
+
+    def block(self, indices: npt.NDArray[np.intp]) -> npt.NDArray[np.uint8] | None:
+        """The payloads at ``indices`` as the rows of one array, copied once; None when not all alike.
+
+        Alike means one length, and, when fragmented, split alike (a sensor's
+        packets at one MTU): what a sweep of lidar packets is.
+        """
+        if self._block is None or not len(indices):
+            return None
+        return self._block(indices)
 
     @classmethod
     def of(cls, rows: list[tuple[int, int, int, Payload]]) -> DatagramBatch:
@@ -178,7 +193,9 @@ def mapped_batches(
     try:
         while True:
             # The walk only follows lengths (compiled); they are checked below, all at once.
-            walked, walk = kernels.walk_records(bytes_view, pos, capture.record_limit, little_endian, scratch, heads)
+            walked, walk = kernels.walk_records(
+                bytes_view, pos, WINDOW_BYTES, capture.record_limit, little_endian, scratch, heads
+            )
             offsets = scratch[:walked].copy()
             error, whole = _check_lengths(capture, offsets, walk, size)
             if whole < len(offsets):
@@ -186,7 +203,7 @@ def mapped_batches(
                 offsets = offsets[:whole]
             if len(offsets):
                 window = _parse(heads[: len(offsets)], offsets, head_type, capture)
-                if len(offsets) == len(scratch) and window.open_end and window.leader[-1] > 0:
+                if walk < size and window.open_end and window.leader[-1] > 0:
                     # The window ends inside a fragment train: leave it to the next window, whole.
                     walk = int(offsets[window.leader[-1]])
                     window = window.head(int(window.leader[-1]))
@@ -436,8 +453,24 @@ def _fast_batch(
             return [view[begin:end] for begin, end in zip(begins, ends, strict=True)]
         return _reassemble(window, bytes_view, firsts, lasts)
 
+    def block(indices: npt.NDArray[np.intp]) -> npt.NDArray[np.uint8] | None:
+        firsts, lasts = leader[indices], done[indices]
+        if not (firsts == lasts).all():
+            return _join_alike(window, bytes_view, firsts, lasts)
+        begins, ends = window.piece_start[firsts], window.piece_end[firsts]
+        size = int(ends[0] - begins[0])
+        if not (ends - begins == size).all() or not size:
+            return None
+        rows: npt.NDArray[np.uint8] = np.lib.stride_tricks.sliding_window_view(bytes_view, size)[begins]
+        return rows
+
     return DatagramBatch(
-        window.timestamp_ns[done], window.src_port[leader], window.dst_port[leader], window.length[leader], payloads
+        window.timestamp_ns[done],
+        window.src_port[leader],
+        window.dst_port[leader],
+        window.length[leader],
+        payloads,
+        block,
     )
 
 
@@ -462,7 +495,19 @@ def _reassemble(
 def _reassemble_alike(
     window: _Window, bytes_view: npt.NDArray[np.uint8], firsts: npt.NDArray[np.intp], lasts: npt.NDArray[np.intp]
 ) -> list[Payload] | None:
-    """Datagrams fragmented alike (a sensor's packets at one MTU), reassembled with a few numpy copies.
+    """Datagrams fragmented alike, as views of the rows of :func:`_join_alike`; None when they are not."""
+    joined = _join_alike(window, bytes_view, firsts, lasts)
+    if joined is None:
+        return None
+    total = joined.shape[1]
+    flat = joined.reshape(-1).data
+    return [flat[offset : offset + total] for offset in range(0, len(firsts) * total, total)]
+
+
+def _join_alike(
+    window: _Window, bytes_view: npt.NDArray[np.uint8], firsts: npt.NDArray[np.intp], lasts: npt.NDArray[np.intp]
+) -> npt.NDArray[np.uint8] | None:
+    """Datagrams fragmented alike (a sensor's packets at one MTU), reassembled as the rows of one array.
 
     The n-th fragments of all the datagrams are rows of one sliding-window
     view, copied out in one fancy index; the blocks are then joined side by
@@ -478,7 +523,7 @@ def _reassemble_alike(
     total = int(sizes[0].sum())
     if not (sizes == sizes[0]).all() or not (window.length[firsts] == total).all():
         return None
-    joined = np.concatenate(
+    joined: npt.NDArray[np.uint8] = np.concatenate(
         [
             np.lib.stride_tricks.sliding_window_view(bytes_view, size)[begins[:, piece]]
             for piece, size in enumerate(sizes[0].tolist())
@@ -486,5 +531,4 @@ def _reassemble_alike(
         ],
         axis=1,
     )
-    flat = joined.reshape(-1).data
-    return [flat[offset : offset + total] for offset in range(0, len(firsts) * total, total)]
+    return joined
