@@ -9,7 +9,7 @@ numpy version, timed by hand), with bit-identical results: the same float32
 operations in the same order, no fast-math. Walking a capture's records is a
 pointer chase, which numpy cannot vectorize at all.
 
-The loops use numba; they compile on first use (about a second) and are
+The loops use numba; they compile on first use (about 3 s) and are
 cached on disk beside this module.
 """
 
