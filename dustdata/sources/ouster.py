@@ -310,6 +310,27 @@ def _build(
 # --------------------------------------------------------------------------- packets
 
 
+#: Column header fields: (byte offset in the column, negative from its end; bytes), per header kind.
+COLUMN_HEADER_FIELDS: dict[str, dict[str, tuple[int, int]]] = {
+    "legacy": {
+        "TIMESTAMP": (0, 8),
+        "MEASUREMENT_ID": (8, 2),
+        "FRAME_ID": (10, 2),
+        "ENCODER_COUNT": (12, 4),
+        "STATUS": (-4, 4),
+    },
+    "standard": {"TIMESTAMP": (0, 8), "MEASUREMENT_ID": (8, 2), "STATUS": (10, 2)},
+}
+#: Decoded dtype of each column header field.
+COLUMN_HEADER_DTYPES: dict[str, np.dtype[Any]] = {
+    "TIMESTAMP": np.dtype(np.uint64),
+    "ENCODER_COUNT": np.dtype(np.uint32),
+    "MEASUREMENT_ID": np.dtype(np.uint16),
+    "STATUS": np.dtype(np.uint32),
+    "FRAME_ID": np.dtype(np.uint32),
+}
+
+
 @dataclass(frozen=True)
 class PacketFormat:
     """Byte layout of one sensor's lidar packets; decodes batches of them with numpy."""
@@ -355,78 +376,61 @@ class PacketFormat:
         fields = PACKET_HEADER_FIELDS[self.info.header_type]  # type: ignore[index]
         return {name: header_field(packet, offset, width) for name, (offset, width) in fields.items()}
 
-    def _columns(self, packets: npt.NDArray[np.uint8]) -> npt.NDArray[np.uint8]:
-        start = self.profile.packet_header_bytes()
-        stop = start + self.info.columns_per_packet * self.column_bytes
-        return packets[:, start:stop].reshape(len(packets), self.info.columns_per_packet, self.column_bytes)
+    def column_offsets(self, packets: int) -> npt.NDArray[np.intp]:
+        """Where the columns of ``packets`` packets start in their bytes joined back to back."""
+        packet, slot = np.divmod(
+            np.arange(packets * self.info.columns_per_packet, dtype=np.intp), self.info.columns_per_packet
+        )
+        offsets: npt.NDArray[np.intp] = (
+            packet * self.size + self.profile.packet_header_bytes() + slot * self.column_bytes
+        )
+        return offsets
+
+    def column_header(
+        self, data: npt.NDArray[np.uint8], column_offset: npt.NDArray[np.intp], name: str
+    ) -> npt.NDArray[Any]:
+        """One column header field of the columns starting at ``column_offset`` in ``data`` (whole 32-bit words).
+
+        Non-legacy columns carry no frame id or encoder count: zeros, as the vendor reports.
+        """
+        dtype = COLUMN_HEADER_DTYPES[name]
+        place = COLUMN_HEADER_FIELDS["legacy" if self.profile.header == "legacy" else "standard"].get(name)
+        if place is None:
+            return np.zeros(len(column_offset), dtype=dtype)
+        at, width = place
+        start = column_offset + (at if at >= 0 else self.column_bytes + at)
+        if width == 2:
+            values = data.view("<u2").take(start >> 1)
+        else:  # 4 or 8 bytes at a 4-byte boundary: whole words
+            words = data.view("<u4")
+            values = words.take(start >> 2).astype(dtype)
+            if width == 8:
+                values |= words.take((start >> 2) + 1).astype(dtype) << dtype.type(32)
+        return values.astype(dtype, copy=False)
 
     def column_headers(self, packets: npt.NDArray[np.uint8]) -> dict[str, npt.NDArray[Any]]:
-        """Per-column header fields, each shaped (packets, columns_per_packet)."""
-        columns = self._columns(packets)
-        timestamp = np.ascontiguousarray(columns[:, :, 0:8]).view("<u8")[..., 0]
-        measurement_id = np.ascontiguousarray(columns[:, :, 8:10]).view("<u2")[..., 0]
-        if self.profile.header == "legacy":
-            frame_id = np.ascontiguousarray(columns[:, :, 10:12]).view("<u2")[..., 0].astype(np.uint32)
-            encoder = np.ascontiguousarray(columns[:, :, 12:16]).view("<u4")[..., 0]
-            status = np.ascontiguousarray(columns[:, :, -4:]).view("<u4")[..., 0]
-        else:
-            # Non-legacy columns carry no frame id (it is in the packet header): zero, as the vendor reports.
-            frame_id = np.zeros(measurement_id.shape, dtype=np.uint32)
-            encoder = np.zeros(measurement_id.shape, dtype=np.uint32)
-            status = np.ascontiguousarray(columns[:, :, 10:12]).view("<u2")[..., 0].astype(np.uint32)
+        """Per-column header fields of a (packets, size) array, each shaped (packets, columns_per_packet)."""
+        data = np.ascontiguousarray(packets).reshape(-1)
+        offsets = self.column_offsets(len(packets))
         return {
-            "TIMESTAMP": timestamp,
-            "ENCODER_COUNT": encoder,
-            "MEASUREMENT_ID": measurement_id,
-            "STATUS": status,
-            "FRAME_ID": frame_id,
+            name: self.column_header(data, offsets, name).reshape(len(packets), -1) for name in COLUMN_HEADER_DTYPES
         }
 
     def pixel_fields(
         self, packets: npt.NDArray[np.uint8], names: Iterable[str] | None = None
     ) -> dict[str, npt.NDArray[Any]]:
-        """Pixel fields, each shaped (packets, columns_per_packet, pixels_per_column).
-
-        Each field is read through a strided view straight out of the packet
-        bytes: byte-aligned 8/16-bit fields in one pass, others as 32-bit
-        words shifted and masked (every field of every profile lies inside
-        one little-endian 32-bit word).
-        """
+        """Pixel fields of a (packets, size) array, each shaped (packets, columns_per_packet, pixels_per_column)."""
         profile = self.profile
-        info = self.info
-        packets = np.ascontiguousarray(packets)
-        base = profile.packet_header_bytes() + profile.column_header_bytes()
-        shape = (len(packets), info.columns_per_packet, info.pixels_per_column)
-        strides = (self.size, self.column_bytes, profile.pixel_bytes)
-        wanted = profile.field_names if names is None else tuple(names)
+        data = np.ascontiguousarray(packets).reshape(-1)
+        beam_offset = profile.column_header_bytes() + np.arange(self.info.pixels_per_column) * profile.pixel_bytes
+        pixel_offset = (self.column_offsets(len(packets))[:, None] + beam_offset).reshape(-1)
+        shape = (len(packets), self.info.columns_per_packet, self.info.pixels_per_column)
         decoded: dict[str, npt.NDArray[Any]] = {}
-        for name in wanted:
+        for name in profile.field_names if names is None else tuple(names):
             pixel_field = profile.field(name)
-            if pixel_field is None:
-                continue
-            aligned = pixel_field.offset % 8 == 0 and pixel_field.width in (8, 16) and not pixel_field.shift
-            word_bytes = pixel_field.width // 8 if aligned else 4
-            start = base + (pixel_field.offset // 8 if aligned else 4 * (pixel_field.offset // 32))
-            view: npt.NDArray[Any] = np.ndarray(
-                shape, dtype=f"<u{word_bytes}", buffer=packets.data, offset=start, strides=strides
-            )
-            if aligned:
-                decoded[name] = view.astype(pixel_field.dtype)
-            else:
-                decoded[name] = _extract(view, pixel_field)
+            if pixel_field is not None:
+                decoded[name] = gather_field(data, pixel_offset, pixel_field).reshape(shape)
         return decoded
-
-
-def _extract(word: npt.NDArray[np.uint32], pixel_field: PixelField) -> npt.NDArray[Any]:
-    """One bit field out of little-endian 32-bit pixel words."""
-    bit = pixel_field.offset % 32
-    if bit:
-        word = word >> np.uint32(bit)
-    if bit + pixel_field.width < 32:
-        word = word & np.uint32(pixel_field.mask)
-    if pixel_field.shift:
-        word = word << np.uint32(pixel_field.shift)
-    return np.ascontiguousarray(word, dtype=pixel_field.dtype)
 
 
 # --------------------------------------------------------------------------- sweeps
@@ -452,14 +456,11 @@ class PixelLayout:
         """The ``packets`` or ``columns`` layout of a sensor's sweeps."""
         packet_format = PacketFormat(info)
         profile = info.profile
-        measurement = np.arange(info.columns_per_frame, dtype=np.intp)
+        width = info.columns_per_frame
         if name == "packets":
-            packet, slot = np.divmod(measurement, info.columns_per_packet)
-            column_offset = (
-                packet * packet_format.size + profile.packet_header_bytes() + slot * packet_format.column_bytes
-            )
+            column_offset = packet_format.column_offsets(-(-width // info.columns_per_packet))[:width]
         else:
-            column_offset = measurement * packet_format.column_bytes
+            column_offset = np.arange(width, dtype=np.intp) * packet_format.column_bytes
         beam_offset = profile.column_header_bytes() + np.arange(info.pixels_per_column) * profile.pixel_bytes
         pixel_offset = (column_offset[:, None] + beam_offset[None, :]).reshape(-1)
         return cls(name=name, column_offset=column_offset, pixel_offset=pixel_offset.astype(np.intp))
@@ -702,21 +703,15 @@ class SweepAssembler:
         # One run of packets (all of a sweep, copied together by the reader) needs no join.
         data = np.frombuffer(packets[0] if len(packets) == 1 else b"".join(packets), dtype=np.uint8)
         count = len(data) // self.format.size
-        arrival = self._arrival_offsets(count)
-        measurement = data.view("<u2").take((arrival + 8) >> 1).astype(np.intp)
+        arrival = self.format.column_offsets(count)
+        measurement = self.format.column_header(data, arrival, "MEASUREMENT_ID").astype(np.intp)
         if len(measurement) and int(measurement.max()) >= width:
             raise PacketError(
                 f"{info.origin}: measurement id {int(measurement.max())} >= columns_per_frame {width}: "
                 "metadata of another sensor or mode"
             )
-        words = data.view("<u4")
-        timestamp = words.take(arrival >> 2).astype(np.uint64) | (
-            words.take((arrival >> 2) + 1).astype(np.uint64) << np.uint64(32)
-        )
-        if info.profile.header == "legacy":
-            status = words.take((arrival + self.format.column_bytes - 4) >> 2)
-        else:
-            status = data.view("<u2").take((arrival + 10) >> 1).astype(np.uint32)
+        timestamp = self.format.column_header(data, arrival, "TIMESTAMP")
+        status = self.format.column_header(data, arrival, "STATUS")
         if len(measurement) == width and np.array_equal(measurement, self._in_order):
             # The common case: every column once, in order. Decoded in place.
             layout, duplicates = self._packets_layout, 0
@@ -758,18 +753,6 @@ class SweepAssembler:
             duplicates=duplicates,
             complete=bool(received[info.window_columns].all()),
         )
-
-    def _arrival_offsets(self, packets: int) -> npt.NDArray[np.intp]:
-        """Where the columns of ``packets`` packets start in their joined bytes."""
-        in_order = self._packets_layout.column_offset
-        columns = packets * self.info.columns_per_packet
-        if columns <= len(in_order):
-            return in_order[:columns]
-        packet, slot = np.divmod(np.arange(columns, dtype=np.intp), self.info.columns_per_packet)
-        offsets: npt.NDArray[np.intp] = (
-            packet * self.format.size + self.info.profile.packet_header_bytes() + slot * self.format.column_bytes
-        )
-        return offsets
 
 
 # --------------------------------------------------------------------------- geometry

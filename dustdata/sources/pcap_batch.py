@@ -283,7 +283,7 @@ def _head_dtype(capture: PcapFile) -> np.dtype[np.void]:
 
 def _parse(
     rows: npt.NDArray[np.uint8],
-    offsets: npt.NDArray[np.int64],
+    offset: npt.NDArray[np.int64],
     head_type: np.dtype[np.void],
     capture: PcapFile,
 ) -> _Window:
@@ -297,7 +297,6 @@ def _parse(
     the UDP length fitting what it carries.
     """
     ethertype_at, ip_at = LINK_LAYOUTS[capture.linktype]
-    offset = offsets
     count = len(offset)
     index = np.arange(count)
     head = rows.view(head_type).reshape(count)
@@ -451,7 +450,7 @@ def _fast_batch(
         if (firsts == lasts).all():  # unfragmented: views of the file, no copy
             begins, ends = window.piece_start[firsts].tolist(), window.piece_end[firsts].tolist()
             return [view[begin:end] for begin, end in zip(begins, ends, strict=True)]
-        return _reassemble(window, bytes_view, firsts, lasts)
+        return _reassemble(window, view, bytes_view, firsts, lasts)
 
     def block(indices: npt.NDArray[np.intp]) -> npt.NDArray[np.uint8] | None:
         firsts, lasts = leader[indices], done[indices]
@@ -475,14 +474,17 @@ def _fast_batch(
 
 
 def _reassemble(
-    window: _Window, bytes_view: npt.NDArray[np.uint8], firsts: npt.NDArray[np.intp], lasts: npt.NDArray[np.intp]
+    window: _Window,
+    view: memoryview,
+    bytes_view: npt.NDArray[np.uint8],
+    firsts: npt.NDArray[np.intp],
+    lasts: npt.NDArray[np.intp],
 ) -> list[Payload]:
     """Datagrams from records [first, last] each, cut to their UDP length."""
     alike = _reassemble_alike(window, bytes_view, firsts, lasts)
     if alike is not None:
         return alike
     payloads: list[Payload] = []
-    view = bytes_view.data
     for first, last in zip(firsts.tolist(), lasts.tolist(), strict=True):
         begins = window.piece_start[first : last + 1].tolist()
         ends = window.piece_end[first : last + 1].tolist()
