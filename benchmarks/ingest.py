@@ -29,10 +29,11 @@ if TYPE_CHECKING:
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 
-from dustdata.sources.ouster import frames_from_packets  # noqa: E402
+from dustdata.dataset.store import RecordingWriter, new_store, write_frames  # noqa: E402
+from dustdata.formats.pcap.records import Datagram  # noqa: E402
+from dustdata.formats.pcap.write import write_capture  # noqa: E402
+from dustdata.sources.ouster_frames import frames_from_packets  # noqa: E402
 from dustdata.sources.ouster_pcap import PcapSource  # noqa: E402
-from dustdata.sources.pcap import Datagram, write_capture  # noqa: E402
-from dustdata.store import RecordingWriter, new_store, write_frames  # noqa: E402
 
 from ouster_util import real_packets, stream  # noqa: E402
 
@@ -135,7 +136,7 @@ def write_rate(capture: Path, out: Path) -> tuple[int, float]:
 
 def peak_rss_ingest(capture: Path, out: Path) -> float:
     code = (
-        "import resource,sys;from pathlib import Path;from dustdata.ingest import ingest_recording;"
+        "import resource,sys;from pathlib import Path;from dustdata.build.ingest import ingest_recording;"
         f"ingest_recording(Path({str(capture)!r}), Path({str(out)!r}), meta=Path({str(META)!r}));"
         "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)"
     )

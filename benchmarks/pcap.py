@@ -18,7 +18,9 @@ from pathlib import Path
 import dpkt
 import psutil
 
-from dustdata.sources.pcap import CaptureStats, Datagram, iter_capture_records, iter_datagrams, write_capture
+from dustdata.formats.pcap.read import iter_capture_records, iter_datagrams
+from dustdata.formats.pcap.records import CaptureStats, Datagram
+from dustdata.formats.pcap.write import write_capture
 
 SAMPLE = Path(__file__).resolve().parents[2] / "shared" / "data" / "ouster" / "OS-0-32-U1_v2.2.0_1024x10.pcap"
 LIDAR_PORT = 7502

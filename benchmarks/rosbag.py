@@ -6,7 +6,7 @@ Each bag holds organized 48-byte-point clouds on /ouster/points and /ouster/poin
 return, same stamps) plus 50 Hz odometry and a static transform. "raw" iterates the
 same messages with AnyReader without deserializing them; "BagSource" decodes, pairs
 echoes, drops invalid points and interpolates poses. Target: at least half the ceiling.
-BagSource reads the storages with its own readers (dustdata.sources.bagstorage: no
+BagSource reads the storages with its own readers (dustdata.formats.ros.bag_read: no
 per-message copies, reused buffers, sqlite3 memory-mapped); "its own reads alone" is
 the rate of those reads without decoding, to tell reading gains from decoding costs.
 Best of --repeat runs each.
@@ -21,9 +21,9 @@ from pathlib import Path
 
 import numpy as np
 
-from dustdata.sources.bagstorage import fast_messages, map_sqlite
-from dustdata.sources.bagwrite import open_bag, ouster_points
-from dustdata.sources.rosbag import BagSource, open_reader
+from dustdata.formats.ros.bag_read import fast_messages, map_sqlite
+from dustdata.formats.ros.bag_write import open_bag, ouster_points
+from dustdata.sources.rosbag.source import BagSource, open_reader
 
 T0 = 1_700_000_000_000_000_000
 SWEEP_NS = 100_000_000

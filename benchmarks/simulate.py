@@ -21,8 +21,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from dustdata.formats.ouster.encode import encode_sweep
 from dustdata.simulate.dust import Release, make_puffs, puffs_at
-from dustdata.simulate.encode import encode_sweep
 from dustdata.simulate.scenes import lab_room
 from dustdata.simulate.sensor import make_sensor
 from dustdata.simulate.sweep import Conditions, profile_fields, rays_in_world, simulate_returns, static_view, to_sweep

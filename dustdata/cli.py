@@ -47,13 +47,13 @@ def cli() -> None:
 def info(path: Path, meta: Path | None, **bag_options: Any) -> None:
     """Print what a recording holds: sensor, profile, sweeps, duration, packets."""
     from dustdata.sources import open_source  # noqa: PLC0415 - keep start-up fast
-    from dustdata.sources.bagtopics import NoLidarError  # noqa: PLC0415
+    from dustdata.sources.rosbag.topics import NoLidarError  # noqa: PLC0415
 
     try:
         click.echo(open_source(path, meta=meta, **bag_options).describe())
     except NoLidarError:
         # Nothing to ingest, but a bag's topics are still worth listing.
-        from dustdata.sources.rosbag import describe_topics  # noqa: PLC0415
+        from dustdata.sources.rosbag.source import describe_topics  # noqa: PLC0415
 
         click.echo(describe_topics(path))
 
@@ -67,7 +67,7 @@ def info(path: Path, meta: Path | None, **bag_options: Any) -> None:
 @_bag_options
 def ingest(path: Path, meta: Path | None, out: Path, name: str | None, partial: bool, **bag_options: Any) -> None:
     """Write a one-recording store: every return with range > 0, both echoes."""
-    from dustdata.ingest import ingest_recording  # noqa: PLC0415
+    from dustdata.build.ingest import ingest_recording  # noqa: PLC0415
 
     summary = ingest_recording(path, out, meta=meta, name=name, keep_partial=partial, **bag_options)
     click.echo(summary.describe())
@@ -85,7 +85,7 @@ def build(
     config: Path, out: Path, *, jobs: int | None, executor: str, ray_address: str | None, force: bool, keep_going: bool
 ) -> None:
     """Build the labeled dataset CONFIG describes into OUT."""
-    from dustdata.build import build_dataset  # noqa: PLC0415
+    from dustdata.build.pipeline import build_dataset  # noqa: PLC0415
 
     result = build_dataset(
         config, out, jobs=jobs, executor=executor, ray_address=ray_address, force=force, fail_fast=not keep_going

@@ -49,7 +49,7 @@ def _print_recording(report: RecordingReport) -> None:
 
 def _build(config: Path, out: Path) -> str:
     """Build the simulated dataset; its per-subset table."""
-    from dustdata.build import build_dataset  # noqa: PLC0415 - heavy, after argument parsing
+    from dustdata.build.pipeline import build_dataset  # noqa: PLC0415 - heavy, after argument parsing
 
     result = build_dataset(config, out)
     if not result.ok:

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
-from dustdata.sources.ouster import SensorInfo, parse_metadata
-from dustdata.sources.pcap import iter_datagrams
+from dustdata.formats.ouster.metadata import SensorInfo, parse_metadata
+from dustdata.formats.pcap.read import iter_datagrams
 
 from conftest import OUSTER_DATA
 

@@ -14,13 +14,13 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from dustdata.build import build_dataset, source_options
+from dustdata.build.pipeline import build_dataset, source_options
 from dustdata.cli import main
-from dustdata.config import load_config
+from dustdata.dataset.config import load_config
+from dustdata.dataset.labels import write_manual_labels
+from dustdata.dataset.store import iter_frames, open_points, read_frames
 from dustdata.errors import BuildError
 from dustdata.frame import LABEL_DUST, SOURCE_MANUAL
-from dustdata.labels import write_manual_labels
-from dustdata.store import iter_frames, open_points, read_frames
 
 import build_scene
 
@@ -265,7 +265,7 @@ def test_killed_build_reruns_to_identical_bytes(tmp_path: Path, marker: str, cac
     out = tmp_path / "out"
     script = (
         f"import sys; sys.path.insert(0, {str(TESTS)!r}); import build_scene; "
-        "from dustdata.build import build_dataset; "
+        "from dustdata.build.pipeline import build_dataset; "
         f"build_dataset({str(config)!r}, {str(out)!r}, jobs=1, opener=build_scene.open_scene)"
     )
     process = subprocess.Popen([sys.executable, "-c", script])

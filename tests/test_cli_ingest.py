@@ -11,8 +11,10 @@ import pyarrow.parquet as pq
 import pytest
 
 from dustdata.cli import main
-from dustdata.sources.pcap import Datagram, iter_datagrams, write_capture
-from dustdata.store import FRAMES_FILE, iter_frames
+from dustdata.dataset.store import FRAMES_FILE, iter_frames
+from dustdata.formats.pcap.read import iter_datagrams
+from dustdata.formats.pcap.records import Datagram
+from dustdata.formats.pcap.write import write_capture
 
 from conftest import DUAL_STEM, OUSTER_DATA
 from ouster_util import real_packets, stream

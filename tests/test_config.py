@@ -5,7 +5,7 @@ from pathlib import Path
 
 import pytest
 
-from dustdata.config import config_schema, key_path, load_config
+from dustdata.dataset.config import config_schema, key_path, load_config
 from dustdata.errors import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -9,7 +9,7 @@ import pytest
 
 from dustdata.errors import OdometryError
 from dustdata.frame import Frame, make_points
-from dustdata.steps.odometry import (
+from dustdata.poses import (
     Trajectory,
     deskew,
     from_odometry_messages,
@@ -19,8 +19,8 @@ from dustdata.steps.odometry import (
     pose_matrix,
     quaternion_to_matrix,
     static_transform,
-    transform_into,
 )
+from dustdata.steps.odometry import transform_into
 
 T0 = 1_700_000_000_000_000_000
 AXIS = np.array([0.1, 0.2, 1.0]) / np.linalg.norm([0.1, 0.2, 1.0])

@@ -11,15 +11,11 @@ import numpy as np
 import pytest
 
 from dustdata.errors import MetadataError
-from dustdata.sources.ouster import (
-    PacketFormat,
-    SweepStats,
-    frames_from_packets,
-    parse_metadata,
-    parse_metadata_text,
-    sweeps_from_packets,
-)
-from dustdata.sources.ouster_profiles import LIDAR_MODES, PROFILES
+from dustdata.formats.ouster.metadata import parse_metadata, parse_metadata_text
+from dustdata.formats.ouster.packets import PacketFormat
+from dustdata.formats.ouster.profiles import LIDAR_MODES, PROFILES
+from dustdata.formats.ouster.sweeps import SweepStats
+from dustdata.sources.ouster_frames import frames_from_packets, sweeps_from_packets
 
 from conftest import DUAL_STEM, OUSTER_DATA, OUSTER_STEMS
 from ouster_util import real_packets, stream

@@ -9,7 +9,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from dustdata.errors import DustdataError
-from dustdata.sources.ouster import frames_from_packets, parse_metadata_text
+from dustdata.formats.ouster.metadata import parse_metadata_text
+from dustdata.sources.ouster_frames import frames_from_packets
 
 from conftest import DUAL_STEM, OUSTER_DATA, OUSTER_STEMS
 from ouster_util import real_packets

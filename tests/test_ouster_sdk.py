@@ -8,8 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from dustdata.formats.pcap.records import Datagram
+from dustdata.formats.pcap.write import write_capture
 from dustdata.sources.ouster_pcap import PcapSource
-from dustdata.sources.pcap import Datagram, write_capture
 
 from conftest import DUAL_STEM, OUSTER_DATA
 from ouster_util import real_packets, stream

@@ -15,16 +15,11 @@ import pytest
 from test_pcap_fuzz import general_path_only
 
 from dustdata.errors import CaptureError
-from dustdata.sources import pcap, pcap_batch
-from dustdata.sources.pcap import (
-    CaptureStats,
-    Datagram,
-    ipv4_checksum,
-    iter_capture_records,
-    iter_datagrams,
-    write_capture,
-    write_records,
-)
+from dustdata.formats.pcap import read as pcap
+from dustdata.formats.pcap import windows as pcap_batch
+from dustdata.formats.pcap.read import iter_capture_records, iter_datagrams
+from dustdata.formats.pcap.records import CaptureStats, Datagram
+from dustdata.formats.pcap.write import ipv4_checksum, write_capture, write_records
 
 OUSTER = Path(__file__).resolve().parents[2] / "shared" / "data" / "ouster"
 OS0_32 = OUSTER / "OS-0-32-U1_v2.2.0_1024x10.pcap"

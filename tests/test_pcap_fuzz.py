@@ -13,8 +13,12 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from dustdata.errors import CaptureError
-from dustdata.sources import pcap, pcap_batch, pcap_containers
-from dustdata.sources.pcap import CaptureStats, Datagram, iter_capture_records, iter_datagrams, write_capture
+from dustdata.formats.pcap import containers as pcap_containers
+from dustdata.formats.pcap import read as pcap
+from dustdata.formats.pcap import windows as pcap_batch
+from dustdata.formats.pcap.read import iter_capture_records, iter_datagrams
+from dustdata.formats.pcap.records import CaptureStats, Datagram
+from dustdata.formats.pcap.write import write_capture
 
 SETTINGS = settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 MAGICS = [

@@ -7,9 +7,11 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pytest
 
-from dustdata.sources.ouster import SweepStats, frames_from_packets
+from dustdata.formats.ouster.sweeps import SweepStats
+from dustdata.formats.pcap.records import Datagram
+from dustdata.formats.pcap.write import write_capture
+from dustdata.sources.ouster_frames import frames_from_packets
 from dustdata.sources.ouster_pcap import PcapSource
-from dustdata.sources.pcap import Datagram, write_capture
 
 from conftest import DUAL_STEM, OUSTER_DATA
 from ouster_util import real_packets, stream

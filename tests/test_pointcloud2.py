@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from dustdata.errors import BagError
+from dustdata.formats.ros.bag_write import OUSTER_POINT_DTYPE, ouster_points
+from dustdata.formats.ros.pointcloud2 import BeamTable, cloud_array, cloud_dtype, cloud_points
 from dustdata.frame import UNKNOWN_INDEX, Frame
-from dustdata.sources.bagwrite import OUSTER_POINT_DTYPE, ouster_points
-from dustdata.sources.pointcloud2 import BeamTable, cloud_array, cloud_dtype, cloud_points
 
 OUSTER = Path(__file__).resolve().parents[2] / "shared" / "data" / "ouster"
 STAMP = 1_700_000_123_456_789_000
@@ -154,8 +154,8 @@ def test_layout_errors_name_the_topic():
 
 
 def test_beam_table_recovers_ring_and_column_of_an_unorganized_ouster_cloud():
+    from dustdata.formats.ouster.metadata import parse_metadata
     from dustdata.sources import open_source
-    from dustdata.sources.ouster import parse_metadata
 
     stem = "OS-0-128-U1_v2.3.0_1024x10"
     info = parse_metadata(OUSTER / f"{stem}.json")
@@ -172,7 +172,7 @@ def test_beam_table_recovers_ring_and_column_of_an_unorganized_ouster_cloud():
 
 
 def test_pair_built_in_one_pass_equals_the_concatenated_clouds():
-    from dustdata.sources.pointcloud2 import build_columns, select_points
+    from dustdata.formats.ros.pointcloud2 import build_columns, select_points
 
     first, second = organized_cloud(), organized_cloud()
     second["x"][:, ::2] = np.nan

@@ -5,7 +5,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from dustdata.config import PrelabelParams
+from dustdata.dataset.config import PrelabelParams
 from dustdata.frame import LABEL_DUST, LABEL_NONDUST, LABEL_UNLABELED, SOURCE_NONE, SOURCE_PRELABEL, Frame, make_points
 from dustdata.steps.distance import filter_distance
 from dustdata.steps.echoes import merge_echoes

@@ -11,15 +11,15 @@ import pyarrow.parquet as pq
 import pytest
 from click.testing import CliRunner
 
+from dustdata.build.ingest import ingest_recording
 from dustdata.cli import cli
 from dustdata.errors import BagError, OdometryError
+from dustdata.formats.ros.bag_write import open_bag, ouster_points
+from dustdata.formats.ros.wire import parse_pointcloud2, same_cloud
 from dustdata.frame import UNKNOWN_INDEX
-from dustdata.ingest import ingest_recording
+from dustdata.poses import Trajectory, pose_matrix
 from dustdata.sources import open_source
-from dustdata.sources.bagwrite import open_bag, ouster_points
-from dustdata.sources.cloudwire import parse_pointcloud2, same_cloud
-from dustdata.sources.rosbag import BagSource, open_reader
-from dustdata.steps.odometry import Trajectory, pose_matrix
+from dustdata.sources.rosbag.source import BagSource, open_reader
 
 ROSBAG = Path(__file__).resolve().parents[2] / "shared" / "data" / "rosbag"
 LUMINAR = ROSBAG / "luminar_pointcloud2_odom.bag"
@@ -525,7 +525,7 @@ def test_cloud_with_inconsistent_layout_fails_mid_stream_and_writes_nothing(tmp_
 @pytest.mark.parametrize("storage", ["rosbag1", "sqlite3", "mcap", "tf"])
 @pytest.mark.parametrize("indexed", [False, True])
 def test_fast_storage_reads_yield_what_anyreader_yields(bags, storage, indexed):
-    from dustdata.sources.bagstorage import fast_messages, map_sqlite
+    from dustdata.formats.ros.bag_read import fast_messages, map_sqlite
 
     path = bags[storage][0]
     with open_reader([path], str(path)) as reader:
@@ -542,7 +542,7 @@ def test_fast_storage_reads_yield_what_anyreader_yields(bags, storage, indexed):
 
 @pytest.mark.parametrize("storage", ["rosbag1", "sqlite3", "mcap", "tf"])
 def test_wire_parsers_agree_with_the_generic_deserializer(bags, storage):
-    from dustdata.sources.rosbag import _WIRE_PARSERS
+    from dustdata.sources.rosbag.source import _WIRE_PARSERS
 
     path = bags[storage][0]
     with open_reader([path], str(path)) as reader:

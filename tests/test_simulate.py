@@ -15,9 +15,12 @@ import pyarrow.parquet as pq
 import pytest
 
 from dustdata.cli import main as cli_main
+from dustdata.formats.ouster.encode import encode_sweep, stagger
+from dustdata.formats.ouster.packets import PacketFormat
+from dustdata.formats.ouster.points import destagger
+from dustdata.formats.ouster.profiles import PROFILES
 from dustdata.frame import LABEL_DUST
 from dustdata.simulate.dust import Release, make_puffs, puffs_at
-from dustdata.simulate.encode import encode_sweep, stagger
 from dustdata.simulate.presets import DUAL, SINGLE, RecordingSpec, SensorSpec, get_preset
 from dustdata.simulate.raw import write_pcap_recording
 from dustdata.simulate.recording import plan_recording, simulate_sweeps, stable_seed
@@ -33,9 +36,8 @@ from dustdata.simulate.sweep import (
 )
 from dustdata.simulate.trajectory import Drive, drive_trajectory, wheel_odometry
 from dustdata.simulate.writer import simulate
-from dustdata.sources.ouster import PacketFormat, destagger, sweeps_from_packets
+from dustdata.sources.ouster_frames import sweeps_from_packets
 from dustdata.sources.ouster_pcap import PcapSource
-from dustdata.sources.ouster_profiles import PROFILES
 
 from conftest import OUSTER_DATA, OUSTER_STEMS
 from ouster_util import real_packets

@@ -11,7 +11,7 @@ import pyarrow.parquet as pq
 import pytest
 from rosbags.highlevel import AnyReader
 
-from dustdata.config import load_config
+from dustdata.dataset.config import load_config
 from dustdata.frame import LABEL_DUST
 from dustdata.simulate.presets import get_preset
 from dustdata.simulate.writer import simulate

@@ -5,7 +5,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from dustdata.config import CropBox
+from dustdata.dataset.config import CropBox
 from dustdata.frame import UNKNOWN_INDEX, Frame, make_points
 from dustdata.steps.distance import filter_distance
 from dustdata.steps.echoes import merge_echoes

@@ -10,9 +10,7 @@ import pyarrow.dataset as ds
 import pyarrow.parquet as pq
 import pytest
 
-from dustdata.errors import StoreError
-from dustdata.frame import Frame, make_points
-from dustdata.store import (
+from dustdata.dataset.store import (
     FRAMES_FILE,
     PART_NAME,
     RecordingWriter,
@@ -24,6 +22,8 @@ from dustdata.store import (
     write_frames,
     write_recording,
 )
+from dustdata.errors import StoreError
+from dustdata.frame import Frame, make_points
 
 SCHEMAS = Path(__file__).resolve().parents[1] / "schemas"
 
@@ -48,7 +48,7 @@ def frame(index: int, n_points: int, recording: str = "rec", **extra) -> Frame:
 def test_schema_documents_match_code() -> None:
     for name, document in schema_documents().items():
         assert json.loads((SCHEMAS / name).read_text()) == document, (
-            f"regenerate with python -m dustdata.store schemas ({name})"
+            f"regenerate with python -m dustdata.dataset.store schemas ({name})"
         )
 
 

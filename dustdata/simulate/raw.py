@@ -15,12 +15,13 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from dustdata.simulate.encode import encode_sweep
+from dustdata.formats.ouster.encode import encode_sweep
+from dustdata.formats.pcap.records import Datagram
+from dustdata.formats.pcap.write import write_capture
+from dustdata.formats.ros.bag_write import open_bag, ouster_points
 from dustdata.simulate.recording import BASE_TO_SENSOR, FIRST_SWEEP_S, simulate_sweeps
 from dustdata.simulate.sweep import profile_fields
 from dustdata.simulate.trajectory import wheel_odometry, yaw_quaternion
-from dustdata.sources.bagwrite import open_bag, ouster_points
-from dustdata.sources.pcap import Datagram, write_capture
 
 if TYPE_CHECKING:
     from collections.abc import Callable, Iterator
@@ -28,10 +29,10 @@ if TYPE_CHECKING:
 
     import numpy.typing as npt
 
+    from dustdata.formats.ros.bag_write import BagWriter
     from dustdata.simulate.recording import RecordingPlan
     from dustdata.simulate.sweep import Sweep
     from dustdata.simulate.trajectory import Odometry
-    from dustdata.sources.bagwrite import BagWriter
 
 #: Host receive latency after the last column of a packet (ns), plus up to this much jitter.
 PACKET_LATENCY_NS = 180_000
@@ -88,7 +89,7 @@ def _capture_datagrams(plan: RecordingPlan, on_sweep: Callable[[Sweep], None]) -
 
 def write_pcap_recording(plan: RecordingPlan, capture: Path, meta: Path, on_sweep: Callable[[Sweep], None]) -> None:
     """Write the metadata JSON and the PCAP of a static recording."""
-    from dustdata.store import atomic_path  # noqa: PLC0415 - keep the module's imports about formats
+    from dustdata.files import atomic_path  # noqa: PLC0415 - keep the module's imports about formats
 
     with atomic_path(meta) as tmp:
         tmp.write_text(plan.sensor.metadata_text(), encoding="utf-8")

@@ -3,7 +3,7 @@
 The metadata JSON written next to a simulated capture is the real OS0
 metadata from ``../shared/data/ouster/`` with only the lidar mode, UDP profile
 and column stagger changed, so the simulated beams are the real sensor's. The
-rays come from the decoder's own :class:`~dustdata.sources.ouster.XYZLut`, so
+rays come from the decoder's own :class:`~dustdata.formats.ouster.points.XYZLut`, so
 a simulated range decodes to exactly the point that was ray traced.
 """
 
@@ -18,13 +18,14 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from dustdata.errors import DustdataError
-from dustdata.sources.ouster import XYZLut, destagger_index, parse_metadata_text
-from dustdata.sources.ouster_profiles import LIDAR_MODES, PROFILES
+from dustdata.formats.ouster.metadata import parse_metadata_text
+from dustdata.formats.ouster.points import XYZLut, destagger_index
+from dustdata.formats.ouster.profiles import LIDAR_MODES, PROFILES
 
 if TYPE_CHECKING:
     import numpy.typing as npt
 
-    from dustdata.sources.ouster import SensorInfo
+    from dustdata.formats.ouster.metadata import SensorInfo
 
 #: Real OS0 metadata files the simulator takes beam intrinsics from, by beam count.
 REAL_METADATA = {

@@ -13,18 +13,18 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from dustdata.formats.ouster.encode import quantize
 from dustdata.frame import LABEL_DUST, LABEL_NONDUST
 from dustdata.simulate.dust import optical_depth, place_returns
-from dustdata.simulate.encode import quantize
 from dustdata.simulate.scenes import GLASS, Hits, trace
 
 if TYPE_CHECKING:
     import numpy.typing as npt
 
+    from dustdata.formats.ouster.metadata import SensorInfo
     from dustdata.simulate.dust import PuffState
     from dustdata.simulate.scenes import BoxArrays
     from dustdata.simulate.sensor import SensorModel
-    from dustdata.sources.ouster import SensorInfo
 
 #: Beyond this the sensor sees nothing (m).
 MAX_RANGE_M = 80.0

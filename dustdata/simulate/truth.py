@@ -14,8 +14,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from dustdata.files import atomic_path
 from dustdata.simulate.trajectory import yaw_quaternion
-from dustdata.store import atomic_path
 
 if TYPE_CHECKING:
     from pathlib import Path

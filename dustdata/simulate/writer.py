@@ -19,6 +19,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from dustdata.errors import DustdataError
+from dustdata.files import atomic_path
+from dustdata.formats.ouster.profiles import LIDAR_MODES
 from dustdata.simulate.presets import get_preset
 from dustdata.simulate.raw import (
     ODOMETRY_TOPIC,
@@ -29,8 +31,6 @@ from dustdata.simulate.raw import (
 )
 from dustdata.simulate.recording import FIRST_SWEEP_S, plan_recording
 from dustdata.simulate.truth import TruthWriter, write_trajectory
-from dustdata.sources.ouster_profiles import LIDAR_MODES
-from dustdata.store import atomic_path
 
 if TYPE_CHECKING:
     from collections.abc import Callable

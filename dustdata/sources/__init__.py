@@ -29,7 +29,7 @@ def open_source(path: Path, *, meta: Path | None = None, **options: Any) -> Sour
         raise DustdataError(f"{path}: no such file or directory")
     suffix = path.suffix.lower()
     if path.is_dir() or suffix in BAG_SUFFIXES:
-        from dustdata.sources.rosbag import BagSource  # noqa: PLC0415 - optional heavy import
+        from dustdata.sources.rosbag.source import BagSource  # noqa: PLC0415 - optional heavy import
 
         return BagSource(path, meta=meta, **options)
     from dustdata.sources.ouster_pcap import PcapSource  # noqa: PLC0415

@@ -16,24 +16,20 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from dustdata.errors import MetadataError
-from dustdata.sources.ouster import (
-    PacketFormat,
-    PacketGrouper,
-    SensorInfo,
-    SweepStats,
-    frames_from_groups,
-    parse_metadata,
-    sweeps_from_packets,
-)
-from dustdata.sources.pcap import CaptureStats, iter_datagram_batches
+from dustdata.formats.ouster.metadata import SensorInfo, parse_metadata
+from dustdata.formats.ouster.packets import PacketFormat
+from dustdata.formats.ouster.sweeps import PacketGrouper, SweepStats
+from dustdata.formats.pcap.read import iter_datagram_batches
+from dustdata.formats.pcap.records import CaptureStats
+from dustdata.sources.ouster_frames import frames_from_groups, sweeps_from_packets
 
 if TYPE_CHECKING:
     from collections.abc import Iterator
 
     import numpy.typing as npt
 
+    from dustdata.formats.pcap.windows import Payload
     from dustdata.frame import Frame
-    from dustdata.sources.pcap_batch import Payload
 
 
 def default_metadata_path(capture: Path) -> Path:

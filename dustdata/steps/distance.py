@@ -7,6 +7,7 @@ removes the vehicle carrying a moving sensor.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -14,8 +15,15 @@ import numpy as np
 if TYPE_CHECKING:
     import numpy.typing as npt
 
-    from dustdata.config import CropBox
     from dustdata.frame import Frame
+
+
+@dataclass(frozen=True, slots=True)
+class CropBox:
+    """Axis-aligned box in the sensor frame whose points are dropped (the robot body)."""
+
+    min_xyz: tuple[float, float, float]
+    max_xyz: tuple[float, float, float]
 
 
 def distance_mask(

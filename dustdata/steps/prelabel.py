@@ -23,7 +23,7 @@ above 0.5, non-dust below and unlabeled at exactly 0.5.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 from scipy import ndimage
@@ -36,8 +36,40 @@ if TYPE_CHECKING:
 
     import numpy.typing as npt
 
-    from dustdata.config import PrelabelParams
     from dustdata.frame import Frame
+
+
+SubsetKind = Literal["static", "moving"]
+PrelabelMethod = Literal["auto", "range_image", "map"]
+
+
+@dataclass(frozen=True, slots=True)
+class PrelabelParams:
+    """Pre-labeling parameters (meaning and defaults in ``docs/prelabel.md``)."""
+
+    method: PrelabelMethod = "auto"
+    # static sensor: range image reference
+    margin_abs_m: float = 0.2
+    margin_rel: float = 0.03
+    surface_quantile: float = 0.1
+    neighbourhood: tuple[int, int] = (1, 1)
+    min_return_fraction: float = 0.1
+    unseen_score: float = 0.9
+    max_reference_frames: int = 32
+    # moving sensor: reference map in the world frame
+    voxel_m: float = 0.05
+    zeta_m: float = 0.2
+    delta: int = 1
+    observed_voxel_m: float = 0.5
+    ray_stride: int = 8
+    unobserved_score: float = 0.5
+
+    def resolved_method(self, kind: SubsetKind) -> Literal["range_image", "map"]:
+        """The method a subset of ``kind`` uses: ``auto`` is range image when static."""
+        if self.method == "auto":
+            return "range_image" if kind == "static" else "map"
+        return self.method
+
 
 _NO_RETURN_CM = np.uint16(0)
 _MAX_CM = 65534

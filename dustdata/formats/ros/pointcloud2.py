@@ -28,7 +28,7 @@ if TYPE_CHECKING:
 
     import numpy.typing as npt
 
-    from dustdata.sources.ouster import SensorInfo
+    from dustdata.formats.ouster.metadata import SensorInfo
 
 #: ``sensor_msgs/PointField`` datatype codes and their numpy kinds.
 POINTFIELD_KINDS: dict[int, str] = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}

@@ -2,7 +2,7 @@
 
 Facts from Ouster's published sensor data format documentation. A pixel field
 is ``(little-endian pixel word >> offset) & mask``, then shifted left by
-``shift``. The tables drive both the decoder (:mod:`dustdata.sources.ouster`)
+``shift``. The tables drive both the decoder (:mod:`dustdata.formats.ouster`)
 and the simulator's encoder, so the two cannot drift apart.
 """
 

@@ -1,7 +1,7 @@
 """Walk the records of classic libpcap and pcapng files, chunk by chunk.
 
 Yields each packet record as ``(timestamp_ns, linktype, buffer, start, end)``
-without copying it, so the datagram layer in :mod:`dustdata.sources.pcap` can
+without copying it, so the datagram layer in :mod:`dustdata.formats.pcap.read` can
 parse headers in place. Reading in chunks small enough to stay in the CPU
 cache keeps memory independent of the capture length and is 2x faster than
 multi-MiB reads.
@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, BinaryIO, Literal
 
 from dustdata.errors import CaptureError
-from dustdata.sources.pcap_format import (
+from dustdata.formats.pcap.constants import (
     BLOCK_EPB,
     BLOCK_IDB,
     BLOCK_PB,
@@ -36,7 +36,7 @@ from dustdata.sources.pcap_format import (
 if TYPE_CHECKING:
     from pathlib import Path
 
-    from dustdata.sources.pcap import CaptureStats
+    from dustdata.formats.pcap.records import CaptureStats
 
 #: Bytes read from the file at a time; bounds memory together with the pending reassemblies.
 READ_CHUNK_BYTES = 128 << 10  # small enough to stay in cache while parsed: 2x faster than 4 MiB

@@ -1,4 +1,4 @@
-"""ROS message types dustdata ships as ``.msg`` text (``dustdata/msg/<pkg>/msg/<Type>.msg``).
+"""ROS message types dustdata ships as ``.msg`` text (``dustdata/formats/ros/msg/<pkg>/msg/<Type>.msg``).
 
 Bags usually embed their message definitions; these fill the gaps: old ROS 2 sqlite3
 bags carry none, and the ROS 1 Noetic typestore lacks ``tf2_msgs/msg/TFMessage``.
@@ -17,7 +17,7 @@ if TYPE_CHECKING:
 
 def shipped_definitions() -> dict[str, str]:
     """Message type name (``pkg/msg/Type``) -> ``.msg`` text, for every shipped definition."""
-    root = resources.files("dustdata") / "msg"
+    root = resources.files("dustdata.formats.ros") / "msg"
     definitions: dict[str, str] = {}
     for package in sorted(root.iterdir(), key=lambda item: item.name):
         folder = package / "msg"

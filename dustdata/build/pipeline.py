@@ -1,6 +1,6 @@
 """``dustdata build``: a dataset config into a labeled, versioned store.
 
-Per recording (one task each, run by :mod:`dustdata.executors`): frames
+Per recording (one task each, run by :mod:`dustdata.build.executors`): frames
 sliced and renumbered, echoes merged, distance filtered, pre-labeled against
 the dust-free reference, manual labels applied on top, streamed into the
 recording's partition. The main process skips recordings whose state shows
@@ -29,26 +29,27 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from dustdata import __version__
-from dustdata.build_progress import progress_sink
-from dustdata.config import RecordingConfig, SourceSpec, canonical_json, load_config
+from dustdata.build.progress import progress_sink
+from dustdata.dataset.config import RecordingConfig, SourceSpec, canonical_json, load_config
 from dustdata.errors import BuildError, DustdataError
-from dustdata.executors import default_jobs, run_tasks
+from dustdata.build.executors import default_jobs, run_tasks
 from dustdata.frame import LABEL_DUST
-from dustdata.labels import ManualLabels, label_files
-from dustdata.manifest import RecordingSummary, TruthCounts, manifest_document, subset_summaries, write_manifest
+from dustdata.dataset.labels import ManualLabels, label_files
+from dustdata.dataset.manifest import RecordingSummary, TruthCounts, manifest_document, subset_summaries, write_manifest
 from dustdata.progress import interactive
 from dustdata.sources import BAG_SUFFIXES, open_source
 from dustdata.steps.distance import filter_distance
 from dustdata.steps.echoes import merge_echoes
 from dustdata.steps.extract import select_frames
 from dustdata.steps.prelabel import MovingReference, StaticReference, prelabel_moving, prelabel_static
-from dustdata.store import PART_NAME, POINTS_DIR, RecordingWriter, atomic_path, write_frames
-from dustdata.truth import TruthLookup
+from dustdata.dataset.store import PART_NAME, POINTS_DIR, RecordingWriter, write_frames
+from dustdata.files import atomic_path
+from dustdata.dataset.truth import TruthLookup
 
 if TYPE_CHECKING:
     from collections.abc import Callable, Iterator, Sequence
 
-    from dustdata.config import DatasetConfig
+    from dustdata.dataset.config import DatasetConfig
     from dustdata.frame import Frame
     from dustdata.sources.base import Source
 

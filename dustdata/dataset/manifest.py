@@ -15,8 +15,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from dustdata import __version__
+from dustdata.files import atomic_path
 from dustdata.frame import LABEL_DUST, LABEL_NONDUST, LABEL_UNLABELED, SOURCE_MANUAL
-from dustdata.store import atomic_path
 
 if TYPE_CHECKING:
     from collections.abc import Iterable, Sequence
@@ -24,7 +24,7 @@ if TYPE_CHECKING:
 
     import numpy.typing as npt
 
-    from dustdata.config import DatasetConfig
+    from dustdata.dataset.config import DatasetConfig
     from dustdata.frame import Frame
 
 MANIFEST_FILE = "manifest.json"

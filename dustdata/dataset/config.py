@@ -21,14 +21,14 @@ from typing import TYPE_CHECKING, Any, Literal
 import jsonschema
 
 from dustdata.errors import ConfigError
+from dustdata.steps.distance import CropBox
 from dustdata.steps.extract import parse_frame_slice
+from dustdata.steps.prelabel import PrelabelParams, SubsetKind
 
 if TYPE_CHECKING:
     from collections.abc import Mapping, Sequence
 
-SubsetKind = Literal["static", "moving"]
 EchoMode = Literal["first", "second", "merge"]
-PrelabelMethod = Literal["auto", "range_image", "map"]
 
 #: Keys of [defaults] that subsets and recordings may override.
 PARAM_KEYS = (
@@ -51,42 +51,6 @@ def config_schema() -> dict[str, Any]:
     text = resources.files("dustdata").joinpath("schemas/config.schema.json").read_text(encoding="utf-8")
     schema: dict[str, Any] = json.loads(text)
     return schema
-
-
-@dataclass(frozen=True, slots=True)
-class CropBox:
-    """Axis-aligned box in the sensor frame whose points are dropped (the robot body)."""
-
-    min_xyz: tuple[float, float, float]
-    max_xyz: tuple[float, float, float]
-
-
-@dataclass(frozen=True, slots=True)
-class PrelabelParams:
-    """Pre-labeling parameters (meaning and defaults in ``docs/prelabel.md``)."""
-
-    method: PrelabelMethod = "auto"
-    # static sensor: range image reference
-    margin_abs_m: float = 0.2
-    margin_rel: float = 0.03
-    surface_quantile: float = 0.1
-    neighbourhood: tuple[int, int] = (1, 1)
-    min_return_fraction: float = 0.1
-    unseen_score: float = 0.9
-    max_reference_frames: int = 32
-    # moving sensor: reference map in the world frame
-    voxel_m: float = 0.05
-    zeta_m: float = 0.2
-    delta: int = 1
-    observed_voxel_m: float = 0.5
-    ray_stride: int = 8
-    unobserved_score: float = 0.5
-
-    def resolved_method(self, kind: SubsetKind) -> Literal["range_image", "map"]:
-        """The method a subset of ``kind`` uses: ``auto`` is range image when static."""
-        if self.method == "auto":
-            return "range_image" if kind == "static" else "map"
-        return self.method
 
 
 @dataclass(frozen=True, slots=True)

@@ -3,19 +3,19 @@
 Reads ROS 1 ``.bag`` files (one, or a directory of split files), ROS 2 bag directories
 (sqlite3, MCAP) and bare ``.mcap``/``.db3`` files through rosbags' ``AnyReader``.
 Lidar data is either ``sensor_msgs/PointCloud2`` (any layout, see
-:mod:`dustdata.sources.pointcloud2`; a second-return cloud of the same stamp becomes
+:mod:`dustdata.formats.ros.pointcloud2`; a second-return cloud of the same stamp becomes
 echo 1) or raw ``ouster_ros/msg/PacketMsg`` packets decoded by the PCAP source's code.
 
 Each frame's pose is ``world <- sensor`` at ``t_start_ns`` from the bag's odometry
-(:mod:`dustdata.sources.bagposes`); frames outside the odometry span are dropped with a
+(:mod:`dustdata.sources.rosbag.poses`); frames outside the odometry span are dropped with a
 warning (an error with ``strict``). Lidar and odometry stamps on different clocks are an
 error that points to ``time_source="receive"`` (the bag's receive time for both).
 
-Reading speed: message bytes come through :mod:`dustdata.sources.bagstorage` where it
+Reading speed: message bytes come through :mod:`dustdata.formats.ros.bag_read` where it
 can (single ROS 1 bags, MCAP, sqlite3: no per-message copies, sparse topics through the
 index), clouds, odometry and transforms are parsed from their bytes
-(:mod:`dustdata.sources.cloudwire`), a pair of returns becomes one frame in one pass
-(:func:`~dustdata.sources.pointcloud2.build_columns`), and the reader opened for the
+(:mod:`dustdata.formats.ros.wire`), a pair of returns becomes one frame in one pass
+(:func:`~dustdata.formats.ros.pointcloud2.build_columns`), and the reader opened for the
 bag's metadata and odometry serves the first pass over the lidar data.
 """
 
@@ -33,10 +33,14 @@ import numpy as np
 from rosbags.highlevel import AnyReader
 
 from dustdata.errors import BagError, ConfigError, DustdataError, MetadataError, OdometryError
+from dustdata.formats.ros.bag_read import fast_messages, map_sqlite
+from dustdata.formats.ros.messages import register_missing, typestore_for
+from dustdata.formats.ros.pointcloud2 import BeamTable, ValidPoints, build_columns, select_points
+from dustdata.formats.ros.wire import parse_odometry, parse_pointcloud2, parse_tf, same_cloud, same_odometry, same_tf
 from dustdata.frame import Frame
-from dustdata.sources.bagposes import BagTrajectory, build_trajectory, stamp_ns
-from dustdata.sources.bagstorage import fast_messages, map_sqlite
-from dustdata.sources.bagtopics import (
+from dustdata.poses import deskew as deskew_frame
+from dustdata.sources.rosbag.poses import BagTrajectory, build_trajectory, stamp_ns
+from dustdata.sources.rosbag.topics import (
     CLOUD_TYPE,
     NO_ODOMETRY,
     ODOMETRY_TYPE,
@@ -46,17 +50,6 @@ from dustdata.sources.bagtopics import (
     plan_topics,
     topic_listing,
 )
-from dustdata.sources.cloudwire import (
-    parse_odometry,
-    parse_pointcloud2,
-    parse_tf,
-    same_cloud,
-    same_odometry,
-    same_tf,
-)
-from dustdata.sources.pointcloud2 import BeamTable, ValidPoints, build_columns, select_points
-from dustdata.sources.rosmsgs import register_missing, typestore_for
-from dustdata.steps.odometry import deskew as deskew_frame
 
 if TYPE_CHECKING:
     from collections.abc import Callable, Generator, Iterable, Iterator, Mapping, Sequence
@@ -65,7 +58,7 @@ if TYPE_CHECKING:
     from rosbags.interfaces import Connection
     from rosbags.typesys.store import Typestore
 
-    from dustdata.sources.ouster import SensorInfo
+    from dustdata.formats.ouster.metadata import SensorInfo
 
 TIME_SOURCES = ("header", "receive")
 
@@ -347,7 +340,7 @@ class BagSource:
                 close()
 
     def _sensor_info(self, reader: AnyReader) -> SensorInfo | None:
-        from dustdata.sources.ouster import parse_metadata, parse_metadata_text  # noqa: PLC0415 - packets only
+        from dustdata.formats.ouster.metadata import parse_metadata, parse_metadata_text  # noqa: PLC0415 - packets only
 
         if self.meta is not None:
             return parse_metadata(self.meta)
@@ -484,7 +477,7 @@ class BagSource:
     # ------------------------------------------------------------------ packets
 
     def _packet_frames(self, recording: str, keep_partial: bool) -> Iterator[tuple[Frame, int]]:
-        from dustdata.sources.ouster import frames_from_packets  # noqa: PLC0415 - packets only
+        from dustdata.sources.ouster_frames import frames_from_packets  # noqa: PLC0415 - packets only
 
         assert self.sensor_info is not None
         last_receive = [0]

@@ -13,7 +13,7 @@ from __future__ import annotations
 import struct
 from dataclasses import dataclass
 
-from dustdata.sources.pointcloud2 import PointFieldSpec
+from dustdata.formats.ros.pointcloud2 import PointFieldSpec
 
 
 @dataclass(frozen=True)
@@ -35,7 +35,7 @@ class CloudHeader:
 
 @dataclass(frozen=True)
 class WireCloud:
-    """The PointCloud2 fields :func:`dustdata.sources.pointcloud2.cloud_points` reads."""
+    """The PointCloud2 fields :func:`dustdata.formats.ros.pointcloud2.cloud_points` reads."""
 
     header: CloudHeader
     height: int

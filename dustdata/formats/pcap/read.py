@@ -4,12 +4,12 @@ Lidars such as Ouster's stream UDP, and recordings of them are captures of
 those datagrams; captures made without jumbo frames split every lidar packet
 into six IPv4 fragments, reassembled here. Classic pcap files with a
 fixed-size link header are read in windows of records by
-:mod:`dustdata.sources.pcap_batch`; pcapng files, and records that path does
+:mod:`dustdata.formats.pcap.windows`; pcapng files, and records that path does
 not take, go record by record with the headers parsed by
 ``struct.unpack_from`` in the buffers the container walk
-(:mod:`dustdata.sources.pcap_containers`) reads. Memory stays bounded by the
+(:mod:`dustdata.formats.pcap.containers`) reads. Memory stays bounded by the
 window or read chunk and the number of pending reassemblies, never by the
-capture length. Writing captures lives in :mod:`dustdata.sources.pcap_write`
+capture length. Writing captures lives in :mod:`dustdata.formats.pcap.write`
 and is re-exported here.
 """
 
@@ -20,16 +20,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from dustdata.sources.pcap_batch import LINK_LAYOUTS, DatagramBatch, Payload, map_capture, mapped_batches
-from dustdata.sources.pcap_containers import (
-    PcapFile,
-    ReadableBuffer,
-    Records,
-    open_capture,
-    pcap_records,
-    pcapng_records,
-)
-from dustdata.sources.pcap_format import (
+from dustdata.formats.pcap.constants import (
     ETHER_IPV4_UDP,
     ETHERTYPE_IPV4,
     ETHERTYPE_VLANS,
@@ -49,11 +40,22 @@ from dustdata.sources.pcap_format import (
     U16,
     UDP,
 )
-from dustdata.sources.pcap_write import ipv4_checksum, write_capture, write_records
+from dustdata.formats.pcap.containers import (
+    PcapFile,
+    ReadableBuffer,
+    Records,
+    open_capture,
+    pcap_records,
+    pcapng_records,
+)
+from dustdata.formats.pcap.windows import LINK_LAYOUTS, DatagramBatch, Payload, map_capture, mapped_batches
+from dustdata.formats.pcap.write import ipv4_checksum, write_capture, write_records
 
 if TYPE_CHECKING:
     from collections.abc import Callable, Iterator
     from pathlib import Path
+
+from dustdata.formats.pcap.records import CaptureStats, Datagram
 
 __all__ = [
     "LINKTYPE_ETHERNET",
@@ -81,36 +83,6 @@ __all__ = [
 MAX_PENDING_REASSEMBLIES = 64
 #: A fragment set older than this (capture time) is dropped, as a host's stack would.
 REASSEMBLY_TIMEOUT_NS = 30_000_000_000
-
-
-@dataclass(frozen=True, slots=True)
-class Datagram:
-    """One UDP datagram as captured.
-
-    ``timestamp_ns`` is the capture time of the record that completed it (the
-    last fragment to arrive), in nanoseconds since the epoch.
-    """
-
-    timestamp_ns: int
-    src_port: int
-    dst_port: int
-    payload: bytes
-
-
-@dataclass
-class CaptureStats:
-    """Counts filled in while a capture is read, for reports and sanity checks."""
-
-    records: int = 0
-    udp_datagrams: int = 0
-    fragments: int = 0
-    reassembled: int = 0
-    incomplete_fragments: int = 0
-    non_udp: int = 0
-    truncated: bool = False
-    bytes_read: int = 0
-    #: IPv4/UDP records whose headers contradict their length (cut by snaplen, corrupt) - dropped
-    malformed: int = 0
 
 
 def _datagram_constructor() -> Callable[[int, int, int, bytes], Datagram]:
@@ -142,7 +114,7 @@ def iter_datagram_batches(path: Path, stats: CaptureStats | None = None) -> Iter
     """Yield the UDP datagrams of a capture in batches, in the order they became complete.
 
     Classic pcap files are memory-mapped and parsed a window of records at a
-    time (:mod:`dustdata.sources.pcap_batch`); payloads of unfragmented
+    time (:mod:`dustdata.formats.pcap.windows`); payloads of unfragmented
     datagrams are then views of the file, valid while they are referenced.
     Opens and checks the file at once, so a missing or foreign file raises
     :class:`CaptureError` here rather than at the first ``next``.

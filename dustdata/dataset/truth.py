@@ -17,9 +17,9 @@ import pyarrow.compute as pc
 import pyarrow.dataset as ds
 import pyarrow.parquet as pq
 
+from dustdata.dataset.labels import point_keys
 from dustdata.errors import BuildError
 from dustdata.frame import LABEL_DUST
-from dustdata.labels import point_keys
 from dustdata.steps.extract import source_frame
 
 if TYPE_CHECKING:

@@ -4,13 +4,13 @@ A sensor capture is hundreds of thousands of near-identical records: UDP
 datagrams, or the IPv4 fragments of one datagram back to back. Per record,
 Python can afford less than following the length fields, so the file is
 memory-mapped, a window of records is walked by a compiled loop
-(:func:`dustdata.sources.kernels.walk_records`), and every link, IPv4 and UDP
+(:func:`dustdata.formats.pcap.kernels.walk_records`), and every link, IPv4 and UDP
 header of the window is then parsed and checked with numpy at once.
 Unfragmented datagrams and in-order fragment runs are recognised there;
 unfragmented payloads are views of the mapping, so a lidar packet is copied
 once, when its sweep is joined. Any record that is anything else (a VLAN tag,
 IP options, fragments out of order, a malformed header) goes through the
-general record-by-record path of :mod:`dustdata.sources.pcap`, in capture
+general record-by-record path of :mod:`dustdata.formats.pcap.read`, in capture
 order, with the same counts.
 """
 
@@ -24,8 +24,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from dustdata.sources import kernels
-from dustdata.sources.pcap_format import (
+from dustdata.formats.pcap import kernels
+from dustdata.formats.pcap.constants import (
     ETHERTYPE_IPV4,
     IP_FLAG_MF,
     IP_FRAGMENT_BITS,
@@ -44,8 +44,8 @@ if TYPE_CHECKING:
 
     import numpy.typing as npt
 
-    from dustdata.sources.pcap import CaptureStats, Datagram
-    from dustdata.sources.pcap_containers import PcapFile
+    from dustdata.formats.pcap.containers import PcapFile
+    from dustdata.formats.pcap.records import CaptureStats, Datagram
 
     #: The general path: parses one record (timestamp, linktype, buffer, start, end), keeping the reassembly state.
     General = Callable[[int, int, mmap.mmap, int, int], Datagram | None]

@@ -15,8 +15,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from dustdata.errors import OdometryError
-from dustdata.sources.bagtopics import ODOMETRY_TYPE, TF_STATIC_TOPIC
-from dustdata.steps.odometry import Trajectory, from_odometry_messages, from_tf, static_transform
+from dustdata.poses import Trajectory, from_odometry_messages, from_tf, static_transform
+from dustdata.sources.rosbag.topics import ODOMETRY_TYPE, TF_STATIC_TOPIC
 
 if TYPE_CHECKING:
     from collections.abc import Iterable

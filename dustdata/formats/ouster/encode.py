@@ -1,6 +1,6 @@
 """Ouster lidar packet encoder: a whole sweep of destaggered images into packets at once.
 
-It runs the decoder's bit layouts (:mod:`dustdata.sources.ouster_profiles`)
+It runs the decoder's bit layouts (:mod:`dustdata.formats.ouster.profiles`)
 backwards, so what it writes is what the decoder, and the vendor's SDK, read.
 """
 
@@ -10,14 +10,14 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from dustdata.sources.ouster_profiles import FRAME_ID_MODULUS, PACKET_HEADER_FIELDS
+from dustdata.formats.ouster.profiles import FRAME_ID_MODULUS, PACKET_HEADER_FIELDS
 
 if TYPE_CHECKING:
     from collections.abc import Mapping
 
     import numpy.typing as npt
 
-    from dustdata.sources.ouster import SensorInfo
+    from dustdata.formats.ouster.metadata import SensorInfo
 
 #: ``packet_type`` of a lidar data packet.
 LIDAR_PACKET_TYPE = 1

@@ -21,8 +21,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from dustdata.errors import StoreError
+from dustdata.files import atomic_path
 from dustdata.frame import SOURCE_MANUAL
-from dustdata.store import atomic_path
 
 if TYPE_CHECKING:
     from pathlib import Path

@@ -13,7 +13,7 @@ import struct
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, BinaryIO, Literal
 
-from dustdata.sources.pcap_format import (
+from dustdata.formats.pcap.constants import (
     BLOCK_EPB,
     BLOCK_IDB,
     BLOCK_SHB,
@@ -35,7 +35,7 @@ if TYPE_CHECKING:
     from collections.abc import Iterable, Iterator
     from pathlib import Path
 
-    from dustdata.sources.pcap import Datagram
+    from dustdata.formats.pcap.records import Datagram
 
 _FIRST_SEC_OUT_OF_RANGE = 1 << 32
 

@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING, Any
 
 from dustdata.progress import Progress
 from dustdata.sources import open_source
-from dustdata.store import RecordingWriter, new_store, write_frames
+from dustdata.dataset.store import RecordingWriter, new_store, write_frames
 
 if TYPE_CHECKING:
     from collections.abc import Iterable, Iterator

@@ -15,8 +15,6 @@ never sees half a file and an interrupted write can simply be repeated.
 from __future__ import annotations
 
 import json
-import shutil
-import uuid
 from contextlib import contextmanager, suppress
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,6 +27,7 @@ import pyarrow.dataset as ds
 import pyarrow.parquet as pq
 
 from dustdata.errors import StoreError
+from dustdata.files import atomic_path, temporary_sibling
 from dustdata.frame import OPTIONAL_POINT_COLUMNS, POINT_COLUMNS, Frame
 
 if TYPE_CHECKING:
@@ -149,28 +148,6 @@ def frame_row(frame: Frame) -> dict[str, Any]:
     }
 
 
-def _tmp_name(path: Path) -> Path:
-    return path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}")
-
-
-@contextmanager
-def atomic_path(path: Path) -> Iterator[Path]:
-    """Yield a temporary sibling of ``path``; rename it onto ``path`` on success."""
-    tmp = _tmp_name(path)
-    try:
-        yield tmp
-        if path.is_dir() and tmp.is_dir():
-            shutil.rmtree(path)
-        tmp.replace(path)
-    except BaseException:
-        if tmp.is_dir():
-            shutil.rmtree(tmp, ignore_errors=True)
-        else:
-            with suppress(FileNotFoundError):
-                tmp.unlink()
-        raise
-
-
 #: Columns worth compressing: indices, times and labels shrink several-fold with lz4 at
 #: little cost. Measured values (coordinates, range, intensity, reflectivity, near-IR) are
 #: noisy, barely compress and are written plain, which keeps writing above 20 M points/s.
@@ -252,7 +229,7 @@ class RecordingWriter:
         if self._writer is None:
             assert self._schema is not None
             self.partition.mkdir(parents=True, exist_ok=True)
-            self._tmp = _tmp_name(self.partition / PART_NAME)
+            self._tmp = temporary_sibling(self.partition / PART_NAME)
             self._writer = pq.ParquetWriter(self._tmp, self._schema, **_write_options(self._schema))
         return self._writer
 
@@ -418,7 +395,7 @@ def schema_documents() -> dict[str, dict[str, Any]]:
 
 
 def write_schema_documents(directory: Path) -> None:
-    """Regenerate the schema documents (``python -m dustdata.store schemas``)."""
+    """Regenerate the schema documents (``python -m dustdata.dataset.store schemas``)."""
     for name, document in schema_documents().items():
         with atomic_path(Path(directory) / name) as tmp:
             tmp.write_text(json.dumps(document, indent=2) + "\n", encoding="utf-8")

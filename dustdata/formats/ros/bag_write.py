@@ -17,8 +17,8 @@ from rosbags.rosbag1 import Writer as Writer1
 from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2 import Writer as Writer2
 
-from dustdata.sources.rosmsgs import typestore_for
-from dustdata.store import atomic_path
+from dustdata.files import atomic_path
+from dustdata.formats.ros.messages import typestore_for
 
 if TYPE_CHECKING:
     from collections.abc import Iterator

@@ -1,0 +1,1 @@
+"""The dataset on disk: config, the Parquet store, manual labels, manifest, ground truth, splits."""

@@ -1,0 +1,1 @@
+"""Ouster sensors: lidar profiles, metadata, packets, sweeps, XYZ geometry; sweeps encoded back into packets."""

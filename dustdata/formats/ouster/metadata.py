@@ -1,0 +1,291 @@
+"""Ouster sensor metadata JSON (nested and legacy layouts) as a typed SensorInfo."""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from dustdata.errors import MetadataError
+from dustdata.formats.ouster.profiles import (
+    LIDAR_MODES,
+    PROFILES,
+    Profile,
+    packet_size,
+)
+
+if TYPE_CHECKING:
+    from collections.abc import Mapping
+
+    import numpy.typing as npt
+
+
+@dataclass(frozen=True)
+class SensorInfo:
+    """What the metadata JSON says about a sensor, normalised over both JSON forms."""
+
+    origin: str
+    prod_line: str
+    prod_sn: str
+    firmware: str
+    initialization_id: int | None
+    lidar_mode: str
+    columns_per_frame: int
+    frequency_hz: int
+    columns_per_packet: int
+    pixels_per_column: int
+    column_window: tuple[int, int]
+    pixel_shift_by_row: npt.NDArray[np.int64]
+    profile: Profile
+    beam_altitude_deg: npt.NDArray[np.float64]
+    beam_azimuth_deg: npt.NDArray[np.float64]
+    beam_to_lidar_transform: npt.NDArray[np.float64]
+    lidar_to_sensor_transform: npt.NDArray[np.float64]
+    udp_port_lidar: int | None
+    udp_port_imu: int | None
+    header_type: str
+    raw: Mapping[str, Any] = field(repr=False, default_factory=dict)
+
+    @property
+    def packet_size(self) -> int:
+        """Bytes of one lidar packet."""
+        return packet_size(self.profile, self.pixels_per_column, self.columns_per_packet)
+
+    @property
+    def window_columns(self) -> npt.NDArray[np.int64]:
+        """Measurement ids inside the column window (the window may wrap)."""
+        first, last = self.column_window
+        width = self.columns_per_frame
+        count = (last - first) % width + 1
+        return (first + np.arange(count, dtype=np.int64)) % width
+
+    @property
+    def packets_per_frame(self) -> int:
+        """Lidar packets that make a whole sweep."""
+        return math.ceil(len(self.window_columns) / self.columns_per_packet)
+
+    def describe(self) -> str:
+        """One line naming sensor, firmware, profile and mode."""
+        return (
+            f"{self.prod_line} sn {self.prod_sn}, firmware {self.firmware}, profile {self.profile.name}, "
+            f"mode {self.lidar_mode} ({self.pixels_per_column} x {self.columns_per_frame})"
+        )
+
+
+def _require(mapping: Mapping[str, Any], key: str, origin: str, where: str = "") -> Any:
+    if not isinstance(mapping, dict) or key not in mapping:
+        raise MetadataError(f"{origin}: malformed metadata: missing key {where}{key}")
+    return mapping[key]
+
+
+def _matrix(values: Any, origin: str, key: str) -> npt.NDArray[np.float64]:
+    try:
+        matrix = np.asarray(values, dtype=np.float64).reshape(4, 4)
+    except (TypeError, ValueError) as error:
+        raise MetadataError(f"{origin}: malformed metadata: {key} is not a 4x4 matrix") from error
+    return matrix
+
+
+def parse_metadata(path: Path) -> SensorInfo:
+    """Read an Ouster metadata JSON file (legacy flat or current nested form)."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise MetadataError(f"{path}: metadata file not found") from None
+    except (OSError, UnicodeDecodeError) as error:
+        raise MetadataError(f"{path}: cannot read metadata: {error}") from None
+    return parse_metadata_text(text, str(path))
+
+
+def parse_metadata_text(text: str, origin: str) -> SensorInfo:
+    """Parse metadata JSON text; ``origin`` names it in errors."""
+    try:
+        document = json.loads(text)
+    except json.JSONDecodeError as error:
+        raise MetadataError(f"{origin}: metadata is not JSON: {error.msg} at line {error.lineno}") from None
+    if not isinstance(document, dict):
+        raise MetadataError(f"{origin}: metadata is not a JSON object")
+    try:
+        if "sensor_info" in document or "lidar_data_format" in document:
+            return _parse_nested(document, origin)
+        return _parse_legacy(document, origin)
+    except (TypeError, ValueError, AttributeError, IndexError, KeyError, OverflowError) as error:
+        # A value of the wrong type somewhere the checks below do not name: still one line.
+        raise MetadataError(f"{origin}: malformed metadata: {error}") from None
+
+
+def _positive_int(mapping: Mapping[str, Any], key: str, origin: str, where: str) -> int:
+    value = _require(mapping, key, origin, where)
+    if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+        raise MetadataError(f"{origin}: malformed metadata: {where}{key} must be a positive integer, not {value!r}")
+    return value
+
+
+def _parse_nested(document: dict[str, Any], origin: str) -> SensorInfo:
+    sensor = _require(document, "sensor_info", origin)
+    data_format = _require(document, "lidar_data_format", origin)
+    beams = _require(document, "beam_intrinsics", origin)
+    config = document.get("config_params", {})
+    intrinsics = document.get("lidar_intrinsics", {})
+    mode = config.get("lidar_mode") or _mode_from_format(data_format, origin)
+    return _build(
+        origin=origin,
+        raw=document,
+        prod_line=str(sensor.get("prod_line", "unknown")),
+        prod_sn=str(sensor.get("prod_sn", "")),
+        firmware=str(sensor.get("image_rev") or sensor.get("build_rev", "unknown")),
+        initialization_id=sensor.get("initialization_id"),
+        lidar_mode=mode,
+        data_format=data_format,
+        format_where="lidar_data_format.",
+        profile_name=data_format.get("udp_profile_lidar") or config.get("udp_profile_lidar") or "LEGACY",
+        altitude=_require(beams, "beam_altitude_angles", origin, "beam_intrinsics."),
+        azimuth=_require(beams, "beam_azimuth_angles", origin, "beam_intrinsics."),
+        beam_to_lidar=beams.get("beam_to_lidar_transform"),
+        beam_origin_mm=beams.get("lidar_origin_to_beam_origin_mm"),
+        lidar_to_sensor=intrinsics.get("lidar_to_sensor_transform"),
+        udp_port_lidar=config.get("udp_port_lidar"),
+        udp_port_imu=config.get("udp_port_imu"),
+        header_type=data_format.get("header_type"),
+    )
+
+
+def _parse_legacy(document: dict[str, Any], origin: str) -> SensorInfo:
+    mode = _require(document, "lidar_mode", origin)
+    altitude = _require(document, "beam_altitude_angles", origin)
+    data_format = document.get("data_format")
+    if data_format is None:
+        # FW 1.x: no data_format; geometry follows from the mode and the beam table.
+        columns = LIDAR_MODES.get(str(mode), (0, 0))[0]
+        data_format = {
+            "pixels_per_column": len(altitude),
+            "columns_per_frame": columns,
+            "columns_per_packet": 16,
+            "column_window": [0, max(columns - 1, 0)],
+        }
+    return _build(
+        origin=origin,
+        raw=document,
+        prod_line=str(document.get("prod_line", "unknown")),
+        prod_sn=str(document.get("prod_sn", "")),
+        firmware=str(document.get("build_rev") or document.get("image_rev", "unknown")),
+        initialization_id=document.get("initialization_id"),
+        lidar_mode=mode,
+        data_format=data_format,
+        format_where="data_format.",
+        profile_name=data_format.get("udp_profile_lidar", "LEGACY"),
+        altitude=altitude,
+        azimuth=_require(document, "beam_azimuth_angles", origin),
+        beam_to_lidar=document.get("beam_to_lidar_transform"),
+        beam_origin_mm=document.get("lidar_origin_to_beam_origin_mm"),
+        lidar_to_sensor=document.get("lidar_to_sensor_transform"),
+        udp_port_lidar=document.get("udp_port_lidar"),
+        udp_port_imu=document.get("udp_port_imu"),
+        header_type=data_format.get("header_type"),
+    )
+
+
+def _mode_from_format(data_format: Mapping[str, Any], origin: str) -> str:
+    columns = _require(data_format, "columns_per_frame", origin, "lidar_data_format.")
+    return f"{columns}x10"
+
+
+def _build(
+    *,
+    origin: str,
+    raw: Mapping[str, Any],
+    prod_line: str,
+    prod_sn: str,
+    firmware: str,
+    initialization_id: Any,
+    lidar_mode: Any,
+    data_format: Mapping[str, Any],
+    format_where: str,
+    profile_name: Any,
+    altitude: Any,
+    azimuth: Any,
+    beam_to_lidar: Any,
+    beam_origin_mm: Any,
+    lidar_to_sensor: Any,
+    udp_port_lidar: Any,
+    udp_port_imu: Any,
+    header_type: Any,
+) -> SensorInfo:
+    if str(lidar_mode) not in LIDAR_MODES:
+        raise MetadataError(f"{origin}: unknown lidar_mode {lidar_mode!r} (known: {', '.join(LIDAR_MODES)})")
+    mode_columns, frequency = LIDAR_MODES[str(lidar_mode)]
+    profile = PROFILES.get(str(profile_name))
+    if profile is None:
+        raise MetadataError(f"{origin}: unsupported udp_profile_lidar {profile_name!r} (known: {', '.join(PROFILES)})")
+    if not isinstance(data_format, dict):
+        raise MetadataError(f"{origin}: malformed metadata: {format_where.rstrip('.')} is not an object")
+    pixels = _positive_int(data_format, "pixels_per_column", origin, format_where)
+    columns = _positive_int(data_format, "columns_per_frame", origin, format_where)
+    per_packet = _positive_int(data_format, "columns_per_packet", origin, format_where)
+    window = data_format.get("column_window", [0, columns - 1])
+    if columns != mode_columns:
+        raise MetadataError(f"{origin}: columns_per_frame {columns} disagrees with lidar_mode {lidar_mode}")
+    altitude_deg = np.asarray(altitude, dtype=np.float64)
+    azimuth_deg = np.asarray(azimuth, dtype=np.float64)
+    if altitude_deg.shape != (pixels,) or azimuth_deg.shape != (pixels,):
+        raise MetadataError(f"{origin}: beam angle tables must have pixels_per_column = {pixels} entries")
+    shift = data_format.get("pixel_shift_by_row")
+    if shift is None:
+        # FW 1.x leaves the stagger implicit in the azimuth offsets.
+        shift_by_row = np.rint(-azimuth_deg / 360.0 * columns).astype(np.int64)
+    else:
+        shift_by_row = np.asarray(shift, dtype=np.int64)
+    if shift_by_row.shape != (pixels,):
+        raise MetadataError(f"{origin}: {format_where}pixel_shift_by_row must have {pixels} entries")
+    if beam_to_lidar is None:
+        if beam_origin_mm is None:
+            raise MetadataError(f"{origin}: malformed metadata: missing key lidar_origin_to_beam_origin_mm")
+        beam_to_lidar_matrix = np.eye(4)
+        beam_to_lidar_matrix[0, 3] = float(beam_origin_mm)
+    else:
+        beam_to_lidar_matrix = _matrix(beam_to_lidar, origin, "beam_to_lidar_transform")
+    lidar_to_sensor_matrix = (
+        np.eye(4) if lidar_to_sensor is None else _matrix(lidar_to_sensor, origin, "lidar_to_sensor_transform")
+    )
+    if header_type is None:
+        header = "fusa" if profile.name.startswith("FUSA") else profile.header
+    else:
+        header = "fusa" if str(header_type).upper() == "FUSA" else profile.header
+    if header == "fusa" and profile.header != "fusa":
+        profile = Profile(profile.name, profile.pixel_bytes, profile.fields, "fusa", profile.dual)
+    try:
+        window_pair = (int(window[0]), int(window[1]))
+    except (TypeError, ValueError, IndexError, KeyError):
+        raise MetadataError(f"{origin}: {format_where}column_window must be [first, last]") from None
+    if not (0 <= window_pair[0] < columns and 0 <= window_pair[1] < columns):
+        raise MetadataError(f"{origin}: {format_where}column_window {list(window_pair)} outside 0..{columns - 1}")
+    if not np.all(np.isfinite(altitude_deg)) or not np.all(np.isfinite(azimuth_deg)):
+        raise MetadataError(f"{origin}: beam angle tables hold non-finite values")
+    return SensorInfo(
+        origin=origin,
+        prod_line=prod_line,
+        prod_sn=prod_sn,
+        firmware=firmware,
+        initialization_id=None if initialization_id is None else int(initialization_id),
+        lidar_mode=str(lidar_mode),
+        columns_per_frame=columns,
+        frequency_hz=frequency,
+        columns_per_packet=per_packet,
+        pixels_per_column=pixels,
+        column_window=window_pair,
+        pixel_shift_by_row=shift_by_row,
+        profile=profile,
+        beam_altitude_deg=altitude_deg,
+        beam_azimuth_deg=azimuth_deg,
+        beam_to_lidar_transform=beam_to_lidar_matrix,
+        lidar_to_sensor_transform=lidar_to_sensor_matrix,
+        udp_port_lidar=None if udp_port_lidar in (None, 0) else int(udp_port_lidar),
+        udp_port_imu=None if udp_port_imu in (None, 0) else int(udp_port_imu),
+        header_type=header,
+        raw=raw,
+    )

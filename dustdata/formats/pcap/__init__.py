@@ -1,0 +1,1 @@
+"""Packet captures: classic libpcap and pcapng containers, IPv4 reassembly, UDP datagrams; read and write."""

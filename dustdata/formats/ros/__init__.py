@@ -1,0 +1,1 @@
+"""ROS messages and bags: typestores, wire headers, PointCloud2 layouts, fast bag reading, bag writing."""

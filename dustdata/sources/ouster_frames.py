@@ -1,0 +1,203 @@
+"""Ouster sweeps as Frames: zero ranges dropped, XYZ, destaggered indices."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from dustdata.errors import MetadataError
+from dustdata.formats.ouster import kernels
+from dustdata.frame import LABEL_UNLABELED, POINT_COLUMNS, Frame
+
+if TYPE_CHECKING:
+    from collections.abc import Iterable, Iterator, Mapping
+
+    import numpy.typing as npt
+
+    from dustdata.formats.ouster.metadata import SensorInfo
+    from dustdata.formats.ouster.packets import Packet
+    from dustdata.formats.ouster.profiles import (
+        PixelField,
+        Profile,
+    )
+
+from dustdata.formats.ouster.points import XYZLut
+from dustdata.formats.ouster.sweeps import PacketGrouper, PixelLayout, RawSweep, SweepAssembler, SweepStats
+
+
+@dataclass(frozen=True)
+class _EchoFields:
+    """The pixel fields one return is read from."""
+
+    range: PixelField
+    reflectivity: PixelField
+    intensity: PixelField  # SIGNAL where the profile has it, else reflectivity
+
+
+@dataclass(frozen=True)
+class FrameBuilder:
+    """Turns staggered sweeps into Frames: drop zero ranges, XYZ, destaggered indices.
+
+    Per-pixel tables give each return its destaggered image column, its XYZ
+    ray and where its bytes are in either sweep layout; the field specs say
+    where each field sits in the pixel words. Points are ordered by echo,
+    then as measured (column by column, beams top to bottom).
+    """
+
+    info: SensorInfo
+    spec: npt.NDArray[np.int64]  # (echo, range/reflectivity/intensity/near-IR, word/bit/mask/shift)
+    column: npt.NDArray[np.uint16]  # pixel -> destaggered image column
+    geometry: npt.NDArray[np.float32]  # (W * H, 8): unit direction x, y, z (per mm), offset x, y, z (metres), 0, 0
+    pixel_word: Mapping[str, npt.NDArray[np.intp]]  # per layout: pixel -> its first 32-bit word
+
+    @classmethod
+    def from_info(cls, info: SensorInfo) -> FrameBuilder:
+        """Precompute the per-pixel look-up tables of a sensor."""
+        profile = info.profile
+        echoes = [("RANGE", "REFLECTIVITY", "SIGNAL")]
+        if profile.dual:
+            echoes.append(("RANGE2", "REFLECTIVITY2", "SIGNAL2"))
+        echo_fields = tuple(
+            _EchoFields(
+                range=_field(profile, range_name),
+                reflectivity=_field(profile, reflectivity_name),
+                intensity=profile.field(signal_name) or _field(profile, reflectivity_name),
+            )
+            for range_name, reflectivity_name, signal_name in echoes
+        )
+        lut = XYZLut.from_info(info)
+        height, width = info.pixels_per_column, info.columns_per_frame
+        measurement = np.repeat(np.arange(width, dtype=np.intp), height)
+        ring = np.tile(np.arange(height), width)
+        column = (measurement + info.pixel_shift_by_row[ring]) % width
+        # The LUT is (H, W, 3) staggered: transpose to the (W, H) arrival layout.
+        direction = lut.direction.transpose(1, 0, 2).reshape(-1, 3) / 1000.0
+        offset = lut.offset.transpose(1, 0, 2).reshape(-1, 3)
+        near_ir = _field(profile, "NEAR_IR")
+        spec = [
+            [
+                _field_spec(fields.range),
+                _field_spec(fields.reflectivity),
+                _field_spec(fields.intensity),
+                _field_spec(near_ir),
+            ]
+            for fields in echo_fields
+        ]
+        return cls(
+            info=info,
+            spec=np.array(spec, dtype=np.int64),
+            column=column.astype(np.uint16),
+            geometry=np.concatenate([direction, offset, np.zeros((len(direction), 2))], axis=1, dtype=np.float32),
+            pixel_word={name: PixelLayout.of(info, name).pixel_offset >> 2 for name in ("packets", "columns")},
+        )
+
+    def build(self, sweep: RawSweep, recording: str, frame: int) -> Frame:
+        """The Frame of one sweep: every return with range > 0 of both echoes.
+
+        Returns are taken in the order (echo, measurement id, beam), which is
+        the order they were measured in; two compiled passes
+        (:mod:`dustdata.formats.ouster.kernels`) list the returns kept, then write their points.
+        """
+        height = self.info.pixels_per_column
+        words = sweep.data.view("<u4")
+        pixel_word = self.pixel_word[sweep.layout.name]
+        selected = np.empty(len(self.spec) * len(pixel_word) + 1, dtype=np.intp)
+        counts = np.zeros(len(self.spec), dtype=np.intp)
+        count = kernels.select_returns(words, pixel_word, sweep.valid, self.spec, height, selected, counts)
+        xyz = np.empty((3, count), dtype=np.float32)
+        points: dict[str, npt.NDArray[Any]] = {
+            name: np.empty(count, dtype=POINT_COLUMNS[name])
+            for name in ("ring", "column", "echo", "t_ns", "range_mm", "intensity", "reflectivity", "ambient")
+        }
+        kernels.fill_points(
+            words,
+            pixel_word,
+            selected,
+            counts,
+            self.spec,
+            height,
+            height.bit_length() - 1 if height & (height - 1) == 0 else -1,
+            self.geometry,
+            self.column,
+            sweep.timestamp.astype(np.int64),
+            points["ring"],
+            points["column"],
+            points["echo"],
+            points["t_ns"],
+            xyz,
+            points["range_mm"],
+            points["intensity"],
+            points["reflectivity"],
+            points["ambient"],
+        )
+        points |= {
+            "x": xyz[0],
+            "y": xyz[1],
+            "z": xyz[2],
+            "label": np.full(count, LABEL_UNLABELED, dtype=np.uint8),
+            "label_source": np.zeros(count, dtype=np.uint8),
+        }
+        times = sweep.timestamp[sweep.valid]
+        return Frame(
+            recording=recording,
+            frame=frame,
+            frame_id=sweep.frame_id,
+            t_start_ns=int(times.min()) if len(times) else 0,
+            t_end_ns=int(times.max()) if len(times) else 0,
+            points={name: points[name] for name in POINT_COLUMNS if name != "frame"},
+            complete=sweep.complete,
+            coord_frame="os_sensor",
+        )
+
+
+def _field_spec(pixel_field: PixelField) -> tuple[int, int, int, int]:
+    """A field as the kernels read it: 32-bit word within the pixel, bit offset, mask, left shift."""
+    return pixel_field.offset // 32, pixel_field.offset % 32, pixel_field.mask, pixel_field.shift
+
+
+def _field(profile: Profile, name: str) -> PixelField:
+    pixel_field = profile.field(name)
+    if pixel_field is None:
+        msg = f"profile {profile.name} has no {name} field"
+        raise MetadataError(msg)
+    return pixel_field
+
+
+def frames_from_packets(
+    info: SensorInfo,
+    packets: Iterable[Packet],
+    recording: str,
+    *,
+    keep_partial: bool = False,
+    stats: SweepStats | None = None,
+) -> Iterator[Frame]:
+    """Decode a stream of lidar packets into Frames, sweep by sweep."""
+    stats = stats if stats is not None else SweepStats()
+    groups = PacketGrouper(info, stats).groups(packets)
+    return frames_from_groups(info, groups, recording, keep_partial=keep_partial, stats=stats)
+
+
+def frames_from_groups(
+    info: SensorInfo,
+    groups: Iterable[tuple[int, list[Packet]]],
+    recording: str,
+    *,
+    keep_partial: bool = False,
+    stats: SweepStats | None = None,
+) -> Iterator[Frame]:
+    """Decode sweeps' packet groups (from :class:`PacketGrouper`) into Frames."""
+    builder = FrameBuilder.from_info(info)
+    sweeps = SweepAssembler(info, keep_partial=keep_partial, stats=stats).sweeps(groups)
+    for index, sweep in enumerate(sweeps):
+        yield builder.build(sweep, recording, index)
+
+
+def sweeps_from_packets(
+    info: SensorInfo, packets: Iterable[Packet], *, keep_partial: bool = False, stats: SweepStats | None = None
+) -> Iterator[RawSweep]:
+    """Staggered sweeps of a packet stream (what the vendor digests hash)."""
+    stats = stats if stats is not None else SweepStats()
+    groups = PacketGrouper(info, stats).groups(packets)
+    return SweepAssembler(info, keep_partial=keep_partial, stats=stats).sweeps(groups)
