@@ -14,7 +14,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from dustdata.build.pipeline import build_dataset, source_options
+from dustdata.build.pipeline import build_dataset
+from dustdata.build.worker import source_options
 from dustdata.cli import main
 from dustdata.dataset.config import load_config
 from dustdata.dataset.labels import write_manual_labels

@@ -26,7 +26,7 @@ R = TypeVar("R")
 
 EXECUTORS = ("local", "ray")
 #: Modules the local pool's fork server imports once for all its workers.
-_PRELOAD = ("numpy", "pyarrow.parquet", "scipy.spatial", "dustdata.build.pipeline")
+_PRELOAD = ("numpy", "pyarrow.parquet", "scipy.spatial", "dustdata.build.worker")
 
 
 def default_jobs() -> int:

@@ -6,9 +6,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from dustdata.dataset.store import RecordingWriter, new_store, write_frames
 from dustdata.progress import Progress
 from dustdata.sources import open_source
-from dustdata.dataset.store import RecordingWriter, new_store, write_frames
 
 if TYPE_CHECKING:
     from collections.abc import Iterable, Iterator
