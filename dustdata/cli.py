@@ -15,6 +15,9 @@ from dustdata.errors import DustdataError
 if TYPE_CHECKING:
     from collections.abc import Callable, Sequence
 
+#: Exit codes: 1 when a build made some recordings and failed others, 2 for bad input (and builds
+#: where every recording failed), 130 when interrupted.
+EXIT_SOME_FAILED = 1
 EXIT_BAD_INPUT = 2
 
 _BAG_OPTIONS = (
@@ -92,8 +95,11 @@ def build(
     )
     click.echo(result.describe())
     if not result.ok:
-        click.echo(f"dustdata: error: {len(result.failed)} recording(s) failed", err=True)
-        raise click.exceptions.Exit(1)
+        for outcome in result.failed:
+            click.echo(f"dustdata: error: {out}: recording {outcome.name}: {outcome.error}", err=True)
+        built = len(result.outcomes) - len(result.failed)
+        # some recordings built: exit 1 (the dataset is usable, with gaps); none: exit 2, like bad input
+        raise click.exceptions.Exit(EXIT_SOME_FAILED if built else EXIT_BAD_INPUT)
 
 
 @cli.command()
@@ -131,6 +137,11 @@ def run(command: click.Command, argv: Sequence[str] | None, prog_name: str) -> N
     except DustdataError as error:
         click.echo(f"{prog_name}: error: {error}", err=True)
         sys.exit(EXIT_BAD_INPUT)
+    except OSError as error:
+        # the system said no (disk full, permissions) where no DustdataError named the file
+        where = f"{error.filename}: " if error.filename else ""
+        click.echo(f"{prog_name}: error: {where}{error.strerror or error}", err=True)
+        sys.exit(EXIT_SOME_FAILED)
     except click.exceptions.Abort:
         click.echo(f"{prog_name}: aborted", err=True)
         sys.exit(130)

@@ -16,28 +16,25 @@ from typing import TYPE_CHECKING
 import click
 
 from dustdata.errors import DustdataError
+from dustdata.files import claim_folder
 
 if TYPE_CHECKING:
     from dustdata.simulate.writer import RecordingReport, SimulationReport
 
-#: Marks a folder the demo made, so a rerun may replace it (and nothing else).
-MARKER = ".dustdata-demo"
-#: What demo folders hold (``store`` is what the first demo, before the simulator, wrote).
-DEMO_ENTRIES = {MARKER, "sim", "dataset", "store"}
+#: What the demo writes into OUT; a rerun replaces these (the old ``.dustdata-demo`` marker and ``store``
+#: are what earlier demos wrote) and nothing else.
+DEMO_ENTRIES = (".dustdata-demo", "sim", "dataset", "store")
 
 
 def fresh_folder(out: Path) -> None:
-    """Make ``out`` empty: replace an earlier demo's folder, refuse anything else that is not empty."""
-    if out.exists():
-        if not out.is_dir():
-            raise DustdataError(f"{out}: exists and is not a folder; choose another --out")
-        entries = {entry.name for entry in out.iterdir()}
-        if entries and ((out / MARKER).exists() or entries <= DEMO_ENTRIES):
-            shutil.rmtree(out)
-        elif entries:
-            raise DustdataError(f"{out}: exists and is not an earlier demo output; choose another --out")
-    out.mkdir(parents=True, exist_ok=True)
-    (out / MARKER).write_text("written by python -m dustdata.demo; safe to delete\n", encoding="utf-8")
+    """Make ``out`` the demo's folder with none of an earlier demo's outputs; refuse any other folder."""
+    claim_folder(out, "demo", adopt=lambda folder: {entry.name for entry in folder.iterdir()} <= set(DEMO_ENTRIES))
+    for name in DEMO_ENTRIES:
+        entry = out / name
+        if entry.is_dir():
+            shutil.rmtree(entry)
+        elif entry.exists():
+            entry.unlink()
 
 
 def _print_recording(report: RecordingReport) -> None:

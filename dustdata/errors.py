@@ -41,3 +41,11 @@ class ConfigError(DustdataError):
 
 class BuildError(DustdataError):
     """A dataset build cannot start or a recording cannot be built."""
+
+
+class OutputError(DustdataError):
+    """An output folder cannot be used: not ours, not a folder, not writable."""
+
+
+class InvalidNameError(DustdataError):
+    """A name that becomes part of a path (recording, subset, dataset) is not safe."""

@@ -20,7 +20,8 @@ from dustdata.cli import main
 from dustdata.dataset.config import load_config
 from dustdata.dataset.labels import write_manual_labels
 from dustdata.dataset.store import iter_frames, open_points, read_frames
-from dustdata.errors import BuildError
+from dustdata.errors import BuildError, OutputError
+from dustdata.files import claim_folder
 from dustdata.frame import LABEL_DUST, SOURCE_MANUAL
 
 import build_scene
@@ -235,11 +236,12 @@ def test_cli_exit_codes(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> N
     config.write_text(CONFIG.replace("raw/s1.scene", "raw/missing.pcap"), encoding="utf-8")
     with pytest.raises(SystemExit) as exited:
         main(["build", str(config), "--out", str(tmp_path / "out"), "--jobs", "1"])
-    assert exited.value.code == 1
+    assert exited.value.code == 2  # no recording built (the CLI's opener reads no .scene files)
     captured = capsys.readouterr()
     assert "failed: s1:" in captured.out
     assert "missing.pcap: no such file or directory" in captured.out
-    assert "recording(s) failed" in captured.err
+    assert f"dustdata: error: {tmp_path / 'out'}: recording s1:" in captured.err
+    assert "missing.pcap: no such file or directory" in captured.err
     config.write_text(CONFIG.replace('echoes = "merge"', 'echoes = "all"'), encoding="utf-8")
     with pytest.raises(SystemExit) as exited:
         main(["build", str(config), "--out", str(tmp_path / "out")])
@@ -248,8 +250,7 @@ def test_cli_exit_codes(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> N
 
 
 def test_second_build_into_the_same_out_refuses(dataset: Path, tmp_path: Path) -> None:
-    out = tmp_path / "out"
-    out.mkdir()
+    out = claim_folder(tmp_path / "out", "build")
     with (out / ".lock").open("a+") as handle:
         fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
         with pytest.raises(BuildError, match="another build is writing here"):
@@ -383,9 +384,10 @@ def test_prelabel_quality_on_the_simulator(tmp_path: Path) -> None:
 def test_refuses_to_take_over_a_foreign_store(dataset: Path, tmp_path: Path) -> None:
     out = tmp_path / "store"
     (out / "points" / "recording=other").mkdir(parents=True)
-    with pytest.raises(BuildError, match="did not make"):
+    with pytest.raises(OutputError, match="not made by dustdata build"):
         build(dataset, out, jobs=1)
     assert (out / "points" / "recording=other").is_dir()
+    assert sorted(path.name for path in out.iterdir()) == ["points"]
 
 
 def test_static_reference_needs_organized_points(tmp_path: Path) -> None:

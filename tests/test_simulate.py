@@ -341,7 +341,7 @@ def test_cli_simulate_writes_a_config_and_refuses_a_used_folder(
     with pytest.raises(SystemExit) as refused:
         cli_main(["simulate", str(out)])
     assert refused.value.code == 2
-    assert "not empty" in capsys.readouterr().err
+    assert "holds another simulation (preset uchile-mini, seed 2, scale 0.1)" in capsys.readouterr().err
     with pytest.raises(SystemExit) as unknown:
         cli_main(["simulate", str(tmp_path / "other"), "--preset", "nope"])
     assert unknown.value.code == 2

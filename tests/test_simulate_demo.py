@@ -6,25 +6,32 @@ from pathlib import Path
 
 import pytest
 
-from dustdata.demo import MARKER, fresh_folder, run_demo
+from dustdata.demo import fresh_folder, run_demo
 from dustdata.errors import DustdataError
+from dustdata.files import MARKER, marker_kind
 
 
 def test_fresh_folder_replaces_an_earlier_demo_and_nothing_else(tmp_path: Path) -> None:
     earlier = tmp_path / "earlier"
     fresh_folder(earlier)
-    (earlier / "left-over.txt").write_text("x")
+    (earlier / "sim").mkdir()
+    (earlier / "sim" / "dataset.toml").write_text("x")
+    (earlier / "notes.txt").write_text("the user's")
     fresh_folder(earlier)
-    assert sorted(item.name for item in earlier.iterdir()) == [MARKER]
-    placeholder = tmp_path / "placeholder"  # what the demo wrote before the simulator
+    # the demo's own outputs are gone, the user's file is not
+    assert sorted(item.name for item in earlier.iterdir()) == [MARKER, "notes.txt"]
+    assert marker_kind(earlier) == "demo"
+    placeholder = tmp_path / "placeholder"  # what the demo wrote before the simulator and before markers
     (placeholder / "store").mkdir(parents=True)
+    (placeholder / ".dustdata-demo").write_text("old marker")
     fresh_folder(placeholder)
     assert sorted(item.name for item in placeholder.iterdir()) == [MARKER]
     foreign = tmp_path / "foreign"
     foreign.mkdir()
     (foreign / "thesis.tex").write_text("keep me")
-    with pytest.raises(DustdataError, match="not an earlier demo"):
+    with pytest.raises(DustdataError, match="not made by dustdata demo"):
         fresh_folder(foreign)
+    assert sorted(item.name for item in foreign.iterdir()) == ["thesis.tex"]
     assert (foreign / "thesis.tex").read_text() == "keep me"
 
 

@@ -7,6 +7,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from dustdata.dataset.store import RecordingWriter, new_store, write_frames
+from dustdata.errors import InvalidNameError
+from dustdata.files import check_name
 from dustdata.progress import Progress
 from dustdata.sources import open_source
 
@@ -42,6 +44,13 @@ def _counted(frames: Iterable[Frame], progress: Progress, source: Source) -> Ite
         yield frame
 
 
+def _default_name(path: Path) -> str:
+    try:
+        return check_name(path.stem, "recording name")
+    except InvalidNameError as error:
+        raise InvalidNameError(f"{path}: {error}; give one with --name") from error
+
+
 def ingest_recording(
     path: Path,
     out: Path,
@@ -53,8 +62,8 @@ def ingest_recording(
 ) -> IngestSummary:
     """Decode ``path`` into a new store at ``out`` (replaced only once complete)."""
     path = Path(path)
+    recording = check_name(name, "--name") if name is not None else _default_name(path)
     source = open_source(path, meta=meta, **options)
-    recording = name or path.stem
     with new_store(Path(out)) as tmp, Progress(f"ingest {recording}") as progress:
         with RecordingWriter(tmp, recording) as writer:
             for frame in _counted(source.frames(recording, keep_partial=keep_partial), progress, source):

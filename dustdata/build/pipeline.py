@@ -31,6 +31,7 @@ from dustdata.dataset.config import RecordingConfig, load_config
 from dustdata.dataset.manifest import manifest_document, write_manifest
 from dustdata.dataset.store import POINTS_DIR, write_frames
 from dustdata.errors import BuildError
+from dustdata.files import claim_folder
 from dustdata.progress import interactive
 from dustdata.sources import open_source
 
@@ -69,9 +70,8 @@ def build_dataset(
     started = time.monotonic()
     config = load_config(Path(config_path))
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    claim_folder(out, "build", adopt=_made_by_build)
     with _locked(out):
-        _check_build_directory(out)
         (out / STATE_DIR).mkdir(exist_ok=True)  # marks out as a build directory before any partition
         _remove_temporaries(out)
         planned = [_plan(recording, out, opener, force=force) for recording in config.recordings]
@@ -140,11 +140,9 @@ def _locked(out: Path) -> Iterator[None]:
             fcntl.flock(handle.fileno(), fcntl.LOCK_UN)
 
 
-def _check_build_directory(out: Path) -> None:
-    """Refuse to take over a store that no build made (its partitions would be replaced)."""
-    made_by_build = (out / STATE_DIR).is_dir() or (out / "manifest.json").is_file()
-    if (out / POINTS_DIR).is_dir() and not made_by_build:
-        raise BuildError(f"{out}: holds a store that dustdata build did not make; choose another --out")
+def _made_by_build(out: Path) -> bool:
+    """A build folder from before output folders were marked: it has build state or a manifest."""
+    return (out / STATE_DIR).is_dir() or (out / "manifest.json").is_file()
 
 
 def _remove_temporaries(out: Path) -> None:

@@ -27,7 +27,7 @@ import pyarrow.dataset as ds
 import pyarrow.parquet as pq
 
 from dustdata.errors import StoreError
-from dustdata.files import atomic_path, temporary_sibling
+from dustdata.files import atomic_path, replace_folder, temporary_sibling
 from dustdata.frame import OPTIONAL_POINT_COLUMNS, POINT_COLUMNS, Frame
 
 if TYPE_CHECKING:
@@ -293,17 +293,18 @@ def write_recording(store: Path, recording: str, frames: Iterable[Frame]) -> lis
         return writer.close()
 
 
-@contextmanager
-def new_store(out: Path) -> Iterator[Path]:
-    """Build a store in a temporary directory and rename it onto ``out`` when done.
+#: What an ingest store holds; replacing one never deletes anything else.
+STORE_ENTRIES = (FRAMES_FILE, POINTS_DIR)
 
-    On any error nothing is left behind at ``out`` (an existing store there is
-    only replaced once the new one is complete).
+
+@contextmanager
+def new_store(out: Path, kind: str = "ingest") -> Iterator[Path]:
+    """Build a store in a temporary folder beside ``out``, swapped in by rename when done.
+
+    ``out`` must be new, empty or a store this command made (see
+    :func:`dustdata.files.replace_folder`); on any error nothing changes at ``out``.
     """
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_path(out) as tmp:
-        tmp.mkdir()
+    with replace_folder(Path(out), kind, STORE_ENTRIES) as tmp:
         (tmp / POINTS_DIR).mkdir()
         yield tmp
 

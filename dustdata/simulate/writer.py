@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from dustdata.errors import DustdataError
-from dustdata.files import atomic_path
+from dustdata.files import atomic_path, claim_folder
 from dustdata.formats.ouster.profiles import LIDAR_MODES
 from dustdata.simulate.presets import get_preset
 from dustdata.simulate.raw import (
@@ -150,8 +150,8 @@ def simulate(
     if scale != 1.0:
         chosen = chosen.scaled(scale)
     out = Path(out)
-    if out.exists() and any(out.iterdir()):
-        raise DustdataError(f"{out}: output folder exists and is not empty")
+    claim_folder(out, "simulate")
+    _check_same_simulation(out, preset, seed, scale)
     (out / "raw").mkdir(parents=True, exist_ok=True)
     (out / "truth").mkdir(exist_ok=True)
     report = SimulationReport(out=out, preset=preset, seed=seed, scale=scale)
@@ -175,6 +175,19 @@ def simulate(
     with atomic_path(out / SUMMARY_JSON) as tmp:
         tmp.write_text(json.dumps(summary, indent=2, sort_keys=True) + "\n", encoding="utf-8")
     return report
+
+
+def _check_same_simulation(out: Path, preset: str, seed: int, scale: float) -> None:
+    """Updating a simulation folder is re-running the same simulation; another one would mix recordings."""
+    try:
+        earlier = json.loads((out / SUMMARY_JSON).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return
+    asked = {"preset": preset, "seed": seed, "scale": scale}
+    held = {key: earlier.get(key) for key in asked}
+    if held != asked:
+        described = ", ".join(f"{key} {value}" for key, value in held.items())
+        raise DustdataError(f"{out}: holds another simulation ({described}); give another folder")
 
 
 def _toml_string(value: str) -> str:
