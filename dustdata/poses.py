@@ -1,8 +1,8 @@
 """Sensor poses over time: rigid transforms, one Trajectory type, interpolation, motion compensation.
 
 A :class:`Trajectory` holds timestamped poses of a moving body (``odom <- base_link``
-from ``nav_msgs/Odometry`` or ``/tf``) plus a constant right factor (``base_link <-
-sensor`` from ``/tf_static`` or the config), so :meth:`Trajectory.pose_at` gives
+from ``nav_msgs/Odometry`` or ``/tf``, or a simulated drive on the ground plane) plus a
+constant right factor (``base_link <- sensor`` from ``/tf_static`` or the config), so :meth:`Trajectory.pose_at` gives
 ``world <- sensor`` at any time inside the recorded span. The constant factor is applied
 after interpolating, which is how ROS composes a moving and a static transform. Poses are
 never extrapolated: a time outside the span is an error.
@@ -97,6 +97,32 @@ def invert_pose(pose: npt.ArrayLike) -> FloatArray:
     return inverse
 
 
+def yaw_rotation(yaw: npt.ArrayLike) -> FloatArray:
+    """Rotations (n, 3, 3) about z by the angles ``yaw`` (n,), radians."""
+    angle = np.asarray(yaw, dtype=np.float64)
+    cos, sin = np.cos(angle), np.sin(angle)
+    rotation = np.zeros((len(angle), 3, 3))
+    rotation[:, 0, 0], rotation[:, 0, 1] = cos, -sin
+    rotation[:, 1, 0], rotation[:, 1, 1] = sin, cos
+    rotation[:, 2, 2] = 1.0
+    return rotation
+
+
+def yaw_quaternion(yaw: npt.ArrayLike) -> FloatArray:
+    """Quaternions (n, 4), x y z w, of rotations about z by the angles ``yaw`` (n,), radians."""
+    half = np.asarray(yaw, dtype=np.float64) / 2.0
+    zeros = np.zeros_like(half)
+    return np.stack([zeros, zeros, np.sin(half), np.cos(half)], axis=1)
+
+
+def _sign_continuous(quaternions: FloatArray) -> FloatArray:
+    """Quaternions (n, 4) each sign-aligned with its predecessor, so SLERP between neighbours takes the short way."""
+    flips = np.einsum("ij,ij->i", quaternions[1:], quaternions[:-1]) < 0
+    signs = np.cumprod(np.where(np.append(False, flips), -1.0, 1.0))
+    aligned: FloatArray = quaternions * signs[:, None]
+    return aligned
+
+
 def slerp(q0: FloatArray, q1: FloatArray, fraction: FloatArray) -> FloatArray:
     """Spherical linear interpolation of quaternion pairs (n, 4) at fractions (n,).
 
@@ -157,9 +183,37 @@ class Trajectory:
         times, t, q = times[keep], t[keep], q[keep]
         if len(times) < 2:
             raise OdometryError(f"{origin}: odometry needs at least two poses at distinct times, found {len(times)}")
-        flips = np.einsum("ij,ij->i", q[1:], q[:-1]) < 0
-        signs = np.cumprod(np.where(np.append(False, flips), -1.0, 1.0))
-        return cls(times, t, q * signs[:, None], origin, parent_frame, child_frame)
+        return cls(times, t, _sign_continuous(q), origin, parent_frame, child_frame)
+
+    @classmethod
+    def from_planar(
+        cls,
+        times_ns: npt.ArrayLike,
+        x: npt.ArrayLike,
+        y: npt.ArrayLike,
+        yaw: npt.ArrayLike,
+        *,
+        origin: str,
+        parent_frame: str = "odom",
+        child_frame: str = "base_link",
+    ) -> Trajectory:
+        """Poses of a body on the ground plane: at ``(x, y, 0)``, turned by ``yaw`` (radians) about z.
+
+        Times must be strictly increasing. A heading's quaternion is unit length by
+        construction and is kept as computed (not renormalized), so what is written
+        from the trajectory carries exactly these values.
+        """
+        times = np.asarray(times_ns, dtype=np.int64).reshape(-1)
+        x_m, y_m, heading = (np.asarray(values, dtype=np.float64).reshape(-1) for values in (x, y, yaw))
+        if not len(times) == len(x_m) == len(y_m) == len(heading):
+            raise OdometryError(f"{origin}: {len(times)} times, {len(x_m)} x, {len(y_m)} y, {len(heading)} headings")
+        if len(times) < 2 or not np.all(np.diff(times) > 0):
+            raise OdometryError(f"{origin}: planar poses need at least two strictly increasing times")
+        translations = np.stack([x_m, y_m, np.zeros_like(x_m)], axis=1)
+        if not (np.all(np.isfinite(translations)) and np.all(np.isfinite(heading))):
+            raise OdometryError(f"{origin}: planar poses hold non-finite positions or headings")
+        quaternions = _sign_continuous(yaw_quaternion(heading))
+        return cls(times, translations, quaternions, origin, parent_frame, child_frame)
 
     def with_tail(self, tail: npt.ArrayLike) -> Trajectory:
         """The same motion with a constant transform (e.g. ``base_link <- sensor``) applied after it."""

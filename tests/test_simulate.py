@@ -20,6 +20,7 @@ from dustdata.formats.ouster.packets import PacketFormat
 from dustdata.formats.ouster.points import destagger
 from dustdata.formats.ouster.profiles import PROFILES
 from dustdata.frame import LABEL_DUST
+from dustdata.simulate.drive import Drive, drive_motion, wheel_odometry
 from dustdata.simulate.dust import Release, make_puffs, puffs_at
 from dustdata.simulate.presets import DUAL, SINGLE, RecordingSpec, SensorSpec, get_preset
 from dustdata.simulate.raw import write_pcap_recording
@@ -34,7 +35,6 @@ from dustdata.simulate.sweep import (
     static_view,
     to_sweep,
 )
-from dustdata.simulate.trajectory import Drive, drive_trajectory, wheel_odometry
 from dustdata.simulate.writer import simulate
 from dustdata.sources.ouster_frames import sweeps_from_packets
 from dustdata.sources.ouster_pcap import PcapSource
@@ -263,7 +263,7 @@ def test_lead_in_is_dust_free_and_the_person_walks_through_after_it() -> None:
 
 
 def test_odometry_drifts_a_little_from_the_true_drive() -> None:
-    truth = drive_trajectory(Drive(), 30.0)
+    truth = drive_motion(Drive(), 30.0)
     odometry = wheel_odometry(truth, 30.0, np.random.default_rng(5))
     assert np.allclose(np.diff(odometry.t_s), 0.02)
     x, y, _ = truth.planar(odometry.t_s)

@@ -15,13 +15,14 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from dustdata.files import atomic_path
 from dustdata.formats.ouster.encode import encode_sweep
 from dustdata.formats.pcap.records import Datagram
 from dustdata.formats.pcap.write import write_capture
 from dustdata.formats.ros.bag_write import open_bag, ouster_points
+from dustdata.simulate.drive import wheel_odometry
 from dustdata.simulate.recording import BASE_TO_SENSOR, FIRST_SWEEP_S, simulate_sweeps
 from dustdata.simulate.sweep import profile_fields
-from dustdata.simulate.trajectory import wheel_odometry, yaw_quaternion
 
 if TYPE_CHECKING:
     from collections.abc import Callable, Iterator
@@ -30,9 +31,9 @@ if TYPE_CHECKING:
     import numpy.typing as npt
 
     from dustdata.formats.ros.bag_write import BagWriter
+    from dustdata.poses import Trajectory
     from dustdata.simulate.recording import RecordingPlan
     from dustdata.simulate.sweep import Sweep
-    from dustdata.simulate.trajectory import Odometry
 
 #: Host receive latency after the last column of a packet (ns), plus up to this much jitter.
 PACKET_LATENCY_NS = 180_000
@@ -89,8 +90,6 @@ def _capture_datagrams(plan: RecordingPlan, on_sweep: Callable[[Sweep], None]) -
 
 def write_pcap_recording(plan: RecordingPlan, capture: Path, meta: Path, on_sweep: Callable[[Sweep], None]) -> None:
     """Write the metadata JSON and the PCAP of a static recording."""
-    from dustdata.files import atomic_path  # noqa: PLC0415 - keep the module's imports about formats
-
     with atomic_path(meta) as tmp:
         tmp.write_text(plan.sensor.metadata_text(), encoding="utf-8")
     write_capture(capture, _capture_datagrams(plan, on_sweep), fmt="pcap", mtu=1500)
@@ -126,34 +125,34 @@ class _OdometryStream:
     """Writes odometry and its ``odom -> base_link`` transform up to a receive time."""
 
     bag: BagWriter
-    odometry: Odometry
-    stamps_ns: npt.NDArray[np.int64]
+    poses: Trajectory  # odom <- base_link at the odometry stamps
+    speed_mps: npt.NDArray[np.float64]  # the measured twist: forward speed and turn rate
+    yaw_rate: npt.NDArray[np.float64]
     written: int = 0
 
     def _message(self, index: int) -> Any:
         types = self.bag.typestore.types
-        odometry = self.odometry
-        quaternion = yaw_quaternion(odometry.yaw[index : index + 1])[0]
-        sec, nanosec = divmod(int(self.stamps_ns[index]), 1_000_000_000)
+        poses = self.poses
+        x, y, z = (float(value) for value in poses.translations[index])
+        qx, qy, qz, qw = (float(value) for value in poses.quaternions[index])
+        sec, nanosec = divmod(int(poses.times_ns[index]), 1_000_000_000)
         stamp = types["builtin_interfaces/msg/Time"](sec=sec, nanosec=nanosec)
         header_type = types["std_msgs/msg/Header"]
         if self.bag.ros2:
-            header = header_type(stamp=stamp, frame_id="odom")
+            header = header_type(stamp=stamp, frame_id=poses.parent_frame)
         else:
-            header = header_type(seq=index, stamp=stamp, frame_id="odom")
+            header = header_type(seq=index, stamp=stamp, frame_id=poses.parent_frame)
         pose = types["geometry_msgs/msg/Pose"](
-            position=types["geometry_msgs/msg/Point"](x=float(odometry.x[index]), y=float(odometry.y[index]), z=0.0),
-            orientation=types["geometry_msgs/msg/Quaternion"](
-                x=float(quaternion[0]), y=float(quaternion[1]), z=float(quaternion[2]), w=float(quaternion[3])
-            ),
+            position=types["geometry_msgs/msg/Point"](x=x, y=y, z=z),
+            orientation=types["geometry_msgs/msg/Quaternion"](x=qx, y=qy, z=qz, w=qw),
         )
         twist = types["geometry_msgs/msg/Twist"](
-            linear=types["geometry_msgs/msg/Vector3"](x=float(odometry.speed[index]), y=0.0, z=0.0),
-            angular=types["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=float(odometry.yaw_rate[index])),
+            linear=types["geometry_msgs/msg/Vector3"](x=float(self.speed_mps[index]), y=0.0, z=0.0),
+            angular=types["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=float(self.yaw_rate[index])),
         )
         return types["nav_msgs/msg/Odometry"](
             header=header,
-            child_frame_id="base_link",
+            child_frame_id=poses.child_frame,
             pose=types["geometry_msgs/msg/PoseWithCovariance"](
                 pose=pose, covariance=np.diag(POSE_VARIANCE).reshape(-1)
             ),
@@ -164,36 +163,38 @@ class _OdometryStream:
 
     def until(self, receive_limit_ns: int) -> None:
         """Write every sample received by ``receive_limit_ns``."""
-        odometry = self.odometry
-        while self.written < len(self.stamps_ns):
+        poses = self.poses
+        while self.written < len(poses.times_ns):
             index = self.written
-            stamp = int(self.stamps_ns[index])
+            stamp = int(poses.times_ns[index])
             receive = stamp + ODOMETRY_LATENCY_NS
             if receive > receive_limit_ns:
                 return
             self.bag.write(ODOMETRY_TOPIC, "nav_msgs/msg/Odometry", self._message(index), receive)
-            position = (float(odometry.x[index]), float(odometry.y[index]), 0.0)
-            rotation = yaw_quaternion(odometry.yaw[index : index + 1])[0]
-            self.bag.write_tf(stamp, "odom", "base_link", position, rotation, receive_ns=receive)
+            position = tuple(float(value) for value in poses.translations[index])
+            self.bag.write_tf(
+                stamp, poses.parent_frame, poses.child_frame, position, poses.quaternions[index], receive_ns=receive
+            )
             self.written += 1
 
 
 def write_bag_recording(plan: RecordingPlan, path: Path, on_sweep: Callable[[Sweep], None]) -> None:
     """Write the ROS bag of a moving recording (storage from the recording's raw format)."""
-    assert plan.trajectory is not None
+    assert plan.motion is not None
     storage = plan.spec.raw_format
     if storage == "pcap":
         raise ValueError("a moving recording is written as a bag")
     odometry = wheel_odometry(
-        plan.trajectory, FIRST_SWEEP_S + plan.spec.duration_s + 0.3, np.random.default_rng([plan.seed, 3])
+        plan.motion, FIRST_SWEEP_S + plan.spec.duration_s + 0.3, np.random.default_rng([plan.seed, 3])
     )
-    stamps = plan.clock_ns(odometry.t_s)
+    poses = odometry.trajectory(plan.clock_ns(odometry.t_s), origin=f"{path}:{ODOMETRY_TOPIC}", parent_frame="odom")
+    stamps = poses.times_ns
     identity = (0.0, 0.0, 0.0, 1.0)
     with open_bag(path, storage) as bag:
         start = int(stamps[0])
         bag.write_tf(start, "base_link", "os_sensor", BASE_TO_SENSOR, identity, static=True, receive_ns=start)
         bag.write_string(METADATA_TOPIC, start, plan.sensor.metadata_text())
-        stream = _OdometryStream(bag, odometry, stamps)
+        stream = _OdometryStream(bag, poses, odometry.speed, odometry.yaw_rate)
         for sweep in simulate_sweeps(plan):
             on_sweep(sweep)
             stamp = int(sweep.column_timestamp_ns[0])

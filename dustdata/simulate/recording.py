@@ -14,11 +14,12 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from dustdata.poses import yaw_rotation
+from dustdata.simulate.drive import Drive, PlanarMotion, drive_motion
 from dustdata.simulate.dust import Puffs, Release, make_puffs, puffs_at
 from dustdata.simulate.scenes import SCENES, Scene
 from dustdata.simulate.sensor import SensorModel, make_sensor
 from dustdata.simulate.sweep import Conditions, Sweep, rays_in_world, simulate_returns, static_view, to_sweep
-from dustdata.simulate.trajectory import Drive, Trajectory, drive_trajectory, yaw_rotation
 
 if TYPE_CHECKING:
     from collections.abc import Iterator
@@ -60,12 +61,12 @@ class RecordingPlan:
     clock_start_ns: int  # sensor clock (boot time for PCAPs, ROS time for bags) at the first sweep
     wall_start_ns: int  # wall clock at the first sweep
     clock_drift: float  # relative rate error of the sensor clock
-    trajectory: Trajectory | None
+    motion: PlanarMotion | None  # the robot's true drive, None for a static sensor
 
     @property
     def moving(self) -> bool:
         """Whether the sensor rides the robot."""
-        return self.trajectory is not None
+        return self.motion is not None
 
     def sweep_start_s(self, index: int) -> float:
         """Simulated time at which sweep ``index`` starts."""
@@ -95,7 +96,7 @@ def _releases(
     subset: SubsetSpec,
     scene: Scene,
     rng: np.random.Generator,
-    trajectory: Trajectory | None,
+    motion: PlanarMotion | None,
 ) -> list[Release]:
     """Dust releases after the lead-in: handfuls thrown in the scene's dust zone, or the blower.
 
@@ -112,8 +113,8 @@ def _releases(
         t_start = start + number * window / spec.releases + rng.uniform(0.0, 0.4)
         local = rng.uniform(lo, hi)
         mass = subset.release_mass * rng.uniform(0.7, 1.3)
-        if trajectory is not None:
-            x, y, yaw = (float(value[0]) for value in trajectory.planar([t_start]))
+        if motion is not None:
+            x, y, yaw = (float(value[0]) for value in motion.planar([t_start]))
             rotation = yaw_rotation(np.array([yaw]))[0]
             px, py, pz = (float(value) for value in rotation @ local + np.array([x, y, 0.0]))
             vx, vy, vz = (float(value) for value in rotation @ np.array([0.4, -2.5, 0.5]))
@@ -177,13 +178,13 @@ def plan_recording(
     moving = subset.kind == "moving"
     sweeps = max(1, int(spec.duration_s * rate))
     day = stable_seed(seed, spec.name, "clock") % (30 * 86400)
-    trajectory = drive_trajectory(Drive(), FIRST_SWEEP_S + spec.duration_s + 1.0) if moving else None
+    motion = drive_motion(Drive(), FIRST_SWEEP_S + spec.duration_s + 1.0) if moving else None
     return RecordingPlan(
         spec=spec,
         subset=subset,
         scene=scene,
         sensor=sensor,
-        puffs=make_puffs(_releases(spec, subset, scene, rng, trajectory), scene, rng),
+        puffs=make_puffs(_releases(spec, subset, scene, rng, motion), scene, rng),
         seed=base,
         sweeps=sweeps,
         lead_in_sweeps=min(sweeps, int(np.ceil(spec.lead_in_s * rate))),
@@ -191,14 +192,14 @@ def plan_recording(
         clock_start_ns=CAMPAIGN_START_NS + day * 1_000_000_000 if moving else int(rng.uniform(30.0, 900.0) * 1e9),
         wall_start_ns=CAMPAIGN_START_NS + day * 1_000_000_000,
         clock_drift=0.0 if moving else float(rng.normal(0.0, 2e-5)),
-        trajectory=trajectory,
+        motion=motion,
     )
 
 
 def sensor_pose_columns(plan: RecordingPlan, index: int) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
     """World-from-sensor rotation (W, 3, 3) and translation (W, 3) per measurement column."""
-    assert plan.trajectory is not None
-    rotation, translation = plan.trajectory.pose(plan.column_times_s(index))
+    assert plan.motion is not None
+    rotation, translation = plan.motion.pose(plan.column_times_s(index))
     mount = np.asarray(BASE_TO_SENSOR, dtype=np.float64)
     return rotation, translation + rotation @ mount
 

@@ -204,6 +204,11 @@ class Sweep:
     near_ir: npt.NDArray[np.uint16]  # (H, W)
     label: npt.NDArray[np.uint8]
 
+    def returns(self) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.intp], npt.NDArray[np.intp], npt.NDArray[np.uint8]]:
+        """Ring, column, echo and true label of every return (range > 0), echo by echo in image order."""
+        echo, ring, column = np.nonzero(self.range_mm)
+        return ring, column, echo, self.label[echo, ring, column]
+
 
 def rays_in_world(
     sensor: SensorModel, rotation: npt.NDArray[np.float64], translation: npt.NDArray[np.float64]

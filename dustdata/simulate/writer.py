@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from dustdata.dataset.truth import TruthWriter, write_trajectory
 from dustdata.errors import DustdataError
 from dustdata.files import atomic_path
 from dustdata.formats.ouster.profiles import LIDAR_MODES
@@ -30,13 +31,13 @@ from dustdata.simulate.raw import (
     write_pcap_recording,
 )
 from dustdata.simulate.recording import FIRST_SWEEP_S, plan_recording
-from dustdata.simulate.truth import TruthWriter, write_trajectory
 
 if TYPE_CHECKING:
     from collections.abc import Callable
 
     from dustdata.simulate.presets import Preset, RecordingSpec
     from dustdata.simulate.recording import RecordingPlan
+    from dustdata.simulate.sweep import Sweep
 
 DATASET_TOML = "dataset.toml"
 SUMMARY_JSON = "simulation.json"
@@ -115,15 +116,20 @@ def _simulate_one(out: Path, plan: RecordingPlan) -> RecordingReport:
     started = time.perf_counter()
     path, meta = _raw_paths(spec)
     with TruthWriter(out / "truth" / f"{spec.file_stem}.parquet", spec.name) as truth:
+
+        def add_truth(sweep: Sweep) -> None:
+            truth.add(sweep.index, *sweep.returns())
+
         if spec.raw_format == "pcap":
             assert meta is not None
-            write_pcap_recording(plan, out / path, out / meta, truth.add)
+            write_pcap_recording(plan, out / path, out / meta, add_truth)
         else:
-            write_bag_recording(plan, out / path, truth.add)
-    if plan.trajectory is not None:
+            write_bag_recording(plan, out / path, add_truth)
+    if plan.motion is not None:
         times = np.arange(0.0, FIRST_SWEEP_S + spec.duration_s + 0.3, 1.0 / TRAJECTORY_HZ)
         path_truth = out / "truth" / f"{spec.file_stem}_trajectory.parquet"
-        write_trajectory(path_truth, plan.trajectory, times, plan.clock_ns(times))
+        poses = plan.motion.trajectory(plan.clock_ns(times), origin=spec.name, parent_frame="world", t_s=times)
+        write_trajectory(path_truth, poses)
     return RecordingReport(
         name=spec.name,
         subset=spec.subset,

@@ -1,8 +1,11 @@
 """The robot's true drive over flat ground, and wheel odometry that drifts away from it.
 
-The true trajectory is planar and smooth (a wide circle with a gentle weave at walking speed);
-odometry integrates the true speed and turn rate with a scale error, a yaw
-rate bias and noise, as wheel odometry does, starting from the true start pose.
+The driving model works in simulated seconds on its own sample grid: the true
+motion is planar and smooth (a wide circle with a gentle weave at walking
+speed), integrated on a fine grid; odometry integrates the true speed and turn
+rate with a scale error, a yaw rate bias and noise, as wheel odometry does,
+starting from the true start pose. Both are a :class:`PlanarMotion`; what leaves
+the model, stamped on a recording's clock, is a :class:`~dustdata.poses.Trajectory`.
 """
 
 from __future__ import annotations
@@ -12,10 +15,12 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from dustdata.poses import Trajectory, yaw_rotation
+
 if TYPE_CHECKING:
     import numpy.typing as npt
 
-#: Integration step of the true trajectory (s).
+#: Integration step of the true motion (s).
 STEP_S = 1e-3
 #: Odometry rate (Hz).
 ODOMETRY_HZ = 50
@@ -36,8 +41,13 @@ class Drive:
 
 
 @dataclass(frozen=True)
-class Trajectory:
-    """A planar trajectory sampled on a fine grid: time (s), x, y, heading and their rates."""
+class PlanarMotion:
+    """Motion on the ground plane at samples in simulated time (s): x, y, heading and their rates.
+
+    Between samples x, y and the heading are interpolated linearly, as the
+    simulator has always traced its rays; the speed and turn rate are what
+    moved the robot (true) or what the wheels measured (odometry).
+    """
 
     t_s: npt.NDArray[np.float64]
     x: npt.NDArray[np.float64]
@@ -47,7 +57,7 @@ class Trajectory:
     yaw_rate: npt.NDArray[np.float64]
 
     def planar(self, t_s: npt.ArrayLike) -> tuple[npt.NDArray[np.float64], ...]:
-        """x, y and heading at times ``t_s`` (linear interpolation on the fine grid)."""
+        """x, y and heading at times ``t_s``."""
         times = np.asarray(t_s, dtype=np.float64)
         return (
             np.interp(times, self.t_s, self.x),
@@ -60,8 +70,15 @@ class Trajectory:
         x, y, yaw = self.planar(t_s)
         return yaw_rotation(yaw), np.stack([x, y, np.zeros_like(x)], axis=1)
 
+    def trajectory(
+        self, t_ns: npt.ArrayLike, *, origin: str, parent_frame: str, t_s: npt.ArrayLike | None = None
+    ) -> Trajectory:
+        """``parent_frame <- base_link`` stamped ``t_ns``: at the samples, or at simulated times ``t_s``."""
+        x, y, yaw = (self.x, self.y, self.yaw) if t_s is None else self.planar(t_s)
+        return Trajectory.from_planar(t_ns, x, y, yaw, origin=origin, parent_frame=parent_frame)
 
-def drive_trajectory(drive: Drive, duration_s: float) -> Trajectory:
+
+def drive_motion(drive: Drive, duration_s: float) -> PlanarMotion:
     """Integrate the drive on a fine grid: smooth start, then a wide left circle with a weave."""
     t = np.arange(0.0, duration_s + 1.0, STEP_S)
     ramp = np.clip((t - drive.depart_s) / drive.accelerate_s, 0.0, 1.0)
@@ -71,39 +88,10 @@ def drive_trajectory(drive: Drive, duration_s: float) -> Trajectory:
     yaw_rate = np.gradient(yaw, t)
     x = drive.start_xy[0] + np.concatenate([[0.0], np.cumsum(speed[:-1] * np.cos(yaw[:-1]) * STEP_S)])
     y = drive.start_xy[1] + np.concatenate([[0.0], np.cumsum(speed[:-1] * np.sin(yaw[:-1]) * STEP_S)])
-    return Trajectory(t_s=t, x=x, y=y, yaw=yaw, speed=speed, yaw_rate=yaw_rate)
+    return PlanarMotion(t_s=t, x=x, y=y, yaw=yaw, speed=speed, yaw_rate=yaw_rate)
 
 
-def yaw_rotation(yaw: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
-    """Rotations about z, (n, 3, 3)."""
-    cos, sin = np.cos(yaw), np.sin(yaw)
-    rotation = np.zeros((len(yaw), 3, 3))
-    rotation[:, 0, 0], rotation[:, 0, 1] = cos, -sin
-    rotation[:, 1, 0], rotation[:, 1, 1] = sin, cos
-    rotation[:, 2, 2] = 1.0
-    return rotation
-
-
-def yaw_quaternion(yaw: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
-    """Quaternions (x, y, z, w) of rotations about z, (n, 4)."""
-    half = np.asarray(yaw, dtype=np.float64) / 2.0
-    zeros = np.zeros_like(half)
-    return np.stack([zeros, zeros, np.sin(half), np.cos(half)], axis=1)
-
-
-@dataclass(frozen=True)
-class Odometry:
-    """Odometry samples: times (s), the drifting planar pose estimate and the measured rates."""
-
-    t_s: npt.NDArray[np.float64]
-    x: npt.NDArray[np.float64]
-    y: npt.NDArray[np.float64]
-    yaw: npt.NDArray[np.float64]
-    speed: npt.NDArray[np.float64]
-    yaw_rate: npt.NDArray[np.float64]
-
-
-def wheel_odometry(truth: Trajectory, duration_s: float, rng: np.random.Generator) -> Odometry:
+def wheel_odometry(truth: PlanarMotion, duration_s: float, rng: np.random.Generator) -> PlanarMotion:
     """50 Hz odometry: true speed with a scale error, turn rate with a bias, both noisy."""
     t = np.arange(0.0, duration_s + 0.5 / ODOMETRY_HZ, 1.0 / ODOMETRY_HZ)
     step = 1.0 / ODOMETRY_HZ
@@ -116,4 +104,4 @@ def wheel_odometry(truth: Trajectory, duration_s: float, rng: np.random.Generato
     yaw = truth.yaw[0] + np.concatenate([[0.0], np.cumsum(measured_rate[:-1] * step)])
     x = truth.x[0] + np.concatenate([[0.0], np.cumsum(measured_speed[:-1] * np.cos(yaw[:-1]) * step)])
     y = truth.y[0] + np.concatenate([[0.0], np.cumsum(measured_speed[:-1] * np.sin(yaw[:-1]) * step)])
-    return Odometry(t_s=t, x=x, y=y, yaw=yaw, speed=measured_speed, yaw_rate=measured_rate)
+    return PlanarMotion(t_s=t, x=x, y=y, yaw=yaw, speed=measured_speed, yaw_rate=measured_rate)
