@@ -141,6 +141,7 @@ def test_key_path_formatting() -> None:
 
 
 def test_schema_copy_matches_the_packaged_schema() -> None:
+    # the packaged schema is the source; schemas/ holds a copy generated from it (see test_store)
     shipped = (ROOT / "dustdata" / "schemas" / "config.schema.json").read_bytes()
-    assert (ROOT / "schemas" / "config.schema.json").read_bytes() == shipped
+    assert json.loads((ROOT / "schemas" / "config.schema.json").read_bytes()) == json.loads(shipped)
     assert config_schema() == json.loads(shipped)

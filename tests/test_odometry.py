@@ -19,6 +19,8 @@ from dustdata.poses import (
     pose_matrix,
     quaternion_to_matrix,
     static_transform,
+    yaw_quaternion,
+    yaw_rotation,
 )
 from dustdata.steps.odometry import transform_into
 
@@ -254,3 +256,26 @@ def test_single_time_pose_matches_the_vectorized_path():
         np.testing.assert_allclose(trajectory.pose_at(int(when)), expected, atol=1e-12)
     with pytest.raises(OdometryError, match="no pose at"):
         trajectory.pose_at(int(times[-1]) + 1)
+
+
+def test_planar_trajectory_turns_about_z_and_keeps_its_samples():
+    times = T0 + np.arange(0, 2_000_000_000, 20_000_000, dtype=np.int64)
+    tau = (times - T0) / 1e9
+    x, y, yaw = 3.0 * np.cos(tau), 3.0 * np.sin(tau), 0.5 + 4.0 * tau  # the heading turns past 2 pi
+    trajectory = Trajectory.from_planar(times, x, y, yaw, origin="sim", parent_frame="world")
+    assert (trajectory.parent_frame, trajectory.child_frame) == ("world", "base_link")
+    np.testing.assert_array_equal(trajectory.translations, np.stack([x, y, np.zeros_like(x)], axis=1))
+    np.testing.assert_array_equal(trajectory.quaternions, yaw_quaternion(yaw))  # kept bit for bit
+    poses = trajectory.pose_at(times)
+    np.testing.assert_allclose(poses[:, :3, :3], yaw_rotation(yaw), atol=1e-12)
+    middle = (times[:-1] + times[1:]) // 2  # SLERP about a fixed axis: the heading in between is the mean
+    np.testing.assert_allclose(
+        trajectory.pose_at(middle)[:, :3, :3], yaw_rotation((yaw[:-1] + yaw[1:]) / 2), atol=1e-12
+    )
+    wrapped = Trajectory.from_planar(times, x, y, np.angle(np.exp(1j * yaw)), origin="sim")  # jumps at +-pi
+    assert np.all(np.einsum("ij,ij->i", wrapped.quaternions[1:], wrapped.quaternions[:-1]) > 0)
+    np.testing.assert_allclose(wrapped.pose_at(middle), trajectory.pose_at(middle), atol=1e-12)
+    with pytest.raises(OdometryError, match="strictly increasing"):
+        Trajectory.from_planar(times[::-1], x, y, yaw, origin="sim")
+    with pytest.raises(OdometryError, match="non-finite"):
+        Trajectory.from_planar(times, x, y, np.full_like(yaw, np.nan), origin="sim")

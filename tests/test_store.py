@@ -46,6 +46,8 @@ def frame(index: int, n_points: int, recording: str = "rec", **extra) -> Frame:
 
 
 def test_schema_documents_match_code() -> None:
+    # every document in schemas/ is generated: a hand edit of it, or of its source, fails here
+    assert {path.name for path in SCHEMAS.glob("*.json")} == set(schema_documents())
     for name, document in schema_documents().items():
         assert json.loads((SCHEMAS / name).read_text()) == document, (
             f"regenerate with python -m dustdata.dataset.store schemas ({name})"

@@ -1,7 +1,8 @@
 """The dataset config (TOML): loading, validation and per-recording effective settings.
 
-The file is checked against ``schemas/config.schema.json``; every error names
-the file and the key path (``recordings[2].reference.frames``). Processing
+The file is checked against the JSON schema shipped in the package
+(``dustdata/schemas/config.schema.json``, the one source of the copy in the
+repository's ``schemas/``); every error names the file and the key path (``recordings[2].reference.frames``). Processing
 parameters are resolved defaults -> subset -> recording into one
 :class:`RecordingConfig` per recording, whose :meth:`RecordingConfig.effective`
 JSON form (paths relative to the config file) is what incremental rebuilds hash.
@@ -47,7 +48,7 @@ BAG_TOPIC_KEYS = ("points_topic", "second_return_topic", "odometry_topic")
 
 
 def config_schema() -> dict[str, Any]:
-    """The JSON schema every config must satisfy (shipped inside the package)."""
+    """The JSON schema every config must satisfy (shipped inside the package; edit it there)."""
     text = resources.files("dustdata").joinpath("schemas/config.schema.json").read_text(encoding="utf-8")
     schema: dict[str, Any] = json.loads(text)
     return schema

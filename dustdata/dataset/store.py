@@ -26,12 +26,14 @@ import pyarrow.compute as pc
 import pyarrow.dataset as ds
 import pyarrow.parquet as pq
 
+from dustdata.dataset.config import config_schema
+from dustdata.dataset.truth import TRAJECTORY_FIELD_DOCS, TRAJECTORY_SCHEMA, TRUTH_FIELD_DOCS, TRUTH_SCHEMA
 from dustdata.errors import StoreError
 from dustdata.files import atomic_path, temporary_sibling
 from dustdata.frame import OPTIONAL_POINT_COLUMNS, POINT_COLUMNS, Frame
 
 if TYPE_CHECKING:
-    from collections.abc import Iterable, Iterator, Sequence
+    from collections.abc import Iterable, Iterator, Mapping, Sequence
 
 
 FRAMES_FILE = "frames.parquet"
@@ -99,17 +101,22 @@ _FRAME_FIELDS: list[pa.Field[Any]] = [
 FRAMES_SCHEMA = pa.schema(_FRAME_FIELDS)
 
 
-def schema_to_json(schema: pa.Schema) -> dict[str, Any]:
-    """Describe an Arrow schema as a JSON document (what ``schemas/`` holds)."""
+def schema_to_json(schema: pa.Schema, docs: Mapping[str, str] | None = None) -> dict[str, Any]:
+    """Describe an Arrow schema as a JSON document (what ``schemas/`` holds).
+
+    A field's doc is its ``doc`` metadata, or its entry in ``docs`` for schemas
+    written without metadata (whose files must not change).
+    """
     fields = []
     for schema_field in schema:
         meta = schema_field.metadata or {}
+        doc = docs[schema_field.name] if docs is not None else meta.get(b"doc", b"").decode()
         fields.append(
             {
                 "name": schema_field.name,
                 "type": str(schema_field.type),
                 "nullable": schema_field.nullable,
-                "doc": meta.get(b"doc", b"").decode(),
+                "doc": doc,
             }
         )
     return {"fields": fields}
@@ -384,13 +391,26 @@ def _frame_from(row: dict[str, Any], columns: dict[str, np.ndarray[Any, Any]] | 
 
 
 def schema_documents() -> dict[str, dict[str, Any]]:
-    """The JSON documents kept in ``schemas/`` (checked against the code by a test)."""
+    """The JSON documents kept in ``schemas/``, generated from their one source (checked by a test).
+
+    The store's and the ground truth's from their Arrow schemas, the config's
+    from the JSON schema shipped in the package (``dustdata/schemas/``).
+    """
     return {
         "points.schema.json": {
             "title": "dustdata point files: points/recording=<name>/part-*.parquet",
             **points_schema_json(),
         },
         "frames.schema.json": {"title": "dustdata frames.parquet", **schema_to_json(FRAMES_SCHEMA)},
+        "truth.schema.json": {
+            "title": "dustdata ground truth: truth/<name>.parquet, one row per return",
+            **schema_to_json(TRUTH_SCHEMA, TRUTH_FIELD_DOCS),
+        },
+        "truth_trajectory.schema.json": {
+            "title": "dustdata true trajectory of a moving recording: truth/<name>_trajectory.parquet",
+            **schema_to_json(TRAJECTORY_SCHEMA, TRAJECTORY_FIELD_DOCS),
+        },
+        "config.schema.json": config_schema(),
     }
 
 

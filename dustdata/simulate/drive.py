@@ -44,9 +44,10 @@ class Drive:
 class PlanarMotion:
     """Motion on the ground plane at samples in simulated time (s): x, y, heading and their rates.
 
-    Between samples x, y and the heading are interpolated linearly, as the
-    simulator has always traced its rays; the speed and turn rate are what
-    moved the robot (true) or what the wheels measured (odometry).
+    Between samples x, y and the heading are interpolated linearly in seconds
+    (the sweeps' rays and the truth trajectory are made of these values, which
+    SLERP in nanoseconds would not reproduce bit for bit); the speed and turn
+    rate are what moved the robot (true) or what the wheels measured (odometry).
     """
 
     t_s: npt.NDArray[np.float64]
