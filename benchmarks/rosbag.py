@@ -21,9 +21,9 @@ from pathlib import Path
 
 import numpy as np
 
-from dustdata.formats.ros.bag_read import fast_messages, map_sqlite
+from dustdata.formats.ros.bag_read import fast_messages, map_sqlite, open_reader
 from dustdata.formats.ros.bag_write import open_bag, ouster_points
-from dustdata.sources.rosbag.source import BagSource, open_reader
+from dustdata.sources.rosbag.source import BagSource
 
 T0 = 1_700_000_000_000_000_000
 SWEEP_NS = 100_000_000

@@ -53,7 +53,7 @@ def info(path: Path, meta: Path | None, **bag_options: Any) -> None:
         click.echo(open_source(path, meta=meta, **bag_options).describe())
     except NoLidarError:
         # Nothing to ingest, but a bag's topics are still worth listing.
-        from dustdata.sources.rosbag.source import describe_topics  # noqa: PLC0415
+        from dustdata.sources.rosbag.describe import describe_topics  # noqa: PLC0415
 
         click.echo(describe_topics(path))
 

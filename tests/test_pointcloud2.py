@@ -10,8 +10,9 @@ import pytest
 
 from dustdata.errors import BagError
 from dustdata.formats.ros.bag_write import OUSTER_POINT_DTYPE, ouster_points
-from dustdata.formats.ros.pointcloud2 import BeamTable, cloud_array, cloud_dtype, cloud_points
+from dustdata.formats.ros.pointcloud2 import BeamTable, cloud_array, cloud_dtype
 from dustdata.frame import UNKNOWN_INDEX, Frame
+from dustdata.sources.rosbag.columns import cloud_points
 
 OUSTER = Path(__file__).resolve().parents[2] / "shared" / "data" / "ouster"
 STAMP = 1_700_000_123_456_789_000
@@ -172,7 +173,8 @@ def test_beam_table_recovers_ring_and_column_of_an_unorganized_ouster_cloud():
 
 
 def test_pair_built_in_one_pass_equals_the_concatenated_clouds():
-    from dustdata.formats.ros.pointcloud2 import build_columns, select_points
+    from dustdata.formats.ros.pointcloud2 import select_points
+    from dustdata.sources.rosbag.columns import build_columns
 
     first, second = organized_cloud(), organized_cloud()
     second["x"][:, ::2] = np.nan

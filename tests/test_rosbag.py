@@ -14,12 +14,13 @@ from click.testing import CliRunner
 from dustdata.build.ingest import ingest_recording
 from dustdata.cli import cli
 from dustdata.errors import BagError, OdometryError
+from dustdata.formats.ros.bag_read import open_reader
 from dustdata.formats.ros.bag_write import open_bag, ouster_points
-from dustdata.formats.ros.wire import parse_pointcloud2, same_cloud
+from dustdata.formats.ros.wire import WIRE_PARSERS, parse_pointcloud2, same_message
 from dustdata.frame import UNKNOWN_INDEX
 from dustdata.poses import Trajectory, pose_matrix
 from dustdata.sources import open_source
-from dustdata.sources.rosbag.source import BagSource, open_reader
+from dustdata.sources.rosbag.source import BagSource
 
 ROSBAG = Path(__file__).resolve().parents[2] / "shared" / "data" / "rosbag"
 LUMINAR = ROSBAG / "luminar_pointcloud2_odom.bag"
@@ -466,7 +467,7 @@ def test_wire_parsed_clouds_equal_the_generic_deserializer(bags, storage):
         for connection, _, raw in reader.messages(connections=connections):
             wire = parse_pointcloud2(raw, ros2=reader.is2)
             assert wire is not None
-            assert same_cloud(wire, reader.deserialize(raw, connection.msgtype))
+            assert same_message(wire, reader.deserialize(raw, connection.msgtype))
             assert parse_pointcloud2(raw[: len(raw) // 2], ros2=reader.is2) is None
             checked += 1
     assert checked >= 5
@@ -542,19 +543,16 @@ def test_fast_storage_reads_yield_what_anyreader_yields(bags, storage, indexed):
 
 @pytest.mark.parametrize("storage", ["rosbag1", "sqlite3", "mcap", "tf"])
 def test_wire_parsers_agree_with_the_generic_deserializer(bags, storage):
-    from dustdata.sources.rosbag.source import _WIRE_PARSERS
-
     path = bags[storage][0]
     with open_reader([path], str(path)) as reader:
         seen = set()
         for connection, _, raw in reader.messages():
-            parsers = _WIRE_PARSERS.get(connection.msgtype)
-            if parsers is None:
+            parse = WIRE_PARSERS.get(connection.msgtype)
+            if parse is None:
                 continue
-            parse, same = parsers
             wire = parse(raw, ros2=reader.is2)
             assert wire is not None
-            assert same(wire, reader.deserialize(raw, connection.msgtype))
+            assert same_message(wire, reader.deserialize(raw, connection.msgtype))
             seen.add(connection.msgtype)
         assert seen >= {"sensor_msgs/msg/PointCloud2", "tf2_msgs/msg/TFMessage"}  # clouds, /tf_static (and /tf)
         assert ("nav_msgs/msg/Odometry" in seen) == (storage != "tf")
@@ -573,3 +571,66 @@ def test_first_pass_reuses_the_opening_reader_and_sources_pickle(bags):
     assert first == again == stamps.tolist()
     copy = pickle.loads(pickle.dumps(BagSource(path)))
     assert [frame.t_start_ns for frame in copy.frames("m")] == first
+
+
+# ---------------------------------------------------------------- rosbags releases outside the tested range
+
+
+def test_only_the_tested_rosbags_releases_have_their_internals_read():
+    from dustdata.formats.ros.bag_read import TESTED_ROSBAGS, reads_internals, rosbags_version
+
+    assert TESTED_ROSBAGS == ((0, 11), (0, 12))  # the pin in pyproject.toml: rosbags>=0.11,<0.12
+    assert reads_internals(rosbags_version())  # the installed release is the tested one: the fast path is in use
+    assert reads_internals("0.11.0")
+    assert reads_internals("0.11.9")
+    for other in ("0.10.3", "0.12.0", "0.12.0rc1", "1.0.0", "garbage", "", None):
+        assert not reads_internals(other), other
+
+
+def _raw(messages):
+    return [(connection.topic, receive_ns, bytes(raw)) for connection, receive_ns, raw in messages]
+
+
+@pytest.mark.parametrize("path", [LUMINAR, PACKETS, ODOMETRY_IMU], ids=lambda path: path.name)
+@pytest.mark.parametrize("indexed", [False, True])
+def test_untested_rosbags_release_falls_back_to_anyreader_with_the_same_messages(path, indexed, monkeypatch):
+    from dustdata.formats.ros import bag_read
+
+    with open_reader([path], str(path)) as reader:
+        bag_read.map_sqlite(reader)
+        per_topic = [[c for c in reader.connections if c.topic == topic] for topic in sorted(reader.topics)]
+        for connections in [list(reader.connections), *per_topic]:
+            fast = bag_read.fast_messages(reader, connections, indexed=indexed)
+            assert fast is not None
+            expected = _raw(fast)
+            with monkeypatch.context() as patched:
+                patched.setattr(bag_read, "rosbags_version", lambda: "0.12.0")
+                assert bag_read.fast_messages(reader, connections, indexed=indexed) is None
+                assert _raw(bag_read.raw_messages(reader, connections, indexed=indexed)) == expected
+            assert expected
+
+
+@pytest.mark.parametrize(
+    ("path", "options"),
+    [(LUMINAR, {"odometry_topic": "none"}), (PACKETS, {}), (PACKETS, {"time_source": "receive"})],
+    ids=["luminar", "packets", "packets-receive"],
+)
+def test_untested_rosbags_release_gives_the_same_frames(path, options, monkeypatch):
+    from dustdata.formats.ros import bag_read
+
+    fast = list(BagSource(path, **options).frames("r"))
+    monkeypatch.setattr(bag_read, "rosbags_version", lambda: "0.12.0")
+    slow = list(BagSource(path, **options).frames("r"))
+    assert len(fast) == len(slow) > 0
+    for mine, theirs in zip(fast, slow, strict=True):
+        assert (mine.frame, mine.frame_id, mine.t_start_ns, mine.t_end_ns) == (
+            theirs.frame,
+            theirs.frame_id,
+            theirs.t_start_ns,
+            theirs.t_end_ns,
+        )
+        assert mine.attrs == theirs.attrs
+        np.testing.assert_array_equal(mine.pose, theirs.pose)
+        assert list(mine.points) == list(theirs.points)
+        for name in mine.points:
+            np.testing.assert_array_equal(mine.points[name], theirs.points[name])

@@ -1,411 +1,201 @@
-"""Bag storages read faster than rosbags does by default: without copies, through their indexes, or mapped.
+"""Reading ROS bags: opening them with rosbags' ``AnyReader``, and their messages, fast where that is safe.
 
-rosbags copies every message of a chunk twice on the way out (and reads every chunk of
-a topic in full, however few of its messages are wanted). For a single-file MCAP
-storage whose chunks follow each other in time, the same messages in the same order
-come out of one read per chunk as ``memoryview`` slices of the chunk (no per-message
-copy), and the messages of a sparse topic (odometry next to point clouds) come out of
-the chunks' message indexes without reading the clouds at all. Anything else (split or
-message-compressed bags, overlapping chunks, other storages) gives None and the
-caller keeps rosbags' own reader.
-
-A single ROS 1 bag is read the same way: one read per chunk with the messages as
-views of it, and a sparse topic's messages read one by one through the bag's index
-(uncompressed chunks), in rosbags' order.
-
-sqlite3 storages are switched to memory-mapped reads (:func:`map_sqlite`) and their
-blobs are read into reused buffers: they come straight from the page cache instead of
-page by page through read calls and an extra copy (same rows, same order).
+Message bytes come through :mod:`dustdata.formats.ros.bag_storages` (no per-message
+copies, sparse topics through the index, sqlite3 memory-mapped) when it can read the
+bag. That module reads rosbags' internals, so it is used only with the rosbags releases
+it was tested against (:data:`TESTED_ROSBAGS`); with any other release every message
+comes through ``AnyReader.messages``, the same messages in the same order, only slower.
 """
 
 from __future__ import annotations
 
-import heapq
-import struct
-from contextlib import suppress
+import re
+from contextlib import contextmanager
+from dataclasses import dataclass
+from importlib import metadata
 from typing import TYPE_CHECKING, Any
 
-from rosbags.rosbag1.reader import Reader as Reader1
-from rosbags.rosbag1.reader import decompressors as ros1_decompressors
-from rosbags.rosbag2.reader import DirectoryReader
-from rosbags.rosbag2.storage_mcap import McapReader, decompress
-from rosbags.rosbag2.storage_sqlite3 import Sqlite3Reader
+from rosbags.highlevel import AnyReader
+
+from dustdata.errors import BagError, DustdataError
+from dustdata.formats.ros.messages import register_missing, typestore_for
+from dustdata.formats.ros.pointcloud2 import select_points
 
 if TYPE_CHECKING:
-    from collections.abc import Iterator, Sequence
-    from typing import BinaryIO
+    from collections.abc import Generator, Iterable, Iterator, Sequence
+    from pathlib import Path
 
-    from rosbags.highlevel import AnyReader
     from rosbags.interfaces import Connection
 
-_RECORD = struct.Struct("<BQ")  # opcode, record length
-_MESSAGE = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
-_INDEX_ENTRY = struct.Struct("<QQ")  # log time, offset in the chunk's records
-_MESSAGE_OP = 0x05
-_MESSAGE_INDEX_OP = 0x07
-_CHUNK_HEADER = 9 + 40  # opcode, length, 3 times/sizes, crc, compression length, records length
+    from dustdata.formats.ros.decode import MessageDecoder
 
-#: Bytes of an sqlite3 storage read through a memory map (sqlite caps it at its compile-time maximum).
-SQLITE_MMAP_BYTES = 1 << 31
+#: rosbags releases whose internals :mod:`dustdata.formats.ros.bag_storages` reads: from the first
+#: (major, minor) up to, not including, the second. Keep in step with the pin in pyproject.toml.
+TESTED_ROSBAGS = ((0, 11), (0, 12))
 
-Message = tuple["Connection", int, memoryview]
+RawMessage = tuple["Connection", int, "bytes | memoryview"]
+
+
+def rosbags_version() -> str | None:
+    """The installed rosbags release, or None when its metadata cannot be found."""
+    try:
+        return metadata.version("rosbags")
+    except metadata.PackageNotFoundError:
+        return None
+
+
+def reads_internals(version: str | None) -> bool:
+    """Whether rosbags ``version`` lies in :data:`TESTED_ROSBAGS`: only then are its readers' internals read."""
+    found = re.match(r"(\d+)\.(\d+)", version or "")
+    if found is None:
+        return False
+    low, high = TESTED_ROSBAGS
+    return low <= (int(found[1]), int(found[2])) < high
 
 
 def map_sqlite(reader: AnyReader) -> None:
     """Let the open sqlite3 storages of ``reader`` read through a memory map (nothing for other storages)."""
-    for bag in getattr(reader, "readers", []):
-        storage = getattr(bag, "storage", None)
-        storages = storage.storages if isinstance(storage, DirectoryReader) else [storage]
-        for inner in storages:
-            connection = getattr(inner, "dbconn", None) if isinstance(inner, Sqlite3Reader) else None
-            if connection is not None:
-                with suppress(Exception):  # an optimisation only: a storage that refuses keeps plain reads
-                    list(connection.execute(f"PRAGMA mmap_size={SQLITE_MMAP_BYTES}"))
+    if reads_internals(rosbags_version()):
+        from dustdata.formats.ros import bag_storages  # noqa: PLC0415 - rosbags' internals, tested releases only
+
+        bag_storages.map_sqlite(reader)
 
 
 def fast_messages(
     reader: AnyReader, connections: Sequence[Connection], *, indexed: bool = False
-) -> Iterator[Message] | None:
-    """The messages of ``connections`` as AnyReader yields them, read by this module; None if it cannot."""
-    if not connections:  # AnyReader reads every topic then
-        return None
-    for read in (mcap_messages, ros1_messages, sqlite_messages):
-        found = read(reader, connections, indexed=indexed)
-        if found is not None:
-            return found
-    return None
+) -> Iterator[RawMessage] | None:
+    """The messages of ``connections`` as AnyReader yields them, read without its copies; None if not possible.
 
-
-def sqlite_messages(
-    reader: AnyReader, connections: Sequence[Connection], *, indexed: bool = False
-) -> Iterator[Message] | None:
-    """The messages of ``connections`` of a ROS 2 sqlite3 bag, each blob read into a reused buffer.
-
-    rosbags' own query (same rows, same order: the ``timestamp`` index is required) picks
-    the rows; the data comes through sqlite's blob API without an intermediate copy.
-    None for anything else. ``indexed`` changes nothing: sqlite3 reads only the rows asked for.
+    ``indexed`` topics (a small part of the bag's bytes) are read through the bag's message index.
     """
-    del indexed
-    readers = getattr(reader, "readers", [])
-    storage = getattr(readers[0], "storage", None) if reader.is2 and len(readers) == 1 else None
-    if isinstance(storage, Sqlite3Reader):
-        plans = [(storage, {connection.id: connection for connection in connections})]
-    elif isinstance(storage, DirectoryReader) and storage.metadata.compression_mode != "message":
-        plans = []
-        for inner in storage.storages:
-            if not isinstance(inner, Sqlite3Reader):
-                return None
-            plans.append((inner, _channel_map(inner, connections)))
-    else:
+    if not reads_internals(rosbags_version()):
         return None
-    if not all(inner.dbconn is not None and _timestamp_index(inner) for inner, _ in plans):
-        return None
-    return _sqlite_messages(plans)
+    from dustdata.formats.ros import bag_storages  # noqa: PLC0415 - rosbags' internals, tested releases only
+
+    return bag_storages.storage_messages(reader, connections, indexed=indexed)
 
 
-def _timestamp_index(storage: Sqlite3Reader) -> bool:
-    assert storage.dbconn is not None
-    query = "SELECT sql FROM sqlite_master WHERE type = 'index' AND tbl_name = 'messages'"
-    return any("timestamp" in str(sql) for (sql,) in storage.dbconn.execute(query))
-
-
-def _sqlite_messages(plans: list[tuple[Sqlite3Reader, dict[int, Connection]]]) -> Iterator[Message]:
-    buffers = _Buffers()
-    for storage, channels in plans:
-        if not channels:
-            continue
-        database = storage.dbconn
-        assert database is not None
-        ids = tuple(channels)
-        marks = ",".join("?" for _ in ids)
-        query = (  # rosbags' query (its row order), with the row id and size in place of the data
-            "SELECT messages.id,topics.id,messages.timestamp,length(messages.data) "  # noqa: S608 - only placeholders
-            f"FROM messages JOIN topics ON messages.topic_id=topics.id WHERE topics.id IN ({marks}) ORDER BY timestamp"
-        )
-        for row, channel, timestamp, size in database.execute(query, ids):
-            buffer = buffers.get(size)
-            with database.blob_open("main", "messages", "data", row, False) as blob:  # noqa: FBT003 - apsw's signature
-                blob.read_into(buffer)
-            yield channels[channel], timestamp, memoryview(buffer)
-
-
-def ros1_messages(
+def raw_messages(
     reader: AnyReader, connections: Sequence[Connection], *, indexed: bool = False
-) -> Iterator[Message] | None:
-    """The messages of ``connections`` of a single ROS 1 bag, or None for anything else."""
-    readers = getattr(reader, "readers", [])
-    bag = readers[0] if not reader.is2 and len(readers) == 1 else None
-    if not isinstance(bag, Reader1) or bag.bio is None:
-        return None
-    if any(connection.id not in bag.indexes for connection in connections):
-        return None
-    return _ros1_messages(bag, connections, indexed=indexed)
+) -> Iterator[RawMessage]:
+    """The messages of ``connections`` in receive-time order: :func:`fast_messages`, else ``AnyReader.messages``."""
+    fast = fast_messages(reader, connections, indexed=indexed)
+    return reader.messages(connections=connections) if fast is None else fast
 
 
-_ROS1_MESSAGE_OP = 2
-_ROS1_CONNECTION_OP = 7
-_U32 = struct.Struct("<I")
+def bag_paths(path: Path) -> list[Path]:
+    """The files or directory AnyReader opens for ``path``."""
+    if not path.exists():
+        raise BagError(f"{path}: no such file or directory")
+    if not path.is_dir() or (path / "metadata.yaml").is_file():
+        return [path]
+    bags = sorted(path.glob("*.bag"))
+    if bags:
+        return bags
+    singles = sorted([*path.glob("*.mcap"), *path.glob("*.db3")])
+    if len(singles) == 1:
+        return singles
+    raise BagError(f"{path}: not a ROS bag directory (no metadata.yaml, .bag files or single .mcap/.db3)")
 
 
-def _ros1_messages(bag: Reader1, connections: Sequence[Connection], *, indexed: bool) -> Iterator[Message]:
-    bio = bag.bio
-    assert bio is not None
-    by_id = {connection.id: connection for connection in bag.connections}
-    plain = ros1_decompressors["none"]
-    buffers = _Buffers()
-    current: tuple[int, memoryview] | None = None
-    for entry in heapq.merge(*[bag.indexes[connection.id] for connection in connections]):
-        chunk = bag.chunks[entry.chunk_pos]
-        if indexed and chunk.decompressor is plain:
-            bio.seek(chunk.datapos + entry.offset)
-            connection_id, data = _ros1_record(_FileRecords(bio))
-        else:
-            if current is None or current[0] != entry.chunk_pos:
-                current = entry.chunk_pos, _ros1_chunk(bio, chunk, plain, buffers)
-            connection_id, data = _ros1_record(_ViewRecords(current[1], entry.offset))
-        yield by_id[connection_id], entry.time, data
-
-
-def _ros1_chunk(bio: BinaryIO, chunk: Any, plain: Any, buffers: _Buffers) -> memoryview:
-    bio.seek(chunk.datapos)
-    if chunk.decompressor is plain:
-        buffer = buffers.get(chunk.datasize)
-        if bio.readinto(buffer) != chunk.datasize:  # type: ignore[attr-defined]
-            raise ValueError("ROS 1 bag is truncated")
-        return memoryview(buffer)
-    return memoryview(chunk.decompressor(_read(bio, chunk.datasize)))
-
-
-class _FileRecords:
-    """Sized blocks read from the file at its position."""
-
-    def __init__(self, bio: BinaryIO) -> None:
-        self.bio = bio
-
-    def sized(self) -> memoryview:
-        (size,) = _U32.unpack(_read(self.bio, 4))
-        return memoryview(_read(self.bio, size))
-
-
-class _ViewRecords:
-    """Sized blocks of a chunk in memory, as views."""
-
-    def __init__(self, view: memoryview, offset: int) -> None:
-        self.view, self.offset = view, offset
-
-    def sized(self) -> memoryview:
-        (size,) = _U32.unpack_from(self.view, self.offset)
-        start = self.offset + 4
-        if start + size > len(self.view):
-            raise ValueError("truncated record in ROS 1 chunk")
-        self.offset = start + size
-        return self.view[start : self.offset]
-
-
-def _ros1_record(records: _FileRecords | _ViewRecords) -> tuple[int, memoryview]:
-    """Connection id and data of the message record at the position (connection records before it skipped)."""
-    while True:
-        header = _ros1_header(records.sized())
-        data = records.sized()
-        op = header.get("op")
-        if op == bytes([_ROS1_CONNECTION_OP]):
-            continue
-        if op != bytes([_ROS1_MESSAGE_OP]) or len(header.get("conn", b"")) != 4:
-            raise ValueError("expected to find message data")
-        return _U32.unpack(header["conn"])[0], data
-
-
-def _ros1_header(binary: memoryview) -> dict[str, bytes]:
-    fields: dict[str, bytes] = {}
-    position, end = 0, len(binary)
-    while position < end:
-        (size,) = _U32.unpack_from(binary, position)
-        position += 4
-        if position + size > end:
-            raise ValueError("declared field size is too large for header")
-        name, sep, value = bytes(binary[position : position + size]).partition(b"=")
-        if not sep:
-            raise ValueError("header field could not be parsed")
-        fields[name.decode()] = value
-        position += size
-    return fields
-
-
-def mcap_messages(
-    reader: AnyReader, connections: Sequence[Connection], *, indexed: bool = False
-) -> Iterator[Message] | None:
-    """The messages of ``connections`` as AnyReader yields them, or None when the bag is not a plain MCAP.
-
-    With ``indexed`` the messages of uncompressed chunks are found through the chunk's
-    message index and read one by one (for topics much smaller than their chunks).
-    """
-    plan = _plan(reader, connections)
-    if plan is None:
-        return None
-    storage, channels = plan
-    return _messages(storage, channels, indexed=indexed)
-
-
-def _plan(reader: AnyReader, connections: Sequence[Connection]) -> tuple[McapReader, dict[int, Connection]] | None:
-    found = _storage(reader, connections)
-    if found is None:
-        return None
-    storage, channels = found
-    if storage.bio is None or not storage.chunks:
-        return None
-    for before, after in zip(storage.chunks, storage.chunks[1:], strict=False):
-        if before.chunk_start_offset >= after.chunk_start_offset or before.message_end_time > after.message_start_time:
-            return None  # overlapping chunks: rosbags merges them by time
-    return storage, channels
-
-
-def _storage(reader: AnyReader, connections: Sequence[Connection]) -> tuple[McapReader, dict[int, Connection]] | None:
-    """The one MCAP file of the bag, and its channel ids of ``connections``."""
-    readers = getattr(reader, "readers", [])
-    storage = getattr(readers[0], "storage", None) if reader.is2 and len(readers) == 1 else None
-    if isinstance(storage, McapReader):
-        return storage, {connection.id: connection for connection in connections}
-    if not isinstance(storage, DirectoryReader):
-        return None
-    if storage.metadata.compression_mode == "message" or len(storage.storages) != 1:
-        return None
-    inner = storage.storages[0]
-    return (inner, _channel_map(inner, connections)) if isinstance(inner, McapReader) else None
-
-
-def _channel_map(storage: McapReader | Sqlite3Reader, connections: Sequence[Connection]) -> dict[int, Connection]:
-    """Storage channel id -> the reader's connection, matched as rosbags' DirectoryReader does."""
-    channels: dict[int, Connection] = {}
-    for inner in storage.connections:
-        for outer in connections:
-            if (
-                outer.topic == inner.topic
-                and outer.msgtype == inner.msgtype
-                and outer.ext == inner.ext
-                and (not inner.digest or not outer.digest or outer.digest == inner.digest)
-            ):
-                channels[inner.id] = outer
-                break
-    return channels
-
-
-class _Buffers:
-    """Chunk buffers, each reused once no message view of it is alive any more (saves allocating them).
-
-    Up to ``keep`` buffers of at most ``keep_bytes`` in all are kept for reuse (enough for
-    the messages read ahead and waiting for their pair).
-    """
-
-    def __init__(self, keep: int = 24, keep_bytes: int = 256 << 20) -> None:
-        self.keep, self.keep_bytes = keep, keep_bytes
-        self.pool: list[bytearray] = []
-
-    def get(self, size: int) -> bytearray:
-        """A buffer of ``size`` bytes that nothing else refers to."""
-        for buffer in self.pool:
-            if _unexported(buffer):
-                if len(buffer) > size:
-                    del buffer[size:]
-                elif len(buffer) < size:
-                    buffer.extend(bytes(size - len(buffer)))
-                return buffer
-        buffer = bytearray(size)
-        if len(self.pool) < self.keep and sum(map(len, self.pool)) + size <= self.keep_bytes:
-            self.pool.append(buffer)
-        return buffer
-
-
-def _unexported(buffer: bytearray) -> bool:
-    """Whether no memoryview (or array built on one) still uses ``buffer``: only then can it be resized."""
+@contextmanager
+def open_reader(paths: Sequence[Path], origin: str) -> Iterator[AnyReader]:
+    """An open AnyReader; rosbags' errors become one-line :class:`BagError`."""
     try:
-        buffer.append(0)
-    except BufferError:
-        return False
-    buffer.pop()
-    return True
+        reader = AnyReader(list(paths), default_typestore=typestore_for(ros2=True))
+        reader.open()
+    except Exception as error:  # noqa: BLE001 - rosbags raises many types on bad files
+        raise BagError(f"{origin}: cannot read bag: {one_line(error)}") from None
+    try:
+        yield reader
+    finally:
+        reader.close()
 
 
-def _messages(storage: McapReader, channels: dict[int, Connection], *, indexed: bool) -> Iterator[Message]:
-    bio = storage.bio
-    assert bio is not None
-    buffers = _Buffers()
-    for chunk in storage.chunks:
-        if not any(chunk.channel_count.get(channel, 0) for channel in channels):
-            continue
-        if (
-            indexed
-            and not chunk.compression
-            and all(
-                channel in chunk.message_index_offsets for channel in channels if chunk.channel_count.get(channel, 0)
+@dataclass(frozen=True)
+class BagTopics:
+    """What an open bag holds: each topic's message type and count, the time span, ROS 1 or 2."""
+
+    types: dict[str, str]
+    counts: dict[str, int]
+    start_ns: int
+    end_ns: int
+    ros2: bool
+
+    @classmethod
+    def of(cls, reader: AnyReader) -> BagTopics:
+        """The topics of an open reader."""
+        return cls(
+            types={topic: info.msgtype or "" for topic, info in reader.topics.items()},
+            counts={topic: info.msgcount for topic, info in reader.topics.items()},
+            start_ns=int(reader.start_time),
+            end_ns=int(reader.end_time),
+            ros2=reader.is2,
+        )
+
+
+def one_line(error: BaseException) -> str:
+    """An exception's message on one line of at most 300 characters (rosbags' can span many)."""
+    text = " ".join(str(error).split()) or type(error).__name__
+    return text[:300]
+
+
+def topic_connections(reader: AnyReader, topics: Iterable[str | None]) -> list[Connection]:
+    """The reader's connections of ``topics`` (None entries are skipped)."""
+    wanted = {topic for topic in topics if topic is not None}
+    return [connection for connection in reader.connections if connection.topic in wanted]
+
+
+def require_definitions(reader: AnyReader, connections: Iterable[Connection], *, origin: str) -> None:
+    """Register shipped definitions the bag lacks for ``connections``' types; error when there is none."""
+    for connection in connections:
+        if connection.msgtype not in reader.typestore.fielddefs:
+            register_missing(reader.typestore, {connection.msgtype})
+        if connection.msgtype not in reader.typestore.fielddefs:
+            raise BagError(
+                f"{origin}: topic {connection.topic} has message type {connection.msgtype} "
+                "with no definition in the bag and none shipped with dustdata"
             )
-        ):
-            yield from _indexed_chunk(bio, chunk, channels)
-        else:
-            yield from _whole_chunk(bio, chunk, channels, buffers)
 
 
-def _whole_chunk(bio: BinaryIO, chunk: Any, channels: dict[int, Connection], buffers: _Buffers) -> Iterator[Message]:
-    """One read of the chunk; its messages in time order (stable, as rosbags sorts them) as views."""
-    bio.seek(chunk.chunk_start_offset + 9 + 24)
-    (crc,) = struct.unpack("<I", _read(bio, 4))
-    bio.seek(chunk.chunk_start_offset + _CHUNK_HEADER + len(chunk.compression))
-    compressed: bytes | bytearray
-    if chunk.compression:
-        compressed = _read(bio, chunk.compressed_size)
-    else:  # read in place into a free buffer: the chunk is the data
-        compressed = buffers.get(chunk.compressed_size)
-        if bio.readinto(compressed) != chunk.compressed_size:  # type: ignore[attr-defined]
-            raise ValueError("MCAP file is truncated")
-    data = decompress(compressed, chunk.compression, chunk.uncompressed_size, crc)  # type: ignore[arg-type]
-    view = memoryview(data)
-    end = len(view)
-    found: list[tuple[int, int, int, int]] = []
-    position = 0
-    while position < end:
-        op, length = _RECORD.unpack_from(view, position)
-        body = position + 9
-        position = body + length
-        if position > end:
-            raise ValueError("truncated record in MCAP chunk")
-        if op == _MESSAGE_OP:
-            channel, _, log_time, _ = _MESSAGE.unpack_from(view, body)
-            if channel in channels:
-                found.append((log_time, channel, body + _MESSAGE.size, position))
-    found.sort(key=lambda item: item[0])
-    for log_time, channel, start, stop in found:
-        yield channels[channel], log_time, view[start:stop]
+def read_messages(
+    reader: AnyReader,
+    connections: list[Connection],
+    decoder: MessageDecoder,
+    *,
+    origin: str,
+    sparse: bool = False,
+    select: bool = False,
+) -> Generator[tuple[Connection, int, Any], None, None]:
+    """Deserialized messages in receive-time order; read errors name the bag (``origin``).
 
+    Close this generator before closing ``reader``. ``sparse`` topics (a small part
+    of the bag's bytes) are read through the bag's message index. With ``select``
+    each message is a PointCloud2 and comes as ``(message, its valid points)``:
+    finding them touches every byte of the cloud, which is cheapest right where the
+    bytes were just read. (A background reading thread was measured slower here.)
+    """
+    raw_items = raw_messages(reader, connections, indexed=sparse)
 
-def _indexed_chunk(bio: BinaryIO, chunk: Any, channels: dict[int, Connection]) -> Iterator[Message]:
-    """The wanted messages of an uncompressed chunk, each read on its own through the message index."""
-    records_start = chunk.chunk_start_offset + _CHUNK_HEADER
-    entries: list[tuple[int, int, int]] = []
-    for channel in channels:
-        offset = chunk.message_index_offsets.get(channel)
-        if offset is None or not chunk.channel_count.get(channel, 0):
-            continue
-        bio.seek(offset)
-        op, _ = _RECORD.unpack(_read(bio, 9))
-        if op != _MESSAGE_INDEX_OP:
-            raise ValueError("MCAP message index offset does not point to a message index")
-        index_channel, size = struct.unpack("<HI", _read(bio, 6))
-        if index_channel != channel:
-            raise ValueError("MCAP message index names another channel")
-        raw = _read(bio, size)
-        entries.extend((log_time, position, channel) for log_time, position in _INDEX_ENTRY.iter_unpack(raw))
-    entries.sort()  # time, then file order: rosbags' stable sort of the chunk by time
-    for log_time, position, channel in entries:
-        bio.seek(records_start + position)
-        head = _read(bio, 9 + _MESSAGE.size)
-        op, length = _RECORD.unpack_from(head)
-        record_channel, _, record_time, _ = _MESSAGE.unpack_from(head, 9)
-        if op != _MESSAGE_OP or record_channel != channel or record_time != log_time or length < _MESSAGE.size:
-            raise ValueError("MCAP message index does not match the chunk")
-        yield channels[channel], log_time, memoryview(_read(bio, length - _MESSAGE.size))
+    def decoded() -> Generator[tuple[Connection, int, Any], None, None]:
+        for connection, receive_ns, raw in raw_items:
+            message = decoder.read(reader, raw, connection.msgtype)
+            if select:
+                message = (message, select_points(message, origin=f"{origin}:{connection.topic}"))
+            yield connection, int(receive_ns), message
 
-
-def _read(bio: BinaryIO, size: int) -> bytes:
-    data = bio.read(size)
-    if len(data) != size:
-        raise ValueError("MCAP file is truncated")
-    return data
+    iterator = decoded()
+    try:
+        while True:
+            try:
+                item = next(iterator, None)
+                if item is None:
+                    return
+                connection, receive_ns, message = item
+            except DustdataError:
+                raise
+            except Exception as error:  # noqa: BLE001 - corrupt chunks fail in struct, zlib, lz4, ...
+                raise BagError(f"{origin}: corrupt or unreadable bag: {one_line(error)}") from None
+            yield connection, receive_ns, message
+    finally:
+        iterator.close()

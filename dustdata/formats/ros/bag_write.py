@@ -18,7 +18,7 @@ from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2 import Writer as Writer2
 
 from dustdata.files import atomic_path
-from dustdata.formats.ros.messages import typestore_for
+from dustdata.formats.ros.messages import POINTFIELD_CODES, split_ns, typestore_for
 
 if TYPE_CHECKING:
     from collections.abc import Iterator
@@ -39,9 +39,6 @@ OUSTER_POINT_DTYPE = np.dtype(
         "itemsize": 48,
     }
 )
-
-_POINTFIELD_CODES = {"i1": 1, "u1": 2, "i2": 3, "u2": 4, "i4": 5, "u4": 6, "f4": 7, "f8": 8}
-_NS_PER_S = 1_000_000_000
 
 
 def ouster_points(
@@ -76,10 +73,6 @@ def ouster_points(
     return points
 
 
-def _split(stamp_ns: int) -> tuple[int, int]:
-    return stamp_ns // _NS_PER_S, stamp_ns % _NS_PER_S
-
-
 @dataclass
 class BagWriter:
     """Serializes messages into an open rosbags writer; one connection per topic."""
@@ -91,7 +84,7 @@ class BagWriter:
     sequence: dict[str, int] = field(default_factory=dict)
 
     def _time(self, stamp_ns: int) -> Any:
-        sec, nanosec = _split(stamp_ns)
+        sec, nanosec = split_ns(stamp_ns)
         return self.typestore.types["builtin_interfaces/msg/Time"](sec=sec, nanosec=nanosec)
 
     def _header(self, topic: str, stamp_ns: int, frame_id: str, seq: int | None) -> Any:
@@ -125,7 +118,7 @@ class BagWriter:
         fields = []
         for name, (dtype, offset, *_) in array.dtype.fields.items():
             base, count = (dtype.subdtype[0], int(np.prod(dtype.subdtype[1]))) if dtype.subdtype else (dtype, 1)
-            code = _POINTFIELD_CODES[f"{base.kind}{base.itemsize}"]
+            code = POINTFIELD_CODES[f"{base.kind}{base.itemsize}"]
             fields.append(types["sensor_msgs/msg/PointField"](name=name, offset=offset, datatype=code, count=count))
         data = np.ascontiguousarray(array).view(np.uint8).reshape(-1)
         return types["sensor_msgs/msg/PointCloud2"](

@@ -1,18 +1,53 @@
-"""ROS message types dustdata ships as ``.msg`` text (``dustdata/formats/ros/msg/<pkg>/msg/<Type>.msg``).
+"""ROS message basics: the types dustdata ships, PointField datatype codes, times.
 
+Shipped types are ``.msg`` text (``dustdata/formats/ros/msg/<pkg>/msg/<Type>.msg``).
 Bags usually embed their message definitions; these fill the gaps: old ROS 2 sqlite3
 bags carry none, and the ROS 1 Noetic typestore lacks ``tf2_msgs/msg/TFMessage``.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from importlib import resources
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 if TYPE_CHECKING:
     from rosbags.typesys.store import Typestore
+
+CLOUD_TYPE = "sensor_msgs/msg/PointCloud2"
+ODOMETRY_TYPE = "nav_msgs/msg/Odometry"
+TF_TYPE = "tf2_msgs/msg/TFMessage"
+STRING_TYPE = "std_msgs/msg/String"
+
+NS_PER_S = 1_000_000_000
+
+#: ``sensor_msgs/PointField`` datatype codes (INT8 = 1 .. FLOAT64 = 8) and their numpy kinds.
+POINTFIELD_KINDS: dict[int, str] = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
+
+#: numpy kind (``f4``) -> PointField datatype code: the inverse of :data:`POINTFIELD_KINDS`.
+POINTFIELD_CODES: dict[str, int] = {kind: code for code, kind in POINTFIELD_KINDS.items()}
+
+
+@dataclass(frozen=True)
+class PointFieldSpec:
+    """One entry of a cloud's field list (what ``sensor_msgs/PointField`` holds)."""
+
+    name: str
+    offset: int
+    datatype: int
+    count: int = 1
+
+
+def stamp_ns(stamp: Any) -> int:
+    """Nanoseconds of a ``builtin_interfaces/Time`` (ROS 1 ``time``: the same ``sec`` and ``nanosec``)."""
+    return int(stamp.sec) * NS_PER_S + int(stamp.nanosec)
+
+
+def split_ns(time_ns: int) -> tuple[int, int]:
+    """``(sec, nanosec)`` of a time in nanoseconds: the inverse of :func:`stamp_ns`."""
+    return time_ns // NS_PER_S, time_ns % NS_PER_S
 
 
 def shipped_definitions() -> dict[str, str]:

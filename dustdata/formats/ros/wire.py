@@ -1,19 +1,29 @@
-"""``sensor_msgs/PointCloud2`` and ``nav_msgs/Odometry`` read straight from their serialized bytes (ROS 1 or CDR).
+"""``sensor_msgs/PointCloud2``, ``nav_msgs/Odometry`` and ``tf2_msgs/TFMessage`` read from their bytes (ROS 1 or CDR).
 
 The generic deserializer copies the point bytes into a new array; clouds are most of a
 lidar bag's bytes, so the source reads the fixed PointCloud2 layout itself and keeps
-``data`` as a view of the message buffer. Odometry is read the same way for speed (a
-bag holds tens of thousands of poses; only the header and the pose are kept). Anything
-that does not parse exactly gives None and the caller falls back to the generic
-deserializer.
+``data`` as a view of the message buffer. Odometry and transforms are read the same way
+for speed (a bag holds tens of thousands of poses; only the header and the pose are
+kept). Anything that does not parse exactly gives None and the caller falls back to the
+generic deserializer.
+
+Every parser reads the encapsulation and the ``std_msgs/Header`` the same way
+(:class:`_Cursor`, :meth:`_Cursor.header`), and :func:`same_message` checks any of them
+against the generic deserializer's message by reading that message into the same form.
 """
 
 from __future__ import annotations
 
 import struct
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, TypeVar
 
-from dustdata.formats.ros.pointcloud2 import PointFieldSpec
+from dustdata.formats.ros.messages import CLOUD_TYPE, ODOMETRY_TYPE, TF_TYPE, PointFieldSpec
+
+if TYPE_CHECKING:
+    from collections.abc import Callable
+
+_Parsed = TypeVar("_Parsed")
 
 
 @dataclass(frozen=True)
@@ -25,7 +35,7 @@ class Stamp:
 
 
 @dataclass(frozen=True)
-class CloudHeader:
+class WireHeader:
     """``std_msgs/Header`` (``seq`` is 0 for ROS 2, which has none)."""
 
     stamp: Stamp
@@ -35,9 +45,9 @@ class CloudHeader:
 
 @dataclass(frozen=True)
 class WireCloud:
-    """The PointCloud2 fields :func:`dustdata.formats.ros.pointcloud2.cloud_points` reads."""
+    """The PointCloud2 fields :func:`dustdata.formats.ros.pointcloud2.select_points` reads."""
 
-    header: CloudHeader
+    header: WireHeader
     height: int
     width: int
     fields: list[PointFieldSpec]
@@ -47,6 +57,66 @@ class WireCloud:
     data: memoryview
     is_dense: bool
 
+
+@dataclass(frozen=True)
+class Vector:
+    """``geometry_msgs/Point``, ``Vector3`` or ``Quaternion`` (``w`` unused but for quaternions)."""
+
+    x: float
+    y: float
+    z: float
+    w: float = 1.0
+
+
+@dataclass(frozen=True)
+class WirePose:
+    """``geometry_msgs/Pose``."""
+
+    position: Vector
+    orientation: Vector
+
+
+@dataclass(frozen=True)
+class WirePoseWithCovariance:
+    """``geometry_msgs/PoseWithCovariance`` without the covariance."""
+
+    pose: WirePose
+
+
+@dataclass(frozen=True)
+class WireOdometry:
+    """The ``nav_msgs/Odometry`` fields the trajectory reads (no covariance, no twist)."""
+
+    header: WireHeader
+    child_frame_id: str
+    pose: WirePoseWithCovariance
+
+
+@dataclass(frozen=True)
+class WireTransform:
+    """``geometry_msgs/Transform``."""
+
+    translation: Vector
+    rotation: Vector
+
+
+@dataclass(frozen=True)
+class WireTransformStamped:
+    """``geometry_msgs/TransformStamped``."""
+
+    header: WireHeader
+    child_frame_id: str
+    transform: WireTransform
+
+
+@dataclass(frozen=True)
+class WireTF:
+    """``tf2_msgs/TFMessage``."""
+
+    transforms: list[WireTransformStamped]
+
+
+WireMessage = WireCloud | WireOdometry | WireTF
 
 _STRUCTS = {
     order: (
@@ -59,15 +129,17 @@ _STRUCTS = {
 
 
 class _Cursor:
-    """Reads little/big-endian scalars with CDR alignment (relative to ``base``) or none (ROS 1)."""
+    """Reads a message's scalars: CDR (alignment relative to the body, either byte order) or ROS 1 (packed)."""
 
-    def __init__(self, buffer: memoryview, start: int, *, order: str, align: bool) -> None:
-        self.buffer, self.offset, self.base = buffer, start, start
-        self.u32, self.i32, self.f64s = _STRUCTS[order]
-        self.align = align
+    def __init__(self, buffer: memoryview, *, ros2: bool) -> None:
+        if ros2 and (len(buffer) < 4 or buffer[1] not in (0, 1)):
+            raise ValueError("not a CDR encapsulation")
+        self.buffer, self.ros2 = buffer, ros2
+        self.offset = self.base = 4 if ros2 else 0
+        self.u32, self.i32, self.f64s = _STRUCTS["<" if not ros2 or buffer[1] == 1 else ">"]
 
     def _aligned(self, size: int) -> None:
-        if self.align:
+        if self.ros2:
             self.offset += -(self.offset - self.base) % size
 
     def uint32(self) -> int:
@@ -106,27 +178,49 @@ class _Cursor:
         self.offset += size
         return view
 
-    def string(self, *, nul: bool) -> str:
+    def string(self) -> str:
         size = self.uint32()
         text = bytes(self.raw(size))
-        return (text[:-1] if nul and text.endswith(b"\0") else text).decode("utf-8")
+        return (text[:-1] if self.ros2 and text.endswith(b"\0") else text).decode("utf-8")
+
+    def header(self) -> WireHeader:
+        """``std_msgs/Header``: ROS 1 leads with ``seq`` and has an unsigned ``sec``; ROS 2 has no ``seq``."""
+        seq = 0 if self.ros2 else self.uint32()
+        stamp = Stamp(self.int32() if self.ros2 else self.uint32(), self.uint32())
+        return WireHeader(stamp, self.string(), seq)
+
+    def stamped_pose(self) -> tuple[WireHeader, str, Vector, Vector]:
+        """Header, child frame, translation and rotation: how Odometry and TransformStamped begin."""
+        header, child_frame_id = self.header(), self.string()
+        return header, child_frame_id, Vector(*self.float64s(3)), Vector(*self.float64s(4))
+
+
+def _parse(raw: bytes | memoryview, body: Callable[[_Cursor], _Parsed], *, ros2: bool) -> _Parsed | None:
+    """``body`` read from ``raw``, or None when it does not parse or bytes other than CDR end padding remain."""
+    buffer = memoryview(raw).cast("B")
+    try:
+        cursor = _Cursor(buffer, ros2=ros2)
+        parsed = body(cursor)
+    except (struct.error, ValueError, IndexError, UnicodeDecodeError):
+        return None
+    return parsed if len(buffer) - cursor.offset <= 3 else None
 
 
 #: The last field list parsed, by serialization, byte order and alignment: (its bytes, the fields).
 _LAST_FIELDS: dict[tuple[bool, str, int], tuple[bytes, list[PointFieldSpec]]] = {}
 
 
-def _fields(cursor: _Cursor, *, ros2: bool) -> list[PointFieldSpec]:
+def _fields(cursor: _Cursor) -> list[PointFieldSpec]:
     """The PointField list at the cursor; every cloud of a topic repeats the same bytes, parsed once."""
     start = cursor.offset
-    key = (ros2, cursor.u32.format[0], (start - cursor.base) % 8 if cursor.align else 0)
+    key = (cursor.ros2, cursor.u32.format[0], (start - cursor.base) % 8 if cursor.ros2 else 0)
     last = _LAST_FIELDS.get(key)
     if last is not None and cursor.buffer[start : start + len(last[0])] == last[0]:
         cursor.offset = start + len(last[0])
         return last[1]
     fields = []
     for _ in range(cursor.uint32()):
-        name = cursor.string(nul=ros2)
+        name = cursor.string()
         offset = cursor.uint32()
         datatype = cursor.uint8()
         fields.append(PointFieldSpec(name, offset, datatype, cursor.uint32()))
@@ -134,206 +228,114 @@ def _fields(cursor: _Cursor, *, ros2: bool) -> list[PointFieldSpec]:
     return fields
 
 
+def _cloud(cursor: _Cursor) -> WireCloud:
+    header = cursor.header()
+    height, width = cursor.uint32(), cursor.uint32()
+    fields = _fields(cursor)
+    is_bigendian = bool(cursor.uint8())
+    point_step, row_step = cursor.uint32(), cursor.uint32()
+    data = cursor.raw(cursor.uint32())
+    return WireCloud(header, height, width, fields, is_bigendian, point_step, row_step, data, bool(cursor.uint8()))
+
+
+def _odometry(cursor: _Cursor) -> WireOdometry:
+    header, child_frame_id, position, orientation = cursor.stamped_pose()
+    cursor.skip_float64s(36)  # pose covariance
+    cursor.skip_float64s(6 + 36)  # twist and its covariance
+    return WireOdometry(header, child_frame_id, WirePoseWithCovariance(WirePose(position, orientation)))
+
+
+def _tf(cursor: _Cursor) -> WireTF:
+    transforms = []
+    for _ in range(cursor.uint32()):
+        header, child_frame_id, translation, rotation = cursor.stamped_pose()
+        transforms.append(WireTransformStamped(header, child_frame_id, WireTransform(translation, rotation)))
+    return WireTF(transforms)
+
+
 def parse_pointcloud2(raw: bytes | memoryview, *, ros2: bool) -> WireCloud | None:
     """The PointCloud2 in ``raw`` (ROS 1 serialization, or CDR with ``ros2``), or None if it does not parse."""
-    buffer = memoryview(raw).cast("B")
-    try:
-        if ros2:
-            if len(buffer) < 4 or buffer[1] not in (0, 1):
-                return None
-            cursor = _Cursor(buffer, 4, order="<" if buffer[1] == 1 else ">", align=True)
-            seq = 0
-            stamp = Stamp(cursor.int32(), cursor.uint32())
-        else:
-            cursor = _Cursor(buffer, 0, order="<", align=False)
-            seq = cursor.uint32()
-            stamp = Stamp(cursor.uint32(), cursor.uint32())
-        frame_id = cursor.string(nul=ros2)
-        height, width = cursor.uint32(), cursor.uint32()
-        fields = _fields(cursor, ros2=ros2)
-        is_bigendian = bool(cursor.uint8())
-        point_step, row_step = cursor.uint32(), cursor.uint32()
-        data = cursor.raw(cursor.uint32())
-        is_dense = bool(cursor.uint8())
-    except (struct.error, ValueError, IndexError, UnicodeDecodeError):
-        return None
-    if len(buffer) - cursor.offset > 3:  # only CDR end padding may follow
-        return None
-    header = CloudHeader(stamp, frame_id, seq)
-    return WireCloud(header, height, width, fields, is_bigendian, point_step, row_step, data, is_dense)
-
-
-def same_cloud(wire: WireCloud, message: object) -> bool:
-    """Whether a wire-parsed cloud agrees with the generic deserializer's message."""
-    other = message.__dict__ if hasattr(message, "__dict__") else {}
-    header = getattr(message, "header", None)
-    if header is None:
-        return False
-    fields = [
-        PointFieldSpec(item.name, int(item.offset), int(item.datatype), int(item.count))
-        for item in getattr(message, "fields", [])
-    ]
-    data = getattr(message, "data", b"")
-    return (
-        wire.header.stamp == Stamp(int(header.stamp.sec), int(header.stamp.nanosec))
-        and wire.header.frame_id == header.frame_id
-        and wire.header.seq == int(getattr(header, "seq", 0))
-        and (wire.height, wire.width, wire.point_step, wire.row_step)
-        == (other.get("height"), other.get("width"), other.get("point_step"), other.get("row_step"))
-        and wire.fields == fields
-        and wire.is_bigendian == bool(getattr(message, "is_bigendian", False))
-        and bytes(wire.data) == bytes(memoryview(data).cast("B"))
-    )
-
-
-@dataclass(frozen=True)
-class Vector:
-    """``geometry_msgs/Point`` or ``Quaternion`` (``w`` unused for points)."""
-
-    x: float
-    y: float
-    z: float
-    w: float = 1.0
-
-
-@dataclass(frozen=True)
-class WirePose:
-    """``geometry_msgs/Pose``."""
-
-    position: Vector
-    orientation: Vector
-
-
-@dataclass(frozen=True)
-class WirePoseWithCovariance:
-    """``geometry_msgs/PoseWithCovariance`` without the covariance."""
-
-    pose: WirePose
-
-
-@dataclass(frozen=True)
-class WireOdometry:
-    """The ``nav_msgs/Odometry`` fields the trajectory reads (no covariance, no twist)."""
-
-    header: CloudHeader
-    child_frame_id: str
-    pose: WirePoseWithCovariance
+    return _parse(raw, _cloud, ros2=ros2)
 
 
 def parse_odometry(raw: bytes | memoryview, *, ros2: bool) -> WireOdometry | None:
     """The Odometry in ``raw`` (ROS 1 serialization, or CDR with ``ros2``), or None if it does not parse."""
-    buffer = memoryview(raw).cast("B")
-    try:
-        if ros2:
-            if len(buffer) < 4 or buffer[1] not in (0, 1):
-                return None
-            cursor = _Cursor(buffer, 4, order="<" if buffer[1] == 1 else ">", align=True)
-            seq = 0
-            stamp = Stamp(cursor.int32(), cursor.uint32())
-        else:
-            cursor = _Cursor(buffer, 0, order="<", align=False)
-            seq = cursor.uint32()
-            stamp = Stamp(cursor.uint32(), cursor.uint32())
-        frame_id = cursor.string(nul=ros2)
-        child_frame_id = cursor.string(nul=ros2)
-        position = Vector(*cursor.float64s(3))
-        orientation = Vector(*cursor.float64s(4))
-        cursor.skip_float64s(36)  # pose covariance
-        cursor.skip_float64s(6 + 36)  # twist and its covariance
-    except (struct.error, ValueError, IndexError, UnicodeDecodeError):
-        return None
-    if len(buffer) - cursor.offset > 3:  # only CDR end padding may follow
-        return None
-    pose = WirePoseWithCovariance(WirePose(position, orientation))
-    return WireOdometry(CloudHeader(stamp, frame_id, seq), child_frame_id, pose)
-
-
-def same_odometry(wire: WireOdometry, message: object) -> bool:
-    """Whether a wire-parsed odometry message agrees with the generic deserializer's message."""
-    try:
-        header, pose = message.header, message.pose.pose  # type: ignore[attr-defined]
-        position, orientation = pose.position, pose.orientation
-        return bool(
-            wire.header.stamp == Stamp(int(header.stamp.sec), int(header.stamp.nanosec))
-            and wire.header.frame_id == header.frame_id
-            and wire.header.seq == int(getattr(header, "seq", 0))
-            and wire.child_frame_id == message.child_frame_id  # type: ignore[attr-defined]
-            and wire.pose.pose.position == Vector(float(position.x), float(position.y), float(position.z))
-            and wire.pose.pose.orientation
-            == Vector(float(orientation.x), float(orientation.y), float(orientation.z), float(orientation.w))
-        )
-    except AttributeError:
-        return False
-
-
-@dataclass(frozen=True)
-class WireTransform:
-    """``geometry_msgs/Transform``."""
-
-    translation: Vector
-    rotation: Vector
-
-
-@dataclass(frozen=True)
-class WireTransformStamped:
-    """``geometry_msgs/TransformStamped``."""
-
-    header: CloudHeader
-    child_frame_id: str
-    transform: WireTransform
-
-
-@dataclass(frozen=True)
-class WireTF:
-    """``tf2_msgs/TFMessage``."""
-
-    transforms: list[WireTransformStamped]
+    return _parse(raw, _odometry, ros2=ros2)
 
 
 def parse_tf(raw: bytes | memoryview, *, ros2: bool) -> WireTF | None:
     """The TFMessage in ``raw`` (ROS 1 serialization, or CDR with ``ros2``), or None if it does not parse."""
-    buffer = memoryview(raw).cast("B")
-    transforms: list[WireTransformStamped] = []
-    try:
-        if ros2:
-            if len(buffer) < 4 or buffer[1] not in (0, 1):
-                return None
-            cursor = _Cursor(buffer, 4, order="<" if buffer[1] == 1 else ">", align=True)
-        else:
-            cursor = _Cursor(buffer, 0, order="<", align=False)
-        for _ in range(cursor.uint32()):
-            seq = 0 if ros2 else cursor.uint32()
-            stamp = Stamp(cursor.int32(), cursor.uint32()) if ros2 else Stamp(cursor.uint32(), cursor.uint32())
-            frame_id = cursor.string(nul=ros2)
-            child_frame_id = cursor.string(nul=ros2)
-            translation = Vector(*cursor.float64s(3))
-            rotation = Vector(*cursor.float64s(4))
-            header = CloudHeader(stamp, frame_id, seq)
-            transforms.append(WireTransformStamped(header, child_frame_id, WireTransform(translation, rotation)))
-    except (struct.error, ValueError, IndexError, UnicodeDecodeError):
-        return None
-    if len(buffer) - cursor.offset > 3:  # only CDR end padding may follow
-        return None
-    return WireTF(transforms)
+    return _parse(raw, _tf, ros2=ros2)
 
 
-def same_tf(wire: WireTF, message: object) -> bool:
-    """Whether a wire-parsed TFMessage agrees with the generic deserializer's message."""
+#: Message type -> the parser of its standard definition.
+WIRE_PARSERS: dict[str, Callable[..., WireMessage | None]] = {
+    CLOUD_TYPE: parse_pointcloud2,
+    ODOMETRY_TYPE: parse_odometry,
+    TF_TYPE: parse_tf,
+}
+
+# ---------------------------------------------------------------- the generic deserializer's messages in wire form
+
+
+def _header_of(header: Any) -> WireHeader:
+    return WireHeader(
+        Stamp(int(header.stamp.sec), int(header.stamp.nanosec)), header.frame_id, int(getattr(header, "seq", 0))
+    )
+
+
+def _vector_of(value: Any, *, rotation: bool = False) -> Vector:
+    return Vector(float(value.x), float(value.y), float(value.z), float(value.w) if rotation else 1.0)
+
+
+def _cloud_of(message: Any) -> WireCloud:
+    fields = [
+        PointFieldSpec(item.name, int(item.offset), int(item.datatype), int(item.count)) for item in message.fields
+    ]
+    return WireCloud(
+        _header_of(message.header),
+        int(message.height),
+        int(message.width),
+        fields,
+        bool(message.is_bigendian),
+        int(message.point_step),
+        int(message.row_step),
+        memoryview(message.data).cast("B"),
+        bool(message.is_dense),
+    )
+
+
+def _odometry_of(message: Any) -> WireOdometry:
+    pose = message.pose.pose
+    wire_pose = WirePose(_vector_of(pose.position), _vector_of(pose.orientation, rotation=True))
+    return WireOdometry(_header_of(message.header), message.child_frame_id, WirePoseWithCovariance(wire_pose))
+
+
+def _tf_of(message: Any) -> WireTF:
+    return WireTF(
+        [
+            WireTransformStamped(
+                _header_of(item.header),
+                item.child_frame_id,
+                WireTransform(
+                    _vector_of(item.transform.translation), _vector_of(item.transform.rotation, rotation=True)
+                ),
+            )
+            for item in message.transforms
+        ]
+    )
+
+
+_WIRE_FORM: dict[type, Callable[[Any], WireMessage]] = {
+    WireCloud: _cloud_of,
+    WireOdometry: _odometry_of,
+    WireTF: _tf_of,
+}
+
+
+def same_message(wire: WireMessage, message: object) -> bool:
+    """Whether a wire-parsed message agrees with the generic deserializer's ``message`` of the same type."""
     try:
-        items = list(message.transforms)  # type: ignore[attr-defined]
-        if len(items) != len(wire.transforms):
-            return False
-        for mine, item in zip(wire.transforms, items, strict=True):
-            header, t, q = item.header, item.transform.translation, item.transform.rotation
-            if not (
-                mine.header.stamp == Stamp(int(header.stamp.sec), int(header.stamp.nanosec))
-                and mine.header.frame_id == header.frame_id
-                and mine.header.seq == int(getattr(header, "seq", 0))
-                and mine.child_frame_id == item.child_frame_id
-                and mine.transform.translation == Vector(float(t.x), float(t.y), float(t.z))
-                and mine.transform.rotation == Vector(float(q.x), float(q.y), float(q.z), float(q.w))
-            ):
-                return False
-    except AttributeError:
+        return bool(wire == _WIRE_FORM[type(wire)](message))
+    except (AttributeError, TypeError, ValueError):
         return False
-    return True

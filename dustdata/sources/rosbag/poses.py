@@ -1,9 +1,12 @@
-"""Sensor trajectory of a bag: ``nav_msgs/Odometry`` or ``/tf``, composed with ``base_link <- sensor``.
+"""A bag's sensor trajectory (``nav_msgs/Odometry`` or ``/tf`` with ``base_link <- sensor``) and frames posed on it.
 
 The static ``base_link <- sensor`` transform comes from the config when given, else from
 ``/tf_static``; a sensor frame equal to the odometry child frame needs none. The per-topic
-``stamp - receive time`` offset is kept so the source can tell when lidar and odometry
-stamps are on different clocks.
+``stamp - receive time`` offset is kept so that lidar and odometry stamps on different
+clocks are an error (:func:`posed_frames`) that points to the receive time.
+
+Each frame's pose is ``world <- sensor`` at ``t_start_ns``; frames outside the odometry
+span are dropped with a warning (an error with ``strict``).
 """
 
 from __future__ import annotations
@@ -15,21 +18,23 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from dustdata.errors import OdometryError
-from dustdata.poses import Trajectory, from_odometry_messages, from_tf, static_transform
-from dustdata.sources.rosbag.topics import ODOMETRY_TYPE, TF_STATIC_TOPIC
+from dustdata.formats.ros.messages import ODOMETRY_TYPE, stamp_ns
+from dustdata.poses import Trajectory, deskew, from_odometry_messages, from_tf, static_transform
+from dustdata.sources.rosbag.topics import TF_STATIC_TOPIC
 
 if TYPE_CHECKING:
-    from collections.abc import Iterable
+    from collections.abc import Iterable, Iterator
 
     import numpy.typing as npt
+    from rosbags.interfaces import Connection
+
+    from dustdata.frame import Frame
 
 #: Preferred (parent, child) of the moving transform in ``/tf`` (REP 105).
 TF_PREFERRED = (("odom", "base_link"), ("odom", "base_footprint"), ("map", "base_link"))
 
-
-def stamp_ns(stamp: Any) -> int:
-    """Nanoseconds of a ``builtin_interfaces/Time``."""
-    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+#: Lidar and odometry stamps whose offsets to the receive time differ more than this are on different clocks.
+CLOCK_TOLERANCE_NS = 1_000_000_000
 
 
 @dataclass(frozen=True)
@@ -82,8 +87,7 @@ def _pick_tf_pair(pairs: set[tuple[str, str]], origin: str) -> tuple[str, str]:
 
 
 def build_trajectory(
-    messages: Iterable[tuple[int, Any]],
-    static: list[Any],
+    messages: Iterable[tuple[Connection, int, Any]],
     *,
     topic: str,
     msgtype: str,
@@ -93,14 +97,18 @@ def build_trajectory(
     strict: bool,
     origin: str,
 ) -> BagTrajectory:
-    """The ``world <- sensor`` trajectory of ``(receive_ns, message)`` pairs of one pose topic.
+    """The ``world <- sensor`` trajectory of the pose topic ``topic`` among ``(connection, receive_ns, message)``.
 
-    ``static`` holds the ``TransformStamped`` items of ``/tf_static``.
+    Messages of any other topic are ``/tf_static`` ones, for the ``base_link <- sensor`` transform.
     """
     where = f"{origin}:{topic}"
     samples: list[tuple[int, Any]] = []
     offsets: list[int] = []
-    for receive_ns, message in messages:
+    static: list[Any] = []
+    for connection, receive_ns, message in messages:
+        if connection.topic != topic:
+            static.extend(message.transforms)
+            continue
         items = [message] if msgtype == ODOMETRY_TYPE else list(message.transforms)
         for item in items:
             stamp = stamp_ns(item.header.stamp)
@@ -118,3 +126,62 @@ def build_trajectory(
         source = "tf"
     tail, how = _static_tail(static, motion.child_frame, sensor_frame, base_to_sensor, strict=strict, origin=origin)
     return BagTrajectory(motion.with_tail(tail), topic, source, int(np.median(offsets)), how)
+
+
+def _check_clock(lidar_offset_ns: int, trajectory: BagTrajectory, *, lidar_topic: str | None, origin: str) -> None:
+    if abs(lidar_offset_ns - trajectory.clock_offset_ns) <= CLOCK_TOLERANCE_NS:
+        return
+    raise OdometryError(
+        f"{origin}: lidar stamps ({lidar_topic}) and odometry stamps ({trajectory.topic}) are on different "
+        f"clocks (stamp minus receive time: lidar {lidar_offset_ns / 1e9:.3f} s, odometry "
+        f"{trajectory.clock_offset_ns / 1e9:.3f} s); use the bag's receive time instead (--time-source receive)"
+    )
+
+
+def posed_frames(
+    frames: Iterable[tuple[Frame, int]],
+    bag_trajectory: BagTrajectory | None,
+    *,
+    lidar_topic: str | None,
+    receive_time: bool,
+    deskew_sweeps: bool,
+    strict: bool,
+    origin: str,
+) -> Iterator[Frame]:
+    """``(frame, stamp minus receive time)`` pairs as posed frames, renumbered after those outside the odometry.
+
+    The first frame's offset is checked against the odometry's (unless the receive time is the clock).
+    """
+    kept = dropped = 0
+    checked = receive_time
+    for frame, offset in frames:
+        if bag_trajectory is None:
+            yield frame.with_meta(frame=kept, attrs={**frame.attrs, "pose": "none"})
+            kept += 1
+            continue
+        if not checked:
+            _check_clock(offset, bag_trajectory, lidar_topic=lidar_topic, origin=origin)
+            checked = True
+        trajectory = bag_trajectory.trajectory
+        needed = [frame.t_start_ns, frame.t_end_ns] if deskew_sweeps else [frame.t_start_ns]
+        if not np.all(trajectory.covers(needed)):
+            first, last = trajectory.span
+            if strict:
+                raise OdometryError(
+                    f"{origin}: frame at {frame.t_start_ns}..{frame.t_end_ns} ns lies outside the odometry "
+                    f"span {first}..{last} ns of {bag_trajectory.topic}"
+                )
+            dropped += 1
+            continue
+        attrs = {**frame.attrs, "pose": bag_trajectory.source, "base_to_sensor": bag_trajectory.base_to_sensor}
+        posed = frame.with_meta(frame=kept, pose=trajectory.pose_at(frame.t_start_ns), attrs=attrs)
+        yield deskew(posed, trajectory) if deskew_sweeps else posed
+        kept += 1
+    if dropped and bag_trajectory is not None:
+        first, last = bag_trajectory.trajectory.span
+        if not kept:
+            raise OdometryError(
+                f"{origin}: no lidar frame lies within the odometry span {first}..{last} ns of "
+                f"{bag_trajectory.topic} ({dropped} frames); without poses: --odometry-topic none"
+            )
+        warnings.warn(f"{origin}: dropped {dropped} frames outside the odometry span {first}..{last} ns", stacklevel=2)

@@ -12,14 +12,11 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 from dustdata.errors import BagError
+from dustdata.formats.ros.messages import CLOUD_TYPE, ODOMETRY_TYPE, STRING_TYPE, TF_TYPE
 
 if TYPE_CHECKING:
     from collections.abc import Mapping
 
-CLOUD_TYPE = "sensor_msgs/msg/PointCloud2"
-ODOMETRY_TYPE = "nav_msgs/msg/Odometry"
-TF_TYPE = "tf2_msgs/msg/TFMessage"
-STRING_TYPE = "std_msgs/msg/String"
 PACKET_TYPE_SUFFIX = "/msg/PacketMsg"
 TF_TOPIC = "/tf"
 TF_STATIC_TOPIC = "/tf_static"
