@@ -144,3 +144,98 @@ def test_schema_copy_matches_the_packaged_schema() -> None:
     shipped = (ROOT / "dustdata" / "schemas" / "config.schema.json").read_bytes()
     assert (ROOT / "schemas" / "config.schema.json").read_bytes() == shipped
     assert config_schema() == json.loads(shipped)
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "expected"),
+    [
+        ("max_range_m = 50.0", "max_range_m = nan", "defaults.max_range_m: nan is not a finite number"),
+        ("min_range_m = 0.3", "min_range_m = -inf", "defaults.min_range_m: -inf is not a finite number"),
+        ("zeta_m = 0.3", "zeta_m = inf", "subsets[1].prelabel.zeta_m: inf is not a finite number"),
+        ("max_range_m = 30.0", "max_range_m = +nan", "subsets[1].max_range_m: nan is not a finite number"),
+        ("split = [82, 9, 9]", "split = [82, nan, 9]", "subsets[0].split[1]: nan is not a finite number"),
+        ("min = [-1.0, -0.5, -0.5]", "min = [-1.0, -inf, -0.5]", "recordings[1].crop_box.min[1]: -inf is not"),
+        ("prelabel = { delta = 3 }", "prelabel = { delta = 3, zeta_m = nan }", "recordings[1].prelabel.zeta_m: nan"),
+    ],
+)
+def test_nan_and_inf_are_rejected_with_the_key_path(tmp_path: Path, old: str, new: str, expected: str) -> None:
+    assert old in ISSUE_EXAMPLE
+    path = write(tmp_path, ISSUE_EXAMPLE.replace(old, new, 1))
+    with pytest.raises(ConfigError) as caught:
+        load_config(path)
+    assert str(caught.value).startswith(f"{path}: {expected}")
+
+
+def test_subset_without_recordings_is_an_error(tmp_path: Path) -> None:
+    extra = '[[subsets]]\nname = "spare"\nkind = "static"\n\n[[recordings]]'
+    path = write(tmp_path, ISSUE_EXAMPLE.replace("[[recordings]]", extra, 1))
+    with pytest.raises(ConfigError) as caught:
+        load_config(path)
+    assert str(caught.value).startswith(f'{path}: subsets[2] "spare" has no recordings')
+
+
+@pytest.mark.parametrize("frames", ["5:5", "9:3", ":0", "-2:-5", "-4:0", "0:0:2"])
+def test_frames_that_select_nothing_for_any_length_are_rejected(tmp_path: Path, frames: str) -> None:
+    path = write(tmp_path, ISSUE_EXAMPLE.replace('frames = "20:"', f'frames = "{frames}"', 1))
+    with pytest.raises(ConfigError) as caught:
+        load_config(path)
+    assert (
+        str(caught.value)
+        == f"{path}: recordings[0].frames: {frames!r} selects no frames whatever the recording's length"
+    )
+
+
+def test_selection_beyond_the_recording_names_file_and_key(tmp_path: Path) -> None:
+    from dustdata.frame import Frame, make_points
+    from dustdata.steps.extract import EmptySelectionError
+
+    path = write(tmp_path, ISSUE_EXAMPLE)
+    static = load_config(path).recordings[0]
+
+    def frames(count: int) -> list[Frame]:
+        points = make_points(1, range_mm=[1000])
+        return [Frame("r", index, index, 0, 1, points, complete=True) for index in range(count)]
+
+    assert len(list(static.source.select(frames(21)))) == 1
+    with pytest.raises(EmptySelectionError) as caught:
+        list(static.source.select(frames(20)))
+    assert str(caught.value) == (
+        f"{path}: recordings[0].frames = '20:' selects no frames: the recording has 20 complete frames"
+    )
+    assert len(list(static.reference.select(frames(3)))) == 3
+    with pytest.raises(EmptySelectionError, match=r"recordings\[0\].reference.frames = '0:20' selects no frames"):
+        list(static.reference.select(frames(0)))
+
+
+def test_missing_inputs_name_their_key(tmp_path: Path) -> None:
+    path = write(tmp_path, ISSUE_EXAMPLE)
+    static, moving = load_config(path).recordings
+    root = tmp_path.resolve()
+
+    def problem(recording: object) -> str:
+        with pytest.raises(ConfigError) as caught:
+            recording.check_inputs()  # type: ignore[attr-defined]
+        return str(caught.value)
+
+    assert problem(static) == f"{path}: recordings[0].path: {root / 'raw/int1_r01.pcap'}: no such file or directory"
+    (root / "raw").mkdir()
+    (root / "raw/int1_r01.pcap").write_bytes(b"")
+    assert problem(static) == f"{path}: recordings[0].meta: {root / 'raw/int1_r01.json'}: no such file or directory"
+    (root / "raw/int1_r01.json").write_bytes(b"")
+    static.check_inputs()  # the reference is the recording itself: nothing else to find
+    (root / "raw/caren_r01").mkdir()
+    assert (
+        problem(moving)
+        == f"{path}: recordings[1].reference.path: {root / 'raw/caren_clean'}: no such file or directory"
+    )
+    (root / "raw/caren_clean").mkdir()
+    assert (
+        problem(moving) == f"{path}: recordings[1].truth: {root / 'truth/caren_r01.parquet'}: no such file or directory"
+    )
+
+
+def test_message_fields_stay_out_of_the_effective_config(tmp_path: Path) -> None:
+    static = load_config(write(tmp_path, ISSUE_EXAMPLE)).recordings[0]
+    assert set(static.effective()) == {"name", "subset", "kind", "source", "reference", "truth", "params"}
+    assert set(static.effective()["source"]) == {"path", "meta", "frames", "topics"}
+    assert set(static.effective()["reference"]) == {"path", "meta", "frames", "topics"}

@@ -9,7 +9,13 @@ from dustdata.dataset.config import CropBox
 from dustdata.frame import UNKNOWN_INDEX, Frame, make_points
 from dustdata.steps.distance import filter_distance
 from dustdata.steps.echoes import merge_echoes
-from dustdata.steps.extract import SOURCE_FRAME_ATTR, parse_frame_slice, select_frames, source_frame
+from dustdata.steps.extract import (
+    SOURCE_FRAME_ATTR,
+    EmptySelectionError,
+    parse_frame_slice,
+    select_frames,
+    source_frame,
+)
 
 
 def frame_of(index: int = 0, complete: bool = True, **columns: object) -> Frame:
@@ -113,3 +119,35 @@ def test_filter_distance_range_window_and_crop_box() -> None:
     box = CropBox(min_xyz=(-1.0, -0.2, -0.2), max_xyz=(0.0, 0.2, 0.2))
     cropped = filter_distance(frame, 0.3, 50.0, box)
     assert cropped.points["range_mm"].tolist() == [1000, 2000]
+
+
+@pytest.mark.parametrize("text", ["5:5", "9:3", ":0", "3:0", "-2:-5", "-1:-1", "-4:0", "0:0:3"])
+def test_parse_frame_slice_rejects_slices_empty_for_every_length(text: str) -> None:
+    with pytest.raises(ValueError, match="selects no frames whatever the recording's length"):
+        parse_frame_slice(text)
+    parts = [int(part) if part else None for part in text.split(":")]
+    assert not any(list(range(length))[slice(*parts)] for length in range(40))
+
+
+@pytest.mark.parametrize("text", ["-5:3", "3:-5", "-3:-2", "0:1"])
+def test_parse_frame_slice_keeps_slices_some_length_fills(text: str) -> None:
+    selection = parse_frame_slice(text)
+    assert any(list(range(length))[selection] for length in range(12))
+
+
+@given(start=bounds, stop=bounds, step=st.integers(1, 4), length=st.integers(0, 10))
+def test_named_selection_raises_exactly_when_it_is_empty(
+    start: int | None, stop: int | None, step: int, length: int
+) -> None:
+    frames = [frame_of(index, range_mm=[1000]) for index in range(length)]
+    frames.insert(length // 2, frame_of(99, complete=False, range_mm=[1000]))  # never counted
+    expected = list(range(length))[start:stop:step]
+    picked = select_frames(iter(frames), slice(start, stop, step), named="x.toml: recordings[0].frames = '?'")
+    if expected:
+        assert [source_frame(frame) for frame in picked] == expected
+    else:
+        with pytest.raises(EmptySelectionError) as caught:
+            list(picked)
+        assert str(caught.value) == (
+            f"x.toml: recordings[0].frames = '?' selects no frames: the recording has {length} complete frames"
+        )

@@ -17,7 +17,6 @@ from dustdata.frame import LABEL_DUST
 from dustdata.sources import BAG_SUFFIXES, open_source
 from dustdata.steps.distance import filter_distance
 from dustdata.steps.echoes import merge_echoes
-from dustdata.steps.extract import select_frames
 from dustdata.steps.prelabel import MovingReference, StaticReference, prelabel_moving, prelabel_static
 
 if TYPE_CHECKING:
@@ -100,6 +99,7 @@ def build_recording(task: RecordingTask) -> RecordingOutcome:
     recording = task.recording
     try:
         previous = read_state(task.out, recording.name)
+        recording.check_inputs()
         sources = _Sources.open(recording, task.opener)
         files = _input_files(recording, task.out, sources)
         inputs, stats = hash_inputs(files, previous.get("stats", {}) if previous else {})
@@ -141,7 +141,7 @@ def _build(
         summary.truth = TruthCounts()
     source = sources.data
     with RecordingWriter(task.out, recording.name) as writer:
-        for frame in select_frames(source.frames(recording.name), recording.source.selection()):
+        for frame in recording.source.select(source.frames(recording.name)):
             merged = merge_echoes(frame, params.echoes, params.echo_tolerance_mm)
             kept = filter_distance(merged, params.min_range_m, params.max_range_m, params.crop_box)
             labeled = labeler(kept)
@@ -153,6 +153,7 @@ def _build(
             if task.progress is not None:
                 task.progress.put((recording.name, 1, final.n_points, source.progress_fraction(), False))
         rows = writer.close()
+    manual.warn_unmatched()
     if task.progress is not None:
         task.progress.put((recording.name, 0, 0, 1.0, True))
     state = {
@@ -175,7 +176,7 @@ def _reference_labeler(task: RecordingTask, method: str, source: Source) -> Call
     spec = recording.reference
     frames = (
         filter_distance(frame, params.min_range_m, params.max_range_m, params.crop_box)
-        for frame in select_frames(source.frames(recording.name), spec.selection())
+        for frame in spec.select(source.frames(recording.name))
     )
     if method == "range_image":
         try:

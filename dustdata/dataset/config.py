@@ -5,12 +5,17 @@ the file and the key path (``recordings[2].reference.frames``). Processing
 parameters are resolved defaults -> subset -> recording into one
 :class:`RecordingConfig` per recording, whose :meth:`RecordingConfig.effective`
 JSON form (paths relative to the config file) is what incremental rebuilds hash.
+
+What only the recordings can tell (a source file that is missing, a ``frames``
+slice beyond the recording's end) is checked when the recording is built, and
+reported with the same file and key path.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import tomllib
 from dataclasses import asdict, dataclass, fields
@@ -22,11 +27,13 @@ import jsonschema
 
 from dustdata.errors import ConfigError
 from dustdata.steps.distance import CropBox
-from dustdata.steps.extract import parse_frame_slice
+from dustdata.steps.extract import parse_frame_slice, select_frames
 from dustdata.steps.prelabel import PrelabelParams, SubsetKind
 
 if TYPE_CHECKING:
-    from collections.abc import Mapping, Sequence
+    from collections.abc import Iterable, Iterator, Mapping, Sequence
+
+    from dustdata.frame import Frame
 
 EchoMode = Literal["first", "second", "merge"]
 
@@ -70,16 +77,46 @@ class Params:
 
 @dataclass(frozen=True, slots=True)
 class SourceSpec:
-    """Where a recording's sweeps come from and which of them to use."""
+    """Where a recording's sweeps come from and which of them to use.
+
+    ``config`` and the ``*_key`` fields say where in the config file each
+    value was given, for messages (``dataset.toml: recordings[3].path``);
+    they are not part of the effective config.
+    """
 
     path: Path
     meta: Path | None
     frames: str
     topics: tuple[tuple[str, str], ...] = ()
+    config: Path | None = None
+    path_key: str = "path"
+    meta_key: str = "meta"
+    frames_key: str = "frames"
 
     def selection(self) -> slice:
         """The frame slice (validated at load time)."""
         return parse_frame_slice(self.frames)
+
+    def select(self, frames: Iterable[Frame]) -> Iterator[Frame]:
+        """The frames :meth:`selection` picks; a selection that picks none is an error naming its key.
+
+        Raises:
+            EmptySelectionError: the recording has no frame the slice selects.
+        """
+        return select_frames(frames, self.selection(), named=f"{self._where(self.frames_key)} = {self.frames!r}")
+
+    def check_files(self) -> None:
+        """Raise when the source file or its metadata file does not exist.
+
+        Raises:
+            ConfigError: naming the config file, the key and the missing path.
+        """
+        for key, path in ((self.path_key, self.path), (self.meta_key, self.meta)):
+            if path is not None and not path.exists():
+                raise ConfigError(f"{self._where(key)}: {path}: no such file or directory")
+
+    def _where(self, key: str) -> str:
+        return key if self.config is None else f"{self.config}: {key}"
 
 
 @dataclass(frozen=True, slots=True)
@@ -103,6 +140,8 @@ class RecordingConfig:
     truth: Path | None
     params: Params
     config_dir: Path
+    config_path: Path | None = None  # for messages, with ``key`` (recordings[3]); not in :meth:`effective`
+    key: str = "recording"
 
     def effective(self) -> dict[str, Any]:
         """JSON form of the settings that determine this recording's output.
@@ -123,6 +162,18 @@ class RecordingConfig:
     def effective_sha256(self) -> str:
         """Hash of :meth:`effective` (canonical JSON)."""
         return hashlib.sha256(canonical_json(self.effective()).encode()).hexdigest()
+
+    def check_inputs(self) -> None:
+        """Raise when a file the recording names (source, reference, truth) does not exist.
+
+        Raises:
+            ConfigError: naming the config file, the key (``recordings[3].path``) and the path.
+        """
+        self.source.check_files()
+        self.reference.check_files()
+        if self.truth is not None and not self.truth.exists():
+            where = f"{self.key}.truth" if self.config_path is None else f"{self.config_path}: {self.key}.truth"
+            raise ConfigError(f"{where}: {self.truth}: no such file or directory")
 
     def relative(self, path: Path | None) -> str | None:
         """``path`` relative to the config file's directory, POSIX style."""
@@ -197,12 +248,33 @@ def load_config(path: Path) -> DatasetConfig:
 
 
 def validate_document(document: Mapping[str, Any], path: Path) -> None:
-    """Check ``document`` against the schema; raise on the first error (by key path)."""
+    """Check ``document`` against the schema; raise on the first error (by key path).
+
+    Numbers must be finite: TOML allows ``nan`` and ``inf``, which the schema's
+    bounds do not catch and no parameter means.
+    """
+    _check_finite(document, path)
     validator = jsonschema.Draft202012Validator(config_schema())
     errors = sorted(validator.iter_errors(document), key=lambda error: (len(error.absolute_path), _sort_key(error)))
     if errors:
         error = errors[0]
         raise ConfigError(f"{path}: {key_path(list(error.absolute_path))}: {_message(error)}")
+
+
+def _check_finite(document: Mapping[str, Any], path: Path) -> None:
+    """Raise on the first ``nan`` or ``inf`` in document order, naming its key path."""
+    pending: list[tuple[list[str | int], Any]] = [([], document)]
+    while pending:
+        parts, value = pending.pop()
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ConfigError(f"{path}: {key_path(parts)}: {value} is not a finite number")
+        if isinstance(value, dict):
+            children: list[tuple[list[str | int], Any]] = [([*parts, key], item) for key, item in value.items()]
+        elif isinstance(value, list):
+            children = [([*parts, index], item) for index, item in enumerate(value)]
+        else:
+            continue
+        pending.extend(reversed(children))
 
 
 def _sort_key(error: jsonschema.ValidationError) -> str:
@@ -252,6 +324,10 @@ def _resolve(document: Mapping[str, Any], path: Path, sha256: str) -> DatasetCon
             meta=None if "meta" not in raw else config_dir / raw["meta"],
             frames=raw.get("frames", ":"),
             topics=tuple((key, raw[key]) for key in BAG_TOPIC_KEYS if key in raw),
+            config=path,
+            path_key=f"{where}.path",
+            meta_key=f"{where}.meta",
+            frames_key=f"{where}.frames",
         )
         recordings.append(
             RecordingConfig(
@@ -259,12 +335,15 @@ def _resolve(document: Mapping[str, Any], path: Path, sha256: str) -> DatasetCon
                 subset=subset.name,
                 kind=subset.kind,
                 source=source,
-                reference=_reference(raw, source, config_dir),
+                reference=_reference(raw, source, config_dir, where),
                 truth=None if "truth" not in raw else config_dir / raw["truth"],
                 params=params,
                 config_dir=config_dir,
+                config_path=path,
+                key=where,
             )
         )
+    _check_subsets_used(document, recordings, path)
     dataset = document["dataset"]
     return DatasetConfig(
         path=path,
@@ -289,10 +368,31 @@ def _check_frames(raw: Mapping[str, Any], path: Path, where: str) -> None:
             raise ConfigError(f"{path}: {where}.{key}: {error}") from error
 
 
-def _reference(raw: Mapping[str, Any], source: SourceSpec, config_dir: Path) -> SourceSpec:
+def _check_subsets_used(document: Mapping[str, Any], recordings: Sequence[RecordingConfig], path: Path) -> None:
+    """A subset without recordings is a typo or a leftover: it would be an empty row of every table."""
+    used = {recording.subset for recording in recordings}
+    for index, raw in enumerate(document["subsets"]):
+        if raw["name"] not in used:
+            raise ConfigError(
+                f'{path}: subsets[{index}] "{raw["name"]}" has no recordings '
+                f'(give a recording subset = "{raw["name"]}", or remove the subset)'
+            )
+
+
+def _reference(raw: Mapping[str, Any], source: SourceSpec, config_dir: Path, where: str) -> SourceSpec:
     reference = raw["reference"]
+    frames_key = f"{where}.reference.frames"
     if "path" not in reference:
-        return SourceSpec(path=source.path, meta=source.meta, frames=reference.get("frames", ":"), topics=source.topics)
+        return SourceSpec(
+            path=source.path,
+            meta=source.meta,
+            frames=reference.get("frames", ":"),
+            topics=source.topics,
+            config=source.config,
+            path_key=source.path_key,
+            meta_key=source.meta_key,
+            frames_key=frames_key,
+        )
     topics = dict(source.topics)
     topics.update({key: reference[key] for key in BAG_TOPIC_KEYS if key in reference})
     return SourceSpec(
@@ -300,6 +400,10 @@ def _reference(raw: Mapping[str, Any], source: SourceSpec, config_dir: Path) -> 
         meta=None if "meta" not in reference else config_dir / reference["meta"],
         frames=reference.get("frames", ":"),
         topics=tuple(sorted(topics.items())),
+        config=source.config,
+        path_key=f"{where}.reference.path",
+        meta_key=f"{where}.reference.meta",
+        frames_key=frames_key,
     )
 
 

@@ -5,6 +5,9 @@ a negative stop delays frames by ``-stop``, a negative start keeps only the
 last ``-start`` frames; either way at most a few frames are held. Kept
 frames are renumbered from 0 and remember their source index in
 ``attrs["source_frame"]`` (ground truth and reference frames are keyed by it).
+A slice that is empty for every length is rejected when parsed; one that is
+empty only for this recording (``"500:"`` of 300 frames) is reported once the
+stream ends, when the caller names the selection.
 """
 
 from __future__ import annotations
@@ -13,6 +16,8 @@ import itertools
 import re
 from collections import deque
 from typing import TYPE_CHECKING
+
+from dustdata.errors import DustdataError
 
 if TYPE_CHECKING:
     from collections.abc import Iterable, Iterator
@@ -30,7 +35,8 @@ def parse_frame_slice(text: str) -> slice:
     A single index selects one frame. Steps must be positive.
 
     Raises:
-        ValueError: the text is not a slice with a positive step.
+        ValueError: the text is not a slice with a positive step, or selects
+            nothing whatever the recording's length (``"5:5"``, ``":0"``).
     """
     match = _SLICE.match(text)
     if match is None or (":" not in text and not match.group(1)):
@@ -44,20 +50,61 @@ def parse_frame_slice(text: str) -> slice:
     step = int(step_text) if step_text else 1
     if step < 1:
         raise ValueError(f"{text!r}: the slice step must be a positive integer")
+    if _always_empty(start, stop):
+        raise ValueError(f"{text!r} selects no frames whatever the recording's length")
     return slice(start, stop, step)
 
 
-def select_frames(frames: Iterable[Frame], selection: slice) -> Iterator[Frame]:
+def _always_empty(start: int | None, stop: int | None) -> bool:
+    """True when ``start:stop`` is empty for every sequence length."""
+    if stop == 0:
+        return True
+    if start is None or stop is None or (start < 0) != (stop < 0):
+        return False
+    return start >= stop
+
+
+class EmptySelectionError(DustdataError):
+    """A frame selection picked nothing from a recording."""
+
+
+def select_frames(frames: Iterable[Frame], selection: slice, *, named: str | None = None) -> Iterator[Frame]:
     """Yield the complete frames ``selection`` picks, renumbered from 0.
 
     Incomplete sweeps are skipped before slicing, so indices count complete
-    sweeps as the source yields them.
+    sweeps as the source yields them. With ``named`` (how the user wrote the
+    selection, e.g. ``"dataset.toml: recordings[3].frames = '500:'"``), a
+    selection that picks nothing raises instead of yielding nothing.
+
+    Raises:
+        EmptySelectionError: ``named`` is given and no frame was picked.
     """
-    complete = (frame for frame in frames if frame.complete)
-    picked = _slice_stream(complete, selection)
-    for index, frame in enumerate(picked):
+    counted = _Counter(frame for frame in frames if frame.complete)
+    index = -1
+    for index, frame in enumerate(_slice_stream(iter(counted), selection)):
         attrs = {**frame.attrs, SOURCE_FRAME_ATTR: str(frame.frame)}
         yield frame.with_meta(frame=index, attrs=attrs)
+    if index < 0 and named is not None:
+        available = counted.drain()
+        raise EmptySelectionError(f"{named} selects no frames: the recording has {available} complete frames")
+
+
+class _Counter:
+    """Passes frames through and counts them."""
+
+    def __init__(self, frames: Iterator[Frame]) -> None:
+        self.frames = frames
+        self.count = 0
+
+    def __iter__(self) -> Iterator[Frame]:
+        for frame in self.frames:
+            self.count += 1
+            yield frame
+
+    def drain(self) -> int:
+        """Count what is left (nothing, when the slice already ran to the end) and return the total."""
+        self.count += sum(1 for _ in self.frames)
+        return self.count
 
 
 def source_frame(frame: Frame) -> int:
