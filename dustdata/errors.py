@@ -23,6 +23,10 @@ class PacketError(DustdataError):
     """A lidar packet cannot be decoded."""
 
 
+class CorruptPacketError(PacketError):
+    """A lidar packet contradicts itself (its bytes, not the metadata, are wrong)."""
+
+
 class StoreError(DustdataError):
     """A dataset store cannot be read or written."""
 

@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from dustdata.dataset.store import RecordingWriter, new_store, write_frames
+from dustdata.errors import DustdataError
 from dustdata.progress import Progress
 from dustdata.sources import open_source
 
@@ -42,6 +43,15 @@ def _counted(frames: Iterable[Frame], progress: Progress, source: Source) -> Ite
         yield frame
 
 
+def _nothing_to_ingest(path: Path, source: Source, recording: str, *, keep_partial: bool) -> DustdataError:
+    """Why a recording gave no frame: only partial sweeps (say how many, and ``--partial``), or none at all."""
+    if not keep_partial:
+        incomplete = sum(not frame.complete for frame in source.frames(recording, keep_partial=True))
+        if incomplete:
+            return DustdataError(f"{path}: no complete sweep ({incomplete} incomplete); --partial keeps partial sweeps")
+    return DustdataError(f"{path}: no sweeps to ingest")
+
+
 def ingest_recording(
     path: Path,
     out: Path,
@@ -51,7 +61,11 @@ def ingest_recording(
     keep_partial: bool = False,
     **options: Any,
 ) -> IngestSummary:
-    """Decode ``path`` into a new store at ``out`` (replaced only once complete)."""
+    """Decode ``path`` into a new store at ``out`` (replaced only once complete).
+
+    Raises:
+        DustdataError: the recording is unreadable or yields no frame (nothing is written then).
+    """
     path = Path(path)
     source = open_source(path, meta=meta, **options)
     recording = name or path.stem
@@ -60,6 +74,8 @@ def ingest_recording(
             for frame in _counted(source.frames(recording, keep_partial=keep_partial), progress, source):
                 writer.add(frame)
             rows = writer.close()
+        if not rows:
+            raise _nothing_to_ingest(path, source, recording, keep_partial=keep_partial)
         write_frames(tmp, rows)
     starts = [row["t_start_ns"] for row in rows]
     ends = [row["t_end_ns"] for row in rows]

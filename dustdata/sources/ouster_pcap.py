@@ -9,13 +9,14 @@ from __future__ import annotations
 
 import itertools
 import warnings
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 
-from dustdata.errors import MetadataError
+from dustdata.errors import CorruptPacketError, MetadataError
 from dustdata.formats.ouster.metadata import SensorInfo, parse_metadata
 from dustdata.formats.ouster.packets import PacketFormat
 from dustdata.formats.ouster.sweeps import PacketGrouper, SweepStats
@@ -170,18 +171,30 @@ class PcapSource:
         """The capture's sweeps as Frames (partial first/last sweeps dropped unless asked)."""
         self.sweep_stats = SweepStats()
         groups = PacketGrouper(self.info, self.sweep_stats).groups_of_runs(self.lidar_runs())
-        yield from frames_from_groups(self.info, groups, recording, keep_partial=keep_partial, stats=self.sweep_stats)
+        with self._packet_errors_named():
+            yield from frames_from_groups(
+                self.info, groups, recording, keep_partial=keep_partial, stats=self.sweep_stats
+            )
+
+    @contextmanager
+    def _packet_errors_named(self) -> Iterator[None]:
+        """Prefix the capture's path to a corrupt packet's message (the decoder does not know the file)."""
+        try:
+            yield
+        except CorruptPacketError as error:
+            raise CorruptPacketError(f"{self.path}: {error}") from None
 
     def describe(self) -> str:
         """What ``dustdata info`` prints: sensor, profile, mode, sweeps, duration, packets."""
         stats = SweepStats()
         first_ns: int | None = None
         last_ns = 0
-        for sweep in sweeps_from_packets(self.info, self.lidar_packets(), keep_partial=True, stats=stats):
-            times = sweep.timestamp[sweep.valid]
-            if len(times):
-                first_ns = int(times.min()) if first_ns is None else min(first_ns, int(times.min()))
-                last_ns = max(last_ns, int(times.max()))
+        with self._packet_errors_named():
+            for sweep in sweeps_from_packets(self.info, self.lidar_packets(), keep_partial=True, stats=stats):
+                times = sweep.timestamp[sweep.valid]
+                if len(times):
+                    first_ns = int(times.min()) if first_ns is None else min(first_ns, int(times.min()))
+                    last_ns = max(last_ns, int(times.max()))
         duration_s = 0.0 if first_ns is None else (last_ns - first_ns) / 1e9
         info = self.info
         capture = self.capture_stats

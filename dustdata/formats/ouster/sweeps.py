@@ -7,7 +7,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from dustdata.errors import PacketError
+from dustdata.errors import CorruptPacketError, PacketError
 from dustdata.formats.ouster.profiles import (
     FRAME_ID_MODULUS,
     Profile,
@@ -249,6 +249,25 @@ class SweepAssembler:
         self.stats.incomplete += int(not sweep.complete)
         return sweep
 
+    def _measurement_error(self, frame_id: int, measurement: npt.NDArray[np.intp]) -> PacketError:
+        """Blame the metadata when the packets are consistent (ids run on, past the mode), else the packet.
+
+        The caller (who knows the capture file) prefixes its path to a corrupt packet's message.
+        """
+        info, width = self.info, self.info.columns_per_frame
+        per_packet = measurement.reshape(-1, info.columns_per_packet)
+        bad = np.flatnonzero((per_packet >= width).any(axis=1))
+        if (np.diff(per_packet[bad], axis=1) == 1).all():
+            return PacketError(
+                f"{info.origin}: measurement id {int(measurement.max())} >= columns_per_frame {width}: "
+                "metadata of another sensor or mode"
+            )
+        packet = int(bad[0])
+        return CorruptPacketError(
+            f"corrupt lidar packet {packet} of the sweep with frame id {frame_id}: its column measurement ids "
+            f"are not consecutive and reach {int(per_packet[packet].max())} (columns_per_frame {width})"
+        )
+
     def _assemble(self, frame_id: int, packets: list[Packet]) -> RawSweep:
         info = self.info
         width = info.columns_per_frame
@@ -258,10 +277,7 @@ class SweepAssembler:
         arrival = self.format.column_offsets(count)
         measurement = self.format.column_header(data, arrival, "MEASUREMENT_ID").astype(np.intp)
         if len(measurement) and int(measurement.max()) >= width:
-            raise PacketError(
-                f"{info.origin}: measurement id {int(measurement.max())} >= columns_per_frame {width}: "
-                "metadata of another sensor or mode"
-            )
+            raise self._measurement_error(frame_id, measurement)
         timestamp = self.format.column_header(data, arrival, "TIMESTAMP")
         status = self.format.column_header(data, arrival, "STATUS")
         if len(measurement) == width and np.array_equal(measurement, self._in_order):
