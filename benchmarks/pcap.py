@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import tempfile
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import dpkt
@@ -33,7 +32,7 @@ def repeated(datagrams: list[Datagram], target_bytes: int) -> list[Datagram]:
     copies = max(1, target_bytes // per_copy)
     start = datagrams[0].timestamp_ns
     return [
-        replace(d, timestamp_ns=d.timestamp_ns + copy * 100_000_000 - start + 1_700_000_000_000_000_000)
+        d._replace(timestamp_ns=d.timestamp_ns + copy * 100_000_000 - start + 1_700_000_000_000_000_000)
         for copy in range(copies)
         for d in datagrams
     ]

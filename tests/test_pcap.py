@@ -15,9 +15,18 @@ import pytest
 from test_pcap_fuzz import general_path_only
 
 from dustdata.errors import CaptureError
-from dustdata.formats.pcap import read as pcap
 from dustdata.formats.pcap import windows as pcap_batch
-from dustdata.formats.pcap.read import iter_capture_records, iter_datagrams
+from dustdata.formats.pcap.constants import (
+    LINKTYPE_ETHERNET,
+    LINKTYPE_IPV4,
+    LINKTYPE_LINUX_SLL,
+    LINKTYPE_LINUX_SLL2,
+    LINKTYPE_LOOP,
+    LINKTYPE_NULL,
+    LINKTYPE_RAW,
+)
+from dustdata.formats.pcap.read import iter_capture_records, iter_datagram_batches, iter_datagrams
+from dustdata.formats.pcap.reassembly import MAX_PENDING_REASSEMBLIES, REASSEMBLY_TIMEOUT_NS
 from dustdata.formats.pcap.records import CaptureStats, Datagram
 from dustdata.formats.pcap.write import ipv4_checksum, write_capture, write_records
 
@@ -288,7 +297,7 @@ def test_shuffled_and_duplicated_fragments(tmp_path: Path, container: Container)
             shuffled.insert(rng.randrange(len(shuffled)), rng.choice(shuffled[:-1]))
         records += shuffled
     path = tmp_path / "shuffled.pcap"
-    write_records(path, records, linktype=pcap.LINKTYPE_ETHERNET, fmt=container)
+    write_records(path, records, linktype=LINKTYPE_ETHERNET, fmt=container)
     datagrams, stats = read_all(path)
     assert datagrams == original
     assert stats.incomplete_fragments == 0
@@ -299,7 +308,7 @@ def test_interleaved_fragment_sets(tmp_path: Path, container: Container) -> None
     groups = group_by_ip_id(fragmented_records(tmp_path, original))
     records = [record for layer in zip(*groups, strict=True) for record in layer]  # round robin
     path = tmp_path / "interleaved.pcap"
-    write_records(path, records, linktype=pcap.LINKTYPE_ETHERNET, fmt=container)
+    write_records(path, records, linktype=LINKTYPE_ETHERNET, fmt=container)
     datagrams, stats = read_all(path)
     assert sorted(d.payload for d in datagrams) == [d.payload for d in original]
     assert stats.reassembled == 4
@@ -311,7 +320,7 @@ def test_missing_fragment_drops_only_its_datagram(tmp_path: Path, container: Con
     victim = next(i for i, group in enumerate(groups) if len(group) >= 3)
     del groups[victim][1]
     path = tmp_path / "lossy.pcap"
-    write_records(path, [r for g in groups for r in g], linktype=pcap.LINKTYPE_ETHERNET, fmt=container)
+    write_records(path, [r for g in groups for r in g], linktype=LINKTYPE_ETHERNET, fmt=container)
     datagrams, stats = read_all(path)
     assert datagrams == original[:victim] + original[victim + 1 :]
     assert stats.incomplete_fragments == 1
@@ -321,7 +330,7 @@ def test_duplicate_after_completion_is_an_incomplete_set(tmp_path: Path, contain
     original = [Datagram(T0, 1, 2, bytes(3000))]
     records = fragmented_records(tmp_path, original)
     path = tmp_path / "late-duplicate.pcap"
-    write_records(path, [*records, records[0]], linktype=pcap.LINKTYPE_ETHERNET, fmt=container)
+    write_records(path, [*records, records[0]], linktype=LINKTYPE_ETHERNET, fmt=container)
     datagrams, stats = read_all(path)
     assert datagrams == original
     assert stats.incomplete_fragments == 1
@@ -332,7 +341,7 @@ def test_overlapping_fragments_and_holes(tmp_path: Path, container: Container) -
     overlapping = fragments(payload, 7, [(0, 1200), (800, 2000), (1600, 2568)])
     with_hole = fragments(payload, 8, [(0, 800), (1600, 2568)])
     path = tmp_path / "overlap.pcap"
-    write_records(path, [(T0, f) for f in overlapping + with_hole], linktype=pcap.LINKTYPE_ETHERNET, fmt=container)
+    write_records(path, [(T0, f) for f in overlapping + with_hole], linktype=LINKTYPE_ETHERNET, fmt=container)
     datagrams, stats = read_all(path)
     assert [d.payload for d in datagrams] == [payload]
     assert stats.incomplete_fragments == 1
@@ -344,18 +353,18 @@ def test_last_fragment_first(tmp_path: Path, container: Container) -> None:
     frames = fragments(payload, 9, [(0, 1480), (1480, 2960), (2960, 4008)])
     path = tmp_path / "reverse.pcap"
     write_records(
-        path, [(T0 + i, f) for i, f in enumerate(reversed(frames))], linktype=pcap.LINKTYPE_ETHERNET, fmt=container
+        path, [(T0 + i, f) for i, f in enumerate(reversed(frames))], linktype=LINKTYPE_ETHERNET, fmt=container
     )
     datagrams, _ = read_all(path)
     assert datagrams == [Datagram(T0 + 2, 7502, 7502, payload)]  # stamped with the completing record
 
 
 def test_pending_reassemblies_are_bounded(tmp_path: Path, container: Container) -> None:
-    count = pcap.MAX_PENDING_REASSEMBLIES * 3
+    count = MAX_PENDING_REASSEMBLIES * 3
     starts = [fragments(bytes(3000), ident, [(0, 1480)])[0] for ident in range(count)]
     path = tmp_path / "starts.pcap"
     complete = fragments(bytes(100), 60000, [(0, 56), (56, 108)])
-    write_records(path, [(T0, f) for f in [*starts, *complete]], linktype=pcap.LINKTYPE_ETHERNET, fmt=container)
+    write_records(path, [(T0, f) for f in [*starts, *complete]], linktype=LINKTYPE_ETHERNET, fmt=container)
     datagrams, stats = read_all(path)
     assert [len(d.payload) for d in datagrams] == [100]
     assert stats.incomplete_fragments == count
@@ -365,11 +374,11 @@ def test_stale_fragment_sets_expire(tmp_path: Path, container: Container) -> Non
     """A set older than the reassembly timeout is dropped when a new one starts, even below the bound."""
     first = fragments(bytes(3000), 1, [(0, 1480)])[0]
     later = fragments(bytes(3000), 1, [(1480, 2960), (2960, 3008)])
-    late = T0 + pcap.REASSEMBLY_TIMEOUT_NS + 1
+    late = T0 + REASSEMBLY_TIMEOUT_NS + 1
     fresh = fragments(bytes(3000), 2, [(0, 1480), (1480, 2960), (2960, 3008)])
     records = [(T0, first), (late, fresh[0]), *((late, f) for f in later), *((late, f) for f in fresh[1:])]
     path = tmp_path / "stale.pcap"
-    write_records(path, records, linktype=pcap.LINKTYPE_ETHERNET, fmt=container)
+    write_records(path, records, linktype=LINKTYPE_ETHERNET, fmt=container)
     datagrams, stats = read_all(path)
     assert len(datagrams) == 1  # id 1 expired before its rest arrived; id 2 completed
     assert stats.incomplete_fragments == 2  # the expired set and the rest of id 1 never completing
@@ -380,7 +389,7 @@ def test_bad_fragment_lengths_are_malformed(tmp_path: Path, container: Container
     odd = ethernet(ipv4(data[:13], ident=3, flags_offset=0x2000))  # non-final fragment not a multiple of 8
     beyond = ethernet(ipv4(data, ident=4, flags_offset=8190))  # ends past 65535
     path = tmp_path / "bad.pcap"
-    write_records(path, [(T0, odd), (T0, beyond)], linktype=pcap.LINKTYPE_ETHERNET, fmt=container)
+    write_records(path, [(T0, odd), (T0, beyond)], linktype=LINKTYPE_ETHERNET, fmt=container)
     _, stats = read_all(path)
     assert stats.malformed == 2
     assert stats.fragments == 2
@@ -392,18 +401,18 @@ def test_bad_fragment_lengths_are_malformed(tmp_path: Path, container: Container
 def test_link_layers(tmp_path: Path) -> None:
     packet = ipv4(udp(b"payload"))
     cases = {
-        pcap.LINKTYPE_ETHERNET: [
+        LINKTYPE_ETHERNET: [
             ethernet(packet),
             ethernet(packet, tags=(0x8100,)),
             ethernet(packet, tags=(0x88A8, 0x8100)),
             ethernet(packet, tags=(0x9100, 0x9100, 0x8100)),
         ],
-        pcap.LINKTYPE_LINUX_SLL: [struct.pack(">HHH8sH", 0, 1, 6, b"\xbc\x0f\xa7\0\0\2", 0x0800) + packet],
-        pcap.LINKTYPE_LINUX_SLL2: [struct.pack(">HHIHBB8s", 0x0800, 0, 3, 1, 0, 6, b"\xbc\x0f\xa7\0\0\2") + packet],
-        pcap.LINKTYPE_RAW: [packet],
-        pcap.LINKTYPE_IPV4: [packet],
-        pcap.LINKTYPE_NULL: [b"\2\0\0\0" + packet, b"\0\0\0\2" + packet],
-        pcap.LINKTYPE_LOOP: [b"\0\0\0\2" + packet],
+        LINKTYPE_LINUX_SLL: [struct.pack(">HHH8sH", 0, 1, 6, b"\xbc\x0f\xa7\0\0\2", 0x0800) + packet],
+        LINKTYPE_LINUX_SLL2: [struct.pack(">HHIHBB8s", 0x0800, 0, 3, 1, 0, 6, b"\xbc\x0f\xa7\0\0\2") + packet],
+        LINKTYPE_RAW: [packet],
+        LINKTYPE_IPV4: [packet],
+        LINKTYPE_NULL: [b"\2\0\0\0" + packet, b"\0\0\0\2" + packet],
+        LINKTYPE_LOOP: [b"\0\0\0\2" + packet],
     }
     for linktype, frames in cases.items():
         path = tmp_path / f"link{linktype}.pcap"
@@ -426,12 +435,12 @@ def test_non_ipv4_and_non_udp_are_counted_and_skipped(tmp_path: Path) -> None:
         good,
     ]
     path = tmp_path / "mixed.pcap"
-    write_records(path, [(T0, f) for f in frames], linktype=pcap.LINKTYPE_ETHERNET)
+    write_records(path, [(T0, f) for f in frames], linktype=LINKTYPE_ETHERNET)
     datagrams, stats = read_all(path)
     assert [d.payload for d in datagrams] == [b"x"]
     assert stats.non_udp == len(frames) - 1
     raw = tmp_path / "raw6.pcap"
-    write_records(raw, [(T0, b"\x60" + bytes(47)), (T0, ipv4(udp(b"y")))], linktype=pcap.LINKTYPE_RAW)
+    write_records(raw, [(T0, b"\x60" + bytes(47)), (T0, ipv4(udp(b"y")))], linktype=LINKTYPE_RAW)
     datagrams, stats = read_all(raw)
     assert [d.payload for d in datagrams] == [b"y"]
     assert stats.non_udp == 1
@@ -448,7 +457,7 @@ def test_ip_options_udp_length_and_padding(tmp_path: Path) -> None:
         ethernet(ipv4(b"\0" * 4)),  # no room for a UDP header
     ]
     path = tmp_path / "headers.pcap"
-    write_records(path, [(T0, f) for f in frames], linktype=pcap.LINKTYPE_ETHERNET)
+    write_records(path, [(T0, f) for f in frames], linktype=LINKTYPE_ETHERNET)
     datagrams, stats = read_all(path)
     assert [d.payload for d in datagrams] == [b"with options", b"abc", b"padded"]
     assert stats.malformed == 4
@@ -650,7 +659,7 @@ def test_fragment_runs_of_a_batch_reassemble_like_the_general_path(tmp_path: Pat
     write_capture(path, datagrams, mtu=1500)
     stats = CaptureStats()
     lidar_payloads: list[bytes] = []
-    for batch in pcap.iter_datagram_batches(path, stats):
+    for batch in iter_datagram_batches(path, stats):
         chosen = np.flatnonzero(batch.dst_port == 7502)
         lidar_payloads += [bytes(payload) for payload in batch.payloads(chosen)]
     assert lidar_payloads == [d.payload for d in lidar]
@@ -673,7 +682,7 @@ def test_reassembly_honours_a_udp_length_shorter_than_the_fragments(tmp_path: Pa
     path.write_bytes(bytes(data))
     expected = [d.payload for d in datagrams]
     expected[1] = expected[1][:2000]
-    payloads = [bytes(p) for batch in pcap.iter_datagram_batches(path) for p in batch.payloads(np.arange(len(batch)))]
+    payloads = [bytes(p) for batch in iter_datagram_batches(path) for p in batch.payloads(np.arange(len(batch)))]
     assert payloads == expected
     oracle, _ = general_path_only(path)
     assert [d.payload for d in oracle] == expected

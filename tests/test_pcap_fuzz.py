@@ -14,11 +14,12 @@ from hypothesis import strategies as st
 
 from dustdata.errors import CaptureError
 from dustdata.formats.pcap import containers as pcap_containers
-from dustdata.formats.pcap import read as pcap
 from dustdata.formats.pcap import windows as pcap_batch
+from dustdata.formats.pcap.constants import LINKTYPE_ETHERNET, LINKTYPE_IPV4, SUPPORTED_LINKTYPES
 from dustdata.formats.pcap.read import iter_capture_records, iter_datagrams
+from dustdata.formats.pcap.reassembly import Reassembler
 from dustdata.formats.pcap.records import CaptureStats, Datagram
-from dustdata.formats.pcap.write import write_capture
+from dustdata.formats.pcap.write import write_capture, write_records
 
 SETTINGS = settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 MAGICS = [
@@ -107,7 +108,7 @@ def test_mutated_and_truncated_captures(name: str, flips: list[tuple[int, int]],
 
 @SETTINGS
 @given(
-    st.sampled_from(sorted(pcap.SUPPORTED_LINKTYPES)),
+    st.sampled_from(sorted(SUPPORTED_LINKTYPES)),
     st.lists(st.binary(max_size=120), max_size=12),
 )
 def test_random_frames_in_a_valid_container(linktype: int, frames: list[bytes]) -> None:
@@ -118,7 +119,7 @@ def test_random_frames_in_a_valid_container(linktype: int, frames: list[bytes]) 
     ]
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "frames.pcap"
-        pcap.write_records(path, [(0, frame) for frame in frames], linktype=linktype)
+        write_records(path, [(0, frame) for frame in frames], linktype=linktype)
         stats = read_or_capture_error(path.read_bytes())
     assert stats is not None
     assert stats.records == len(frames)
@@ -137,7 +138,7 @@ def test_random_fragments(fragments: list[tuple[int, int, bytes]]) -> None:
         frames.append(header + data)
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "fragments.pcap"
-        pcap.write_records(path, [(0, frame) for frame in frames], linktype=pcap.LINKTYPE_IPV4)
+        write_records(path, [(0, frame) for frame in frames], linktype=LINKTYPE_IPV4)
         stats = read_or_capture_error(path.read_bytes())
     assert stats is not None
     assert stats.records == len(frames)
@@ -162,7 +163,7 @@ def general_path_only(path: Path) -> tuple[list[Datagram], CaptureStats]:
     stats = CaptureStats()
     capture = pcap_containers.open_capture(path, stats, only_supported_links=True)
     assert isinstance(capture, pcap_containers.PcapFile)
-    reassembler = pcap._Reassembler(stats)
+    reassembler = Reassembler(stats)
     records = pcap_containers.pcap_records(capture)
     datagrams = [d for record in records if (d := reassembler.datagram(*record)) is not None]
     reassembler.finish()
@@ -208,7 +209,7 @@ def test_fast_paths_match_the_general_path(
         for fmt, window_records in (("pcap-ns", window), ("pcap-ns", 3), ("pcapng", window)):
             path = Path(tmp) / fmt
             records = [(1_000 * index, frame) for index, frame in enumerate(frames)]
-            pcap.write_records(path, records, linktype=pcap.LINKTYPE_ETHERNET, fmt=fmt)
+            write_records(path, records, linktype=LINKTYPE_ETHERNET, fmt=fmt)
             stats = CaptureStats()
             pcap_batch.WINDOW_RECORDS = window_records  # tiny windows: runs cut at window ends
             try:

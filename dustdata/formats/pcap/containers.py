@@ -219,6 +219,7 @@ def pcapng_records(chunks: Chunks) -> Records:
     path = chunks.path
     order: Literal["<", ">"] = "<"
     u32 = struct.Struct("<I").unpack_from
+    packet_headers = _packet_headers(order)
     interfaces: list[_Interface] = []
     last_ts = 0  # simple packet blocks carry no timestamp: they inherit the previous one
     pos = 0
@@ -236,6 +237,7 @@ def pcapng_records(chunks: Chunks) -> Records:
                         raise CaptureError(f"{path}: section header at byte {offset} has a bad byte-order magic")
                     order = PCAPNG_BYTE_ORDERS[bom]
                     u32 = struct.Struct(order + "I").unpack_from
+                    packet_headers = _packet_headers(order)
                 block_len = u32(buf, pos + 4)[0]
                 if block_len < 12 or block_len % 4 or block_len > HARD_MAX_RECORD_BYTES:
                     raise CaptureError(f"{path}: corrupt block at byte {offset}: length {block_len}")
@@ -246,10 +248,11 @@ def pcapng_records(chunks: Chunks) -> Records:
                 if u32(buf, end - 4)[0] != block_len:
                     raise CaptureError(f"{path}: corrupt block at byte {offset}: trailing length differs")
                 body, body_end = pos + 8, end - 4
-                if block_type == BLOCK_EPB:
+                packet_header = packet_headers.get(block_type)
+                if packet_header is not None:  # an Enhanced or an obsolete Packet Block: the same but for if_id
                     if body_end - body < 20:
                         raise CaptureError(f"{path}: corrupt packet block at byte {offset}: too short")
-                    if_id, ts_high, ts_low, cap_len = struct.unpack_from(order + "IIII", buf, body)
+                    if_id, ts_high, ts_low, cap_len = packet_header(buf, body)
                     start = body + 20
                     if start + cap_len > body_end:
                         raise CaptureError(f"{path}: corrupt packet block at byte {offset}: {cap_len} bytes claimed")
@@ -264,16 +267,6 @@ def pcapng_records(chunks: Chunks) -> Records:
                     if interface.snaplen:
                         cap_len = min(cap_len, interface.snaplen)
                     yield last_ts, interface.linktype, buf, body + 4, body + 4 + cap_len
-                elif block_type == BLOCK_PB:
-                    if body_end - body < 20:
-                        raise CaptureError(f"{path}: corrupt packet block at byte {offset}: too short")
-                    if_id, ts_high, ts_low, cap_len = struct.unpack_from(order + "H2xIII", buf, body)
-                    start = body + 20
-                    if start + cap_len > body_end:
-                        raise CaptureError(f"{path}: corrupt packet block at byte {offset}: {cap_len} bytes claimed")
-                    interface = _interface(interfaces, if_id, path, offset)
-                    last_ts = interface.to_ns(ts_high << 32 | ts_low)
-                    yield last_ts, interface.linktype, buf, start, start + cap_len
                 elif block_type == BLOCK_IDB:
                     interfaces.append(_parse_interface(buf, body, body_end, order=order, path=path, offset=offset))
                 elif block_type == BLOCK_SHB:
@@ -287,6 +280,14 @@ def pcapng_records(chunks: Chunks) -> Records:
             if not chunks.refill(pos, needed):
                 return
             pos = 0
+
+
+def _packet_headers(order: str) -> dict[int, Callable[[ReadableBuffer, int], tuple[int, int, int, int]]]:
+    """Readers of the packet blocks' headers: interface id, timestamp high and low words, captured length."""
+    return {
+        BLOCK_EPB: struct.Struct(order + "IIII").unpack_from,
+        BLOCK_PB: struct.Struct(order + "H2xIII").unpack_from,  # a 16-bit interface id and a drop count
+    }
 
 
 def _interface(interfaces: list[_Interface], if_id: int, path: Path, offset: int) -> _Interface:

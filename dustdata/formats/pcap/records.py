@@ -3,14 +3,16 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 
-@dataclass(frozen=True, slots=True)
-class Datagram:
+class Datagram(NamedTuple):
     """One UDP datagram as captured.
 
     ``timestamp_ns`` is the capture time of the record that completed it (the
-    last fragment to arrive), in nanoseconds since the epoch.
+    last fragment to arrive), in nanoseconds since the epoch. A named tuple:
+    readers make hundreds of thousands a second, and a tuple is the cheapest
+    immutable record Python builds.
     """
 
     timestamp_ns: int

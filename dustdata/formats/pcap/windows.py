@@ -290,30 +290,19 @@ def _parse(
     """Parse and classify the heads of a window of records.
 
     Fast records follow exactly the rules of the general path: an IPv4 header
-    without options carrying UDP, within the record; unfragmented with a
-    sane UDP length, or a fragment run that starts at offset 0, continues
-    record after record with the same addresses and id where the previous
-    fragment ended (multiples of 8 bytes), and ends with a last fragment,
-    the UDP length fitting what it carries.
+    without options carrying UDP, within the record (:func:`_udp_over_ipv4`);
+    unfragmented with a sane UDP length, or part of a clean fragment run
+    (:func:`_fragment_runs`).
     """
     ethertype_at, ip_at = LINK_LAYOUTS[capture.linktype]
     count = len(offset)
     index = np.arange(count)
     head = rows.view(head_type).reshape(count)
     incl_len = head["incl_len"].astype(np.int64)
-    total_len = head["total_len"].astype(np.int64)
+    data_len = head["total_len"].astype(np.int64) - 20
     flags_offset = head["flags_offset"].astype(np.int64)
     udp_len = head["udp_len"].astype(np.int64)
-    ipv4 = (
-        (head["version_ihl"] == 0x45)
-        & (head["proto"] == IP_PROTO_UDP)
-        & (incl_len >= ip_at + 20)
-        & (total_len >= 20)
-        & (ip_at + total_len <= incl_len)
-    )
-    if ethertype_at is not None:
-        ipv4 &= head["ethertype"] == ETHERTYPE_IPV4
-    data_len = total_len - 20
+    ipv4 = _udp_over_ipv4(head, incl_len, ip_at, has_ethertype=ethertype_at is not None)
     fragment = (flags_offset & IP_FRAGMENT_BITS) != 0
     more = (flags_offset & IP_FLAG_MF) != 0
     fragment_offset = (flags_offset & 0x1FFF) * 8
@@ -326,37 +315,9 @@ def _parse(
     )
     key = head["addresses"].astype(np.uint64)
     ident = head["ident"].astype(np.int64)
-    follows = np.zeros(count, dtype=bool)
-    follows[1:] = (
-        piece[1:]
-        & piece[:-1]
-        & more[:-1]
-        & (key[1:] == key[:-1])
-        & (ident[1:] == ident[:-1])
-        & (fragment_offset[1:] == fragment_offset[:-1] + data_len[:-1])
-        & (fragment_offset[1:] > 0)
-    )
-    leaders = np.flatnonzero(~follows)
-    block = np.cumsum(~follows) - 1
-    lasts = np.append(leaders[1:] - 1, count - 1)
-    run_bytes = np.add.reduceat(data_len, leaders)
-    clean = (
-        piece[leaders]
-        & more[leaders]
-        & (fragment_offset[leaders] == 0)
-        & ~more[lasts]
-        & (lasts > leaders)
-        & (udp_len[leaders] >= 8)
-        & (udp_len[leaders] <= run_bytes)
-    )
-    run = clean[block]
-    leader = leaders[block]
-    last = lasts[block]
+    run, leader, last = _fragment_runs(piece, more, key, ident, fragment_offset, data_len, udp_len)
     fast = simple | run
-    first = leader == index
     ip_data = offset + 16 + ip_at + 20
-    piece_start = ip_data + np.where(first, 8, 0)
-    piece_end = np.where(simple, ip_data + udp_len, ip_data + data_len)
     timestamp_ns = head["sec"].astype(np.int64) * 1_000_000_000 + head["frac"].astype(np.int64) * capture.ns_per_unit
     return _Window(
         offset=offset,
@@ -372,10 +333,71 @@ def _parse(
         src_port=head["src_port"].astype(np.int64),
         dst_port=head["dst_port"].astype(np.int64),
         length=udp_len - 8,
-        piece_start=piece_start,
-        piece_end=piece_end,
+        piece_start=ip_data + np.where(leader == index, 8, 0),
+        piece_end=np.where(simple, ip_data + udp_len, ip_data + data_len),
         open_end=bool(piece[-1] and more[-1]),
     )
+
+
+def _udp_over_ipv4(
+    head: npt.NDArray[np.void], incl_len: npt.NDArray[np.int64], ip_at: int, *, has_ethertype: bool
+) -> npt.NDArray[np.bool_]:
+    """Records holding an IPv4 header without options, carrying UDP, whose total length fits the record."""
+    total_len = head["total_len"].astype(np.int64)
+    ipv4: npt.NDArray[np.bool_] = (
+        (head["version_ihl"] == 0x45)
+        & (head["proto"] == IP_PROTO_UDP)
+        & (incl_len >= ip_at + 20)
+        & (total_len >= 20)
+        & (ip_at + total_len <= incl_len)
+    )
+    if has_ethertype:
+        ipv4 &= head["ethertype"] == ETHERTYPE_IPV4
+    return ipv4
+
+
+def _fragment_runs(
+    piece: npt.NDArray[np.bool_],
+    more: npt.NDArray[np.bool_],
+    key: npt.NDArray[np.uint64],
+    ident: npt.NDArray[np.int64],
+    fragment_offset: npt.NDArray[np.int64],
+    data_len: npt.NDArray[np.int64],
+    udp_len: npt.NDArray[np.int64],
+) -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.intp], npt.NDArray[np.intp]]:
+    """Which records are part of a clean fragment run, and each record's first and last of its train.
+
+    A train is records that each continue the previous fragment: same
+    addresses and id, starting where it ended (multiples of 8 bytes). It is a
+    clean run when it starts at offset 0, ends with a last fragment and the
+    UDP length fits what it carries. A record that continues nothing is a
+    train of its own.
+    """
+    count = len(piece)
+    follows = np.zeros(count, dtype=bool)
+    follows[1:] = (
+        piece[1:]
+        & piece[:-1]
+        & more[:-1]
+        & (key[1:] == key[:-1])
+        & (ident[1:] == ident[:-1])
+        & (fragment_offset[1:] == fragment_offset[:-1] + data_len[:-1])
+        & (fragment_offset[1:] > 0)
+    )
+    leaders = np.flatnonzero(~follows)
+    train = np.cumsum(~follows) - 1
+    lasts = np.append(leaders[1:] - 1, count - 1)
+    run_bytes = np.add.reduceat(data_len, leaders)
+    clean = (
+        piece[leaders]
+        & more[leaders]
+        & (fragment_offset[leaders] == 0)
+        & ~more[lasts]
+        & (lasts > leaders)
+        & (udp_len[leaders] >= 8)
+        & (udp_len[leaders] <= run_bytes)
+    )
+    return clean[train], leaders[train], lasts[train]
 
 
 def _emit(
@@ -416,7 +438,7 @@ def _emit(
                 int(window.timestamp_ns[record]), linktype, data, begin, begin + int(window.incl_len[record])
             )
             if datagram is not None:
-                rows.append((datagram.timestamp_ns, datagram.src_port, datagram.dst_port, datagram.payload))
+                rows.append(datagram)
         start = slow_until + 1
     if rows:
         yield DatagramBatch.of(rows)
