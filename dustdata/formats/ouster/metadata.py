@@ -11,12 +11,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from dustdata.errors import MetadataError
-from dustdata.formats.ouster.profiles import (
-    LIDAR_MODES,
-    PROFILES,
-    Profile,
-    packet_size,
-)
+from dustdata.formats.ouster.profiles import LIDAR_MODES, PROFILES, Profile, packet_size
 
 if TYPE_CHECKING:
     from collections.abc import Mapping
@@ -126,6 +121,33 @@ def _positive_int(mapping: Mapping[str, Any], key: str, origin: str, where: str)
     return value
 
 
+@dataclass(frozen=True)
+class _Document:
+    """What a metadata document says, found in either JSON layout, before any of it is checked."""
+
+    origin: str
+    raw: Mapping[str, Any]
+    # the sensor, passed through
+    prod_line: str
+    prod_sn: str
+    firmware: str
+    initialization_id: Any
+    udp_port_lidar: Any
+    udp_port_imu: Any
+    # the packets: mode, profile and the data-format object (``format_where`` names it in errors)
+    lidar_mode: Any
+    profile_name: Any
+    header_type: Any
+    data_format: Mapping[str, Any]
+    format_where: str
+    # the beams
+    altitude: Any
+    azimuth: Any
+    beam_to_lidar: Any
+    beam_origin_mm: Any
+    lidar_to_sensor: Any
+
+
 def _parse_nested(document: dict[str, Any], origin: str) -> SensorInfo:
     sensor = _require(document, "sensor_info", origin)
     data_format = _require(document, "lidar_data_format", origin)
@@ -134,24 +156,26 @@ def _parse_nested(document: dict[str, Any], origin: str) -> SensorInfo:
     intrinsics = document.get("lidar_intrinsics", {})
     mode = config.get("lidar_mode") or _mode_from_format(data_format, origin)
     return _build(
-        origin=origin,
-        raw=document,
-        prod_line=str(sensor.get("prod_line", "unknown")),
-        prod_sn=str(sensor.get("prod_sn", "")),
-        firmware=str(sensor.get("image_rev") or sensor.get("build_rev", "unknown")),
-        initialization_id=sensor.get("initialization_id"),
-        lidar_mode=mode,
-        data_format=data_format,
-        format_where="lidar_data_format.",
-        profile_name=data_format.get("udp_profile_lidar") or config.get("udp_profile_lidar") or "LEGACY",
-        altitude=_require(beams, "beam_altitude_angles", origin, "beam_intrinsics."),
-        azimuth=_require(beams, "beam_azimuth_angles", origin, "beam_intrinsics."),
-        beam_to_lidar=beams.get("beam_to_lidar_transform"),
-        beam_origin_mm=beams.get("lidar_origin_to_beam_origin_mm"),
-        lidar_to_sensor=intrinsics.get("lidar_to_sensor_transform"),
-        udp_port_lidar=config.get("udp_port_lidar"),
-        udp_port_imu=config.get("udp_port_imu"),
-        header_type=data_format.get("header_type"),
+        _Document(
+            origin=origin,
+            raw=document,
+            prod_line=str(sensor.get("prod_line", "unknown")),
+            prod_sn=str(sensor.get("prod_sn", "")),
+            firmware=str(sensor.get("image_rev") or sensor.get("build_rev", "unknown")),
+            initialization_id=sensor.get("initialization_id"),
+            udp_port_lidar=config.get("udp_port_lidar"),
+            udp_port_imu=config.get("udp_port_imu"),
+            lidar_mode=mode,
+            profile_name=data_format.get("udp_profile_lidar") or config.get("udp_profile_lidar") or "LEGACY",
+            header_type=data_format.get("header_type"),
+            data_format=data_format,
+            format_where="lidar_data_format.",
+            altitude=_require(beams, "beam_altitude_angles", origin, "beam_intrinsics."),
+            azimuth=_require(beams, "beam_azimuth_angles", origin, "beam_intrinsics."),
+            beam_to_lidar=beams.get("beam_to_lidar_transform"),
+            beam_origin_mm=beams.get("lidar_origin_to_beam_origin_mm"),
+            lidar_to_sensor=intrinsics.get("lidar_to_sensor_transform"),
+        )
     )
 
 
@@ -169,24 +193,26 @@ def _parse_legacy(document: dict[str, Any], origin: str) -> SensorInfo:
             "column_window": [0, max(columns - 1, 0)],
         }
     return _build(
-        origin=origin,
-        raw=document,
-        prod_line=str(document.get("prod_line", "unknown")),
-        prod_sn=str(document.get("prod_sn", "")),
-        firmware=str(document.get("build_rev") or document.get("image_rev", "unknown")),
-        initialization_id=document.get("initialization_id"),
-        lidar_mode=mode,
-        data_format=data_format,
-        format_where="data_format.",
-        profile_name=data_format.get("udp_profile_lidar", "LEGACY"),
-        altitude=altitude,
-        azimuth=_require(document, "beam_azimuth_angles", origin),
-        beam_to_lidar=document.get("beam_to_lidar_transform"),
-        beam_origin_mm=document.get("lidar_origin_to_beam_origin_mm"),
-        lidar_to_sensor=document.get("lidar_to_sensor_transform"),
-        udp_port_lidar=document.get("udp_port_lidar"),
-        udp_port_imu=document.get("udp_port_imu"),
-        header_type=data_format.get("header_type"),
+        _Document(
+            origin=origin,
+            raw=document,
+            prod_line=str(document.get("prod_line", "unknown")),
+            prod_sn=str(document.get("prod_sn", "")),
+            firmware=str(document.get("build_rev") or document.get("image_rev", "unknown")),
+            initialization_id=document.get("initialization_id"),
+            udp_port_lidar=document.get("udp_port_lidar"),
+            udp_port_imu=document.get("udp_port_imu"),
+            lidar_mode=mode,
+            profile_name=data_format.get("udp_profile_lidar", "LEGACY"),
+            header_type=data_format.get("header_type"),
+            data_format=data_format,
+            format_where="data_format.",
+            altitude=altitude,
+            azimuth=_require(document, "beam_azimuth_angles", origin),
+            beam_to_lidar=document.get("beam_to_lidar_transform"),
+            beam_origin_mm=document.get("lidar_origin_to_beam_origin_mm"),
+            lidar_to_sensor=document.get("lidar_to_sensor_transform"),
+        )
     )
 
 
@@ -195,97 +221,122 @@ def _mode_from_format(data_format: Mapping[str, Any], origin: str) -> str:
     return f"{columns}x10"
 
 
-def _build(
-    *,
-    origin: str,
-    raw: Mapping[str, Any],
-    prod_line: str,
-    prod_sn: str,
-    firmware: str,
-    initialization_id: Any,
-    lidar_mode: Any,
-    data_format: Mapping[str, Any],
-    format_where: str,
-    profile_name: Any,
-    altitude: Any,
-    azimuth: Any,
-    beam_to_lidar: Any,
-    beam_origin_mm: Any,
-    lidar_to_sensor: Any,
-    udp_port_lidar: Any,
-    udp_port_imu: Any,
-    header_type: Any,
-) -> SensorInfo:
+def _build(document: _Document) -> SensorInfo:
+    """Check what a document says, in a fixed order (the first problem found is the one reported)."""
+    origin = document.origin
+    frequency, profile = _mode_and_profile(document)
+    pixels, columns, per_packet = _sizes(document)
+    altitude_deg, azimuth_deg, shift_by_row = _beam_tables(document, pixels, columns)
+    beam_to_lidar, lidar_to_sensor = _transforms(document)
+    profile = _with_header_type(profile, document.header_type)
+    window = _column_window(document, columns)
+    if not np.all(np.isfinite(altitude_deg)) or not np.all(np.isfinite(azimuth_deg)):
+        raise MetadataError(f"{origin}: beam angle tables hold non-finite values")
+    return SensorInfo(
+        origin=origin,
+        prod_line=document.prod_line,
+        prod_sn=document.prod_sn,
+        firmware=document.firmware,
+        initialization_id=None if document.initialization_id is None else int(document.initialization_id),
+        lidar_mode=str(document.lidar_mode),
+        columns_per_frame=columns,
+        frequency_hz=frequency,
+        columns_per_packet=per_packet,
+        pixels_per_column=pixels,
+        column_window=window,
+        pixel_shift_by_row=shift_by_row,
+        profile=profile,
+        beam_altitude_deg=altitude_deg,
+        beam_azimuth_deg=azimuth_deg,
+        beam_to_lidar_transform=beam_to_lidar,
+        lidar_to_sensor_transform=lidar_to_sensor,
+        udp_port_lidar=_port(document.udp_port_lidar),
+        udp_port_imu=_port(document.udp_port_imu),
+        header_type=profile.header,
+        raw=document.raw,
+    )
+
+
+def _mode_and_profile(document: _Document) -> tuple[int, Profile]:
+    """The rotation rate of the lidar mode, and the UDP profile; both must be known."""
+    origin, lidar_mode, profile_name = document.origin, document.lidar_mode, document.profile_name
     if str(lidar_mode) not in LIDAR_MODES:
         raise MetadataError(f"{origin}: unknown lidar_mode {lidar_mode!r} (known: {', '.join(LIDAR_MODES)})")
-    mode_columns, frequency = LIDAR_MODES[str(lidar_mode)]
     profile = PROFILES.get(str(profile_name))
     if profile is None:
         raise MetadataError(f"{origin}: unsupported udp_profile_lidar {profile_name!r} (known: {', '.join(PROFILES)})")
+    return LIDAR_MODES[str(lidar_mode)][1], profile
+
+
+def _sizes(document: _Document) -> tuple[int, int, int]:
+    """Pixels per column, columns per frame (as the mode says) and columns per packet."""
+    origin, data_format, where = document.origin, document.data_format, document.format_where
     if not isinstance(data_format, dict):
-        raise MetadataError(f"{origin}: malformed metadata: {format_where.rstrip('.')} is not an object")
-    pixels = _positive_int(data_format, "pixels_per_column", origin, format_where)
-    columns = _positive_int(data_format, "columns_per_frame", origin, format_where)
-    per_packet = _positive_int(data_format, "columns_per_packet", origin, format_where)
-    window = data_format.get("column_window", [0, columns - 1])
-    if columns != mode_columns:
-        raise MetadataError(f"{origin}: columns_per_frame {columns} disagrees with lidar_mode {lidar_mode}")
-    altitude_deg = np.asarray(altitude, dtype=np.float64)
-    azimuth_deg = np.asarray(azimuth, dtype=np.float64)
+        raise MetadataError(f"{origin}: malformed metadata: {where.rstrip('.')} is not an object")
+    pixels = _positive_int(data_format, "pixels_per_column", origin, where)
+    columns = _positive_int(data_format, "columns_per_frame", origin, where)
+    per_packet = _positive_int(data_format, "columns_per_packet", origin, where)
+    if columns != LIDAR_MODES[str(document.lidar_mode)][0]:
+        raise MetadataError(f"{origin}: columns_per_frame {columns} disagrees with lidar_mode {document.lidar_mode}")
+    return pixels, columns, per_packet
+
+
+def _beam_tables(
+    document: _Document, pixels: int, columns: int
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.int64]]:
+    """Beam altitude and azimuth angles (degrees) and each row's pixel shift, one entry per beam."""
+    origin = document.origin
+    altitude_deg = np.asarray(document.altitude, dtype=np.float64)
+    azimuth_deg = np.asarray(document.azimuth, dtype=np.float64)
     if altitude_deg.shape != (pixels,) or azimuth_deg.shape != (pixels,):
         raise MetadataError(f"{origin}: beam angle tables must have pixels_per_column = {pixels} entries")
-    shift = data_format.get("pixel_shift_by_row")
+    shift = document.data_format.get("pixel_shift_by_row")
     if shift is None:
         # FW 1.x leaves the stagger implicit in the azimuth offsets.
         shift_by_row = np.rint(-azimuth_deg / 360.0 * columns).astype(np.int64)
     else:
         shift_by_row = np.asarray(shift, dtype=np.int64)
     if shift_by_row.shape != (pixels,):
-        raise MetadataError(f"{origin}: {format_where}pixel_shift_by_row must have {pixels} entries")
-    if beam_to_lidar is None:
-        if beam_origin_mm is None:
+        raise MetadataError(f"{origin}: {document.format_where}pixel_shift_by_row must have {pixels} entries")
+    return altitude_deg, azimuth_deg, shift_by_row
+
+
+def _transforms(document: _Document) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """The beam-to-lidar and lidar-to-sensor transforms (4x4, millimetres)."""
+    origin = document.origin
+    if document.beam_to_lidar is None:
+        if document.beam_origin_mm is None:
             raise MetadataError(f"{origin}: malformed metadata: missing key lidar_origin_to_beam_origin_mm")
-        beam_to_lidar_matrix = np.eye(4)
-        beam_to_lidar_matrix[0, 3] = float(beam_origin_mm)
+        beam_to_lidar = np.eye(4)
+        beam_to_lidar[0, 3] = float(document.beam_origin_mm)
     else:
-        beam_to_lidar_matrix = _matrix(beam_to_lidar, origin, "beam_to_lidar_transform")
-    lidar_to_sensor_matrix = (
-        np.eye(4) if lidar_to_sensor is None else _matrix(lidar_to_sensor, origin, "lidar_to_sensor_transform")
-    )
-    if header_type is None:
-        header = "fusa" if profile.name.startswith("FUSA") else profile.header
-    else:
-        header = "fusa" if str(header_type).upper() == "FUSA" else profile.header
-    if header == "fusa" and profile.header != "fusa":
-        profile = Profile(profile.name, profile.pixel_bytes, profile.fields, "fusa", profile.dual)
+        beam_to_lidar = _matrix(document.beam_to_lidar, origin, "beam_to_lidar_transform")
+    if document.lidar_to_sensor is None:
+        return beam_to_lidar, np.eye(4)
+    return beam_to_lidar, _matrix(document.lidar_to_sensor, origin, "lidar_to_sensor_transform")
+
+
+def _with_header_type(profile: Profile, header_type: Any) -> Profile:
+    """The profile with the packet header the metadata names: FUSA profiles, or any when it says FUSA."""
+    fusa = profile.name.startswith("FUSA") if header_type is None else str(header_type).upper() == "FUSA"
+    if not fusa or profile.header == "fusa":
+        return profile
+    return Profile(profile.name, profile.pixel_bytes, profile.fields, "fusa", profile.dual)
+
+
+def _column_window(document: _Document, columns: int) -> tuple[int, int]:
+    """The first and last measurement id a sweep holds (the window may wrap); the whole sweep by default."""
+    origin, where = document.origin, document.format_where
+    window = document.data_format.get("column_window", [0, columns - 1])
     try:
-        window_pair = (int(window[0]), int(window[1]))
+        first, last = int(window[0]), int(window[1])
     except (TypeError, ValueError, IndexError, KeyError):
-        raise MetadataError(f"{origin}: {format_where}column_window must be [first, last]") from None
-    if not (0 <= window_pair[0] < columns and 0 <= window_pair[1] < columns):
-        raise MetadataError(f"{origin}: {format_where}column_window {list(window_pair)} outside 0..{columns - 1}")
-    if not np.all(np.isfinite(altitude_deg)) or not np.all(np.isfinite(azimuth_deg)):
-        raise MetadataError(f"{origin}: beam angle tables hold non-finite values")
-    return SensorInfo(
-        origin=origin,
-        prod_line=prod_line,
-        prod_sn=prod_sn,
-        firmware=firmware,
-        initialization_id=None if initialization_id is None else int(initialization_id),
-        lidar_mode=str(lidar_mode),
-        columns_per_frame=columns,
-        frequency_hz=frequency,
-        columns_per_packet=per_packet,
-        pixels_per_column=pixels,
-        column_window=window_pair,
-        pixel_shift_by_row=shift_by_row,
-        profile=profile,
-        beam_altitude_deg=altitude_deg,
-        beam_azimuth_deg=azimuth_deg,
-        beam_to_lidar_transform=beam_to_lidar_matrix,
-        lidar_to_sensor_transform=lidar_to_sensor_matrix,
-        udp_port_lidar=None if udp_port_lidar in (None, 0) else int(udp_port_lidar),
-        udp_port_imu=None if udp_port_imu in (None, 0) else int(udp_port_imu),
-        header_type=header,
-        raw=raw,
-    )
+        raise MetadataError(f"{origin}: {where}column_window must be [first, last]") from None
+    if not (0 <= first < columns and 0 <= last < columns):
+        raise MetadataError(f"{origin}: {where}column_window {[first, last]} outside 0..{columns - 1}")
+    return first, last
+
+
+def _port(value: Any) -> int | None:
+    """A UDP port, None when the metadata names none (0 or absent)."""
+    return None if value in (None, 0) else int(value)
