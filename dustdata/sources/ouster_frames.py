@@ -9,6 +9,8 @@ import numpy as np
 
 from dustdata.errors import MetadataError
 from dustdata.formats.ouster import kernels
+from dustdata.formats.ouster.points import XYZLut
+from dustdata.formats.ouster.sweeps import PacketGrouper, PixelLayout, SweepAssembler, SweepStats
 from dustdata.frame import LABEL_UNLABELED, POINT_COLUMNS, Frame
 
 if TYPE_CHECKING:
@@ -18,13 +20,8 @@ if TYPE_CHECKING:
 
     from dustdata.formats.ouster.metadata import SensorInfo
     from dustdata.formats.ouster.packets import Packet
-    from dustdata.formats.ouster.profiles import (
-        PixelField,
-        Profile,
-    )
-
-from dustdata.formats.ouster.points import XYZLut
-from dustdata.formats.ouster.sweeps import PacketGrouper, PixelLayout, RawSweep, SweepAssembler, SweepStats
+    from dustdata.formats.ouster.profiles import PixelField, Profile
+    from dustdata.formats.ouster.sweeps import RawSweep
 
 
 @dataclass(frozen=True)
@@ -78,10 +75,8 @@ class FrameBuilder:
         near_ir = _field(profile, "NEAR_IR")
         spec = [
             [
-                _field_spec(fields.range),
-                _field_spec(fields.reflectivity),
-                _field_spec(fields.intensity),
-                _field_spec(near_ir),
+                kernels.field_spec(pixel_field)
+                for pixel_field in (fields.range, fields.reflectivity, fields.intensity, near_ir)
             ]
             for fields in echo_fields
         ]
@@ -150,11 +145,6 @@ class FrameBuilder:
             complete=sweep.complete,
             coord_frame="os_sensor",
         )
-
-
-def _field_spec(pixel_field: PixelField) -> tuple[int, int, int, int]:
-    """A field as the kernels read it: 32-bit word within the pixel, bit offset, mask, left shift."""
-    return pixel_field.offset // 32, pixel_field.offset % 32, pixel_field.mask, pixel_field.shift
 
 
 def _field(profile: Profile, name: str) -> PixelField:

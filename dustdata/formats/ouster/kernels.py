@@ -1,16 +1,16 @@
-"""Compiled loops for the two hot spots of capture decoding: walking records and building points.
+"""Compiled loops that turn a sweep's pixel words into points: select the returns, then write them.
 
 Everywhere else dustdata vectorizes with numpy. Here numpy costs one pass over
 memory per output column: a sweep of a 32-beam dual-return sensor is 65,536
 returns in and 13 columns out, and those passes, not the arithmetic, kept the
-decode slower than the vendor SDK on a two-core machine. One loop per sweep
-reads each pixel once and writes each point once (about 1.5x faster than the
-numpy version, timed by hand), with bit-identical results: the same float32
-operations in the same order, no fast-math. Walking a capture's records is a
-pointer chase, which numpy cannot vectorize at all.
+decode slower than the vendor SDK on a two-core machine. These loops read
+each pixel once and write each point once (about 1.5x faster than the numpy
+version, timed by hand), with bit-identical results: the same float32
+operations in the same order, no fast-math.
 
-The loops use numba; they compile on first use (about 3 s) and are
-cached on disk beside this module.
+A field is read as a spec row (:func:`field_spec`). The loops use numba;
+they compile on first use (about 3 s) and are cached on disk beside this
+module.
 """
 
 from __future__ import annotations
@@ -23,11 +23,18 @@ from numba import njit
 if TYPE_CHECKING:
     import numpy.typing as npt
 
+    from dustdata.formats.ouster.profiles import PixelField
+
 
 #: Columns of a field spec row: 32-bit word within the pixel, bit offset, mask, left shift.
 SPEC_WORD, SPEC_BIT, SPEC_MASK, SPEC_SHIFT = range(4)
 #: Rows of a return's field specs: range, reflectivity, intensity, near-infrared.
 RANGE, REFLECTIVITY, INTENSITY, NEAR_IR = range(4)
+
+
+def field_spec(pixel_field: PixelField) -> tuple[int, int, int, int]:
+    """A field as the loops read it: 32-bit word within the pixel, bit offset, mask, left shift."""
+    return pixel_field.offset // 32, pixel_field.offset % 32, pixel_field.mask, pixel_field.shift
 
 
 @njit(cache=True, nogil=True, boundscheck=False)

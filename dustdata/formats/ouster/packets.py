@@ -7,12 +7,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from dustdata.formats.ouster.profiles import (
-    PACKET_HEADER_FIELDS,
-    PixelField,
-    Profile,
-    header_field,
-)
+from dustdata.formats.ouster.profiles import PACKET_HEADER_FIELDS, PixelField, Profile, header_field
 
 if TYPE_CHECKING:
     from collections.abc import Iterable
@@ -24,8 +19,6 @@ if TYPE_CHECKING:
 
 #: One lidar packet's bytes: a copy, or a view of a mapped capture.
 Packet = bytes | memoryview
-# --------------------------------------------------------------------------- packets
-
 
 #: Column header fields: (byte offset in the column, negative from its end; bytes), per header kind.
 COLUMN_HEADER_FIELDS: dict[str, dict[str, tuple[int, int]]] = {

@@ -1,4 +1,9 @@
-"""Ouster geometry: the XYZ look-up table and destaggering."""
+"""Ouster geometry: where each pixel's ray points (the XYZ look-up table), and destaggering.
+
+A sweep arrives staggered: each beam fires at its own azimuth offset, so a
+column of the sweep is one measurement id, not one image column. These tables
+turn ranges into points and staggered sweeps into the vendor's image layout.
+"""
 
 from __future__ import annotations
 
@@ -12,9 +17,6 @@ if TYPE_CHECKING:
     import numpy.typing as npt
 
     from dustdata.formats.ouster.metadata import SensorInfo
-
-
-# --------------------------------------------------------------------------- geometry
 
 
 @dataclass(frozen=True)

@@ -2,8 +2,9 @@
 
 Facts from Ouster's published sensor data format documentation. A pixel field
 is ``(little-endian pixel word >> offset) & mask``, then shifted left by
-``shift``. The tables drive both the decoder (:mod:`dustdata.formats.ouster`)
-and the simulator's encoder, so the two cannot drift apart.
+``shift``. The tables drive both the decoder (:mod:`dustdata.formats.ouster.packets`,
+:mod:`dustdata.formats.ouster.sweeps`) and the encoder (:mod:`dustdata.formats.ouster.encode`),
+so the two cannot drift apart.
 """
 
 from __future__ import annotations
@@ -80,82 +81,70 @@ def _raw_words(pixel_bytes: int) -> tuple[PixelField, ...]:
     return tuple(PixelField(f"RAW32_WORD{index + 1}", 32 * index, 32, U32) for index in range(pixel_bytes // 4))
 
 
+#: Reflectivity, signal and near-infrared: the second and third words of both 12-byte single-return pixels.
+_RFL8_SIG16_NIR16 = (
+    PixelField("REFLECTIVITY", 32, 8, U8),
+    PixelField("SIGNAL", 48, 16, U16),
+    PixelField("NEAR_IR", 64, 16, U16),
+)
+#: The one word of a low-data-rate pixel, which is also the first return of a FUSA dual-return pixel.
+_RNG15_RFL8_NIR8 = (
+    PixelField("RANGE", 0, 15, U32, shift=3),
+    PixelField("FLAGS", 15, 1, U8),
+    PixelField("REFLECTIVITY", 16, 8, U8),
+    PixelField("NEAR_IR", 24, 8, U16, shift=4),
+)
+
 PROFILES: dict[str, Profile] = {
-    "LEGACY": Profile(
-        "LEGACY",
-        12,
-        (
-            PixelField("RANGE", 0, 20, U32),
-            PixelField("FLAGS", 28, 4, U8),
-            PixelField("REFLECTIVITY", 32, 8, U8),
-            PixelField("SIGNAL", 48, 16, U16),
-            PixelField("NEAR_IR", 64, 16, U16),
-            *_raw_words(12),
+    profile.name: profile
+    for profile in (
+        Profile(
+            "LEGACY",
+            12,
+            (PixelField("RANGE", 0, 20, U32), PixelField("FLAGS", 28, 4, U8), *_RFL8_SIG16_NIR16, *_raw_words(12)),
+            "legacy",
+            dual=False,
         ),
-        "legacy",
-        dual=False,
-    ),
-    "RNG19_RFL8_SIG16_NIR16": Profile(
-        "RNG19_RFL8_SIG16_NIR16",
-        12,
-        (
-            PixelField("RANGE", 0, 19, U32),
-            PixelField("FLAGS", 19, 5, U8),
-            PixelField("REFLECTIVITY", 32, 8, U8),
-            PixelField("SIGNAL", 48, 16, U16),
-            PixelField("NEAR_IR", 64, 16, U16),
-            *_raw_words(12),
+        Profile(
+            "RNG19_RFL8_SIG16_NIR16",
+            12,
+            (PixelField("RANGE", 0, 19, U32), PixelField("FLAGS", 19, 5, U8), *_RFL8_SIG16_NIR16, *_raw_words(12)),
+            "standard",
+            dual=False,
         ),
-        "standard",
-        dual=False,
-    ),
-    "RNG19_RFL8_SIG16_NIR16_DUAL": Profile(
-        "RNG19_RFL8_SIG16_NIR16_DUAL",
-        16,
-        (
-            PixelField("RANGE", 0, 19, U32),
-            PixelField("FLAGS", 19, 5, U8),
-            PixelField("REFLECTIVITY", 24, 8, U8),
-            PixelField("RANGE2", 32, 19, U32),
-            PixelField("FLAGS2", 51, 5, U8),
-            PixelField("REFLECTIVITY2", 56, 8, U8),
-            PixelField("SIGNAL", 64, 16, U16),
-            PixelField("SIGNAL2", 80, 16, U16),
-            PixelField("NEAR_IR", 96, 16, U16),
-            *_raw_words(16),
+        Profile(
+            "RNG19_RFL8_SIG16_NIR16_DUAL",
+            16,
+            (
+                PixelField("RANGE", 0, 19, U32),
+                PixelField("FLAGS", 19, 5, U8),
+                PixelField("REFLECTIVITY", 24, 8, U8),
+                PixelField("RANGE2", 32, 19, U32),
+                PixelField("FLAGS2", 51, 5, U8),
+                PixelField("REFLECTIVITY2", 56, 8, U8),
+                PixelField("SIGNAL", 64, 16, U16),
+                PixelField("SIGNAL2", 80, 16, U16),
+                PixelField("NEAR_IR", 96, 16, U16),
+                *_raw_words(16),
+            ),
+            "standard",
+            dual=True,
         ),
-        "standard",
-        dual=True,
-    ),
-    "RNG15_RFL8_NIR8": Profile(
-        "RNG15_RFL8_NIR8",
-        4,
-        (
-            PixelField("RANGE", 0, 15, U32, shift=3),
-            PixelField("FLAGS", 15, 1, U8),
-            PixelField("REFLECTIVITY", 16, 8, U8),
-            PixelField("NEAR_IR", 24, 8, U16, shift=4),
-            *_raw_words(4),
+        Profile("RNG15_RFL8_NIR8", 4, (*_RNG15_RFL8_NIR8, *_raw_words(4)), "standard", dual=False),
+        Profile(
+            "FUSA_RNG15_RFL8_NIR8_DUAL",
+            8,
+            (
+                *_RNG15_RFL8_NIR8,
+                PixelField("RANGE2", 32, 15, U32, shift=3),
+                PixelField("FLAGS2", 47, 1, U8),
+                PixelField("REFLECTIVITY2", 48, 8, U8),
+                *_raw_words(8),
+            ),
+            "fusa",
+            dual=True,
         ),
-        "standard",
-        dual=False,
-    ),
-    "FUSA_RNG15_RFL8_NIR8_DUAL": Profile(
-        "FUSA_RNG15_RFL8_NIR8_DUAL",
-        8,
-        (
-            PixelField("RANGE", 0, 15, U32, shift=3),
-            PixelField("FLAGS", 15, 1, U8),
-            PixelField("REFLECTIVITY", 16, 8, U8),
-            PixelField("NEAR_IR", 24, 8, U16, shift=4),
-            PixelField("RANGE2", 32, 15, U32, shift=3),
-            PixelField("FLAGS2", 47, 1, U8),
-            PixelField("REFLECTIVITY2", 48, 8, U8),
-            *_raw_words(8),
-        ),
-        "fusa",
-        dual=True,
-    ),
+    )
 }
 
 #: Packet header fields (bit offset, width) of the non-legacy headers.

@@ -1,4 +1,10 @@
-"""Ouster sweeps: packets grouped by frame id and assembled into staggered sweeps."""
+"""Ouster sweeps: lidar packets grouped by frame id and assembled into staggered sweeps.
+
+A sweep's packets are only peeked at (their frame id) while they stream in,
+and decoded together once the sweep is closed. A sweep stays in the sensor's
+staggered layout (column = measurement id); :mod:`dustdata.formats.ouster.points`
+has the geometry that turns it into an image or points.
+"""
 
 from __future__ import annotations
 
@@ -8,10 +14,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from dustdata.errors import PacketError
-from dustdata.formats.ouster.profiles import (
-    FRAME_ID_MODULUS,
-    Profile,
-)
+from dustdata.formats.ouster.packets import PacketFormat, gather_field
+from dustdata.formats.ouster.profiles import FRAME_ID_MODULUS
 
 if TYPE_CHECKING:
     from collections.abc import Iterable, Iterator
@@ -19,10 +23,8 @@ if TYPE_CHECKING:
     import numpy.typing as npt
 
     from dustdata.formats.ouster.metadata import SensorInfo
-
-from dustdata.formats.ouster.packets import Packet, PacketFormat, gather_field
-
-# --------------------------------------------------------------------------- sweeps
+    from dustdata.formats.ouster.packets import Packet
+    from dustdata.formats.ouster.profiles import Profile
 
 
 @dataclass(frozen=True)

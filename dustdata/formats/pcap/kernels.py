@@ -1,4 +1,10 @@
-"""Compiled walk over a classic pcap file's records (a pointer chase numpy cannot vectorize)."""
+"""Compiled walk over a classic pcap file's records: a pointer chase, which numpy cannot vectorize.
+
+Each record's length field says where the next record starts, so finding the
+records is a chain of dependent reads; the headers found are then parsed a
+window at a time with numpy (:mod:`dustdata.formats.pcap.windows`). The loop
+uses numba; it compiles on first use and is cached on disk beside this module.
+"""
 
 from __future__ import annotations
 
