@@ -104,13 +104,13 @@ def _datagrams(records: Records, stats: CaptureStats) -> Iterator[Datagram]:
     """Turn link-layer records into UDP datagrams, reassembling IPv4 fragments; closes ``records`` at the end."""
     reassembler = Reassembler(stats)
     try:
-        yield from _walk(records, reassembler)
+        yield from _walk_records(records, reassembler)
         reassembler.finish()
     finally:
         records.close()
 
 
-def _walk(records: Records, reassembler: Reassembler) -> Iterator[Datagram]:
+def _walk_records(records: Records, reassembler: Reassembler) -> Iterator[Datagram]:
     """The datagrams of ``records``, the two cases that make up nearly every sensor capture inlined.
 
     They are an untagged Ethernet IPv4/UDP packet, and a run of IPv4

@@ -10,7 +10,7 @@ Unfragmented datagrams and in-order fragment runs are recognised there;
 unfragmented payloads are views of the mapping, so a lidar packet is copied
 once, when its sweep is joined. Any record that is anything else (a VLAN tag,
 IP options, fragments out of order, a malformed header) goes through the
-general record-by-record path of :mod:`dustdata.formats.pcap.read`, in capture
+general record-by-record path of :mod:`dustdata.formats.pcap.reassembly`, in capture
 order, with the same counts.
 """
 
