@@ -4,7 +4,8 @@ Every executor takes the same picklable task objects and a module-level
 function, and returns results in task order, so the build's output does not
 depend on where or in which order the recordings were processed. With
 ``fail_fast`` the first failed result cancels the tasks not yet started;
-their slots are ``None``.
+their slots are ``None``. Local workers end with the build and SIGINT/SIGTERM
+kill them before the build exits (:mod:`dustdata.build.lifetime`).
 """
 
 from __future__ import annotations
@@ -12,21 +13,24 @@ from __future__ import annotations
 import multiprocessing
 import os
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from contextlib import suppress
 from dataclasses import dataclass
 from functools import partial
 from typing import TYPE_CHECKING, Any, Generic, TypeVar
 
+from dustdata.build.lifetime import end_with, exit_on_signals
 from dustdata.errors import BuildError
 
 if TYPE_CHECKING:
-    from collections.abc import Callable, Sequence
+    from collections.abc import Callable, Iterable, Sequence
 
 T = TypeVar("T")
 R = TypeVar("R")
 
 EXECUTORS = ("local", "ray")
 #: Modules the local pool's fork server imports once for all its workers.
-_PRELOAD = ("numpy", "pyarrow.parquet", "scipy.spatial", "dustdata.build.worker")
+_PRELOAD = ("numpy", "pyarrow.parquet", "scipy.spatial", "dustdata.build.lifetime", "dustdata.build.worker")
 
 
 def default_jobs() -> int:
@@ -46,14 +50,16 @@ def run_tasks(
     ray_address: str | None = None,
     failed: Callable[[R], bool] = lambda _result: False,
     fail_fast: bool = False,
-    on_result: Callable[[R], None] | None = None,
+    on_result: Callable[[R], R] | None = None,
     error_result: Callable[[T, Exception], R] | None = None,
 ) -> list[R | None]:
     """Run ``function`` over ``tasks`` and return the results in task order.
 
-    ``error_result`` turns an exception the executor raises for a task
-    (a worker that died, a task that could not be unpickled) into that task's
-    result; without it the exception propagates.
+    ``on_result`` runs in this process on each result as it arrives and returns the
+    result to keep (the build publishes a recording's files there). ``error_result``
+    turns an exception the executor raises for a task (a worker that died, a task
+    that could not be unpickled) into that task's result; without it the exception
+    propagates.
     """
     policy = _Policy(failed=failed, fail_fast=fail_fast, on_result=on_result, error_result=error_result)
     if executor == "local":
@@ -69,7 +75,7 @@ class _Policy(Generic[T, R]):
 
     failed: Callable[[R], bool]
     fail_fast: bool
-    on_result: Callable[[R], None] | None
+    on_result: Callable[[R], R] | None
     error_result: Callable[[T, Exception], R] | None
 
     def collect(self, task: T, produce: Callable[[], R]) -> tuple[R, bool]:
@@ -81,7 +87,7 @@ class _Policy(Generic[T, R]):
                 raise
             result = self.error_result(task, error)
         if self.on_result is not None:
-            self.on_result(result)
+            result = self.on_result(result)
         return result, self.fail_fast and self.failed(result)
 
 
@@ -97,36 +103,93 @@ def run_local(
             if stop:
                 break
         return results
+    broken, stop = _run_pool(function, tasks, range(len(tasks)), workers, policy, results, set_aside_broken=True)
+    # A worker that died (killed, out of memory) broke the pool and every task then unfinished.
+    # Run those again one at a time, each in a pool of its own, so that only the one whose
+    # worker dies again is reported; the others are built.
+    for index in broken:
+        if stop:
+            break
+        _, stop = _run_pool(function, tasks, [index], 1, policy, results, set_aside_broken=False)
+    return results
+
+
+def _run_pool(
+    function: Callable[[T], R],
+    tasks: Sequence[T],
+    indices: Iterable[int],
+    workers: int,
+    policy: _Policy[T, R],
+    results: list[R | None],
+    *,
+    set_aside_broken: bool,
+) -> tuple[list[int], bool]:
+    """Run ``tasks[indices]`` in a new pool into ``results``: (tasks a broken pool took down, stopped).
+
+    With ``set_aside_broken`` the tasks a broken pool took down are returned instead of
+    being collected as failures.
+    """
+    broken: list[int] = []
+    stop = False
+    with _new_pool(workers) as pool, exit_on_signals(partial(_kill_workers, pool)):
+        futures: dict[Future[R], int] = {}
+        for index in indices:
+            try:
+                future = pool.submit(function, tasks[index])
+            except BrokenProcessPool as error:  # a worker died while tasks were still being handed out
+                future = Future()
+                future.set_exception(error)
+            futures[future] = index
+        pending = set(futures)
+        while pending and not stop:
+            done, pending = wait(pending, return_when=FIRST_COMPLETED)
+            for future in sorted(done, key=futures.__getitem__):
+                index = futures[future]
+                if set_aside_broken and isinstance(future.exception(), BrokenProcessPool):
+                    broken.append(index)
+                    continue
+                results[index], failed = policy.collect(tasks[index], future.result)
+                stop = stop or failed
+        if stop:
+            for future in pending:
+                future.cancel()
+            # tasks already running finish; their results are kept.
+            for future in sorted(pending, key=futures.__getitem__):
+                if not future.cancelled():
+                    index = futures[future]
+                    results[index], _ = policy.collect(tasks[index], future.result)
+    return sorted(broken), stop
+
+
+def _new_pool(workers: int) -> ProcessPoolExecutor:
+    """A pool whose workers end with this process (see :mod:`dustdata.build.lifetime`)."""
     # forkserver: workers fork from a clean single-threaded server (not from this process and
     # whatever threads it runs) that has imported the build modules once.
     context = multiprocessing.get_context("forkserver")
     context.set_forkserver_preload(list(_PRELOAD))
-    with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
-        futures: dict[Future[R], int] = {pool.submit(function, task): index for index, task in enumerate(tasks)}
-        pending = set(futures)
-        while pending:
-            done, pending = wait(pending, return_when=FIRST_COMPLETED)
-            stop = False
-            for future in sorted(done, key=futures.__getitem__):
-                index = futures[future]
-                results[index], failed = policy.collect(tasks[index], future.result)
-                stop = stop or failed
-            if stop:
-                for future in pending:
-                    future.cancel()
-                # tasks already running finish; their results are kept.
-                for future in sorted(pending, key=futures.__getitem__):
-                    if not future.cancelled():
-                        index = futures[future]
-                        results[index], _ = policy.collect(tasks[index], future.result)
-                break
-    return results
+    return ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=end_with, initargs=(os.getpid(),))
+
+
+def _kill_workers(pool: ProcessPoolExecutor) -> None:
+    """Kill the pool's workers now (Python 3.14 has ``kill_workers``; before it, a private map)."""
+    kill = getattr(pool, "kill_workers", None)
+    if kill is not None:
+        kill()
+        return
+    processes: dict[int, Any] = getattr(pool, "_processes", None) or {}
+    for process in list(processes.values()):
+        with suppress(OSError, ValueError):
+            process.kill()
 
 
 def run_ray(
     function: Callable[[T], R], tasks: Sequence[T], *, address: str | None, policy: _Policy[T, R]
 ) -> list[R | None]:
-    """The same tasks as Ray remote functions (a local Ray instance when no address is given)."""
+    """The same tasks as Ray remote functions (a local Ray instance when no address is given).
+
+    Ray's workers are not this process's children: on SIGINT/SIGTERM the tasks still
+    running are cancelled. They publish nothing themselves (the build does, here).
+    """
     try:
         import ray  # noqa: PLC0415 - optional extra
     except ImportError as error:
@@ -141,18 +204,25 @@ def run_ray(
         index_of = {ref: index for index, ref in enumerate(refs)}
         results: list[R | None] = [None] * len(tasks)
         pending = list(refs)
-        while pending:
-            done, pending = ray.wait(pending, num_returns=1)
-            index = index_of[done[0]]
-            results[index], stop = policy.collect(tasks[index], partial(_ray_get, ray, done[0]))
-            if stop:
-                for ref in pending:
-                    ray.cancel(ref)
-                break
+        with exit_on_signals(partial(_cancel_ray, ray, pending, force=True)):
+            while pending:
+                done, remaining = ray.wait(pending, num_returns=1)
+                pending[:] = remaining
+                index = index_of[done[0]]
+                results[index], stop = policy.collect(tasks[index], partial(_ray_get, ray, done[0]))
+                if stop:
+                    _cancel_ray(ray, pending)
+                    break
         return results
     finally:
         if started_here:
             ray.shutdown()
+
+
+def _cancel_ray(ray: Any, refs: list[Any], *, force: bool = False) -> None:
+    """Cancel Ray tasks (``force`` also kills the workers running them)."""
+    for ref in list(refs):
+        ray.cancel(ref, force=force)
 
 
 def _ray_get(ray: Any, ref: Any) -> Any:

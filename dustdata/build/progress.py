@@ -9,12 +9,14 @@ plain one.
 
 from __future__ import annotations
 
+import os
 import queue
 import threading
 import time
 from contextlib import contextmanager
 from typing import TYPE_CHECKING, Any
 
+from dustdata.build.lifetime import end_with
 from dustdata.progress import eta_text
 
 if TYPE_CHECKING:
@@ -28,10 +30,15 @@ def progress_sink(*, enabled: bool, pool: bool) -> Iterator[Any]:
         yield None
         return
     import multiprocessing  # noqa: PLC0415
+    from multiprocessing.managers import SyncManager  # noqa: PLC0415
 
     from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn  # noqa: PLC0415
 
-    manager = multiprocessing.get_context("spawn").Manager() if pool else None
+    manager = None
+    if pool:
+        # a manager process that ends with the build, like the pool's workers
+        manager = SyncManager(ctx=multiprocessing.get_context("spawn"))
+        manager.start(end_with, (os.getpid(),))
     sink: Any = manager.Queue() if manager is not None else queue.SimpleQueue()
     columns = (
         SpinnerColumn(),
