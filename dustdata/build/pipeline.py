@@ -5,10 +5,13 @@ sliced and renumbered, echoes merged, distance filtered, pre-labeled against
 the dust-free reference, manual labels applied on top, streamed into the
 recording's partition. The main process skips recordings whose state shows
 nothing changed (config hash, input sizes and times); a worker hashes the
-inputs and rebuilds only when the fingerprint changed. At the end the main
-process assembles ``frames.parquet`` and ``manifest.json`` in sorted order. Every file is
-written under a temporary name and renamed, and a per-recording state file is
-written last, so a killed build re-runs to the same bytes.
+inputs and rebuilds only when the fingerprint changed. Workers write under
+temporary names; the main process, holding the lock, renames each finished
+recording into place and writes its state file last (:mod:`dustdata.build.publish`),
+so a killed build re-runs to the same bytes and a worker that outlives its build
+changes nothing. A recording whose rebuild fails keeps its last good partition,
+marked stale. At the end the main process assembles ``frames.parquet`` and
+``manifest.json`` in sorted order.
 
 Output layout::
 
@@ -21,12 +24,18 @@ from __future__ import annotations
 import fcntl
 import shutil
 import time
+from concurrent.futures.process import BrokenProcessPool
 from contextlib import contextmanager, suppress
+from functools import partial
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from dustdata.build.executors import default_jobs, run_tasks
 from dustdata.build.progress import progress_sink
+from dustdata.build.publish import keep_last_good, publish
+from dustdata.build.result import BuildResult, RecordingOutcome
+from dustdata.build.state import STATE_DIR, cached_outcome, read_state, unchanged
+from dustdata.build.worker import RecordingTask, build_recording, describe_error
 from dustdata.dataset.config import RecordingConfig, load_config
 from dustdata.dataset.manifest import manifest_document, write_manifest
 from dustdata.dataset.store import POINTS_DIR, write_frames
@@ -41,10 +50,6 @@ if TYPE_CHECKING:
     from dustdata.sources.base import Source
 
     SourceOpener = Callable[..., Source]
-
-from dustdata.build.result import BuildResult, RecordingOutcome
-from dustdata.build.state import STATE_DIR, cached_outcome, read_state, unchanged
-from dustdata.build.worker import RecordingTask, build_recording, describe_error
 
 LOCK_FILE = ".lock"
 
@@ -92,18 +97,24 @@ def build_dataset(
                 ray_address=ray_address,
                 failed=lambda outcome: outcome.failed,
                 fail_fast=fail_fast,
+                on_result=partial(publish, out),
                 error_result=_executor_failure,
             )
         by_name = {task.recording.name: result for task, result in zip(tasks, results, strict=True)}
         outcomes = tuple(
-            item
-            if isinstance(item, RecordingOutcome)
-            else by_name[item.recording.name]
-            or RecordingOutcome(item.recording.name, None, error="not built: the build stopped at the first failure")
-            for item in planned
+            keep_last_good(out, recording, _outcome(item, by_name))
+            for recording, item in zip(config.recordings, planned, strict=True)
         )
         _assemble(out, config, outcomes)
     return BuildResult(out=out, config=config, outcomes=outcomes, seconds=time.monotonic() - started)
+
+
+def _outcome(item: RecordingTask | RecordingOutcome, by_name: dict[str, RecordingOutcome | None]) -> RecordingOutcome:
+    """A planned recording's outcome: cached, built, failed, or not run after a failure."""
+    if isinstance(item, RecordingOutcome):
+        return item
+    name = item.recording.name
+    return by_name[name] or RecordingOutcome(name, None, error="not built: the build stopped at the first failure")
 
 
 def _input_bytes(recording: RecordingConfig) -> int:
@@ -118,7 +129,11 @@ def _input_bytes(recording: RecordingConfig) -> int:
 
 def _executor_failure(task: RecordingTask, error: Exception) -> RecordingOutcome:
     """The outcome of a task the executor could not run (worker died, task not importable)."""
-    return RecordingOutcome(task.recording.name, None, error=f"the executor could not run it: {describe_error(error)}")
+    if isinstance(error, BrokenProcessPool):
+        reason = "its worker process died (killed, or out of memory?)"
+    else:
+        reason = f"the executor could not run it: {describe_error(error)}"
+    return RecordingOutcome(task.recording.name, None, error=reason)
 
 
 def _with_progress(task: RecordingTask, sink: Any) -> RecordingTask:
@@ -162,8 +177,14 @@ def _remove_temporaries(out: Path) -> None:
 
 
 def _assemble(out: Path, config: DatasetConfig, outcomes: Sequence[RecordingOutcome]) -> None:
-    """Drop partitions that are not part of this dataset, then write frames.parquet and the manifest."""
-    keep = {outcome.name for outcome in outcomes if not outcome.failed}
+    """Drop partitions that are not part of this dataset, then write frames.parquet and the manifest.
+
+    A recording is part of it when built, up to date, or kept stale from its last good
+    build; partitions of recordings gone from the config are dropped, and so are
+    temporary files that workers which died left behind.
+    """
+    _remove_temporaries(out)
+    keep = {outcome.name for outcome in outcomes if outcome.included}
     points = out / POINTS_DIR
     points.mkdir(exist_ok=True)
     for partition in sorted(points.glob("recording=*")):
@@ -174,11 +195,12 @@ def _assemble(out: Path, config: DatasetConfig, outcomes: Sequence[RecordingOutc
         for path in sorted(state.glob("*.json")):
             if path.stem not in keep:
                 path.unlink()
-    rows = [row for outcome in outcomes if not outcome.failed for row in outcome.rows]
+    rows = [row for outcome in outcomes if outcome.included for row in outcome.rows]
     write_frames(out, rows)
-    summaries = [outcome.summary for outcome in outcomes if outcome.summary is not None and not outcome.failed]
+    summaries = [outcome.summary for outcome in outcomes if outcome.summary is not None]
     failed = [outcome.name for outcome in outcomes if outcome.failed]
-    write_manifest(out, manifest_document(config, summaries, failed))
+    stale = {outcome.name: outcome.error for outcome in outcomes if outcome.stale and outcome.error is not None}
+    write_manifest(out, manifest_document(config, summaries, failed, stale))
 
 
 def _plan(

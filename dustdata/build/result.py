@@ -8,18 +8,30 @@ from typing import TYPE_CHECKING, Any
 from dustdata.dataset.manifest import RecordingSummary, TruthCounts, subset_summaries
 
 if TYPE_CHECKING:
-    from collections.abc import Callable
     from pathlib import Path
 
     from dustdata.dataset.config import DatasetConfig
-    from dustdata.sources.base import Source
 
-    SourceOpener = Callable[..., Source]
+
+@dataclass(frozen=True, slots=True)
+class Staged:
+    """What a worker wrote for a recording, to be published by the build (which holds the lock).
+
+    ``state`` is the recording's state file less its summary and rows (the outcome's);
+    ``part`` the finished point file under its temporary name, or None to keep the
+    partition in place (same content, only the recorded file times changed).
+    """
+
+    state: dict[str, Any]
+    part: Path | None = None
 
 
 @dataclass(frozen=True, slots=True)
 class RecordingOutcome:
-    """A recording's result: its summary and frame rows, or the error that stopped it."""
+    """A recording's result: its summary and frame rows, the error that stopped it, or both.
+
+    Both when a rebuild failed and the last good build was kept (:attr:`stale`).
+    """
 
     name: str
     summary: RecordingSummary | None
@@ -27,11 +39,22 @@ class RecordingOutcome:
     error: str | None = None
     cached: bool = False
     seconds: float = 0.0
+    staged: Staged | None = None
 
     @property
     def failed(self) -> bool:
-        """True when the recording is not in the dataset."""
+        """True when this build of the recording failed."""
         return self.error is not None
+
+    @property
+    def stale(self) -> bool:
+        """True when the build failed and the dataset keeps the recording's last good build."""
+        return self.failed and self.summary is not None
+
+    @property
+    def included(self) -> bool:
+        """True when the recording is in the dataset (built, up to date or stale)."""
+        return self.summary is not None
 
 
 @dataclass(frozen=True, slots=True)
@@ -50,14 +73,14 @@ class BuildResult:
 
     @property
     def failed(self) -> list[RecordingOutcome]:
-        """Recordings that did not make it into the dataset."""
+        """Recordings whose build failed (left out of the dataset, or kept stale)."""
         return [outcome for outcome in self.outcomes if outcome.failed]
 
     @property
     def summaries(self) -> list[RecordingSummary]:
-        """Summaries of the recordings in the dataset, by name."""
+        """Summaries of the recordings in the dataset (stale ones too), by name."""
         return sorted(
-            (outcome.summary for outcome in self.outcomes if outcome.summary is not None and not outcome.failed),
+            (outcome.summary for outcome in self.outcomes if outcome.summary is not None),
             key=lambda summary: summary.name,
         )
 
@@ -97,8 +120,13 @@ class BuildResult:
         ]
         built = sum(1 for outcome in self.outcomes if not outcome.failed and not outcome.cached)
         cached = sum(1 for outcome in self.outcomes if outcome.cached)
-        text.append(f"{self.out}: {built} recordings built, {cached} up to date, {len(self.failed)} failed")
-        text.extend(f"failed: {outcome.name}: {outcome.error}" for outcome in self.failed)
+        stale = sum(1 for outcome in self.outcomes if outcome.stale)
+        kept = f" ({stale} kept from the previous build, stale)" if stale else ""
+        text.append(f"{self.out}: {built} recordings built, {cached} up to date, {len(self.failed)} failed{kept}")
+        text.extend(
+            f"failed: {outcome.name}: {outcome.error}" + (" (kept the previous build, stale)" if outcome.stale else "")
+            for outcome in self.failed
+        )
         return "\n".join(text)
 
 

@@ -4,6 +4,7 @@ A recording is up to date when the tool version, its effective config and the si
 mtime of every input match what its state recorded (cheap), or, in the worker, when the
 content fingerprint does (input hashes reused for files whose size and mtime did not
 change). The state file is written last, so its presence means the partition is complete.
+Only the build process writes it (see :mod:`dustdata.build.publish`).
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import json
 from typing import TYPE_CHECKING, Any
 
 from dustdata import __version__
+from dustdata.build.result import RecordingOutcome, Staged
 from dustdata.dataset.config import RecordingConfig, canonical_json
 from dustdata.dataset.labels import label_files
 from dustdata.dataset.manifest import RecordingSummary
@@ -23,18 +25,21 @@ if TYPE_CHECKING:
     from collections.abc import Callable, Sequence
     from pathlib import Path
 
-    from dustdata.sources.base import Source
-
-    SourceOpener = Callable[..., Source]
-
-from dustdata.build.result import RecordingOutcome
-
 STATE_DIR = ".state"
+#: State fields that come from the recording's outcome rather than from its worker.
+_OUTCOME_FIELDS = ("summary", "rows")
 
 
-def cached_outcome(name: str, state: dict[str, Any]) -> RecordingOutcome:
-    """The outcome of a recording left as its state recorded it."""
-    return RecordingOutcome(name, RecordingSummary.from_json(state["summary"]), state["rows"], cached=True)
+def cached_outcome(name: str, state: dict[str, Any], staged: Staged | None = None) -> RecordingOutcome:
+    """The outcome of a recording left as its state recorded it (``staged``: refreshed state)."""
+    return RecordingOutcome(
+        name, RecordingSummary.from_json(state["summary"]), state["rows"], cached=True, staged=staged
+    )
+
+
+def worker_fields(state: dict[str, Any]) -> dict[str, Any]:
+    """A state less what the outcome carries (summary and rows): what :class:`Staged` holds."""
+    return {key: value for key, value in state.items() if key not in _OUTCOME_FIELDS}
 
 
 def unchanged(recording: RecordingConfig, out: Path, state: dict[str, Any]) -> bool:
@@ -105,15 +110,26 @@ def read_state(out: Path, name: str) -> dict[str, Any] | None:
     return state
 
 
+def part_path(out: Path, name: str) -> Path:
+    """The point file of recording ``name``."""
+    return out / POINTS_DIR / f"recording={name}" / PART_NAME
+
+
 def partition_intact(out: Path, name: str, state: dict[str, Any]) -> bool:
     """True when the recording's part file is present with the size its state recorded."""
-    part = out / POINTS_DIR / f"recording={name}" / PART_NAME
+    part = part_path(out, name)
     return part.is_file() and part.stat().st_size == state.get("part_bytes")
 
 
-def write_state(out: Path, state: dict[str, Any]) -> None:
-    """Write a recording's state file last: its presence means the partition is complete."""
+def write_state(out: Path, state: dict[str, Any], *, before_rename: Callable[[], object] | None = None) -> None:
+    """Write a recording's state file last: its presence means the partition is complete.
+
+    ``before_rename`` runs once the state is written under its temporary name (a full
+    disk fails before it), just before that is renamed into place.
+    """
     path = state_path(out, state["summary"]["name"])
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(path) as tmp:
         tmp.write_text(json.dumps(state, sort_keys=True) + "\n", encoding="utf-8")
+        if before_rename is not None:
+            before_rename()

@@ -1,4 +1,8 @@
-"""One recording's build task, run in a worker: sources opened, frames through the steps, partition written."""
+"""One recording's build task, run in a worker: sources opened, frames through the steps, partition written.
+
+The worker writes the point file under a temporary name and hands it back with the
+state to record; the build process publishes both (:mod:`dustdata.build.publish`).
+"""
 
 from __future__ import annotations
 
@@ -8,9 +12,18 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from dustdata import __version__
+from dustdata.build.result import RecordingOutcome, Staged
+from dustdata.build.state import (
+    cached_outcome,
+    hash_inputs,
+    partition_intact,
+    read_state,
+    recording_fingerprint,
+    worker_fields,
+)
 from dustdata.dataset.labels import ManualLabels, label_files
 from dustdata.dataset.manifest import RecordingSummary, TruthCounts
-from dustdata.dataset.store import PART_NAME, RecordingWriter
+from dustdata.dataset.store import RecordingWriter
 from dustdata.dataset.truth import TruthLookup
 from dustdata.errors import BuildError, DustdataError
 from dustdata.frame import LABEL_DUST
@@ -28,9 +41,6 @@ if TYPE_CHECKING:
     from dustdata.sources.base import Source
 
     SourceOpener = Callable[..., Source]
-
-from dustdata.build.result import RecordingOutcome
-from dustdata.build.state import cached_outcome, recording_fingerprint, hash_inputs, partition_intact, read_state, write_state
 
 
 @dataclass(frozen=True, slots=True)
@@ -95,7 +105,7 @@ def describe_error(error: BaseException) -> str:
 
 
 def build_recording(task: RecordingTask) -> RecordingOutcome:
-    """Build one recording into its partition; never raises for a bad recording."""
+    """Build one recording into a staged point file; never raises for a bad recording."""
     started = time.monotonic()
     recording = task.recording
     try:
@@ -111,8 +121,8 @@ def build_recording(task: RecordingTask) -> RecordingOutcome:
             and partition_intact(task.out, recording.name, previous)
         ):
             # same content (e.g. a file touched): refresh the recorded stats, keep the partition
-            write_state(task.out, previous | {"stats": stats, "effective_sha256": recording.effective_sha256()})
-            return cached_outcome(recording.name, previous)
+            refreshed = worker_fields(previous) | {"stats": stats, "effective_sha256": recording.effective_sha256()}
+            return cached_outcome(recording.name, previous, Staged(refreshed))
         summary = RecordingSummary(
             name=recording.name,
             subset=recording.subset,
@@ -121,16 +131,16 @@ def build_recording(task: RecordingTask) -> RecordingOutcome:
             effective_config_sha256=recording.effective_sha256(),
             inputs=inputs,
         )
-        rows = _build(task, summary, stats, sources)
+        rows, staged = _build(task, summary, stats, sources)
     except Exception as error:  # noqa: BLE001 - reported as this recording's failure
         return RecordingOutcome(recording.name, None, error=describe_error(error))
-    return RecordingOutcome(recording.name, summary, rows, seconds=time.monotonic() - started)
+    return RecordingOutcome(recording.name, summary, rows, seconds=time.monotonic() - started, staged=staged)
 
 
 def _build(
     task: RecordingTask, summary: RecordingSummary, stats: dict[str, Any], sources: _Sources
-) -> list[dict[str, Any]]:
-    """Stream the recording through the steps into its partition; ``summary`` is filled in."""
+) -> tuple[list[dict[str, Any]], Staged]:
+    """Stream the recording through the steps into a staged point file; ``summary`` is filled in."""
     recording = task.recording
     params = recording.params
     method = params.prelabel.resolved_method(recording.kind)
@@ -152,20 +162,17 @@ def _build(
             writer.add(final)
             if task.progress is not None:
                 task.progress.put((recording.name, 1, final.n_points, source.progress_fraction(), False))
-        rows = writer.close()
-    if task.progress is not None:
-        task.progress.put((recording.name, 0, 0, 1.0, True))
-    state = {
-        "tool": __version__,
-        "fingerprint": summary.fingerprint,
-        "effective_sha256": summary.effective_config_sha256,
-        "part_bytes": (writer.partition / PART_NAME).stat().st_size,
-        "stats": stats,
-        "summary": summary.to_json(),
-        "rows": rows,
-    }
-    write_state(task.out, state)
-    return rows
+        part = writer.finish()
+        state = {
+            "tool": __version__,
+            "fingerprint": summary.fingerprint,
+            "effective_sha256": summary.effective_config_sha256,
+            "part_bytes": part.stat().st_size,
+            "stats": stats,
+        }
+        if task.progress is not None:
+            task.progress.put((recording.name, 0, 0, 1.0, True))
+    return writer.rows, Staged(state, part)
 
 
 def _reference_labeler(task: RecordingTask, method: str, source: Source) -> Callable[[Frame], Frame]:

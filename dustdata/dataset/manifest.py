@@ -19,7 +19,7 @@ from dustdata.files import atomic_path
 from dustdata.frame import LABEL_DUST, LABEL_NONDUST, LABEL_UNLABELED, SOURCE_MANUAL
 
 if TYPE_CHECKING:
-    from collections.abc import Iterable, Sequence
+    from collections.abc import Iterable, Mapping, Sequence
     from pathlib import Path
 
     import numpy.typing as npt
@@ -178,10 +178,23 @@ def subset_summaries(config: DatasetConfig, recordings: Iterable[RecordingSummar
 
 
 def manifest_document(
-    config: DatasetConfig, recordings: Sequence[RecordingSummary], failed: Sequence[str]
+    config: DatasetConfig,
+    recordings: Sequence[RecordingSummary],
+    failed: Sequence[str],
+    stale: Mapping[str, str] | None = None,
 ) -> dict[str, Any]:
-    """The manifest of a build (recordings sorted by name)."""
+    """The manifest of a build (recordings sorted by name).
+
+    ``failed`` names every recording whose build failed; those of them in ``stale``
+    (name -> error) are in the dataset as their last good build, and their entries
+    say so (``"stale": true`` and the ``"error"`` of the failed rebuild).
+    """
     ordered = sorted(recordings, key=lambda summary: summary.name)
+    stale = stale or {}
+    entries = [
+        summary.to_json() | ({"stale": True, "error": stale[summary.name]} if summary.name in stale else {})
+        for summary in ordered
+    ]
     return {
         "format": MANIFEST_FORMAT,
         "dustdata_version": __version__,
@@ -193,7 +206,7 @@ def manifest_document(
         },
         "config": {"file": config.path.name, "sha256": config.sha256},
         "subsets": [subset.to_json() for subset in subset_summaries(config, ordered)],
-        "recordings": [summary.to_json() for summary in ordered],
+        "recordings": entries,
         "failed": sorted(failed),
     }
 

@@ -194,7 +194,9 @@ class RecordingWriter:
 
     Frames are buffered until a row group is full, so memory stays bounded by
     one row group whatever the recording's length. :meth:`close` renames the
-    finished file into place and returns the frame rows for ``frames.parquet``.
+    finished file into place and returns the frame rows for ``frames.parquet``;
+    :meth:`finish` leaves it under its temporary name for the caller to rename.
+    A file that fails to write is dropped and names itself in the error.
     """
 
     store: Path
@@ -233,6 +235,15 @@ class RecordingWriter:
             self._writer = pq.ParquetWriter(self._tmp, self._schema, **_write_options(self._schema))
         return self._writer
 
+    @contextmanager
+    def _writing(self) -> Iterator[None]:
+        """Name the point file in a failed write (a full disk says only "No space left on device")."""
+        try:
+            yield
+        except OSError as error:
+            reason = error.strerror or str(error)
+            raise StoreError(f"{self.partition / PART_NAME}: cannot write the point file: {reason}") from error
+
     def _flush(self) -> None:
         if not self._pending:
             return
@@ -240,22 +251,27 @@ class RecordingWriter:
         table = pa.Table.from_batches(self._pending)
         self._pending = []
         self._pending_points = 0
-        self._open().write_table(table, row_group_size=max(table.num_rows, 1))
+        with self._writing():
+            self._open().write_table(table, row_group_size=max(table.num_rows, 1))
 
-    def close(self) -> list[dict[str, Any]]:
-        """Finish the file, rename it into place, return the frame rows."""
+    def finish(self) -> Path:
+        """Finish the file under its temporary name and return that name (the caller renames it)."""
         if self._schema is None:
             self._schema = POINTS_SCHEMA
         self._flush()
-        writer = self._open()
-        writer.close()
-        assert self._tmp is not None
-        self._tmp.replace(self.partition / PART_NAME)
+        with self._writing():
+            self._open().close()
         self._writer = None
+        assert self._tmp is not None
+        return self._tmp
+
+    def close(self) -> list[dict[str, Any]]:
+        """Finish the file, rename it into place, return the frame rows."""
+        self.finish().replace(self.partition / PART_NAME)
         return self.rows
 
     def abort(self) -> None:
-        """Drop the unfinished file."""
+        """Drop the unfinished (or finished, not renamed) file."""
         if self._writer is not None:
             with suppress(Exception):
                 self._writer.close()
