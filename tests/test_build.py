@@ -340,8 +340,8 @@ class FakeRay:
     def get(self, ref: int) -> object:
         return self.results[ref]
 
-    def cancel(self, ref: object) -> None:
-        self.calls.append("cancel")
+    def cancel(self, ref: object, *, force: bool = False) -> None:
+        self.calls.append("cancel --force" if force else "cancel")
 
 
 def test_ray_executor_gives_the_same_bytes(

@@ -98,7 +98,7 @@ def test_full_disk_while_publishing_keeps_the_last_good_build(tmp_path: Path, mo
 
     monkeypatch.setattr(Path, "write_text", full_disk)
     result = build(config, out, jobs=1, force=True)
-    assert_kept_stale(result, out, before, "m1", "cannot publish the build: No space left on device")
+    assert_kept_stale(result, out, before, "m1", f"{out}: cannot publish the build of m1: No space left on device")
     monkeypatch.undo()
     assert build(config, out, jobs=1).ok  # type: ignore[attr-defined]
     assert tree_bytes(out) == before

@@ -44,10 +44,8 @@ def publish(out: Path, outcome: RecordingOutcome) -> RecordingOutcome:
         if part is not None:
             with suppress(OSError):
                 part.unlink()
-        where = error.filename or out
-        return RecordingOutcome(
-            outcome.name, None, error=f"{where}: cannot publish the build: {error.strerror or error}"
-        )
+        message = f"{out}: cannot publish the build of {outcome.name}: {error.strerror or error}"
+        return RecordingOutcome(outcome.name, None, error=message)
     return dataclasses.replace(outcome, staged=None)
 
 

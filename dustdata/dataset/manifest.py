@@ -4,6 +4,8 @@ The manifest records what a build was made from (config hash, tool version,
 input file hashes) and what it holds (per-recording and per-subset counts,
 pre-label quality where ground truth was given). It holds no wall-clock
 times and no absolute paths, so rebuilding the same inputs gives the same bytes.
+A recording whose rebuild failed but whose last good build was kept is marked
+``"stale": true`` with the ``"error"`` (which may name input files).
 """
 
 from __future__ import annotations
