@@ -97,9 +97,9 @@ def build(
     if not result.ok:
         for outcome in result.failed:
             click.echo(f"dustdata: error: {out}: recording {outcome.name}: {outcome.error}", err=True)
-        built = len(result.outcomes) - len(result.failed)
-        # some recordings built: exit 1 (the dataset is usable, with gaps); none: exit 2, like bad input
-        raise click.exceptions.Exit(EXIT_SOME_FAILED if built else EXIT_BAD_INPUT)
+        usable = any(outcome.included for outcome in result.outcomes)
+        # the dataset holds recordings (built, up to date or kept stale): exit 1; none: exit 2, like bad input
+        raise click.exceptions.Exit(EXIT_SOME_FAILED if usable else EXIT_BAD_INPUT)
 
 
 @cli.command()
