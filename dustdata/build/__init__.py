@@ -1,0 +1,1 @@
+"""The build: per-recording pipeline tasks, executors, progress; single-recording ingest."""

@@ -1,0 +1,108 @@
+"""What a build produced: per-recording outcomes and the per-subset table the CLI prints."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+from dustdata.dataset.manifest import RecordingSummary, TruthCounts, subset_summaries
+
+if TYPE_CHECKING:
+    from collections.abc import Callable
+    from pathlib import Path
+
+    from dustdata.dataset.config import DatasetConfig
+    from dustdata.sources.base import Source
+
+    SourceOpener = Callable[..., Source]
+
+
+@dataclass(frozen=True, slots=True)
+class RecordingOutcome:
+    """A recording's result: its summary and frame rows, or the error that stopped it."""
+
+    name: str
+    summary: RecordingSummary | None
+    rows: list[dict[str, Any]] = field(default_factory=list)
+    error: str | None = None
+    cached: bool = False
+    seconds: float = 0.0
+
+    @property
+    def failed(self) -> bool:
+        """True when the recording is not in the dataset."""
+        return self.error is not None
+
+
+@dataclass(frozen=True, slots=True)
+class BuildResult:
+    """What a build produced; :meth:`describe` is the table the CLI prints."""
+
+    out: Path
+    config: DatasetConfig
+    outcomes: tuple[RecordingOutcome, ...]
+    seconds: float
+
+    @property
+    def ok(self) -> bool:
+        """True when every recording was built."""
+        return not self.failed
+
+    @property
+    def failed(self) -> list[RecordingOutcome]:
+        """Recordings that did not make it into the dataset."""
+        return [outcome for outcome in self.outcomes if outcome.failed]
+
+    @property
+    def summaries(self) -> list[RecordingSummary]:
+        """Summaries of the recordings in the dataset, by name."""
+        return sorted(
+            (outcome.summary for outcome in self.outcomes if outcome.summary is not None and not outcome.failed),
+            key=lambda summary: summary.name,
+        )
+
+    def describe(self) -> str:
+        """Per-subset table (recordings, point clouds, points, % dust, pre-label quality)."""
+        header = ("subset", "kind", "recordings", "point clouds", "points", "% dust", "precision", "recall", "F1")
+        lines = [header]
+        totals = [0, 0, 0, 0]
+        for subset in subset_summaries(self.config, self.summaries):
+            truth = subset.truth
+            lines.append(
+                (
+                    subset.name,
+                    subset.kind,
+                    str(subset.recordings),
+                    str(subset.frames),
+                    f"{subset.points:,}",
+                    f"{subset.dust_percent:.2f}",
+                    *_scores(truth),
+                )
+            )
+            totals = [
+                totals[0] + subset.recordings,
+                totals[1] + subset.frames,
+                totals[2] + subset.points,
+                totals[3] + subset.dust,
+            ]
+        percent = 100.0 * totals[3] / totals[2] if totals[2] else 0.0
+        lines.append(("total", "", str(totals[0]), str(totals[1]), f"{totals[2]:,}", f"{percent:.2f}", "", "", ""))
+        widths = [max(len(line[column]) for line in lines) for column in range(len(header))]
+        text = [
+            "  ".join(
+                cell.ljust(width) if column < 2 else cell.rjust(width)
+                for column, (cell, width) in enumerate(zip(line, widths, strict=True))
+            ).rstrip()
+            for line in lines
+        ]
+        built = sum(1 for outcome in self.outcomes if not outcome.failed and not outcome.cached)
+        cached = sum(1 for outcome in self.outcomes if outcome.cached)
+        text.append(f"{self.out}: {built} recordings built, {cached} up to date, {len(self.failed)} failed")
+        text.extend(f"failed: {outcome.name}: {outcome.error}" for outcome in self.failed)
+        return "\n".join(text)
+
+
+def _scores(truth: TruthCounts | None) -> tuple[str, str, str]:
+    if truth is None:
+        return ("", "", "")
+    return tuple("n/a" if value is None else f"{value:.3f}" for value in (truth.precision, truth.recall, truth.f1))  # type: ignore[return-value]

@@ -1,0 +1,194 @@
+"""One recording's build task, run in a worker: sources opened, frames through the steps, partition written."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from dustdata import __version__
+from dustdata.dataset.labels import ManualLabels, label_files
+from dustdata.dataset.manifest import RecordingSummary, TruthCounts
+from dustdata.dataset.store import PART_NAME, RecordingWriter
+from dustdata.dataset.truth import TruthLookup
+from dustdata.errors import BuildError, DustdataError
+from dustdata.frame import LABEL_DUST
+from dustdata.sources import BAG_SUFFIXES, open_source
+from dustdata.steps.distance import filter_distance
+from dustdata.steps.echoes import merge_echoes
+from dustdata.steps.extract import select_frames
+from dustdata.steps.prelabel import MovingReference, StaticReference, prelabel_moving, prelabel_static
+
+if TYPE_CHECKING:
+    from collections.abc import Callable
+
+    from dustdata.dataset.config import RecordingConfig, SourceSpec
+    from dustdata.frame import Frame
+    from dustdata.sources.base import Source
+
+    SourceOpener = Callable[..., Source]
+
+from dustdata.build.result import RecordingOutcome
+from dustdata.build.state import cached_outcome, recording_fingerprint, hash_inputs, partition_intact, read_state, write_state
+
+
+@dataclass(frozen=True, slots=True)
+class RecordingTask:
+    """Everything a worker needs to build one recording (picklable)."""
+
+    recording: RecordingConfig
+    out: Path
+    force: bool = False
+    opener: SourceOpener = open_source
+    progress: Any = None
+
+
+@dataclass(frozen=True, slots=True)
+class _Sources:
+    """The opened sources of a recording and of its reference (the same object when shared)."""
+
+    data: Source
+    reference: Source
+
+    @classmethod
+    def open(cls, recording: RecordingConfig, opener: SourceOpener) -> _Sources:
+        source, reference = recording.source, recording.reference
+        data = opener(source.path, meta=source.meta, **source_options(recording, source))
+        shared = (reference.path, reference.meta, reference.topics) == (source.path, source.meta, source.topics)
+        if shared:
+            return cls(data, data)
+        return cls(data, opener(reference.path, meta=reference.meta, **source_options(recording, reference)))
+
+
+def _input_files(recording: RecordingConfig, out: Path, sources: _Sources) -> list[tuple[str, str, Path]]:
+    """(root, relative path, path) of every file the recording's output depends on."""
+    files: list[tuple[str, str, Path]] = []
+    for source in {id(sources.data): sources.data, id(sources.reference): sources.reference}.values():
+        files.extend(("config", recording.relative(path) or "", Path(path)) for path in source.input_files())
+    if recording.truth is not None:
+        files.append(("config", recording.relative(recording.truth) or "", recording.truth))
+    files.extend(("out", path.relative_to(out).as_posix(), path) for path in label_files(out, recording.name))
+    unique = {(root, relative): path for root, relative, path in files}
+    return [(root, relative, unique[(root, relative)]) for root, relative in sorted(unique)]
+
+
+def source_options(recording: RecordingConfig, spec: SourceSpec) -> dict[str, Any]:
+    """Options for the source of ``spec``: topics and odometry settings, bags only."""
+    path = spec.path
+    if not (path.is_dir() or path.suffix.lower() in BAG_SUFFIXES):
+        return {}
+    options: dict[str, Any] = dict(spec.topics)
+    params = recording.params
+    for key in ("deskew", "time_source", "strict"):
+        value = getattr(params, key)
+        if value is not None:
+            options[key] = value
+    return options
+
+
+def describe_error(error: BaseException) -> str:
+    """One line for a recording's failure: our errors as they are, others with their type."""
+    if isinstance(error, DustdataError):
+        return str(error)
+    return f"{type(error).__name__}: {error}"
+
+
+def build_recording(task: RecordingTask) -> RecordingOutcome:
+    """Build one recording into its partition; never raises for a bad recording."""
+    started = time.monotonic()
+    recording = task.recording
+    try:
+        previous = read_state(task.out, recording.name)
+        sources = _Sources.open(recording, task.opener)
+        files = _input_files(recording, task.out, sources)
+        inputs, stats = hash_inputs(files, previous.get("stats", {}) if previous else {})
+        fingerprint = recording_fingerprint(recording, inputs)
+        if (
+            not task.force
+            and previous is not None
+            and previous.get("fingerprint") == fingerprint
+            and partition_intact(task.out, recording.name, previous)
+        ):
+            # same content (e.g. a file touched): refresh the recorded stats, keep the partition
+            write_state(task.out, previous | {"stats": stats, "effective_sha256": recording.effective_sha256()})
+            return cached_outcome(recording.name, previous)
+        summary = RecordingSummary(
+            name=recording.name,
+            subset=recording.subset,
+            kind=recording.kind,
+            fingerprint=fingerprint,
+            effective_config_sha256=recording.effective_sha256(),
+            inputs=inputs,
+        )
+        rows = _build(task, summary, stats, sources)
+    except Exception as error:  # noqa: BLE001 - reported as this recording's failure
+        return RecordingOutcome(recording.name, None, error=describe_error(error))
+    return RecordingOutcome(recording.name, summary, rows, seconds=time.monotonic() - started)
+
+
+def _build(
+    task: RecordingTask, summary: RecordingSummary, stats: dict[str, Any], sources: _Sources
+) -> list[dict[str, Any]]:
+    """Stream the recording through the steps into its partition; ``summary`` is filled in."""
+    recording = task.recording
+    params = recording.params
+    method = params.prelabel.resolved_method(recording.kind)
+    labeler = _reference_labeler(task, method, sources.reference)
+    manual = ManualLabels.load(task.out, recording.name)
+    truth = None if recording.truth is None else TruthLookup.load(recording.truth, recording.name)
+    if truth is not None:
+        summary.truth = TruthCounts()
+    source = sources.data
+    with RecordingWriter(task.out, recording.name) as writer:
+        for frame in select_frames(source.frames(recording.name), recording.source.selection()):
+            merged = merge_echoes(frame, params.echoes, params.echo_tolerance_mm)
+            kept = filter_distance(merged, params.min_range_m, params.max_range_m, params.crop_box)
+            labeled = labeler(kept)
+            if truth is not None and summary.truth is not None:
+                summary.truth.add(labeled.points["label"] == LABEL_DUST, truth.dust(labeled))
+            final = manual.apply(labeled)
+            summary.add(final)
+            writer.add(final)
+            if task.progress is not None:
+                task.progress.put((recording.name, 1, final.n_points, source.progress_fraction(), False))
+        rows = writer.close()
+    if task.progress is not None:
+        task.progress.put((recording.name, 0, 0, 1.0, True))
+    state = {
+        "tool": __version__,
+        "fingerprint": summary.fingerprint,
+        "effective_sha256": summary.effective_config_sha256,
+        "part_bytes": (writer.partition / PART_NAME).stat().st_size,
+        "stats": stats,
+        "summary": summary.to_json(),
+        "rows": rows,
+    }
+    write_state(task.out, state)
+    return rows
+
+
+def _reference_labeler(task: RecordingTask, method: str, source: Source) -> Callable[[Frame], Frame]:
+    """Build the reference model and return the frame labeler that uses it."""
+    recording = task.recording
+    params = recording.params
+    spec = recording.reference
+    frames = (
+        filter_distance(frame, params.min_range_m, params.max_range_m, params.crop_box)
+        for frame in select_frames(source.frames(recording.name), spec.selection())
+    )
+    if method == "range_image":
+        try:
+            static = StaticReference.build(frames, params.prelabel)
+        except ValueError as error:
+            raise BuildError(f"recording {recording.name}: the reference selects no frames") from error
+        if not static.return_fraction.any():
+            raise BuildError(
+                f"recording {recording.name}: the reference has no returns with a (ring, column) pixel; "
+                'an unorganized cloud needs prelabel.method = "map"'
+            )
+        return lambda frame: prelabel_static(frame, static, params.prelabel)
+    moving = MovingReference.build(frames, params.prelabel)
+    if len(moving.map_points) == 0:
+        raise BuildError(f"recording {recording.name}: the reference map is empty (no reference frames or points)")
+    return lambda frame: prelabel_moving(frame, moving, params.prelabel)
