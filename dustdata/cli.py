@@ -97,6 +97,22 @@ def build(
 
 
 @cli.command()
+@click.argument("build_dir", metavar="BUILD", type=click.Path(path_type=Path))
+def check(build_dir: Path) -> None:
+    """Verify every file of the built dataset BUILD against its recorded checksum; rebuild nothing.
+
+    Exit 0 when every file is intact, 1 when any is damaged or missing (one line each), 2 when BUILD is no build.
+    """
+    from dustdata.build.check import check_build  # noqa: PLC0415
+
+    result = check_build(build_dir)
+    click.echo(result.describe())
+    if not result.ok:
+        click.echo(f"dustdata: error: {len(result.damage)} damaged or missing file(s) in {build_dir}", err=True)
+        raise click.exceptions.Exit(1)
+
+
+@cli.command()
 @click.argument("out", type=click.Path(path_type=Path))
 @click.option("--preset", default="uchile-mini", show_default=True, help="uchile-mini or uchile-full-scale")
 @click.option("--seed", type=int, default=0, show_default=True, help="same seed, same bytes")

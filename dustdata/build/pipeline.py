@@ -8,12 +8,15 @@ nothing changed (config hash, input sizes and times); a worker hashes the
 inputs and rebuilds only when the fingerprint changed. At the end the main
 process assembles ``frames.parquet`` and ``manifest.json`` in sorted order. Every file is
 written under a temporary name and renamed, and a per-recording state file is
-written last, so a killed build re-runs to the same bytes.
+written last, so a killed build re-runs to the same bytes. The state files and
+``.state/_store.json`` record every written file's size and SHA-256; a part file
+changed since (see :mod:`dustdata.build.state`) is hashed and its recording rebuilt
+when the hash differs, and ``dustdata check`` verifies them all.
 
 Output layout::
 
     frames.parquet, manifest.json, points/recording=<name>/part-00000.parquet,
-    labels/ (manual labels, never touched), .state/<name>.json, .lock
+    labels/ (manual labels, never touched), .state/<name>.json, .state/_store.json, .lock
 """
 
 from __future__ import annotations
@@ -43,7 +46,7 @@ if TYPE_CHECKING:
     SourceOpener = Callable[..., Source]
 
 from dustdata.build.result import BuildResult, RecordingOutcome
-from dustdata.build.state import STATE_DIR, cached_outcome, read_state, unchanged
+from dustdata.build.state import STATE_DIR, STORE_RECORD, cached_outcome, read_state, unchanged, write_store_record
 from dustdata.build.worker import RecordingTask, build_recording, describe_error
 
 LOCK_FILE = ".lock"
@@ -172,13 +175,14 @@ def _assemble(out: Path, config: DatasetConfig, outcomes: Sequence[RecordingOutc
     state = out / STATE_DIR
     if state.is_dir():
         for path in sorted(state.glob("*.json")):
-            if path.stem not in keep:
+            if path.stem not in keep and path.name != STORE_RECORD:
                 path.unlink()
     rows = [row for outcome in outcomes if not outcome.failed for row in outcome.rows]
     write_frames(out, rows)
     summaries = [outcome.summary for outcome in outcomes if outcome.summary is not None and not outcome.failed]
     failed = [outcome.name for outcome in outcomes if outcome.failed]
     write_manifest(out, manifest_document(config, summaries, failed))
+    write_store_record(out)
 
 
 def _plan(
@@ -186,9 +190,10 @@ def _plan(
 ) -> RecordingTask | RecordingOutcome:
     """The cached outcome when nothing the recording depends on changed, else a task.
 
-    The check here is cheap (file sizes and times, config hash) so that an
-    up-to-date dataset is not re-opened; the worker does the full check by
-    content hash before rebuilding.
+    The check here is cheap (file sizes and times, config hash, part files
+    unchanged since their state was written) so that an up-to-date dataset is
+    neither re-opened nor re-read; the worker does the full check by content
+    hash (inputs and part files) before rebuilding.
     """
     previous = read_state(out, recording.name)
     if not force and previous is not None and unchanged(recording, out, previous):

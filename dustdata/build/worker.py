@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING, Any
 from dustdata import __version__
 from dustdata.dataset.labels import ManualLabels, label_files
 from dustdata.dataset.manifest import RecordingSummary, TruthCounts
-from dustdata.dataset.store import PART_NAME, RecordingWriter
+from dustdata.dataset.store import RecordingWriter
 from dustdata.dataset.truth import TruthLookup
 from dustdata.errors import BuildError, DustdataError
 from dustdata.frame import LABEL_DUST
@@ -30,7 +30,15 @@ if TYPE_CHECKING:
     SourceOpener = Callable[..., Source]
 
 from dustdata.build.result import RecordingOutcome
-from dustdata.build.state import cached_outcome, recording_fingerprint, hash_inputs, partition_intact, read_state, write_state
+from dustdata.build.state import (
+    cached_outcome,
+    hash_inputs,
+    read_state,
+    record_partition,
+    recording_fingerprint,
+    verify_partition,
+    write_state,
+)
 
 
 @dataclass(frozen=True, slots=True)
@@ -108,9 +116,9 @@ def build_recording(task: RecordingTask) -> RecordingOutcome:
             not task.force
             and previous is not None
             and previous.get("fingerprint") == fingerprint
-            and partition_intact(task.out, recording.name, previous)
+            and verify_partition(task.out, recording.name, previous)
         ):
-            # same content (e.g. a file touched): refresh the recorded stats, keep the partition
+            # same content (e.g. a file touched, a part file hashed): refresh the recorded stats, keep the partition
             write_state(task.out, previous | {"stats": stats, "effective_sha256": recording.effective_sha256()})
             return cached_outcome(recording.name, previous)
         summary = RecordingSummary(
@@ -159,7 +167,7 @@ def _build(
         "tool": __version__,
         "fingerprint": summary.fingerprint,
         "effective_sha256": summary.effective_config_sha256,
-        "part_bytes": (writer.partition / PART_NAME).stat().st_size,
+        "files": record_partition(task.out, recording.name),
         "stats": stats,
         "summary": summary.to_json(),
         "rows": rows,
