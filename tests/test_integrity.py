@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import shutil
@@ -247,3 +248,31 @@ def test_not_a_build_folder_is_bad_input(tmp_path: Path, capsys: pytest.CaptureF
     code, _, stderr = run(["check", str(store)], capsys)
     assert code == 2
     assert "not a build folder" in stderr
+
+
+def test_a_state_without_checksums_is_named_and_rebuilt(
+    out: Path, config: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A state an older dustdata wrote (the part file's size only) is not trusted: rebuilt, then recorded."""
+    before = tree_bytes(out)
+    path = state_path(out, "os0-32")
+    state = json.loads(path.read_text())
+    old = {key: value for key, value in state.items() if key != "files"} | {
+        "part_bytes": part(out, "os0-32").stat().st_size
+    }
+    path.write_text(json.dumps(old, sort_keys=True) + "\n")
+    code, stdout, _ = run(["check", str(out)], capsys)
+    assert code == 1
+    assert f"{path}: records no checksums (an older dustdata wrote it) (rebuild with dustdata build)" in stdout
+    code, stdout, _ = run(["build", str(config), "--out", str(out), "--jobs", "1"], capsys)
+    assert "1 recordings built, 2 up to date" in stdout
+    assert tree_bytes(out) == before
+
+
+def test_check_refuses_while_a_build_writes(out: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    with (out / ".lock").open("a+") as handle:
+        fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        code, _, stderr = run(["check", str(out)], capsys)
+    assert code == 2
+    assert "a build is writing here" in stderr
+    assert run(["check", str(out)], capsys)[0] == 0
