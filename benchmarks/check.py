@@ -118,16 +118,19 @@ def drop_cache(files: list[Path]) -> None:
 
 
 def no_op_builds(config: Path, out: Path, repeat: int) -> dict[str, float]:
-    medians = {}
-    for variant in ("shipped", "size-only", "full-hash"):
-        walls = []
-        for _ in range(repeat):
+    """Whole-command times, the variants taking turns in rotating order (after a warm-up run), as load varies."""
+    names = list(variants())
+    walls: dict[str, list[float]] = {name: [] for name in names}
+    timed(command("shipped", "build", str(config), "--out", str(out)))
+    for turn in range(repeat):
+        for variant in names[turn % len(names) :] + names[: turn % len(names)]:
             wall, stdout = timed(command(variant, "build", str(config), "--out", str(out)))
             if " 0 recordings built" not in stdout:
                 raise SystemExit(f"not a no-op build ({variant}):\n{stdout}")
-            walls.append(wall)
-        medians[variant] = statistics.median(walls)
-        print(f"no-op dustdata build, {variant:9}: median {medians[variant]:.2f} s, best {min(walls):.2f} s")
+            walls[variant].append(wall)
+    medians = {variant: statistics.median(times) for variant, times in walls.items()}
+    for variant, times in walls.items():
+        print(f"no-op dustdata build, {variant:9}: median {medians[variant]:.2f} s, best {min(times):.2f} s")
     return medians
 
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 import fcntl
 import json
 import time
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -77,15 +77,19 @@ def check_build(out: Path) -> CheckResult:
     if not (out / STATE_DIR).is_dir():
         raise StoreError(f"{out}: not a build folder (no {STATE_DIR}/ of dustdata build)")
     with _shared_lock(out):
-        manifest = _read_manifest(out)
+        store_files, damage = _store_files(out)
+        damage.extend(verify_all(store_files))
+        damaged = {item.path for item in damage}
+        manifest = None if out / MANIFEST_FILE in damaged else _read_manifest(out)
         names = _recording_names(out, manifest)
-        expected, damage = _expected_files(out, names)
-        damage.extend(verify_all(expected))
+        part_files, missing_records = _part_files(out, names)
+        damage.extend([*missing_records, *verify_all(part_files)])
+        expected = [*store_files, *part_files]
         damage.extend(_foreign(out, names, {path for path, _ in expected}))
         damaged = {item.path for item in damage}
         if out / FRAMES_FILE not in damaged:
-            damage.extend(_row_counts(out, names, manifest if out / MANIFEST_FILE not in damaged else None, damaged))
-    size = sum(record.size for _, record in expected)
+            damage.extend(_row_counts(out, names, manifest, damaged))
+    size = sum(record.size for path, record in expected if path not in damaged)
     return CheckResult(out, tuple(damage), len(expected), size, time.monotonic() - started)
 
 
@@ -116,25 +120,26 @@ def _read_manifest(out: Path) -> dict[str, Any] | None:
 
 
 def _recording_names(out: Path, manifest: dict[str, Any] | None) -> list[str]:
-    """The recordings of the build: the manifest's, else (no readable manifest) those with a state."""
+    """The recordings of the build: the (intact) manifest's, else those with a state."""
     if manifest is not None:
-        try:
+        with suppress(KeyError, TypeError):
             return sorted(str(entry["name"]) for entry in manifest["recordings"])
-        except (KeyError, TypeError):
-            pass
     return sorted(path.stem for path in (out / STATE_DIR).glob("*.json") if path.name != STORE_RECORD)
 
 
-def _expected_files(out: Path, names: list[str]) -> tuple[list[tuple[Path, FileRecord]], list[Damage]]:
-    """Every recorded file with its record, and the damage found without reading any (missing records)."""
-    expected: list[tuple[Path, FileRecord]] = []
-    damage: list[Damage] = []
+def _store_files(out: Path) -> tuple[list[tuple[Path, FileRecord]], list[Damage]]:
+    """``frames.parquet`` and ``manifest.json`` with their records, or the damage of a missing record."""
     store = read_store_record(out)
     if store is None:
-        damage.append(Damage(out / STATE_DIR / STORE_RECORD, "missing or unreadable"))
-        damage.extend(Damage(out / name, "missing") for name in STORE_FILES if not (out / name).is_file())
-    else:
-        expected.extend((out / name, record) for name, record in sorted(store.items()))
+        damage = [Damage(out / STATE_DIR / STORE_RECORD, "missing or unreadable")]
+        return [], damage + [Damage(out / name, "missing") for name in STORE_FILES if not (out / name).is_file()]
+    return [(out / name, record) for name, record in sorted(store.items())], []
+
+
+def _part_files(out: Path, names: list[str]) -> tuple[list[tuple[Path, FileRecord]], list[Damage]]:
+    """Every recording's part files with their records, and the damage of missing records."""
+    expected: list[tuple[Path, FileRecord]] = []
+    damage: list[Damage] = []
     for name in names:
         state = read_state(out, name)
         files = None if state is None else recorded_files(state)

@@ -9,8 +9,8 @@ The state also records what was written: the size and SHA-256 of the recording's
 file (``files``). The partition is trusted without reading it when its part file has the
 recorded size and has not changed since the state file was written (its inode change
 time is earlier than the state file's modification time, which :func:`write_state`
-makes sure of); otherwise the worker hashes it and rebuilds the recording when the hash
-differs. ``.state/_store.json`` records ``frames.parquet`` and ``manifest.json`` the same
+makes sure of); otherwise it is hashed (:func:`verify_partition`) and the recording
+rebuilt when the hash differs. ``.state/_store.json`` records ``frames.parquet`` and ``manifest.json`` the same
 way (an underscore name, which no recording can have). Records hold no times or paths
 outside the build, so two builds of the same inputs write the same state bytes.
 """

@@ -13,10 +13,10 @@ checks use it:
   change time moved; it also finds what ``stat`` cannot see (a disk's bit rot, a
   clock set back).
 
-SHA-256 because OpenSSL computes it with the CPU's SHA extensions (about 1.2-1.7 GB/s a
-core here, faster than BLAKE2b's 0.8) and the manifest already names inputs by it; a
-non-cryptographic hash would add a dependency to speed up only the full check, which
-reads from disk at a similar rate (``benchmarks/check.py`` prints both).
+SHA-256 because OpenSSL computes it with the CPU's SHA extensions (about 1.1 GB/s a core
+here, BLAKE2b 0.8) and the manifest already names inputs by it; a faster non-cryptographic
+hash (xxHash) would add a dependency to speed up only the full check, which reads from
+disk at about the same rate (``benchmarks/check.py`` prints both).
 """
 
 from __future__ import annotations
