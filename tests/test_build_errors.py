@@ -85,7 +85,7 @@ def test_ray_fail_fast_publishes_only_what_it_collected(tmp_path: Path, monkeypa
     # the fake ran every task at once: what the build did not collect is not published
     assert not (out / "points").exists() or not any((out / "points").iterdir())
     assert not list(out.rglob("*.tmp-*"))
-    assert not list((out / ".state").glob("*.json"))
+    assert [path.name for path in (out / ".state").glob("*.json")] == ["_store.json"]  # no recording published
 
 
 def test_references_that_select_nothing(tmp_path: Path) -> None:

@@ -16,7 +16,7 @@ marked stale. At the end the main process assembles ``frames.parquet`` and
 Output layout::
 
     frames.parquet, manifest.json, points/recording=<name>/part-00000.parquet,
-    labels/ (manual labels, never touched), .state/<name>.json, .lock
+    labels/ (manual labels, never touched), .state/<name>.json, .state/_store.json, .lock
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ from dustdata.build.executors import default_jobs, run_tasks
 from dustdata.build.progress import progress_sink
 from dustdata.build.publish import keep_last_good, publish
 from dustdata.build.result import BuildResult, RecordingOutcome
-from dustdata.build.state import STATE_DIR, cached_outcome, read_state, unchanged
+from dustdata.build.state import STATE_DIR, STORE_RECORD, cached_outcome, read_state, unchanged, write_store_record
 from dustdata.build.worker import RecordingTask, build_recording, describe_error
 from dustdata.dataset.config import RecordingConfig, load_config
 from dustdata.dataset.manifest import manifest_document, write_manifest
@@ -191,7 +191,7 @@ def _assemble(out: Path, config: DatasetConfig, outcomes: Sequence[RecordingOutc
     state = out / STATE_DIR
     if state.is_dir():
         for path in sorted(state.glob("*.json")):
-            if path.stem not in keep:
+            if path.stem not in keep and path.name != STORE_RECORD:
                 path.unlink()
     rows = [row for outcome in outcomes if outcome.included for row in outcome.rows]
     write_frames(out, rows)
@@ -199,6 +199,7 @@ def _assemble(out: Path, config: DatasetConfig, outcomes: Sequence[RecordingOutc
     failed = [outcome.name for outcome in outcomes if outcome.failed]
     stale = {outcome.name: outcome.error for outcome in outcomes if outcome.stale and outcome.error is not None}
     write_manifest(out, manifest_document(config, summaries, failed, stale))
+    write_store_record(out)
 
 
 def _plan(

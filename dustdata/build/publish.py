@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING
 
 from dustdata import __version__
 from dustdata.build.result import RecordingOutcome
-from dustdata.build.state import part_path, partition_intact, read_state, write_state
+from dustdata.build.state import part_path, read_state, verify_partition, write_state
 from dustdata.dataset.manifest import RecordingSummary
 
 if TYPE_CHECKING:
@@ -57,7 +57,7 @@ def keep_last_good(out: Path, recording: RecordingConfig, outcome: RecordingOutc
     if not outcome.failed or outcome.summary is not None:
         return outcome
     previous = read_state(out, outcome.name)
-    if previous is None or previous.get("tool") != __version__ or not partition_intact(out, outcome.name, previous):
+    if previous is None or previous.get("tool") != __version__ or not verify_partition(out, outcome.name, previous):
         return outcome
     try:
         summary = RecordingSummary.from_json(previous["summary"])

@@ -16,9 +16,10 @@ from dustdata.build.result import RecordingOutcome, Staged
 from dustdata.build.state import (
     cached_outcome,
     hash_inputs,
-    partition_intact,
     read_state,
+    record_partition,
     recording_fingerprint,
+    verify_partition,
     worker_fields,
 )
 from dustdata.dataset.labels import ManualLabels, label_files
@@ -118,7 +119,7 @@ def build_recording(task: RecordingTask) -> RecordingOutcome:
             not task.force
             and previous is not None
             and previous.get("fingerprint") == fingerprint
-            and partition_intact(task.out, recording.name, previous)
+            and verify_partition(task.out, recording.name, previous)
         ):
             # same content (e.g. a file touched): refresh the recorded stats, keep the partition
             refreshed = worker_fields(previous) | {"stats": stats, "effective_sha256": recording.effective_sha256()}
@@ -168,7 +169,7 @@ def _build(
             "tool": __version__,
             "fingerprint": summary.fingerprint,
             "effective_sha256": summary.effective_config_sha256,
-            "part_bytes": part.stat().st_size,
+            "files": record_partition(part, recording.name),
             "stats": stats,
         }
         if task.progress is not None:
