@@ -28,6 +28,7 @@ from typing import TYPE_CHECKING, Any
 from dustdata.build.executors import default_jobs, run_tasks
 from dustdata.build.progress import progress_sink
 from dustdata.dataset.config import RecordingConfig, load_config
+from dustdata.dataset.label_keys import migrate_label_files
 from dustdata.dataset.manifest import manifest_document, write_manifest
 from dustdata.dataset.store import POINTS_DIR, write_frames
 from dustdata.errors import BuildError
@@ -74,6 +75,7 @@ def build_dataset(
     with _locked(out):
         (out / STATE_DIR).mkdir(exist_ok=True)  # marks out as a build directory before any partition
         _remove_temporaries(out)
+        migrate_label_files(out)  # frame-keyed manual labels, mapped with the frames they were made on
         planned = [_plan(recording, out, opener, force=force) for recording in config.recordings]
         tasks = [item for item in planned if isinstance(item, RecordingTask)]
         workers = min(jobs or default_jobs(), max(len(tasks), 1)) if executor == "local" else jobs
