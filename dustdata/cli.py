@@ -117,6 +117,79 @@ def simulate(out: Path, preset: str, seed: int, scale: float) -> None:
     click.echo(run_simulation(out, preset=preset, seed=seed, scale=scale, progress=progress).describe())
 
 
+@cli.group()
+def labelcloud() -> None:
+    """Correct pre-labels point by point in labelCloud: export a project, import it back."""
+
+
+@labelcloud.command("export")
+@click.argument("build", type=click.Path(path_type=Path))
+@click.option("--out", required=True, type=click.Path(path_type=Path), help="project folder (created or replaced)")
+@click.option("--recording", "recordings", multiple=True, help="recording to export (repeatable; default all)")
+@click.option("--frames", help="python slice over each recording's built frames, e.g. 0:20")
+@click.option("--review", type=int, help="only the N frames most likely to need a correction")
+@click.option("--format", "cloud_format", type=click.Choice(["bin", "pcd"]), default="bin", show_default=True)
+def labelcloud_export(
+    build: Path, out: Path, recordings: tuple[str, ...], frames: str | None, review: int | None, cloud_format: str
+) -> None:
+    """Write BUILD's frames as a labelCloud project in OUT (start labelCloud in OUT)."""
+    from dustdata.views.labelcloud.export import ExportRequest, export_project  # noqa: PLC0415
+
+    request = ExportRequest(recordings, frames, review, cloud_format)
+    click.echo(export_project(build, out, request).describe())
+
+
+@labelcloud.command("import")
+@click.argument("build", type=click.Path(path_type=Path))
+@click.argument("project", type=click.Path(path_type=Path))
+@click.option("--dry-run", is_flag=True, help="check and report, write nothing")
+@click.option("--annotator", help="who corrected the labels (default: the login name)")
+def labelcloud_import(build: Path, project: Path, *, dry_run: bool, annotator: str | None) -> None:
+    """Check PROJECT against BUILD and write its labels into BUILD's manual-label layer."""
+    from dustdata.views.labelcloud.imports import import_project  # noqa: PLC0415
+
+    click.echo(import_project(build, project, dry_run=dry_run, annotator=annotator).describe())
+
+
+@labelcloud.command("propagate")
+@click.argument("build", type=click.Path(path_type=Path))
+@click.option("--recording", required=True, help="a recording of a static sensor")
+@click.option("--frames", help="python slice over the built frames to change (default all)")
+@click.option("--tolerance-m", type=float, default=0.05, show_default=True, help="range agreement, metres")
+def labelcloud_propagate(build: Path, recording: str, frames: str | None, tolerance_m: float) -> None:
+    """Apply a static recording's corrections to the same pixels of its other frames."""
+    from dustdata.views.labelcloud.propagate import propagate_labels  # noqa: PLC0415
+
+    click.echo(propagate_labels(build, recording, frames=frames, tolerance_m=tolerance_m).describe())
+
+
+@cli.group()
+def labels() -> None:
+    """The manual-label layer of a build: what was written into it, and taking it back."""
+
+
+@labels.command("log")
+@click.argument("build", type=click.Path(path_type=Path))
+def labels_log(build: Path) -> None:
+    """List the label sets of BUILD (imports, propagations, other files), oldest first."""
+    from dustdata.dataset.label_log import describe_log  # noqa: PLC0415
+
+    click.echo(describe_log(build))
+
+
+@labels.command("revert")
+@click.argument("build", type=click.Path(path_type=Path))
+@click.argument("set_id", metavar="IMPORT_ID")
+def labels_revert(build: Path, set_id: str) -> None:
+    """Take back one label set (its files move to labels/reverted/); rebuild to apply."""
+    from dustdata.dataset.label_log import revert_label_set  # noqa: PLC0415
+
+    entry = revert_label_set(build, set_id)
+    click.echo(
+        f"reverted {entry.kind} {entry.id} ({entry.rows} points, {', '.join(entry.recordings)}); run dustdata build"
+    )
+
+
 def _one_line_warning(
     message: Warning | str,
     category: type[Warning],
