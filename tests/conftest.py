@@ -30,3 +30,19 @@ def ouster_python() -> Path:
             pytest.fail(f"CI must provide ouster-sdk: {candidate} missing (see .ci/run)")
         pytest.skip(f"ouster-sdk interpreter {candidate} not present (set OUSTER_PYTHON)")
     return candidate
+
+
+@pytest.fixture(scope="session")
+def labelcloud_python() -> Path:
+    """The interpreter of the separate labelCloud venv (.ci/labelcloud-venv.sh; never skipped in CI)."""
+    import os
+
+    default = Path(__file__).resolve().parents[1] / ".venv-labelcloud" / "bin" / "python"
+    candidate = Path(os.environ.get("LABELCLOUD_PYTHON", default))
+    if not candidate.exists():
+        if os.environ.get("CI"):
+            pytest.fail(f"CI must provide labelCloud: {candidate} missing (see .ci/labelcloud-venv.sh)")
+        pytest.skip(
+            f"labelCloud interpreter {candidate} not present (run .ci/labelcloud-venv.sh or set LABELCLOUD_PYTHON)"
+        )
+    return candidate
