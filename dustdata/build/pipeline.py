@@ -37,6 +37,7 @@ from dustdata.build.result import BuildResult, RecordingOutcome
 from dustdata.build.state import STATE_DIR, STORE_RECORD, cached_outcome, read_state, unchanged, write_store_record
 from dustdata.build.worker import RecordingTask, build_recording, describe_error
 from dustdata.dataset.config import RecordingConfig, load_config
+from dustdata.dataset.label_keys import migrate_label_files
 from dustdata.dataset.manifest import manifest_document, write_manifest
 from dustdata.dataset.store import POINTS_DIR, write_frames
 from dustdata.errors import BuildError
@@ -79,6 +80,7 @@ def build_dataset(
     with _locked(out):
         (out / STATE_DIR).mkdir(exist_ok=True)  # marks out as a build directory before any partition
         _remove_temporaries(out)
+        migrate_label_files(out)  # frame-keyed manual labels, mapped with the frames they were made on
         planned = [_plan(recording, out, opener, force=force) for recording in config.recordings]
         tasks = [item for item in planned if isinstance(item, RecordingTask)]
         workers = min(jobs or default_jobs(), max(len(tasks), 1)) if executor == "local" else jobs
