@@ -115,7 +115,10 @@ def test_capture_decodes_to_what_was_encoded_for_every_profile(tmp_path: Path, p
             assert np.array_equal(points["reflectivity"][mask], images[f"REFLECTIVITY{suffix}"][ring, column])
             if f"SIGNAL{suffix}" in images:
                 assert np.array_equal(points["intensity"][mask], images[f"SIGNAL{suffix}"][ring, column])
-            assert np.array_equal(points["ambient"][mask], images["NEAR_IR"][ring, column])
+            if "NEAR_IR" in images:
+                assert np.array_equal(points["ambient"][mask], images["NEAR_IR"][ring, column])
+            else:  # profiles without near-infrared: ambient is zero
+                assert not points["ambient"][mask].any()
         sensor = plan.sensor
         ring, column = points["ring"], points["column"]
         xyz = points["range_mm"][:, None] / 1000.0 * sensor.direction[ring, column] + sensor.offset[ring, column]

@@ -1,4 +1,11 @@
-"""Ouster sweeps as Frames: zero ranges dropped, XYZ, destaggered indices."""
+"""Ouster sweeps as Frames: zero ranges dropped, XYZ, destaggered indices.
+
+Every profile's returns fill the same point columns: ``intensity`` is SIGNAL
+where the profile has it, else reflectivity; ``ambient`` is NEAR_IR, zero in
+profiles without it. The window, zone and colour fields some profiles carry
+have no point column and are dropped (they stay readable in a
+:class:`~dustdata.formats.ouster.sweeps.RawSweep`).
+"""
 
 from __future__ import annotations
 
@@ -10,6 +17,7 @@ import numpy as np
 from dustdata.errors import MetadataError
 from dustdata.formats.ouster import kernels
 from dustdata.formats.ouster.points import XYZLut
+from dustdata.formats.ouster.profiles import PixelField
 from dustdata.formats.ouster.sweeps import PacketGrouper, PixelLayout, SweepAssembler, SweepStats
 from dustdata.frame import LABEL_UNLABELED, POINT_COLUMNS, Frame
 
@@ -20,8 +28,12 @@ if TYPE_CHECKING:
 
     from dustdata.formats.ouster.metadata import SensorInfo
     from dustdata.formats.ouster.packets import Packet
-    from dustdata.formats.ouster.profiles import PixelField, Profile
+    from dustdata.formats.ouster.profiles import Profile
     from dustdata.formats.ouster.sweeps import RawSweep
+
+
+#: What a field a profile lacks reads as: no bits, zero.
+_ABSENT = PixelField("ABSENT", 0, 0, np.dtype(np.uint16))
 
 
 @dataclass(frozen=True)
@@ -72,7 +84,7 @@ class FrameBuilder:
         # The LUT is (H, W, 3) staggered: transpose to the (W, H) arrival layout.
         direction = lut.direction.transpose(1, 0, 2).reshape(-1, 3) / 1000.0
         offset = lut.offset.transpose(1, 0, 2).reshape(-1, 3)
-        near_ir = _field(profile, "NEAR_IR")
+        near_ir = profile.field("NEAR_IR") or _ABSENT
         spec = [
             [
                 kernels.field_spec(pixel_field)

@@ -2,7 +2,9 @@
 
 Facts from Ouster's published sensor data format documentation. A pixel field
 is ``(little-endian pixel word >> offset) & mask``, then shifted left by
-``shift``. The tables drive both the decoder (:mod:`dustdata.formats.ouster.packets`,
+``shift``; every field lies inside one 32-bit word. The bit positions are the
+ones ouster-sdk 1.0.1 reads and writes (checked against its packet writer in
+``tests/test_ouster_profiles.py``). The tables drive both the decoder (:mod:`dustdata.formats.ouster.packets`,
 :mod:`dustdata.formats.ouster.sweeps`) and the encoder (:mod:`dustdata.formats.ouster.encode`),
 so the two cannot drift apart.
 """
@@ -81,68 +83,143 @@ def _raw_words(pixel_bytes: int) -> tuple[PixelField, ...]:
     return tuple(PixelField(f"RAW32_WORD{index + 1}", 32 * index, 32, U32) for index in range(pixel_bytes // 4))
 
 
-#: Reflectivity, signal and near-infrared: the second and third words of both 12-byte single-return pixels.
-_RFL8_SIG16_NIR16 = (
-    PixelField("REFLECTIVITY", 32, 8, U8),
-    PixelField("SIGNAL", 48, 16, U16),
-    PixelField("NEAR_IR", 64, 16, U16),
-)
-#: The one word of a low-data-rate pixel, which is also the first return of a FUSA dual-return pixel.
+def _field(name: str, offset: int, width: int, shift: int = 0) -> PixelField:
+    """A pixel field with the decoded dtype the vendor gives it."""
+    return PixelField(name, offset, width, FIELD_DTYPES[name.rstrip("2")], shift)
+
+
+#: Decoded dtype of each field (second returns share their first's), as the vendor's digests hash them.
+FIELD_DTYPES: dict[str, np.dtype[Any]] = {
+    "RANGE": U32,
+    "FLAGS": U8,
+    "REFLECTIVITY": U8,
+    "SIGNAL": U16,
+    "NEAR_IR": U16,
+    "WINDOW": U8,
+    "ZONE_MASK": U16,
+    "R": U16,
+    "G": U16,
+    "B": U16,
+}
+
+#: The first word of the 19-bit-range profiles: range, flags, reflectivity (single-word returns).
+_RNG19_RFL8 = (_field("RANGE", 0, 19), _field("FLAGS", 19, 5), _field("REFLECTIVITY", 24, 8))
+#: The first two words of the 19-bit-range dual-return profiles: both returns' range, flags, reflectivity.
+_RNG19_RFL8_DUAL = (*_RNG19_RFL8, _field("RANGE2", 32, 19), _field("FLAGS2", 51, 5), _field("REFLECTIVITY2", 56, 8))
+#: Both returns' signal, the third word of the dual-return profiles.
+_SIG16_DUAL = (_field("SIGNAL", 64, 16), _field("SIGNAL2", 80, 16))
+#: The one word of a low-data-rate pixel: range in 8 mm steps, near-infrared in 16s.
 _RNG15_RFL8_NIR8 = (
-    PixelField("RANGE", 0, 15, U32, shift=3),
-    PixelField("FLAGS", 15, 1, U8),
-    PixelField("REFLECTIVITY", 16, 8, U8),
-    PixelField("NEAR_IR", 24, 8, U16, shift=4),
+    _field("RANGE", 0, 15, shift=3),
+    _field("FLAGS", 15, 1),
+    _field("REFLECTIVITY", 16, 8),
+    _field("NEAR_IR", 24, 8, shift=4),
+)
+#: The second return of the low-data-rate dual-return profiles, and the window byte after it.
+_RNG15_RFL8_SECOND = (
+    _field("RANGE2", 32, 15, shift=3),
+    _field("FLAGS2", 47, 1),
+    _field("REFLECTIVITY2", 48, 8),
+    _field("WINDOW", 56, 8),
 )
 
+
+def _profile(name: str, pixel_bytes: int, header: HeaderType, *fields: PixelField) -> Profile:
+    """A profile; dual-return when it has a second range; raw 32-bit words appended."""
+    dual = any(pixel_field.name == "RANGE2" for pixel_field in fields)
+    return Profile(name, pixel_bytes, (*fields, *_raw_words(pixel_bytes)), header, dual=dual)
+
+
+#: Every lidar profile ouster-sdk 1.0.1 knows, by the name the metadata gives it.
 PROFILES: dict[str, Profile] = {
     profile.name: profile
     for profile in (
-        Profile(
+        _profile(
             "LEGACY",
             12,
-            (PixelField("RANGE", 0, 20, U32), PixelField("FLAGS", 28, 4, U8), *_RFL8_SIG16_NIR16, *_raw_words(12)),
             "legacy",
-            dual=False,
+            _field("RANGE", 0, 20),
+            _field("FLAGS", 28, 4),
+            _field("REFLECTIVITY", 32, 8),
+            _field("SIGNAL", 48, 16),
+            _field("NEAR_IR", 64, 16),
         ),
-        Profile(
+        _profile(
             "RNG19_RFL8_SIG16_NIR16",
             12,
-            (PixelField("RANGE", 0, 19, U32), PixelField("FLAGS", 19, 5, U8), *_RFL8_SIG16_NIR16, *_raw_words(12)),
             "standard",
-            dual=False,
+            _field("RANGE", 0, 19),
+            _field("FLAGS", 19, 5),
+            _field("REFLECTIVITY", 32, 8),
+            _field("SIGNAL", 48, 16),
+            _field("NEAR_IR", 64, 16),
+            _field("WINDOW", 88, 8),
         ),
-        Profile(
+        _profile(
             "RNG19_RFL8_SIG16_NIR16_DUAL",
             16,
-            (
-                PixelField("RANGE", 0, 19, U32),
-                PixelField("FLAGS", 19, 5, U8),
-                PixelField("REFLECTIVITY", 24, 8, U8),
-                PixelField("RANGE2", 32, 19, U32),
-                PixelField("FLAGS2", 51, 5, U8),
-                PixelField("REFLECTIVITY2", 56, 8, U8),
-                PixelField("SIGNAL", 64, 16, U16),
-                PixelField("SIGNAL2", 80, 16, U16),
-                PixelField("NEAR_IR", 96, 16, U16),
-                *_raw_words(16),
-            ),
             "standard",
-            dual=True,
+            *_RNG19_RFL8_DUAL,
+            *_SIG16_DUAL,
+            _field("NEAR_IR", 96, 16),
+            _field("WINDOW", 120, 8),
         ),
-        Profile("RNG15_RFL8_NIR8", 4, (*_RNG15_RFL8_NIR8, *_raw_words(4)), "standard", dual=False),
-        Profile(
-            "FUSA_RNG15_RFL8_NIR8_DUAL",
+        _profile("RNG15_RFL8_NIR8", 4, "standard", *_RNG15_RFL8_NIR8),
+        _profile("RNG15_RFL8_NIR8_DUAL", 8, "standard", *_RNG15_RFL8_NIR8, *_RNG15_RFL8_SECOND),
+        _profile("FUSA_RNG15_RFL8_NIR8_DUAL", 8, "fusa", *_RNG15_RFL8_NIR8, *_RNG15_RFL8_SECOND),
+        _profile("RNG15_RFL8_WIN8", 4, "standard", *_RNG15_RFL8_NIR8[:3], _field("WINDOW", 24, 8)),
+        # Five words, of which the vendor decodes the dual-return fields of the first four.
+        _profile("FIVE_WORD_PIXEL", 20, "standard", *_RNG19_RFL8_DUAL, *_SIG16_DUAL, _field("NEAR_IR", 96, 16)),
+        _profile(
+            "RNG19_RFL8_SIG16_NIR16_ZONE16",
+            12,
+            "standard",
+            _field("RANGE", 0, 19),
+            _field("FLAGS", 19, 5),
+            _field("REFLECTIVITY", 32, 8),
+            _field("WINDOW", 40, 8),
+            _field("SIGNAL", 48, 16),
+            _field("NEAR_IR", 64, 16),
+            _field("ZONE_MASK", 80, 16),
+        ),
+        _profile(
+            "RNG15_RFL8_NIR8_ZONE16",
             8,
-            (
-                *_RNG15_RFL8_NIR8,
-                PixelField("RANGE2", 32, 15, U32, shift=3),
-                PixelField("FLAGS2", 47, 1, U8),
-                PixelField("REFLECTIVITY2", 48, 8, U8),
-                *_raw_words(8),
-            ),
-            "fusa",
-            dual=True,
+            "standard",
+            *_RNG15_RFL8_NIR8,
+            _field("ZONE_MASK", 32, 16),
+            _field("WINDOW", 48, 8),
+        ),
+        _profile(
+            "RNG19_RFL8_SIG16_ZONE16_DUAL",
+            16,
+            "standard",
+            *_RNG19_RFL8_DUAL,
+            *_SIG16_DUAL,
+            _field("ZONE_MASK", 96, 16),
+            _field("WINDOW", 120, 8),
+        ),
+        _profile(
+            "RNG19_RFL8_SIG16_NIR16_RGB16",
+            16,
+            "standard",
+            *_RNG19_RFL8,
+            _field("SIGNAL", 32, 16),
+            _field("NEAR_IR", 48, 16),
+            _field("R", 64, 16),
+            _field("G", 80, 16),
+            _field("B", 96, 16),
+        ),
+        _profile(
+            "RNG19_RFL8_SIG16_NIR16_RGB16_DUAL",
+            20,
+            "standard",
+            *_RNG19_RFL8_DUAL,
+            *_SIG16_DUAL,
+            _field("NEAR_IR", 96, 16),
+            _field("R", 112, 16),
+            _field("G", 128, 16),
+            _field("B", 144, 16),
         ),
     )
 }
@@ -191,3 +268,24 @@ def header_field(header: bytes | memoryview, offset: int, width: int) -> int:
     last = (offset + width + 7) // 8
     word = int.from_bytes(header[first:last], "little")
     return (word >> (offset % 8)) & ((1 << width) - 1)
+
+
+#: Beams and columns per packet of the sensors Ouster makes, for recognising lidar packets without metadata.
+SENSOR_BEAMS = (8, 16, 32, 64, 128)
+SENSOR_COLUMNS_PER_PACKET = (8, 16, 32)
+
+
+def lidar_packet_sizes() -> frozenset[int]:
+    """Every size a lidar packet of any profile, beam count and columns per packet has."""
+    return frozenset(
+        packet_size(profile, beams, per_packet)
+        for profile in PROFILES.values()
+        for beams in SENSOR_BEAMS
+        for per_packet in SENSOR_COLUMNS_PER_PACKET
+    )
+
+
+def header_bytes(header: HeaderType, name: str) -> slice:
+    """Where a (byte-aligned) packet header field is: every field of both non-legacy headers is."""
+    offset, width = PACKET_HEADER_FIELDS[header][name]
+    return slice(offset // 8, (offset + width) // 8)
