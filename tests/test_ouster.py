@@ -195,7 +195,8 @@ def test_column_window_wraps() -> None:
         (lambda d: d.update(lidar_mode="999x7"), "unknown lidar_mode"),
         (lambda d: d["data_format"].update(udp_profile_lidar="NOPE"), "unsupported udp_profile_lidar"),
         (lambda d: d["data_format"].update(columns_per_frame=512), "disagrees with lidar_mode"),
-        (lambda d: d["data_format"].pop("pixels_per_column"), "missing key data_format.pixels_per_column"),
+        # a missing pixels_per_column is the beam tables' length (tests/test_ouster_profiles.py); a bad one is named
+        (lambda d: d["data_format"].update(pixels_per_column=0), "data_format.pixels_per_column must be a positive"),
         (lambda d: d.update(beam_azimuth_angles=[0.0]), "beam angle tables"),
     ],
 )

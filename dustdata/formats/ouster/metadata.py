@@ -1,4 +1,9 @@
-"""Ouster sensor metadata JSON (nested and legacy layouts) as a typed SensorInfo."""
+"""Ouster sensor metadata JSON (nested and legacy layouts) as a typed SensorInfo.
+
+Keys that old (FW 1.x) and reduced metadata leave out take the values
+ouster-sdk assumes (:mod:`dustdata.formats.ouster.defaults`); the SensorInfo
+names each one in :attr:`SensorInfo.assumed`.
+"""
 
 from __future__ import annotations
 
@@ -11,6 +16,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from dustdata.errors import MetadataError
+from dustdata.formats.ouster import defaults
 from dustdata.formats.ouster.profiles import LIDAR_MODES, PROFILES, Profile, packet_size
 
 if TYPE_CHECKING:
@@ -44,6 +50,8 @@ class SensorInfo:
     udp_port_imu: int | None
     header_type: str
     raw: Mapping[str, Any] = field(repr=False, default_factory=dict)
+    #: The keys the metadata leaves out, each with the value assumed for it (``"udp_profile_lidar = LEGACY"``).
+    assumed: tuple[str, ...] = ()
 
     @property
     def packet_size(self) -> int:
@@ -154,19 +162,19 @@ def _parse_nested(document: dict[str, Any], origin: str) -> SensorInfo:
     beams = _require(document, "beam_intrinsics", origin)
     config = document.get("config_params", {})
     intrinsics = document.get("lidar_intrinsics", {})
-    mode = config.get("lidar_mode") or _mode_from_format(data_format, origin)
+    mode = config.get("lidar_mode")
     return _build(
         _Document(
             origin=origin,
             raw=document,
-            prod_line=str(sensor.get("prod_line", "unknown")),
-            prod_sn=str(sensor.get("prod_sn", "")),
-            firmware=str(sensor.get("image_rev") or sensor.get("build_rev", "unknown")),
+            prod_line=str(sensor.get("prod_line") or "unknown"),
+            prod_sn=str(sensor.get("prod_sn") or ""),
+            firmware=str(sensor.get("image_rev") or sensor.get("build_rev") or "unknown"),
             initialization_id=sensor.get("initialization_id"),
             udp_port_lidar=config.get("udp_port_lidar"),
             udp_port_imu=config.get("udp_port_imu"),
             lidar_mode=mode,
-            profile_name=data_format.get("udp_profile_lidar") or config.get("udp_profile_lidar") or "LEGACY",
+            profile_name=data_format.get("udp_profile_lidar") or config.get("udp_profile_lidar"),
             header_type=data_format.get("header_type"),
             data_format=data_format,
             format_where="lidar_data_format.",
@@ -180,34 +188,24 @@ def _parse_nested(document: dict[str, Any], origin: str) -> SensorInfo:
 
 
 def _parse_legacy(document: dict[str, Any], origin: str) -> SensorInfo:
-    mode = _require(document, "lidar_mode", origin)
-    altitude = _require(document, "beam_altitude_angles", origin)
     data_format = document.get("data_format")
-    if data_format is None:
-        # FW 1.x: no data_format; geometry follows from the mode and the beam table.
-        columns = LIDAR_MODES.get(str(mode), (0, 0))[0]
-        data_format = {
-            "pixels_per_column": len(altitude),
-            "columns_per_frame": columns,
-            "columns_per_packet": 16,
-            "column_window": [0, max(columns - 1, 0)],
-        }
+    found = data_format if isinstance(data_format, dict) else {}
     return _build(
         _Document(
             origin=origin,
             raw=document,
-            prod_line=str(document.get("prod_line", "unknown")),
-            prod_sn=str(document.get("prod_sn", "")),
-            firmware=str(document.get("build_rev") or document.get("image_rev", "unknown")),
+            prod_line=str(document.get("prod_line") or "unknown"),
+            prod_sn=str(document.get("prod_sn") or ""),
+            firmware=str(document.get("build_rev") or document.get("image_rev") or "unknown"),
             initialization_id=document.get("initialization_id"),
             udp_port_lidar=document.get("udp_port_lidar"),
             udp_port_imu=document.get("udp_port_imu"),
-            lidar_mode=mode,
-            profile_name=data_format.get("udp_profile_lidar", "LEGACY"),
-            header_type=data_format.get("header_type"),
-            data_format=data_format,
+            lidar_mode=_require(document, "lidar_mode", origin),
+            profile_name=found.get("udp_profile_lidar"),
+            header_type=found.get("header_type"),
+            data_format={} if data_format is None else data_format,  # FW 1.x wrote none: all of it is assumed
             format_where="data_format.",
-            altitude=altitude,
+            altitude=_require(document, "beam_altitude_angles", origin),
             azimuth=_require(document, "beam_azimuth_angles", origin),
             beam_to_lidar=document.get("beam_to_lidar_transform"),
             beam_origin_mm=document.get("lidar_origin_to_beam_origin_mm"),
@@ -216,20 +214,33 @@ def _parse_legacy(document: dict[str, Any], origin: str) -> SensorInfo:
     )
 
 
-def _mode_from_format(data_format: Mapping[str, Any], origin: str) -> str:
-    columns = _require(data_format, "columns_per_frame", origin, "lidar_data_format.")
-    return f"{columns}x10"
+class _Assumed(list[str]):
+    """The defaults a document needed, in the order they were taken."""
+
+    def take(self, key: str, value: Any, why: str = "") -> Any:
+        """Note that ``key`` was assumed to be ``value``, and return it."""
+        self.append(f"{key} = {value}{f' ({why})' if why else ''}")
+        return value
 
 
 def _build(document: _Document) -> SensorInfo:
     """Check what a document says, in a fixed order (the first problem found is the one reported)."""
     origin = document.origin
-    frequency, profile = _mode_and_profile(document)
-    pixels, columns, per_packet = _sizes(document)
-    altitude_deg, azimuth_deg, shift_by_row = _beam_tables(document, pixels, columns)
-    beam_to_lidar, lidar_to_sensor = _transforms(document)
+    assumed = _Assumed()
+    if not isinstance(document.data_format, dict):
+        raise MetadataError(f"{origin}: malformed metadata: {document.format_where.rstrip('.')} is not an object")
+    lidar_mode = document.lidar_mode
+    if lidar_mode is None:  # nested metadata may leave the mode out; the frame width is then given
+        columns = _positive_int(document.data_format, "columns_per_frame", origin, document.format_where)
+        lidar_mode = assumed.take("lidar_mode", f"{columns}x10", "from columns_per_frame")
+    frequency, profile = _mode_and_profile(document, str(lidar_mode), assumed)
+    pixels, columns, per_packet = _sizes(document, str(lidar_mode), assumed)
+    altitude_deg, azimuth_deg, shift_by_row = _beam_tables(document, pixels, columns, assumed)
+    beam_to_lidar, lidar_to_sensor = _transforms(document, assumed)
     profile = _with_header_type(profile, document.header_type)
     window = _column_window(document, columns)
+    if document.data_format.get("column_window") is None:
+        assumed.take(f"{document.format_where}column_window", list(window), "the whole sweep")
     if not np.all(np.isfinite(altitude_deg)) or not np.all(np.isfinite(azimuth_deg)):
         raise MetadataError(f"{origin}: beam angle tables hold non-finite values")
     return SensorInfo(
@@ -238,7 +249,7 @@ def _build(document: _Document) -> SensorInfo:
         prod_sn=document.prod_sn,
         firmware=document.firmware,
         initialization_id=None if document.initialization_id is None else int(document.initialization_id),
-        lidar_mode=str(document.lidar_mode),
+        lidar_mode=str(lidar_mode),
         columns_per_frame=columns,
         frequency_hz=frequency,
         columns_per_packet=per_packet,
@@ -254,35 +265,47 @@ def _build(document: _Document) -> SensorInfo:
         udp_port_imu=_port(document.udp_port_imu),
         header_type=profile.header,
         raw=document.raw,
+        assumed=tuple(assumed),
     )
 
 
-def _mode_and_profile(document: _Document) -> tuple[int, Profile]:
-    """The rotation rate of the lidar mode, and the UDP profile; both must be known."""
-    origin, lidar_mode, profile_name = document.origin, document.lidar_mode, document.profile_name
-    if str(lidar_mode) not in LIDAR_MODES:
+def _mode_and_profile(document: _Document, lidar_mode: str, assumed: _Assumed) -> tuple[int, Profile]:
+    """The rotation rate of the lidar mode, and the UDP profile (LEGACY when none is named)."""
+    origin = document.origin
+    if lidar_mode not in LIDAR_MODES:
         raise MetadataError(f"{origin}: unknown lidar_mode {lidar_mode!r} (known: {', '.join(LIDAR_MODES)})")
+    profile_name = document.profile_name
+    if profile_name is None:
+        profile_name = assumed.take("udp_profile_lidar", defaults.PROFILE)
     profile = PROFILES.get(str(profile_name))
     if profile is None:
         raise MetadataError(f"{origin}: unsupported udp_profile_lidar {profile_name!r} (known: {', '.join(PROFILES)})")
-    return LIDAR_MODES[str(lidar_mode)][1], profile
+    return LIDAR_MODES[lidar_mode][1], profile
 
 
-def _sizes(document: _Document) -> tuple[int, int, int]:
-    """Pixels per column, columns per frame (as the mode says) and columns per packet."""
+def _sizes(document: _Document, lidar_mode: str, assumed: _Assumed) -> tuple[int, int, int]:
+    """Pixels per column (the beam tables' length by default), columns per frame (as the mode says), per packet."""
     origin, data_format, where = document.origin, document.data_format, document.format_where
-    if not isinstance(data_format, dict):
-        raise MetadataError(f"{origin}: malformed metadata: {where.rstrip('.')} is not an object")
-    pixels = _positive_int(data_format, "pixels_per_column", origin, where)
-    columns = _positive_int(data_format, "columns_per_frame", origin, where)
-    per_packet = _positive_int(data_format, "columns_per_packet", origin, where)
-    if columns != LIDAR_MODES[str(document.lidar_mode)][0]:
-        raise MetadataError(f"{origin}: columns_per_frame {columns} disagrees with lidar_mode {document.lidar_mode}")
+    mode_columns = LIDAR_MODES[lidar_mode][0]
+    if data_format.get("pixels_per_column") is None and isinstance(document.altitude, list):
+        pixels = assumed.take(f"{where}pixels_per_column", len(document.altitude), "the beam angle tables")
+    else:
+        pixels = _positive_int(data_format, "pixels_per_column", origin, where)
+    if data_format.get("columns_per_frame") is None:
+        columns = assumed.take(f"{where}columns_per_frame", mode_columns, f"lidar_mode {lidar_mode}")
+    else:
+        columns = _positive_int(data_format, "columns_per_frame", origin, where)
+    if data_format.get("columns_per_packet") is None:
+        per_packet = assumed.take(f"{where}columns_per_packet", defaults.COLUMNS_PER_PACKET)
+    else:
+        per_packet = _positive_int(data_format, "columns_per_packet", origin, where)
+    if columns != mode_columns:
+        raise MetadataError(f"{origin}: columns_per_frame {columns} disagrees with lidar_mode {lidar_mode}")
     return pixels, columns, per_packet
 
 
 def _beam_tables(
-    document: _Document, pixels: int, columns: int
+    document: _Document, pixels: int, columns: int, assumed: _Assumed
 ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.int64]]:
     """Beam altitude and azimuth angles (degrees) and each row's pixel shift, one entry per beam."""
     origin = document.origin
@@ -292,8 +315,8 @@ def _beam_tables(
         raise MetadataError(f"{origin}: beam angle tables must have pixels_per_column = {pixels} entries")
     shift = document.data_format.get("pixel_shift_by_row")
     if shift is None:
-        # FW 1.x leaves the stagger implicit in the azimuth offsets.
-        shift_by_row = np.rint(-azimuth_deg / 360.0 * columns).astype(np.int64)
+        shift_by_row = defaults.pixel_shift_by_row(pixels, columns)
+        assumed.take(f"{document.format_where}pixel_shift_by_row", "the FW 1.x stagger")
     else:
         shift_by_row = np.asarray(shift, dtype=np.int64)
     if shift_by_row.shape != (pixels,):
@@ -301,18 +324,20 @@ def _beam_tables(
     return altitude_deg, azimuth_deg, shift_by_row
 
 
-def _transforms(document: _Document) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
-    """The beam-to-lidar and lidar-to-sensor transforms (4x4, millimetres)."""
+def _transforms(document: _Document, assumed: _Assumed) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """The beam-to-lidar and lidar-to-sensor transforms (4x4, millimetres), the product line's when not given."""
     origin = document.origin
-    if document.beam_to_lidar is None:
-        if document.beam_origin_mm is None:
-            raise MetadataError(f"{origin}: malformed metadata: missing key lidar_origin_to_beam_origin_mm")
-        beam_to_lidar = np.eye(4)
-        beam_to_lidar[0, 3] = float(document.beam_origin_mm)
-    else:
+    if document.beam_to_lidar is not None:
         beam_to_lidar = _matrix(document.beam_to_lidar, origin, "beam_to_lidar_transform")
+    elif document.beam_origin_mm is not None:
+        beam_to_lidar = defaults.beam_to_lidar(float(document.beam_origin_mm))
+    else:
+        offset_mm = defaults.beam_origin_mm(document.prod_line)
+        assumed.take("lidar_origin_to_beam_origin_mm", offset_mm, f"product line {document.prod_line}")
+        beam_to_lidar = defaults.beam_to_lidar(offset_mm)
     if document.lidar_to_sensor is None:
-        return beam_to_lidar, np.eye(4)
+        assumed.take("lidar_to_sensor_transform", "z + 36.18 mm, turned 180 degrees")
+        return beam_to_lidar, np.array(defaults.LIDAR_TO_SENSOR, dtype=np.float64)
     return beam_to_lidar, _matrix(document.lidar_to_sensor, origin, "lidar_to_sensor_transform")
 
 
@@ -327,7 +352,9 @@ def _with_header_type(profile: Profile, header_type: Any) -> Profile:
 def _column_window(document: _Document, columns: int) -> tuple[int, int]:
     """The first and last measurement id a sweep holds (the window may wrap); the whole sweep by default."""
     origin, where = document.origin, document.format_where
-    window = document.data_format.get("column_window", [0, columns - 1])
+    window = document.data_format.get("column_window")
+    if window is None:
+        window = [0, columns - 1]
     try:
         first, last = int(window[0]), int(window[1])
     except (TypeError, ValueError, IndexError, KeyError):
