@@ -14,6 +14,7 @@ LINKTYPE_RAW = 101  # raw IP, version in the first nibble
 LINKTYPE_LOOP = 108  # OpenBSD loopback, address family in network byte order
 LINKTYPE_LINUX_SLL = 113
 LINKTYPE_IPV4 = 228
+LINKTYPE_IPV6 = 229
 LINKTYPE_LINUX_SLL2 = 276
 SUPPORTED_LINKTYPES = frozenset(
     {
@@ -23,6 +24,7 @@ SUPPORTED_LINKTYPES = frozenset(
         LINKTYPE_LOOP,
         LINKTYPE_LINUX_SLL,
         LINKTYPE_IPV4,
+        LINKTYPE_IPV6,
         LINKTYPE_LINUX_SLL2,
     }
 )
@@ -48,6 +50,7 @@ OPT_IF_TSRESOL = 9
 OPT_IF_TSOFFSET = 14
 
 ETHERTYPE_IPV4 = 0x0800
+ETHERTYPE_IPV6 = 0x86DD
 ETHERTYPE_VLANS = (0x8100, 0x88A8, 0x9100)
 IP_PROTO_UDP = 17
 IP_MAX_BYTES = 65535
@@ -55,9 +58,22 @@ IP_FLAG_MF = 0x2000
 IP_FRAGMENT_BITS = 0x3FFF  # MF flag and fragment offset: zero means not a fragment
 ETHERNET_MIN_FRAME = 60  # without FCS; shorter frames are padded on the wire
 
+IPV6_HEADER_BYTES = 40
+#: IPv6 extension headers a UDP datagram may sit behind: hop-by-hop, routing, destination options.
+IPV6_OPTION_HEADERS = frozenset({0, 43, 60})
+IPV6_FRAGMENT_HEADER = 44
+IPV6_AUTH_HEADER = 51  # its length counts 4-byte units, less 2
+IPV6_FRAGMENT_MORE = 0x0001
+#: The address family of IPv6 in BSD loopback headers: OpenBSD and NetBSD, FreeBSD, macOS.
+AF_INET6_VALUES = frozenset({24, 28, 30})
+
 U16 = struct.Struct(">H")
 #: version/IHL, total length, id, flags/fragment offset, protocol, source and destination address
 IPV4 = struct.Struct(">BxHHHxBxx8s")
+#: payload length, next header, source and destination address
+IPV6 = struct.Struct(">4xHBx32s")
+#: next header, fragment offset and flags, identification
+IPV6_FRAGMENT = struct.Struct(">BxHI")
 UDP = struct.Struct(">HHH")
 #: Ethernet's ethertype followed by the IPv4 fields above, and then by the UDP ones
 ETHER_IPV4 = struct.Struct(">HBxHHHxBxx8s")

@@ -1,7 +1,8 @@
-"""The general record-by-record path: link, IPv4 and UDP headers, and IPv4 fragment reassembly.
+"""The general record-by-record path: link, IPv4/IPv6 and UDP headers, and fragment reassembly.
 
-Captures made without jumbo frames split every lidar packet into IPv4
-fragments. :class:`Reassembler` parses any record the fast paths of
+Captures made without jumbo frames split every lidar packet into IP
+fragments. IPv6 datagrams (behind any option headers, fragmented or not)
+are only read here: the fast paths take IPv4. :class:`Reassembler` parses any record the fast paths of
 :mod:`dustdata.formats.pcap.read` and :mod:`dustdata.formats.pcap.windows` do
 not take, and keeps the fragment sets being reassembled, bounded in number
 and age as a host's network stack bounds them. :class:`FragmentRun` is the
@@ -12,18 +13,28 @@ hands an interrupted run over to the reassembler.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Literal
 
 from dustdata.formats.pcap.constants import (
+    AF_INET6_VALUES,
     ETHERTYPE_IPV4,
+    ETHERTYPE_IPV6,
     ETHERTYPE_VLANS,
     IP_FLAG_MF,
     IP_FRAGMENT_BITS,
     IP_MAX_BYTES,
     IP_PROTO_UDP,
     IPV4,
+    IPV6,
+    IPV6_AUTH_HEADER,
+    IPV6_FRAGMENT,
+    IPV6_FRAGMENT_HEADER,
+    IPV6_FRAGMENT_MORE,
+    IPV6_HEADER_BYTES,
+    IPV6_OPTION_HEADERS,
     LINKTYPE_ETHERNET,
     LINKTYPE_IPV4,
+    LINKTYPE_IPV6,
     LINKTYPE_LINUX_SLL,
     LINKTYPE_LINUX_SLL2,
     LINKTYPE_LOOP,
@@ -43,7 +54,8 @@ MAX_PENDING_REASSEMBLIES = 64
 #: A fragment set older than this (capture time) is dropped, as a host's stack would.
 REASSEMBLY_TIMEOUT_NS = 30_000_000_000
 
-#: Fragment sets being reassembled, by source and destination address and IP id, oldest first.
+#: Fragment sets being reassembled, by source and destination address (8 bytes for IPv4, 32 for IPv6)
+#: and IP id, oldest first.
 Pending = dict[tuple[bytes, int], "_FragmentSet"]
 
 
@@ -67,7 +79,9 @@ class Reassembler:
         if linktype == LINKTYPE_ETHERNET and buf[start + 12 : start + 14] == b"\x08\x00":
             ip = start + 14  # the common case, inlined: untagged Ethernet
         else:
-            ip = _ipv4_start(linktype, buf, start, end)
+            ip, version = _ip_start(linktype, buf, start, end)
+            if version == 6:
+                return self._ipv6(ts, buf, ip, end)
         header = IPV4.unpack_from(buf, ip) if 0 <= ip <= end - 20 else None
         if header is None or header[0] >> 4 != 4 or header[4] != IP_PROTO_UDP:
             stats.non_udp += 1
@@ -81,6 +95,28 @@ class Reassembler:
         if flags_offset & IP_FRAGMENT_BITS:
             return self._fragment(ts, (addresses, ident), flags_offset, buf[data:ip_end])
         return self._udp(ts, buf, data, ip_end)
+
+    def _ipv6(self, ts: int, buf: ReadableBuffer, ip: int, end: int) -> Datagram | None:
+        """The datagram an IPv6 packet at ``ip`` carries or completes, behind any option headers."""
+        stats = self.stats
+        found = _ipv6_udp(buf, ip, end)
+        if found == "malformed":
+            stats.malformed += 1
+            return None
+        if found == "non_udp":
+            stats.non_udp += 1
+            return None
+        data, ip_end, addresses, fragment = found
+        if fragment is None:
+            datagram = self._udp(ts, buf, data, ip_end)
+        else:
+            offset_flags, ident = fragment
+            # In IPv4's terms: more-fragments flag and offset in 8-byte units.
+            flags_offset = (IP_FLAG_MF if offset_flags & IPV6_FRAGMENT_MORE else 0) | offset_flags >> 3
+            datagram = self._fragment(ts, (addresses, ident), flags_offset, bytes(buf[data:ip_end]))
+        if datagram is not None:
+            stats.ipv6_datagrams += 1
+        return datagram
 
     def _udp(self, ts: int, buf: ReadableBuffer, start: int, end: int) -> Datagram | None:
         """The datagram of a UDP header and payload in ``buf[start:end]``, honouring the UDP length."""
@@ -157,30 +193,87 @@ class FragmentRun:
         pending[self.addresses, self.ident] = _FragmentSet(self.first_ts, self.parts, next_offset=self.received)
 
 
-def _ipv4_start(linktype: int, buf: ReadableBuffer, start: int, end: int) -> int:
-    """Return where the IPv4 header of a frame starts, or -1 when it carries no IPv4."""
-    if linktype == LINKTYPE_ETHERNET:
-        type_at, header_end = start + 12, start + 14
-    elif linktype == LINKTYPE_LINUX_SLL:
-        type_at, header_end = start + 14, start + 16
-    elif linktype == LINKTYPE_LINUX_SLL2:
-        type_at, header_end = start, start + 20
-    elif linktype == LINKTYPE_RAW:
-        return start if end > start and buf[start] >> 4 == 4 else -1
-    elif linktype == LINKTYPE_IPV4:
-        return start
-    elif linktype in (LINKTYPE_NULL, LINKTYPE_LOOP):
-        family = buf[start : start + 4] if start + 4 <= end else b""
-        return start + 4 if family in (b"\x02\x00\x00\x00", b"\x00\x00\x00\x02") else -1
-    else:
-        return -1
+#: Link types that name their network protocol: (where the ethertype is, where the link header ends).
+_ETHERTYPE_LINKS = {LINKTYPE_ETHERNET: (12, 14), LINKTYPE_LINUX_SLL: (14, 16), LINKTYPE_LINUX_SLL2: (0, 20)}
+_IP_VERSIONS = {ETHERTYPE_IPV4: 4, ETHERTYPE_IPV6: 6}
+#: Extension headers walked to find UDP, the fragment header among them.
+_IPV6_HEADERS = IPV6_OPTION_HEADERS | {IPV6_AUTH_HEADER, IPV6_FRAGMENT_HEADER}
+
+
+def _ip_start(linktype: int, buf: ReadableBuffer, start: int, end: int) -> tuple[int, int]:
+    """Where the IP header of a frame starts and its version (4 or 6); (-1, 0) when it carries no IP."""
+    layout = _ETHERTYPE_LINKS.get(linktype)
+    if layout is None:
+        return _untyped_ip_start(linktype, buf, start, end)
+    type_at, header_end = start + layout[0], start + layout[1]
     if header_end > end:
-        return -1
+        return -1, 0
     ethertype = U16.unpack_from(buf, type_at)[0]
     while ethertype in ETHERTYPE_VLANS and header_end + 4 <= end:
         ethertype = U16.unpack_from(buf, header_end + 2)[0]
         header_end += 4
-    return header_end if ethertype == ETHERTYPE_IPV4 else -1
+    version = _IP_VERSIONS.get(ethertype, 0)
+    return (header_end, version) if version else (-1, 0)
+
+
+def _untyped_ip_start(linktype: int, buf: ReadableBuffer, start: int, end: int) -> tuple[int, int]:
+    """:func:`_ip_start` for link types without an ethertype: raw IP, IPv4 or IPv6 only, BSD loopback."""
+    if linktype == LINKTYPE_RAW:
+        version = buf[start] >> 4 if end > start else 0
+        return (start, version) if version in (4, 6) else (-1, 0)
+    if linktype in (LINKTYPE_IPV4, LINKTYPE_IPV6):
+        return start, 4 if linktype == LINKTYPE_IPV4 else 6
+    if linktype in (LINKTYPE_NULL, LINKTYPE_LOOP):
+        return _loopback_start(buf, start, end)
+    return -1, 0
+
+
+def _ipv6_udp(
+    buf: ReadableBuffer, ip: int, end: int
+) -> tuple[int, int, bytes, tuple[int, int] | None] | Literal["malformed", "non_udp"]:
+    """Where the UDP header (or fragment data) of an IPv6 packet starts and ends, its addresses and fragment header.
+
+    The fragment header is (offset and flags, identification); after it
+    comes data, which names UDP as what the first fragment begins with.
+    """
+    if ip > end - IPV6_HEADER_BYTES or buf[ip] >> 4 != 6:
+        return "non_udp"
+    payload_len, next_header, addresses = IPV6.unpack_from(buf, ip)
+    data = ip + IPV6_HEADER_BYTES
+    ip_end = data + payload_len  # drops Ethernet padding and FCS
+    if not payload_len:  # nothing, or a jumbogram (not read)
+        return "non_udp"
+    if ip_end > end:
+        return "malformed"
+    fragment: tuple[int, int] | None = None
+    while fragment is None and next_header in _IPV6_HEADERS and data + 8 <= ip_end:
+        if next_header == IPV6_FRAGMENT_HEADER:
+            next_header, offset_flags, ident = IPV6_FRAGMENT.unpack_from(buf, data)
+            fragment = (offset_flags, ident)
+            data += 8
+        else:
+            units = buf[data + 1]
+            length = (units + 2) * 4 if next_header == IPV6_AUTH_HEADER else (units + 1) * 8
+            next_header = buf[data]
+            data += length
+    if data > ip_end or (fragment is None and next_header in _IPV6_HEADERS):
+        return "malformed"
+    if next_header != IP_PROTO_UDP:
+        return "non_udp"
+    return data, ip_end, addresses, fragment
+
+
+def _loopback_start(buf: ReadableBuffer, start: int, end: int) -> tuple[int, int]:
+    """A BSD loopback frame: a 4-byte address family (in either byte order), then IPv4 or IPv6."""
+    if start + 4 > end:
+        return -1, 0
+    family = bytes(buf[start : start + 4])
+    value = int.from_bytes(family, "little")
+    if value > 0xFFFF:  # written in the other byte order
+        value = int.from_bytes(family, "big")
+    if value == 2:  # AF_INET everywhere
+        return start + 4, 4
+    return (start + 4, 6) if value in AF_INET6_VALUES else (-1, 0)
 
 
 @dataclass(slots=True)

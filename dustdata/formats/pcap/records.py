@@ -35,3 +35,5 @@ class CaptureStats:
     bytes_read: int = 0
     #: IPv4/UDP records whose headers contradict their length (cut by snaplen, corrupt) - dropped
     malformed: int = 0
+    #: datagrams that came over IPv6 (read by the general, record-by-record path)
+    ipv6_datagrams: int = 0

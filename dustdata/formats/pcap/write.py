@@ -1,8 +1,9 @@
 """Write captures of UDP datagrams as a sensor host's network stack would.
 
 IPv4 fragments at an MTU (8-byte multiples, valid header checksums, one IP id
-per datagram) under Ethernet, VLAN, Linux cooked or raw IP framing, in
-classic pcap (micro- or nanosecond) or pcapng. For the simulator and tests.
+per datagram), or IPv6 ones (fragment headers, UDP checksums), under
+Ethernet, VLAN, Linux cooked or raw IP framing, in classic pcap (micro- or
+nanosecond) or pcapng. For the simulator and tests.
 """
 
 from __future__ import annotations
@@ -19,9 +20,12 @@ from dustdata.formats.pcap.constants import (
     BLOCK_SHB,
     ETHERNET_MIN_FRAME,
     ETHERTYPE_IPV4,
+    ETHERTYPE_IPV6,
     IP_FLAG_MF,
     IP_MAX_BYTES,
     IP_PROTO_UDP,
+    IPV6_FRAGMENT_HEADER,
+    IPV6_HEADER_BYTES,
     LINKTYPE_ETHERNET,
     LINKTYPE_LINUX_SLL,
     LINKTYPE_RAW,
@@ -38,6 +42,8 @@ if TYPE_CHECKING:
     from dustdata.formats.pcap.records import Datagram
 
 _FIRST_SEC_OUT_OF_RANGE = 1 << 32
+#: Default source and destination address of each IP version: the sensor's and the host's link-local ones.
+_ADDRESSES = {4: ("169.254.0.2", "169.254.0.1"), 6: ("fe80::2", "fe80::1")}
 
 
 def write_capture(
@@ -48,23 +54,30 @@ def write_capture(
     byte_order: Literal["<", ">"] = "<",
     link: Literal["ethernet", "vlan", "sll", "raw"] = "ethernet",
     mtu: int | None = 1500,
-    src_ip: str = "169.254.0.2",
-    dst_ip: str = "169.254.0.1",
+    src_ip: str | None = None,
+    dst_ip: str | None = None,
     snaplen: int = 65535,
+    ip_version: Literal[4, 6] = 4,
 ) -> None:
-    """Write ``datagrams`` as a capture of IPv4/UDP packets, atomically and deterministically.
+    """Write ``datagrams`` as a capture of IPv4 (or IPv6) UDP packets, atomically and deterministically.
 
     ``mtu=None`` writes each datagram as one (jumbo) packet; otherwise larger
-    datagrams become IPv4 fragments carrying multiples of 8 payload bytes.
-    IP ids count up from 0 per datagram. Classic ``pcap`` keeps microseconds
-    (timestamps are floored); ``pcap-ns`` and ``pcapng`` keep nanoseconds.
+    datagrams become IP fragments carrying multiples of 8 payload bytes.
+    IP ids count up from 0 per datagram. Addresses default to link-local
+    ones of the version. Classic ``pcap`` keeps microseconds (timestamps are
+    floored); ``pcap-ns`` and ``pcapng`` keep nanoseconds.
     """
-    if mtu is not None and mtu < 28:
-        raise ValueError(f"mtu {mtu} cannot carry an IPv4 fragment")
+    if ip_version not in (4, 6):
+        raise ValueError(f"unknown IP version {ip_version!r}")
+    header = 20 if ip_version == 4 else IPV6_HEADER_BYTES + 8
+    if mtu is not None and mtu < header + 8:
+        raise ValueError(f"mtu {mtu} cannot carry an IPv{ip_version} fragment")
+    source, destination = _ADDRESSES[ip_version]
+    address = ipaddress.IPv4Address if ip_version == 4 else ipaddress.IPv6Address
     framing = _Framing(
         link=link,
         mtu=mtu,
-        addresses=ipaddress.IPv4Address(src_ip).packed + ipaddress.IPv4Address(dst_ip).packed,
+        addresses=address(src_ip or source).packed + address(dst_ip or destination).packed,
     )
     linktype = LINKTYPE_LINUX_SLL if link == "sll" else LINKTYPE_RAW if link == "raw" else LINKTYPE_ETHERNET
     write_records(
@@ -171,14 +184,26 @@ def ipv4_checksum(header: bytes) -> int:
     return ~total & 0xFFFF
 
 
+def udp6_checksum(addresses: bytes, segment: bytes) -> int:
+    """The UDP checksum over IPv6 (RFC 8200 pseudo-header), which IPv6 makes mandatory; never 0."""
+    data = addresses + struct.pack(">IxxxB", len(segment), IP_PROTO_UDP) + segment
+    checksum = ipv4_checksum(data + b"\x00" * (len(data) % 2))
+    return checksum or 0xFFFF
+
+
 @dataclass
 class _Framing:
     """Wraps datagrams in IPv4 (fragmenting at the MTU) and a link-layer header."""
 
     link: Literal["ethernet", "vlan", "sll", "raw"]
     mtu: int | None
-    addresses: bytes  # source then destination IPv4 address, 8 bytes
+    addresses: bytes  # source then destination address: 8 bytes (IPv4) or 32 (IPv6)
     next_ident: int = 0
+
+    @property
+    def ipv6(self) -> bool:
+        """Whether the addresses are IPv6 ones."""
+        return len(self.addresses) == 32
 
     _SRC_MAC = bytes.fromhex("bc0fa7000002")  # an Ouster-registered OUI, like the sensor's own
     _DST_MAC = bytes.fromhex("020000000001")  # locally administered: the recording host
@@ -190,6 +215,9 @@ class _Framing:
                 yield datagram.timestamp_ns, self._link_header(packet)
 
     def _packets(self, datagram: Datagram) -> Iterator[bytes]:
+        if self.ipv6:
+            yield from self._packets6(datagram)
+            return
         udp_len = 8 + len(datagram.payload)
         if 20 + udp_len > IP_MAX_BYTES:
             raise ValueError(f"a {len(datagram.payload)}-byte payload does not fit one IPv4 datagram")
@@ -207,6 +235,31 @@ class _Framing:
             more = IP_FLAG_MF if offset + step < udp_len else 0
             yield self._ip_header(len(piece), ident, more | offset // 8) + piece
 
+    def _packets6(self, datagram: Datagram) -> Iterator[bytes]:
+        """IPv6 packets of a datagram: one, or fragments behind a fragment header."""
+        udp_len = 8 + len(datagram.payload)
+        if udp_len > IP_MAX_BYTES:
+            raise ValueError(f"a {len(datagram.payload)}-byte payload does not fit one IPv6 datagram")
+        if not (0 <= datagram.src_port <= 0xFFFF and 0 <= datagram.dst_port <= 0xFFFF):
+            raise ValueError(f"ports {datagram.src_port}, {datagram.dst_port} out of range")
+        unchecked = UDP.pack(datagram.src_port, datagram.dst_port, udp_len) + b"\x00\x00" + datagram.payload
+        segment = unchecked[:6] + U16.pack(udp6_checksum(self.addresses, unchecked)) + unchecked[8:]
+        ident = self.next_ident
+        self.next_ident = (ident + 1) & 0xFFFFFFFF
+        if self.mtu is None or IPV6_HEADER_BYTES + udp_len <= self.mtu:
+            yield self._ip6_header(udp_len, IP_PROTO_UDP) + segment
+            return
+        step = (self.mtu - IPV6_HEADER_BYTES - 8) // 8 * 8
+        for offset in range(0, udp_len, step):
+            piece = segment[offset : offset + step]
+            more = 1 if offset + step < udp_len else 0
+            fragment = struct.pack(">BxHI", IP_PROTO_UDP, offset | more, ident)
+            yield self._ip6_header(8 + len(piece), IPV6_FRAGMENT_HEADER) + fragment + piece
+
+    def _ip6_header(self, payload_len: int, next_header: int) -> bytes:
+        # version 6, no traffic class or flow label, hop limit 64
+        return struct.pack(">IHBB", 6 << 28, payload_len, next_header, 64) + self.addresses
+
     def _ip_header(self, payload_len: int, ident: int, flags_offset: int) -> bytes:
         header = struct.pack(">BBHHHBBH", 0x45, 0, 20 + payload_len, ident, flags_offset, 64, IP_PROTO_UDP, 0)
         header += self.addresses
@@ -215,10 +268,11 @@ class _Framing:
     def _link_header(self, packet: bytes) -> bytes:
         if self.link == "raw":
             return packet
+        ethertype = ETHERTYPE_IPV6 if self.ipv6 else ETHERTYPE_IPV4
         if self.link == "sll":
             # packet type 0 (to us), ARPHRD_ETHER, 6-byte sender address padded to 8, protocol
-            return struct.pack(">HHH8sH", 0, 1, 6, self._SRC_MAC, ETHERTYPE_IPV4) + packet
+            return struct.pack(">HHH8sH", 0, 1, 6, self._SRC_MAC, ethertype) + packet
         tag = self._VLAN_TAG if self.link == "vlan" else b""
-        frame = self._DST_MAC + self._SRC_MAC + tag + b"\x08\x00" + packet
+        frame = self._DST_MAC + self._SRC_MAC + tag + U16.pack(ethertype) + packet
         minimum = ETHERNET_MIN_FRAME + len(tag)
         return frame if len(frame) >= minimum else frame + b"\x00" * (minimum - len(frame))
