@@ -43,17 +43,27 @@ def cli() -> None:
     """Turn dusty LiDAR recordings into labeled, versioned datasets."""
 
 
+_META = click.option(
+    "--meta",
+    type=click.Path(path_type=Path),
+    multiple=True,
+    help="Ouster metadata JSON, once per sensor of the capture (default: PATH with .json)",
+)
+_SENSOR = click.option("--sensor", metavar="SN", help="Ouster capture: the serial of the sensor to read")
+
+
 @cli.command()
 @click.argument("path", type=click.Path(path_type=Path))
-@click.option("--meta", type=click.Path(path_type=Path), help="Ouster metadata JSON (default: PATH with .json)")
+@_META
+@_SENSOR
 @_bag_options
-def info(path: Path, meta: Path | None, **bag_options: Any) -> None:
-    """Print what a recording holds: sensor, profile, sweeps, duration, packets."""
+def info(path: Path, meta: tuple[Path, ...], sensor: str | None, **bag_options: Any) -> None:
+    """Print what a recording holds: each sensor's profile, mode, sweeps, duration, packets."""
     from dustdata.sources import open_source  # noqa: PLC0415 - keep start-up fast
     from dustdata.sources.rosbag.topics import NoLidarError  # noqa: PLC0415
 
     try:
-        click.echo(open_source(path, meta=meta, **bag_options).describe())
+        click.echo(open_source(path, meta=list(meta) or None, sensor=sensor, **bag_options).describe())
     except NoLidarError:
         # Nothing to ingest, but a bag's topics are still worth listing.
         from dustdata.sources.rosbag.describe import describe_topics  # noqa: PLC0415
@@ -63,16 +73,27 @@ def info(path: Path, meta: Path | None, **bag_options: Any) -> None:
 
 @cli.command()
 @click.argument("path", type=click.Path(path_type=Path))
-@click.option("--meta", type=click.Path(path_type=Path), help="Ouster metadata JSON (default: PATH with .json)")
+@_META
+@_SENSOR
 @click.option("--out", required=True, type=click.Path(path_type=Path), help="store directory to create")
 @click.option("--name", help="recording name (default: file stem)")
 @click.option("--partial", is_flag=True, help="keep partial first/last sweeps")
 @_bag_options
-def ingest(path: Path, meta: Path | None, out: Path, name: str | None, partial: bool, **bag_options: Any) -> None:
-    """Write a one-recording store: every return with range > 0, both echoes."""
+def ingest(
+    path: Path,
+    meta: tuple[Path, ...],
+    sensor: str | None,
+    out: Path,
+    name: str | None,
+    partial: bool,
+    **bag_options: Any,
+) -> None:
+    """Write a one-recording store: every return with range > 0, both echoes (of one sensor of a capture)."""
     from dustdata.build.ingest import ingest_recording  # noqa: PLC0415
 
-    summary = ingest_recording(path, out, meta=meta, name=name, keep_partial=partial, **bag_options)
+    summary = ingest_recording(
+        path, out, meta=list(meta) or None, name=name, keep_partial=partial, sensor=sensor, **bag_options
+    )
     click.echo(summary.describe())
 
 

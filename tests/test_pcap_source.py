@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -55,3 +56,38 @@ def test_runs_decode_like_single_packets(tmp_path: Path, mtu: int | None, *, shu
         assert (one.t_start_ns, one.t_end_ns, one.complete) == (other.t_start_ns, other.t_end_ns, other.complete)
         for name, values in one.points.items():
             np.testing.assert_array_equal(values, other.points[name], err_msg=name)
+
+
+def two_sensors_on_one_port(path: Path, *, mtu: int | None) -> Path:
+    """The dual-return OS0-32 and the LEGACY OS1-32 streaming to one port, packet by packet."""
+    dual_info, dual = real_packets(DUAL_STEM)
+    legacy_info, legacy = real_packets("OS-1-32-G_v2.1.1_1024x10")
+    pairs = zip(stream(dual_info, dual, [5, 6, 7]), stream(legacy_info, legacy, [5, 6, 7]), strict=True)
+    packets = [packet for pair in pairs for packet in pair]
+    datagrams = [Datagram(1_700_000_000_000_000_000 + i, 7502, 7502, packet) for i, packet in enumerate(packets)]
+    write_capture(path, datagrams, mtu=mtu)
+    return path
+
+
+@pytest.mark.parametrize("mtu", [None, 1500])
+def test_another_profiles_packets_on_the_port_are_named_not_called_wrong_size(tmp_path: Path, mtu: int | None) -> None:
+    path = two_sensors_on_one_port(tmp_path / "two.pcap", mtu=mtu)
+    alone = list(PcapSource(OUSTER_DATA / f"{DUAL_STEM}.pcap").frames("r"))
+    source = PcapSource(path, meta=META)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        frames = list(source.frames("r"))
+    (warning,) = (str(w.message) for w in caught)  # one warning: no "wrong size" one as well
+    assert "other sensors' lidar packets too (a sensor (no serial) on port 7502: 192 packets of 6464 bytes)" in warning
+    assert [frame.frame_id for frame in frames] == [5, 6, 7]
+    for frame in frames:
+        np.testing.assert_array_equal(frame.points["range_mm"], alone[0].points["range_mm"])
+    # the LEGACY sensor's metadata names no port: its 6464-byte packets on any port; the other sensor is named
+    legacy = PcapSource(path, meta=OUSTER_DATA / "OS-1-32-G_v2.1.1_1024x10.json")
+    with pytest.warns(UserWarning, match="sn 992137000142 on port 7502: 192 packets of 8448 bytes"):
+        assert [frame.frame_id for frame in legacy.frames("r")] == [5, 6, 7]
+    description = legacy.describe()
+    assert "others:     sn 992137000142 on port 7502: 192 packets of 8448 bytes" in description
+    both = PcapSource(path, meta=[META, OUSTER_DATA / "OS-1-32-G_v2.1.1_1024x10.json"])
+    assert "others:" not in both.describe()
+    assert both.describe().count("sweeps:     3 (0 incomplete)") == 2

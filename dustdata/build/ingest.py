@@ -13,7 +13,7 @@ from dustdata.progress import Progress
 from dustdata.sources import open_source
 
 if TYPE_CHECKING:
-    from collections.abc import Iterable, Iterator
+    from collections.abc import Iterable, Iterator, Sequence
 
     from dustdata.frame import Frame
     from dustdata.sources.base import Source
@@ -64,7 +64,7 @@ def ingest_recording(
     path: Path,
     out: Path,
     *,
-    meta: Path | None = None,
+    meta: Path | Sequence[Path] | None = None,
     name: str | None = None,
     keep_partial: bool = False,
     **options: Any,

@@ -61,7 +61,12 @@ class _Sources:
     def open(cls, recording: RecordingConfig, opener: SourceOpener) -> _Sources:
         source, reference = recording.source, recording.reference
         data = opener(source.path, meta=source.meta, **source_options(recording, source))
-        shared = (reference.path, reference.meta, reference.topics) == (source.path, source.meta, source.topics)
+        shared = (reference.path, reference.meta, reference.topics, reference.sensor) == (
+            source.path,
+            source.meta,
+            source.topics,
+            source.sensor,
+        )
         if shared:
             return cls(data, data)
         return cls(data, opener(reference.path, meta=reference.meta, **source_options(recording, reference)))
@@ -80,11 +85,12 @@ def _input_files(recording: RecordingConfig, out: Path, sources: _Sources) -> li
 
 
 def source_options(recording: RecordingConfig, spec: SourceSpec) -> dict[str, Any]:
-    """Options for the source of ``spec``: topics and odometry settings, bags only."""
+    """Options for the source of ``spec``: the sensor serial when given; topics and odometry settings, bags only."""
     path = spec.path
+    options: dict[str, Any] = {} if spec.sensor is None else {"sensor": spec.sensor}
     if not (path.is_dir() or path.suffix.lower() in BAG_SUFFIXES):
-        return {}
-    options: dict[str, Any] = dict(spec.topics)
+        return options
+    options |= dict(spec.topics)
     params = recording.params
     for key in ("deskew", "time_source", "strict"):
         value = getattr(params, key)

@@ -86,13 +86,14 @@ class SourceSpec:
     """
 
     path: Path
-    meta: Path | None
+    meta: Path | tuple[Path, ...] | None  # several: one per sensor of a capture
     frames: str
     topics: tuple[tuple[str, str], ...] = ()
     config: Path | None = None
     path_key: str = "path"
     meta_key: str = "meta"
     frames_key: str = "frames"
+    sensor: str | None = None  # the serial of the capture's sensor to read
 
     def selection(self) -> slice:
         """The frame slice (validated at load time)."""
@@ -112,7 +113,8 @@ class SourceSpec:
         Raises:
             ConfigError: naming the config file, the key and the missing path.
         """
-        for key, path in ((self.path_key, self.path), (self.meta_key, self.meta)):
+        metas = self.meta if isinstance(self.meta, tuple) else (self.meta,)
+        for key, path in ((self.path_key, self.path), *((self.meta_key, meta) for meta in metas)):
             if path is not None and not path.exists():
                 raise ConfigError(f"{self._where(key)}: {path}: no such file or directory")
 
@@ -183,12 +185,15 @@ class RecordingConfig:
         return Path(os.path.relpath(path, self.config_dir)).as_posix()
 
     def _spec_json(self, spec: SourceSpec) -> dict[str, Any]:
+        meta = [self.relative(path) for path in spec.meta] if isinstance(spec.meta, tuple) else self.relative(spec.meta)
+        # ``sensor`` only when given: the settings of recordings without it hash as they did before it existed
+        sensor = {} if spec.sensor is None else {"sensor": spec.sensor}
         return {
             "path": self.relative(spec.path),
-            "meta": self.relative(spec.meta),
+            "meta": meta,
             "frames": spec.frames,
             "topics": dict(spec.topics),
-        }
+        } | sensor
 
 
 @dataclass(frozen=True, slots=True)
@@ -322,13 +327,14 @@ def _resolve(document: Mapping[str, Any], path: Path, sha256: str) -> DatasetCon
         _check_frames(raw, path, where)
         source = SourceSpec(
             path=config_dir / raw["path"],
-            meta=None if "meta" not in raw else config_dir / raw["meta"],
+            meta=_meta(raw, config_dir),
             frames=raw.get("frames", ":"),
             topics=tuple((key, raw[key]) for key in BAG_TOPIC_KEYS if key in raw),
             config=path,
             path_key=f"{where}.path",
             meta_key=f"{where}.meta",
             frames_key=f"{where}.frames",
+            sensor=raw.get("sensor"),
         )
         recordings.append(
             RecordingConfig(
@@ -393,19 +399,31 @@ def _reference(raw: Mapping[str, Any], source: SourceSpec, config_dir: Path, whe
             path_key=source.path_key,
             meta_key=source.meta_key,
             frames_key=frames_key,
+            sensor=source.sensor,
         )
     topics = dict(source.topics)
     topics.update({key: reference[key] for key in BAG_TOPIC_KEYS if key in reference})
     return SourceSpec(
         path=config_dir / reference["path"],
-        meta=None if "meta" not in reference else config_dir / reference["meta"],
+        meta=_meta(reference, config_dir),
         frames=reference.get("frames", ":"),
         topics=tuple(sorted(topics.items())),
         config=source.config,
         path_key=f"{where}.reference.path",
         meta_key=f"{where}.reference.meta",
         frames_key=frames_key,
+        sensor=reference.get("sensor"),
     )
+
+
+def _meta(raw: Mapping[str, Any], config_dir: Path) -> Path | tuple[Path, ...] | None:
+    """The metadata file a source names, or the files (one per sensor of a capture)."""
+    meta = raw.get("meta")
+    if meta is None:
+        return None
+    if isinstance(meta, list):
+        return tuple(config_dir / str(item) for item in meta)
+    return config_dir / str(meta)
 
 
 def _merge(*layers: Mapping[str, Any]) -> dict[str, Any]:

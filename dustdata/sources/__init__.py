@@ -8,12 +8,14 @@ metadata JSON) or ROS bags (ROS 1 ``.bag``, ROS 2 directories, bare
 
 from __future__ import annotations
 
+import os
 from typing import TYPE_CHECKING, Any, Literal
 
 from dustdata.errors import DustdataError
 from dustdata.formats.pcap.constants import PCAP_MAGICS, PCAPNG_SHB
 
 if TYPE_CHECKING:
+    from collections.abc import Sequence
     from pathlib import Path
 
     from dustdata.sources.base import Source
@@ -34,11 +36,15 @@ _OTHER_MAGICS = {
 _EXPECTED = "expected a pcap/pcapng capture or a ROS bag"
 
 
-def open_source(path: Path, *, meta: Path | None = None, **options: Any) -> Source:
+def open_source(
+    path: Path, *, meta: Path | Sequence[Path] | None = None, sensor: str | None = None, **options: Any
+) -> Source:
     """Open ``path`` with the source its format needs.
 
-    ``options`` are source specific (e.g. ``points_topic`` for bags) and are
-    ignored by sources that do not know them only when they are ``None``.
+    ``meta`` is the Ouster metadata (one file per sensor of a capture),
+    ``sensor`` the serial of the capture's sensor to read. ``options`` are
+    source specific (e.g. ``points_topic`` for bags) and are ignored by
+    sources that do not know them only when they are ``None``.
 
     Raises:
         DustdataError: ``path`` is missing or not a recording (the message says what it is).
@@ -46,13 +52,19 @@ def open_source(path: Path, *, meta: Path | None = None, **options: Any) -> Sour
     if recording_format(path) == "bag":
         from dustdata.sources.rosbag.source import BagSource  # noqa: PLC0415 - optional heavy import
 
+        if sensor is not None:
+            raise DustdataError(f"{path}: a sensor serial picks a sensor of a capture; a bag's lidar is a topic")
+        if meta is not None and not isinstance(meta, str | os.PathLike):
+            if len(meta) > 1:
+                raise DustdataError(f"{path}: a ROS bag takes one metadata file, not {len(meta)}")
+            meta = meta[0] if meta else None
         return BagSource(path, meta=meta, **options)
     from dustdata.sources.ouster_pcap import PcapSource  # noqa: PLC0415
 
     unknown = {key: value for key, value in options.items() if value is not None}
     if unknown:
         raise DustdataError(f"{path}: options {sorted(unknown)} do not apply to a PCAP capture")
-    return PcapSource(path, meta=meta)
+    return PcapSource(path, meta=meta, sensor=sensor)
 
 
 def recording_format(path: Path) -> Literal["pcap", "bag"]:

@@ -1,8 +1,11 @@
 """Ouster PCAP source: a capture file plus its metadata JSON, yielding Frames.
 
-Lidar packets are the UDP datagrams sent to the metadata's ``udp_port_lidar``;
-when the metadata names no port, datagrams of exactly the lidar packet size
-are taken. Everything else (IMU packets, foreign traffic) is ignored.
+Lidar packets are the UDP datagrams of the lidar packet size sent to the
+metadata's ``udp_port_lidar`` (any port when the metadata names none) whose
+header carries the sensor's serial number. A capture of several sensors is
+read with one metadata file per sensor and the serial of the one to read
+(:mod:`dustdata.sources.ouster_sensors`); everything else (IMU packets, other
+sensors, foreign traffic) is ignored, and other sensors are named.
 """
 
 from __future__ import annotations
@@ -10,63 +13,73 @@ from __future__ import annotations
 import itertools
 import warnings
 from contextlib import contextmanager
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from dustdata.errors import CorruptPacketError, MetadataError
-from dustdata.formats.ouster.metadata import SensorInfo, parse_metadata
 from dustdata.formats.ouster.packets import PacketFormat
 from dustdata.formats.ouster.sweeps import PacketGrouper, SweepStats
 from dustdata.formats.pcap.read import iter_datagram_batches
 from dustdata.formats.pcap.records import CaptureStats
 from dustdata.sources.ouster_frames import frames_from_groups, sweeps_from_packets
+from dustdata.sources.ouster_sensors import (
+    PacketCounts,
+    SensorMeta,
+    SensorPackets,
+    ambiguous_sensor,
+    choose_sensor,
+    default_metadata_path,
+    load_sensors,
+)
 
 if TYPE_CHECKING:
-    from collections.abc import Iterator
+    from collections.abc import Iterator, Sequence
 
-    import numpy.typing as npt
-
+    from dustdata.formats.ouster.metadata import SensorInfo
     from dustdata.formats.pcap.windows import Payload
     from dustdata.frame import Frame
 
-
-def default_metadata_path(capture: Path) -> Path:
-    """The metadata JSON conventionally stored beside a capture."""
-    return capture.with_suffix(".json")
-
-
-@dataclass
-class PacketCounts:
-    """What a capture holds, gathered while selecting lidar packets."""
-
-    lidar: int = 0
-    wrong_size: int = 0
-    other_ports: dict[int, int] = field(default_factory=dict)
-    other_sizes: dict[int, int] = field(default_factory=dict)
+__all__ = ["PacketCounts", "PcapSource", "default_metadata_path"]
 
 
 class PcapSource:
-    """An Ouster capture (pcap/pcapng) with the metadata of the sensor that made it."""
+    """An Ouster capture (pcap/pcapng) with the metadata of the sensor (or sensors) that made it."""
 
-    def __init__(self, path: Path, *, meta: Path | None = None) -> None:
-        """Open ``path``; ``meta`` defaults to the JSON file beside it."""
+    def __init__(self, path: Path, *, meta: Path | Sequence[Path] | None = None, sensor: str | None = None) -> None:
+        """Open ``path``; ``meta`` defaults to the JSON file beside it, ``sensor`` picks one of several by serial."""
         self.path = Path(path)
-        self.meta_path = Path(meta) if meta is not None else default_metadata_path(self.path)
-        if not self.meta_path.exists():
-            raise MetadataError(f"{self.meta_path}: metadata file not found (pass --meta)")
-        self.info: SensorInfo = parse_metadata(self.meta_path)
-        self.format = PacketFormat(self.info)
+        self.sensors: list[SensorMeta] = load_sensors(self.path, meta)
+        self.chosen: SensorMeta | None = choose_sensor(self.path, self.sensors, sensor)
         self.capture_stats = CaptureStats()
         self.sweep_stats = SweepStats()
         self.counts = PacketCounts()
         self._size = self.path.stat().st_size if self.path.is_file() else 0
 
+    def _sensor(self) -> SensorMeta:
+        if self.chosen is None:
+            raise ambiguous_sensor(self.path, self.sensors)
+        return self.chosen
+
+    @property
+    def info(self) -> SensorInfo:
+        """The metadata of the sensor read."""
+        return self._sensor().info
+
+    @property
+    def meta_path(self) -> Path:
+        """The metadata file of the sensor read."""
+        return self._sensor().path
+
+    @property
+    def format(self) -> PacketFormat:
+        """The sensor's packet layout."""
+        return PacketFormat(self.info)
+
     def input_files(self) -> list[Path]:
-        """The capture and its metadata."""
-        return [self.path, self.meta_path]
+        """The capture and the metadata given."""
+        return [self.path, *(sensor.path for sensor in self.sensors)]
 
     def progress_fraction(self) -> float | None:
         """Bytes of the capture read so far, as a share of its size."""
@@ -74,7 +87,7 @@ class PcapSource:
         return min(self.capture_stats.bytes_read / size, 1.0) if size else None
 
     def lidar_packets(self) -> Iterator[Payload]:
-        """Payload of every lidar packet, in capture order; the first is checked against the metadata.
+        """Payload of every lidar packet of the sensor, in capture order.
 
         Capture timestamps are not kept: sweeps carry the sensor's own per-column times.
         """
@@ -86,45 +99,39 @@ class PcapSource:
                 yield from (run[index * size : (index + 1) * size] for index in range(count))
 
     def lidar_runs(self) -> Iterator[tuple[Payload, int]]:
-        """Lidar packets as runs: (packets back to back, how many), all of a run from one sweep.
+        """The sensor's lidar packets as runs: (packets back to back, how many), all of a run from one sweep.
 
-        Packets are selected a batch of datagrams at a time, by port (or by
-        size when the metadata names no port), and copied out of the capture
-        together; a run is the packets of a batch that share a frame id, so a
-        sweep is one or two runs and needs no further join.
+        Warns, at the end, of packets of the wrong size and of other sensors' packets.
         """
+        sensor = self._sensor()
         self.capture_stats = CaptureStats()
-        self.counts = PacketCounts()
-        port = self.info.udp_port_lidar
-        size = self.format.size
-        frame_id_bytes = self.format.frame_id_bytes
-        counts = self.counts
-        for batch in iter_datagram_batches(self.path, self.capture_stats):
-            right_size = batch.length == size
-            if port is None:
-                lidar = right_size
-                _tally(counts.other_ports, batch.dst_port[~lidar])
-                _tally(counts.other_sizes, batch.length[~lidar])
-            else:
-                on_port = batch.dst_port == port
-                lidar = on_port & right_size
-                _tally(counts.other_ports, batch.dst_port[~on_port])
-                wrong_size = batch.length[on_port & ~right_size]
-                counts.wrong_size += len(wrong_size)
-                _tally(counts.other_sizes, wrong_size)
-            indices = np.flatnonzero(lidar)
+        selection = SensorPackets(sensor, PacketFormat(sensor.info).size)
+        self.counts = selection.counts
+        yield from self._runs(selection, self.capture_stats)
+        self._check_counts(selection)
+
+    def _runs(self, selection: SensorPackets, stats: CaptureStats) -> Iterator[tuple[Payload, int]]:
+        """Packets are selected a batch of datagrams at a time and copied out of the capture together.
+
+        A run is the packets of a batch that share a frame id, so a sweep is
+        one or two runs and needs no further join.
+        """
+        size = selection.size
+        frame_id_bytes = PacketFormat(selection.sensor.info).frame_id_bytes
+        counts = selection.counts
+        for batch in iter_datagram_batches(self.path, stats):
+            indices = selection.select(batch)
             if not len(indices):
                 continue
             block = batch.block(indices)
             if block is None:
-                payloads = batch.payloads(indices)
-                if not counts.lidar:
-                    self._check_identity(payloads[0])
+                payloads = selection.claim(batch.payloads(indices))
                 counts.lidar += len(payloads)
                 yield from ((payload, 1) for payload in payloads)
                 continue
-            if not counts.lidar:
-                self._check_identity(block[0].data)
+            block = selection.claim_block(block)
+            if not len(block):
+                continue
             counts.lidar += len(block)
             frame_ids = block[:, frame_id_bytes].astype(np.uint32)
             frame_ids <<= (8 * np.arange(frame_ids.shape[1], dtype=np.uint32))[None, :]
@@ -133,39 +140,41 @@ class PcapSource:
             flat = block.reshape(-1).data
             for start, stop in itertools.pairwise(cuts):
                 yield flat[start * size : stop * size], stop - start
-        self._check_counts()
 
-    def _check_counts(self) -> None:
-        counts = self.counts
+    def _check_counts(self, selection: SensorPackets) -> None:
+        """Warn of skipped packets when some were the sensor's; say why when none were."""
+        counts, sensor = selection.counts, selection.sensor
+        info, port = sensor.info, sensor.info.udp_port_lidar
         if counts.lidar:
-            if counts.wrong_size:
+            unexplained = counts.wrong_size_unexplained(port)
+            if unexplained:
                 warnings.warn(
-                    f"{self.path}: skipped {counts.wrong_size} packets of the wrong size for {self.info.profile.name}",
+                    f"{self.path}: skipped {unexplained} packets of the wrong size for {info.profile.name}",
+                    stacklevel=3,
+                )
+            others = counts.other_sensors(port)
+            if others:
+                warnings.warn(
+                    f"{self.path}: the capture holds other sensors' lidar packets too ({'; '.join(others)}); "
+                    f"read only those of {sensor.label}",
                     stacklevel=3,
                 )
             return
-        port = self.info.udp_port_lidar
+        if counts.other_serials:
+            found = max(counts.other_serials, key=lambda serial: counts.other_serials[serial])
+            raise MetadataError(
+                f"{self.path}: packets come from sensor sn {found}, "
+                f"{sensor.path.name} describes sn {info.prod_sn}: metadata of another sensor"
+            )
         if counts.wrong_size or (port is None and counts.other_sizes):
             raise MetadataError(
-                f"{self.path}: no lidar packet has the {self.format.size} bytes that {self.meta_path.name} "
-                f"implies ({self.info.profile.name}, {self.info.pixels_per_column} beams): "
-                f"metadata of another sensor or mode (sizes seen: {self._sizes_seen()})"
+                f"{self.path}: no lidar packet has the {selection.size} bytes that {sensor.path.name} "
+                f"implies ({info.profile.name}, {info.pixels_per_column} beams): "
+                f"metadata of another sensor or mode (sizes seen: {_sizes_seen(counts)})"
             )
-        seen = ", ".join(f"{key} ({value})" for key, value in sorted(self.counts.other_ports.items())) or "none"
-        where = f"on UDP port {port}" if port is not None else f"of {self.format.size} bytes"
+        seen = ", ".join(f"{key} ({value})" for key, value in sorted(counts.other_ports.items())) or "none"
+        where = f"on UDP port {port}" if port is not None else f"of {selection.size} bytes"
         raise MetadataError(f"{self.path}: no lidar packets {where}; UDP ports seen: {seen}")
-
-    def _sizes_seen(self) -> str:
-        return ", ".join(f"{size} B x {count}" for size, count in sorted(self.counts.other_sizes.items()))
-
-    def _check_identity(self, packet: Payload) -> None:
-        header = self.format.packet_header(packet)
-        expected_sn = self.info.prod_sn
-        if header and expected_sn.isdigit() and header.get("prod_sn") not in (0, int(expected_sn)):
-            raise MetadataError(
-                f"{self.path}: packets come from sensor sn {header['prod_sn']}, "
-                f"{self.meta_path.name} describes sn {expected_sn}: metadata of another sensor"
-            )
 
     def frames(self, recording: str, *, keep_partial: bool = False) -> Iterator[Frame]:
         """The capture's sweeps as Frames (partial first/last sweeps dropped unless asked)."""
@@ -185,22 +194,50 @@ class PcapSource:
             raise CorruptPacketError(f"{self.path}: {error}") from None
 
     def describe(self) -> str:
-        """What ``dustdata info`` prints: sensor, profile, mode, sweeps, duration, packets."""
+        """What ``dustdata info`` prints: each sensor (profile, mode, sweeps, duration, packets), then others seen."""
+        described = self.sensors if self.chosen is None else [self.chosen]
+        lines = [f"file:       {self.path}"]
+        if len(self.sensors) > 1:
+            lines.append(f"sensors:    {len(self.sensors)} ({', '.join(sensor.label for sensor in self.sensors)})")
+        counts, port = PacketCounts(), None
+        stats = CaptureStats()
+        for number, sensor in enumerate(described, start=1):
+            if len(described) > 1:
+                lines.append(f"--- sensor {number} of {len(described)}")
+            stats = CaptureStats()
+            selection = SensorPackets(sensor, PacketFormat(sensor.info).size)
+            lines += self._describe_sensor(selection, stats)
+            counts, port = selection.counts, sensor.info.udp_port_lidar
+        others = counts.other_sensors(port, self.sensors)
+        if others:
+            lines.append(f"others:     {'; '.join(others)} (no metadata given: pass it with --meta)")
+        if stats.truncated:
+            lines.append("warning:    capture ends inside a record (truncated)")
+        return "\n".join(lines)
+
+    def _describe_sensor(self, selection: SensorPackets, capture: CaptureStats) -> list[str]:
+        """The lines of one sensor: what its metadata says and what its packets hold."""
+        info, meta = selection.sensor.info, selection.sensor.path
         stats = SweepStats()
         first_ns: int | None = None
         last_ns = 0
+        size = selection.size
+        packets = (
+            run[index * size : (index + 1) * size]
+            for run, count in self._runs(selection, capture)
+            for index in range(count)
+        )
         with self._packet_errors_named():
-            for sweep in sweeps_from_packets(self.info, self.lidar_packets(), keep_partial=True, stats=stats):
+            for sweep in sweeps_from_packets(info, packets, keep_partial=True, stats=stats):
                 times = sweep.timestamp[sweep.valid]
                 if len(times):
                     first_ns = int(times.min()) if first_ns is None else min(first_ns, int(times.min()))
                     last_ns = max(last_ns, int(times.max()))
         duration_s = 0.0 if first_ns is None else (last_ns - first_ns) / 1e9
-        info = self.info
-        capture = self.capture_stats
+        counts = selection.counts
+        port = info.udp_port_lidar
         lines = [
-            f"file:       {self.path}",
-            f"metadata:   {self.meta_path}",
+            f"metadata:   {meta}",
             f"sensor:     {info.prod_line} (sn {info.prod_sn})",
             f"firmware:   {info.firmware}",
             f"profile:    {info.profile.name}{' (dual return)' if info.profile.dual else ''}",
@@ -208,24 +245,24 @@ class PcapSource:
                 f"mode:       {info.lidar_mode} ({info.pixels_per_column} beams x {info.columns_per_frame} columns, "
                 f"window {info.column_window[0]}-{info.column_window[1]})"
             ),
+        ]
+        if info.assumed:
+            lines.append(f"assumed:    {'; '.join(info.assumed)} (not in the metadata)")
+        where = f"on UDP port {port}" if port is not None else "(any port: the metadata names none)"
+        lines += [
             f"sweeps:     {stats.sweeps} ({stats.incomplete} incomplete)",
             f"duration:   {duration_s:.3f} s",
             (
-                f"packets:    {self.counts.lidar} lidar of {info.packet_size} bytes, "
-                f"{sum(self.counts.other_ports.values())} other, {self.counts.wrong_size} of the wrong size"
+                f"packets:    {counts.lidar} lidar of {info.packet_size} bytes {where}, "
+                f"{sum(counts.other_ports.values())} other, {counts.wrong_size} of the wrong size"
             ),
             (
                 f"dropped:    {stats.duplicates} duplicate, {stats.late} late packets; "
                 f"{capture.incomplete_fragments} incomplete IP fragment sets"
             ),
         ]
-        if capture.truncated:
-            lines.append("warning:    capture ends inside a record (truncated)")
-        return "\n".join(lines)
+        return lines
 
 
-def _tally(counts: dict[int, int], values: npt.NDArray[np.int64]) -> None:
-    """Add how often each value occurs to ``counts``."""
-    if len(values):
-        for value, times in zip(*np.unique(values, return_counts=True), strict=True):
-            counts[int(value)] = counts.get(int(value), 0) + int(times)
+def _sizes_seen(counts: PacketCounts) -> str:
+    return ", ".join(f"{size} B x {count}" for size, count in sorted(counts.other_sizes.items()))
