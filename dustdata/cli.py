@@ -118,6 +118,38 @@ def check(build_dir: Path) -> None:
         raise click.exceptions.Exit(1)
 
 
+@cli.group()
+def export() -> None:
+    """Write a built dataset in a layout that training code reads."""
+
+
+@export.command("s3dis")
+@click.argument("build_dir", metavar="BUILD", type=click.Path(path_type=Path))
+@click.option("--out", required=True, type=click.Path(path_type=Path), help="export folder (created or replaced)")
+@click.option(
+    "--areas",
+    type=click.Choice(["subset", "split"]),
+    default="subset",
+    show_default=True,
+    help="Area_k = k-th subset, or Area_1/2/3 = train/val/test of the split lists",
+)
+def export_s3dis(build_dir: Path, out: Path, areas: str) -> None:
+    """Write BUILD in the S3DIS layout: one room per frame, annotations dust and nondust."""
+    from dustdata.views.s3dis import write_s3dis  # noqa: PLC0415
+
+    click.echo(write_s3dis(build_dir, out, areas=areas).describe())
+
+
+@export.command("kitti")
+@click.argument("build_dir", metavar="BUILD", type=click.Path(path_type=Path))
+@click.option("--out", required=True, type=click.Path(path_type=Path), help="export folder (created or replaced)")
+def export_kitti(build_dir: Path, out: Path) -> None:
+    """Write BUILD in the SemanticKITTI layout: sequences of .bin scans and .label files."""
+    from dustdata.views.kitti import write_kitti  # noqa: PLC0415
+
+    click.echo(write_kitti(build_dir, out).describe())
+
+
 @cli.command()
 @click.argument("out", type=click.Path(path_type=Path))
 @click.option("--preset", default="uchile-mini", show_default=True, help="uchile-mini or uchile-full-scale")
