@@ -117,6 +117,39 @@ def simulate(out: Path, preset: str, seed: int, scale: float) -> None:
     click.echo(run_simulation(out, preset=preset, seed=seed, scale=scale, progress=progress).describe())
 
 
+def _frame_slice(_context: click.Context, _parameter: click.Parameter, value: str | None) -> slice | None:
+    from dustdata.steps.extract import parse_frame_slice  # noqa: PLC0415
+
+    try:
+        return None if value is None else parse_frame_slice(value)
+    except ValueError as error:
+        raise click.BadParameter(str(error)) from error
+
+
+@cli.command()
+@click.argument("build", type=click.Path(path_type=Path))
+@click.option("--recording", "recordings", multiple=True, help="recording to show (repeatable; default: all)")
+@click.option("--frames", callback=_frame_slice, help="dataset frames to show, python slice syntax (e.g. 0:100)")
+@click.option("--out", type=click.Path(path_type=Path), help="write a Rerun file FILE.rrd")
+@click.option("--spawn", is_flag=True, help="stream to a new Rerun viewer")
+@click.option("--serve", is_flag=True, help="serve over gRPC for `rerun --connect` until Ctrl-C")
+def qa(
+    build: Path, recordings: tuple[str, ...], frames: slice | None, out: Path | None, spawn: bool, serve: bool
+) -> None:
+    """Show a build in Rerun: points by class, range images, reference model, series per frame."""
+    if [out is not None, spawn, serve].count(True) != 1:
+        raise click.UsageError("give exactly one of --out FILE.rrd, --spawn, --serve")
+    from dustdata.views.rerun import qa as rerun_qa  # noqa: PLC0415
+    from dustdata.views.rerun.selection import select  # noqa: PLC0415
+
+    selection = select(build, recordings, frames)
+    if serve:
+        rerun_qa.serve(selection, lambda line: click.echo(line, err=True))
+        return
+    summary = rerun_qa.write_rrd(selection, out) if out is not None else rerun_qa.spawn_viewer(selection)
+    click.echo(summary.describe())
+
+
 def _one_line_warning(
     message: Warning | str,
     category: type[Warning],

@@ -1,0 +1,186 @@
+"""One recording into the QA stream: poses up front, then frame by frame, series at the end.
+
+Per frame the points (class ids through the annotation context, the echo and two alternative
+colourings as extra components) and two ring x column images: the class and the range of the
+first return per pixel. Scalars per frame are kept as numbers (a few per frame) and sent as
+columns once the recording is done, so memory does not grow with the points of a recording.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import rerun as rr
+
+from dustdata.frame import UNKNOWN_INDEX
+from dustdata.views.rerun.classes import (
+    CLASS_DUST,
+    CLASS_MANUAL_DUST,
+    CLASS_MANUAL_NONDUST,
+    N_CLASSES,
+    intensity_colours,
+    point_classes,
+    reflectivity_colours,
+)
+from dustdata.views.rerun.entities import (
+    FRAME_TIMELINE,
+    INTENSITY_COLOURING,
+    POINT_EXTRAS,
+    REFLECTIVITY_COLOURING,
+    SENSOR_TIMELINE,
+    SERIES,
+    RecordingEntities,
+)
+
+if TYPE_CHECKING:
+    from collections.abc import Mapping
+
+    import numpy.typing as npt
+
+    from dustdata.frame import Frame
+    from dustdata.views.rerun.selection import RecordingSelection
+
+TRAJECTORY_COLOUR = (255, 255, 255)
+SENSOR_AXIS_LENGTH_M = 0.5
+#: Range images: rows rounded up to a multiple of this, columns to a power of two (Ouster modes).
+_RING_MULTIPLE = 16
+
+
+def sensor_time(t_ns: int | npt.ArrayLike, epoch_time: bool) -> dict[str, Any]:
+    """Keyword for ``set_time`` (one time) or ``TimeColumn`` (an array): a timestamp, or a duration."""
+    values = np.asarray(t_ns, dtype=np.int64).astype("datetime64[ns]" if epoch_time else "timedelta64[ns]")
+    return {"timestamp" if epoch_time else "duration": values[()] if values.ndim == 0 else values}
+
+
+@dataclass
+class _Series:
+    """The per-frame scalars of one recording, in frame order."""
+
+    frames: list[int] = field(default_factory=list)
+    t_start_ns: list[int] = field(default_factory=list)
+    values: dict[str, list[float]] = field(default_factory=lambda: {name: [] for name, _, _ in SERIES})
+    has_score: bool = False
+
+    def add(self, frame: Frame, classes: npt.NDArray[np.uint8]) -> None:
+        counts = np.bincount(classes, minlength=N_CLASSES)
+        n_points = frame.n_points
+        dust = int(counts[CLASS_DUST] + counts[CLASS_MANUAL_DUST])
+        score = frame.points.get("prelabel_score")
+        self.has_score |= score is not None
+        self.frames.append(frame.frame)
+        self.t_start_ns.append(frame.t_start_ns)
+        self.values["dust_share"].append(dust / n_points if n_points else float("nan"))
+        self.values["points"].append(float(n_points))
+        mean = float(score.mean(dtype=np.float64)) if score is not None and n_points else float("nan")
+        self.values["prelabel_score_mean"].append(mean)
+        self.values["disagreement"].append(float(counts[CLASS_MANUAL_NONDUST] + counts[CLASS_MANUAL_DUST]))
+
+
+def _image_shape(ring: npt.NDArray[np.intp], column: npt.NDArray[np.intp]) -> tuple[int, int]:
+    rings = -(-(int(ring.max()) + 1) // _RING_MULTIPLE) * _RING_MULTIPLE
+    columns = 1 << int(column.max()).bit_length()
+    return rings, columns
+
+
+@dataclass
+class RecordingLogger:
+    """Logs one recording's frames into ``stream`` (which carries other recordings too)."""
+
+    stream: rr.RecordingStream
+    selection: RecordingSelection
+    epoch_time: bool
+    image_shape: tuple[int, int] = (0, 0)
+    series: _Series = field(default_factory=_Series)
+
+    @property
+    def entities(self) -> RecordingEntities:
+        """Where this recording's data goes."""
+        return RecordingEntities(self.selection.name)
+
+    def _time_columns(self, frames: npt.ArrayLike, t_start_ns: npt.ArrayLike) -> list[rr.TimeColumn]:
+        return [
+            rr.TimeColumn(FRAME_TIMELINE, sequence=np.asarray(frames, dtype=np.int64)),
+            rr.TimeColumn(SENSOR_TIMELINE, **sensor_time(t_start_ns, self.epoch_time)),
+        ]
+
+    def log_poses(self) -> None:
+        """The sensor pose of every frame as a transform; a moving sensor's path as a line."""
+        entities, selection = self.entities, self.selection
+        stream = self.stream
+        stream.log(entities.world, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True, strict=True)
+        stream.log(entities.sensor, rr.TransformAxes3D(SENSOR_AXIS_LENGTH_M), static=True, strict=True)
+        poses = selection.poses
+        stream.send_columns(
+            entities.sensor,
+            indexes=self._time_columns(selection.frames, selection.t_start_ns),
+            columns=rr.Transform3D.columns(translation=poses[:, :3, 3], mat3x3=list(poses[:, :3, :3])),
+            strict=True,
+        )
+        if selection.kind == "moving":
+            path = rr.LineStrips3D([poses[:, :3, 3].astype(np.float32)], colors=TRAJECTORY_COLOUR)
+            stream.log(entities.trajectory, path, static=True, strict=True)
+
+    def log_frame(self, frame: Frame) -> Frame:
+        """Log one frame at its index and sensor time; return it (frames are pulled through)."""
+        stream, entities, points = self.stream, self.entities, frame.points
+        stream.set_time(FRAME_TIMELINE, sequence=frame.frame)
+        stream.set_time(SENSOR_TIMELINE, **sensor_time(frame.t_start_ns, self.epoch_time))
+        classes = point_classes(points)
+        positions = np.column_stack((points["x"], points["y"], points["z"]))
+        stream.log(
+            entities.points,
+            rr.Points3D(positions, class_ids=classes.astype(np.uint16)),
+            rr.DynamicArchetype(POINT_EXTRAS, components={"echo": points["echo"]}),
+            rr.DynamicArchetype(
+                INTENSITY_COLOURING,
+                components={"colors": rr.components.ColorBatch(intensity_colours(points["intensity"]))},
+            ),
+            rr.DynamicArchetype(
+                REFLECTIVITY_COLOURING,
+                components={"colors": rr.components.ColorBatch(reflectivity_colours(points["reflectivity"]))},
+            ),
+            strict=True,
+        )
+        self._log_images(points, classes)
+        self.series.add(frame, classes)
+        return frame
+
+    def _log_images(self, points: Mapping[str, npt.NDArray[Any]], classes: npt.NDArray[np.uint8]) -> None:
+        """Class and range (cm) of the first return per pixel; the second where only it returned."""
+        known = (points["ring"] != UNKNOWN_INDEX) & (points["column"] != UNKNOWN_INDEX)
+        if known.any():
+            shape = _image_shape(points["ring"][known], points["column"][known])
+            self.image_shape = (max(self.image_shape[0], shape[0]), max(self.image_shape[1], shape[1]))
+        if self.image_shape == (0, 0):
+            return  # an unorganized cloud: no image
+        rings, columns = self.image_shape
+        pixel = points["ring"].astype(np.intp) * columns + points["column"]
+        range_cm = np.clip((points["range_mm"] + 5) // 10, 1, 65535).astype(np.uint16)
+        label_image = np.zeros(rings * columns, dtype=np.uint8)
+        range_image = np.zeros(rings * columns, dtype=np.uint16)
+        echo = points["echo"]
+        for chosen in (known & (echo > 0), known & (echo == 0)):  # the first return is written last
+            label_image[pixel[chosen]] = classes[chosen]
+            range_image[pixel[chosen]] = range_cm[chosen]
+        labels, ranges = label_image.reshape(rings, columns), range_image.reshape(rings, columns)
+        self.stream.log(self.entities.label_image, rr.SegmentationImage(labels), strict=True)
+        self.stream.log(self.entities.range_image, rr.DepthImage(ranges, meter=100.0), strict=True)
+
+    def log_series(self) -> None:
+        """Send each per-frame scalar as one column (the pre-label score only where it exists)."""
+        series = self.series
+        if not series.frames:
+            return
+        for name, _, legend in SERIES:
+            if name == "prelabel_score_mean" and not series.has_score:
+                continue
+            path = self.entities.series(name)
+            self.stream.log(path, rr.SeriesLines(names=legend), static=True, strict=True)
+            self.stream.send_columns(
+                path,
+                indexes=self._time_columns(series.frames, series.t_start_ns),
+                columns=rr.Scalars.columns(scalars=np.asarray(series.values[name], dtype=np.float64)),
+                strict=True,
+            )
