@@ -44,7 +44,7 @@ class RecordingEntities:
 
     @property
     def world(self) -> str:
-        """The 3D scene, world coordinates (x forward, z up)."""
+        """The 3D scene, world coordinates (right-handed, z up)."""
         return f"{self.root}/world"
 
     @property

@@ -35,7 +35,9 @@ STATIC_PARAMS = PrelabelParams(max_reference_frames=16)
 REFERENCE_VOXEL_M = 0.2
 #: Reduce buffered map points once this many are held.
 _MERGE_POINTS = 1 << 18
-REFERENCE_COLOUR = (128, 128, 128)
+#: The model is drawn dark and small, under the frame's points.
+REFERENCE_COLOUR = (90, 90, 90)
+REFERENCE_RADIUS_UI = -0.75  # negative: UI points (pixels), whatever the zoom
 
 
 #: The columns each model reads (the others are not copied).
@@ -112,7 +114,10 @@ class StaticModel:
         points = self.surface_points()
         if len(points):
             stream.log(
-                entities.static_reference, rr.Points3D(points, colors=REFERENCE_COLOUR), static=True, strict=True
+                entities.static_reference,
+                rr.Points3D(points, colors=REFERENCE_COLOUR, radii=REFERENCE_RADIUS_UI),
+                static=True,
+                strict=True,
             )
         if self.reference is not None and self.reference.return_fraction.any():
             surface_cm = np.nan_to_num(self.reference.pixel_surface_m * 100.0, nan=0.0)
@@ -158,7 +163,12 @@ class MovingModel:
         """Log the map as static 3D points."""
         if len(self.map_points):
             points = self.map_points.astype(np.float32)
-            stream.log(entities.reference_map, rr.Points3D(points, colors=REFERENCE_COLOUR), static=True, strict=True)
+            stream.log(
+                entities.reference_map,
+                rr.Points3D(points, colors=REFERENCE_COLOUR, radii=REFERENCE_RADIUS_UI),
+                static=True,
+                strict=True,
+            )
 
 
 def build_model(kind: str, frames: Iterable[Frame]) -> StaticModel | MovingModel:
