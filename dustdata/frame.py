@@ -37,9 +37,20 @@ POINT_COLUMNS: dict[str, np.dtype[Any]] = {
     "label_source": np.dtype(np.uint8),
 }
 
+#: Most nearest neighbours in the previous frame a store carries per point (``steps/temporal.py``).
+TEMPORAL_K_MAX = 8
+#: Per-neighbour temporal columns: ``prev_knn_<what>_<j>``, neighbour ``j`` (0 = nearest) in frame t-1.
+TEMPORAL_KNN_FIELDS = ("distance", "intensity", "weight")
+
 #: Optional point columns that steps may add; written when present.
 OPTIONAL_POINT_COLUMNS: dict[str, np.dtype[Any]] = {
     "prelabel_score": np.dtype(np.float32),
+    **{name: np.dtype(np.float32) for name in ("prev_dx", "prev_dy", "prev_dz", "prev_distance")},
+    **{
+        f"prev_knn_{what}_{neighbour}": np.dtype(np.float32)
+        for neighbour in range(TEMPORAL_K_MAX)
+        for what in TEMPORAL_KNN_FIELDS
+    },
 }
 
 #: Value of ``ring``/``column`` when a source cannot know it (unorganized clouds).

@@ -32,6 +32,7 @@ from dustdata.sources import BAG_SUFFIXES, open_source
 from dustdata.steps.distance import filter_distance
 from dustdata.steps.echoes import merge_echoes
 from dustdata.steps.prelabel import MovingReference, StaticReference, prelabel_moving, prelabel_static
+from dustdata.steps.temporal import TemporalFeatures
 
 if TYPE_CHECKING:
     from collections.abc import Callable
@@ -151,6 +152,7 @@ def _build(
     if truth is not None:
         summary.truth = TruthCounts()
     source = sources.data
+    temporal = TemporalFeatures(params.temporal)  # frames pass through unless the config asks for them
     with RecordingWriter(task.out, recording.name) as writer:
         for frame in recording.source.select(source.frames(recording.name)):
             merged = merge_echoes(frame, params.echoes, params.echo_tolerance_mm)
@@ -158,7 +160,7 @@ def _build(
             labeled = labeler(kept)
             if truth is not None and summary.truth is not None:
                 summary.truth.add(labeled.points["label"] == LABEL_DUST, truth.dust(labeled))
-            final = manual.apply(labeled)
+            final = temporal(manual.apply(labeled))
             summary.add(final)
             writer.add(final)
             if task.progress is not None:

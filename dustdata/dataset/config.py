@@ -30,6 +30,7 @@ from dustdata.errors import ConfigError
 from dustdata.steps.distance import CropBox
 from dustdata.steps.extract import parse_frame_slice, select_frames
 from dustdata.steps.prelabel import PrelabelParams, SubsetKind
+from dustdata.steps.temporal import TemporalParams
 
 if TYPE_CHECKING:
     from collections.abc import Iterable, Iterator, Mapping, Sequence
@@ -49,6 +50,7 @@ PARAM_KEYS = (
     "time_source",
     "strict",
     "prelabel",
+    "temporal",
 )
 #: Options handed to bag sources (topics come from the recording or its reference).
 BAG_TOPIC_KEYS = ("points_topic", "second_return_topic", "odometry_topic")
@@ -74,6 +76,7 @@ class Params:
     time_source: str | None = None
     strict: bool | None = None
     prelabel: PrelabelParams = PrelabelParams()
+    temporal: TemporalParams | None = None  # the temporal feature columns; None: not computed
 
 
 @dataclass(frozen=True, slots=True)
@@ -429,6 +432,9 @@ def _params(merged: Mapping[str, Any], path: Path, where: str) -> Params:
         rings, columns = prelabel_values["neighbourhood"]
         prelabel_values["neighbourhood"] = (int(rings), int(columns))
     crop = values.pop("crop_box", None)
+    temporal = values.pop("temporal", False)
+    if temporal is not False:
+        values["temporal"] = TemporalParams(**({} if temporal is True else temporal))
     params = Params(**values, prelabel=PrelabelParams(**prelabel_values))
     if crop is not None:
         box = CropBox(min_xyz=tuple(crop["min"]), max_xyz=tuple(crop["max"]))
@@ -451,6 +457,8 @@ def _replace_crop(params: Params, box: CropBox) -> Params:
 def _params_json(params: Params) -> dict[str, Any]:
     values = asdict(params)
     values["prelabel"]["neighbourhood"] = list(params.prelabel.neighbourhood)
+    if params.temporal is None:
+        del values["temporal"]  # off: the effective config (and every hash of it) as before the key existed
     if params.crop_box is not None:
         values["crop_box"] = {"min": list(params.crop_box.min_xyz), "max": list(params.crop_box.max_xyz)}
     return values

@@ -30,7 +30,7 @@ from dustdata.dataset.config import config_schema
 from dustdata.dataset.truth import TRAJECTORY_FIELD_DOCS, TRAJECTORY_SCHEMA, TRUTH_FIELD_DOCS, TRUTH_SCHEMA
 from dustdata.errors import StoreError
 from dustdata.files import atomic_path, replace_folder, temporary_sibling
-from dustdata.frame import OPTIONAL_POINT_COLUMNS, POINT_COLUMNS, Frame
+from dustdata.frame import OPTIONAL_POINT_COLUMNS, POINT_COLUMNS, TEMPORAL_K_MAX, Frame
 
 if TYPE_CHECKING:
     from collections.abc import Iterable, Iterator, Mapping, Sequence
@@ -68,6 +68,21 @@ POINT_FIELD_DOCS: dict[str, str] = {
     "label": "0 nondust, 1 dust, 255 unlabeled",
     "label_source": "0 none, 1 pre-label, 2 manual, 3 simulation ground truth",
     "prelabel_score": "optional: dust score of the pre-labeler in [0, 1]",
+    **{
+        f"prev_d{axis}": f"optional (temporal): {axis} minus that of the nearest point of the previous frame, metres"
+        for axis in "xyz"
+    },
+    "prev_distance": "optional (temporal): distance to the nearest point of the previous frame, metres",
+    **{
+        f"prev_knn_{what}_{neighbour}": f"optional (temporal): {meaning} of neighbour {neighbour} "
+        "in the previous frame (0 = the nearest); NaN when absent"
+        for neighbour in range(TEMPORAL_K_MAX)
+        for what, meaning in (
+            ("distance", "distance in metres"),
+            ("intensity", "intensity"),
+            ("weight", "softmax interpolation weight"),
+        )
+    },
 }
 
 
