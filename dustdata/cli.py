@@ -19,6 +19,9 @@ if TYPE_CHECKING:
 #: where every recording failed), 130 when interrupted.
 EXIT_SOME_FAILED = 1
 EXIT_BAD_INPUT = 2
+#: ``dustdata evaluate`` choices, listed here to keep start-up fast (tests check them against the library).
+_METHODS = ("ror", "sor", "dror", "lior", "lidror", "prelabel")
+_SELECT = ("f1", "accuracy", "iou", "precision", "recall")
 
 _BAG_OPTIONS = (
     click.option("--points-topic", help="ROS bag: PointCloud2 or lidar packet topic (default: detected)"),
@@ -116,6 +119,29 @@ def check(build_dir: Path) -> None:
     if not result.ok:
         click.echo(f"dustdata: error: {len(result.damage)} damaged or missing file(s) in {build_dir}", err=True)
         raise click.exceptions.Exit(1)
+
+
+@cli.command()
+@click.argument("build_dir", metavar="BUILD", type=click.Path(path_type=Path))
+@click.option("--method", required=True, type=click.Choice(_METHODS, case_sensitive=False), help="dust filter")
+@click.option("--param", "params", multiple=True, metavar="KEY=VALUE", help="a method parameter (repeatable)")
+@click.option("--grid", is_flag=True, help="choose parameters per subset on the val split, report on test")
+@click.option("--split", type=click.Choice(["train", "val", "test"]), help="score only this split (default: all)")
+@click.option("--against", type=click.Choice(["labels", "truth"]), default="labels", show_default=True)
+@click.option("--config", type=click.Path(path_type=Path), help="dataset config naming the truth (--against truth)")
+@click.option("--select", type=click.Choice(_SELECT), default="f1", show_default=True, help="--grid: best by")
+@click.option("--format", "form", type=click.Choice(["table", "markdown", "json"]), default="table", show_default=True)
+def evaluate(build_dir: Path, method: str, params: tuple[str, ...], form: str, **options: Any) -> None:
+    """Score a dust filter on the built dataset BUILD, per subset, with the UCHILE-Dust metrics."""
+    from dustdata.evaluate.grid import parse_params  # noqa: PLC0415
+    from dustdata.evaluate.run import EvaluateOptions, evaluate_build  # noqa: PLC0415
+
+    try:
+        values = parse_params(method.lower(), params)
+    except ValueError as error:
+        raise click.BadParameter(str(error), param_hint="--param") from None
+    report = evaluate_build(build_dir, EvaluateOptions(method.lower(), values, **options))
+    click.echo(report.render(form))
 
 
 @cli.command()
