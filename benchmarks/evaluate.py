@@ -5,7 +5,8 @@
    existing build (``--out``; ``--config`` for the truth; its own split lists, if any, for ``--grid``).
 2. LIDROR on a 40,000-point frame (the first 40,000 points of the build's largest frame, so
    the density is a real sweep's): k-d tree, query and decision, median of ``--repeat`` runs;
-   and the paper's whole 54-candidate grid on the same frame (one shared query).
+   and the paper's whole 54-candidate grid on the same frame (one shared query); the temporal
+   features (``steps/temporal.py``, k = 3) of that frame, what ``temporal = true`` adds to a build.
 3. Every method with its default parameters on frames spread over the build: ms per frame.
 4. ``dustdata evaluate`` as a whole command, a fresh process with the store's pages dropped from
    the page cache (cold): LIDROR against the labels, the pre-labels against the truth, and the
@@ -112,6 +113,7 @@ def median_ms(action: object, repeat: int) -> float:
 def frame_figures(frames: list[Frame], repeat: int) -> None:
     from dustdata.evaluate.filters import METHODS, Lidror, PointCloud, reserve_for  # noqa: PLC0415
     from dustdata.evaluate.grid import candidates  # noqa: PLC0415
+    from dustdata.steps.temporal import TemporalParams, temporal_columns  # noqa: PLC0415
 
     largest = max(frames, key=lambda frame: frame.n_points)
     frame = largest.select(np.arange(min(TARGET_POINTS, largest.n_points)))
@@ -130,6 +132,12 @@ def frame_figures(frames: list[Frame], repeat: int) -> None:
 
     grid_ms = median_ms(whole_grid, repeat)
     print(f"LIDROR's {len(grid)}-candidate grid on the same frame, one shared query: {grid_ms:.1f} ms")
+    others = [item for item in frames if item.recording == largest.recording and item is not largest]
+    if others:
+        other = min(others, key=lambda item: abs(item.frame - largest.frame))
+        previous = other.select(np.arange(min(TARGET_POINTS, other.n_points)))
+        temporal = median_ms(lambda: temporal_columns(frame, previous, TemporalParams()), repeat)
+        print(f"temporal features (k = 3) of the same frame against another of its recording: {temporal:.1f} ms")
     points = sum(item.n_points for item in frames) / len(frames)
     figures = []
     for name, method in METHODS.items():

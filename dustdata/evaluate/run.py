@@ -41,6 +41,7 @@ if TYPE_CHECKING:
     #: (dust in the reference, scored) per point of a frame.
     Reference = tuple[npt.NDArray[np.bool_], npt.NDArray[np.bool_]]
 
+
 @dataclass(frozen=True, slots=True)
 class EvaluateOptions:
     """What to evaluate, on which frames, against what."""

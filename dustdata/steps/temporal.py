@@ -84,7 +84,7 @@ def temporal_columns(frame: Frame, previous: Frame | None, params: TemporalParam
     moved = previous if np.array_equal(previous.pose, frame.pose) else transform_into(previous, frame)
     previous_xyz = frame_xyz(moved)
     xyz = frame_xyz(frame)
-    distance, index = cKDTree(previous_xyz).query(xyz, k=params.k)
+    distance, index = cKDTree(previous_xyz, balanced_tree=False).query(xyz, k=params.k)
     distance = np.asarray(distance, dtype=np.float64).reshape(count, params.k)
     index = np.asarray(index).reshape(count, params.k)
     present = index < previous.n_points
