@@ -87,11 +87,19 @@ def ingest(path: Path, meta: Path | None, out: Path, name: str | None, partial: 
 def build(
     config: Path, out: Path, *, jobs: int | None, executor: str, ray_address: str | None, force: bool, keep_going: bool
 ) -> None:
-    """Build the labeled dataset CONFIG describes into OUT."""
+    """Build the labeled dataset CONFIG describes into OUT, its split manifests and its [exports]."""
     from dustdata.build.pipeline import build_dataset  # noqa: PLC0415
+    from dustdata.views.exports import EXPORTERS  # noqa: PLC0415
 
     result = build_dataset(
-        config, out, jobs=jobs, executor=executor, ray_address=ray_address, force=force, fail_fast=not keep_going
+        config,
+        out,
+        jobs=jobs,
+        executor=executor,
+        ray_address=ray_address,
+        force=force,
+        fail_fast=not keep_going,
+        exporters=EXPORTERS,
     )
     click.echo(result.describe())
     if not result.ok:
@@ -116,6 +124,56 @@ def check(build_dir: Path) -> None:
     if not result.ok:
         click.echo(f"dustdata: error: {len(result.damage)} damaged or missing file(s) in {build_dir}", err=True)
         raise click.exceptions.Exit(1)
+
+
+@cli.command()
+@click.argument("build_dir", metavar="BUILD", type=click.Path(path_type=Path))
+@click.option("--config", type=click.Path(path_type=Path), help="targets and [splits] from CONFIG (default: as before)")
+@click.option("--granularity", type=click.Choice(["recording", "segment"]), help="override [splits] granularity")
+@click.option("--segment-s", type=click.FloatRange(0, min_open=True), help="override [splits] segment_s")
+@click.option("--guard-s", type=click.FloatRange(0), help="override [splits] guard_s")
+def split(
+    build_dir: Path, config: Path | None, granularity: str | None, segment_s: float | None, guard_s: float | None
+) -> None:
+    """Assign BUILD's point clouds to train/val/test (BUILD/splits/), checked for leakage.
+
+    Without --config, the split is made again with the targets and settings BUILD/splits/splits.json records.
+    """
+    from dustdata.build.pipeline import split_dataset  # noqa: PLC0415
+    from dustdata.dataset.splits import splits_document  # noqa: PLC0415
+    from dustdata.dataset.stats import describe_splits  # noqa: PLC0415
+
+    splits = split_dataset(build_dir, config, granularity=granularity, segment_s=segment_s, guard_s=guard_s)
+    click.echo(describe_splits(splits_document(splits)))
+
+
+@cli.command()
+@click.argument("build_dir", metavar="BUILD", type=click.Path(path_type=Path))
+@click.option(
+    "--format", "output_format", type=click.Choice(["table", "markdown", "json"]), default="table", show_default=True
+)
+def stats(build_dir: Path, output_format: str) -> None:
+    """Print UCHILE-Dust's Table 3 for BUILD: recordings, point clouds, points, % dust, format, split per subset."""
+    from dustdata.dataset.stats import build_stats, render  # noqa: PLC0415
+
+    click.echo(render(build_stats(build_dir), output_format))
+
+
+@cli.group()
+def export() -> None:
+    """Write a build's split point clouds in a format training tools read."""
+
+
+@export.command("parquet")
+@click.argument("build_dir", metavar="BUILD", type=click.Path(path_type=Path))
+@click.option("--out", required=True, type=click.Path(path_type=Path), help="export folder (created or updated)")
+@click.option("--shard-points", type=click.IntRange(min=1), help="points per data file at most (default 2**24)")
+def export_parquet(build_dir: Path, out: Path, shard_points: int | None) -> None:
+    """Hugging Face layout (data/{train,validation,test}-*.parquet), one row per point cloud."""
+    from dustdata.views.parquet import write_parquet  # noqa: PLC0415
+
+    options = {} if shard_points is None else {"shard_points": shard_points}
+    click.echo(str(write_parquet(build_dir, out, **options)))
 
 
 @cli.command()

@@ -53,3 +53,7 @@ class OutputError(DustdataError):
 
 class InvalidNameError(DustdataError):
     """A name that becomes part of a path (recording, subset, dataset) is not safe."""
+
+
+class SplitError(DustdataError):
+    """Split manifests cannot be made or read, or they leak frames between splits."""

@@ -11,11 +11,13 @@ recording into place and writes its state file last (:mod:`dustdata.build.publis
 so a killed build re-runs to the same bytes and a worker that outlives its build
 changes nothing. A recording whose rebuild fails keeps its last good partition,
 marked stale. At the end the main process assembles ``frames.parquet`` and
-``manifest.json`` in sorted order.
+``manifest.json`` in sorted order, then writes the split manifests and the configured
+exports (:mod:`dustdata.build.outputs`).
 
 Output layout::
 
     frames.parquet, manifest.json, points/recording=<name>/part-00000.parquet,
+    splits/<subset>/{train,val,test}.txt, splits/splits.json, exports/<format>/,
     labels/ (manual labels, never touched), .state/<name>.json, .state/_store.json, .lock
 """
 
@@ -31,6 +33,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from dustdata.build.executors import default_jobs, run_tasks
+from dustdata.build.outputs import write_outputs
 from dustdata.build.progress import progress_sink
 from dustdata.build.publish import keep_last_good, publish
 from dustdata.build.result import BuildResult, RecordingOutcome
@@ -38,6 +41,7 @@ from dustdata.build.state import STATE_DIR, STORE_RECORD, cached_outcome, read_s
 from dustdata.build.worker import RecordingTask, build_recording, describe_error
 from dustdata.dataset.config import RecordingConfig, load_config
 from dustdata.dataset.manifest import manifest_document, write_manifest
+from dustdata.dataset.splits import SplitPlan, Splits, split_build
 from dustdata.dataset.store import POINTS_DIR, write_frames
 from dustdata.errors import BuildError
 from dustdata.files import claim_folder
@@ -45,8 +49,9 @@ from dustdata.progress import interactive
 from dustdata.sources import open_source
 
 if TYPE_CHECKING:
-    from collections.abc import Callable, Iterator, Sequence
+    from collections.abc import Callable, Iterator, Mapping, Sequence
 
+    from dustdata.build.outputs import ExportWriter
     from dustdata.dataset.config import DatasetConfig
     from dustdata.sources.base import Source
 
@@ -65,12 +70,16 @@ def build_dataset(
     force: bool = False,
     fail_fast: bool = False,
     opener: SourceOpener = open_source,
+    exporters: Mapping[str, ExportWriter] | None = None,
 ) -> BuildResult:
     """Build (or bring up to date) the dataset of ``config_path`` in ``out``.
 
+    ``exporters`` maps the export formats the config may name to their writers
+    (:data:`dustdata.views.exports.EXPORTERS`).
+
     Raises:
         ConfigError: the config is invalid.
-        BuildError: another build holds ``out``.
+        BuildError: another build holds ``out``, or the config names an export without a writer.
     """
     started = time.monotonic()
     config = load_config(Path(config_path))
@@ -106,7 +115,29 @@ def build_dataset(
             for recording, item in zip(config.recordings, planned, strict=True)
         )
         _assemble(out, config, outcomes)
-    return BuildResult(out=out, config=config, outcomes=outcomes, seconds=time.monotonic() - started)
+        notes = write_outputs(out, config, exporters)
+    return BuildResult(
+        out=out, config=config, outcomes=outcomes, seconds=time.monotonic() - started, notes=tuple(notes)
+    )
+
+
+def split_dataset(out: Path, config_path: Path | None = None, **overrides: Any) -> Splits:
+    """``dustdata split``: re-split a build, holding its lock.
+
+    The targets and ``[splits]`` come from ``config_path``, else from the build's
+    ``splits/splits.json``; ``overrides`` (``granularity``, ``segment_s``, ``guard_s``) replace settings.
+
+    Raises:
+        BuildError: ``out`` is not a build folder, or another build holds it.
+        SplitError: no config and no splits file, or the split leaks.
+    """
+    out = Path(out)
+    if not (out / STATE_DIR).is_dir():
+        raise BuildError(f"{out}: not a build folder (no {STATE_DIR}/ of dustdata build)")
+    plan = SplitPlan.from_config(load_config(config_path)) if config_path else SplitPlan.from_splits_file(out)
+    plan = plan.overridden(**overrides)
+    with _locked(out):
+        return split_build(out, plan)
 
 
 def _outcome(item: RecordingTask | RecordingOutcome, by_name: dict[str, RecordingOutcome | None]) -> RecordingOutcome:

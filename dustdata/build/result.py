@@ -65,6 +65,7 @@ class BuildResult:
     config: DatasetConfig
     outcomes: tuple[RecordingOutcome, ...]
     seconds: float
+    notes: tuple[str, ...] = ()  # what was written after the store: splits, exports
 
     @property
     def ok(self) -> bool:
@@ -127,6 +128,7 @@ class BuildResult:
             f"failed: {outcome.name}: {outcome.error}" + (" (kept the previous build, stale)" if outcome.stale else "")
             for outcome in self.failed
         )
+        text.extend(self.notes)
         return "\n".join(text)
 
 

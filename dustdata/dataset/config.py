@@ -19,7 +19,7 @@ import json
 import math
 import os
 import tomllib
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field, fields
 from importlib import resources
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
@@ -37,6 +37,10 @@ if TYPE_CHECKING:
     from dustdata.frame import Frame
 
 EchoMode = Literal["first", "second", "merge"]
+Granularity = Literal["recording", "segment"]
+
+#: The splits in their order; a subset's ``split`` target gives their percentages in this order.
+SPLIT_NAMES = ("train", "val", "test")
 
 #: Keys of [defaults] that subsets and recordings may override.
 PARAM_KEYS = (
@@ -56,7 +60,12 @@ BAG_TOPIC_KEYS = ("points_topic", "second_return_topic", "odometry_topic")
 
 def config_schema() -> dict[str, Any]:
     """The JSON schema every config must satisfy (shipped inside the package; edit it there)."""
-    text = resources.files("dustdata").joinpath("schemas/config.schema.json").read_text(encoding="utf-8")
+    return shipped_schema("config.schema.json")
+
+
+def shipped_schema(name: str) -> dict[str, Any]:
+    """A JSON schema shipped inside the package (``dustdata/schemas/<name>``)."""
+    text = resources.files("dustdata").joinpath(f"schemas/{name}").read_text(encoding="utf-8")
     schema: dict[str, Any] = json.loads(text)
     return schema
 
@@ -192,6 +201,40 @@ class RecordingConfig:
 
 
 @dataclass(frozen=True, slots=True)
+class SplitsConfig:
+    """``[splits]``: how point clouds are assigned to train/val/test (see ``docs/splits.md``).
+
+    ``pins`` maps recording names to the split they must go to, whole, sorted by name.
+    """
+
+    granularity: Granularity = "recording"
+    segment_s: float = 5.0
+    guard_s: float = 1.0
+    pins: tuple[tuple[str, str], ...] = ()
+
+    def to_json(self) -> dict[str, Any]:
+        """JSON form (what ``splits/splits.json`` records as its settings)."""
+        return {
+            "granularity": self.granularity,
+            "segment_s": self.segment_s,
+            "guard_s": self.guard_s,
+            "pin": dict(self.pins),
+        }
+
+
+@dataclass(frozen=True, slots=True)
+class ExportsConfig:
+    """``[exports]``: the formats ``dustdata build`` writes after the store, and their options."""
+
+    formats: tuple[str, ...] = ()
+    options: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+
+    def options_of(self, name: str) -> dict[str, Any]:
+        """The ``[exports.<name>]`` table (empty when not given)."""
+        return dict(self.options.get(name, {}))
+
+
+@dataclass(frozen=True, slots=True)
 class DatasetConfig:
     """A validated config file."""
 
@@ -203,6 +246,8 @@ class DatasetConfig:
     subsets: tuple[SubsetConfig, ...]
     recordings: tuple[RecordingConfig, ...]
     sha256: str
+    splits: SplitsConfig = SplitsConfig()
+    exports: ExportsConfig = ExportsConfig()
 
     def subset(self, name: str) -> SubsetConfig:
         """The subset called ``name``."""
@@ -346,6 +391,7 @@ def _resolve(document: Mapping[str, Any], path: Path, sha256: str) -> DatasetCon
         )
     _check_subsets_used(document, recordings, path)
     dataset = document["dataset"]
+    exports = document.get("exports", {})
     return DatasetConfig(
         path=path,
         name=dataset["name"],
@@ -355,7 +401,40 @@ def _resolve(document: Mapping[str, Any], path: Path, sha256: str) -> DatasetCon
         subsets=tuple(subsets.values()),
         recordings=tuple(recordings),
         sha256=sha256,
+        splits=_splits(document.get("splits", {}), subsets, recordings, path),
+        exports=ExportsConfig(
+            formats=tuple(exports.get("formats", ())),
+            options={key: dict(value) for key, value in exports.items() if key != "formats"},
+        ),
     )
+
+
+def _splits(
+    raw: Mapping[str, Any], subsets: Mapping[str, SubsetConfig], recordings: Sequence[RecordingConfig], path: Path
+) -> SplitsConfig:
+    """``[splits]`` checked against the recordings: pins name a recording of a subset with a target."""
+    defaults = SplitsConfig()
+    settings = SplitsConfig(
+        granularity=raw.get("granularity", defaults.granularity),
+        segment_s=float(raw.get("segment_s", defaults.segment_s)),
+        guard_s=float(raw.get("guard_s", defaults.guard_s)),
+        pins=tuple(sorted(raw.get("pin", {}).items())),
+    )
+    if settings.guard_s >= settings.segment_s:
+        raise ConfigError(
+            f"{path}: splits.guard_s: {settings.guard_s:g} s is not below segment_s {settings.segment_s:g} s"
+        )
+    by_name = {recording.name: recording for recording in recordings}
+    for name, _ in settings.pins:
+        recording = by_name.get(name)
+        if recording is None:
+            raise ConfigError(f"{path}: splits.pin.{name}: no recording named {name!r}")
+        if subsets[recording.subset].split is None:
+            raise ConfigError(
+                f"{path}: splits.pin.{name}: its subset {recording.subset!r} has no split target "
+                "(give it split = [...])"
+            )
+    return settings
 
 
 def _check_frames(raw: Mapping[str, Any], path: Path, where: str) -> None:

@@ -26,7 +26,7 @@ import pyarrow.compute as pc
 import pyarrow.dataset as ds
 import pyarrow.parquet as pq
 
-from dustdata.dataset.config import config_schema
+from dustdata.dataset.config import config_schema, shipped_schema
 from dustdata.dataset.truth import TRAJECTORY_FIELD_DOCS, TRAJECTORY_SCHEMA, TRUTH_FIELD_DOCS, TRUTH_SCHEMA
 from dustdata.errors import StoreError
 from dustdata.files import atomic_path, replace_folder, temporary_sibling
@@ -410,8 +410,8 @@ def _frame_from(row: dict[str, Any], columns: dict[str, np.ndarray[Any, Any]] | 
 def schema_documents() -> dict[str, dict[str, Any]]:
     """The JSON documents kept in ``schemas/``, generated from their one source (checked by a test).
 
-    The store's and the ground truth's from their Arrow schemas, the config's
-    from the JSON schema shipped in the package (``dustdata/schemas/``).
+    The store's and the ground truth's from their Arrow schemas, the config's and the
+    split manifest's from the JSON schemas shipped in the package (``dustdata/schemas/``).
     """
     return {
         "points.schema.json": {
@@ -428,6 +428,7 @@ def schema_documents() -> dict[str, dict[str, Any]]:
             **schema_to_json(TRAJECTORY_SCHEMA, TRAJECTORY_FIELD_DOCS),
         },
         "config.schema.json": config_schema(),
+        "splits.schema.json": shipped_schema("splits.schema.json"),
     }
 
 
