@@ -31,15 +31,12 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import pyarrow.parquet as pq
 
 from dustdata.dataset.config import SPLIT_NAMES, SplitsConfig
-from dustdata.dataset.manifest import MANIFEST_FILE
+from dustdata.dataset.split_frames import FrameIndex, frame_index
 from dustdata.dataset.split_search import Units, search
-from dustdata.dataset.store import PART_NAME, POINTS_DIR, read_frames
-from dustdata.errors import SplitError, StoreError
+from dustdata.errors import SplitError
 from dustdata.files import atomic_path
-from dustdata.frame import LABEL_DUST
 
 if TYPE_CHECKING:
     from collections.abc import Sequence
@@ -124,23 +121,6 @@ class SplitPlan:
 
 
 @dataclass(frozen=True, slots=True)
-class FrameIndex:
-    """Every frame of a build, sorted by (recording, frame): what the split search needs of it."""
-
-    recording: npt.NDArray[np.str_]
-    frame: IntArray
-    source_frame: IntArray
-    t_start_ns: IntArray
-    points: IntArray
-    dust: IntArray
-    dust_cache: dict[str, Any]
-
-    def rows(self, recording: str) -> IntArray:
-        """Positions of one recording's frames (in frame order)."""
-        return np.flatnonzero(self.recording == recording)
-
-
-@dataclass(frozen=True, slots=True)
 class SubsetSplit:
     """How one subset was split: target, search, warnings."""
 
@@ -173,91 +153,6 @@ class Splits:
         return np.flatnonzero(np.isin(self.index.recording, subset.recordings) & (self.split == split))
 
 
-def frame_index(build: Path, *, count_dust: bool = True) -> tuple[FrameIndex, dict[str, str]]:
-    """The frames of a build and each recording's subset (from ``manifest.json``).
-
-    ``count_dust=False`` leaves every frame's dust count 0 (no point file is read).
-
-    Raises:
-        StoreError: ``build`` has no frames.parquet or manifest, or they disagree.
-    """
-    build = Path(build)
-    try:
-        manifest = json.loads((build / MANIFEST_FILE).read_text(encoding="utf-8"))
-    except (OSError, ValueError) as error:
-        raise StoreError(f"{build / MANIFEST_FILE}: cannot read the build's manifest ({error})") from error
-    subset_of = {entry["name"]: entry["subset"] for entry in manifest.get("recordings", [])}
-    fingerprints = {entry["name"]: entry["fingerprint"] for entry in manifest.get("recordings", [])}
-    table = read_frames(build).select(["recording", "frame", "t_start_ns", "n_points", "attrs"])
-    table = table.sort_by([("recording", "ascending"), ("frame", "ascending")])
-    recording = np.asarray(table.column("recording").to_pylist(), dtype=np.str_)
-    frame = table.column("frame").to_numpy().astype(np.int64)
-    unknown = sorted(set(recording.tolist()) - set(subset_of))
-    if unknown:
-        raise StoreError(f"{build}: frames.parquet holds recording {unknown[0]!r}, which {MANIFEST_FILE} does not list")
-    attrs = [json.loads(str(text)) for text in table.column("attrs").to_pylist()]
-    source = np.asarray(
-        [int(values.get("source_frame", index)) for values, index in zip(attrs, frame.tolist(), strict=True)],
-        dtype=np.int64,
-    )
-    dust, cache = _dust_per_frame(build, recording, frame, fingerprints) if count_dust else (np.zeros_like(frame), {})
-    index = FrameIndex(
-        recording=recording,
-        frame=frame,
-        source_frame=source,
-        t_start_ns=table.column("t_start_ns").to_numpy().astype(np.int64),
-        points=table.column("n_points").to_numpy().astype(np.int64),
-        dust=dust,
-        dust_cache=cache,
-    )
-    return index, subset_of
-
-
-def _dust_per_frame(
-    build: Path, recording: npt.NDArray[np.str_], frame: IntArray, fingerprints: dict[str, str]
-) -> tuple[IntArray, dict[str, Any]]:
-    """Dust points of every frame: counted in the point files, or taken from the cache.
-
-    The cache (``splits/.dust-per-frame.json``) keeps each recording's counts with the
-    fingerprint of the build that wrote its point file (``manifest.json``), so that a
-    build which rebuilt nothing reads no point file. Returns the counts and the cache's new
-    content (:func:`write_splits` writes it).
-    """
-    cache_path = build / SPLITS_DIR / DUST_CACHE
-    try:
-        cached = json.loads(cache_path.read_text(encoding="utf-8"))["recordings"]
-    except (OSError, ValueError, KeyError, TypeError):
-        cached = {}
-    dust = np.zeros(len(frame), dtype=np.int64)
-    fresh = {}
-    for name in sorted(set(recording.tolist())):
-        rows = np.flatnonzero(recording == name)
-        entry = cached.get(name) if isinstance(cached, dict) else None
-        if (
-            isinstance(entry, dict)
-            and entry.get("fingerprint") == fingerprints[name]
-            and len(entry["dust"]) == len(rows)
-        ):
-            counts = np.asarray(entry["dust"], dtype=np.int64)
-        else:
-            counts = _count_dust(build, name, frame[rows])
-        dust[rows] = counts
-        fresh[name] = {"fingerprint": fingerprints[name], "dust": counts.tolist()}
-    return dust, {"recordings": fresh}
-
-
-def _count_dust(build: Path, name: str, frames: IntArray) -> IntArray:
-    """One recording's dust points per frame (in the order of ``frames``), from its point file."""
-    part = build / POINTS_DIR / f"recording={name}" / PART_NAME
-    try:
-        table = pq.read_table(part, columns=["frame", "label"])
-    except (OSError, ValueError) as error:
-        raise StoreError(f"{part}: cannot read the point file ({error})") from error
-    dusty = table.column("label").to_numpy() == LABEL_DUST
-    counts = np.bincount(table.column("frame").to_numpy()[dusty], minlength=int(frames.max()) + 1)
-    return counts[frames].astype(np.int64)
-
-
 def compute_splits(build: Path, plan: SplitPlan) -> Splits:
     """Assign every frame of ``build`` to a split per ``plan``; checked for leakage, nothing written.
 
@@ -265,7 +160,7 @@ def compute_splits(build: Path, plan: SplitPlan) -> Splits:
         SplitError: a recording's subset is not in the plan, or the result leaks.
         StoreError: the build cannot be read.
     """
-    index, subset_of = frame_index(build)
+    index, subset_of = frame_index(build, dust_cache=Path(build) / SPLITS_DIR / DUST_CACHE)
     targets = dict(plan.targets)
     missing = sorted({subset for subset in subset_of.values() if subset not in targets})
     if missing:
@@ -551,7 +446,7 @@ def read_assignment(build: Path) -> dict[str, dict[str, IntArray]]:
     if not (root / SPLITS_FILE).is_file():
         raise SplitError(f"{build}: has no split lists ({SPLITS_DIR}/{SPLITS_FILE}); run dustdata split first")
     plan = SplitPlan.from_splits_file(build)
-    index, subset_of = frame_index(build, count_dust=False)
+    index, subset_of = frame_index(build)
     frames = {
         (str(name), int(source)): int(frame)
         for name, source, frame in zip(index.recording, index.source_frame, index.frame, strict=True)

@@ -1,0 +1,132 @@
+"""What the split search needs of a build: every frame's keys, time, points and dust.
+
+Frames come from ``frames.parquet`` (sorted by recording and frame, with the source frame
+from ``attrs.source_frame``), each recording's subset and fingerprint from
+``manifest.json``, and dust points per frame from the point files, through a cache that
+keeps them for recordings whose build did not change.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import pyarrow.parquet as pq
+
+from dustdata.dataset.manifest import MANIFEST_FILE
+from dustdata.dataset.store import PART_NAME, POINTS_DIR, read_frames
+from dustdata.errors import StoreError
+from dustdata.frame import LABEL_DUST
+
+if TYPE_CHECKING:
+    import numpy.typing as npt
+
+    IntArray = npt.NDArray[np.int64]
+
+
+@dataclass(frozen=True, slots=True)
+class FrameIndex:
+    """Every frame of a build, sorted by (recording, frame): what the split search needs of it."""
+
+    recording: npt.NDArray[np.str_]
+    frame: IntArray
+    source_frame: IntArray
+    t_start_ns: IntArray
+    points: IntArray
+    dust: IntArray
+    dust_cache: dict[str, Any]
+
+    def rows(self, recording: str) -> IntArray:
+        """Positions of one recording's frames (in frame order)."""
+        return np.flatnonzero(self.recording == recording)
+
+
+def frame_index(build: Path, *, dust_cache: Path | None = None) -> tuple[FrameIndex, dict[str, str]]:
+    """The frames of a build and each recording's subset (from ``manifest.json``).
+
+    Without ``dust_cache`` every frame's dust count is 0 (no point file is read); with it,
+    counts are taken from that cache file where still valid, else counted.
+
+    Raises:
+        StoreError: ``build`` has no frames.parquet or manifest, or they disagree.
+    """
+    build = Path(build)
+    try:
+        manifest = json.loads((build / MANIFEST_FILE).read_text(encoding="utf-8"))
+    except (OSError, ValueError) as error:
+        raise StoreError(f"{build / MANIFEST_FILE}: cannot read the build's manifest ({error})") from error
+    subset_of = {entry["name"]: entry["subset"] for entry in manifest.get("recordings", [])}
+    fingerprints = {entry["name"]: entry["fingerprint"] for entry in manifest.get("recordings", [])}
+    table = read_frames(build).select(["recording", "frame", "t_start_ns", "n_points", "attrs"])
+    table = table.sort_by([("recording", "ascending"), ("frame", "ascending")])
+    recording = np.asarray(table.column("recording").to_pylist(), dtype=np.str_)
+    frame = table.column("frame").to_numpy().astype(np.int64)
+    unknown = sorted(set(recording.tolist()) - set(subset_of))
+    if unknown:
+        raise StoreError(f"{build}: frames.parquet holds recording {unknown[0]!r}, which {MANIFEST_FILE} does not list")
+    attrs = [json.loads(str(text)) for text in table.column("attrs").to_pylist()]
+    source = np.asarray(
+        [int(values.get("source_frame", index)) for values, index in zip(attrs, frame.tolist(), strict=True)],
+        dtype=np.int64,
+    )
+    dust, cache = (
+        (np.zeros_like(frame), {})
+        if dust_cache is None
+        else _dust_per_frame(build, dust_cache, recording, frame, fingerprints)
+    )
+    index = FrameIndex(
+        recording=recording,
+        frame=frame,
+        source_frame=source,
+        t_start_ns=table.column("t_start_ns").to_numpy().astype(np.int64),
+        points=table.column("n_points").to_numpy().astype(np.int64),
+        dust=dust,
+        dust_cache=cache,
+    )
+    return index, subset_of
+
+
+def _dust_per_frame(
+    build: Path, cache_path: Path, recording: npt.NDArray[np.str_], frame: IntArray, fingerprints: dict[str, str]
+) -> tuple[IntArray, dict[str, Any]]:
+    """Dust points of every frame: counted in the point files, or taken from the cache.
+
+    The cache keeps each recording's counts with the fingerprint of the build that wrote
+    its point file (``manifest.json``), so that a build which rebuilt nothing reads no
+    point file. Returns the counts and the cache's new content (the caller writes it).
+    """
+    try:
+        cached = json.loads(cache_path.read_text(encoding="utf-8"))["recordings"]
+    except (OSError, ValueError, KeyError, TypeError):
+        cached = {}
+    dust = np.zeros(len(frame), dtype=np.int64)
+    fresh = {}
+    for name in sorted(set(recording.tolist())):
+        rows = np.flatnonzero(recording == name)
+        entry = cached.get(name) if isinstance(cached, dict) else None
+        if (
+            isinstance(entry, dict)
+            and entry.get("fingerprint") == fingerprints[name]
+            and len(entry["dust"]) == len(rows)
+        ):
+            counts = np.asarray(entry["dust"], dtype=np.int64)
+        else:
+            counts = _count_dust(build, name, frame[rows])
+        dust[rows] = counts
+        fresh[name] = {"fingerprint": fingerprints[name], "dust": counts.tolist()}
+    return dust, {"recordings": fresh}
+
+
+def _count_dust(build: Path, name: str, frames: IntArray) -> IntArray:
+    """One recording's dust points per frame (in the order of ``frames``), from its point file."""
+    part = build / POINTS_DIR / f"recording={name}" / PART_NAME
+    try:
+        table = pq.read_table(part, columns=["frame", "label"])
+    except (OSError, ValueError) as error:
+        raise StoreError(f"{part}: cannot read the point file ({error})") from error
+    dusty = table.column("label").to_numpy() == LABEL_DUST
+    counts = np.bincount(table.column("frame").to_numpy()[dusty], minlength=int(frames.max()) + 1)
+    return counts[frames].astype(np.int64)
