@@ -13,8 +13,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from dustdata.dataset.config import SPLIT_NAMES as SPLITS
 from dustdata.dataset.manifest import MANIFEST_FILE
-from dustdata.dataset.splits import SPLIT_NAMES as SPLITS
 from dustdata.dataset.splits import read_split_lists
 from dustdata.errors import StoreError
 

@@ -28,7 +28,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from dustdata.dataset.splits import SPLIT_NAMES
+from dustdata.dataset.config import SPLIT_NAMES
 from dustdata.dataset.store import iter_frames
 from dustdata.files import replace_folder
 from dustdata.frame import LABEL_DUST, LABEL_NONDUST, LABEL_UNLABELED
