@@ -23,7 +23,9 @@ if TYPE_CHECKING:
 
 #: What the demo writes into OUT; a rerun replaces these (the old ``.dustdata-demo`` marker and ``store``
 #: are what earlier demos wrote) and nothing else.
-DEMO_ENTRIES = (".dustdata-demo", "sim", "dataset", "store")
+DEMO_ENTRIES = (".dustdata-demo", "sim", "dataset", "store", "exports", "qa.rrd", "release")
+#: The QA file shows this many frames of the first recording: a look, not the whole demo (~0.65 MB a frame).
+QA_FRAMES = 40
 
 
 def fresh_folder(out: Path) -> None:
@@ -55,6 +57,29 @@ def _build(config: Path, out: Path) -> str:
     return result.describe()
 
 
+def _outputs(dataset: Path, out: Path) -> None:
+    """What users do with a build: check it, Table 3, the training exports, a QA file; one line each."""
+    from dustdata.build.check import check_build  # noqa: PLC0415 - heavy, after argument parsing
+    from dustdata.dataset.stats import build_stats, render  # noqa: PLC0415
+    from dustdata.dataset.store import read_frames  # noqa: PLC0415
+    from dustdata.views.exports import EXPORTERS  # noqa: PLC0415
+    from dustdata.views.rerun.qa import write_rrd  # noqa: PLC0415
+    from dustdata.views.rerun.selection import select  # noqa: PLC0415
+
+    check = check_build(dataset)
+    if not check.ok:
+        raise DustdataError(f"{dataset}: dustdata check found {len(check.damage)} damaged file(s)")
+    click.echo(f"check: {dataset}: every file matches its checksum")
+    click.echo(render(build_stats(dataset), "markdown"))
+    for name, writer in EXPORTERS.items():
+        started = time.monotonic()
+        summary = writer(dataset, out / "exports" / name)
+        click.echo(f"export {name}: {out / 'exports' / name} ({time.monotonic() - started:.1f} s) {summary}")
+    first = str(read_frames(dataset).column("recording")[0])
+    qa = write_rrd(select(dataset, (first,), slice(0, QA_FRAMES)), out / "qa.rrd")
+    click.echo(f"qa: {qa.describe()}")
+
+
 def subset_table(report: SimulationReport) -> str:
     """Per-subset summary of the simulated ground truth."""
     lines = [f"{'subset':12s} {'recordings':>10s} {'sweeps':>7s} {'returns':>12s} {'true dust':>9s}"]
@@ -79,6 +104,7 @@ def run_demo(out: Path, *, seed: int = 0, preset: str = "uchile-mini", scale: fl
     click.echo(f"simulated in {simulated - started:.1f} s")
     click.echo(_build(sim / "dataset.toml", out / "dataset"))
     click.echo(f"processed in {time.monotonic() - simulated:.1f} s")
+    _outputs(out / "dataset", out)
     click.echo("")
     click.echo("simulated ground truth per subset (all sweeps, lead-ins included):")
     click.echo(subset_table(report))

@@ -205,6 +205,29 @@ def _inline(table: dict[str, str]) -> str:
     return "{ " + ", ".join(f"{key} = {_toml_string(value)}" for key, value in table.items()) + " }"
 
 
+#: Fewer dusty recordings than this in a subset and whole recordings cannot reach a split target.
+_RECORDINGS_FOR_RECORDING_SPLITS = 6
+
+
+def _splits_table(preset: Preset) -> list[str]:
+    """``[splits]`` for a preset whose subsets hold only a few short recordings: one-second blocks."""
+    dusty = [
+        sum(1 for spec in preset.recordings if spec.subset == subset.name and not spec.clean)
+        for subset in preset.subsets
+    ]
+    if min(dusty, default=0) >= _RECORDINGS_FOR_RECORDING_SPLITS:
+        return []
+    return [
+        "",
+        "# A few short recordings a subset: blocks of 1 s, with 0.2 s dropped between blocks that go to",
+        "# different splits, get each split close to its target share (whole recordings could not).",
+        "[splits]",
+        'granularity = "segment"',
+        "segment_s = 1.0",
+        "guard_s = 0.2",
+    ]
+
+
 def dataset_toml(preset: Preset, seed: int, scale: float) -> str:
     """The dataset config that builds the simulated recordings (paths relative to OUT)."""
     lines = [
@@ -220,6 +243,7 @@ def dataset_toml(preset: Preset, seed: int, scale: float) -> str:
         "min_range_m = 0.3",
         "max_range_m = 50.0",
         'echoes = "merge"',
+        *_splits_table(preset),
     ]
     for subset in preset.subsets:
         lines += [

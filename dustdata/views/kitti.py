@@ -96,6 +96,10 @@ class KittiSummary:
     class_points: dict[int, int]
     seconds: float
 
+    def __str__(self) -> str:
+        """What the build's summary prints for this export (``[exports]``)."""
+        return self.describe()
+
     def describe(self) -> str:
         """A few lines for the terminal."""
         scans = sum(sequence.stop - sequence.start for sequence in self.sequences)

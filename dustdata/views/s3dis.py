@@ -122,6 +122,10 @@ class S3disSummary:
         """Points written (each once, in its room file and its class file)."""
         return sum(room.points for room in self.rooms)
 
+    def __str__(self) -> str:
+        """What the build's summary prints for this export (``[exports]``)."""
+        return self.describe()
+
     def describe(self) -> str:
         """A few lines for the terminal."""
         dust = sum(room.dust for room in self.rooms)
