@@ -128,7 +128,7 @@ def claim_folder(path: Path, kind: str, *, adopt: Callable[[Path], bool] | None 
         except OSError as error:
             raise _os_error(path, "create the folder", error) from error
     found = marker_kind(path)
-    if found is None and any(path.iterdir()) and not (adopt is not None and adopt(path)):
+    if found is None and _holds_more_than_temporaries(path) and not (adopt is not None and adopt(path)):
         raise OutputError(
             f"{path}: is not empty and was not made by dustdata {kind}; give a new or empty folder "
             "(nothing in it was changed)"
@@ -138,6 +138,11 @@ def claim_folder(path: Path, kind: str, *, adopt: Callable[[Path], bool] | None 
     _check_writable(path)
     _write_marker(path, kind)
     return path
+
+
+def _holds_more_than_temporaries(folder: Path) -> bool:
+    """True when ``folder`` holds anything but our own half-written files (a kill before its marker)."""
+    return any(_TEMPORARY.match(entry.name) is None for entry in folder.iterdir())
 
 
 def clean_stale_siblings(path: Path) -> None:
@@ -161,12 +166,13 @@ def clean_stale_siblings(path: Path) -> None:
 
 
 @contextmanager
-def replace_folder(path: Path, kind: str, owned: Collection[str]) -> Iterator[Path]:
+def replace_folder(path: Path, kind: str, owned: Collection[str] | Callable[[str], bool]) -> Iterator[Path]:
     """Yield a new folder beside ``path``; swap it in by rename when the block succeeds.
 
     ``path`` must be missing, empty, or an output of ``kind`` holding nothing but the
-    entries in ``owned`` (and the marker): a user's file inside is never deleted. The old
-    output is removed only after the new one is in place.
+    entries ``owned`` names (a collection of names, or a test of a name for outputs whose
+    entries vary, e.g. one folder per area) and the marker: a user's file inside is never
+    deleted. The old output is removed only after the new one is in place.
 
     Raises:
         OutputError: ``path`` is not ours to replace, or cannot be written.
@@ -190,7 +196,7 @@ def replace_folder(path: Path, kind: str, owned: Collection[str]) -> Iterator[Pa
         raise
 
 
-def _check_replaceable(path: Path, kind: str, owned: Collection[str]) -> None:
+def _check_replaceable(path: Path, kind: str, owned: Collection[str] | Callable[[str], bool]) -> None:
     entries = sorted(entry.name for entry in path.iterdir())
     if not entries:
         return
@@ -198,7 +204,8 @@ def _check_replaceable(path: Path, kind: str, owned: Collection[str]) -> None:
     if found != kind:
         made = f"holds the output of dustdata {found}" if found else f"was not made by dustdata {kind}"
         raise OutputError(f"{path}: is not empty and {made}; give a new or empty folder (nothing was changed)")
-    foreign = [name for name in entries if name not in {*owned, MARKER}]
+    ours = owned if callable(owned) else set(owned).__contains__
+    foreign = [name for name in entries if name != MARKER and not ours(name)]
     if foreign:
         raise OutputError(
             f"{path}: holds {foreign[0]!r}, which dustdata {kind} did not write; move it out or give another "

@@ -94,3 +94,41 @@ def test_ingest_killed_anywhere_reruns_to_the_same_bytes(
     assert snapshot(out) == reference_store
     assert sorted(entry.name for entry in work.iterdir()) == ["keep.txt", "store"]
     assert (work / "keep.txt").read_text() == "the user's file beside the store"
+
+
+#: Kill points of an export: the n-th file renamed into place (atomic writes), and each step of a folder swap.
+EXPORT_POINTS = [("pathlib:Path.replace", 1), ("pathlib:Path.replace", 3), ("pathlib:Path.rename", 1)]
+EXPORT_POINTS += [("pathlib:Path.rename", 2), ("dustdata.files:shutil.rmtree", 1)]
+
+
+@pytest.fixture(scope="module")
+def small_build(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("export-faults")
+    assert dustdata("simulate", str(root / "sim"), "--scale", "0.05").returncode == 0
+    built = dustdata("build", str(root / "sim" / "dataset.toml"), "--out", str(root / "build"))
+    assert built.returncode == 0, built.stderr
+    return root / "build"
+
+
+@pytest.mark.parametrize("export", ["parquet", "s3dis", "kitti"])
+def test_exports_killed_anywhere_rerun_to_the_same_bytes(tmp_path: Path, small_build: Path, export: str) -> None:
+    reference = tmp_path / "reference"
+    assert dustdata("export", export, str(small_build), "--out", str(reference)).returncode == 0
+    expected = snapshot(reference)
+    kills = 0
+    for existing in (False, True):
+        for target, nth in EXPORT_POINTS:
+            work = tmp_path / f"work-{existing}-{target.rsplit('.', 1)[-1]}-{nth}"
+            work.mkdir()
+            (work / "keep.txt").write_text("the user's")
+            out = work / "out"
+            if existing:
+                assert dustdata("export", export, str(small_build), "--out", str(out)).returncode == 0
+            result = killed(target, nth, "export", export, str(small_build), "--out", str(out))
+            kills += result.returncode == -signal.SIGKILL
+            assert result.returncode in (0, -signal.SIGKILL), result.stderr
+            rerun = dustdata("export", export, str(small_build), "--out", str(out))
+            assert rerun.returncode == 0, rerun.stderr
+            assert snapshot(out) == expected, (target, nth, existing)
+            assert sorted(entry.name for entry in work.iterdir()) == ["keep.txt", "out"]
+    assert kills >= 2  # the points an export reaches (a new and a replaced export): the kills really happened

@@ -165,6 +165,11 @@ class S3disSummary:
         return warnings
 
 
+def _owned(name: str) -> bool:
+    """What an S3DIS export holds: ``meta/`` and one ``Area_<k>`` folder per area."""
+    return name == META_DIR or _AREA.match(name) is not None
+
+
 def write_s3dis(build: Path, out: Path, *, areas: str = "subset") -> S3disSummary:
     """Export the build at ``build`` into ``out`` in the S3DIS layout, frame by frame.
 
@@ -184,8 +189,7 @@ def write_s3dis(build: Path, out: Path, *, areas: str = "subset") -> S3disSummar
         plan = _plan(built, areas)
         labels = built.subsets if areas == "subset" else SPLIT_NAMES
         scale = intensity_scale(built)
-        owned = [META_DIR, *(entry.name for entry in _entries(out) if _AREA.match(entry.name))]
-        with replace_folder(out, KIND, owned) as folder:
+        with replace_folder(out, KIND, _owned) as folder:
             writer = _RoomWriter(folder, scale)
             for recording in built.recordings:
                 writer.write_recording(built.path, recording, plan[recording.name])
@@ -202,10 +206,6 @@ def write_s3dis(build: Path, out: Path, *, areas: str = "subset") -> S3disSummar
         scale=scale,
         seconds=time.monotonic() - started,
     )
-
-
-def _entries(out: Path) -> list[Path]:
-    return sorted(out.iterdir()) if out.is_dir() and not out.is_symlink() else []
 
 
 @dataclass(frozen=True, slots=True)
