@@ -19,8 +19,9 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from dustdata.build.pipeline import LOCK_FILE
+from dustdata.dataset.config import SPLIT_NAMES
 from dustdata.dataset.manifest import MANIFEST_FILE
-from dustdata.dataset.splits import SPLIT_NAMES, SPLITS_DIR, read_split_lists
+from dustdata.dataset.splits import SPLITS_DIR, read_split_lists
 from dustdata.dataset.store import read_frames
 from dustdata.errors import StoreError
 

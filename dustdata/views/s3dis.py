@@ -34,7 +34,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import pyarrow.parquet as pq
 
-from dustdata.dataset.splits import SPLIT_NAMES
+from dustdata.dataset.config import SPLIT_NAMES
 from dustdata.dataset.store import PART_NAME, POINTS_DIR, iter_frames
 from dustdata.errors import InvalidNameError
 from dustdata.files import replace_folder
