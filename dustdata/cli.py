@@ -225,6 +225,36 @@ def export_parquet(build_dir: Path, out: Path, shard_points: int | None) -> None
 
 
 @cli.command()
+@click.argument("build_dir", metavar="BUILD", type=click.Path(path_type=Path))
+@click.option("--version", "version", required=True, metavar="X.Y.Z", help="the release's version")
+@click.option("--out", required=True, type=click.Path(path_type=Path), help="release folder (created or replaced)")
+@click.option("--config", type=click.Path(path_type=Path), help="BUILD's config: citation, subset descriptions")
+@click.option("--previous", type=click.Path(path_type=Path), help="the previous release: CHANGELOG.md, version rule")
+@click.option("--preview", type=click.IntRange(min=0), default=0, show_default=True, help="frames per subset, preview/")
+def release(build_dir: Path, version: str, out: Path, config: Path | None, previous: Path | None, preview: int) -> None:
+    """Write a versioned, verifiable release of BUILD: data/, splits/, s3dis/, card, croissant.json, SHA256SUMS."""
+    from dustdata.views.release.assemble import ReleaseRequest, make_release  # noqa: PLC0415
+
+    click.echo(make_release(build_dir, out, ReleaseRequest(version, config, previous, preview)).describe())
+
+
+@cli.command()
+@click.argument("release_dir", metavar="DIR", type=click.Path(path_type=Path))
+def verify(release_dir: Path) -> None:
+    """Check a release: checksums, no file missing or unlisted, schemas, splits, the card's counts.
+
+    Exit 0 when all agree, 1 naming every mismatch, 2 when DIR is no release folder.
+    """
+    from dustdata.views.release.verify import verify_release  # noqa: PLC0415
+
+    result = verify_release(release_dir)
+    click.echo(result.describe())
+    if not result.ok:
+        click.echo(f"dustdata: error: {len(result.problems)} problem(s) in {release_dir}", err=True)
+        raise click.exceptions.Exit(1)
+
+
+@cli.command()
 @click.argument("out", type=click.Path(path_type=Path))
 @click.option("--preset", default="uchile-mini", show_default=True, help="uchile-mini or uchile-full-scale")
 @click.option("--seed", type=int, default=0, show_default=True, help="same seed, same bytes")
