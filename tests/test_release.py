@@ -213,9 +213,9 @@ def test_verify_reports_a_schema_change(copy: Path) -> None:
 
 
 def test_version_rule_and_changelog(build: Path, release: Path, tmp_path: Path) -> None:
-    with pytest.raises(ReleaseError, match="does not move forward from 1.0.0"):
+    with pytest.raises(ReleaseError, match=r"does not move forward from 1\.0\.0"):
         make_release(build, tmp_path / "same", ReleaseRequest("1.0.0", previous=release))
-    with pytest.raises(ReleaseError, match="not X.Y.Z"):
+    with pytest.raises(ReleaseError, match=r"not X\.Y\.Z"):
         make_release(build, tmp_path / "bad", ReleaseRequest("1.0"))
     patch = tmp_path / "patch"
     make_release(build, patch, ReleaseRequest("1.0.1", previous=release))
@@ -244,7 +244,7 @@ def test_labels_changed_needs_a_minor_version(build: Path, release: Path, tmp_pa
     )
     write_manual_labels(relabeled, recording, keys)
     assert split_builds.build(config, relabeled).ok
-    with pytest.raises(ReleaseError, match=r"labels changed since 1.0.0: the version must be 1.1.0"):
+    with pytest.raises(ReleaseError, match=r"labels changed since 1\.0\.0: the version must be 1\.1\.0"):
         make_release(relabeled, tmp_path / "r", ReleaseRequest("1.0.1", previous=release))
     make_release(relabeled, tmp_path / "r", ReleaseRequest("1.1.0", previous=release))
     changelog = (tmp_path / "r" / "CHANGELOG.md").read_text()
@@ -267,3 +267,18 @@ def test_release_cli_refuses_a_foreign_folder(build: Path, tmp_path: Path, capsy
     assert exit_info.value.code == 2
     assert "dustdata: error:" in capsys.readouterr().err
     assert (out / "thesis.tex").read_text() == "mine"
+
+
+def test_preview_holds_n_frames_per_subset(build: Path, tmp_path: Path) -> None:
+    out = tmp_path / "with-preview"
+    make_release(build, out, ReleaseRequest("1.0.0", preview=3))
+    table = pq.read_table(out / "preview" / "frames.parquet")
+    assert table.column("subset").to_pylist() == ["hall"] * 3 + ["spare"] * 3
+    assert table.column("recording").to_pylist() == ["h1"] * 3 + ["s1"] * 3
+    first = next(iter_frames(build, "h1"))
+    assert np.array_equal(np.asarray(table.column("x")[0].as_py(), np.float32), first.points["x"])
+    assert (out / "preview" / "qa.rrd").read_bytes()[:3] == b"RRF"
+    listed = (out / "SHA256SUMS").read_text()
+    assert "  preview/frames.parquet\n" in listed
+    assert "  preview/qa.rrd\n" in listed
+    assert verify_release(out).ok
