@@ -16,6 +16,7 @@ import pytest
 from dustdata.cli import main
 from dustdata.dataset.labels import write_manual_labels
 from dustdata.dataset.store import iter_frames
+from dustdata.errors import DustdataError
 from dustdata.frame import LABEL_DUST
 from dustdata.views.release.assemble import ReleaseRequest, make_release
 from dustdata.views.release.checksums import sums_text
@@ -282,3 +283,26 @@ def test_preview_holds_n_frames_per_subset(build: Path, tmp_path: Path) -> None:
     assert "  preview/frames.parquet\n" in listed
     assert "  preview/qa.rrd\n" in listed
     assert verify_release(out).ok
+
+
+def test_source_date_epoch_is_the_only_date(
+    build: Path, release: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("SOURCE_DATE_EPOCH", "1767225600")  # 2026-01-01
+    dated = tmp_path / "dated"
+    make_release(build, dated, ReleaseRequest("1.0.0", config=build.parent / "dataset.toml"))
+    assert json.loads((dated / "provenance.json").read_text())["released"] == "2026-01-01"
+    assert json.loads((dated / "croissant.json").read_text())["datePublished"] == "2026-01-01"
+    with tarfile.open(dated / "s3dis" / "spare.tar.gz") as tar:
+        assert {member.mtime for member in tar.getmembers()} == {1767225600}
+    changed = {name for name, data in _tree(dated).items() if _tree(release).get(name) != data}
+    assert changed == {"provenance.json", "croissant.json", "s3dis/hall.tar.gz", "s3dis/spare.tar.gz", "SHA256SUMS"}
+
+
+def test_release_of_a_build_without_splits_is_refused(tmp_path: Path) -> None:
+    config = split_builds.make_scenes(tmp_path)
+    config.write_text(config.read_text().replace("split = [60, 20, 20]\n", ""))
+    assert split_builds.build(config, tmp_path / "out").ok
+    with pytest.raises(DustdataError, match="no point cloud is in a split"):
+        make_release(tmp_path / "out", tmp_path / "r", ReleaseRequest("1.0.0"))
+    assert not (tmp_path / "r").exists()

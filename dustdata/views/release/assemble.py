@@ -71,7 +71,10 @@ def _write_data(build: Path, release: Path) -> None:
     """``data/``: the Parquet export's data files (its card and state are not part of a release)."""
     work = release / _PARQUET_WORK
     try:
-        write_parquet(build, work)
+        summary = write_parquet(build, work)
+        if not summary.files:
+            msg = f"{build}: no point cloud is in a split (give the subsets a split target, then dustdata split)"
+            raise ReleaseError(msg)
         (work / EXPORT_DATA_DIR).rename(release / DATA_DIR)
     finally:
         shutil.rmtree(work, ignore_errors=True)
