@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import json
 import shutil
+import subprocess
 import tarfile
 from pathlib import Path
 
@@ -27,6 +28,11 @@ from dustdata.views.release.verify import verify_release
 import split_builds
 
 CITATION = "@article{dust2026,\n  title = {Dusty LiDAR},\n  year = {2026}\n}"
+
+
+def _members(archive: Path) -> list[tarfile.TarInfo]:
+    with pa.input_stream(str(archive), compression="zstd") as stream, tarfile.open(fileobj=stream, mode="r|") as tar:
+        return list(tar)
 
 
 def _tree(root: Path) -> dict[str, bytes]:
@@ -66,7 +72,7 @@ def test_release_layout(release: Path) -> None:
     for expected in ("README.md", "croissant.json", "provenance.json", "CHANGELOG.md", "SHA256SUMS"):
         assert expected in names
     assert any(name.startswith("data/test-") for name in names)
-    assert {"splits/splits.json", "splits/hall/test.txt", "s3dis/hall.tar.gz", "s3dis/spare.tar.gz"} <= names
+    assert {"splits/splits.json", "splits/hall/test.txt", "s3dis/hall.tar.zst", "s3dis/spare.tar.zst"} <= names
     assert not any(".dust-per-frame" in name or "export-state" in name for name in names)
     listed = {line.split("  ", 1)[1] for line in (release / "SHA256SUMS").read_text().splitlines()}
     assert listed == names - {"SHA256SUMS", ".dustdata"}
@@ -119,15 +125,20 @@ def test_provenance_holds_config_inputs_manifest(build: Path, release: Path) -> 
 
 
 def test_archives_are_relative_sorted_fixed(release: Path) -> None:
-    with tarfile.open(release / "s3dis" / "hall.tar.gz") as tar:
-        members = tar.getmembers()
+    members = _members(release / "s3dis" / "hall.tar.zst")
     names = [member.name for member in members]
     assert names == sorted(names)
     assert names[0] == "Area_1"
     assert "meta/class_names.txt" in names
     assert all(not name.startswith("/") and ".." not in name.split("/") for name in names)
     assert {(member.mtime, member.uid, member.gid, member.uname) for member in members} == {(0, 0, 0, "")}
-    assert (release / "s3dis" / "hall.tar.gz").read_bytes()[4:8] == b"\0\0\0\0"  # gzip header time
+    assert (release / "s3dis" / "hall.tar.zst").read_bytes()[:4] == b"\x28\xb5\x2f\xfd"  # zstd frame
+    listing = subprocess.run(
+        ["tar", "--zstd", "-tf", str(release / "s3dis" / "hall.tar.zst")], capture_output=True, text=True, check=True
+    )
+    assert listing.stdout.splitlines() == [
+        name + "/" if member.isdir() else name for name, member in zip(names, members, strict=True)
+    ]
 
 
 def test_verify_passes_and_cli(release: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -145,16 +156,16 @@ def _problems(root: Path) -> str:
 
 
 def test_verify_reports_a_flipped_byte(copy: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    path = copy / "s3dis" / "hall.tar.gz"
+    path = copy / "s3dis" / "hall.tar.zst"
     data = bytearray(path.read_bytes())
     data[len(data) // 2] ^= 0x01
     path.write_bytes(bytes(data))
-    assert "s3dis/hall.tar.gz: sha256 differs" in _problems(copy)
+    assert "s3dis/hall.tar.zst: sha256 differs" in _problems(copy)
     with pytest.raises(SystemExit) as exit_info:
         main(["verify", str(copy)])
     assert exit_info.value.code == 1
     captured = capsys.readouterr()
-    assert "s3dis/hall.tar.gz" in captured.out
+    assert "s3dis/hall.tar.zst" in captured.out
     assert "dustdata: error: 1 problem(s)" in captured.err
 
 
@@ -293,10 +304,9 @@ def test_source_date_epoch_is_the_only_date(
     make_release(build, dated, ReleaseRequest("1.0.0", config=build.parent / "dataset.toml"))
     assert json.loads((dated / "provenance.json").read_text())["released"] == "2026-01-01"
     assert json.loads((dated / "croissant.json").read_text())["datePublished"] == "2026-01-01"
-    with tarfile.open(dated / "s3dis" / "spare.tar.gz") as tar:
-        assert {member.mtime for member in tar.getmembers()} == {1767225600}
+    assert {member.mtime for member in _members(dated / "s3dis" / "spare.tar.zst")} == {1767225600}
     changed = {name for name, data in _tree(dated).items() if _tree(release).get(name) != data}
-    assert changed == {"provenance.json", "croissant.json", "s3dis/hall.tar.gz", "s3dis/spare.tar.gz", "SHA256SUMS"}
+    assert changed == {"provenance.json", "croissant.json", "s3dis/hall.tar.zst", "s3dis/spare.tar.zst", "SHA256SUMS"}
 
 
 def test_release_of_a_build_without_splits_is_refused(tmp_path: Path) -> None:
