@@ -186,7 +186,10 @@ def test_verify_refuses_a_symlink_out_of_the_tree(copy: Path, tmp_path: Path) ->
     (copy / "data" / "extra.parquet").symlink_to(outside)
     (copy / "splits" / "hall" / "test.txt").unlink()
     (copy / "splits" / "hall" / "test.txt").symlink_to("/etc/hostname")
+    (copy / "s3dis" / "elsewhere").symlink_to(tmp_path, target_is_directory=True)
     problems = _problems(copy)
+    assert "s3dis/elsewhere: is a symbolic link" in problems
+    assert "outside.parquet" not in problems  # the linked folder was not entered
     assert "data/extra.parquet: is a symbolic link" in problems
     assert "splits/hall/test.txt: is a symbolic link" in problems
 

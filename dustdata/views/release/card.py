@@ -110,7 +110,7 @@ def card_text(metadata: ReleaseMetadata, rows: Sequence[SubsetRow], counts: Coun
         "",
         "What `data/` holds, per subset and split (`dustdata verify` recounts it):",
         "",
-        contents_table(counts),
+        contents_table(counts, [name for name, _, _ in metadata.subsets]),
         "",
         "### Subsets",
         "",

@@ -15,6 +15,7 @@ from dustdata.frame import LABEL_DUST
 from dustdata.views.parquet import HF_SPLITS
 
 if TYPE_CHECKING:
+    from collections.abc import Sequence
     from pathlib import Path
 
 #: Data file names: ``<split>-NNNNN-of-MMMMM.parquet``.
@@ -92,10 +93,19 @@ def _label_digests(labels: pa.ListArray[Any]) -> list[str]:
     ]
 
 
-def contents_table(counts: Counts) -> str:
-    """The card's contents table, between markers so that ``verify`` can read it back."""
+def contents_table(counts: Counts, subsets: Sequence[str] = ()) -> str:
+    """The card's contents table (``subsets`` in this order, then splits in theirs), between markers."""
+    splits = list(HF_SPLITS.values())
+    order = {name: index for index, name in enumerate(subsets)}
+
+    def place(key: tuple[str, str]) -> tuple[int, str, int]:
+        return (order.get(key[0], len(order)), key[0], splits.index(key[1]) if key[1] in splits else len(splits))
+
     lines = [BEGIN, HEADER, "|---|---|---:|---:|---:|"]
-    lines += [f"| {subset} | {split} | {row[0]} | {row[1]} | {row[2]} |" for (subset, split), row in counts.items()]
+    lines += [
+        f"| {subset} | {split} | {counts[subset, split][0]} | {counts[subset, split][1]} | {counts[subset, split][2]} |"
+        for subset, split in sorted(counts, key=place)
+    ]
     return "\n".join([*lines, END])
 
 

@@ -112,7 +112,12 @@ def _listed(root: Path) -> tuple[dict[str, set[tuple[str, int]]], list[str]]:
     owner: dict[tuple[str, int], str] = {}
     for ours, split in HF_SPLITS.items():
         for path in sorted((root / SPLITS_DIR).glob(f"*/{ours}.txt")):
-            for line in path.read_text(encoding="utf-8").splitlines():
+            try:
+                lines = path.read_text(encoding="utf-8").splitlines()
+            except (OSError, UnicodeDecodeError) as error:
+                problems.append(f"{path.relative_to(root).as_posix()}: cannot read ({error})")
+                continue
+            for line in lines:
                 recording, _, frame = line.rpartition("/")
                 if not recording or not frame.isdigit():
                     problems.append(f"{path.relative_to(root).as_posix()}: bad line {line!r}")
