@@ -319,3 +319,15 @@ def test_release_of_a_build_without_splits_is_refused(tmp_path: Path) -> None:
     with pytest.raises(DustdataError, match="no point cloud is in a split"):
         make_release(tmp_path / "out", tmp_path / "r", ReleaseRequest("1.0.0"))
     assert not (tmp_path / "r").exists()
+
+
+def test_verify_of_no_folder_exits_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        main(["verify", str(tmp_path / "missing")])
+    assert exit_info.value.code == 2
+    assert "is not a release folder" in capsys.readouterr().err
+
+
+def test_verify_without_sha256sums(copy: Path) -> None:
+    (copy / "SHA256SUMS").unlink()
+    assert "SHA256SUMS: cannot read" in _problems(copy)
