@@ -2,8 +2,8 @@
 
 Entries are relative (``Area_<k>/...`` and the shared ``meta/``), sorted, with fixed times
 (``SOURCE_DATE_EPOCH``, else 0), owner 0 and modes 0644/0755. No entry is absolute or holds
-``..``. zstd (through Arrow's codec) because the text layout is large: within a tenth of
-gzip -6's size, ten times faster; ``tar --zstd -xf`` unpacks it.
+``..``. zstd (through Arrow's codec) because the text layout is large: smaller than gzip -6
+and much faster (``benchmarks/release.py``); ``tar --zstd -xf`` unpacks it.
 """
 
 from __future__ import annotations
