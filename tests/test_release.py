@@ -331,3 +331,36 @@ def test_verify_of_no_folder_exits_2(tmp_path: Path, capsys: pytest.CaptureFixtu
 def test_verify_without_sha256sums(copy: Path) -> None:
     (copy / "SHA256SUMS").unlink()
     assert "SHA256SUMS: cannot read" in _problems(copy)
+
+
+def test_verify_reports_croissant_digests_and_paths(copy: Path) -> None:
+    path = copy / "croissant.json"
+    document = json.loads(path.read_text())
+    objects = [entry for entry in document["distribution"] if entry["@type"] == "cr:FileObject"]
+    objects[0]["sha256"] = "0" * 64
+    objects[1]["contentUrl"] = "../../etc/hostname"
+    path.write_text(json.dumps(document))
+    (copy / "SHA256SUMS").write_text(sums_text(copy))
+    problems = _problems(copy)
+    assert f"croissant.json: {objects[0]['contentUrl']}: its sha256 differs" in problems
+    assert "'../../etc/hostname' holds '..'" in problems
+
+
+def test_an_interrupted_release_leaves_the_previous_one(
+    build: Path, release: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    out = tmp_path / "r"
+    shutil.copytree(release, out)
+    before = _tree(out)
+
+    def broken(*_: object) -> None:
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr("dustdata.views.release.assemble.write_archives", broken)
+    with pytest.raises(OSError, match="No space left"):
+        make_release(build, out, ReleaseRequest("1.0.0", config=build.parent / "dataset.toml"))
+    assert _tree(out) == before
+    assert sorted(path.name for path in tmp_path.iterdir()) == ["r"]
+    monkeypatch.undo()
+    make_release(build, out, ReleaseRequest("1.0.0", config=build.parent / "dataset.toml"))
+    assert _tree(out) == before

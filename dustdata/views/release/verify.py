@@ -3,12 +3,14 @@
 Checks, each problem one line: every digest of ``SHA256SUMS`` (paths in it relative, no
 ``..``), no listed file missing and no file unlisted, no symbolic link or special file
 (none is followed), every data file's schema, the split lists disjoint and equal to what
-each split's data files hold, and the card's contents table equal to the data. Parquet is
+each split's data files hold, the card's contents table equal to the data, and the
+sha256 of each file ``croissant.json`` names equal to ``SHA256SUMS``. Parquet is
 read with pyarrow only; nothing is unpickled or executed.
 """
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -20,7 +22,15 @@ from dustdata.dataset.splits import SPLITS_FILE
 from dustdata.views.parquet import HF_SPLITS, ROW_SCHEMA
 from dustdata.views.release.checksums import UNLISTED, parse_sums, walk
 from dustdata.views.release.contents import SHARD_NAME, count_data, parse_contents
-from dustdata.views.release.layout import CARD_FILE, DATA_DIR, SPLITS_DIR, SUMS_FILE, ReleaseError
+from dustdata.views.release.layout import (
+    CARD_FILE,
+    CROISSANT_FILE,
+    DATA_DIR,
+    SPLITS_DIR,
+    SUMS_FILE,
+    ReleaseError,
+    check_relative,
+)
 
 
 @dataclass(frozen=True, slots=True)
@@ -160,6 +170,24 @@ def _check_splits_and_card(root: Path) -> list[str]:
     return problems
 
 
+def _check_croissant(root: Path, digests: dict[str, str]) -> list[str]:
+    """Every FileObject of croissant.json names a listed file by a plain relative path, with its digest."""
+    try:
+        document = json.loads((root / CROISSANT_FILE).read_text(encoding="utf-8"))
+        objects = [entry for entry in document["distribution"] if entry.get("@type") == "cr:FileObject"]
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as error:
+        return [f"{CROISSANT_FILE}: not readable Croissant metadata ({error})"]
+    problems = []
+    for entry in objects:
+        url = str(entry.get("contentUrl", ""))
+        why = check_relative(url)
+        if why is not None:
+            problems.append(f"{CROISSANT_FILE}: contentUrl {url!r} {why}; refused")
+        elif entry.get("sha256") != digests.get(url):
+            problems.append(f"{CROISSANT_FILE}: {url}: its sha256 differs from {SUMS_FILE}")
+    return problems
+
+
 def verify_release(root: Path) -> VerifyResult:
     """Check the release at ``root``; every problem found is in the result.
 
@@ -170,7 +198,12 @@ def verify_release(root: Path) -> VerifyResult:
     if root.is_symlink() or not root.is_dir():
         raise ReleaseError(f"{root}: is not a release folder")
     checked, problems, safe = _check_files(root)
+    try:
+        digests, _ = parse_sums((root / SUMS_FILE).read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError):
+        digests = {}
     if safe:
+        problems += _check_croissant(root, digests)
         problems += _check_schemas(root)
         if not any(problem.startswith(f"{DATA_DIR}/") for problem in problems):
             problems += _check_splits_and_card(root)
