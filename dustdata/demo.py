@@ -57,7 +57,7 @@ def _build(config: Path, out: Path) -> str:
     return result.describe()
 
 
-def _outputs(dataset: Path, out: Path) -> None:
+def _outputs(dataset: Path, config: Path, out: Path) -> None:
     """What users do with a build: check it, Table 3, the training exports, a QA file; one line each."""
     from dustdata.build.check import check_build  # noqa: PLC0415 - heavy, after argument parsing
     from dustdata.dataset.stats import build_stats, render  # noqa: PLC0415
@@ -78,6 +78,21 @@ def _outputs(dataset: Path, out: Path) -> None:
     first = str(read_frames(dataset).column("recording")[0])
     qa = write_rrd(select(dataset, (first,), slice(0, QA_FRAMES)), out / "qa.rrd")
     click.echo(f"qa: {qa.describe()}")
+    _release(dataset, config, out / "release")
+
+
+def _release(dataset: Path, config: Path, out: Path) -> None:
+    """A versioned release of the build, then ``dustdata verify`` of it: one line each."""
+    from dustdata.views.release.assemble import ReleaseRequest, make_release  # noqa: PLC0415
+    from dustdata.views.release.verify import verify_release  # noqa: PLC0415
+
+    started = time.monotonic()
+    released = make_release(dataset, out, ReleaseRequest("1.0.0", config, None, 0))
+    click.echo(f"release ({time.monotonic() - started:.1f} s): {released.describe()}")
+    report = verify_release(out)
+    if not report.ok:
+        raise DustdataError(f"{out}: dustdata verify found problems:\n{report.describe()}")
+    click.echo(f"verify: {out}: every checksum, listing, schema, split and card count agrees")
 
 
 def subset_table(report: SimulationReport) -> str:
@@ -104,7 +119,7 @@ def run_demo(out: Path, *, seed: int = 0, preset: str = "uchile-mini", scale: fl
     click.echo(f"simulated in {simulated - started:.1f} s")
     click.echo(_build(sim / "dataset.toml", out / "dataset"))
     click.echo(f"processed in {time.monotonic() - simulated:.1f} s")
-    _outputs(out / "dataset", out)
+    _outputs(out / "dataset", sim / "dataset.toml", out)
     click.echo("")
     click.echo("simulated ground truth per subset (all sweeps, lead-ins included):")
     click.echo(subset_table(report))

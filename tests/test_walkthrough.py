@@ -58,3 +58,5 @@ def test_every_walkthrough_command_runs_in_order(tmp_path: Path) -> None:
     assert (tmp_path / "s3dis" / "Area_1").is_dir()
     assert (tmp_path / "kitti" / "sequences").is_dir()
     assert "lidror" in outputs["evaluate build"].lower()
+    assert (tmp_path / "release" / "SHA256SUMS").is_file()
+    assert (tmp_path / "release" / "croissant.json").is_file()
