@@ -1,4 +1,11 @@
-"""End-to-end ``dustdata build`` figures: real-time factor, points/s, peak RSS.
+"""End-to-end ``dustdata build`` figures: real-time factor, points/s, store size, peak RSS, per-step profile.
+
+Headline: the whole ``dustdata build`` command (a fresh process: imports,
+input hashing, decoding, pre-labeling, writing, splits) of the simulator's
+``uchile-mini``, best and median of --runs alternated runs per --jobs value,
+as recording seconds of the kept frames (0.1 s a sweep) per wall second.
+Beside it, labeled warm, ``build_dataset()`` timed after its imports, and a
+per-step profile of a ``--jobs 1`` build (benchmarks/step_profile.py).
 
 1. The simulator's ``uchile-mini`` preset (``dustdata simulate OUT --preset
    uchile-mini``) when the command is available, else a synthetic stand-in
@@ -12,7 +19,7 @@
 Each build runs in its own process; peak RSS is that of the largest process
 (the build or one worker) and of all of them together (sampled every 20 ms). Prints figures; asserts nothing.
 
-Usage: .venv/bin/python benchmarks/build.py [--skip-simulator] [--jobs N]
+Usage: .venv/bin/python benchmarks/build.py [--skip-simulator] [--jobs N] [--runs 3]
 """
 
 from __future__ import annotations
@@ -28,6 +35,13 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 TESTS = ROOT / "tests"
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from processes import alternate, best, middle, run_process  # noqa: E402
+
+#: Seconds of recording per sweep (the simulated sensors run at 10 Hz).
+SWEEP_S = 0.1
+BUILD_COMMAND = (sys.executable, "-m", "dustdata", "build")
 #: Synthetic robot speed; the box room is 20 m long, so 60 s stays inside it.
 SPEED_M_S = 0.2
 
@@ -79,7 +93,7 @@ def watch():
         time.sleep(0.02)
 threading.Thread(target=watch, daemon=True).start()
 import build_scene
-from dustdata.build import build_dataset
+from dustdata.build.pipeline import build_dataset
 opener = build_scene.open_scene if {synthetic!r} else None
 kwargs = {{"opener": opener}} if opener else {{}}
 started = time.monotonic()
@@ -190,21 +204,71 @@ def report(name: str, result: dict[str, object], seconds: float) -> None:
         print(f"  failed: {result['failed']}")
 
 
+def kept_frames(out: Path) -> tuple[int, int, int]:
+    """(frames, points, bytes of points/) of a build."""
+    import pyarrow.parquet as pq  # noqa: PLC0415
+
+    frames = pq.read_table(out / "frames.parquet", columns=["n_points"])
+    size = sum(path.stat().st_size for path in (out / "points").rglob("*.parquet"))
+    return frames.num_rows, int(sum(frames.column("n_points").to_pylist())), size
+
+
+def cold_headline(config: Path, tmp: Path, jobs_values: list[int], runs: int) -> None:
+    """Whole ``dustdata build`` commands, alternated between the --jobs values."""
+    commands = {
+        jobs: (
+            lambda jobs=jobs: run_process(
+                [*BUILD_COMMAND, str(config), "--out", str(tmp / f"cold-{jobs}"), "--force", "--jobs", str(jobs)]
+            )
+        )
+        for jobs in jobs_values
+    }
+    results = alternate(commands, runs)  # type: ignore[arg-type]
+    for jobs, runs_of in results.items():
+        frames, points, size = kept_frames(tmp / f"cold-{jobs}")
+        seconds = frames * SWEEP_S
+        print(
+            f"HEADLINE dustdata build --jobs {jobs}, whole command: best {best(runs_of):.2f} s "
+            f"(median {middle(runs_of):.2f} s of {runs}) = {seconds / best(runs_of):.1f}x real time "
+            f"({frames} kept frames = {seconds:.0f} s), {points / best(runs_of) / 1e6:.2f} M points/s, "
+            f"peak RSS {max(run.peak_rss_mib for run in runs_of):.0f} MiB (build process)"
+        )
+    print(f"  store points/: {size / 1e6:.0f} MB for {points / 1e6:.2f} M points = {size / points:.1f} B/point")
+
+
+def step_profile(config: Path, out: Path) -> None:
+    """Print where a ``--jobs 1`` build spends its time."""
+    script = Path(__file__).with_name("step_profile.py")
+    run = run_process([sys.executable, str(script), str(config), str(out)])
+    report_ = json.loads(run.stdout.strip().splitlines()[-1])
+    steps: dict[str, float] = report_["steps"]
+    wall = float(report_["wall_s"])
+    print(f"per-step profile, --jobs 1, one process ({run.wall_s:.2f} s whole process, {wall:.2f} s after start-up):")
+    for step, seconds in sorted(steps.items(), key=lambda item: -item[1]):
+        print(f"  {step:18s} {seconds:6.2f} s  {seconds / wall:5.1%}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--skip-simulator", action="store_true", help="use the synthetic stand-in only")
     parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
+    parser.add_argument("--runs", type=int, default=3, help="alternated whole-command runs per --jobs value")
+    parser.add_argument("--config", type=Path, help="an uchile-mini dataset.toml already simulated (default: simulate)")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="dustdata-bench-") as tmp_text:
         tmp = Path(tmp_text)
-        config = None if args.skip_simulator else simulate_mini(tmp)
+        config = None if args.skip_simulator else (args.config or simulate_mini(tmp))
         synthetic = config is None
         if config is None:
             config = write_synthetic_elsewhere(tmp / "end-to-end", seconds=30.0, full_reference=True)
+        else:
+            cold_headline(config, tmp, sorted({1, args.jobs}), args.runs)
+            step_profile(config, tmp / "profiled")
         for jobs in sorted({1, args.jobs}):
             out = tmp / f"built-{jobs}"
             result = run_build(config, out, jobs=jobs, synthetic=synthetic)
-            report(f"{'synthetic' if synthetic else 'uchile-mini'} --jobs {jobs}", result, recording_seconds(out))
+            name = "synthetic" if synthetic else "uchile-mini"
+            report(f"warm (build_dataset() after imports) {name} --jobs {jobs}", result, recording_seconds(out))
         print(result["table"])
 
         peaks = {}
@@ -214,7 +278,7 @@ def main() -> None:
             result = run_build(length_config, root / "out", jobs=1, synthetic=True)
             peaks[seconds] = float(result["peak_rss_mib"])  # type: ignore[arg-type]
             report(f"{seconds:.0f} s synthetic recording", result, recording_seconds(root / "out"))
-        print(f"peak RSS 60 s / 10 s = {peaks[60.0] / peaks[10.0]:.2f} (target <= 1.2)")
+        print(f"peak RSS 60 s / 10 s = {peaks[60.0] / peaks[10.0]:.2f} (target <= 1.1)")
 
 
 if __name__ == "__main__":

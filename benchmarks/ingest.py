@@ -1,15 +1,17 @@
-"""Ingest speed and memory: decode a >= 100 MB Ouster capture, write the store.
+"""Ingest speed, store size and memory, measured as a user meets them: each a whole process.
 
-Builds the capture by repeating the shared OS0-32 dual-return sweep with
-advancing frame ids, then prints (not asserts):
-- sweeps/s decoding to Frames with XYZ (ours), next to ouster-sdk 1.0.1 reading
-  the same file with its XYZ look-up table when /work/ouster-venv (or
-  $OUSTER_PYTHON) has it: each in a fresh interpreter, the two alternated,
-  best of --runs runs each, as the machine's speed drifts from run to run;
-- points/s writing the Parquet store;
-- peak RSS of ingesting a short and a long capture (must not grow with length).
+Builds an IP-fragmented OS0-32 dual-return capture by repeating the shared
+sweep with advancing frame ids (300 sweeps: 168 MB), then prints (asserts nothing):
+- headline: the whole ``dustdata ingest`` command (interpreter start, imports,
+  kernel loading, decoding, writing the store) against the whole process of
+  ouster-sdk 1.0.1 decoding the same file with XYZ ($OUSTER_PYTHON), the two
+  alternated, best and median of --runs, the ratio from this run;
+- beside it, labeled warm: the decode loop alone once our kernels are loaded,
+  and the SDK's own loop, each timed inside its process;
+- the store's size in bytes per point and against the capture's size;
+- peak RSS of ingesting a 10 s and a 60 s capture (must not grow with length).
 
-Usage: .venv/bin/python benchmarks/ingest.py [--mb 100] [--runs 3]
+Usage: .venv/bin/python benchmarks/ingest.py [--sweeps 300] [--runs 5]
 """
 
 from __future__ import annotations
@@ -19,7 +21,6 @@ import os
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -29,11 +30,12 @@ if TYPE_CHECKING:
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 
-from dustdata.dataset.store import RecordingWriter, new_store, write_frames  # noqa: E402
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from processes import ProcessRun, alternate, best, middle, run_process  # noqa: E402
+
 from dustdata.formats.pcap.records import Datagram  # noqa: E402
 from dustdata.formats.pcap.write import write_capture  # noqa: E402
-from dustdata.sources.ouster_frames import frames_from_packets  # noqa: E402
-from dustdata.sources.ouster_pcap import PcapSource  # noqa: E402
 
 from ouster_util import real_packets, stream  # noqa: E402
 
@@ -91,100 +93,86 @@ print(sweeps, points, time.perf_counter() - start)
 """
 
 
-def warm_up() -> float:
-    """Decode the shared one-sweep capture once: compiles the kernels, or loads them from numba's cache."""
-    start = time.perf_counter()
-    source = PcapSource(META.with_suffix(".pcap"), meta=META)
-    for _ in source.frames("warm-up", keep_partial=True):
-        pass
-    return time.perf_counter() - start
-
-
-def decode_rate(capture: Path) -> tuple[int, float, int]:
-    """(sweeps, seconds, points) of one decode in a fresh interpreter, as the SDK's is timed."""
+def warm_decode(capture: Path) -> float:
+    """Seconds of our decode loop alone in a fresh interpreter, kernels loaded before the clock starts."""
     result = subprocess.run(
         [sys.executable, "-c", OURS_SCRIPT, str(capture), str(META)], capture_output=True, text=True, check=True
     )
-    sweeps, points, seconds = result.stdout.split()[-3:]
-    return int(sweeps), float(seconds), int(points)
+    return float(result.stdout.split()[-1])
 
 
-def sdk_decode_rate(capture: Path) -> float | str:
-    """ouster-sdk's sweeps/s, or why there is none."""
+def sdk_python() -> Path | None:
+    """The interpreter that has ouster-sdk, or ``None``."""
     sdk = Path(os.environ.get("OUSTER_PYTHON", "/work/ouster-venv/bin/python"))
-    if not sdk.exists():
-        return "not available (set OUSTER_PYTHON)"
-    result = subprocess.run(
-        [str(sdk), "-c", SDK_SCRIPT, str(capture), str(META)], capture_output=True, text=True, check=False
+    return sdk if sdk.exists() else None
+
+
+def ingest_command(capture: Path, out: Path) -> list[str]:
+    return [sys.executable, "-m", "dustdata", "ingest", str(capture), "--meta", str(META), "--out", str(out)]
+
+
+def headline(capture: Path, tmp: Path, runs: int) -> None:
+    """Whole ``dustdata ingest`` against the SDK's whole process, alternated; warm loops beside them."""
+    sdk = sdk_python()
+    commands = {"ours": lambda: run_process(ingest_command(capture, tmp / "store"))}
+    if sdk is not None:
+        commands["sdk"] = lambda: run_process([str(sdk), "-c", SDK_SCRIPT, str(capture), str(META)])
+    results = alternate(commands, runs)
+    ours = results["ours"]
+    print(f"  dustdata ingest, whole process : best {best(ours):.2f} s, median {middle(ours):.2f} s (of {runs})")
+    if sdk is None:
+        print("  ouster-sdk: not available (set OUSTER_PYTHON)")
+        return
+    theirs = results["sdk"]
+    ratio = best(ours) / best(theirs)
+    print(f"  ouster-sdk decode, whole process: best {best(theirs):.2f} s, median {middle(theirs):.2f} s")
+    print(f"  HEADLINE dustdata / ouster-sdk  : {ratio:.2f}x (best), {middle(ours) / middle(theirs):.2f}x (median)")
+    warm_ours = min(warm_decode(capture) for _ in range(min(runs, 3)))
+    warm_sdk = min(_loop_seconds(run) for run in theirs)
+    print(
+        f"  warm (loop only, in-process)   : dustdata decode+XYZ {warm_ours:.2f} s, "
+        f"ouster-sdk {warm_sdk:.2f} s ({warm_ours / warm_sdk:.2f}x); no store written by either"
     )
-    if result.returncode != 0:
-        return f"failed: {result.stderr.strip().splitlines()[-1]}"
-    sdk_sweeps, sdk_seconds = result.stdout.split()[-2:]
-    return int(sdk_sweeps) / float(sdk_seconds)
-
-
-def write_rate(capture: Path, out: Path) -> tuple[int, float]:
-    source = PcapSource(capture, meta=META)
-    frames = list(frames_from_packets(source.info, source.lidar_packets(), "bench"))[:300]
-    start = time.perf_counter()
-    with new_store(out) as tmp, RecordingWriter(tmp, "bench") as writer:
-        for frame in frames:
-            writer.add(frame)
-        write_frames(tmp, writer.close())
-    return sum(f.n_points for f in frames), time.perf_counter() - start
-
-
-def peak_rss_ingest(capture: Path, out: Path) -> float:
-    code = (
-        "import resource,sys;from pathlib import Path;from dustdata.build.ingest import ingest_recording;"
-        f"ingest_recording(Path({str(capture)!r}), Path({str(out)!r}), meta=Path({str(META)!r}));"
-        "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)"
+    size = sum(path.stat().st_size for path in (tmp / "store").rglob("*") if path.is_file())
+    points = _store_points(ours[-1])
+    print(
+        f"  store: {size / 1e6:.0f} MB for {points / 1e6:.2f} M points = {size / points:.1f} B/point, "
+        f"{size / capture.stat().st_size:.2f}x the capture"
     )
-    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    return int(result.stdout.split()[-1]) / 1024
+    print(f"  peak RSS: dustdata ingest {max(run.peak_rss_mib for run in ours):.0f} MiB")
+
+
+def _loop_seconds(run: ProcessRun) -> float:
+    return float(run.stdout.split()[-1])
+
+
+def _store_points(run: ProcessRun) -> int:
+    """Points from ``dustdata ingest``'s summary line ("..., N points, ...")."""
+    words = run.stdout.replace(",", "").split()
+    return int(words[words.index("points") - 1])
 
 
 def main() -> None:
     parser = argparse.ArgumentParser()
-    parser.add_argument("--mb", type=float, default=100.0)
-    parser.add_argument("--runs", type=int, default=3, help="best of this many decodes, ours and the SDK's")
+    parser.add_argument("--sweeps", type=int, default=300, help="sweeps of the fragmented capture (300: 168 MB)")
+    parser.add_argument("--runs", type=int, default=5, help="alternated runs of each command")
     args = parser.parse_args()
-    sweeps = int(args.mb * 1e6 / (64 * 8490)) + 1
-    print(f"first decode (kernels compiled, or loaded from numba's cache): {warm_up():.2f} s, not counted below")
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
-        for label, mtu in (("jumbo", None), ("fragmented (MTU 1500)", 1500)):
-            capture = tmp / f"big-{mtu}.pcap"
-            build_capture(capture, sweeps, mtu)
-            size_mb = capture.stat().st_size / 1e6
-            os.sync()  # the capture's write-back would slow whichever decode comes first
-            runs, sdk_runs = [], []
-            for _ in range(args.runs):  # alternated, so that drifts in the machine's speed hit both
-                runs.append(decode_rate(capture))
-                sdk_runs.append(sdk_decode_rate(capture))
-            frames, seconds, points = min(runs, key=lambda run: run[1])
-            print(f"capture {label}: {size_mb:.0f} MB, {frames} sweeps")
-            rate = points / seconds / 1e6
-            ours = frames / seconds
-            print(f"  dustdata decode+XYZ: {ours:8.0f} sweeps/s  ({rate:.1f} M points/s)")
-            sdk_rates = [value for value in sdk_runs if isinstance(value, float)]
-            if sdk_rates:
-                sdk_rate = max(sdk_rates)
-                print(f"  ouster-sdk 1.0.1   : {sdk_rate:8.0f} sweeps/s  (dustdata at {ours / sdk_rate:.2f}x)")
-            else:
-                print(f"  ouster-sdk: {sdk_runs[0]}")
-            if mtu is None:
-                writes = [write_rate(capture, tmp / f"store-{run}") for run in range(args.runs)]
-                points_written, write_seconds = min(writes, key=lambda write: write[1])
-                print(f"  store write: {points_written / write_seconds / 1e6:.1f} M points/s (best of {args.runs})")
-            capture.unlink()
-        short, long = tmp / "short.pcap", tmp / "long.pcap"
-        build_capture(short, 50, 1500)
-        build_capture(long, 500, 1500)
-        rss_short = peak_rss_ingest(short, tmp / "s1")
-        rss_long = peak_rss_ingest(long, tmp / "s2")
-        ratio = rss_long / rss_short
-        print(f"peak RSS ingest: 50 sweeps {rss_short:.0f} MiB, 500 sweeps {rss_long:.0f} MiB ({ratio:.2f}x)")
+        capture = tmp / "fragmented.pcap"
+        build_capture(capture, args.sweeps, 1500)
+        os.sync()  # the capture's write-back would slow whichever command comes first
+        print(f"capture: {capture.stat().st_size / 1e6:.0f} MB, {args.sweeps} sweeps, IP-fragmented (MTU 1500)")
+        headline(capture, tmp, args.runs)
+        capture.unlink()
+        peaks = {}
+        for seconds in (10, 60):
+            path = tmp / f"rss-{seconds}.pcap"
+            build_capture(path, seconds * 10, 1500)
+            peaks[seconds] = run_process(ingest_command(path, tmp / f"rss-{seconds}")).peak_rss_mib
+            path.unlink()
+        ratio = peaks[60] / peaks[10]
+        print(f"peak RSS dustdata ingest: 10 s {peaks[10]:.0f} MiB, 60 s {peaks[60]:.0f} MiB ({ratio:.2f}x)")
 
 
 if __name__ == "__main__":

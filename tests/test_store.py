@@ -139,3 +139,38 @@ def test_frame_rejects_bad_columns() -> None:
         Frame("r", 0, 0, 0, 0, {"x": np.zeros(3, np.float32), "y": np.zeros(2, np.float32)})
     with pytest.raises(ValueError, match="expected float32"):
         Frame("r", 0, 0, 0, 0, {"x": np.zeros(3, np.float64)})
+
+
+def test_point_columns_are_encoded_as_documented_and_exact(tmp_path: Path) -> None:
+    # every value back bit for bit, including NaN payloads and signed zeros of the float columns
+    frames = [frame(i, 900) for i in range(3)]
+    frames[1].points["x"][:3] = [np.nan, -0.0, np.float32(1e-42)]
+    with new_store(tmp_path / "s") as tmp:
+        write_frames(tmp, write_recording(tmp, "rec", frames))
+    for original, loaded in zip(frames, iter_frames(tmp_path / "s", "rec"), strict=True):
+        for name, values in original.points.items():
+            assert loaded.points[name].tobytes() == values.tobytes(), name
+    metadata = pq.ParquetFile(tmp_path / "s" / "points" / "recording=rec" / PART_NAME).metadata
+    documented = {entry["name"]: entry["encoding"] for entry in schema_documents()["points.schema.json"]["fields"][1:]}
+    group = metadata.row_group(0)
+    for index in range(group.num_columns):
+        chunk = group.column(index)
+        encoding, codec = documented[chunk.path_in_schema].split(", ")
+        assert chunk.compression == "ZSTD"
+        assert codec == "zstd level 1"
+        if encoding != "PLAIN":
+            assert encoding in chunk.encodings, chunk.path_in_schema
+    assert "BYTE_STREAM_SPLIT" in documented["x"]
+    assert "DELTA_BINARY_PACKED" in documented["t_ns"]
+
+
+def test_a_failed_background_write_names_the_file(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # the row groups are written on a second thread: its error still reaches the caller, as a StoreError
+    def full_disk(*_args: object, **_kwargs: object) -> None:
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(pq.ParquetWriter, "write_table", full_disk)
+    match = r"part-00000\.parquet: cannot write the point file: No space left"
+    with pytest.raises(StoreError, match=match), new_store(tmp_path / "s") as tmp:
+        write_frames(tmp, write_recording(tmp, "rec", (frame(index, 150) for index in range(3))))
+    assert list(tmp_path.iterdir()) == []

@@ -15,6 +15,7 @@ never sees half a file and an interrupted write can simply be repeated.
 from __future__ import annotations
 
 import json
+from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import contextmanager, suppress
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,18 +23,16 @@ from typing import TYPE_CHECKING, Any, Self
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.compute as pc
-import pyarrow.dataset as ds
 import pyarrow.parquet as pq
 
-from dustdata.dataset.config import config_schema, shipped_schema
-from dustdata.dataset.truth import TRAJECTORY_FIELD_DOCS, TRAJECTORY_SCHEMA, TRUTH_FIELD_DOCS, TRUTH_SCHEMA
 from dustdata.errors import StoreError
 from dustdata.files import atomic_path, replace_folder, temporary_sibling
 from dustdata.frame import OPTIONAL_POINT_COLUMNS, POINT_COLUMNS, TEMPORAL_K_MAX, Frame
 
 if TYPE_CHECKING:
     from collections.abc import Iterable, Iterator, Mapping, Sequence
+
+    import pyarrow.dataset as ds
 
 
 FRAMES_FILE = "frames.parquet"
@@ -116,6 +115,29 @@ _FRAME_FIELDS: list[pa.Field[Any]] = [
 FRAMES_SCHEMA = pa.schema(_FRAME_FIELDS)
 
 
+#: Integer columns that change little from one point to the next (points are in measurement
+#: order): their differences pack into a few bits (frame and column: ~0.1 B/point, t_ns ~0.3).
+DELTA_POINT_COLUMNS = frozenset({"frame", "column", "t_ns"})
+#: Level 1: nearly as small as higher levels, and fast enough that writing costs no more than
+#: the plain, mostly uncompressed files did (fewer bytes to copy); see docs/formats.md.
+ZSTD_LEVEL = 1
+
+
+def _column_encoding(schema_field: pa.Field[Any]) -> str | None:
+    """Parquet encoding of a point column, ``None`` for the default (plain; labels and echo: zstd alone).
+
+    Measured values (coordinates, range, intensity, reflectivity, near-IR, scores)
+    are noise in their low bytes: split into byte streams, their high bytes compress
+    well. Narrow integers are stored as 32-bit Parquet integers, whose zero high
+    bytes the split turns into streams that vanish under zstd.
+    """
+    if schema_field.name in DELTA_POINT_COLUMNS:
+        return "DELTA_BINARY_PACKED"
+    if pa.types.is_floating(schema_field.type) or schema_field.type in {pa.uint16(), pa.uint32()}:
+        return "BYTE_STREAM_SPLIT"
+    return None
+
+
 def schema_to_json(schema: pa.Schema, docs: Mapping[str, str] | None = None) -> dict[str, Any]:
     """Describe an Arrow schema as a JSON document (what ``schemas/`` holds).
 
@@ -147,9 +169,13 @@ def points_schema_json() -> dict[str, Any]:
         "doc": POINT_FIELD_DOCS["recording"],
         "partition_key": True,
     }
+    encodings = {
+        point_field.name: _column_encoding(point_field) for point_field in [*POINTS_SCHEMA, *OPTIONAL_POINT_FIELDS]
+    }
     for described_field in described["fields"]:
         if described_field["name"] in OPTIONAL_POINT_COLUMNS:
             described_field["optional"] = True
+        described_field["encoding"] = f"{encodings[described_field['name']] or 'PLAIN'}, zstd level {ZSTD_LEVEL}"
     described["fields"].insert(0, key)
     return described
 
@@ -170,19 +196,13 @@ def frame_row(frame: Frame) -> dict[str, Any]:
     }
 
 
-#: Columns worth compressing: indices, times and labels shrink several-fold with lz4 at
-#: little cost. Measured values (coordinates, range, intensity, reflectivity, near-IR) are
-#: noisy, barely compress and are written plain, which keeps writing above 20 M points/s.
-COMPRESSED_POINT_COLUMNS = frozenset({"frame", "ring", "column", "echo", "t_ns", "label", "label_source"})
-
-
 def _write_options(schema: pa.Schema) -> dict[str, Any]:
-    """Parquet settings for point files (statistics only where readers filter)."""
+    """Parquet settings for point files (statistics only where readers filter); every value exact."""
+    encodings = {schema_field.name: _column_encoding(schema_field) for schema_field in schema}
     return {
-        "compression": {
-            schema_field.name: "lz4" if schema_field.name in COMPRESSED_POINT_COLUMNS else "none"
-            for schema_field in schema
-        },
+        "compression": "zstd",
+        "compression_level": ZSTD_LEVEL,
+        "column_encoding": {name: encoding for name, encoding in encodings.items() if encoding is not None},
         "use_dictionary": False,
         "write_statistics": ["frame", "echo", "label"],
         "write_batch_size": 1 << 16,
@@ -214,8 +234,10 @@ def points_schema_for(frame: Frame) -> pa.Schema:
 class RecordingWriter:
     """Streams the frames of one recording into its partition file.
 
-    Frames are buffered until a row group is full, so memory stays bounded by
-    one row group whatever the recording's length. :meth:`close` renames the
+    Frames are buffered until a row group is full; a full row group is encoded
+    and written on a second thread while the caller decodes the next (Parquet
+    encoding releases the GIL), one at a time and in order, so memory stays
+    bounded by two row groups whatever the recording's length. :meth:`close` renames the
     finished file into place and returns the frame rows for ``frames.parquet``;
     :meth:`finish` leaves it under its temporary name for the caller to rename.
     A file that fails to write is dropped and names itself in the error.
@@ -230,6 +252,8 @@ class RecordingWriter:
     _tmp: Path | None = None
     _pending: list[pa.RecordBatch] = field(default_factory=list)
     _pending_points: int = 0
+    _thread: ThreadPoolExecutor | None = None
+    _written: Future[None] | None = None
 
     @property
     def partition(self) -> Path:
@@ -273,14 +297,34 @@ class RecordingWriter:
         table = pa.Table.from_batches(self._pending)
         self._pending = []
         self._pending_points = 0
+        self._wait()
         with self._writing():
-            self._open().write_table(table, row_group_size=max(table.num_rows, 1))
+            writer = self._open()
+        if self._thread is None:
+            self._thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dustdata-store")
+        self._written = self._thread.submit(writer.write_table, table, row_group_size=max(table.num_rows, 1))
+
+    def _wait(self) -> None:
+        """Wait for the row group being written; its error is raised here."""
+        written, self._written = self._written, None
+        if written is not None:
+            with self._writing():
+                written.result()
+
+    def _stop(self) -> None:
+        thread, self._thread = self._thread, None
+        if thread is not None:
+            thread.shutdown(wait=True)
 
     def finish(self) -> Path:
         """Finish the file under its temporary name and return that name (the caller renames it)."""
         if self._schema is None:
             self._schema = POINTS_SCHEMA
         self._flush()
+        try:
+            self._wait()
+        finally:
+            self._stop()
         with self._writing():
             self._open().close()
         self._writer = None
@@ -294,6 +338,9 @@ class RecordingWriter:
 
     def abort(self) -> None:
         """Drop the unfinished (or finished, not renamed) file."""
+        with suppress(Exception):
+            self._wait()
+        self._stop()
         if self._writer is not None:
             with suppress(Exception):
                 self._writer.close()
@@ -358,6 +405,8 @@ def read_frames(store: Path) -> pa.Table:
 
 def open_points(store: Path) -> ds.Dataset:
     """The point dataset with ``recording`` as a dictionary-encoded partition column."""
+    import pyarrow.dataset as ds  # noqa: PLC0415 - a writer (dustdata ingest) does not need it
+
     points = Path(store) / POINTS_DIR
     if not points.is_dir():
         msg = f"{store}: not a dustdata store (no {POINTS_DIR}/)"
@@ -367,6 +416,8 @@ def open_points(store: Path) -> ds.Dataset:
 
 def iter_frames(store: Path, recording: str) -> Iterator[Frame]:
     """Read one recording back as Frames in frame order, one row group at a time."""
+    import pyarrow.compute as pc  # noqa: PLC0415 - a writer (dustdata ingest) does not need it
+
     store = Path(store)
     frames = read_frames(store).filter(pc.field("recording") == recording)
     rows = sorted(frames.to_pylist(), key=lambda row: row["frame"])
@@ -428,6 +479,15 @@ def schema_documents() -> dict[str, dict[str, Any]]:
     The store's and the ground truth's from their Arrow schemas, the config's and the
     split manifest's from the JSON schemas shipped in the package (``dustdata/schemas/``).
     """
+    # imported here: the config pulls in every step's parameters, which writing a store does not need
+    from dustdata.dataset.config import config_schema, shipped_schema  # noqa: PLC0415
+    from dustdata.dataset.truth import (  # noqa: PLC0415
+        TRAJECTORY_FIELD_DOCS,
+        TRAJECTORY_SCHEMA,
+        TRUTH_FIELD_DOCS,
+        TRUTH_SCHEMA,
+    )
+
     return {
         "points.schema.json": {
             "title": "dustdata point files: points/recording=<name>/part-*.parquet",

@@ -1,0 +1,65 @@
+"""Whole-process timing for the benchmarks: wall time and peak RSS of one command, as a user meets it.
+
+A command is timed from before its interpreter starts to after it exits, so
+imports, compiled-kernel loading and writing all count. Its peak RSS comes
+from the kernel (``wait4``), not from sampling.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import tempfile
+import time
+from dataclasses import dataclass
+from statistics import median
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from collections.abc import Callable, Sequence
+
+
+@dataclass(frozen=True)
+class ProcessRun:
+    """One finished command: wall seconds, peak RSS of the process itself (MiB), its stdout."""
+
+    wall_s: float
+    peak_rss_mib: float
+    stdout: str
+
+
+def run_process(argv: Sequence[str], *, env: dict[str, str] | None = None) -> ProcessRun:
+    """Run ``argv`` to completion (fail loudly with its stderr); its peak RSS comes from ``wait4``."""
+    with tempfile.TemporaryFile("w+") as errors:  # a file, not a pipe: a chatty stderr cannot block the child
+        started = time.perf_counter()
+        child = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=errors, text=True, env=env)
+        assert child.stdout is not None
+        stdout = child.stdout.read()
+        _, status, usage = os.wait4(child.pid, 0)
+        wall = time.perf_counter() - started
+        child.returncode = os.waitstatus_to_exitcode(status)
+        child.stdout.close()
+        if child.returncode != 0:
+            errors.seek(0)
+            message = f"{' '.join(argv[:4])} ... failed ({child.returncode}):\n{errors.read()[-2000:]}"
+            raise SystemExit(message)
+    return ProcessRun(wall, usage.ru_maxrss / 1024, stdout)
+
+
+def alternate(commands: dict[str, Callable[[], ProcessRun]], runs: int) -> dict[str, list[ProcessRun]]:
+    """Run each command ``runs`` times, alternating, so that the machine's drifts hit them all alike."""
+    results: dict[str, list[ProcessRun]] = {name: [] for name in commands}
+    for _ in range(runs):
+        for name, command in commands.items():
+            results[name].append(command())
+    return results
+
+
+def best(runs: Sequence[ProcessRun]) -> float:
+    """The fastest wall time of ``runs`` (the machine is shared: the others include someone else's work)."""
+    return min(run.wall_s for run in runs)
+
+
+def middle(runs: Sequence[ProcessRun]) -> float:
+    """The median wall time of ``runs``."""
+    return median(run.wall_s for run in runs)

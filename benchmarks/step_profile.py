@@ -1,0 +1,126 @@
+"""Where a ``dustdata build --jobs 1`` spends its time, step by step: run as a script, prints JSON.
+
+Wraps the steps the worker calls (decode, align, merge, filter, pre-label,
+truth, write, input hashing) with timers that charge each moment to the
+innermost step running, so nested steps are not counted twice. The imports
+made before the build starts are "imports"; what no step claims (config,
+state, lazy imports) is "other". One process, the recordings one after the
+other, so the steps' seconds add up to the wall time after start-up.
+
+Usage: python benchmarks/step_profile.py CONFIG OUT
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import sys
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from collections.abc import Callable, Iterator
+
+
+class Stopwatch:
+    """Exclusive time per step: entering a step pauses the one it runs inside."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+        self._stack: list[str] = []
+        self._since = time.perf_counter()
+
+    def _switch(self) -> None:
+        now = time.perf_counter()
+        if self._stack:
+            step = self._stack[-1]
+            self.seconds[step] = self.seconds.get(step, 0.0) + now - self._since
+        self._since = now
+
+    def enter(self, step: str) -> None:
+        self._switch()
+        self._stack.append(step)
+
+    def leave(self) -> None:
+        self._switch()
+        self._stack.pop()
+
+    def call(self, step: str, function: Callable[..., Any]) -> Callable[..., Any]:
+        """``function`` timed as ``step``."""
+
+        @functools.wraps(function)
+        def timed(*args: Any, **kwargs: Any) -> Any:
+            self.enter(step)
+            try:
+                return function(*args, **kwargs)
+            finally:
+                self.leave()
+
+        return timed
+
+    def generator(self, step: str, function: Callable[..., Iterator[Any]]) -> Callable[..., Iterator[Any]]:
+        """A generator function whose every resumption is timed as ``step``."""
+
+        @functools.wraps(function)
+        def timed(*args: Any, **kwargs: Any) -> Iterator[Any]:
+            iterator = function(*args, **kwargs)
+            while True:
+                self.enter(step)
+                try:
+                    item = next(iterator)
+                except StopIteration:
+                    return
+                finally:
+                    self.leave()
+                yield item
+
+        return timed
+
+
+def install(watch: Stopwatch) -> None:
+    """Wrap the steps where the build worker and the sources look them up."""
+    from dustdata.build import pipeline, worker  # noqa: PLC0415
+    from dustdata.dataset.store import RecordingWriter  # noqa: PLC0415
+    from dustdata.dataset.truth import TruthLookup  # noqa: PLC0415
+    from dustdata.sources.ouster_pcap import PcapSource  # noqa: PLC0415
+    from dustdata.sources.rosbag import source as bag_source  # noqa: PLC0415
+    from dustdata.steps.prelabel import MovingReference, StaticReference  # noqa: PLC0415
+
+    PcapSource.frames = watch.generator("decode", PcapSource.frames)  # type: ignore[method-assign]
+    bag_source.BagSource.frames = watch.generator("decode", bag_source.BagSource.frames)  # type: ignore[method-assign]
+    bag_source.posed_frames = watch.generator("align", bag_source.posed_frames)
+    worker.merge_echoes = watch.call("merge", worker.merge_echoes)
+    worker.filter_distance = watch.call("filter", worker.filter_distance)
+    worker.prelabel_static = watch.call("pre-label", worker.prelabel_static)
+    worker.prelabel_moving = watch.call("pre-label", worker.prelabel_moving)
+    for reference in (StaticReference, MovingReference):
+        reference.build = classmethod(watch.call("pre-label", reference.build.__func__))  # type: ignore[method-assign]
+    TruthLookup.load = classmethod(watch.call("truth", TruthLookup.load.__func__))  # type: ignore[method-assign]
+    TruthLookup.dust = watch.call("truth", TruthLookup.dust)  # type: ignore[method-assign]
+    worker.hash_inputs = watch.call("hash inputs", worker.hash_inputs)
+    RecordingWriter.add = watch.call("write", RecordingWriter.add)  # type: ignore[method-assign]
+    RecordingWriter.finish = watch.call("write", RecordingWriter.finish)  # type: ignore[method-assign]
+    pipeline.publish = watch.call("write", pipeline.publish)
+    pipeline.write_frames = watch.call("write", pipeline.write_frames)
+    pipeline.split_build = watch.call("splits, manifest", pipeline.split_build)
+    pipeline.write_outputs = watch.call("splits, manifest", pipeline.write_outputs)
+
+
+def main() -> None:
+    started = time.perf_counter()
+    watch = Stopwatch()
+    watch.enter("imports")
+    install(watch)
+    from dustdata.build.pipeline import build_dataset  # noqa: PLC0415
+    from dustdata.views.exports import EXPORTERS  # noqa: PLC0415
+
+    watch.leave()
+    watch.enter("other")
+    build_dataset(Path(sys.argv[1]), Path(sys.argv[2]), jobs=1, force=True, exporters=EXPORTERS)
+    watch.leave()
+    print(json.dumps({"wall_s": time.perf_counter() - started, "steps": watch.seconds}))
+
+
+if __name__ == "__main__":
+    main()
