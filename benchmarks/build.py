@@ -37,7 +37,7 @@ ROOT = Path(__file__).resolve().parents[1]
 TESTS = ROOT / "tests"
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from processes import alternate, best, middle, run_process  # noqa: E402
+from processes import alternate, best, least_cpu, middle, run_process  # noqa: E402
 
 #: Seconds of recording per sweep (the simulated sensors run at 10 Hz).
 SWEEP_S = 0.1
@@ -231,6 +231,7 @@ def cold_headline(config: Path, tmp: Path, jobs_values: list[int], runs: int) ->
             f"HEADLINE dustdata build --jobs {jobs}, whole command: best {best(runs_of):.2f} s "
             f"(median {middle(runs_of):.2f} s of {runs}) = {seconds / best(runs_of):.1f}x real time "
             f"({frames} kept frames = {seconds:.0f} s), {points / best(runs_of) / 1e6:.2f} M points/s, "
+            f"CPU {least_cpu(runs_of):.1f} s, "
             f"peak RSS {max(run.peak_rss_mib for run in runs_of):.0f} MiB (build process)"
         )
     print(f"  store points/: {size / 1e6:.0f} MB for {points / 1e6:.2f} M points = {size / points:.1f} B/point")

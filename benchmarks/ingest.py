@@ -32,7 +32,7 @@ sys.path.insert(0, str(ROOT / "tests"))
 
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from processes import ProcessRun, alternate, best, middle, run_process  # noqa: E402
+from processes import ProcessRun, alternate, best, least_cpu, middle, run_process  # noqa: E402
 
 from dustdata.formats.pcap.records import Datagram  # noqa: E402
 from dustdata.formats.pcap.write import write_capture  # noqa: E402
@@ -119,13 +119,19 @@ def headline(capture: Path, tmp: Path, runs: int) -> None:
         commands["sdk"] = lambda: run_process([str(sdk), "-c", SDK_SCRIPT, str(capture), str(META)])
     results = alternate(commands, runs)
     ours = results["ours"]
-    print(f"  dustdata ingest, whole process : best {best(ours):.2f} s, median {middle(ours):.2f} s (of {runs})")
+    print(
+        f"  dustdata ingest, whole process : best {best(ours):.2f} s, median {middle(ours):.2f} s (of {runs}), "
+        f"CPU {least_cpu(ours):.2f} s"
+    )
     if sdk is None:
         print("  ouster-sdk: not available (set OUSTER_PYTHON)")
         return
     theirs = results["sdk"]
     ratio = best(ours) / best(theirs)
-    print(f"  ouster-sdk decode, whole process: best {best(theirs):.2f} s, median {middle(theirs):.2f} s")
+    print(
+        f"  ouster-sdk decode, whole process: best {best(theirs):.2f} s, median {middle(theirs):.2f} s, "
+        f"CPU {least_cpu(theirs):.2f} s"
+    )
     print(f"  HEADLINE dustdata / ouster-sdk  : {ratio:.2f}x (best), {middle(ours) / middle(theirs):.2f}x (median)")
     warm_ours = min(warm_decode(capture) for _ in range(min(runs, 3)))
     warm_sdk = min(_loop_seconds(run) for run in theirs)

@@ -21,11 +21,16 @@ if TYPE_CHECKING:
 
 @dataclass(frozen=True)
 class ProcessRun:
-    """One finished command: wall seconds, peak RSS of the process itself (MiB), its stdout."""
+    """One finished command: wall seconds, peak RSS of the process itself (MiB), its stdout.
+
+    ``cpu_s`` (user + system, with the children it waited for) shows what a loaded machine's
+    wall time hides.
+    """
 
     wall_s: float
     peak_rss_mib: float
     stdout: str
+    cpu_s: float
 
 
 def run_process(argv: Sequence[str], *, env: dict[str, str] | None = None) -> ProcessRun:
@@ -43,7 +48,7 @@ def run_process(argv: Sequence[str], *, env: dict[str, str] | None = None) -> Pr
             errors.seek(0)
             message = f"{' '.join(argv[:4])} ... failed ({child.returncode}):\n{errors.read()[-2000:]}"
             raise SystemExit(message)
-    return ProcessRun(wall, usage.ru_maxrss / 1024, stdout)
+    return ProcessRun(wall, usage.ru_maxrss / 1024, stdout, usage.ru_utime + usage.ru_stime)
 
 
 def alternate(commands: dict[str, Callable[[], ProcessRun]], runs: int) -> dict[str, list[ProcessRun]]:
@@ -58,6 +63,11 @@ def alternate(commands: dict[str, Callable[[], ProcessRun]], runs: int) -> dict[
 def best(runs: Sequence[ProcessRun]) -> float:
     """The fastest wall time of ``runs`` (the machine is shared: the others include someone else's work)."""
     return min(run.wall_s for run in runs)
+
+
+def least_cpu(runs: Sequence[ProcessRun]) -> float:
+    """The smallest CPU time of ``runs``."""
+    return min(run.cpu_s for run in runs)
 
 
 def middle(runs: Sequence[ProcessRun]) -> float:

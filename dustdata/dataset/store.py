@@ -118,8 +118,8 @@ FRAMES_SCHEMA = pa.schema(_FRAME_FIELDS)
 #: Integer columns that change little from one point to the next (points are in measurement
 #: order): their differences pack into a few bits (frame and column: ~0.1 B/point, t_ns ~0.3).
 DELTA_POINT_COLUMNS = frozenset({"frame", "column", "t_ns"})
-#: Level 1: nearly as small as higher levels, and fast enough that writing costs no more than
-#: the plain, mostly uncompressed files did (fewer bytes to copy); see docs/formats.md.
+#: Level 1: nearly as small as higher levels at a fraction of their cost (about 0.04 CPU s per
+#: million points more than the former mostly plain files); see docs/formats.md.
 ZSTD_LEVEL = 1
 
 
