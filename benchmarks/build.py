@@ -79,7 +79,7 @@ def watch():
         time.sleep(0.02)
 threading.Thread(target=watch, daemon=True).start()
 import build_scene
-from dustdata.build import build_dataset
+from dustdata.build.pipeline import build_dataset
 opener = build_scene.open_scene if {synthetic!r} else None
 kwargs = {{"opener": opener}} if opener else {{}}
 started = time.monotonic()

@@ -45,14 +45,19 @@ def _print_recording(report: RecordingReport) -> None:
 
 
 def _build(config: Path, out: Path) -> str:
-    """Build the simulated dataset; its per-subset table."""
+    """Build the simulated dataset; its per-subset table and the confounder line."""
     from dustdata.build.pipeline import build_dataset  # noqa: PLC0415 - heavy, after argument parsing
+    from dustdata.dataset.manifest import subset_summaries  # noqa: PLC0415 - with the build
 
     result = build_dataset(config, out)
     if not result.ok:
         click.echo(result.describe())
         raise DustdataError(f"{out}: the build failed for {len(result.failed)} recording(s)")
-    return result.describe()
+    shares = []
+    for subset in subset_summaries(result.config, result.summaries):
+        share = None if subset.truth is None else subset.truth.confounder_share
+        shares.append(f"{subset.name} {'n/a' if share is None else f'{share:.1%}'}")
+    return result.describe() + "\nsolid-object (people, carts) returns labeled dust: " + ", ".join(shares)
 
 
 def subset_table(report: SimulationReport) -> str:

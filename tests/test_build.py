@@ -19,6 +19,7 @@ from dustdata.build.worker import source_options
 from dustdata.cli import main
 from dustdata.dataset.config import load_config
 from dustdata.dataset.labels import write_manual_labels
+from dustdata.dataset.manifest import TruthCounts
 from dustdata.dataset.store import iter_frames, open_points, read_frames
 from dustdata.errors import BuildError, OutputError
 from dustdata.files import claim_folder
@@ -379,6 +380,21 @@ def test_prelabel_quality_on_the_simulator(tmp_path: Path) -> None:
         assert truth["true_positive"] > 0, entry["name"]
         assert truth["precision"] >= floor, (entry["name"], truth)
         assert truth["recall"] >= floor, (entry["name"], truth)
+
+
+def test_truth_counts_share_of_confounders_labeled_dust_and_of_changes() -> None:
+    counts = TruthCounts()
+    predicted = np.array([True, True, False, False, True, False])
+    actual = np.array([True, False, True, False, False, False])
+    counts.add(predicted, actual)
+    assert counts.confounder_share is None
+    assert "confounder_points" not in counts.to_json()  # manifests of truth without objects stay as they were
+    counts.add(predicted, actual, np.array([False, True, False, True, True, True]))
+    assert (counts.confounder_points, counts.confounder_as_dust) == (4, 2)
+    assert counts.confounder_share == 0.5
+    assert counts.change_share == 6 / 12  # two false positives and one false negative per frame
+    assert counts.merged(TruthCounts()).confounder_points == 4
+    assert counts.to_json()["confounder_share"] == 0.5
 
 
 def test_refuses_to_take_over_a_foreign_store(dataset: Path, tmp_path: Path) -> None:

@@ -265,6 +265,42 @@ def test_lead_in_is_dust_free_and_the_person_walks_through_after_it() -> None:
     assert min(closer) > 5  # something much closer than the room is in view while the person walks
 
 
+def test_confounders_come_in_after_the_lead_in_and_the_truth_names_them() -> None:
+    spec = RecordingSpec("crowd", "interior-1", SensorSpec(32, "512x10", DUAL), 7.0, lead_in_s=1.0, confounders=True)
+    plan = plan_recording(spec, MINI.subset("interior-1"), 2)
+    first = len(plan.scene.boxes)  # movers' object ids follow the static boxes' (truth ids are 1-based)
+    names = [mover.name for mover in plan.scene.movers]
+    assert {"person walking (bright)", "person walking (dark)", "cart (dark)", "person standing (dark)"} <= set(names)
+    lead_in_end = plan.sweep_start_s(plan.lead_in_sweeps)
+    assert all(mover.t_start_s >= lead_in_end for mover in plan.scene.movers)
+    stander = names.index("person standing (dark)")
+    sweeps = list(simulate_sweeps(plan))
+    seen = [set(np.unique(sweep.target[sweep.range_mm > 0]).tolist()) for sweep in sweeps]
+    movers = set(range(first + 1, first + len(names) + 1))
+    assert not any(ids & movers for ids in seen[: plan.lead_in_sweeps])
+    assert movers <= set().union(*seen[plan.lead_in_sweeps :])  # every confounder is seen
+    assert first + stander + 1 in seen[-1]  # the person who walked in still stands at the end
+    label, target = sweeps[-1].label, sweeps[-1].target
+    assert not target[label == LABEL_DUST].any()
+
+
+def test_dust_near_surfaces_comes_closer_to_them_than_the_usual_gap() -> None:
+    sensor = SensorSpec(32, "512x10", DUAL)
+    gaps = []
+    for near in (False, True):
+        spec = RecordingSpec("wall", "interior-1", sensor, 5.0, lead_in_s=1.0, near_surface_dust=near)
+        plan = plan_recording(spec, MINI.subset("interior-1"), 4)
+        sweeps = list(simulate_sweeps(plan))
+        close = 0
+        for sweep in sweeps[plan.lead_in_sweeps :]:
+            dusty = (sweep.label[0] == LABEL_DUST) & (sweep.range_mm[1] > 0)
+            gap_mm = sweep.range_mm[1].astype(np.int64) - sweep.range_mm[0].astype(np.int64)
+            close += int((dusty & (gap_mm < 300)).sum())
+        gaps.append(close)
+    assert gaps[0] == 0  # the usual gap keeps dust 0.45 m off the surface behind it
+    assert gaps[1] > 20
+
+
 def test_odometry_drifts_a_little_from_the_true_drive() -> None:
     truth = drive_motion(Drive(), 30.0)
     odometry = wheel_odometry(truth, 30.0, np.random.default_rng(5))
@@ -320,7 +356,12 @@ def test_truth_rows_match_the_sweeps(small) -> None:
     for recording in report.recordings:
         stem = recording.name.replace("-", "_")
         table = pq.read_table(root / "truth" / f"{stem}.parquet")
-        assert table.schema.names == ["recording", "frame", "ring", "column", "echo", "label"]
+        assert table.schema.names == ["recording", "frame", "ring", "column", "echo", "label", "object"]
+        objects = json.loads(table.schema.metadata[b"dustdata.objects"])
+        target, label = table.column("object").to_numpy(), table.column("label").to_numpy()
+        assert not target[label == 1].any()  # dust hit no object
+        assert (target[label == 0] >= 1).all()  # every other return names the object it hit
+        assert target.max() <= len(objects)
         assert str(table.schema.field("recording").type) == "string"
         assert table.num_rows == recording.returns
         frames = table.column("frame").to_numpy()

@@ -43,4 +43,6 @@ def test_demo_simulates_builds_and_summarises(tmp_path: Path, capsys: pytest.Cap
     assert (out / "dataset").is_dir() or (out / "stores").is_dir()
     for subset in ("interior-1", "interior-2", "exterior-1", "exterior-2", "caren"):
         assert sum(line.startswith(subset) for line in printed.splitlines()) >= 2  # build table and truth table
+    solid = next(line for line in printed.splitlines() if line.startswith("solid-object (people, carts) returns"))
+    assert all(f"{subset} " in solid for subset in ("interior-1", "interior-2", "exterior-1", "exterior-2", "caren"))
     assert "demo done" in printed

@@ -35,28 +35,60 @@ MANIFEST_FORMAT = "dustdata-build/1"
 
 @dataclass(slots=True)
 class TruthCounts:
-    """Confusion counts of the pre-labels against ground truth (dust positive)."""
+    """Confusion counts of the pre-labels against ground truth (dust positive).
+
+    ``confounder_points`` and ``confounder_as_dust`` count the returns off
+    solid objects absent from the reference (people, carts) and how many of
+    them were pre-labeled dust; None when the truth does not say which object
+    a return hit.
+    """
 
     true_positive: int = 0
     false_positive: int = 0
     false_negative: int = 0
     true_negative: int = 0
+    confounder_points: int | None = None
+    confounder_as_dust: int | None = None
 
-    def add(self, predicted: npt.NDArray[np.bool_], actual: npt.NDArray[np.bool_]) -> None:
-        """Count one frame's points."""
+    def add(
+        self,
+        predicted: npt.NDArray[np.bool_],
+        actual: npt.NDArray[np.bool_],
+        confounder: npt.NDArray[np.bool_] | None = None,
+    ) -> None:
+        """Count one frame's points (``confounder``: which points are on a confounder, when known)."""
         self.true_positive += int(np.count_nonzero(predicted & actual))
         self.false_positive += int(np.count_nonzero(predicted & ~actual))
         self.false_negative += int(np.count_nonzero(~predicted & actual))
         self.true_negative += int(np.count_nonzero(~predicted & ~actual))
+        if confounder is not None:
+            self.confounder_points = (self.confounder_points or 0) + int(np.count_nonzero(confounder))
+            self.confounder_as_dust = (self.confounder_as_dust or 0) + int(np.count_nonzero(confounder & predicted))
 
     def merged(self, other: TruthCounts) -> TruthCounts:
         """Sum of two counts."""
+        known = self.confounder_points is not None or other.confounder_points is not None
         return TruthCounts(
             self.true_positive + other.true_positive,
             self.false_positive + other.false_positive,
             self.false_negative + other.false_negative,
             self.true_negative + other.true_negative,
+            (self.confounder_points or 0) + (other.confounder_points or 0) if known else None,
+            (self.confounder_as_dust or 0) + (other.confounder_as_dust or 0) if known else None,
         )
+
+    @property
+    def confounder_share(self) -> float | None:
+        """Of the returns off confounders (solid objects absent from the reference), the share labeled dust."""
+        if not self.confounder_points or self.confounder_as_dust is None:
+            return None
+        return self.confounder_as_dust / self.confounder_points
+
+    @property
+    def change_share(self) -> float | None:
+        """Share of the points whose pre-label an annotator must change (wrong, or unlabeled dust)."""
+        total = self.true_positive + self.false_positive + self.false_negative + self.true_negative
+        return (self.false_positive + self.false_negative) / total if total else None
 
     @property
     def precision(self) -> float | None:
@@ -81,7 +113,12 @@ class TruthCounts:
     def to_json(self) -> dict[str, Any]:
         """Counts plus rounded scores."""
         scores = {"precision": self.precision, "recall": self.recall, "f1": self.f1}
-        return {**asdict(self), **{key: None if value is None else round(value, 6) for key, value in scores.items()}}
+        counts = asdict(self)
+        if self.confounder_points is None:  # truth without objects: the manifest as before they existed
+            del counts["confounder_points"], counts["confounder_as_dust"]
+        else:
+            scores |= {"confounder_share": self.confounder_share, "change_share": self.change_share}
+        return {**counts, **{key: None if value is None else round(value, 6) for key, value in scores.items()}}
 
 
 @dataclass(slots=True)
@@ -129,7 +166,12 @@ class RecordingSummary:
         summary = cls(**values)
         if truth is not None:
             summary.truth = TruthCounts(
-                truth["true_positive"], truth["false_positive"], truth["false_negative"], truth["true_negative"]
+                truth["true_positive"],
+                truth["false_positive"],
+                truth["false_negative"],
+                truth["true_negative"],
+                truth.get("confounder_points"),
+                truth.get("confounder_as_dust"),
             )
         return summary
 

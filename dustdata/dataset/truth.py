@@ -4,7 +4,12 @@ A truth file (the simulator writes one per recording) has one row per return
 keyed by (``recording``, ``frame``, ``ring``, ``column``, ``echo``) with
 ``label`` 1 for dust; ``frame`` is the source's sweep index, before the
 config's ``frames`` slice renumbered the dataset's frames, and ``column`` the
-destaggered image column, as the sources lay points out. A truth trajectory
+destaggered image column, as the sources lay points out. ``object`` says
+which object a non-dust return hit (1-based into the names in the file's
+``dustdata.objects`` metadata; 0 for dust); objects marked ``confounder`` are
+solid things absent from the dust-free reference (people, carts), which a
+pre-labeler must not call dust. Files written before ``object`` existed lack
+it and still load. A truth trajectory
 file holds the true ``world <- base_link`` poses of a moving recording. Files
 are written through a temporary name and renamed when complete; the lookup
 holds only the dust keys of the wanted recording, read batch by batch.
@@ -12,6 +17,7 @@ holds only the dust keys of the wanted recording, read batch by batch.
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Self
 
@@ -43,6 +49,7 @@ TRUTH_FIELD_DOCS: dict[str, str] = {
     "column": "destaggered image column",
     "echo": "0 = first return, 1 = second return",
     "label": "1 dust, 0 not dust",
+    "object": "object hit, 1-based into the dustdata.objects metadata (0 = dust)",
 }
 _TRUTH_FIELDS: list[pa.Field[Any]] = [
     pa.field("recording", pa.string(), nullable=False),
@@ -51,7 +58,12 @@ _TRUTH_FIELDS: list[pa.Field[Any]] = [
     pa.field("column", pa.uint16(), nullable=False),
     pa.field("echo", pa.uint8(), nullable=False),
     pa.field("label", pa.uint8(), nullable=False),
+    pa.field("object", pa.uint16(), nullable=False),
 ]
+#: Columns every truth file has (``object`` came later).
+TRUTH_KEY_COLUMNS = ("frame", "ring", "column", "echo", "label")
+#: Schema metadata key of a truth file's object list: JSON ``[{"name": ..., "confounder": bool}, ...]``.
+OBJECTS_METADATA = b"dustdata.objects"
 #: Schema of a truth file (``truth/<name>.parquet`` of a simulation).
 TRUTH_SCHEMA = pa.schema(_TRUTH_FIELDS)
 TRAJECTORY_FIELD_DOCS: dict[str, str] = {
@@ -78,15 +90,17 @@ SWEEPS_PER_GROUP = 16
 class TruthWriter:
     """Streams the true labels of a recording's sweeps into one Parquet file."""
 
-    def __init__(self, path: Path, recording: str) -> None:
-        """Open ``path`` (via a temporary name) for ``recording``."""
+    def __init__(self, path: Path, recording: str, objects: list[tuple[str, bool]] | None = None) -> None:
+        """Open ``path`` (via a temporary name) for ``recording``; ``objects`` are (name, confounder) by id - 1."""
         self.path = path
         self.recording = recording
         self.rows = 0
         self.dust = 0
         self._atomic = atomic_path(path)
         self._tmp = self._atomic.__enter__()
-        self._writer = pq.ParquetWriter(self._tmp, TRUTH_SCHEMA, compression="zstd")
+        listed = [{"name": name, "confounder": confounder} for name, confounder in objects or []]
+        self._schema = TRUTH_SCHEMA.with_metadata({OBJECTS_METADATA: json.dumps(listed).encode("utf-8")})
+        self._writer = pq.ParquetWriter(self._tmp, self._schema, compression="zstd")
         self._pending: list[dict[str, np.ndarray[Any, Any]]] = []
 
     def add(
@@ -96,9 +110,11 @@ class TruthWriter:
         column: npt.ArrayLike,
         echo: npt.ArrayLike,
         label: npt.ArrayLike,
+        target: npt.ArrayLike | None = None,
     ) -> None:
-        """Add the returns of one sweep: their image keys and labels, one entry per return."""
+        """Add the returns of one sweep: their image keys, labels and objects hit, one entry per return."""
         labels = np.asarray(label).astype(np.uint8)
+        objects = np.zeros(len(labels), np.uint16) if target is None else np.asarray(target).astype(np.uint16)
         self._pending.append(
             {
                 "frame": np.full(len(labels), frame, dtype=np.uint32),
@@ -106,6 +122,7 @@ class TruthWriter:
                 "column": np.asarray(column).astype(np.uint16),
                 "echo": np.asarray(echo).astype(np.uint8),
                 "label": labels,
+                "object": objects,
             }
         )
         self.rows += len(labels)
@@ -121,7 +138,7 @@ class TruthWriter:
         recording = pa.DictionaryArray.from_arrays(np.zeros(count, dtype=np.int32), pa.array([self.recording])).cast(
             pa.string()
         )
-        table = pa.table({"recording": recording, **columns}, schema=TRUTH_SCHEMA)
+        table = pa.table({"recording": recording, **columns}, schema=self._schema)
         self._writer.write_table(table)
         self._pending = []
 
@@ -166,42 +183,67 @@ def write_trajectory(path: Path, trajectory: Trajectory) -> int:
 
 @dataclass(frozen=True, slots=True)
 class TruthLookup:
-    """Sorted keys of the ground-truth dust points of one recording (source frame indices)."""
+    """Sorted keys of the ground-truth dust points and confounder points of one recording (source frame indices).
+
+    ``confounder_keys`` is None when the truth file does not say which object
+    each return hit (written before ``object`` existed).
+    """
 
     dust_keys: npt.NDArray[np.int64]
+    confounder_keys: npt.NDArray[np.int64] | None = None
 
     @classmethod
     def load(cls, path: Path, recording: str) -> TruthLookup:
-        """Read the dust keys of ``recording`` (all rows when the file has no ``recording`` column)."""
+        """Read the dust and confounder keys of ``recording`` (all rows when the file has no ``recording`` column)."""
         try:
             schema = pq.read_schema(path)
         except (OSError, ValueError) as error:
             raise BuildError(f"{path}: cannot read ground truth: {error}") from error
-        needed = [name for name in TRUTH_SCHEMA.names if name != "recording"]
-        missing = [name for name in needed if name not in schema.names]
+        missing = [name for name in TRUTH_KEY_COLUMNS if name not in schema.names]
         if missing:
             raise BuildError(f"{path}: ground truth lacks columns {missing}")
-        parts: list[npt.NDArray[np.int64]] = []
+        mine = (pc.field("recording") == recording) if "recording" in schema.names else pc.scalar(value=True)
         dataset = ds.dataset(path, format="parquet")
-        # batch by batch (row groups of other recordings skipped by their statistics): only dust keys are kept
-        where = (pc.field("label") == LABEL_DUST) & (
-            (pc.field("recording") == recording) if "recording" in schema.names else pc.scalar(value=True)
-        )
-        batches = dataset.to_batches(
-            columns=needed, filter=where, batch_size=1 << 18, batch_readahead=0, fragment_readahead=0, use_threads=False
-        )
-        for batch in batches:
-            values = {name: batch.column(name).to_numpy(zero_copy_only=False) for name in needed}
-            parts.append(point_keys(values["frame"], values["ring"], values["column"], values["echo"]))
-        keys = np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)
-        return cls(np.sort(keys))
+        dust = _keys(dataset, (pc.field("label") == LABEL_DUST) & mine)
+        if "object" not in schema.names:
+            return cls(dust)
+        try:
+            objects = json.loads((schema.metadata or {}).get(OBJECTS_METADATA, b"[]"))
+            wanted = [number + 1 for number, entry in enumerate(objects) if entry["confounder"]]
+        except (ValueError, TypeError, KeyError) as error:
+            raise BuildError(f"{path}: ground truth has a malformed object list: {error}") from error
+        confounders = _keys(dataset, pc.field("object").isin(wanted) & mine) if wanted else np.zeros(0, np.int64)
+        return cls(dust, confounders)
 
     def dust(self, frame: Frame) -> npt.NDArray[np.bool_]:
         """True for the frame's points that are dust in the ground truth."""
-        if len(self.dust_keys) == 0:
-            return np.zeros(frame.n_points, dtype=bool)
-        index = np.full(frame.n_points, source_frame(frame), dtype=np.int64)
-        keys = point_keys(index, frame.points["ring"], frame.points["column"], frame.points["echo"])
-        slot = np.minimum(np.searchsorted(self.dust_keys, keys), len(self.dust_keys) - 1)
-        hit: npt.NDArray[np.bool_] = self.dust_keys[slot] == keys
-        return hit
+        return _member(self.dust_keys, frame)
+
+    def confounder(self, frame: Frame) -> npt.NDArray[np.bool_] | None:
+        """True for the frame's points on a confounder (None when the truth does not know objects)."""
+        return None if self.confounder_keys is None else _member(self.confounder_keys, frame)
+
+
+def _keys(dataset: ds.Dataset, where: pc.Expression) -> npt.NDArray[np.int64]:
+    """Sorted point keys of the rows matching ``where``, read batch by batch."""
+    needed = ["frame", "ring", "column", "echo"]
+    parts: list[npt.NDArray[np.int64]] = []
+    batches = dataset.to_batches(
+        columns=needed, filter=where, batch_size=1 << 18, batch_readahead=0, fragment_readahead=0, use_threads=False
+    )
+    for batch in batches:
+        values = {name: batch.column(name).to_numpy(zero_copy_only=False) for name in needed}
+        parts.append(point_keys(values["frame"], values["ring"], values["column"], values["echo"]))
+    keys = np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)
+    return np.sort(keys)
+
+
+def _member(sorted_keys: npt.NDArray[np.int64], frame: Frame) -> npt.NDArray[np.bool_]:
+    """True for the frame's points whose key is in ``sorted_keys``."""
+    if len(sorted_keys) == 0:
+        return np.zeros(frame.n_points, dtype=bool)
+    index = np.full(frame.n_points, source_frame(frame), dtype=np.int64)
+    keys = point_keys(index, frame.points["ring"], frame.points["column"], frame.points["echo"])
+    slot = np.minimum(np.searchsorted(sorted_keys, keys), len(sorted_keys) - 1)
+    hit: npt.NDArray[np.bool_] = sorted_keys[slot] == keys
+    return hit

@@ -46,7 +46,10 @@ class RecordingSpec:
 
     ``reference`` names a clean recording of the same scene; without it the
     first ``lead_in_s`` seconds are the dust-free reference. ``clean``
-    recordings have no dust and serve as references only.
+    recordings have no dust and serve as references only. ``confounders``
+    brings the scene's people and carts in after the lead-in (parked ones are
+    there throughout); ``near_surface_dust`` adds releases next to a wall or
+    the floor, whose dust comes within a few centimetres of the surface.
     """
 
     name: str
@@ -59,6 +62,8 @@ class RecordingSpec:
     raw_format: RawFormat = "pcap"
     reference: str | None = None
     clean: bool = False
+    confounders: bool = False
+    near_surface_dust: bool = False
 
     @property
     def file_stem(self) -> str:
@@ -138,6 +143,23 @@ def _mini() -> Preset:
     return Preset("uchile-mini", SUBSETS, recordings)
 
 
+def _confounders() -> Preset:
+    """Per subset one recording with people and carts, one with dust next to walls and floors."""
+    sensor = SensorSpec(32, "512x10", DUAL)
+    recordings: list[RecordingSpec] = []
+    for subset in SUBSETS:
+        moving = subset.kind == "moving"
+        common = {"raw_format": "mcap" if moving else "pcap", "reference": f"{subset.short}-clean" if moving else None}
+        recordings.append(RecordingSpec(f"{subset.short}-people", subset.name, sensor, 9.0, confounders=True, **common))  # type: ignore[arg-type]
+        recordings.append(
+            RecordingSpec(f"{subset.short}-walls", subset.name, sensor, 8.0, near_surface_dust=True, **common)  # type: ignore[arg-type]
+        )
+    recordings.append(
+        RecordingSpec("caren-clean", "caren", sensor, 9.0, lead_in_s=9.0, releases=0, raw_format="mcap", clean=True)
+    )
+    return Preset("uchile-confounders", SUBSETS, tuple(recordings))
+
+
 #: Recordings and sweeps per subset of the full-scale preset: 58 recordings, 14,158 sweeps once the
 #: shortest are lengthened to 15 s (UCHILE-Dust: 14,117 point clouds).
 FULL_SCALE_SIZES = {
@@ -189,7 +211,7 @@ def _full_scale() -> Preset:
     return Preset("uchile-full-scale", SUBSETS, tuple(recordings))
 
 
-PRESETS = {"uchile-mini": _mini, "uchile-full-scale": _full_scale}
+PRESETS = {"uchile-mini": _mini, "uchile-full-scale": _full_scale, "uchile-confounders": _confounders}
 
 
 def get_preset(name: str) -> Preset:

@@ -28,6 +28,7 @@ if TYPE_CHECKING:
     import numpy.typing as npt
 
     from dustdata.simulate.presets import RecordingSpec, SubsetSpec
+    from dustdata.simulate.scenes import Mover
 
 #: Simulated time of the first sweep's start (s): odometry runs a little before the first sweep.
 FIRST_SWEEP_S = 0.2
@@ -91,14 +92,20 @@ class RecordingPlan:
         return self.clock_start_ns + offsets
 
 
+#: Dust next to walls and floors comes this close to the surface behind it (m).
+NEAR_DUST_GAP_M = 0.05
+
+
 def _releases(
     spec: RecordingSpec,
     subset: SubsetSpec,
-    scene: Scene,
     rng: np.random.Generator,
     motion: PlanarMotion | None,
+    zone: tuple[tuple[float, float, float], tuple[float, float, float]],
+    *,
+    outdoor: bool,
 ) -> list[Release]:
-    """Dust releases after the lead-in: handfuls thrown in the scene's dust zone, or the blower.
+    """Dust releases after the lead-in: handfuls thrown in ``zone``, or the blower.
 
     The blower (moving subset) is set up ahead of the robot, to its left,
     blowing across its path; its dust zone is in the robot's frame.
@@ -106,7 +113,7 @@ def _releases(
     releases: list[Release] = []
     if spec.clean or spec.releases == 0:
         return releases
-    lo, hi = (np.asarray(corner, dtype=np.float64) for corner in scene.dust_zone)
+    lo, hi = (np.asarray(corner, dtype=np.float64) for corner in zone)
     start = FIRST_SWEEP_S + spec.lead_in_s + 0.3
     window = max(spec.duration_s - spec.lead_in_s - 1.0, 0.5)
     for number in range(spec.releases):
@@ -143,21 +150,42 @@ def _releases(
                     rng.uniform(1.5, 3.0),
                     mass,
                     velocity=velocity,
-                    diffusivity=0.15 if scene.outdoor else 0.06,
+                    diffusivity=0.15 if outdoor else 0.06,
                 )
             )
     return releases
 
 
 def _scene_with_walk(scene: Scene, spec: RecordingSpec) -> Scene:
-    """The scene with its person crossing once after the lead-in, or nobody."""
-    if not spec.person or not scene.movers:
-        return replace(scene, movers=())
-    template = scene.movers[0]
-    length = float(np.hypot(template.end[0] - template.start[0], template.end[1] - template.start[1]))
-    t_start = FIRST_SWEEP_S + spec.lead_in_s + 0.35 * (spec.duration_s - spec.lead_in_s)
-    walk = replace(template, t_start_s=t_start, t_end_s=t_start + length / WALK_MPS)
-    return replace(scene, movers=(walk,))
+    """The scene with its person crossing once after the lead-in, or nobody; plus its confounders if asked."""
+    movers: list[Mover] = []
+    if spec.person and scene.movers:
+        template = scene.movers[0]
+        length = float(np.hypot(template.end[0] - template.start[0], template.end[1] - template.start[1]))
+        t_start = FIRST_SWEEP_S + spec.lead_in_s + 0.35 * (spec.duration_s - spec.lead_in_s)
+        movers.append(replace(template, t_start_s=t_start, t_end_s=t_start + length / WALK_MPS))
+    if spec.confounders:
+        offset = FIRST_SWEEP_S + spec.lead_in_s
+        movers.extend(
+            replace(
+                mover,
+                t_start_s=mover.t_start_s + offset,
+                t_end_s=mover.t_end_s + offset,
+                t_leave_s=None if mover.t_leave_s is None else mover.t_leave_s + offset,
+            )
+            for mover in scene.confounders
+        )
+    return replace(scene, movers=tuple(movers))
+
+
+def _all_releases(
+    spec: RecordingSpec, subset: SubsetSpec, scene: Scene, rng: np.random.Generator, motion: PlanarMotion | None
+) -> list[Release]:
+    """The scene's releases, then (with ``near_surface_dust``) as many again next to a wall or the floor."""
+    releases = _releases(spec, subset, rng, motion, scene.dust_zone, outdoor=scene.outdoor)
+    if spec.near_surface_dust and scene.near_dust_zone is not None:
+        releases += _releases(spec, subset, rng, motion, scene.near_dust_zone, outdoor=scene.outdoor)
+    return releases
 
 
 def plan_recording(
@@ -184,7 +212,7 @@ def plan_recording(
         subset=subset,
         scene=scene,
         sensor=sensor,
-        puffs=make_puffs(_releases(spec, subset, scene, rng, motion), scene, rng),
+        puffs=make_puffs(_all_releases(spec, subset, scene, rng, motion), scene, rng),
         seed=base,
         sweeps=sweeps,
         lead_in_sweeps=min(sweeps, int(np.ceil(spec.lead_in_s * rate))),
@@ -231,6 +259,7 @@ def simulate_sweeps(plan: RecordingPlan) -> Iterator[Sweep]:
             puffs=puffs_at(plan.puffs, t_mid),
             ambient=plan.scene.ambient,
             echoes=sensor.echoes,
+            **({"dust_gap_abs_m": NEAR_DUST_GAP_M, "dust_gap_rel": 0.0} if plan.spec.near_surface_dust else {}),
         )
         returns = simulate_returns(origin, direction, conditions, rng)
         frame_id = plan.first_frame_id + index

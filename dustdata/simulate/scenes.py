@@ -9,7 +9,7 @@ ground at z = 0.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -40,7 +40,12 @@ class Box:
 
 @dataclass(frozen=True, slots=True)
 class Mover:
-    """A box (a person, a cart) walking from ``start`` to ``end`` between two times (seconds)."""
+    """A box (a person, a cart) walking from ``start`` to ``end`` between two times (seconds).
+
+    ``t_leave_s`` (default ``t_end_s``) is when it leaves the scene: a person
+    who walks in and then stands stays at ``end`` until then; a parked cart
+    has ``start == end``.
+    """
 
     size: tuple[float, float, float]
     start: tuple[float, float]
@@ -49,12 +54,15 @@ class Mover:
     t_end_s: float
     reflectivity: float
     name: str = "person"
+    t_leave_s: float | None = None
 
     def box_at(self, t_s: float) -> Box | None:
         """The box at time ``t_s``, or None when the mover is not in the scene."""
-        if not self.t_start_s <= t_s <= self.t_end_s:
+        leave = self.t_end_s if self.t_leave_s is None else self.t_leave_s
+        if not self.t_start_s <= t_s <= leave:
             return None
-        share = (t_s - self.t_start_s) / max(self.t_end_s - self.t_start_s, 1e-9)
+        walk_s = self.t_end_s - self.t_start_s
+        share = min((t_s - self.t_start_s) / max(walk_s, 1e-9), 1.0) if math.isfinite(walk_s) else 0.0
         x = self.start[0] + share * (self.end[0] - self.start[0])
         y = self.start[1] + share * (self.end[1] - self.start[1])
         half_x, half_y = self.size[0] / 2, self.size[1] / 2
@@ -68,7 +76,10 @@ class Scene:
     """Static boxes, movers, where dust is released and how bright the ambient light is.
 
     The scenes' movers are unscheduled walks; a recording that has a person
-    walking through gives the walk its times.
+    walking through gives the walk its times. ``confounders`` are the people,
+    carts and vehicles of a recording with confounders: their times are
+    seconds after the end of its lead-in (infinite = always there). ``near_dust_zone`` is where dust is thrown
+    next to a wall or the floor.
     """
 
     name: str
@@ -79,15 +90,21 @@ class Scene:
     movers: tuple[Mover, ...] = ()
     wind: tuple[float, float, float] = (0.0, 0.0, 0.0)
     outdoor: bool = False
+    confounders: tuple[Mover, ...] = ()
+    near_dust_zone: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
 
     def static_boxes(self) -> BoxArrays:
         """The boxes that never move, as arrays for :func:`trace`."""
         return BoxArrays.of(list(self.boxes))
 
     def movers_at(self, t_s: float, movers: tuple[Mover, ...] | None = None) -> BoxArrays:
-        """The movers' boxes present at ``t_s``."""
-        present = [mover.box_at(t_s) for mover in (self.movers if movers is None else movers)]
-        return BoxArrays.of([box for box in present if box is not None])
+        """The movers' boxes present at ``t_s``; ``ident`` numbers them after the static boxes."""
+        chosen = self.movers if movers is None else movers
+        present = [(number, mover.box_at(t_s)) for number, mover in enumerate(chosen)]
+        kept = [(number, box) for number, box in present if box is not None]
+        arrays = BoxArrays.of([box for _, box in kept])
+        ident = np.array([len(self.boxes) + number for number, _ in kept], dtype=np.int64)
+        return replace(arrays, ident=ident)
 
 
 @dataclass(frozen=True)
@@ -98,29 +115,32 @@ class BoxArrays:
     hi: npt.NDArray[np.float64]
     kind: npt.NDArray[np.int64]
     reflectivity: npt.NDArray[np.float64]
+    ident: npt.NDArray[np.int64]  # (K,) 0-based object id of each box in its scene
 
     @classmethod
     def of(cls, boxes: list[Box]) -> BoxArrays:
-        """Stack a list of boxes."""
+        """Stack a list of boxes (ids in list order)."""
         return cls(
             lo=np.array([box.lo for box in boxes], dtype=np.float64).reshape(-1, 3),
             hi=np.array([box.hi for box in boxes], dtype=np.float64).reshape(-1, 3),
             kind=np.array([box.kind for box in boxes], dtype=np.int64),
             reflectivity=np.array([box.reflectivity for box in boxes], dtype=np.float64),
+            ident=np.arange(len(boxes), dtype=np.int64),
         )
 
     def subset(self, mask: npt.NDArray[np.bool_]) -> BoxArrays:
         """The boxes where ``mask`` holds."""
-        return BoxArrays(self.lo[mask], self.hi[mask], self.kind[mask], self.reflectivity[mask])
+        return BoxArrays(self.lo[mask], self.hi[mask], self.kind[mask], self.reflectivity[mask], self.ident[mask])
 
 
 @dataclass(frozen=True)
 class Hits:
-    """Nearest hit per ray: distance (inf = none), the surface's reflectivity and normal."""
+    """Nearest hit per ray: distance (inf = none), the surface's reflectivity, normal and object id (-1 = none)."""
 
     t: npt.NDArray[np.float64]
     reflectivity: npt.NDArray[np.float64]
     normal: npt.NDArray[np.float32]
+    ident: npt.NDArray[np.int64]
 
     def nearest(self, other: Hits) -> Hits:
         """Per ray, whichever of the two hits is nearer."""
@@ -129,12 +149,15 @@ class Hits:
             t=np.where(closer, other.t, self.t),
             reflectivity=np.where(closer, other.reflectivity, self.reflectivity),
             normal=np.where(closer[:, None], other.normal, self.normal),
+            ident=np.where(closer, other.ident, self.ident),
         )
 
 
 def no_hits(count: int) -> Hits:
     """Hits of rays that meet nothing."""
-    return Hits(np.full(count, np.inf), np.zeros(count), np.zeros((count, 3), dtype=np.float32))
+    return Hits(
+        np.full(count, np.inf), np.zeros(count), np.zeros((count, 3), dtype=np.float32), np.full(count, -1, np.int64)
+    )
 
 
 #: Rays per block in :func:`trace`: the (block, boxes) arrays stay in cache.
@@ -156,6 +179,7 @@ def trace(boxes: BoxArrays, origin: npt.NDArray[np.float64], direction: npt.NDAr
         t=np.concatenate([block.t for block in blocks]),
         reflectivity=np.concatenate([block.reflectivity for block in blocks]),
         normal=np.concatenate([block.normal for block in blocks]),
+        ident=np.concatenate([block.ident for block in blocks]),
     )
 
 
@@ -187,7 +211,12 @@ def _trace_block(boxes: BoxArrays, origin: npt.NDArray[np.float64], direction: n
     normal = np.zeros((count, 3), dtype=np.float32)
     normal[np.arange(count), face % 3] = np.where(face < 3, -1.0, 1.0)
     normal[~hit] = 0.0
-    return Hits(t=t, reflectivity=np.where(hit, boxes.reflectivity[index], 0.0), normal=normal)
+    return Hits(
+        t=t,
+        reflectivity=np.where(hit, boxes.reflectivity[index], 0.0),
+        normal=normal,
+        ident=np.where(hit, boxes.ident[index], -1),
+    )
 
 
 # --------------------------------------------------------------------------- the scenes
@@ -196,6 +225,36 @@ def _trace_block(boxes: BoxArrays, origin: npt.NDArray[np.float64], direction: n
 def person(start: tuple[float, float], end: tuple[float, float], reflectivity: float) -> Mover:
     """A person's walk across a scene, not yet scheduled (a recording sets its times)."""
     return Mover((0.45, 0.3, 1.75), start, end, math.inf, -math.inf, reflectivity)
+
+
+#: Reflectivity of bright clothing (a hi-vis vest), dark clothing and a dark cart; dust's is about 6.
+BRIGHT = 140.0
+DARK = 7.0
+#: Size of a person and of a pushed cart (m).
+PERSON_SIZE = (0.45, 0.3, 1.75)
+CART_SIZE = (0.9, 0.6, 0.9)
+
+
+def walker(
+    start: tuple[float, float], end: tuple[float, float], reflectivity: float, t_s: tuple[float, float], name: str
+) -> Mover:
+    """A confounder walking across (times: seconds after the lead-in)."""
+    return Mover(PERSON_SIZE, start, end, t_s[0], t_s[1], reflectivity, name)
+
+
+def stander(start: tuple[float, float], end: tuple[float, float], t_s: tuple[float, float]) -> Mover:
+    """A dark-clad person who walks in and then stands still until the recording ends."""
+    return Mover(PERSON_SIZE, start, end, t_s[0], t_s[1], DARK, "person standing (dark)", math.inf)
+
+
+def cart(start: tuple[float, float], end: tuple[float, float], t_s: tuple[float, float]) -> Mover:
+    """A dark cart pushed across."""
+    return Mover(CART_SIZE, start, end, t_s[0], t_s[1], DARK, "cart (dark)")
+
+
+def parked(centre: tuple[float, float], size: tuple[float, float, float], name: str) -> Mover:
+    """A dark object that is there for the whole recording (and never in a clean reference)."""
+    return Mover(size, centre, centre, -math.inf, math.inf, DARK, name)
 
 
 def lab_room() -> Scene:
@@ -223,6 +282,13 @@ def lab_room() -> Scene:
         ambient=40.0,
         movers=(walk,),
         wind=(0.05, 0.02, 0.0),
+        confounders=(
+            walker((5.5, 3.5), (5.5, -3.0), BRIGHT, (0.5, 5.5), "person walking (bright)"),
+            walker((-1.0, -3.0), (2.5, 3.0), DARK, (1.0, 6.0), "person walking (dark)"),
+            cart((-4.5, 2.5), (0.5, 2.5), (1.0, 5.0)),
+            stander((7.0, -2.0), (4.5, -2.0), (0.3, 2.3)),
+        ),
+        near_dust_zone=((6.9, -2.5, 0.3), (7.5, 2.0, 1.2)),
     )
 
 
@@ -247,6 +313,13 @@ def lab_hall() -> Scene:
         ambient=55.0,
         movers=(walk,),
         wind=(0.08, 0.0, 0.0),
+        confounders=(
+            walker((-6.0, -2.2), (-1.0, -2.2), BRIGHT, (0.5, 4.3), "person walking (bright)"),
+            walker((8.0, 2.5), (3.0, 2.5), DARK, (1.0, 4.8), "person walking (dark)"),
+            cart((-3.0, -1.0), (1.0, -1.0), (1.0, 4.5)),
+            stander((10.0, 0.0), (7.8, -0.2), (0.2, 2.2)),
+        ),
+        near_dust_zone=((2.0, -2.7, 0.3), (5.0, -2.3, 1.0)),
     )
 
 
@@ -270,6 +343,13 @@ def courtyard() -> Scene:
         movers=(walk,),
         wind=(0.5, 0.25, 0.0),
         outdoor=True,
+        confounders=(
+            walker((6.0, 6.0), (6.0, -1.0), BRIGHT, (0.5, 5.9), "person walking (bright)"),
+            walker((10.0, -4.0), (4.0, -4.0), DARK, (1.0, 5.6), "person walking (dark)"),
+            cart((3.0, 5.0), (8.0, 5.0), (1.0, 5.0)),
+            stander((12.0, 2.0), (8.5, 2.0), (0.2, 2.9)),
+        ),
+        near_dust_zone=((-2.0, -2.0, 0.4), (-1.7, 2.0, 1.2)),
     )
 
 
@@ -292,6 +372,13 @@ def open_yard() -> Scene:
         movers=(walk,),
         wind=(0.3, -0.6, 0.0),
         outdoor=True,
+        confounders=(
+            walker((3.0, -6.0), (-3.0, -6.0), BRIGHT, (0.5, 5.1), "person walking (bright)"),
+            walker((-5.0, 1.5), (0.0, 1.5), DARK, (1.0, 4.8), "person walking (dark)"),
+            cart((-6.0, -2.0), (-1.0, -2.0), (1.0, 5.0)),
+            stander((10.0, -7.0), (7.0, -7.0), (0.2, 2.5)),
+        ),
+        near_dust_zone=((5.4, -3.8, 0.3), (5.8, -2.2, 1.2)),
     )
 
 
@@ -314,6 +401,13 @@ def open_field() -> Scene:
         ambient=1200.0,
         wind=(0.3, -0.5, 0.0),
         outdoor=True,
+        confounders=(
+            parked((6.0, -2.5), CART_SIZE, "parked cart (dark)"),
+            parked((9.0, -4.5), (3.0, 1.8, 1.5), "parked vehicle (dark)"),
+            walker((7.0, 5.0), (7.0, -4.0), DARK, (0.5, 7.4), "person walking (dark)"),
+            walker((3.0, -5.0), (10.0, -5.0), BRIGHT, (0.5, 5.9), "person walking (bright)"),
+        ),
+        near_dust_zone=((3.5, -1.0, 0.3), (6.0, 1.0, 0.5)),
     )
 
 

@@ -52,6 +52,7 @@ class StaticView:
     pane_reflectivity: npt.NDArray[np.float64]
     ghost_t: npt.NDArray[np.float64]  # (N,) range of a mirror ghost (inf = none)
     ghost_reflectivity: npt.NDArray[np.float64]
+    pane_ident: npt.NDArray[np.int64]  # (N,) object id of the pane in the way (-1 = none)
 
 
 def static_view(
@@ -75,12 +76,14 @@ def static_view(
     pane_reflectivity = np.zeros(count)
     ghost_t = np.full(count, np.inf)
     ghost_reflectivity = np.zeros(count)
+    pane_ident = np.full(count, -1, dtype=np.int64)
     if len(glass.lo):
         glass_hits = trace(glass, origin, direction)
         through = glass_hits.t < surface.t
         pane_t[through] = glass_hits.t[through]
         pane_cos[through] = np.abs(np.einsum("ij,ij->i", direction[through], glass_hits.normal[through]))
         pane_reflectivity[through] = glass_hits.reflectivity[through]
+        pane_ident[through] = glass_hits.ident[through]
         ghost = np.flatnonzero(through & (pane_cos <= GLASS_SPECULAR_COS) & (ghost_draw < GHOST_SHARE))
         if len(ghost):
             normal = glass_hits.normal[ghost].astype(np.float64)
@@ -89,12 +92,17 @@ def static_view(
             bounce = trace(opaque, start, mirrored)
             ghost_t[ghost] = glass_hits.t[ghost] + bounce.t
             ghost_reflectivity[ghost] = 0.35 * bounce.reflectivity
-    return StaticView(surface, pane_t, pane_cos, pane_reflectivity, ghost_t, ghost_reflectivity)
+    return StaticView(surface, pane_t, pane_cos, pane_reflectivity, ghost_t, ghost_reflectivity, pane_ident)
 
 
 @dataclass(frozen=True)
 class Conditions:
-    """What one sweep sees: the static view, movers present, dust puffs, light and echoes."""
+    """What one sweep sees: the static view, movers present, dust puffs, light and echoes.
+
+    ``dust_gap_abs_m`` and ``dust_gap_rel`` keep dust returns that far in front
+    of the surface behind them; a recording with dust next to walls and floors
+    narrows the gap.
+    """
 
     view: StaticView
     movers: BoxArrays
@@ -102,6 +110,8 @@ class Conditions:
     ambient: float
     echoes: int
     range_noise_m: float = 0.008
+    dust_gap_abs_m: float = DUST_GAP_ABS_M
+    dust_gap_rel: float = DUST_GAP_REL
 
 
 @dataclass(frozen=True)
@@ -113,6 +123,7 @@ class Returns:
     signal: npt.NDArray[np.float64]
     label: npt.NDArray[np.uint8]
     near_ir: npt.NDArray[np.float64]  # (N,)
+    target: npt.NDArray[np.int64]  # (E, N) object id + 1 of the surface returned (0 = dust or no return)
 
 
 def _signal(reflectivity: npt.NDArray[np.float64], distance: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
@@ -159,8 +170,9 @@ def simulate_returns(
         t_lo = np.full(count, DUST_MIN_RANGE_M)
         finite = np.isfinite(surface_t)
         bounded = np.where(finite, surface_t, 0.0)
-        t_hi = np.where(finite, bounded - DUST_GAP_ABS_M - DUST_GAP_REL * bounded, DUST_MAX_RANGE_M)
-        t_hi = np.minimum(t_hi, glass_t - DUST_GAP_ABS_M)
+        gap = conditions.dust_gap_abs_m + conditions.dust_gap_rel * bounded
+        t_hi = np.where(finite, bounded - gap, DUST_MAX_RANGE_M)
+        t_hi = np.minimum(t_hi, glass_t - conditions.dust_gap_abs_m)
         t_hi = np.maximum(t_hi, t_lo)
         depth = optical_depth(conditions.puffs, origin, direction, t_lo, t_hi)
         dusty = np.flatnonzero((rng.uniform(0.0, 1.0, count) < -np.expm1(-depth)) & (depth > 0))
@@ -177,6 +189,7 @@ def simulate_returns(
     candidates_refl = np.stack([dust_refl, pane_refl, surface_refl])
     candidates_signal = np.stack([dust_signal, _signal(pane_refl, pane_t), surface_signal])
     candidates_label = np.array([LABEL_DUST, LABEL_NONDUST, LABEL_NONDUST], dtype=np.uint8)
+    candidates_target = np.stack([np.zeros(count, dtype=np.int64), view.pane_ident + 1, hits.ident + 1])
     order = np.argsort(candidates_t, axis=0, kind="stable")[: conditions.echoes]
     picked_t = np.take_along_axis(candidates_t, order, axis=0)
     present = np.isfinite(picked_t)
@@ -188,6 +201,7 @@ def simulate_returns(
         signal=np.where(present, np.take_along_axis(candidates_signal, order, axis=0), 0.0),
         label=np.where(present, candidates_label[order], LABEL_NONDUST).astype(np.uint8),
         near_ir=np.where(sky, 1.6 * ambient, ambient),
+        target=np.where(present, np.take_along_axis(candidates_target, order, axis=0), 0),
     )
 
 
@@ -203,11 +217,17 @@ class Sweep:
     signal: npt.NDArray[np.uint16]
     near_ir: npt.NDArray[np.uint16]  # (H, W)
     label: npt.NDArray[np.uint8]
+    target: npt.NDArray[np.uint16]  # (E, H, W) object id + 1 (0 = dust or no return)
 
     def returns(self) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.intp], npt.NDArray[np.intp], npt.NDArray[np.uint8]]:
         """Ring, column, echo and true label of every return (range > 0), echo by echo in image order."""
         echo, ring, column = np.nonzero(self.range_mm)
         return ring, column, echo, self.label[echo, ring, column]
+
+    def targets(self) -> npt.NDArray[np.uint16]:
+        """Object id + 1 of every return, in the order of :meth:`returns` (0 = dust)."""
+        target: npt.NDArray[np.uint16] = self.target[self.range_mm > 0]
+        return target
 
 
 def rays_in_world(
@@ -248,6 +268,7 @@ def to_sweep(
         signal=np.clip(np.rint(returns.signal), 0, 0xFFFF).astype(np.uint16).reshape(shape),
         near_ir=np.clip(np.rint(returns.near_ir), 0, 0xFFFF).astype(np.uint16).reshape(shape[1:]),
         label=np.where(range_mm > 0, returns.label.reshape(shape), 0).astype(np.uint8),
+        target=np.where(range_mm > 0, returns.target.reshape(shape), 0).astype(np.uint16),
     )
 
 

@@ -115,10 +115,12 @@ def _simulate_one(out: Path, plan: RecordingPlan) -> RecordingReport:
     spec = plan.spec
     started = time.perf_counter()
     path, meta = _raw_paths(spec)
-    with TruthWriter(out / "truth" / f"{spec.file_stem}.parquet", spec.name) as truth:
+    # object ids as the ray tracer numbers them: the static boxes, then the movers (all absent from references)
+    objects = [(box.name, False) for box in plan.scene.boxes] + [(mover.name, True) for mover in plan.scene.movers]
+    with TruthWriter(out / "truth" / f"{spec.file_stem}.parquet", spec.name, objects) as truth:
 
         def add_truth(sweep: Sweep) -> None:
-            truth.add(sweep.index, *sweep.returns())
+            truth.add(sweep.index, *sweep.returns(), target=sweep.targets())
 
         if spec.raw_format == "pcap":
             assert meta is not None
