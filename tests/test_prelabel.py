@@ -14,6 +14,8 @@ from dustdata.steps.prelabel import MovingReference, StaticReference, prelabel_m
 import build_scene
 
 PARAMS = PrelabelParams()
+#: The range cue alone: a flat probe plane is a solid object to the coherence cue.
+RANGE_ONLY = replace(PARAMS, coherence=False)
 
 
 def scene_frames(**spec: object) -> list[tuple[Frame, np.ndarray]]:
@@ -99,14 +101,53 @@ def test_returns_where_the_reference_saw_nothing_are_dust_candidates() -> None:
     assert np.isfinite(reference.surface_m[2:]).all()  # ring 2 borrows ring 3's surface
     assert (reference.return_fraction[:3] == 0).all()
     probe = grid_frame(np.full((8, 32), 3.0))
-    labeled = prelabel_static(probe, reference, PARAMS)
+    labeled = prelabel_static(probe, reference, RANGE_ONLY)
     unseen = labeled.points["ring"] < 2
     assert (labeled.points["label"][unseen] == LABEL_DUST).all()
     assert np.allclose(labeled.points["prelabel_score"][unseen], PARAMS.unseen_score)
-    cautious = replace(PARAMS, unseen_score=0.5)
+    cautious = replace(RANGE_ONLY, unseen_score=0.5)
     relabeled = prelabel_static(probe, reference, cautious)
     assert (relabeled.points["label"][unseen] == LABEL_UNLABELED).all()
     assert (relabeled.points["label_source"][unseen] == SOURCE_NONE).all()
+
+
+def test_smooth_connected_foreground_is_solid_and_speckle_is_dust() -> None:
+    reference = StaticReference.build([grid_frame(np.full((16, 64), 8.0))] * 3, PARAMS)
+    ranges = np.zeros((16, 64))
+    ranges[4:12, 10:18] = 3.0 + 0.01 * np.arange(8)[np.newaxis]  # a person: one smooth surface
+    rng = np.random.default_rng(5)
+    cloud = rng.uniform(0.0, 1.0, (16, 24)) < 0.6
+    ranges[:, 30:54] = np.where(cloud, rng.uniform(2.0, 4.0, (16, 24)), 0.0)  # a plume: ranges disagree
+    labeled = prelabel_static(grid_frame(ranges), reference, PARAMS)
+    person = labeled.points["column"] < 20
+    assert (labeled.points["label"][person] == LABEL_NONDUST).all()
+    assert np.allclose(labeled.points["prelabel_score"][person], PARAMS.solid_score)
+    assert (labeled.points["label"][~person] == LABEL_DUST).mean() > 0.9
+    alone = prelabel_static(grid_frame(ranges), reference, RANGE_ONLY)
+    assert (alone.points["label"] == LABEL_DUST).all()
+
+
+def test_a_second_return_at_the_surface_unveils_dust_next_to_it() -> None:
+    reference = StaticReference.build([grid_frame(np.full((8, 32), 5.0))] * 3, PARAMS)
+    first = grid_frame(np.where(np.arange(32) % 4 == 0, 4.9, 0.0)[np.newaxis].repeat(8, axis=0))
+    ring, column = np.meshgrid(np.arange(8), np.arange(0, 32, 4), indexing="ij")
+    count = ring.size
+    both = make_points(
+        2 * count,
+        ring=np.tile(ring.ravel(), 2),
+        column=np.tile(column.ravel(), 2),
+        echo=np.repeat([0, 1], count),
+        range_mm=np.repeat([4900, 5000], count),
+    )
+    frame = Frame("r", 0, 0, 0, 1, both)
+    labeled = prelabel_static(frame, reference, PARAMS)
+    echo = labeled.points["echo"]
+    assert (labeled.points["label"][echo == 0] == LABEL_DUST).all()  # 10 cm off the wall, inside the margin
+    assert (labeled.points["label"][echo == 1] == LABEL_NONDUST).all()
+    single = prelabel_static(first, reference, PARAMS)
+    assert (single.points["label"] == LABEL_NONDUST).all()  # no second return: within the margin, the wall
+    off = prelabel_static(frame, reference, replace(PARAMS, second_return=False))
+    assert (off.points["label"] == LABEL_NONDUST).all()
 
 
 def test_reference_surface_is_robust_to_a_rare_outlier() -> None:

@@ -56,6 +56,17 @@ class PrelabelParams:
     min_return_fraction: float = 0.1
     unseen_score: float = 0.9
     max_reference_frames: int = 32
+    # static sensor: foreground that forms a smooth connected surface is a solid object, not dust
+    coherence: bool = True
+    coherence_window: tuple[int, int] = (1, 2)
+    coherence_tol_abs_m: float = 0.05
+    coherence_tol_rel: float = 0.01
+    coherence_min_neighbours: int = 4
+    min_component_points: int = 8
+    solid_score: float = 0.2
+    # static sensor: a first return close in front of the surface with a second return at the surface is dust
+    second_return: bool = True
+    second_return_margin_m: float = 0.06
     # moving sensor: reference map in the world frame
     voxel_m: float = 0.05
     zeta_m: float = 0.2
@@ -216,7 +227,118 @@ def prelabel_static(frame: Frame, reference: StaticReference, params: PrelabelPa
     label[seen] = np.where(deficit > margin, LABEL_DUST, LABEL_NONDUST)
     score[unseen] = params.unseen_score
     label[unseen] = _low_confidence_label(params.unseen_score)
+    if params.second_return:
+        veiled = veiling_returns(frame, range_m, reference, params) & seen & (label == LABEL_NONDUST)
+        label[veiled] = LABEL_DUST
+        score[veiled] = np.maximum(score[veiled], 0.75)
+    if params.coherence:
+        solid = solid_foreground(frame, range_m, label == LABEL_DUST, params, reference.shape)
+        label[solid] = LABEL_NONDUST
+        score[solid] = params.solid_score
     return _with_labels(frame, label, score.astype(np.float32))
+
+
+def veiling_returns(
+    frame: Frame, range_m: npt.NDArray[np.float64], reference: StaticReference, params: PrelabelParams
+) -> npt.NDArray[np.bool_]:
+    """First returns more than ``second_return_margin_m`` in front of their pixel's surface, with a second there.
+
+    Dust is semi-transparent: the beam goes on and the surface behind returns
+    too. That tells dust a few centimetres off a wall or the floor, inside the
+    range margin, from the wall itself (a single return at the surface).
+    """
+    points = frame.points
+    rings, columns = reference.shape
+    ring = points["ring"].astype(np.intp)
+    column = points["column"].astype(np.intp)
+    known = (ring < rings) & (column < columns)
+    second = np.full(reference.shape, np.nan, dtype=np.float64)
+    is_second = known & (points["echo"] == 1)
+    second[ring[is_second], column[is_second]] = range_m[is_second]
+    first = np.flatnonzero(known & (points["echo"] == 0))
+    pixel_surface = reference.pixel_surface_m[ring[first], column[first]].astype(np.float64)
+    behind = second[ring[first], column[first]]
+    margin = np.maximum(params.margin_abs_m, params.margin_rel * pixel_surface)
+    with np.errstate(invalid="ignore"):
+        veiling = (pixel_surface - range_m[first] > params.second_return_margin_m) & (
+            np.abs(behind - pixel_surface) < margin
+        )
+    result = np.zeros(frame.n_points, dtype=bool)
+    result[first] = veiling
+    return result
+
+
+def solid_foreground(
+    frame: Frame,
+    range_m: npt.NDArray[np.float64],
+    foreground: npt.NDArray[np.bool_],
+    params: PrelabelParams,
+    shape: tuple[int, int] = (0, 0),
+) -> npt.NDArray[np.bool_]:
+    """Foreground points on a connected, smooth surface (a person, a cart): solid objects, not dust.
+
+    Dust is speckle: the ranges of neighbouring dust returns disagree, since
+    each return comes from anywhere in the plume along its beam. A point with
+    at least ``coherence_min_neighbours`` foreground neighbours (either echo,
+    in the ``coherence_window``) within ``max(coherence_tol_abs_m,
+    coherence_tol_rel * range)`` is a core point; core points and the
+    foreground points agreeing with one are grown into 8-connected components,
+    and components of at least ``min_component_points`` pixels are solid.
+    ``shape`` is the sensor's (rings, columns): columns wrap around at its width.
+    """
+    points = frame.points
+    chosen = foreground & (points["echo"] < 2) & (points["ring"] != UNKNOWN_INDEX)
+    solid = np.zeros(frame.n_points, dtype=bool)
+    if np.count_nonzero(chosen) < params.min_component_points:
+        return solid
+    ring = points["ring"][chosen].astype(np.intp)
+    column = points["column"][chosen].astype(np.intp)
+    echo = points["echo"][chosen].astype(np.intp)
+    rings, columns = max(shape[0], int(ring.max()) + 1), max(shape[1], int(column.max()) + 1)
+    image = np.full((2, rings, columns), np.nan, dtype=np.float32)
+    image[echo, ring, column] = range_m[chosen]
+    tolerance = np.maximum(params.coherence_tol_abs_m, params.coherence_tol_rel * image)
+    offsets = [
+        (d_ring, d_column)
+        for d_ring in range(-params.coherence_window[0], params.coherence_window[0] + 1)
+        for d_column in range(-params.coherence_window[1], params.coherence_window[1] + 1)
+        if d_ring or d_column
+    ]
+    agreeing = np.zeros(image.shape, dtype=np.int16)
+    for offset in offsets:
+        agreeing += _agrees(image, _shifted(image, offset), tolerance)
+    core = agreeing >= params.coherence_min_neighbours
+    member = core.copy()
+    core_range = np.where(core, image, np.float32(np.nan))
+    for offset in offsets:
+        member |= _agrees(image, _shifted(core_range, offset), tolerance) > 0
+    components, count = ndimage.label(member.any(axis=0), structure=np.ones((3, 3), dtype=bool))
+    sizes = np.bincount(components.ravel(), minlength=count + 1)
+    big = sizes >= params.min_component_points
+    big[0] = False
+    in_big = member & big[components][np.newaxis]
+    solid[chosen] = in_big[echo, ring, column]
+    return solid
+
+
+def _shifted(image: npt.NDArray[np.float32], offset: tuple[int, int]) -> npt.NDArray[np.float32]:
+    """``image`` moved by (rings, columns): columns wrap around, rings off the edge are nan."""
+    d_ring, d_column = offset
+    moved = np.roll(image, d_column, axis=2)
+    if d_ring > 0:
+        moved = np.concatenate([np.full_like(moved[:, :d_ring], np.nan), moved[:, :-d_ring]], axis=1)
+    elif d_ring < 0:
+        moved = np.concatenate([moved[:, -d_ring:], np.full_like(moved[:, :-d_ring], np.nan)], axis=1)
+    return moved
+
+
+def _agrees(
+    image: npt.NDArray[np.float32], neighbour: npt.NDArray[np.float32], tolerance: npt.NDArray[np.float32]
+) -> npt.NDArray[np.int16]:
+    """Per pixel and echo, how many of the neighbour's two echoes lie within ``tolerance`` (nan never agrees)."""
+    near = np.abs(image[:, np.newaxis] - neighbour[np.newaxis]) < tolerance[:, np.newaxis]
+    counted: npt.NDArray[np.int16] = near.sum(axis=1, dtype=np.int16)
+    return counted
 
 
 # --------------------------------------------------------------------------- moving sensor
