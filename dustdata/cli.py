@@ -252,7 +252,9 @@ def export_parquet(build_dir: Path, out: Path, shard_points: int | None) -> None
 
 @cli.command()
 @click.argument("out", type=click.Path(path_type=Path))
-@click.option("--preset", default="uchile-mini", show_default=True, help="uchile-mini or uchile-full-scale")
+@click.option(
+    "--preset", default="uchile-mini", show_default=True, help="uchile-mini, uchile-full-scale or uchile-confounders"
+)
 @click.option("--seed", type=int, default=0, show_default=True, help="same seed, same bytes")
 @click.option("--scale", type=click.FloatRange(0, 1, min_open=True), default=1.0, help="share of each recording")
 def simulate(out: Path, preset: str, seed: int, scale: float) -> None:

@@ -295,50 +295,37 @@ def solid_foreground(
     column = points["column"][chosen].astype(np.intp)
     echo = points["echo"][chosen].astype(np.intp)
     rings, columns = max(shape[0], int(ring.max()) + 1), max(shape[1], int(column.max()) + 1)
-    image = np.full((2, rings, columns), np.nan, dtype=np.float32)
-    image[echo, ring, column] = range_m[chosen]
-    tolerance = np.maximum(params.coherence_tol_abs_m, params.coherence_tol_rel * image)
+    pad = params.coherence_window[0]
+    point_range = range_m[chosen].astype(np.float32)
+    tolerance = np.maximum(params.coherence_tol_abs_m, params.coherence_tol_rel * point_range)
+    image = np.full((2, rings + 2 * pad, columns), np.nan, dtype=np.float32)  # rings padded: no wrap there
+    image[echo, ring + pad, column] = point_range
     offsets = [
         (d_ring, d_column)
-        for d_ring in range(-params.coherence_window[0], params.coherence_window[0] + 1)
+        for d_ring in range(-pad, pad + 1)
         for d_column in range(-params.coherence_window[1], params.coherence_window[1] + 1)
         if d_ring or d_column
     ]
-    agreeing = np.zeros(image.shape, dtype=np.int16)
-    for offset in offsets:
-        agreeing += _agrees(image, _shifted(image, offset), tolerance)
+    # only the foreground points are visited: each against its neighbours' two echoes
+    agreeing = np.zeros(len(point_range), dtype=np.int16)
+    for d_ring, d_column in offsets:
+        neighbour = image[:, ring + pad + d_ring, (column + d_column) % columns]
+        agreeing += (np.abs(neighbour - point_range) < tolerance).sum(axis=0, dtype=np.int16)
     core = agreeing >= params.coherence_min_neighbours
     member = core.copy()
-    core_range = np.where(core, image, np.float32(np.nan))
-    for offset in offsets:
-        member |= _agrees(image, _shifted(core_range, offset), tolerance) > 0
-    components, count = ndimage.label(member.any(axis=0), structure=np.ones((3, 3), dtype=bool))
+    core_image = np.full_like(image, np.nan)
+    core_image[echo[core], ring[core] + pad, column[core]] = point_range[core]
+    for d_ring, d_column in offsets:
+        neighbour = core_image[:, ring + pad + d_ring, (column + d_column) % columns]
+        member |= (np.abs(neighbour - point_range) < tolerance).any(axis=0)
+    mask = np.zeros((rings, columns), dtype=bool)
+    mask[ring[member], column[member]] = True
+    components, count = ndimage.label(mask, structure=np.ones((3, 3), dtype=bool))
     sizes = np.bincount(components.ravel(), minlength=count + 1)
     big = sizes >= params.min_component_points
     big[0] = False
-    in_big = member & big[components][np.newaxis]
-    solid[chosen] = in_big[echo, ring, column]
+    solid[chosen] = member & big[components[ring, column]]
     return solid
-
-
-def _shifted(image: npt.NDArray[np.float32], offset: tuple[int, int]) -> npt.NDArray[np.float32]:
-    """``image`` moved by (rings, columns): columns wrap around, rings off the edge are nan."""
-    d_ring, d_column = offset
-    moved = np.roll(image, d_column, axis=2)
-    if d_ring > 0:
-        moved = np.concatenate([np.full_like(moved[:, :d_ring], np.nan), moved[:, :-d_ring]], axis=1)
-    elif d_ring < 0:
-        moved = np.concatenate([moved[:, -d_ring:], np.full_like(moved[:, :-d_ring], np.nan)], axis=1)
-    return moved
-
-
-def _agrees(
-    image: npt.NDArray[np.float32], neighbour: npt.NDArray[np.float32], tolerance: npt.NDArray[np.float32]
-) -> npt.NDArray[np.int16]:
-    """Per pixel and echo, how many of the neighbour's two echoes lie within ``tolerance`` (nan never agrees)."""
-    near = np.abs(image[:, np.newaxis] - neighbour[np.newaxis]) < tolerance[:, np.newaxis]
-    counted: npt.NDArray[np.int16] = near.sum(axis=1, dtype=np.int16)
-    return counted
 
 
 # --------------------------------------------------------------------------- moving sensor
