@@ -228,7 +228,7 @@ def prelabel_static(frame: Frame, reference: StaticReference, params: PrelabelPa
     score[unseen] = params.unseen_score
     label[unseen] = _low_confidence_label(params.unseen_score)
     if params.second_return:
-        veiled = veiling_returns(frame, range_m, reference, params) & seen & (label == LABEL_NONDUST)
+        veiled = veiling_returns(frame, range_m, reference, params, seen & (label == LABEL_NONDUST))
         label[veiled] = LABEL_DUST
         score[veiled] = np.maximum(score[veiled], 0.75)
     if params.coherence:
@@ -239,31 +239,36 @@ def prelabel_static(frame: Frame, reference: StaticReference, params: PrelabelPa
 
 
 def veiling_returns(
-    frame: Frame, range_m: npt.NDArray[np.float64], reference: StaticReference, params: PrelabelParams
+    frame: Frame,
+    range_m: npt.NDArray[np.float64],
+    reference: StaticReference,
+    params: PrelabelParams,
+    candidates: npt.NDArray[np.bool_],
 ) -> npt.NDArray[np.bool_]:
-    """First returns more than ``second_return_margin_m`` in front of their pixel's surface, with a second there.
+    """Of ``candidates`` (pixels in the reference), first returns in front of their pixel's surface with a second there.
 
     Dust is semi-transparent: the beam goes on and the surface behind returns
     too. That tells dust a few centimetres off a wall or the floor, inside the
     range margin, from the wall itself (a single return at the surface).
     """
     points = frame.points
-    rings, columns = reference.shape
-    ring = points["ring"].astype(np.intp)
-    column = points["column"].astype(np.intp)
-    known = (ring < rings) & (column < columns)
-    second = np.full(reference.shape, np.nan, dtype=np.float64)
-    is_second = known & (points["echo"] == 1)
-    second[ring[is_second], column[is_second]] = range_m[is_second]
-    first = np.flatnonzero(known & (points["echo"] == 0))
-    pixel_surface = reference.pixel_surface_m[ring[first], column[first]].astype(np.float64)
-    behind = second[ring[first], column[first]]
+    result = np.zeros(frame.n_points, dtype=bool)
+    echo = points["echo"]
+    is_second = np.flatnonzero(candidates & (echo == 1))
+    if len(is_second) == 0:
+        return result
+    second = np.full(reference.shape, np.nan, dtype=np.float32)
+    second[points["ring"][is_second], points["column"][is_second]] = range_m[is_second]
+    first = np.flatnonzero(candidates & (echo == 0))
+    behind = second[points["ring"][first], points["column"][first]].astype(np.float64)
+    paired = ~np.isnan(behind)
+    first, behind = first[paired], behind[paired]
+    pixel_surface = reference.pixel_surface_m[points["ring"][first], points["column"][first]].astype(np.float64)
     margin = np.maximum(params.margin_abs_m, params.margin_rel * pixel_surface)
     with np.errstate(invalid="ignore"):
         veiling = (pixel_surface - range_m[first] > params.second_return_margin_m) & (
             np.abs(behind - pixel_surface) < margin
         )
-    result = np.zeros(frame.n_points, dtype=bool)
     result[first] = veiling
     return result
 
@@ -306,18 +311,20 @@ def solid_foreground(
         for d_column in range(-params.coherence_window[1], params.coherence_window[1] + 1)
         if d_ring or d_column
     ]
-    # only the foreground points are visited: each against its neighbours' two echoes
+    # only the foreground points are visited: each against its neighbours' two echoes (flat pixel indices)
+    row = (ring + pad) * columns
+    shifted_columns = {d_column: (column + d_column) % columns for _, d_column in offsets}
+    neighbours = [row + d_ring * columns + shifted_columns[d_column] for d_ring, d_column in offsets]
+    flat = image.reshape(2, -1)
     agreeing = np.zeros(len(point_range), dtype=np.int16)
-    for d_ring, d_column in offsets:
-        neighbour = image[:, ring + pad + d_ring, (column + d_column) % columns]
-        agreeing += (np.abs(neighbour - point_range) < tolerance).sum(axis=0, dtype=np.int16)
+    for index in neighbours:
+        agreeing += (np.abs(flat[:, index] - point_range) < tolerance).sum(axis=0, dtype=np.int16)
     core = agreeing >= params.coherence_min_neighbours
     member = core.copy()
-    core_image = np.full_like(image, np.nan)
-    core_image[echo[core], ring[core] + pad, column[core]] = point_range[core]
-    for d_ring, d_column in offsets:
-        neighbour = core_image[:, ring + pad + d_ring, (column + d_column) % columns]
-        member |= (np.abs(neighbour - point_range) < tolerance).any(axis=0)
+    core_flat = np.full_like(flat, np.nan)
+    core_flat[echo[core], row[core] + column[core]] = point_range[core]
+    for index in neighbours:
+        member |= (np.abs(core_flat[:, index] - point_range) < tolerance).any(axis=0)
     mask = np.zeros((rings, columns), dtype=bool)
     mask[ring[member], column[member]] = True
     components, count = ndimage.label(mask, structure=np.ones((3, 3), dtype=bool))
