@@ -76,6 +76,23 @@ def test_round_trip_many_row_groups(tmp_path: Path) -> None:
             assert loaded.points[name].dtype == values.dtype
 
 
+@pytest.mark.parametrize("row_group_size", [1, 7, 500, 1000, 1299])
+def test_frames_split_across_row_groups_are_joined(tmp_path: Path, row_group_size: int) -> None:
+    # our writer keeps frames whole in a row group; a point file rewritten by another tool may not
+    frames = [frame(i, n) for i, n in enumerate([500, 0, 1200, 3, 800])]
+    with new_store(tmp_path / "s") as tmp:
+        rows = write_recording(tmp, "rec", frames)
+        write_frames(tmp, rows)
+    part = tmp_path / "s" / "points" / "recording=rec" / PART_NAME
+    pq.write_table(pq.read_table(part), part, row_group_size=row_group_size)
+    assert pq.ParquetFile(part).num_row_groups > 1
+    back = list(iter_frames(tmp_path / "s", "rec"))
+    assert [f.n_points for f in back] == [500, 0, 1200, 3, 800]
+    for original, loaded in zip(frames, back, strict=True):
+        for name, values in original.points.items():
+            np.testing.assert_array_equal(loaded.points[name], values)
+
+
 def test_hive_dataset_and_frames_table(tmp_path: Path) -> None:
     with new_store(tmp_path / "s") as tmp:
         rows = write_recording(tmp, "a", [frame(0, 10, "a"), frame(1, 5, "a")])

@@ -436,20 +436,33 @@ def iter_frames(store: Path, recording: str) -> Iterator[Frame]:
 
 
 def _frame_chunks(parquet: pq.ParquetFile) -> Iterator[tuple[int, dict[str, np.ndarray[Any, Any]]]]:
-    """Split a point file into per-frame column dicts, in file order."""
+    """Split a point file into per-frame column dicts, in file order (views, no copies).
+
+    A frame's rows may continue into the next row group (files written by other tools); only
+    then are the two pieces joined, so the usual case (row groups of whole frames) copies nothing.
+    """
     carry: dict[str, np.ndarray[Any, Any]] | None = None
     for group in range(parquet.num_row_groups):
         table = parquet.read_row_group(group)
         columns = {name: table.column(name).to_numpy() for name in table.column_names}
-        if carry is not None:
-            columns = {name: np.concatenate([carry[name], columns[name]]) for name in columns}
         frame_index = columns["frame"]
+        if not len(frame_index):
+            continue
         bounds = np.flatnonzero(np.diff(frame_index)) + 1
-        starts = [0, *bounds.tolist()]
-        ends = [*bounds.tolist(), len(frame_index)]
-        for start, end in zip(starts[:-1], ends[:-1], strict=True):
+        pieces = list(zip([0, *bounds.tolist()], [*bounds.tolist(), len(frame_index)], strict=True))
+        if carry is not None and int(carry["frame"][0]) == int(frame_index[0]):
+            first_end = pieces[0][1]
+            carry = {name: np.concatenate([carry[name], columns[name][:first_end]]) for name in columns}
+            if len(pieces) == 1:
+                continue
+            yield int(carry["frame"][0]), carry
+            pieces = pieces[1:]
+        elif carry is not None:
+            yield int(carry["frame"][0]), carry
+        for start, end in pieces[:-1]:
             yield int(frame_index[start]), {name: values[start:end] for name, values in columns.items()}
-        carry = {name: values[starts[-1] : ends[-1]] for name, values in columns.items()}
+        start, end = pieces[-1]
+        carry = {name: values[start:end] for name, values in columns.items()}
     if carry is not None and len(carry["frame"]):
         yield int(carry["frame"][0]), carry
 
