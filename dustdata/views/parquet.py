@@ -40,12 +40,13 @@ from dustdata.dataset.config import SPLIT_NAMES, canonical_json
 from dustdata.dataset.integrity import changed_since
 from dustdata.dataset.manifest import MANIFEST_FILE
 from dustdata.dataset.splits import read_assignment
-from dustdata.dataset.store import iter_frames, read_frames
+from dustdata.dataset.store import PART_NAME, POINTS_DIR, iter_frames, read_frames
 from dustdata.errors import StoreError
 from dustdata.files import atomic_path, claim_folder, temporary_sibling
+from dustdata.frame import OPTIONAL_POINT_COLUMNS
 
 if TYPE_CHECKING:
-    from collections.abc import Iterator
+    from collections.abc import Iterator, Sequence
 
     from dustdata.frame import Frame
 
@@ -92,6 +93,23 @@ _LIST_FIELDS: list[pa.Field[Any]] = [
 ]
 #: One row per point cloud: its keys and pose, then one list per point column.
 ROW_SCHEMA = pa.schema([*_KEY_FIELDS, *_LIST_FIELDS])
+#: Optional store columns an export carries when every recording has them: the temporal features
+#: (``temporal = true``), which the paper's temporal models take as inputs.
+CARRIED_PREFIX = "prev_"
+
+
+def row_schema(carried: Sequence[str] = ()) -> pa.Schema:
+    """The row schema with the optional columns ``carried`` appended as float32 lists."""
+    return pa.schema([*ROW_SCHEMA, *(pa.field(name, pa.list_(pa.float32()), nullable=False) for name in carried)])
+
+
+def carried_columns(build: Path) -> tuple[str, ...]:
+    """The temporal columns every recording's point file holds, in the store's column order."""
+    parts = sorted((build / POINTS_DIR).glob(f"recording=*/{PART_NAME}"))
+    if not parts:
+        return ()
+    common = set.intersection(*(set(pq.read_schema(part).names) for part in parts))
+    return tuple(name for name in OPTIONAL_POINT_COLUMNS if name.startswith(CARRIED_PREFIX) and name in common)
 
 
 @dataclass(frozen=True, slots=True)
@@ -140,7 +158,8 @@ def write_parquet(
         StoreError: the build cannot be read.
     """
     build, out = Path(build), Path(out)
-    shards = _plan(build, shard_points)
+    carried = carried_columns(build)
+    shards = _plan(build, shard_points, carried)
     claim_folder(out, "export parquet")
     data = out / DATA_DIR
     data.mkdir(exist_ok=True)
@@ -153,7 +172,7 @@ def write_parquet(
         if old is not None:
             staged[shard.name] = old if old.name == shard.name else _move_aside(old)
     pending = [shard for shard in shards if shard.name not in staged]
-    staged.update(_write_pending(build, data, pending, threads))
+    staged.update(_write_pending(build, data, pending, threads, carried))
     for name, path in staged.items():
         if path != data / name:
             path.replace(data / name)
@@ -166,7 +185,7 @@ def write_parquet(
     return ExportSummary(out, len(shards), len(pending), counts, sum(shard.points for shard in shards))
 
 
-def _plan(build: Path, shard_points: int) -> list[Shard]:
+def _plan(build: Path, shard_points: int, carried: Sequence[str]) -> list[Shard]:
     """Every data file of the export, named by its place in its split."""
     assignment = read_assignment(build)
     try:
@@ -187,7 +206,7 @@ def _plan(build: Path, shard_points: int) -> list[Shard]:
             for chunk in _chunks(
                 [int(frame) for frame in frames], [points[recording, int(f)] for f in frames], shard_points
             ):
-                key = _content_key(recording, entry["subset"], entry["fingerprint"], chunk)
+                key = _content_key(recording, entry["subset"], entry["fingerprint"], chunk, carried)
                 total = sum(points[recording, frame] for frame in chunk)
                 in_split.append(Shard(split, recording, entry["subset"], tuple(chunk), total, key))
         count = len(in_split)
@@ -216,11 +235,11 @@ def _chunks(frames: list[int], points: list[int], limit: int) -> Iterator[list[i
         yield chunk
 
 
-def _content_key(recording: str, subset: str, fingerprint: str, frames: list[int]) -> str:
+def _content_key(recording: str, subset: str, fingerprint: str, frames: list[int], carried: Sequence[str]) -> str:
     """What a data file's bytes depend on: format, the recording's build, the frames it holds."""
     document = {
         "format": EXPORT_FORMAT,
-        "schema": ROW_SCHEMA.to_string(),
+        "schema": row_schema(carried).to_string(),
         "zstd": ZSTD_LEVEL,
         "recording": recording,
         "subset": subset,
@@ -254,13 +273,15 @@ def _move_aside(path: Path) -> Path:
     return aside
 
 
-def _write_pending(build: Path, data: Path, pending: list[Shard], threads: int | None) -> dict[str, Path]:
+def _write_pending(
+    build: Path, data: Path, pending: list[Shard], threads: int | None, carried: Sequence[str]
+) -> dict[str, Path]:
     """Write every pending data file under a temporary name, recordings in parallel."""
     recordings = sorted({shard.recording for shard in pending})
     workers = max(1, min(threads or min(len(os.sched_getaffinity(0)), MAX_THREADS), len(recordings) or 1))
     with ThreadPoolExecutor(max_workers=workers) as pool:
         futures = [
-            pool.submit(_write_recording, build, data, [shard for shard in pending if shard.recording == name])
+            pool.submit(_write_recording, build, data, [shard for shard in pending if shard.recording == name], carried)
             for name in recordings
         ]
         wait(futures)
@@ -276,7 +297,7 @@ def _write_pending(build: Path, data: Path, pending: list[Shard], threads: int |
     return written
 
 
-def _write_recording(build: Path, data: Path, shards: list[Shard]) -> dict[str, Path]:
+def _write_recording(build: Path, data: Path, shards: list[Shard], carried: Sequence[str]) -> dict[str, Path]:
     """Write one recording's pending data files from one pass over its frames (temporary names)."""
     wanted = {frame: shard for shard in shards for frame in shard.frames}
     writers: dict[str, pq.ParquetWriter] = {}
@@ -290,14 +311,14 @@ def _write_recording(build: Path, data: Path, shards: list[Shard]) -> dict[str, 
                 paths[shard.name] = temporary_sibling(data / shard.name)
                 writers[shard.name] = pq.ParquetWriter(
                     paths[shard.name],
-                    ROW_SCHEMA,
+                    row_schema(carried),
                     compression="zstd",
                     compression_level=ZSTD_LEVEL,
                     use_dictionary=False,
                     write_statistics=["recording", "frame", "source_frame", "t_start_ns"],
                     store_schema=False,
                 )
-            writers[shard.name].write_batch(frame_row(frame, shard.subset))
+            writers[shard.name].write_batch(frame_row(frame, shard.subset, carried))
         for writer in writers.values():
             writer.close()
     except BaseException:
@@ -312,12 +333,13 @@ def _write_recording(build: Path, data: Path, shards: list[Shard]) -> dict[str, 
     return paths
 
 
-def frame_row(frame: Frame, subset: str) -> pa.RecordBatch:
+def frame_row(frame: Frame, subset: str, carried: Sequence[str] = ()) -> pa.RecordBatch:
     """A point cloud as one row: keys and pose, every point column as a list (values not copied)."""
     count = frame.n_points
+    kinds = {**_POINT_TYPES, **dict.fromkeys(carried, pa.float32())}
     lists: list[pa.Array[Any]] = [
         pa.ListArray.from_arrays([0, count], pa.array(frame.points[name], type=kind), type=pa.list_(kind))
-        for name, kind in _POINT_TYPES.items()
+        for name, kind in kinds.items()
     ]
     pose = np.asarray(frame.pose, dtype=np.float64).reshape(16)
     scalars: list[pa.Array[Any]] = [
@@ -329,7 +351,7 @@ def frame_row(frame: Frame, subset: str) -> pa.RecordBatch:
         pa.FixedSizeListArray.from_arrays(pa.array(pose), 16),
         pa.array([count], pa.uint32()),
     ]
-    return pa.RecordBatch.from_arrays([*scalars, *lists], schema=ROW_SCHEMA)
+    return pa.RecordBatch.from_arrays([*scalars, *lists], schema=row_schema(carried))
 
 
 def _write_state(out: Path, shards: list[Shard]) -> None:

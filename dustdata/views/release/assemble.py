@@ -38,7 +38,7 @@ from dustdata.views.release.layout import (
     parse_version,
 )
 from dustdata.views.release.metadata import release_metadata
-from dustdata.views.release.provenance import SCHEMA_DIGEST, provenance_document, provenance_text
+from dustdata.views.release.provenance import provenance_document, provenance_text, schema_digest
 
 _PARQUET_WORK = ".parquet-work"
 
@@ -119,7 +119,9 @@ def make_release(build: Path, out: Path, request: ReleaseRequest) -> ReleaseSumm
             write_preview(build, folder, request.preview)
         contents = count_data(folder / DATA_DIR)
         if previous is not None:
-            check_version_rule(request.version, previous, SCHEMA_DIGEST, bool(changes(contents, previous.contents)))
+            check_version_rule(
+                request.version, previous, schema_digest(build), bool(changes(contents, previous.contents))
+            )
         _write_text(folder / CARD_FILE, card_text(metadata, build_stats(build), contents.counts))
         _write_text(folder / CROISSANT_FILE, croissant_text(folder, metadata))
         document = provenance_document(build, metadata, None if previous is None else previous.version)

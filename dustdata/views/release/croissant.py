@@ -14,6 +14,7 @@ import json
 from typing import TYPE_CHECKING, Any
 
 import pyarrow as pa
+import pyarrow.parquet as pq
 
 from dustdata.dataset.integrity import file_sha256
 from dustdata.views.parquet import HF_SPLITS, ROW_SCHEMA
@@ -130,7 +131,7 @@ def _splits_record_set() -> dict[str, Any]:
     }
 
 
-def _point_record_set() -> dict[str, Any]:
+def _point_record_set(schema: pa.Schema = ROW_SCHEMA) -> dict[str, Any]:
     split_field = {
         "@type": "cr:Field",
         "@id": f"{RECORD_SET}/split",
@@ -148,8 +149,14 @@ def _point_record_set() -> dict[str, Any]:
         "@id": RECORD_SET,
         "name": RECORD_SET,
         "description": "One point cloud per record: its keys and pose, every point column as an array.",
-        "field": [split_field, *(_field(field.name, field.type) for field in ROW_SCHEMA)],
+        "field": [split_field, *(_field(field.name, field.type) for field in schema)],
     }
+
+
+def _data_schema(release: Path) -> pa.Schema:
+    """The rows' schema as the data files have it (the row schema, plus any carried columns)."""
+    paths = data_files(release / DATA_DIR)
+    return pq.read_schema(paths[0]) if paths else ROW_SCHEMA
 
 
 def croissant_document(release: Path, metadata: ReleaseMetadata) -> dict[str, Any]:
@@ -183,7 +190,7 @@ def croissant_document(release: Path, metadata: ReleaseMetadata) -> dict[str, An
         "url": "README.md",
         "keywords": ["lidar", "point cloud", "dust", "semantic segmentation"],
         "distribution": [*files, file_set],
-        "recordSet": [_splits_record_set(), _point_record_set()],
+        "recordSet": [_splits_record_set(), _point_record_set(_data_schema(release))],
     }
     if metadata.license:
         document["license"] = _LICENSES.get(metadata.license.lower(), metadata.license)

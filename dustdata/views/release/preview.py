@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING
 import pyarrow.parquet as pq
 
 from dustdata.dataset.store import iter_frames
-from dustdata.views.parquet import ROW_SCHEMA, ZSTD_LEVEL, frame_row
+from dustdata.views.parquet import ZSTD_LEVEL, carried_columns, frame_row, row_schema
 from dustdata.views.release.layout import PREVIEW_DIR
 from dustdata.views.release.metadata import read_manifest
 
@@ -41,9 +41,10 @@ def write_preview(build: Path, release: Path, frames: int) -> None:
     chosen = preview_recordings(build)
     folder = release / PREVIEW_DIR
     folder.mkdir()
+    carried = carried_columns(build)
     writer = pq.ParquetWriter(
         folder / PREVIEW_FRAMES,
-        ROW_SCHEMA,
+        row_schema(carried),
         compression="zstd",
         compression_level=ZSTD_LEVEL,
         use_dictionary=False,
@@ -52,5 +53,5 @@ def write_preview(build: Path, release: Path, frames: int) -> None:
     with writer:
         for subset, recording in chosen:
             for frame in itertools.islice(iter_frames(build, recording), frames):
-                writer.write_batch(frame_row(frame, subset))
+                writer.write_batch(frame_row(frame, subset, carried))
     write_rrd(select(build, [recording for _, recording in chosen], slice(0, frames)), folder / PREVIEW_RRD)

@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Any
 
 from dustdata import __version__
 from dustdata.dataset.label_log import label_log
-from dustdata.views.parquet import ROW_SCHEMA
+from dustdata.views.parquet import carried_columns, row_schema
 from dustdata.views.release.layout import RELEASE_FORMAT
 
 if TYPE_CHECKING:
@@ -23,8 +23,9 @@ if TYPE_CHECKING:
     from dustdata.views.release.metadata import ReleaseMetadata
 
 
-#: What a change of the Parquet rows' schema changes (the version rule of ``changelog``).
-SCHEMA_DIGEST = hashlib.sha256(ROW_SCHEMA.to_string().encode()).hexdigest()
+def schema_digest(build: Path) -> str:
+    """The digest of the Parquet rows' schema a release of ``build`` has (the version rule of ``changelog``)."""
+    return hashlib.sha256(row_schema(carried_columns(build)).to_string().encode()).hexdigest()
 
 
 def release_date() -> str | None:
@@ -64,7 +65,7 @@ def provenance_document(build: Path, metadata: ReleaseMetadata, previous: str | 
         "format": RELEASE_FORMAT,
         "version": metadata.version,
         "previous": previous,
-        "schema": SCHEMA_DIGEST,
+        "schema": schema_digest(build),
         "tool": {"name": "dustdata", "version": __version__},
         "config": {**manifest.get("config", {}), "text": metadata.config_text},
         "inputs": [

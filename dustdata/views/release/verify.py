@@ -19,7 +19,7 @@ import pyarrow.parquet as pq
 
 from dustdata.dataset.integrity import file_sha256
 from dustdata.dataset.splits import SPLITS_FILE
-from dustdata.views.parquet import HF_SPLITS, ROW_SCHEMA
+from dustdata.views.parquet import CARRIED_PREFIX, HF_SPLITS, ROW_SCHEMA, row_schema
 from dustdata.views.release.checksums import UNLISTED, parse_sums, walk
 from dustdata.views.release.contents import SHARD_NAME, count_data, parse_contents
 from dustdata.views.release.layout import (
@@ -96,6 +96,7 @@ def _shape(schema: pa.Schema) -> list[tuple[str, str]]:
 
 def _check_schemas(root: Path) -> list[str]:
     problems = []
+    shapes: set[tuple[tuple[str, str], ...]] = set()
     names = [path.name for path in sorted((root / DATA_DIR).iterdir())] if (root / DATA_DIR).is_dir() else []
     if not names:
         problems.append(f"{DATA_DIR}/: holds no data files")
@@ -108,10 +109,15 @@ def _check_schemas(root: Path) -> list[str]:
         except (OSError, ValueError) as error:
             problems.append(f"{DATA_DIR}/{name}: not readable Parquet ({error})")
             continue
-        found, expected = _shape(schema), _shape(ROW_SCHEMA)
+        carried = [field.name for field in schema][len(ROW_SCHEMA) :]
+        carried = [name for name in carried if name.startswith(CARRIED_PREFIX)]
+        found, expected = _shape(schema), _shape(row_schema(carried))
+        shapes.add(tuple(found))
         if found != expected:
             wrong = next((a for a, b in zip([*found, ("", "")], [*expected, ("", "")], strict=False) if a != b), None)
             problems.append(f"{DATA_DIR}/{name}: schema differs from the release's row schema (at {wrong})")
+    if len(shapes) > 1:
+        problems.append(f"{DATA_DIR}/: the data files do not share one schema ({len(shapes)} different)")
     return problems
 
 
