@@ -86,7 +86,7 @@ def build_dataset(
     config = load_config(Path(config_path))
     out = Path(out)
     claim_folder(out, "build", adopt=_made_by_build)
-    with _locked(out):
+    with _locked(out) as share_lock:
         (out / STATE_DIR).mkdir(exist_ok=True)  # marks out as a build directory before any partition
         _remove_temporaries(out)
         migrate_label_files(out)  # frame-keyed manual labels, mapped with the frames they were made on
@@ -117,6 +117,7 @@ def build_dataset(
             for recording, item in zip(config.recordings, planned, strict=True)
         )
         _assemble(out, config, outcomes)
+        share_lock()  # the store is complete: exports read it under a shared lock, as any reader
         notes = write_outputs(out, config, exporters)
     return BuildResult(
         out=out, config=config, outcomes=outcomes, seconds=time.monotonic() - started, notes=tuple(notes)
@@ -174,8 +175,12 @@ def _with_progress(task: RecordingTask, sink: Any) -> RecordingTask:
 
 
 @contextmanager
-def _locked(out: Path) -> Iterator[None]:
-    """Hold an exclusive ``fcntl`` lock on ``out/.lock`` for the whole build."""
+def _locked(out: Path) -> Iterator[Callable[[], None]]:
+    """Hold an exclusive ``fcntl`` lock on ``out/.lock`` for the whole build.
+
+    Yields a function that turns it into a shared lock: once the store is complete, the exports
+    read it as every reader does (under a shared lock), and another build still cannot start.
+    """
     path = out / LOCK_FILE
     with path.open("a+") as handle:
         try:
@@ -183,7 +188,7 @@ def _locked(out: Path) -> Iterator[None]:
         except BlockingIOError as error:
             raise BuildError(f"{out}: another build is writing here (lock {path} is held)") from error
         try:
-            yield
+            yield lambda: fcntl.flock(handle.fileno(), fcntl.LOCK_SH)
         finally:
             fcntl.flock(handle.fileno(), fcntl.LOCK_UN)
 

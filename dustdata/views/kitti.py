@@ -21,10 +21,11 @@ point ``j`` of that frame in the store. Unlabeled points (255) get class 0,
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -33,6 +34,14 @@ from dustdata.dataset.store import iter_frames
 from dustdata.files import replace_folder
 from dustdata.frame import LABEL_DUST, LABEL_NONDUST, LABEL_UNLABELED
 from dustdata.views.build_input import NO_SPLIT, frame_splits, open_build
+from dustdata.views.reuse import (
+    STATE_FILE,
+    content_key,
+    link_trees,
+    previous_state,
+    recording_fingerprints,
+    write_state,
+)
 
 if TYPE_CHECKING:
     from pathlib import Path
@@ -44,6 +53,8 @@ if TYPE_CHECKING:
 
 KIND = "export kitti"
 SEQUENCES_DIR = "sequences"
+#: Bump when the bytes of a sequence change for the same inputs.
+SCAN_FORMAT = 1
 CLASS_MAP = "classes.yaml"
 SEQUENCE_TABLE = "sequences.tsv"
 #: SemanticKITTI class ids: 0 is unlabeled (ignored in training), as in SemanticKITTI itself.
@@ -125,13 +136,42 @@ def write_kitti(build: Path, out: Path) -> KittiSummary:
     class_points = dict.fromkeys(KITTI_CLASSES, 0)
     with open_build(build) as built:
         sequences = plan_sequences(built)
-        with replace_folder(out, KIND, [SEQUENCES_DIR, CLASS_MAP, SEQUENCE_TABLE]) as folder:
+        previous = previous_state(out)
+        fingerprints = recording_fingerprints(built.path)
+        state: dict[str, Any] = {}
+        with replace_folder(out, KIND, [SEQUENCES_DIR, CLASS_MAP, SEQUENCE_TABLE, STATE_FILE]) as folder:
             for recording in built.recordings:
                 runs = [sequence for sequence in sequences if sequence.recording == recording.name]
-                _write_recording(folder / SEQUENCES_DIR, built.path, recording, runs, class_points)
+                key = content_key(
+                    {
+                        "format": SCAN_FORMAT,
+                        "fingerprint": fingerprints.get(recording.name, ""),
+                        "runs": [dataclasses.astuple(run) for run in runs],
+                    }
+                )
+                counts = _reused(out, folder, runs, previous.get(recording.name), key)
+                if counts is None:
+                    counts = dict.fromkeys(KITTI_CLASSES, 0)
+                    _write_recording(folder / SEQUENCES_DIR, built.path, recording, runs, counts)
+                for class_id, count in counts.items():
+                    class_points[class_id] += count
+                state[recording.name] = {"key": key, "classes": {str(k): v for k, v in counts.items()}}
+            write_state(folder, state)
             (folder / CLASS_MAP).write_text(class_map_yaml(sequences, class_points), encoding="utf-8")
             (folder / SEQUENCE_TABLE).write_text(_sequence_table(sequences), encoding="utf-8")
     return KittiSummary(out, tuple(sequences), sum(class_points.values()), class_points, time.monotonic() - started)
+
+
+def _reused(previous_export: Path, folder: Path, runs: list[Sequence], old: object, key: str) -> dict[int, int] | None:
+    """Link a recording's unchanged sequences from the previous export; its class counts, or None."""
+    if not (isinstance(old, dict) and old.get("key") == key and runs):
+        return None
+    try:
+        counts = {int(class_id): int(count) for class_id, count in old["classes"].items()}
+    except (KeyError, TypeError, ValueError, AttributeError):
+        return None
+    pairs = [(previous_export / SEQUENCES_DIR / run.folder, folder / SEQUENCES_DIR / run.folder) for run in runs]
+    return counts if link_trees(pairs) else None
 
 
 def plan_sequences(build: Build) -> list[Sequence]:

@@ -25,6 +25,7 @@ Pointcept reads ``Area_1`` to ``Area_6``: missing ones get an empty alignment fi
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import re
 import time
@@ -40,6 +41,14 @@ from dustdata.errors import InvalidNameError
 from dustdata.files import replace_folder
 from dustdata.frame import LABEL_DUST, LABEL_NONDUST, LABEL_UNLABELED
 from dustdata.views.build_input import NO_SPLIT, frame_splits, open_build
+from dustdata.views.reuse import (
+    STATE_FILE,
+    content_key,
+    link_trees,
+    previous_state,
+    recording_fingerprints,
+    write_state,
+)
 from dustdata.views.text import xyz_gray_lines
 
 if TYPE_CHECKING:
@@ -65,6 +74,8 @@ POINTCEPT_AREAS = 6
 #: Fewest points a class file needs: ``numpy.loadtxt`` of one line gives a 1-D array.
 MIN_CLASS_POINTS = 2
 _AREA = re.compile(r"^Area_[1-9][0-9]*$")
+#: Bump when the bytes of a room change for the same inputs.
+ROOM_FORMAT = 1
 
 
 @dataclass(frozen=True, slots=True)
@@ -166,8 +177,22 @@ class S3disSummary:
 
 
 def _owned(name: str) -> bool:
-    """What an S3DIS export holds: ``meta/`` and one ``Area_<k>`` folder per area."""
-    return name == META_DIR or _AREA.match(name) is not None
+    """What an S3DIS export holds: ``meta/``, one ``Area_<k>`` folder per area, its state."""
+    return name in {META_DIR, STATE_FILE} or _AREA.match(name) is not None
+
+
+def _room_key(fingerprint: str, plan: _RecordingPlan, areas: str, scale: IntensityScale) -> str:
+    """What a recording's rooms' bytes depend on: its build, where its frames go, the gray scale."""
+    plan_document = [plan.areas.tolist(), plan.rooms]
+    return content_key(
+        {
+            "format": ROOM_FORMAT,
+            "fingerprint": fingerprint,
+            "areas": areas,
+            "plan": plan_document,
+            "scale": scale.to_json(),
+        }
+    )
 
 
 def write_s3dis(build: Path, out: Path, *, areas: str = "subset") -> S3disSummary:
@@ -189,10 +214,19 @@ def write_s3dis(build: Path, out: Path, *, areas: str = "subset") -> S3disSummar
         plan = _plan(built, areas)
         labels = built.subsets if areas == "subset" else SPLIT_NAMES
         scale = intensity_scale(built)
+        previous = previous_state(out)
+        fingerprints = recording_fingerprints(built.path)
+        state: dict[str, Any] = {}
         with replace_folder(out, KIND, _owned) as folder:
             writer = _RoomWriter(folder, scale)
             for recording in built.recordings:
-                writer.write_recording(built.path, recording, plan[recording.name])
+                key = _room_key(fingerprints.get(recording.name, ""), plan[recording.name], areas, scale)
+                old = previous.get(recording.name)
+                before = writer.mark()
+                if not (isinstance(old, dict) and old.get("key") == key and writer.reuse(out, old)):
+                    writer.write_recording(built.path, recording, plan[recording.name])
+                state[recording.name] = {"key": key, **writer.since(before)}
+            write_state(folder, state)
             rooms = tuple(sorted(writer.rooms, key=lambda room: (room.area, room.subset, room.recording, room.frame)))
             _write_meta(folder, areas, labels, rooms, scale)
     return S3disSummary(
@@ -266,7 +300,7 @@ def intensity_scale(build: Build, quantile: float = GRAY_QUANTILE) -> IntensityS
 
 
 class _RoomWriter:
-    """Writes rooms into the export folder and counts what it leaves out."""
+    """Writes rooms into the export folder (or links unchanged ones) and counts what it leaves out."""
 
     def __init__(self, folder: Path, scale: IntensityScale) -> None:
         self.folder = folder
@@ -275,6 +309,39 @@ class _RoomWriter:
         self.unlabeled = 0
         self.lone = 0
         self.skipped = 0
+
+    def mark(self) -> tuple[int, int, int, int]:
+        """Where the counts stand, to tell what one recording added."""
+        return len(self.rooms), self.unlabeled, self.lone, self.skipped
+
+    def since(self, mark: tuple[int, int, int, int]) -> dict[str, Any]:
+        """What was written since ``mark``: the rooms (as state) and the counts."""
+        rooms, unlabeled, lone, skipped = mark
+        return {
+            "rooms": [dataclasses.astuple(room) for room in self.rooms[rooms:]],
+            "unlabeled": self.unlabeled - unlabeled,
+            "lone": self.lone - lone,
+            "skipped": self.skipped - skipped,
+        }
+
+    def reuse(self, previous_export: Path, old: dict[str, Any]) -> bool:
+        """Hard-link a recording's unchanged rooms from the previous export; False (nothing left) if one fails."""
+        try:
+            rooms = [Room(*values) for values in old["rooms"]]
+            counts = (int(old["unlabeled"]), int(old["lone"]), int(old["skipped"]))
+        except (KeyError, TypeError, ValueError):
+            return False
+        pairs = [
+            (previous_export / f"Area_{room.area}" / room.name, self.folder / f"Area_{room.area}" / room.name)
+            for room in rooms
+        ]
+        if not link_trees(pairs):
+            return False
+        self.rooms.extend(rooms)
+        self.unlabeled += counts[0]
+        self.lone += counts[1]
+        self.skipped += counts[2]
+        return True
 
     def write_recording(self, store: Path, recording: BuiltRecording, plan: _RecordingPlan) -> None:
         """Stream the recording's exported frames into their rooms (nothing read when none is exported)."""
