@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import re
 import subprocess
 from pathlib import Path
@@ -91,17 +90,6 @@ def built(tmp_path_factory: pytest.TempPathFactory) -> Path:
     assert result.ok
     assert any(line.startswith("export parquet: ") and "written" in line for line in result.notes)
     return out
-
-
-@pytest.fixture(scope="session")
-def datasets_python() -> Path:
-    """The interpreter of the `datasets` side venv (.ci/datasets-venv.sh; never skipped in CI)."""
-    candidate = Path(os.environ.get("DATASETS_PYTHON", ROOT / ".venv-datasets" / "bin" / "python"))
-    if not candidate.exists():
-        if os.environ.get("CI"):
-            pytest.fail(f"CI must provide datasets: {candidate} missing (see .ci/datasets-venv.sh)")
-        pytest.skip(f"datasets interpreter {candidate} not present (run .ci/datasets-venv.sh, set DATASETS_PYTHON)")
-    return candidate
 
 
 def test_export_layout_rows_and_row_groups(built: Path) -> None:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 from pathlib import Path
 
@@ -36,17 +35,6 @@ for split in ("train", "validation", "test"):
     report[split] = rows
 print(json.dumps(report))
 """
-
-
-@pytest.fixture(scope="session")
-def mlcroissant_python() -> Path:
-    """The interpreter of the mlcroissant side venv (.ci/mlcroissant-venv.sh; never skipped in CI)."""
-    candidate = Path(os.environ.get("MLCROISSANT_PYTHON", ROOT / ".venv-mlcroissant" / "bin" / "python"))
-    if not candidate.exists():
-        if os.environ.get("CI"):
-            pytest.fail(f"CI must provide mlcroissant: {candidate} missing (see .ci/mlcroissant-venv.sh)")
-        pytest.skip(f"mlcroissant interpreter {candidate} not present (run .ci/mlcroissant-venv.sh)")
-    return candidate
 
 
 @pytest.fixture(scope="module")

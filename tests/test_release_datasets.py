@@ -33,17 +33,6 @@ print(json.dumps({
 """
 
 
-@pytest.fixture(scope="session")
-def datasets_python() -> Path:
-    """The interpreter of the `datasets` side venv (.ci/datasets-venv.sh; never skipped in CI)."""
-    candidate = Path(os.environ.get("DATASETS_PYTHON", ROOT / ".venv-datasets" / "bin" / "python"))
-    if not candidate.exists():
-        if os.environ.get("CI"):
-            pytest.fail(f"CI must provide datasets: {candidate} missing (see .ci/datasets-venv.sh)")
-        pytest.skip(f"datasets interpreter {candidate} not present (run .ci/datasets-venv.sh, set DATASETS_PYTHON)")
-    return candidate
-
-
 @pytest.fixture(scope="module")
 def release(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("release-datasets")
