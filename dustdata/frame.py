@@ -45,6 +45,7 @@ TEMPORAL_KNN_FIELDS = ("distance", "intensity", "weight")
 #: Optional point columns that steps may add; written when present.
 OPTIONAL_POINT_COLUMNS: dict[str, np.dtype[Any]] = {
     "prelabel_score": np.dtype(np.float32),
+    "prelabel_cue": np.dtype(np.uint8),
     **{name: np.dtype(np.float32) for name in ("prev_dx", "prev_dy", "prev_dz", "prev_distance")},
     **{
         f"prev_knn_{what}_{neighbour}": np.dtype(np.float32)

@@ -26,7 +26,10 @@ EchoMode = Literal["first", "second", "merge"]
 
 def pixel_keys(frame: Frame) -> npt.NDArray[np.int64]:
     """One int64 per point identifying its (ring, column) pixel."""
-    return (frame.points["ring"].astype(np.int64) << 16) | frame.points["column"].astype(np.int64)
+    keys: npt.NDArray[np.int64] = (frame.points["ring"].astype(np.int64) << 16) | frame.points["column"].astype(
+        np.int64
+    )
+    return keys
 
 
 def merge_echoes(frame: Frame, mode: EchoMode, tolerance_mm: float) -> Frame:

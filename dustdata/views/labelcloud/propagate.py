@@ -159,10 +159,12 @@ def _corrections(build: Path, recording: str) -> tuple[npt.NDArray[np.int64], np
         flag_parts.append(flags)
     if not keys_parts:
         return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.uint8)
-    keys, labels, flags = (np.concatenate(parts)[::-1] for parts in (keys_parts, label_parts, flag_parts))
-    unique, last = np.unique(keys, return_index=True)
-    keep = flags[last] & (labels[last] != LABEL_UNLABELED)
-    return unique[keep], labels[last][keep].astype(np.uint8)
+    all_keys: npt.NDArray[np.int64] = np.concatenate(keys_parts)[::-1]
+    all_labels: npt.NDArray[np.uint8] = np.concatenate(label_parts)[::-1]
+    all_flags: npt.NDArray[np.bool_] = np.concatenate(flag_parts)[::-1]
+    unique, last = np.unique(all_keys, return_index=True)
+    keep = all_flags[last] & (all_labels[last] != LABEL_UNLABELED)
+    return unique[keep], all_labels[last][keep].astype(np.uint8)
 
 
 def _collect_sources(

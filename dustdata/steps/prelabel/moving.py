@@ -1,0 +1,244 @@
+"""Moving sensor: a dust-free reference map in the world frame.
+
+The dust-free frames in the world frame (poses from odometry),
+voxel-downsampled into a k-d tree. As in the multi-position comparison of Gao
+et al. 2021, a return with at least ``delta`` map points within ``zeta_m`` is
+non-dust. A return without support is dust only where a reference ray passed
+through (coarse free-space voxels); in space the reference never observed it
+gets ``unobserved_score``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from dustdata.frame import LABEL_DUST, LABEL_NONDUST
+from dustdata.steps.prelabel.params import Cue, low_confidence_label, with_labels
+
+if TYPE_CHECKING:
+    from collections.abc import Iterable
+
+    import numpy.typing as npt
+
+    from dustdata.frame import Frame
+    from dustdata.steps.prelabel.params import PrelabelParams
+
+#: Bits per axis of a packed voxel key (keys cover +-2**20 voxels).
+_KEY_BITS = 21
+_KEY_OFFSET = 1 << (_KEY_BITS - 1)
+#: Reduce buffered reference points (voxel sums, observed keys) once this many are held.
+_MERGE_POINTS = 1 << 20
+#: Unsupported returns score from 0.5 at ``zeta`` to 1 at this multiple of it (bounds the tree search).
+_SCORE_SPAN = 1.5
+
+
+def to_world(frame: Frame) -> npt.NDArray[np.float64]:
+    """The frame's points in the world frame (``pose`` is sensor to world)."""
+    pose = np.asarray(frame.pose, dtype=np.float64)
+    x, y, z = (frame.points[axis].astype(np.float64) for axis in "xyz")
+    world = np.empty((frame.n_points, 3), dtype=np.float64)
+    for row in range(3):
+        # elementwise beats a (n, 3) x (3, 3) matmul by a wide margin here
+        world[:, row] = pose[row, 0] * x + pose[row, 1] * y + pose[row, 2] * z + pose[row, 3]
+    return world
+
+
+def voxel_keys(xyz: npt.NDArray[np.float64], voxel_m: float) -> npt.NDArray[np.int64]:
+    """Pack integer voxel coordinates into one int64 per point."""
+    cells = np.floor(xyz / voxel_m).astype(np.int64) + _KEY_OFFSET
+    cells = np.clip(cells, 0, (1 << _KEY_BITS) - 1)
+    keys: npt.NDArray[np.int64] = (cells[:, 0] << (2 * _KEY_BITS)) | (cells[:, 1] << _KEY_BITS) | cells[:, 2]
+    return keys
+
+
+@dataclass(frozen=True, slots=True)
+class MovingReference:
+    """Voxel-downsampled dust-free map in the world frame plus the space its rays observed."""
+
+    map_points: npt.NDArray[np.float64]
+    observed_keys: npt.NDArray[np.int64]
+    observed_voxel_m: float
+    tree: Any
+    cells: _SupportCells
+
+    @classmethod
+    def build(cls, frames: Iterable[Frame], params: PrelabelParams) -> MovingReference:
+        """Accumulate the map and free-space voxels frame by frame."""
+        occupied = _VoxelSums()
+        observed = _KeySet()
+        for frame in frames:
+            world = to_world(frame)
+            occupied.add(voxel_keys(world, params.voxel_m), world)
+            observed.add(_ray_voxels(world[:: params.ray_stride], frame.pose[:3, 3], params.observed_voxel_m))
+            observed.add(voxel_keys(world, params.observed_voxel_m))
+        map_points = occupied.centroids()
+        tree = cKDTree(map_points) if len(map_points) else None
+        return MovingReference(
+            map_points=map_points,
+            observed_keys=observed.keys(),
+            observed_voxel_m=params.observed_voxel_m,
+            tree=tree,
+            cells=_SupportCells.build(map_points, params.zeta_m),
+        )
+
+    def observed(self, world: npt.NDArray[np.float64]) -> npt.NDArray[np.bool_]:
+        """True where a reference ray passed through or ended in the point's coarse voxel."""
+        keys = voxel_keys(world, self.observed_voxel_m)
+        if len(self.observed_keys) == 0:
+            return np.zeros(len(keys), dtype=bool)
+        slot = np.minimum(np.searchsorted(self.observed_keys, keys), len(self.observed_keys) - 1)
+        hit: npt.NDArray[np.bool_] = self.observed_keys[slot] == keys
+        return hit
+
+    def support_distance(self, world: npt.NDArray[np.float64], delta: int, bound: float) -> npt.NDArray[np.float64]:
+        """Distance to the ``delta``-th nearest map point, or an upper bound of it below ``bound / 2``.
+
+        ``inf`` beyond ``bound``. Points whose support cell already holds
+        ``delta`` map points skip the k-d tree (their distance is to the
+        cell's centroid, never above ``zeta``).
+        """
+        distance = np.full(len(world), np.inf)
+        if self.tree is None or len(world) == 0:
+            return distance
+        in_cell = self.cells.lookup(world, delta)
+        resolved = ~np.isnan(in_cell)
+        distance[resolved] = in_cell[resolved]
+        rest = np.flatnonzero(~resolved)
+        if len(rest):
+            found, _ = self.tree.query(world[rest], k=delta, distance_upper_bound=bound)
+            found = np.asarray(found, dtype=np.float64)
+            distance[rest] = found if delta == 1 else found[:, -1]
+        return distance
+
+
+@dataclass(frozen=True, slots=True)
+class _SupportCells:
+    """Map points binned in cubes of side ``zeta / sqrt(3)``: any two points in a cube are within ``zeta``."""
+
+    keys: npt.NDArray[np.int64]
+    counts: npt.NDArray[np.int64]
+    centroids: npt.NDArray[np.float64]
+    side_m: float
+
+    @classmethod
+    def build(cls, map_points: npt.NDArray[np.float64], zeta_m: float) -> _SupportCells:
+        side = zeta_m / np.sqrt(3.0) * (1.0 - 1e-9)
+        keys, sums, counts = _reduce(voxel_keys(map_points, side), map_points, np.ones(len(map_points), np.int64))
+        return cls(keys, counts, sums / np.maximum(counts, 1)[:, np.newaxis], side)
+
+    def lookup(self, world: npt.NDArray[np.float64], delta: int) -> npt.NDArray[np.float64]:
+        """Distance to the cell centroid where the cell holds ``delta`` map points, else ``nan``."""
+        result = np.full(len(world), np.nan)
+        if len(self.keys) == 0:
+            return result
+        keys = voxel_keys(world, self.side_m)
+        slot = np.minimum(np.searchsorted(self.keys, keys), len(self.keys) - 1)
+        hit = (self.keys[slot] == keys) & (self.counts[slot] >= delta)
+        result[hit] = np.linalg.norm(world[hit] - self.centroids[slot[hit]], axis=1)
+        return result
+
+
+class _VoxelSums:
+    """Per-voxel point sums; raw points are buffered and reduced in batches of ``_MERGE_POINTS``."""
+
+    def __init__(self) -> None:
+        self.parts: list[tuple[npt.NDArray[np.int64], npt.NDArray[np.float64], npt.NDArray[np.int64]]] = []
+        self.buffered = 0
+
+    def add(self, keys: npt.NDArray[np.int64], xyz: npt.NDArray[np.float64]) -> None:
+        self.parts.append((keys, xyz, np.ones(len(keys), dtype=np.int64)))
+        self.buffered += len(keys)
+        if self.buffered >= _MERGE_POINTS:
+            self.parts = [self._merged()]
+            self.buffered = 0
+
+    def _merged(self) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float64], npt.NDArray[np.int64]]:
+        if not self.parts:
+            return np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0, np.int64)
+        keys = np.concatenate([part[0] for part in self.parts])
+        sums = np.concatenate([part[1] for part in self.parts])
+        counts = np.concatenate([part[2] for part in self.parts])
+        return _reduce(keys, sums, counts)
+
+    def centroids(self) -> npt.NDArray[np.float64]:
+        _, sums, counts = self._merged()
+        centroids: npt.NDArray[np.float64] = sums / np.maximum(counts, 1)[:, np.newaxis]
+        return centroids
+
+
+def _reduce(
+    keys: npt.NDArray[np.int64], sums: npt.NDArray[np.float64], counts: npt.NDArray[np.int64]
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float64], npt.NDArray[np.int64]]:
+    unique, inverse = np.unique(keys, return_inverse=True)
+    reduced: npt.NDArray[np.float64] = np.stack(
+        [np.bincount(inverse, weights=sums[:, axis], minlength=len(unique)) for axis in range(3)], axis=1
+    )
+    summed: npt.NDArray[np.int64] = np.bincount(inverse, weights=counts, minlength=len(unique)).astype(np.int64)
+    return unique, reduced, summed
+
+
+class _KeySet:
+    """Sorted unique int64 keys; raw keys are buffered and merged in batches of ``_MERGE_POINTS``."""
+
+    def __init__(self) -> None:
+        self.parts: list[npt.NDArray[np.int64]] = []
+        self.buffered = 0
+
+    def add(self, keys: npt.NDArray[np.int64]) -> None:
+        self.parts.append(keys)
+        self.buffered += len(keys)
+        if self.buffered >= _MERGE_POINTS:
+            self.parts = [self.keys()]
+            self.buffered = 0
+
+    def keys(self) -> npt.NDArray[np.int64]:
+        if not self.parts:
+            return np.zeros(0, dtype=np.int64)
+        return np.unique(np.concatenate(self.parts))
+
+
+def _ray_voxels(
+    ends: npt.NDArray[np.float64], origin: npt.NDArray[np.float64], voxel_m: float
+) -> npt.NDArray[np.int64]:
+    """Coarse voxels crossed by the rays from ``origin`` to ``ends`` (sampled once per voxel length)."""
+    if len(ends) == 0:
+        return np.zeros(0, dtype=np.int64)
+    offsets = ends - origin
+    lengths = np.linalg.norm(offsets, axis=1)
+    step = voxel_m
+    samples = np.floor(lengths / step).astype(np.int64) + 1
+    ray = np.repeat(np.arange(len(ends)), samples)
+    first = np.repeat(np.cumsum(samples) - samples, samples)
+    fraction = (np.arange(len(ray)) - first) * step / np.maximum(lengths[ray], 1e-9)
+    along = origin + offsets[ray] * np.minimum(fraction, 1.0)[:, np.newaxis]
+    return voxel_keys(along, voxel_m)
+
+
+def prelabel_moving(frame: Frame, reference: MovingReference, params: PrelabelParams) -> Frame:
+    """Label a frame against the reference map (world coordinates via the frame's pose)."""
+    world = to_world(frame)
+    distance = reference.support_distance(world, params.delta, _SCORE_SPAN * params.zeta_m)
+    supported = distance <= params.zeta_m
+    observed = reference.observed(world)
+    score = np.where(
+        supported,
+        0.5 * distance / params.zeta_m,
+        np.where(
+            observed,
+            0.5
+            + 0.5
+            * np.clip(np.nan_to_num((distance / params.zeta_m - 1.0) / (_SCORE_SPAN - 1.0), posinf=1.0), 0.0, 1.0),
+            params.unobserved_score,
+        ),
+    )
+    label = np.where(
+        supported,
+        LABEL_NONDUST,
+        np.where(observed, LABEL_DUST, low_confidence_label(params.unobserved_score)),
+    ).astype(np.uint8)
+    cue = np.where(supported | observed, Cue.MAP_SUPPORT, Cue.UNOBSERVED).astype(np.uint8)
+    return with_labels(frame, label, score.astype(np.float32), cue)

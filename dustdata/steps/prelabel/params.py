@@ -1,0 +1,108 @@
+"""Pre-labeling parameters, the cue codes and the labels' common encoding.
+
+Confident decisions have scores on their side of 0.5; low-confidence points
+(unseen pixels, unobserved space) take their configured score and are dust
+above 0.5, non-dust below and unlabeled at exactly 0.5.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import IntEnum
+from typing import TYPE_CHECKING, Literal
+
+import numpy as np
+
+from dustdata.frame import LABEL_DUST, LABEL_NONDUST, LABEL_UNLABELED, SOURCE_NONE, SOURCE_PRELABEL
+
+if TYPE_CHECKING:
+    import numpy.typing as npt
+
+    from dustdata.frame import Frame
+
+
+class Cue(IntEnum):
+    """Which cue decided a point's pre-label (the optional ``prelabel_cue`` column; ``docs/prelabel.md``)."""
+
+    #: not pre-labeled: no reference pixel for the point (no ring/column, outside the image)
+    NONE = 0
+    #: static: in front of (dust) or at/behind (not dust) the reference surface
+    SURFACE = 1
+    #: static: neither the pixel nor its neighbourhood returned in the reference (``unseen_score``)
+    UNSEEN = 2
+    #: static: a first return in front of its pixel's surface with a second return at the surface (dust)
+    SECOND_RETURN = 3
+    #: a connected smooth surface in the range image: a solid object (not dust)
+    COHERENCE = 4
+    #: moving: map points within ``zeta_m`` (not dust) or none in observed space (dust)
+    MAP_SUPPORT = 5
+    #: moving: space the reference never observed (``unobserved_score``)
+    UNOBSERVED = 6
+
+
+SubsetKind = Literal["static", "moving"]
+PrelabelMethod = Literal["auto", "range_image", "map"]
+
+
+@dataclass(frozen=True, slots=True)
+class PrelabelParams:
+    """Pre-labeling parameters (meaning and defaults in ``docs/prelabel.md``)."""
+
+    method: PrelabelMethod = "auto"
+    # static sensor: range image reference
+    margin_abs_m: float = 0.2
+    margin_rel: float = 0.03
+    surface_quantile: float = 0.1
+    neighbourhood: tuple[int, int] = (1, 1)
+    min_return_fraction: float = 0.1
+    unseen_score: float = 0.9
+    max_reference_frames: int = 32
+    # static sensor: foreground that forms a smooth connected surface is a solid object, not dust
+    coherence: bool = True
+    coherence_window: tuple[int, int] = (1, 2)
+    coherence_tol_abs_m: float = 0.05
+    coherence_tol_rel: float = 0.01
+    coherence_min_neighbours: int = 4
+    min_component_points: int = 8
+    solid_score: float = 0.2
+    # static sensor: a first return close in front of the surface with a second return at the surface is dust
+    second_return: bool = True
+    second_return_margin_m: float = 0.06
+    # moving sensor: reference map in the world frame
+    voxel_m: float = 0.05
+    zeta_m: float = 0.2
+    delta: int = 1
+    observed_voxel_m: float = 0.5
+    ray_stride: int = 8
+    unobserved_score: float = 0.5
+
+    def resolved_method(self, kind: SubsetKind) -> Literal["range_image", "map"]:
+        """The method a subset of ``kind`` uses: ``auto`` is range image when static."""
+        if self.method == "auto":
+            return "range_image" if kind == "static" else "map"
+        return self.method
+
+
+def low_confidence_label(score: float) -> int:
+    """Label of a low-confidence case from its configured score (0.5 is unlabeled)."""
+    if score > 0.5:
+        return LABEL_DUST
+    if score < 0.5:
+        return LABEL_NONDUST
+    return LABEL_UNLABELED
+
+
+def with_labels(
+    frame: Frame,
+    label: npt.NDArray[np.uint8],
+    score: npt.NDArray[np.float32],
+    cue: npt.NDArray[np.uint8],
+) -> Frame:
+    """The frame with its pre-labels, scores and deciding cues (``label_source`` set where labeled)."""
+    source = np.where(label == LABEL_UNLABELED, SOURCE_NONE, SOURCE_PRELABEL).astype(np.uint8)
+    return frame.with_points(
+        label=label,
+        label_source=source,
+        prelabel_score=score.astype(np.float32),
+        prelabel_cue=cue.astype(np.uint8),
+    )

@@ -1,0 +1,167 @@
+"""Static sensor: a per-pixel reference surface in the range image.
+
+Per (ring, column) pixel a robust surface range from the dust-free frames (a
+low quantile over both echoes) and how often the pixel returns. The surface is
+the minimum over a small ring/column neighbourhood, so a depth edge that moves
+by a pixel does not look like a return in front of the wall. A return more than
+``max(margin_abs_m, margin_rel * surface)`` in front of it is dust; so is a
+return where the reference (and its neighbourhood) saw nothing. The cues in
+:mod:`dustdata.steps.prelabel.static_cues` then revise that range test.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+from scipy import ndimage
+
+from dustdata.frame import LABEL_DUST, LABEL_NONDUST, LABEL_UNLABELED, UNKNOWN_INDEX
+from dustdata.steps.prelabel.params import Cue, low_confidence_label, with_labels
+from dustdata.steps.prelabel.static_cues import solid_foreground, veiling_returns
+
+if TYPE_CHECKING:
+    from collections.abc import Iterable
+
+    import numpy.typing as npt
+
+    from dustdata.frame import Frame
+    from dustdata.steps.prelabel.params import PrelabelParams
+
+_NO_RETURN_CM = np.uint16(0)
+_MAX_CM = 65534
+
+
+@dataclass(frozen=True, slots=True)
+class StaticReference:
+    """Per-pixel reference surface of a static sensor.
+
+    ``surface_m`` is the neighbourhood-minimum surface range in metres
+    (``inf`` where neither the pixel nor its neighbours returned);
+    ``pixel_surface_m`` the pixel's own robust surface (``nan`` if it never
+    returned often enough); ``return_fraction`` the fraction of reference
+    frames in which the pixel returned.
+    """
+
+    surface_m: npt.NDArray[np.float32]
+    pixel_surface_m: npt.NDArray[np.float32]
+    return_fraction: npt.NDArray[np.float32]
+    n_frames: int
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(rings, columns) of the range image."""
+        return (int(self.surface_m.shape[0]), int(self.surface_m.shape[1]))
+
+    @classmethod
+    def build(cls, frames: Iterable[Frame], params: PrelabelParams) -> StaticReference:
+        """Model the surface from dust-free frames (at most ``2 * max_reference_frames`` are held)."""
+        stack = _RangeStack(params.max_reference_frames)
+        for frame in frames:
+            stack.add(frame)
+        return stack.reference(params)
+
+
+class _RangeStack:
+    """Range images (cm, both echoes) of reference frames, decimated by stride doubling."""
+
+    def __init__(self, max_frames: int) -> None:
+        self.max_frames = max_frames
+        self.images: list[npt.NDArray[np.uint16]] = []
+        self.stride = 1
+        self.seen = 0
+
+    def add(self, frame: Frame) -> None:
+        index = self.seen
+        self.seen += 1
+        if index % self.stride:
+            return
+        self.images.append(_range_image(frame))
+        if len(self.images) >= 2 * self.max_frames:
+            self.images = self.images[::2]
+            self.stride *= 2
+
+    def reference(self, params: PrelabelParams) -> StaticReference:
+        if not self.images:
+            raise ValueError("the static reference has no frames")
+        rings = max(image.shape[1] for image in self.images)
+        columns = max(image.shape[2] for image in self.images)
+        stack = np.zeros((len(self.images), 2, rings, columns), dtype=np.uint16)
+        for index, image in enumerate(self.images):
+            stack[index, :, : image.shape[1], : image.shape[2]] = image
+        returned = (stack != _NO_RETURN_CM).any(axis=1)
+        return_fraction = (returned.sum(axis=0) / len(self.images)).astype(np.float32)
+        samples = stack.reshape(-1, rings, columns)
+        del stack
+        n_valid = (samples != _NO_RETURN_CM).sum(axis=0)
+        ordered = np.where(samples == _NO_RETURN_CM, np.uint16(0xFFFF), samples)
+        ordered.sort(axis=0)
+        pick = np.floor(params.surface_quantile * np.maximum(n_valid - 1, 0)).astype(np.intp)
+        surface_cm = np.take_along_axis(ordered, pick[np.newaxis], axis=0)[0]
+        valid = (n_valid > 0) & (return_fraction >= params.min_return_fraction)
+        pixel_surface = np.where(valid, surface_cm.astype(np.float32) / 100.0, np.float32(np.nan)).astype(np.float32)
+        rings_half, columns_half = params.neighbourhood
+        surface = ndimage.minimum_filter(
+            np.where(valid, pixel_surface, np.float32(np.inf)),
+            size=(2 * rings_half + 1, 2 * columns_half + 1),
+            mode=("nearest", "wrap"),
+        ).astype(np.float32)
+        return StaticReference(
+            surface_m=surface,
+            pixel_surface_m=pixel_surface,
+            return_fraction=return_fraction,
+            n_frames=len(self.images),
+        )
+
+
+def _range_image(frame: Frame) -> npt.NDArray[np.uint16]:
+    points = frame.points
+    known = (points["ring"] != UNKNOWN_INDEX) & (points["column"] != UNKNOWN_INDEX) & (points["echo"] < 2)
+    known &= points["range_mm"] > 0
+    ring = points["ring"][known].astype(np.intp)
+    column = points["column"][known].astype(np.intp)
+    echo = points["echo"][known].astype(np.intp)
+    rings = int(ring.max()) + 1 if len(ring) else 1
+    columns = int(column.max()) + 1 if len(column) else 1
+    image = np.zeros((2, rings, columns), dtype=np.uint16)
+    range_cm = np.clip(np.rint(points["range_mm"][known] / 10.0), 1, _MAX_CM).astype(np.uint16)
+    image[echo, ring, column] = range_cm
+    return image
+
+
+def prelabel_static(frame: Frame, reference: StaticReference, params: PrelabelParams) -> Frame:
+    """Label a static sensor's frame against its reference range image."""
+    points = frame.points
+    rings, columns = reference.shape
+    ring = points["ring"].astype(np.intp)
+    column = points["column"].astype(np.intp)
+    known = (ring < rings) & (column < columns)
+    surface = np.full(frame.n_points, np.nan, dtype=np.float64)
+    surface[known] = reference.surface_m[ring[known], column[known]]
+    range_m = points["range_mm"].astype(np.float64) / 1000.0
+    seen = known & np.isfinite(surface)
+    unseen = known & ~seen
+
+    score = np.full(frame.n_points, 0.5, dtype=np.float64)
+    label = np.full(frame.n_points, LABEL_UNLABELED, dtype=np.uint8)
+    cue = np.full(frame.n_points, Cue.NONE, dtype=np.uint8)
+    cue[seen] = Cue.SURFACE
+    cue[unseen] = Cue.UNSEEN
+    margin = np.maximum(params.margin_abs_m, params.margin_rel * surface[seen])
+    deficit = surface[seen] - range_m[seen]
+    score[seen] = np.clip(deficit / (2.0 * margin), 0.0, 1.0)
+    label[seen] = np.where(deficit > margin, LABEL_DUST, LABEL_NONDUST)
+    score[unseen] = params.unseen_score
+    label[unseen] = low_confidence_label(params.unseen_score)
+    if params.second_return:
+        veiled = veiling_returns(frame, range_m, reference.pixel_surface_m, params, seen & (label == LABEL_NONDUST))
+        label[veiled] = LABEL_DUST
+        score[veiled] = np.maximum(score[veiled], 0.75)
+        cue[veiled] = Cue.SECOND_RETURN
+    if params.coherence:
+        solid = solid_foreground(frame, range_m, label == LABEL_DUST, params, reference.shape)
+        label[solid] = LABEL_NONDUST
+        score[solid] = params.solid_score
+        cue[solid] = Cue.COHERENCE
+    return with_labels(frame, label, score.astype(np.float32), cue)
