@@ -15,15 +15,21 @@ recording, written straight through the store's writer. Per recording:
    store is read a row group (about 30 such frames) at a time, so the first ~75 frames are the
    warm-up to the steady state: keep ``--frames`` at 300 or more.
 
+With ``--cue-cost`` only the in-process figures, of the store as written (with the deciding
+cue of every point, ``prelabel_cue``) and of a copy without that column (what an older build
+shows), alternating the two, best and median.
+
 Prints figures; asserts nothing. Target (issue 12): at least 200 frames/s in-process.
 
-Usage: .venv/bin/python benchmarks/qa.py [--frames 400] [--runs 3]
+Usage: .venv/bin/python benchmarks/qa.py [--frames 400] [--runs 3] [--cue-cost]
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import shutil
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -35,8 +41,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from dustdata.dataset.store import RecordingWriter, write_frames  # noqa: E402
+from dustdata.dataset.store import PART_NAME, POINTS_DIR, RecordingWriter, write_frames  # noqa: E402
 from dustdata.frame import LABEL_DUST, LABEL_NONDUST, SOURCE_MANUAL, SOURCE_PRELABEL, Frame, make_points  # noqa: E402
+from dustdata.steps.prelabel import Cue  # noqa: E402
 
 RINGS, COLUMNS = 32, 1024
 SECOND_RETURN_SHARE = 0.07
@@ -58,6 +65,12 @@ def synthetic_frame(recording: str, index: int, moving: bool) -> Frame:
     label = np.concatenate([np.where(dust, LABEL_DUST, LABEL_NONDUST), np.full(int(second.sum()), LABEL_NONDUST)])
     score = np.where(label == LABEL_DUST, 0.8, 0.1) + rng.normal(0.0, 0.02, len(label))
     source = np.full(len(label), SOURCE_PRELABEL)
+    # the surface decides most points; second returns, coherence and unseen pixels a few
+    cue = rng.choice(
+        np.array([Cue.SURFACE, Cue.SECOND_RETURN, Cue.COHERENCE, Cue.UNSEEN], dtype=np.uint8),
+        len(label),
+        p=[0.9, 0.04, 0.04, 0.02],
+    )
     manual = rng.random(len(label)) < 0.002
     label[manual], source[manual] = 1 - label[manual], SOURCE_MANUAL
     n_points = len(label)
@@ -77,6 +90,7 @@ def synthetic_frame(recording: str, index: int, moving: bool) -> Frame:
         label=label,
         label_source=source,
         prelabel_score=np.clip(score, 0, 1),
+        prelabel_cue=cue,
     )
     pose = np.eye(4)
     pose[0, 3] = 2.0 * np.sin(index / 20.0) if moving else 0.0  # back and forth over 4 m: a bounded map
@@ -134,6 +148,40 @@ finally:
 """
 
 
+def without_cue(store: Path, copy: Path) -> Path:
+    """A copy of ``store`` whose point files lack ``prelabel_cue`` (an older build)."""
+    import pyarrow.parquet as pq  # noqa: PLC0415
+
+    shutil.copytree(store, copy)
+    for part in sorted((copy / POINTS_DIR).glob(f"recording=*/{PART_NAME}")):
+        parquet = pq.ParquetFile(part)
+        schema = parquet.schema_arrow.remove(parquet.schema_arrow.get_field_index("prelabel_cue"))
+        with pq.ParquetWriter(part.with_suffix(".tmp"), schema, compression="zstd") as writer:
+            for group in range(parquet.num_row_groups):
+                writer.write_table(parquet.read_row_group(group).drop_columns(["prelabel_cue"]))
+        part.with_suffix(".tmp").replace(part)
+    return copy
+
+
+def cue_cost(store: Path, tmp: Path, runs: int, sizes: dict[str, int]) -> None:
+    """In-process figures with and without the cue column, runs alternating, best and median."""
+    older = without_cue(store, tmp / "older")
+    for recording in ("static", "moving"):
+        figures: dict[str, list[dict[str, float]]] = {"with prelabel_cue": [], "without (older build)": []}
+        for _ in range(runs):
+            for runs_of, path in zip(figures.values(), (store, older), strict=True):
+                runs_of.append(in_process(path, recording, 1, tmp / f"{recording}.rrd"))
+        for name, measured in figures.items():
+            fps = sorted(run["fps"] for run in measured)
+            cpu = sorted(run["all_ms"] for run in measured)
+            per_point = measured[0]["bytes_per_frame"] / sizes[recording]
+            print(
+                f"{recording:>7} {name:<22}: {fps[-1]:5.0f} frames/s best, {statistics.median(fps):5.0f} median; "
+                f"CPU all threads {cpu[0]:.2f} ms/frame best, {statistics.median(cpu):.2f} median; "
+                f".rrd {measured[0]['bytes_per_frame'] / 1e3:.0f} kB per frame ({per_point:.1f} B per point)"
+            )
+
+
 def command(store: Path, recording: str, out: Path, frames: str | None = None, *, measured: bool = False) -> float:
     """Wall seconds of one cold ``dustdata qa`` command, or its peak RSS in MB when ``measured``."""
     entry = ["-c", _MEASURED] if measured else ["-m", "dustdata"]
@@ -151,12 +199,16 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--frames", type=int, default=400, help="frames per recording")
     parser.add_argument("--runs", type=int, default=3)
+    parser.add_argument("--cue-cost", action="store_true", help="only: in-process, with and without prelabel_cue")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="dustdata-qa-bench-") as tmp:
         store = Path(tmp) / "store"
         sizes = make_store(store, args.frames)
         out = Path(tmp) / "qa.rrd"
         print(f"store: {args.frames} frames per recording, points per frame: {sizes}")
+        if args.cue_cost:
+            cue_cost(store, Path(tmp), args.runs, sizes)
+            return
         for recording in ("static", "moving"):
             best = in_process(store, recording, args.runs, out)
             fps, per_frame, frames = best["fps"], best["bytes_per_frame"], int(best["frames"])

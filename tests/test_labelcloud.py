@@ -21,6 +21,7 @@ from test_build import CONFIG, build, make_dataset
 from dustdata.dataset.label_keys import FRAME_KEYED_DIR
 from dustdata.dataset.labels import label_files, write_manual_labels
 from dustdata.frame import LABEL_DUST, LABEL_NONDUST, LABEL_UNLABELED, SOURCE_MANUAL, Frame, make_points
+from dustdata.steps.prelabel import Cue
 from dustdata.views.labelcloud.clouds import cloud_array, exported_mask
 
 from labelcloud_util import (
@@ -163,12 +164,15 @@ def test_review_exports_the_frames_most_likely_wrong(
             score = frame.points["prelabel_score"].astype(np.float64)
             label = frame.points["label"]
             wrong = np.where(label == LABEL_DUST, 1 - score, score)
-            wrong = np.where(label == LABEL_UNLABELED, np.minimum(score, 1 - score), wrong).sum()
+            wrong = np.where(label == LABEL_UNLABELED, np.minimum(score, 1 - score), wrong)
+            # unseen pixels' score is the configured unseen_score, not a measurement: a coin flip
+            wrong = np.where(frame.points["prelabel_cue"] == Cue.UNSEEN, 0.5, wrong).sum()
             expected.append((-round(float(wrong), 3), recording, source))
     expected.sort()
     review = manifest(project)["review"]
     assert [(entry["recording"], entry["source_frame"]) for entry in review] == [(r, s) for _, r, s in expected[:3]]
-    assert [entry["expected_wrong"] for entry in review] == [-w for w, _, _ in expected[:3]]
+    assert [entry["expected_wrong"] for entry in review] == pytest.approx([-w for w, _, _ in expected[:3]], abs=2e-3)
+    assert all(sum(entry["by_cue"].values()) == pytest.approx(entry["expected_wrong"], abs=1e-2) for entry in review)
     assert [entry["rank"] for entry in review] == [1, 2, 3]
     exported = {(entry["recording"], entry["source_frame"]) for entry in manifest(project)["frames"]}
     assert exported == {(r, s) for _, r, s in expected[:3]}

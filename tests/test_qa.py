@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 import subprocess
 import sys
 from collections import Counter, defaultdict
@@ -16,8 +17,9 @@ from rerun.chunk import RrdReader
 from dustdata.build.pipeline import build_dataset
 from dustdata.cli import main
 from dustdata.dataset.labels import write_manual_labels
-from dustdata.dataset.store import FRAMES_FILE, iter_frames, read_frames
-from dustdata.frame import LABEL_DUST, LABEL_NONDUST, LABEL_UNLABELED, SOURCE_MANUAL
+from dustdata.dataset.store import FRAMES_FILE, PART_NAME, POINTS_DIR, iter_frames, read_frames
+from dustdata.frame import LABEL_DUST, LABEL_NONDUST, LABEL_UNLABELED, SOURCE_MANUAL, UNKNOWN_INDEX
+from dustdata.steps.prelabel import Cue
 from dustdata.views.rerun.classes import CLASSES
 from dustdata.views.rerun.reading import read_ahead
 
@@ -164,7 +166,9 @@ def test_rrd_entities_frames_and_annotation_context(built: Path, rrd: Path) -> N
     mapping = {entry["class_id"]: entry["class_description"]["info"]["label"] for entry in entries}
     colours = {entry["class_id"]: entry["class_description"]["info"]["color"] >> 8 for entry in entries}
     assert colours[2] == (240 << 16) | (150 << 8) | 20  # dust: orange
-    assert mapping == {class_id: name for class_id, name, _ in CLASSES}
+    cues = {16 + cue.value: "cue: " + cue.name.lower().replace("_", " ") for cue in Cue}  # names from the enum
+    assert mapping == {class_id: name for class_id, name, _ in CLASSES} | cues
+    assert len(set(colours.values())) == len(colours)
 
 
 def test_class_counts_per_frame_equal_the_store(built: Path, rrd: Path) -> None:
@@ -217,21 +221,81 @@ def test_range_images_hold_the_first_return(built: Path, rrd: Path) -> None:
     np.testing.assert_array_equal(image[ring, column], expected)
 
 
-def test_blueprint_maps_intensity_and_reflectivity_colours(rrd: Path) -> None:
-    reader = RrdReader(rrd)
+def blueprint_mappings(path: Path) -> set[tuple[str, str]]:
+    """(target, source) of every component mapping of the .rrd's blueprint."""
+    reader = RrdReader(path)
     (blueprint,) = reader.blueprints()
     mappings = []
     for chunk in reader.stream(store=blueprint):
         batch = chunk.to_record_batch()
         if "VisualizerInstruction:component_map" in batch.schema.names:
             mappings.extend(batch.column("VisualizerInstruction:component_map").to_pylist())
-    mapped = {
+    return {
         (mapping["target"], source["source"]) for row in mappings for mapping in row for source in mapping["sources"]
     }
+
+
+def test_blueprint_maps_intensity_and_reflectivity_colours(rrd: Path) -> None:
+    mapped = blueprint_mappings(rrd)
     assert mapped == {
         ("Points3D:colors", "IntensityColouring:colors"),
         ("Points3D:colors", "ReflectivityColouring:colors"),
+        ("Points3D:class_ids", "PrelabelCue:class_ids"),
     }
+
+
+def test_each_points_deciding_cue_is_its_own_channel(built: Path, rrd: Path) -> None:
+    chunks = chunks_by_entity(rrd)
+    decided: Counter[int] = Counter()
+    for recording in ("s1", "m1"):
+        by_cue = column_by_frame(chunks[f"/{recording}/world/sensor/points"], "PrelabelCue:class_ids")
+        formats = column_by_frame(chunks[f"/{recording}/range_image/cue"], "SegmentationImage:format")
+        buffers = column_by_frame(chunks[f"/{recording}/range_image/cue"], "SegmentationImage:buffer")
+        series = {
+            entity.rsplit("/", 1)[1]: column_by_frame(batches, "Scalars:scalars")
+            for entity, batches in chunks.items()
+            if entity.startswith(f"/{recording}/series/cue/")
+        }
+        seen: set[int] = set()
+        for frame in iter_frames(built, recording):
+            cue = frame.points["prelabel_cue"]
+            assert by_cue[frame.frame] == (cue.astype(np.int64) + 16).tolist()
+            width, height = formats[frame.frame][0]["width"], formats[frame.frame][0]["height"]
+            image = np.frombuffer(bytes(buffers[frame.frame][0]), dtype=np.uint16).reshape(height, width)
+            first = (frame.points["echo"] == 0) & (frame.points["ring"] != UNKNOWN_INDEX)
+            np.testing.assert_array_equal(
+                image[frame.points["ring"][first], frame.points["column"][first]], cue[first].astype(np.uint16) + 16
+            )
+            counts = Counter(cue.tolist())
+            seen |= set(counts)
+            decided.update(counts)
+            for code in seen | {Cue(code).value for code in counts}:
+                assert series[Cue(code).name.lower()][frame.frame] == [counts.get(code, 0)]
+        assert sorted(series) == sorted(Cue(code).name.lower() for code in seen)  # only cues that decided
+    assert {Cue.SURFACE, Cue.MAP_SUPPORT} <= set(decided)  # a static and a moving recording
+
+
+def test_a_store_without_the_cue_column_still_shows(
+    built: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    older = tmp_path / "older"
+    shutil.copytree(built, older)
+    parts = sorted((older / POINTS_DIR).glob(f"recording=*/{PART_NAME}"))
+    assert len(parts) == 2
+    for part in parts:
+        pq.write_table(pq.read_table(part).drop_columns(["prelabel_cue"]), part)
+    path = tmp_path / "older.rrd"
+    code, _, stderr = run(["qa", str(older), "--out", str(path)], capsys)
+    assert code == 0, stderr
+    chunks = chunks_by_entity(path)
+    assert "/s1/world/sensor/points" in chunks
+    assert not any("/cue" in entity for entity in chunks)
+    batches = chunks["/s1/world/sensor/points"]
+    assert not any("PrelabelCue:class_ids" in batch.schema.names for batch in batches)
+    (entries,) = chunks["/"][0].column("AnnotationContext:context").to_pylist()[0]
+    assert sorted(entry["class_id"] for entry in entries) == [class_id for class_id, _, _ in CLASSES]
+    assert ("Points3D:class_ids", "PrelabelCue:class_ids") not in blueprint_mappings(path)
+    assert len(blueprint_mappings(path)) == 2
 
 
 def test_rerun_verifies_the_file_and_reruns_compare_equal(built: Path, rrd: Path, tmp_path: Path) -> None:

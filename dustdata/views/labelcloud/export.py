@@ -5,7 +5,9 @@ class their score leans to), and a sidecar naming every exported point. The proj
 manifest records what the project was made from (the build's dataset and per-recording
 fingerprints, the digest of every frame's points), when, and the hash of every file. With
 ``--review N`` only the N frames where a correction is most likely are exported, ranked by
-the expected number of wrong pre-labels, and the ranking goes into the manifest.
+their expected corrections (:mod:`~dustdata.views.labelcloud.review`: the pre-labels' scores
+and deciding cues, calibrated by the labels already known), and the ranking and its
+calibration go into the manifest.
 
 The project folder is written beside its target and swapped in whole
 (:func:`dustdata.files.replace_folder`). An earlier project there is replaced only when
@@ -25,7 +27,7 @@ from dustdata.dataset.label_log import label_log, utc_now
 from dustdata.files import replace_folder
 from dustdata.steps.extract import source_frame
 from dustdata.views.labelcloud.clouds import CLOUD_FORMATS, cloud_array, write_cloud, write_segmentation
-from dustdata.views.labelcloud.frames import BuildView, expected_wrong, initial_classes
+from dustdata.views.labelcloud.frames import BuildView, initial_classes
 from dustdata.views.labelcloud.project import (
     BOXES_DIR,
     CLASSES,
@@ -48,10 +50,11 @@ from dustdata.views.labelcloud.project import (
     sha256_file,
     write_manifest,
 )
+from dustdata.views.labelcloud.review import rank_frames
 from dustdata.views.labelcloud.sidecars import Sidecar, check_unique, points_digest
 
 if TYPE_CHECKING:
-    from collections.abc import Sequence
+    from collections.abc import Iterator, Sequence
     from pathlib import Path
 
     from dustdata.frame import Frame
@@ -77,6 +80,7 @@ class ExportSummary:
     project: Path
     frames: list[ProjectFrame] = field(default_factory=list)
     review: list[dict[str, Any]] = field(default_factory=list)
+    calibration: dict[str, Any] | None = None
 
     def describe(self) -> str:
         """A few lines for the terminal."""
@@ -88,7 +92,7 @@ class ExportSummary:
         if self.review:
             ranked = ", ".join(f"{entry['stem']} {entry['expected_wrong']:.1f}" for entry in self.review[:REVIEW_SHOWN])
             more = " ..." if len(self.review) > REVIEW_SHOWN else ""
-            lines.append(f"review, most expected wrong points first: {ranked}{more}")
+            lines.append(f"review, most expected corrections first: {ranked}{more}")
         lines.append(f"start labelCloud in {self.project} (cd there, then run labelCloud)")
         return "\n".join(lines)
 
@@ -111,14 +115,16 @@ def export_project(build: Path, out: Path, request: ExportRequest) -> ExportSumm
         view.check_labels_built(recording)
     chosen = {recording: view.frame_indices(recording, request.frames) for recording in recordings}
     review: list[dict[str, Any]] = []
+    calibration = None
     if request.review is not None:
-        review = _rank(view, chosen)[: request.review]
+        ranked, used = rank_frames(_review_entries(view, chosen))
+        review, calibration = ranked[: request.review], used.to_json()
         picked = {(entry["recording"], entry["frame"]) for entry in review}
         chosen = {name: [index for index in indices if (name, index) in picked] for name, indices in chosen.items()}
     if not any(chosen.values()):
         raise ProjectError(f"{build}: the selection picks no frames (recordings {', '.join(recordings)})")
     _check_no_pending_edits(build, out)
-    summary = ExportSummary(out, review=review)
+    summary = ExportSummary(out, review=review, calibration=calibration)
     with replace_folder(out, PROJECT_KIND, PROJECT_ENTRIES) as tmp:
         for folder in (CLOUDS_DIR, SEGMENTATION_DIR, SIDECARS_DIR):
             (tmp / folder).mkdir()
@@ -132,23 +138,17 @@ def export_project(build: Path, out: Path, request: ExportRequest) -> ExportSumm
     return summary
 
 
-def _rank(view: BuildView, chosen: dict[str, list[int]]) -> list[dict[str, Any]]:
-    """Every chosen frame with its expected wrong points, most first (ties in frame order)."""
-    entries: list[dict[str, Any]] = []
+def _review_entries(view: BuildView, chosen: dict[str, list[int]]) -> Iterator[tuple[dict[str, Any], Frame]]:
+    """Every chosen frame with its manifest keys, recordings in name order, frames in order."""
     for recording, indices in chosen.items():
         for frame in view.frames(recording, indices):
-            stem = frame_stem(recording, source_frame(frame))
-            entries.append(
-                {
-                    "stem": stem,
-                    "recording": recording,
-                    "frame": frame.frame,
-                    "source_frame": source_frame(frame),
-                    "expected_wrong": round(expected_wrong(frame), 3),
-                }
-            )
-    entries.sort(key=lambda entry: (-float(entry["expected_wrong"]), str(entry["recording"]), int(entry["frame"])))
-    return [entry | {"rank": rank} for rank, entry in enumerate(entries, start=1)]
+            keys = {
+                "stem": frame_stem(recording, source_frame(frame)),
+                "recording": recording,
+                "frame": frame.frame,
+                "source_frame": source_frame(frame),
+            }
+            yield keys, frame
 
 
 def _write_frame(project: Path, frame: Frame, cloud_format: str) -> ProjectFrame:
@@ -193,6 +193,7 @@ def _manifest(view: BuildView, request: ExportRequest, summary: ExportSummary, p
         },
         "classes": {str(class_id): name for class_id, (name, _) in CLASSES.items()},
         "review": summary.review,
+        "review_calibration": summary.calibration,
         "files": {name: sha256_file(project / name) for name in (CONFIG_FILE, CLASSES_FILE)},
         "frames": [frame.to_json() for frame in summary.frames],
     }

@@ -21,7 +21,7 @@ from dustdata.dataset.manifest import MANIFEST_FILE
 from dustdata.dataset.store import iter_frames, read_frames
 from dustdata.errors import StoreError
 from dustdata.files import check_name
-from dustdata.frame import LABEL_DUST, LABEL_NONDUST, LABEL_UNLABELED, SOURCE_MANUAL
+from dustdata.frame import LABEL_DUST, LABEL_NONDUST, LABEL_UNLABELED
 from dustdata.steps.extract import parse_frame_slice
 from dustdata.views.labelcloud.clouds import exported_mask
 from dustdata.views.labelcloud.project import ProjectError
@@ -124,22 +124,3 @@ def initial_classes(frame: Frame) -> npt.NDArray[np.int8]:
     leans_dust = score > 0.5 if score is not None else np.zeros(frame.n_points, dtype=bool)
     dust = (label == LABEL_DUST) | ((label == LABEL_UNLABELED) & leans_dust)
     return np.where(dust, LABEL_DUST, LABEL_NONDUST).astype(np.int8)
-
-
-def expected_wrong(frame: Frame) -> float:
-    """The expected number of wrongly labeled points: each pre-label wrong with the probability its score gives.
-
-    A point labeled dust with score s is wrong with probability 1 - s, one labeled not dust
-    with probability s, an unlabeled one with min(s, 1 - s); manual labels are taken as right.
-    Without scores only unlabeled points count, one half each.
-    """
-    points = frame.points
-    label = points["label"]
-    score = points.get("prelabel_score")
-    chance = np.full(frame.n_points, 0.5) if score is None else score.astype(np.float64)
-    wrong = np.where(label == LABEL_DUST, 1.0 - chance, chance)
-    wrong = np.where(label == LABEL_UNLABELED, np.minimum(chance, 1.0 - chance), wrong)
-    if score is None:
-        wrong = np.where(label == LABEL_UNLABELED, wrong, 0.0)
-    wrong = np.where(points["label_source"] == SOURCE_MANUAL, 0.0, wrong)
-    return float(wrong.sum())

@@ -2,7 +2,8 @@
 
 Every dustdata recording is a subtree ``/<recording>``: ``world`` holds the 3D scene (the
 sensor's transform per frame, its points, the reference model, the trajectory),
-``range_image`` the ring x column images, ``series`` one time series per quantity.
+``range_image`` the ring x column images, ``series`` one time series per quantity (and
+``series/cue`` one per pre-labeling cue).
 """
 
 from __future__ import annotations
@@ -18,9 +19,15 @@ SENSOR_TIMELINE = "sensor_time"
 POINT_EXTRAS = "DustdataPoint"
 INTENSITY_COLOURING = "IntensityColouring"
 REFLECTIVITY_COLOURING = "ReflectivityColouring"
+#: Archetype name of the deciding cue's class id per point (stores with ``prelabel_cue``).
+PRELABEL_CUE = "PrelabelCue"
 #: Component names (archetype:field) that a 3D view can map onto ``Points3D:colors``.
 INTENSITY_COLORS = f"{INTENSITY_COLOURING}:colors"
 REFLECTIVITY_COLORS = f"{REFLECTIVITY_COLOURING}:colors"
+#: Component name that a 3D view maps onto ``Points3D:class_ids`` to show the points by cue.
+CUE_CLASS_IDS = f"{PRELABEL_CUE}:class_ids"
+#: The series folder of the points each cue decided, one series per cue (``series/cue/<cue>``).
+CUE_SERIES = "cue"
 
 #: Time series of every recording, in the order the layout shows them: (entity name, view title, legend).
 SERIES: tuple[tuple[str, str, str], ...] = (
@@ -86,6 +93,11 @@ class RecordingEntities:
     def range_image(self) -> str:
         """Range per pixel (first return), centimetres."""
         return f"{self.range_images}/range"
+
+    @property
+    def cue_image(self) -> str:
+        """Deciding cue per pixel (first return), as cue class ids."""
+        return f"{self.range_images}/cue"
 
     @property
     def reference_image(self) -> str:

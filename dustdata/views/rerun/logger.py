@@ -1,9 +1,11 @@
 """One recording into the QA stream: poses up front, then frame by frame, series at the end.
 
 Per frame the points (class ids through the annotation context, the echo and two alternative
-colourings as extra components) and two ring x column images: the class and the range of the
-first return per pixel. Scalars per frame are kept as numbers (a few per frame) and sent as
-columns once the recording is done, so memory does not grow with the points of a recording.
+colourings as extra components, and the deciding cue's class id where the store has
+``prelabel_cue``) and ring x column images: the class, the range and the cue of the first
+return per pixel. Scalars per frame are kept as numbers (a few per frame, and the points per
+cue) and sent as columns once the recording is done, so memory does not grow with the points
+of a recording.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import numpy as np
 import rerun as rr
 
 from dustdata.frame import UNKNOWN_INDEX
+from dustdata.views.cue_names import cue_key, cue_name
 from dustdata.views.rerun.classes import (
     CLASS_DUST,
     CLASS_MANUAL_DUST,
@@ -24,10 +27,13 @@ from dustdata.views.rerun.classes import (
     point_classes,
     reflectivity_colours,
 )
+from dustdata.views.rerun.cues import cue_colour, cue_counts, point_cue_classes
 from dustdata.views.rerun.entities import (
+    CUE_SERIES,
     FRAME_TIMELINE,
     INTENSITY_COLOURING,
     POINT_EXTRAS,
+    PRELABEL_CUE,
     REFLECTIVITY_COLOURING,
     SENSOR_TIMELINE,
     SERIES,
@@ -62,6 +68,9 @@ class _Series:
     t_start_ns: list[int] = field(default_factory=list)
     values: dict[str, list[float]] = field(default_factory=lambda: {name: [] for name, _, _ in SERIES})
     has_score: bool = False
+    #: Points per cue code of every frame, trailing zeros cut (empty without ``prelabel_cue``).
+    cues: list[npt.NDArray[np.int64]] = field(default_factory=list)
+    has_cue: bool = False
 
     def add(self, frame: Frame, classes: npt.NDArray[np.uint8]) -> None:
         counts = np.bincount(classes, minlength=N_CLASSES)
@@ -76,6 +85,37 @@ class _Series:
         mean = float(score.mean(dtype=np.float64)) if score is not None and n_points else float("nan")
         self.values["prelabel_score_mean"].append(mean)
         self.values["disagreement"].append(float(counts[CLASS_MANUAL_NONDUST] + counts[CLASS_MANUAL_DUST]))
+        self.has_cue |= "prelabel_cue" in frame.points
+        per_cue = cue_counts(frame.points)
+        self.cues.append(per_cue[: int(np.flatnonzero(per_cue).max(initial=-1)) + 1])
+
+    def cue_table(self) -> npt.NDArray[np.int64]:
+        """Frames x cue codes: the points each cue decided in each frame."""
+        width = max((len(counts) for counts in self.cues), default=0)
+        table = np.zeros((len(self.cues), width), dtype=np.int64)
+        for row, counts in enumerate(self.cues):
+            table[row, : len(counts)] = counts
+        return table
+
+
+def _cue_archetype(cue: npt.NDArray[np.uint8]) -> rr.DynamicArchetype:
+    """The deciding cue of every point as class ids, beside the points' own (``layout`` maps them)."""
+    class_ids = rr.components.ClassIdBatch(point_cue_classes(cue))
+    return rr.DynamicArchetype(PRELABEL_CUE, components={"class_ids": class_ids})
+
+
+def _first_return_image(
+    points: Mapping[str, npt.NDArray[Any]], values: npt.NDArray[Any], shape: tuple[int, int], dtype: type[Any]
+) -> npt.NDArray[Any]:
+    """A ring x column image of ``values`` at each pixel's first return (the second where only it returned)."""
+    rings, columns = shape
+    known = (points["ring"] != UNKNOWN_INDEX) & (points["column"] != UNKNOWN_INDEX)
+    pixel = points["ring"].astype(np.intp) * columns + points["column"]
+    image = np.zeros(rings * columns, dtype=dtype)
+    echo = points["echo"]
+    for chosen in (known & (echo > 0), known & (echo == 0)):  # the first return is written last
+        image[pixel[chosen]] = values[chosen]
+    return image.reshape(rings, columns)
 
 
 def _image_shape(ring: npt.NDArray[np.intp], column: npt.NDArray[np.intp]) -> tuple[int, int]:
@@ -129,9 +169,12 @@ class RecordingLogger:
         stream.set_time(SENSOR_TIMELINE, **sensor_time(frame.t_start_ns, self.epoch_time))
         classes = point_classes(points)
         positions = np.column_stack((points["x"], points["y"], points["z"]))
+        cue = points.get("prelabel_cue")
+        by_cue = [] if cue is None else [_cue_archetype(cue)]
         stream.log(
             entities.points,
             rr.Points3D(positions, class_ids=classes.astype(np.uint16)),
+            *by_cue,
             rr.DynamicArchetype(POINT_EXTRAS, components={"echo": points["echo"]}),
             rr.DynamicArchetype(
                 INTENSITY_COLOURING,
@@ -148,25 +191,22 @@ class RecordingLogger:
         return frame
 
     def _log_images(self, points: Mapping[str, npt.NDArray[Any]], classes: npt.NDArray[np.uint8]) -> None:
-        """Class and range (cm) of the first return per pixel; the second where only it returned."""
+        """Class, range (cm) and cue of the first return per pixel; the second where only it returned."""
         known = (points["ring"] != UNKNOWN_INDEX) & (points["column"] != UNKNOWN_INDEX)
         if known.any():
             shape = _image_shape(points["ring"][known], points["column"][known])
             self.image_shape = (max(self.image_shape[0], shape[0]), max(self.image_shape[1], shape[1]))
         if self.image_shape == (0, 0):
             return  # an unorganized cloud: no image
-        rings, columns = self.image_shape
-        pixel = points["ring"].astype(np.intp) * columns + points["column"]
         range_cm = np.clip((points["range_mm"] + 5) // 10, 1, 65535).astype(np.uint16)
-        label_image = np.zeros(rings * columns, dtype=np.uint8)
-        range_image = np.zeros(rings * columns, dtype=np.uint16)
-        echo = points["echo"]
-        for chosen in (known & (echo > 0), known & (echo == 0)):  # the first return is written last
-            label_image[pixel[chosen]] = classes[chosen]
-            range_image[pixel[chosen]] = range_cm[chosen]
-        labels, ranges = label_image.reshape(rings, columns), range_image.reshape(rings, columns)
+        labels = _first_return_image(points, classes, self.image_shape, np.uint8)
+        ranges = _first_return_image(points, range_cm, self.image_shape, np.uint16)
         self.stream.log(self.entities.label_image, rr.SegmentationImage(labels), strict=True)
         self.stream.log(self.entities.range_image, rr.DepthImage(ranges, meter=100.0), strict=True)
+        cue = points.get("prelabel_cue")
+        if cue is not None:
+            cues = _first_return_image(points, point_cue_classes(cue), self.image_shape, np.uint16)
+            self.stream.log(self.entities.cue_image, rr.SegmentationImage(cues), strict=True)
 
     def log_series(self) -> None:
         """Send each per-frame scalar as one column (the pre-label score only where it exists)."""
@@ -182,5 +222,22 @@ class RecordingLogger:
                 path,
                 indexes=self._time_columns(series.frames, series.t_start_ns),
                 columns=rr.Scalars.columns(scalars=np.asarray(series.values[name], dtype=np.float64)),
+                strict=True,
+            )
+        if series.has_cue:
+            self._log_cue_series()
+
+    def _log_cue_series(self) -> None:
+        """Points per frame decided by each cue, one series per cue that decided any point."""
+        series = self.series
+        table = series.cue_table()
+        for code in np.flatnonzero(table.any(axis=0)).tolist():
+            path = f"{self.entities.series(CUE_SERIES)}/{cue_key(code)}"
+            lines = rr.SeriesLines(names=cue_name(code), colors=cue_colour(code))
+            self.stream.log(path, lines, static=True, strict=True)
+            self.stream.send_columns(
+                path,
+                indexes=self._time_columns(series.frames, series.t_start_ns),
+                columns=rr.Scalars.columns(scalars=table[:, code].astype(np.float64)),
                 strict=True,
             )

@@ -20,6 +20,7 @@ import rerun as rr
 from dustdata.errors import OutputError
 from dustdata.files import atomic_path
 from dustdata.views.rerun.classes import CLASSES
+from dustdata.views.rerun.cues import CUE_CLASSES
 from dustdata.views.rerun.layout import blueprint
 from dustdata.views.rerun.logger import RecordingLogger
 from dustdata.views.rerun.reading import read_ahead, selected_frames
@@ -85,7 +86,8 @@ def _stream(selection: Selection) -> rr.RecordingStream:
 def log_selection(stream: rr.RecordingStream, selection: Selection) -> None:
     """Log everything the selection shows into ``stream``."""
     stream.send_recording_name(selection.build.resolve().name)
-    stream.log("/", rr.AnnotationContext(CLASSES), static=True, strict=True)
+    with_cues = any(recording.has_cue for recording in selection.recordings)
+    stream.log("/", rr.AnnotationContext([*CLASSES, *(CUE_CLASSES if with_cues else ())]), static=True, strict=True)
     for recording in selection.recordings:
         logger = RecordingLogger(stream, recording, selection.epoch_time)
         logger.log_poses()

@@ -1,8 +1,9 @@
 """What one ``dustdata qa`` call shows: which recordings of a build, which of their frames, what kind.
 
-Everything here comes from ``frames.parquet`` (one row per frame: index, time, pose) and, when
-the build has one, ``manifest.json`` (each recording's kind). A store without a manifest (the
-output of ``dustdata ingest``) is static when every pose is the identity, moving otherwise.
+Everything here comes from ``frames.parquet`` (one row per frame: index, time, pose), when the
+build has one ``manifest.json`` (each recording's kind), and the footer of each recording's
+point file (whether it has the optional ``prelabel_cue`` column). A store without a manifest
+(the output of ``dustdata ingest``) is static when every pose is the identity, moving otherwise.
 """
 
 from __future__ import annotations
@@ -10,15 +11,16 @@ from __future__ import annotations
 import hashlib
 import json
 import uuid
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 import pyarrow.compute as pc
+import pyarrow.parquet as pq
 
 from dustdata.dataset.manifest import MANIFEST_FILE
-from dustdata.dataset.store import FRAMES_FILE, read_frames
+from dustdata.dataset.store import FRAMES_FILE, PART_NAME, POINTS_DIR, read_frames
 from dustdata.errors import StoreError
 
 if TYPE_CHECKING:
@@ -44,6 +46,8 @@ class RecordingSelection:
     frames: npt.NDArray[np.int64]
     t_start_ns: npt.NDArray[np.int64]
     poses: npt.NDArray[np.float64]
+    #: The store has the deciding cue of every point (``prelabel_cue``; older builds do not).
+    has_cue: bool = False
 
 
 @dataclass(frozen=True, slots=True)
@@ -70,6 +74,14 @@ def _manifest_kinds(build: Path) -> dict[str, str]:
         return {entry["name"]: entry["kind"] for entry in document["recordings"]}
     except (ValueError, KeyError, TypeError) as error:
         raise StoreError(f"{path}: not a dustdata manifest: {error}") from error
+
+
+def _has_cue(build: Path, name: str) -> bool:
+    """Whether the recording's point file has the ``prelabel_cue`` column (its footer only)."""
+    try:
+        return "prelabel_cue" in pq.read_schema(build / POINTS_DIR / f"recording={name}" / PART_NAME).names
+    except (OSError, ValueError):
+        return False  # a missing or unreadable point file is reported when its frames are read
 
 
 def _recording(table: pa.Table, name: str, kind: str | None, frames: slice) -> RecordingSelection:
@@ -108,6 +120,7 @@ def select(build: Path, recordings: Sequence[str] = (), frames: slice | None = N
     wanted = list(dict.fromkeys(recordings)) or names
     kinds = _manifest_kinds(build)
     chosen = [_recording(table, name, kinds.get(name), frames or slice(None)) for name in wanted]
+    chosen = [replace(recording, has_cue=_has_cue(build, recording.name)) for recording in chosen]
     shown = tuple(recording for recording in chosen if len(recording.frames))
     if not shown:
         counts = ", ".join(f"{recording.name} has {recording.n_frames}" for recording in chosen)
