@@ -261,7 +261,9 @@ def test_each_points_deciding_cue_is_its_own_channel(built: Path, rrd: Path) -> 
             cue = frame.points["prelabel_cue"]
             assert by_cue[frame.frame] == (cue.astype(np.int64) + 16).tolist()
             width, height = formats[frame.frame][0]["width"], formats[frame.frame][0]["height"]
-            image = np.frombuffer(bytes(buffers[frame.frame][0]), dtype=np.uint16).reshape(height, width)
+            stored = np.frombuffer(bytes(buffers[frame.frame][0]), dtype=np.uint8)
+            assert len(stored) == height * width  # cue class ids fit a byte: one per pixel
+            image = stored.reshape(height, width)
             first = (frame.points["echo"] == 0) & (frame.points["ring"] != UNKNOWN_INDEX)
             np.testing.assert_array_equal(
                 image[frame.points["ring"][first], frame.points["column"][first]], cue[first].astype(np.uint16) + 16

@@ -98,24 +98,38 @@ class _Series:
         return table
 
 
-def _cue_archetype(cue: npt.NDArray[np.uint8]) -> rr.DynamicArchetype:
+def _cue_archetype(cue_classes: npt.NDArray[np.uint16]) -> rr.DynamicArchetype:
     """The deciding cue of every point as class ids, beside the points' own (``layout`` maps them)."""
-    class_ids = rr.components.ClassIdBatch(point_cue_classes(cue))
+    class_ids = rr.components.ClassIdBatch(cue_classes)
     return rr.DynamicArchetype(PRELABEL_CUE, components={"class_ids": class_ids})
 
 
-def _first_return_image(
-    points: Mapping[str, npt.NDArray[Any]], values: npt.NDArray[Any], shape: tuple[int, int], dtype: type[Any]
-) -> npt.NDArray[Any]:
-    """A ring x column image of ``values`` at each pixel's first return (the second where only it returned)."""
-    rings, columns = shape
-    known = (points["ring"] != UNKNOWN_INDEX) & (points["column"] != UNKNOWN_INDEX)
-    pixel = points["ring"].astype(np.intp) * columns + points["column"]
-    image = np.zeros(rings * columns, dtype=dtype)
-    echo = points["echo"]
-    for chosen in (known & (echo > 0), known & (echo == 0)):  # the first return is written last
-        image[pixel[chosen]] = values[chosen]
-    return image.reshape(rings, columns)
+@dataclass(frozen=True, slots=True)
+class _Pixels:
+    """Where a frame's points go in a ring x column image: second returns first, then first returns.
+
+    Writing the first returns last leaves each pixel its first return (the second where only it
+    returned); each step writes a pixel at most once, so the result does not depend on numpy's
+    order of repeated indices.
+    """
+
+    shape: tuple[int, int]
+    steps: tuple[tuple[npt.NDArray[np.intp], npt.NDArray[np.intp]], ...]
+
+    @classmethod
+    def of(cls, points: Mapping[str, npt.NDArray[Any]], shape: tuple[int, int]) -> _Pixels:
+        known = (points["ring"] != UNKNOWN_INDEX) & (points["column"] != UNKNOWN_INDEX)
+        pixel = points["ring"].astype(np.intp) * shape[1] + points["column"]
+        echo = points["echo"]
+        chosen = (np.flatnonzero(known & (echo > 0)), np.flatnonzero(known & (echo == 0)))
+        return cls(shape, tuple((pixel[index], index) for index in chosen))
+
+    def image(self, values: npt.NDArray[Any], dtype: type[Any]) -> npt.NDArray[Any]:
+        """The image of one value per point."""
+        image = np.zeros(self.shape[0] * self.shape[1], dtype=dtype)
+        for pixel, index in self.steps:
+            image[pixel] = values[index]
+        return image.reshape(self.shape)
 
 
 def _image_shape(ring: npt.NDArray[np.intp], column: npt.NDArray[np.intp]) -> tuple[int, int]:
@@ -170,7 +184,8 @@ class RecordingLogger:
         classes = point_classes(points)
         positions = np.column_stack((points["x"], points["y"], points["z"]))
         cue = points.get("prelabel_cue")
-        by_cue = [] if cue is None else [_cue_archetype(cue)]
+        cue_classes = None if cue is None else point_cue_classes(cue)
+        by_cue = [] if cue_classes is None else [_cue_archetype(cue_classes)]
         stream.log(
             entities.points,
             rr.Points3D(positions, class_ids=classes.astype(np.uint16)),
@@ -186,11 +201,16 @@ class RecordingLogger:
             ),
             strict=True,
         )
-        self._log_images(points, classes)
+        self._log_images(points, classes, cue_classes)
         self.series.add(frame, classes)
         return frame
 
-    def _log_images(self, points: Mapping[str, npt.NDArray[Any]], classes: npt.NDArray[np.uint8]) -> None:
+    def _log_images(
+        self,
+        points: Mapping[str, npt.NDArray[Any]],
+        classes: npt.NDArray[np.uint8],
+        cue_classes: npt.NDArray[np.uint16] | None,
+    ) -> None:
         """Class, range (cm) and cue of the first return per pixel; the second where only it returned."""
         known = (points["ring"] != UNKNOWN_INDEX) & (points["column"] != UNKNOWN_INDEX)
         if known.any():
@@ -199,14 +219,14 @@ class RecordingLogger:
         if self.image_shape == (0, 0):
             return  # an unorganized cloud: no image
         range_cm = np.clip((points["range_mm"] + 5) // 10, 1, 65535).astype(np.uint16)
-        labels = _first_return_image(points, classes, self.image_shape, np.uint8)
-        ranges = _first_return_image(points, range_cm, self.image_shape, np.uint16)
-        self.stream.log(self.entities.label_image, rr.SegmentationImage(labels), strict=True)
-        self.stream.log(self.entities.range_image, rr.DepthImage(ranges, meter=100.0), strict=True)
-        cue = points.get("prelabel_cue")
-        if cue is not None:
-            cues = _first_return_image(points, point_cue_classes(cue), self.image_shape, np.uint16)
-            self.stream.log(self.entities.cue_image, rr.SegmentationImage(cues), strict=True)
+        pixels = _Pixels.of(points, self.image_shape)
+        self.stream.log(self.entities.label_image, rr.SegmentationImage(pixels.image(classes, np.uint8)), strict=True)
+        self.stream.log(
+            self.entities.range_image, rr.DepthImage(pixels.image(range_cm, np.uint16), meter=100.0), strict=True
+        )
+        if cue_classes is not None:
+            kind = np.uint8 if int(cue_classes.max(initial=0)) <= np.iinfo(np.uint8).max else np.uint16
+            self.stream.log(self.entities.cue_image, rr.SegmentationImage(pixels.image(cue_classes, kind)), strict=True)
 
     def log_series(self) -> None:
         """Send each per-frame scalar as one column (the pre-label score only where it exists)."""
