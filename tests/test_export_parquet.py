@@ -20,7 +20,7 @@ from dustdata.dataset.labels import write_manual_labels
 from dustdata.dataset.store import iter_frames
 from dustdata.errors import BuildError
 from dustdata.frame import LABEL_DUST
-from dustdata.views.parquet import HF_SPLITS, write_parquet
+from dustdata.views.parquet import HF_SPLITS, ROW_SCHEMA, write_parquet
 
 import build_scene
 import split_builds
@@ -122,6 +122,13 @@ def test_export_layout_rows_and_row_groups(built: Path) -> None:
     card = (export / "README.md").read_text()
     assert "  - split: validation\n    path: data/validation-*" in card
     assert "license: cc-by-4.0" in card
+
+
+def test_rows_carry_the_labels_not_the_pre_labelers_score_and_cue(built: Path) -> None:
+    stored = {name for path in (built / "points").glob("recording=*/*.parquet") for name in pq.read_schema(path).names}
+    assert {"prelabel_score", "prelabel_cue"} <= stored  # the build has them ...
+    for path in sorted((built / "exports" / "parquet" / "data").iterdir()):
+        assert pq.read_schema(path).names == ROW_SCHEMA.names  # ... the training rows do not (docs/formats.md)
 
 
 def test_datasets_loads_the_three_splits_with_the_right_rows(

@@ -102,6 +102,8 @@ def test_clean_build_checks_ok(clean: Path, capsys: pytest.CaptureFixture[str]) 
     assert "5 files" in stdout  # three part files, frames.parquet, manifest.json
     assert stdout.rstrip().endswith(": OK")
     assert stderr == ""
+    schemas = [pq.read_schema(part(clean, name)).names for name in RECORDINGS]
+    assert all("prelabel_cue" in names and "prelabel_score" in names for names in schemas)  # optional columns
 
 
 def test_state_records_each_file_as_written(clean: Path) -> None:

@@ -114,6 +114,20 @@ def test_card_header_stats_citation(build: Path, release: Path) -> None:
     assert {key: value[:2] for key, value in counts.items()} == rows
 
 
+def test_the_pre_labelers_score_and_cue_stay_in_the_build(build: Path, release: Path) -> None:
+    stored = {name for path in (build / "points").glob("recording=*/*.parquet") for name in pq.read_schema(path).names}
+    assert {"prelabel_score", "prelabel_cue"} <= stored
+    names = {name for path in (release / "data").iterdir() for name in pq.read_schema(path).names}
+    assert {"label", "label_source"} <= names
+    assert not names & {"prelabel_score", "prelabel_cue"}
+    document = json.loads((release / "croissant.json").read_text())
+    points = next(entry for entry in document["recordSet"] if entry["@id"] == "point_clouds")
+    fields = {field["name"] for field in points["field"]}
+    assert fields == names | {"split"}
+    card = (release / "README.md").read_text()
+    assert "0 none (unlabeled), 1 pre-label, 2 manual correction, 3 simulation ground truth" in card
+
+
 def test_provenance_holds_config_inputs_manifest(build: Path, release: Path) -> None:
     document = json.loads((release / "provenance.json").read_text())
     assert document["version"] == "1.0.0"

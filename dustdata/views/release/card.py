@@ -11,6 +11,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 from dustdata.dataset.stats import render
+from dustdata.frame import SOURCE_MANUAL, SOURCE_NONE, SOURCE_PRELABEL, SOURCE_SIMULATION
 from dustdata.views.parquet import HF_SPLITS
 from dustdata.views.release.contents import contents_table
 from dustdata.views.release.layout import CROISSANT_FILE, DATA_DIR, S3DIS_DIR, SPLITS_DIR, SUMS_FILE
@@ -61,7 +62,10 @@ _LABELS = (
     "| 0 | nondust | a surface or object |\n"
     "| 1 | dust | a return from airborne dust |\n"
     "| 255 | unlabeled | not decided (no reference for the pixel); leave it out of the loss |\n\n"
-    "`label_source` says where a label came from: 0 pre-label, 1 manual correction."
+    f"`label_source` says where a label came from: {SOURCE_NONE} none (unlabeled), {SOURCE_PRELABEL} pre-label, "
+    f"{SOURCE_MANUAL} manual correction, {SOURCE_SIMULATION} simulation ground truth. The pre-labeler's score "
+    "and deciding cue stay in the build that made the release (they describe how a label was reached, not "
+    "the scene, and a model given them as inputs would learn the pre-labeler)."
 )
 
 _LIMITATIONS = (
