@@ -174,10 +174,12 @@ def cue_cost(store: Path, tmp: Path, runs: int, sizes: dict[str, int]) -> None:
         for name, measured in figures.items():
             fps = sorted(run["fps"] for run in measured)
             cpu = sorted(run["all_ms"] for run in measured)
+            main_cpu = sorted(run["main_ms"] for run in measured)
             per_point = measured[0]["bytes_per_frame"] / sizes[recording]
             print(
                 f"{recording:>7} {name:<22}: {fps[-1]:5.0f} frames/s best, {statistics.median(fps):5.0f} median; "
-                f"CPU all threads {cpu[0]:.2f} ms/frame best, {statistics.median(cpu):.2f} median; "
+                f"CPU main thread {main_cpu[0]:.2f} ms/frame best, {statistics.median(main_cpu):.2f} median, "
+                f"all threads {cpu[0]:.2f} best, {statistics.median(cpu):.2f} median; "
                 f".rrd {measured[0]['bytes_per_frame'] / 1e3:.0f} kB per frame ({per_point:.1f} B per point)"
             )
 

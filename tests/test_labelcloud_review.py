@@ -114,6 +114,13 @@ def test_older_stores_without_cues_or_scores() -> None:
     assert [entry["expected_wrong"] for entry in entries] == [5.0, 5.0]  # unlabeled points, one half each
 
 
+def test_a_cue_this_version_does_not_know_is_ranked_by_its_score() -> None:
+    newer = frame_of(0, WALLS, (40, 0.7, LABEL_DUST, Cue.SURFACE))
+    newer.points["prelabel_cue"][-40:] = 200  # a code a newer pre-labeler wrote
+    _, entries, _ = ranked([newer])
+    assert entries[0]["by_cue"] == {"cue_200": pytest.approx(12.0, abs=1e-3)}
+
+
 # --------------------------------------------------------------------------- the whole loop
 
 #: The panel: first returns of these pixels hit a solid board 0.27 m in front of the x = -6 m wall.
