@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 from dustdata.build.pipeline import build_dataset
+from dustdata.dataset.label_log import label_log
 from dustdata.frame import LABEL_DUST, LABEL_NONDUST, SOURCE_MANUAL, SOURCE_PRELABEL, Frame, make_points
 from dustdata.steps.prelabel import Cue
 from dustdata.views.labelcloud.review import PRIOR_POINTS, rank_frames
@@ -258,7 +259,14 @@ def test_review_picks_the_missed_panel_and_a_correction_in_labelcloud_recalibrat
         (top_points["label"][panel_points[top["source_frame"]]] == 1).sum()
     )
     assert (segmentation(project, top["stem"])[panel_points[top["source_frame"]]] == LABEL_NONDUST).all()
-    ok(["labelcloud", "import", str(out), str(project), "--annotator", "review-test"], capsys)
+    imported = ok(["labelcloud", "import", str(out), str(project), "--annotator", "review-test"], capsys)
+    top_cues = top_points["prelabel_cue"][panel_points[top["source_frame"]] & (top_points["label"] == LABEL_DUST)]
+    by_cue = ", ".join(
+        f"{Cue(code).name.lower().replace('_', ' ')} {int((top_cues == code).sum())}" for code in sorted(set(top_cues))
+    )
+    assert f"changes by the cue that had decided the point: {by_cue}" in imported  # why the panel was missed
+    (label_set,) = (entry for entry in label_log(out) if entry.kind == "labelcloud-import")
+    assert sum(label_set.provenance["changes_by_cue"].values()) == len(top_cues)
 
     again = tmp_path / "again"
     ok(["labelcloud", "export", str(out), "--out", str(again), "--review", "6"], capsys)

@@ -8,7 +8,9 @@ identities and coordinates). Then every exported point gets the class the annota
 (a project is reviewed whole), written as one label set with its provenance; points that
 already carry exactly these manual labels make the import a no-op. The report counts, per
 frame and in total, the points changed against what was exported and the pre-label
-precision and recall those changes imply (on the points the pre-labeler had labeled).
+precision and recall those changes imply (on the points the pre-labeler had labeled), and,
+where the build has ``prelabel_cue``, the changes per cue that had decided the point: which
+cue the annotator found wrong.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from dustdata.dataset.labels import point_keys
 from dustdata.dataset.manifest import TruthCounts
 from dustdata.frame import LABEL_DUST, LABEL_NONDUST, LABEL_UNLABELED, SOURCE_PRELABEL
 from dustdata.steps.extract import source_frame
+from dustdata.views.cue_names import cue_name
 from dustdata.views.labelcloud.clouds import read_segmentation
 from dustdata.views.labelcloud.frames import BuildView
 from dustdata.views.labelcloud.project import (
@@ -60,6 +63,8 @@ class FrameChanges:
     to_dust: int
     were_unlabeled: int
     prelabels: TruthCounts
+    #: Changed points per code of the cue that had decided them (empty without ``prelabel_cue``).
+    by_cue: dict[int, int] = field(default_factory=dict)
 
     def describe(self) -> str:
         """One line."""
@@ -81,6 +86,15 @@ class ImportReport:
     dry_run: bool = False
 
     @property
+    def by_cue(self) -> dict[int, int]:
+        """Changed points per deciding cue code, all frames."""
+        total: dict[int, int] = {}
+        for frame in self.frames:
+            for code, count in frame.by_cue.items():
+                total[code] = total.get(code, 0) + count
+        return dict(sorted(total.items()))
+
+    @property
     def prelabels(self) -> TruthCounts:
         """The pre-labels' confusion counts against the imported labels, all frames."""
         total = TruthCounts()
@@ -99,6 +113,11 @@ class ImportReport:
             f"{sum(f.to_nondust for f in self.frames)} dust -> nondust, {sum(f.to_dust for f in self.frames)} "
             f"nondust -> dust; pre-label precision {precision}, recall {recall} (on {judged} pre-labeled points)"
         )
+        if self.by_cue:
+            lines.append(
+                "changes by the cue that had decided the point: "
+                + ", ".join(f"{cue_name(code)} {count}" for code, count in self.by_cue.items())
+            )
         if self.dry_run:
             lines.append("dry run: nothing written")
         elif self.written and self.label_set is not None:
@@ -123,11 +142,11 @@ def import_project(build: Path, project: Path, *, dry_run: bool = False, annotat
     _check_foreign(project, frames)
     read = [_read_frame(project, frame) for frame in frames]
     view = BuildView.open(build)
-    _check_points(view, frames)
+    cues = _check_points(view, frames)
     report = ImportReport(project, dry_run=dry_run)
     tables: dict[str, list[pa.Table]] = {}
     for frame, (sidecar, classes) in zip(frames, read, strict=True):
-        report.frames.append(_changes(frame.stem, sidecar, classes))
+        report.frames.append(_changes(frame.stem, sidecar, classes, cues.get(frame.stem)))
         tables.setdefault(frame.recording, []).append(sidecar.label_table(classes.astype(np.uint8)))
     merged = {recording: pa.concat_tables(parts) for recording, parts in tables.items()}
     pending = {name: table for name, table in merged.items() if not _already_labeled(build, name, table)}
@@ -138,6 +157,7 @@ def import_project(build: Path, project: Path, *, dry_run: bool = False, annotat
         "project": project.name,
         "project_manifest_sha256": sha256_file(project / MANIFEST_FILE),
         "exported_at": document.get("exported_at"),
+        "changes_by_cue": {cue_name(code): count for code, count in report.by_cue.items()},
         "segmentation_sha256": {
             frame.stem: sha256_file(project / frame.files["segmentation"]["path"]) for frame in frames
         },
@@ -181,8 +201,12 @@ def _read_frame(project: Path, frame: ProjectFrame) -> tuple[Sidecar, npt.NDArra
     return sidecar, classes
 
 
-def _check_points(view: BuildView, frames: Sequence[ProjectFrame]) -> None:
-    """Refuse a build that no longer holds the exported points (rebuilt with other settings, or another build)."""
+def _check_points(view: BuildView, frames: Sequence[ProjectFrame]) -> dict[str, npt.NDArray[np.uint8]]:
+    """Refuse a build that no longer holds the exported points (rebuilt with other settings, or another build).
+
+    Returns the deciding cue of every exported point per frame stem, where the build has them.
+    """
+    cues: dict[str, npt.NDArray[np.uint8]] = {}
     for recording, entries in frames_by_recording(frames).items():
         if recording not in view.kinds:
             raise ProjectError(
@@ -196,15 +220,20 @@ def _check_points(view: BuildView, frames: Sequence[ProjectFrame]) -> None:
                     f"{view.path}: recording {recording} source frame {entry.source_frame} holds other points than "
                     f"were exported to {entry.stem} (rebuilt with other settings, or another build); re-export"
                 )
+            if entry is not None and "prelabel_cue" in frame.points:
+                cues[entry.stem] = frame.points["prelabel_cue"]
         if wanted:
             missing = min(wanted.values(), key=lambda item: item.source_frame)
             raise ProjectError(
                 f"{view.path}: recording {recording} has no source frame {missing.source_frame} (exported as "
                 f"{missing.stem}): rebuilt with another frames slice, or another build; re-export"
             )
+    return cues
 
 
-def _changes(stem: str, sidecar: Sidecar, classes: npt.NDArray[np.int8]) -> FrameChanges:
+def _changes(
+    stem: str, sidecar: Sidecar, classes: npt.NDArray[np.int8], cue: npt.NDArray[np.uint8] | None
+) -> FrameChanges:
     exported = sidecar.classes
     to_nondust = (exported == LABEL_DUST) & (classes == LABEL_NONDUST)
     to_dust = (exported == LABEL_NONDUST) & (classes == LABEL_DUST)
@@ -219,7 +248,13 @@ def _changes(stem: str, sidecar: Sidecar, classes: npt.NDArray[np.int8]) -> Fram
         to_dust=int(np.count_nonzero(to_dust)),
         were_unlabeled=int(np.count_nonzero(changed & (sidecar.label == LABEL_UNLABELED))),
         prelabels=counts,
+        by_cue={} if cue is None else _count_codes(cue[changed]),
     )
+
+
+def _count_codes(codes: npt.NDArray[np.uint8]) -> dict[int, int]:
+    counts = np.bincount(codes, minlength=1)
+    return {int(code): int(counts[code]) for code in np.flatnonzero(counts)}
 
 
 def _already_labeled(build: Path, recording: str, table: pa.Table) -> bool:
