@@ -20,7 +20,9 @@ from dustdata.dataset.labels import write_manual_labels
 from dustdata.dataset.store import FRAMES_FILE, PART_NAME, POINTS_DIR, iter_frames, read_frames
 from dustdata.frame import LABEL_DUST, LABEL_NONDUST, LABEL_UNLABELED, SOURCE_MANUAL, UNKNOWN_INDEX
 from dustdata.steps.prelabel import Cue
+from dustdata.views.cue_names import cue_key, cue_name
 from dustdata.views.rerun.classes import CLASSES
+from dustdata.views.rerun.cues import CUE_CLASSES, cue_colour
 from dustdata.views.rerun.reading import read_ahead
 
 import build_scene
@@ -300,6 +302,27 @@ def test_a_store_without_the_cue_column_still_shows(
     assert len(blueprint_mappings(path)) == 2
 
 
+def test_a_cue_code_this_version_does_not_know_is_shown_by_number(
+    built: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    newer = tmp_path / "newer"
+    shutil.copytree(built, newer)
+    part = newer / POINTS_DIR / f"recording=s1/{PART_NAME}"
+    table = pq.read_table(part)
+    cue = table.column("prelabel_cue").to_numpy().copy()
+    cue[:10] = 250  # a cue a newer pre-labeler added
+    index = table.schema.get_field_index("prelabel_cue")
+    pq.write_table(table.set_column(index, table.schema.field(index), pa.array(cue)), part)
+    path = tmp_path / "newer.rrd"
+    code, _, stderr = run(["qa", str(newer), "--recording", "s1", "--out", str(path)], capsys)
+    assert code == 0, stderr
+    chunks = chunks_by_entity(path)
+    counts = column_by_frame(chunks["/s1/series/cue/cue_250"], "Scalars:scalars")
+    assert sum(value[0] for value in counts.values()) == 10
+    by_cue = column_by_frame(chunks["/s1/world/sensor/points"], "PrelabelCue:class_ids")
+    assert sum(ids.count(16 + 250) for ids in by_cue.values()) == 10
+
+
 def test_rerun_verifies_the_file_and_reruns_compare_equal(built: Path, rrd: Path, tmp_path: Path) -> None:
     verified = subprocess.run([RERUN, "rrd", "verify", rrd], capture_output=True, text=True, check=False)
     assert verified.returncode == 0, verified.stderr
@@ -406,3 +429,13 @@ def test_read_ahead_keeps_order_and_stops_early() -> None:
     ahead.close()  # the reader stops: it is at most a queue ahead, not at the end
     assert len(produced) <= 10 + 4 + 2
     assert list(read_ahead(iter(range(50)), depth=3)) == list(range(50))  # type: ignore[arg-type]
+
+
+def test_cue_names_and_colours_follow_the_enum() -> None:
+    assert [name for _, name, _ in CUE_CLASSES] == ["cue: " + cue.name.lower().replace("_", " ") for cue in Cue]
+    assert [class_id for class_id, _, _ in CUE_CLASSES] == [16 + cue.value for cue in Cue]
+    assert cue_name(250) == "cue 250"  # a code a newer pre-labeler wrote
+    assert cue_key(Cue.SECOND_RETURN) == "second_return"
+    colours = [cue_colour(code) for code in range(32)]
+    assert len(set(colours)) == len(colours)  # room for the cues to come
+    assert {class_id for class_id, _, _ in CLASSES}.isdisjoint(class_id for class_id, _, _ in CUE_CLASSES)
