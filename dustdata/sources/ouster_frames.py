@@ -10,12 +10,12 @@ have no point column and are dropped (they stay readable in a
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from dustdata.errors import MetadataError
-from dustdata.formats.ouster import kernels
+from dustdata.formats.ouster import returns
 from dustdata.formats.ouster.points import XYZLut
 from dustdata.formats.ouster.profiles import PixelField
 from dustdata.formats.ouster.sweeps import PacketGrouper, PixelLayout, SweepAssembler, SweepStats
@@ -87,7 +87,7 @@ class FrameBuilder:
         near_ir = profile.field("NEAR_IR") or _ABSENT
         spec = [
             [
-                kernels.field_spec(pixel_field)
+                returns.field_spec(pixel_field)
                 for pixel_field in (fields.range, fields.reflectivity, fields.intensity, near_ir)
             ]
             for fields in echo_fields
@@ -104,49 +104,25 @@ class FrameBuilder:
         """The Frame of one sweep: every return with range > 0 of both echoes.
 
         Returns are taken in the order (echo, measurement id, beam), which is
-        the order they were measured in; two compiled passes
-        (:mod:`dustdata.formats.ouster.kernels`) list the returns kept, then write their points.
+        the order they were measured in (:mod:`dustdata.formats.ouster.returns`).
         """
-        height = self.info.pixels_per_column
-        words = sweep.data.view("<u4")
-        pixel_word = self.pixel_word[sweep.layout.name]
-        selected = np.empty(len(self.spec) * len(pixel_word) + 1, dtype=np.intp)
-        counts = np.zeros(len(self.spec), dtype=np.intp)
-        count = kernels.select_returns(words, pixel_word, sweep.valid, self.spec, height, selected, counts)
-        xyz = np.empty((3, count), dtype=np.float32)
-        points: dict[str, npt.NDArray[Any]] = {
-            name: np.empty(count, dtype=POINT_COLUMNS[name])
-            for name in ("ring", "column", "echo", "t_ns", "range_mm", "intensity", "reflectivity", "ambient")
-        }
-        kernels.fill_points(
-            words,
-            pixel_word,
-            selected,
-            counts,
-            self.spec,
-            height,
-            height.bit_length() - 1 if height & (height - 1) == 0 else -1,
-            self.geometry,
-            self.column,
-            sweep.timestamp.astype(np.int64),
-            points["ring"],
-            points["column"],
-            points["echo"],
-            points["t_ns"],
-            xyz,
-            points["range_mm"],
-            points["intensity"],
-            points["reflectivity"],
-            points["ambient"],
+        valid = sweep.valid
+        words = returns.SweepWords(
+            words=sweep.data.view("<u4"),
+            pixel_word=self.pixel_word[sweep.layout.name],
+            valid=valid,
+            timestamp=sweep.timestamp.astype(np.int64),
+            height=self.info.pixels_per_column,
+            geometry=self.geometry,
+            image_column=self.column,
         )
+        points = returns.decode_points(words, self.spec, POINT_COLUMNS)
+        count = len(points["x"])
         points |= {
-            "x": xyz[0],
-            "y": xyz[1],
-            "z": xyz[2],
             "label": np.full(count, LABEL_UNLABELED, dtype=np.uint8),
             "label_source": np.zeros(count, dtype=np.uint8),
         }
-        times = sweep.timestamp[sweep.valid]
+        times = sweep.timestamp[valid]
         return Frame(
             recording=recording,
             frame=frame,

@@ -3,8 +3,8 @@
 A sensor capture is hundreds of thousands of near-identical records: UDP
 datagrams, or the IPv4 fragments of one datagram back to back. Per record,
 Python can afford less than following the length fields, so the file is
-memory-mapped, a window of records is walked by a compiled loop
-(:func:`dustdata.formats.pcap.kernels.walk_records`), and every link, IPv4 and UDP
+memory-mapped, a window of records is found by guessing ahead from the lengths
+seen (:class:`dustdata.formats.pcap.walk.RecordWalk`), and every link, IPv4 and UDP
 header of the window is then parsed and checked with numpy at once.
 Unfragmented datagrams and in-order fragment runs are recognised there;
 unfragmented payloads are views of the mapping, so a lidar packet is copied
@@ -24,7 +24,6 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from dustdata.formats.pcap import kernels
 from dustdata.formats.pcap.constants import (
     ETHERTYPE_IPV4,
     IP_FLAG_MF,
@@ -38,6 +37,7 @@ from dustdata.formats.pcap.constants import (
     LINKTYPE_RAW,
     PCAP_HEADER_BYTES,
 )
+from dustdata.formats.pcap.walk import RecordWalk
 
 if TYPE_CHECKING:
     from collections.abc import Callable, Iterator, Mapping
@@ -185,24 +185,21 @@ def mapped_batches(
     view = memoryview(data)
     bytes_view = np.frombuffer(data, dtype=np.uint8)
     head_type = _head_dtype(capture)
-    little_endian = capture.order == "<"
-    scratch = np.empty(WINDOW_RECORDS, dtype=np.int64)
-    heads = np.empty((WINDOW_RECORDS, HEAD_BYTES), dtype=np.uint8)
+    walk_records = RecordWalk(
+        bytes_view, little_endian=capture.order == "<", limit=capture.record_limit, head_bytes=HEAD_BYTES
+    )
     released = 0
     pos = PCAP_HEADER_BYTES
     try:
         while True:
-            # The walk only follows lengths (compiled); they are checked below, all at once.
-            walked, walk = kernels.walk_records(
-                bytes_view, pos, WINDOW_BYTES, capture.record_limit, little_endian, scratch, heads
-            )
-            offsets = scratch[:walked].copy()
+            # The walk only follows lengths; they are checked below, all at once.
+            offsets, walk = walk_records.window(pos, WINDOW_BYTES, WINDOW_RECORDS)
             error, whole = _check_lengths(capture, offsets, walk, size)
             if whole < len(offsets):
                 walk = int(offsets[whole])
                 offsets = offsets[:whole]
             if len(offsets):
-                window = _parse(heads[: len(offsets)], offsets, head_type, capture)
+                window = _parse(walk_records.heads(offsets), offsets, head_type, capture)
                 if walk < size and window.open_end and window.leader[-1] > 0:
                     # The window ends inside a fragment train: leave it to the next window, whole.
                     walk = int(offsets[window.leader[-1]])
@@ -482,8 +479,7 @@ def _fast_batch(
         size = int(ends[0] - begins[0])
         if not (ends - begins == size).all() or not size:
             return None
-        rows: npt.NDArray[np.uint8] = np.lib.stride_tricks.sliding_window_view(bytes_view, size)[begins]
-        return rows
+        return np.ascontiguousarray(_rows(bytes_view, begins, size))
 
     return DatagramBatch(
         window.timestamp_ns[done],
@@ -533,10 +529,9 @@ def _join_alike(
 ) -> npt.NDArray[np.uint8] | None:
     """Datagrams fragmented alike (a sensor's packets at one MTU), reassembled as the rows of one array.
 
-    The n-th fragments of all the datagrams are rows of one sliding-window
-    view, copied out in one fancy index; the blocks are then joined side by
-    side, instead of slicing and joining fragment by fragment (4x slower).
-    None when the datagrams are not fragmented alike.
+    The n-th fragments of all the datagrams are copied into their place in
+    the rows at once (:func:`_rows`), instead of slicing and joining fragment
+    by fragment (4x slower). None when the datagrams are not fragmented alike.
     """
     pieces = lasts - firsts + 1
     if not (pieces == pieces[0]).all():
@@ -547,12 +542,27 @@ def _join_alike(
     total = int(sizes[0].sum())
     if not (sizes == sizes[0]).all() or not (window.length[firsts] == total).all():
         return None
-    joined: npt.NDArray[np.uint8] = np.concatenate(
-        [
-            np.lib.stride_tricks.sliding_window_view(bytes_view, size)[begins[:, piece]]
-            for piece, size in enumerate(sizes[0].tolist())
-            if size
-        ],
-        axis=1,
-    )
+    joined = np.empty((len(firsts), total), dtype=np.uint8)
+    at = 0
+    for piece, size in enumerate(sizes[0].tolist()):
+        joined[:, at : at + size] = _rows(bytes_view, begins[:, piece], size)
+        at += size
     return joined
+
+
+def _rows(bytes_view: npt.NDArray[np.uint8], begins: npt.NDArray[np.int64], size: int) -> npt.NDArray[np.uint8]:
+    """The ``size`` bytes at each of ``begins`` as the rows of a view, without a copy when they are evenly spaced.
+
+    A sensor's datagrams, fragmented alike, are evenly spaced in a capture
+    unless something came between them; otherwise the rows are gathered,
+    each as one element of a view with an element at every byte.
+    """
+    if len(begins) > 1:
+        spacing = int(begins[1] - begins[0])
+        if spacing > 0 and int(begins[-1]) + size <= len(bytes_view) and (np.diff(begins) == spacing).all():
+            return np.lib.stride_tricks.as_strided(
+                bytes_view[int(begins[0]) :], (len(begins), size), (spacing, 1), writeable=False
+            )
+    every = np.ndarray((len(bytes_view) - size + 1,), f"V{size}", bytes_view, strides=(1,))
+    rows: npt.NDArray[np.uint8] = every[begins].view(np.uint8).reshape(len(begins), size)
+    return rows

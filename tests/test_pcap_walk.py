@@ -1,0 +1,105 @@
+"""The pcap record walk that guesses ahead finds exactly the records a plain chain of length fields does."""
+
+from __future__ import annotations
+
+import struct
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from dustdata.formats.pcap.walk import MAX_PERIOD, RecordWalk
+
+LIMIT = 4000
+
+
+def _capture(lengths: list[int], *, little_endian: bool = True) -> np.ndarray:
+    """Record headers with these length fields, each followed by that many bytes (after a 24-byte file header)."""
+    order = "<" if little_endian else ">"
+    parts = [bytes(24)]
+    for index, length in enumerate(lengths):
+        parts.append(struct.pack(f"{order}IIII", index, 0, length, length))
+        parts.append(bytes([index % 251]) * min(length, LIMIT + 1))
+    return np.frombuffer(b"".join(parts), dtype=np.uint8)
+
+
+def _chain(data: np.ndarray, start: int, max_bytes: int, capacity: int, *, little_endian: bool) -> tuple[list[int], int]:
+    """The reference: follow each length field in turn."""
+    order = "<I" if little_endian else ">I"
+    offsets: list[int] = []
+    position = start
+    while len(offsets) < capacity and position + 16 <= len(data) and position - start < max_bytes:
+        (length,) = struct.unpack_from(order, data, position + 8)
+        offsets.append(position)
+        position += 16 + length
+        if length > LIMIT:
+            break
+    return offsets, position
+
+
+def _walk_all(data: np.ndarray, max_bytes: int, capacity: int, *, little_endian: bool) -> None:
+    """Walk window after window (resuming, as the reader does, sometimes before the last window's end)."""
+    walk = RecordWalk(data, little_endian=little_endian, limit=LIMIT, head_bytes=64)
+    position = 24
+    for turn in range(10_000):
+        expected, expected_end = _chain(data, position, max_bytes, capacity, little_endian=little_endian)
+        offsets, end = walk.window(position, max_bytes, capacity)
+        assert offsets.tolist() == expected
+        assert end == expected_end
+        heads = walk.heads(offsets)
+        for offset, head in zip(offsets.tolist(), heads, strict=True):
+            chunk = data[offset : offset + 64]
+            assert head[: len(chunk)].tolist() == chunk.tolist()
+            assert not head[len(chunk) :].any()
+        if not len(offsets) or end >= len(data) or expected and expected_end - expected[-1] - 16 > LIMIT:
+            return
+        # Every third window resumes at its last record, as a window cut before a fragment train does.
+        position = int(offsets[-1]) if turn % 3 == 2 and len(offsets) > 1 else end
+    msg = "walk did not end"
+    raise AssertionError(msg)
+
+
+def test_periodic_capture_with_inserted_records() -> None:
+    """Fragment trains of one shape, an IMU-sized record now and then, a train of another shape."""
+    train = [1480, 1480, 1480, 1480, 1480, 1080]
+    lengths: list[int] = []
+    for index in range(400):
+        lengths += train
+        if index % 7 == 3:
+            lengths.append(90)
+    lengths += [1200, 300] * 50
+    _walk_all(_capture(lengths), 4 << 20, 2048, little_endian=True)
+    _walk_all(_capture(lengths), 9000, 100, little_endian=True)
+
+
+def test_corrupt_length_ends_the_walk() -> None:
+    """A length above the limit is the last record of a walk, found whether guessed or stepped to."""
+    lengths = [1480, 1480, 500] * 100 + [LIMIT + 1] + [1480] * 10
+    _walk_all(_capture(lengths), 4 << 20, 2048, little_endian=True)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    pieces=st.lists(
+        st.tuples(st.lists(st.sampled_from([60, 90, 1080, 1480, 1500]), min_size=1, max_size=8), st.integers(1, 30)),
+        min_size=1,
+        max_size=12,
+    ),
+    truncate=st.integers(0, 40),
+    little_endian=st.booleans(),
+    capacity=st.sampled_from([7, 64, 2048]),
+)
+def test_walk_matches_chain(
+    pieces: list[tuple[list[int], int]], truncate: int, little_endian: bool, capacity: int
+) -> None:
+    """Repeated patterns of random shapes and lengths, a truncated last record, either byte order."""
+    lengths = [length for pattern, repeats in pieces for length in pattern * repeats]
+    data = _capture(lengths, little_endian=little_endian)
+    data = data[: len(data) - truncate] if truncate < len(data) - 24 else data
+    _walk_all(data, 6000, capacity, little_endian=little_endian)
+
+
+def test_patterns_up_to_the_longest_period() -> None:
+    """A train of MAX_PERIOD distinct lengths is learnt and guessed."""
+    train = [100 + 10 * index for index in range(MAX_PERIOD)]
+    _walk_all(_capture(train * 12), 4 << 20, 2048, little_endian=True)
