@@ -3,15 +3,17 @@
 Builds an IP-fragmented OS0-32 dual-return capture by repeating the shared
 sweep with advancing frame ids (300 sweeps: 168 MB), then prints (asserts nothing):
 - headline: the whole ``dustdata ingest`` command (interpreter start, imports,
-  kernel loading, decoding, writing the store) against the whole process of
-  ouster-sdk 1.0.1 decoding the same file with XYZ ($OUSTER_PYTHON), the two
-  alternated, best and median of --runs, the ratio from this run;
-- beside it, labeled warm: the decode loop alone once our kernels are loaded,
-  and the SDK's own loop, each timed inside its process;
+  decoding, writing the store) against the whole process of ouster-sdk 1.0.1
+  decoding the same file with XYZ ($OUSTER_PYTHON), the two alternated (with
+  --baseline, a third: another checkout's ``dustdata ingest``, whose store
+  must be byte-identical), best and median wall and CPU seconds of --runs,
+  the ratios from this run;
+- beside it, labeled warm: our decode loop alone after a first decode, and
+  the SDK's own loop, each timed inside its process;
 - the store's size in bytes per point and against the capture's size;
 - peak RSS of ingesting a 10 s and a 60 s capture (must not grow with length).
 
-Usage: .venv/bin/python benchmarks/ingest.py [--sweeps 300] [--runs 5]
+Usage: .venv/bin/python benchmarks/ingest.py [--sweeps 300] [--runs 5] [--baseline CHECKOUT] [--no-rss]
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import subprocess
 import sys
 import tempfile
 from pathlib import Path
+from statistics import median
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
@@ -80,7 +83,7 @@ import sys, time
 from pathlib import Path
 from dustdata.sources.ouster_pcap import PcapSource
 meta = Path(sys.argv[2])
-warm = PcapSource(meta.with_suffix(".pcap"), meta=meta)  # kernels loaded before the clock starts
+warm = PcapSource(meta.with_suffix(".pcap"), meta=meta)  # a first decode before the clock starts
 for _ in warm.frames("warm-up", keep_partial=True):
     pass
 source = PcapSource(Path(sys.argv[1]), meta=meta)
@@ -94,7 +97,7 @@ print(sweeps, points, time.perf_counter() - start)
 
 
 def warm_decode(capture: Path) -> float:
-    """Seconds of our decode loop alone in a fresh interpreter, kernels loaded before the clock starts."""
+    """Seconds of our decode loop alone in a fresh interpreter, after a first decode (of the shared sweep)."""
     result = subprocess.run(
         [sys.executable, "-c", OURS_SCRIPT, str(capture), str(META)], capture_output=True, text=True, check=True
     )
@@ -107,36 +110,53 @@ def sdk_python() -> Path | None:
     return sdk if sdk.exists() else None
 
 
-def ingest_command(capture: Path, out: Path) -> list[str]:
-    return [sys.executable, "-m", "dustdata", "ingest", str(capture), "--meta", str(META), "--out", str(out)]
+def ingest_command(capture: Path, out: Path, *, isolated: bool = False) -> list[str]:
+    """``dustdata ingest`` of ``capture``; ``isolated``: dustdata from $PYTHONPATH only, never the working directory."""
+    python = [sys.executable, "-P"] if isolated else [sys.executable]
+    return [*python, "-m", "dustdata", "ingest", str(capture), "--meta", str(META), "--out", str(out)]
 
 
-def headline(capture: Path, tmp: Path, runs: int) -> None:
-    """Whole ``dustdata ingest`` against the SDK's whole process, alternated; warm loops beside them."""
+def _summary(label: str, runs: list[ProcessRun]) -> str:
+    cpu = [run.cpu_s for run in runs]
+    return (
+        f"  {label:<34}: wall best {best(runs):.2f} s, median {middle(runs):.2f} s; "
+        f"CPU best {min(cpu):.2f} s, median {median(cpu):.2f} s (of {len(runs)})"
+    )
+
+
+def headline(capture: Path, tmp: Path, runs: int, baseline: Path | None) -> None:
+    """Whole ``dustdata ingest`` against the SDK's whole process (and a baseline checkout), alternated."""
     sdk = sdk_python()
     commands = {"ours": lambda: run_process(ingest_command(capture, tmp / "store"))}
     if sdk is not None:
         commands["sdk"] = lambda: run_process([str(sdk), "-c", SDK_SCRIPT, str(capture), str(META)])
+    if baseline is not None:
+        env = {**os.environ, "PYTHONPATH": str(baseline)}
+        commands["baseline"] = lambda: run_process(
+            ingest_command(capture, tmp / "baseline-store", isolated=True), env=env
+        )
     results = alternate(commands, runs)
     ours = results["ours"]
-    print(
-        f"  dustdata ingest, whole process : best {best(ours):.2f} s, median {middle(ours):.2f} s (of {runs}), "
-        f"CPU {least_cpu(ours):.2f} s"
-    )
+    print("cold, whole process (interpreter, imports, decoding, writing the store), alternated:")
+    print(_summary("dustdata ingest", ours))
+    if baseline is not None:
+        print(_summary(f"dustdata ingest at {baseline.name}", results["baseline"]))
+        same = _same_tree(tmp / "store", tmp / "baseline-store")
+        print(f"  stores of this checkout and {baseline.name}: {'byte-identical' if same else 'DIFFERENT'}")
     if sdk is None:
         print("  ouster-sdk: not available (set OUSTER_PYTHON)")
         return
     theirs = results["sdk"]
-    ratio = best(ours) / best(theirs)
+    print(_summary("ouster-sdk 1.0.1 decode with XYZ", theirs))
     print(
-        f"  ouster-sdk decode, whole process: best {best(theirs):.2f} s, median {middle(theirs):.2f} s, "
-        f"CPU {least_cpu(theirs):.2f} s"
+        f"  HEADLINE dustdata / ouster-sdk    : {best(ours) / best(theirs):.2f}x wall (best), "
+        f"{middle(ours) / middle(theirs):.2f}x (median); "
+        f"{least_cpu(ours) / least_cpu(theirs):.2f}x CPU (best)"
     )
-    print(f"  HEADLINE dustdata / ouster-sdk  : {ratio:.2f}x (best), {middle(ours) / middle(theirs):.2f}x (median)")
     warm_ours = min(warm_decode(capture) for _ in range(min(runs, 3)))
     warm_sdk = min(_loop_seconds(run) for run in theirs)
     print(
-        f"  warm (loop only, in-process)   : dustdata decode+XYZ {warm_ours:.2f} s, "
+        f"  warm (loop only, in-process)      : dustdata decode+XYZ {warm_ours:.2f} s, "
         f"ouster-sdk {warm_sdk:.2f} s ({warm_ours / warm_sdk:.2f}x); no store written by either"
     )
     size = sum(path.stat().st_size for path in (tmp / "store").rglob("*") if path.is_file())
@@ -146,6 +166,14 @@ def headline(capture: Path, tmp: Path, runs: int) -> None:
         f"{size / capture.stat().st_size:.2f}x the capture"
     )
     print(f"  peak RSS: dustdata ingest {max(run.peak_rss_mib for run in ours):.0f} MiB")
+
+
+def _same_tree(left: Path, right: Path) -> bool:
+    """Whether two directories hold the same files with the same bytes."""
+    files = {path.relative_to(left) for path in left.rglob("*") if path.is_file()}
+    if files != {path.relative_to(right) for path in right.rglob("*") if path.is_file()}:
+        return False
+    return all((left / name).read_bytes() == (right / name).read_bytes() for name in files)
 
 
 def _loop_seconds(run: ProcessRun) -> float:
@@ -162,6 +190,10 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--sweeps", type=int, default=300, help="sweeps of the fragmented capture (300: 168 MB)")
     parser.add_argument("--runs", type=int, default=5, help="alternated runs of each command")
+    parser.add_argument(
+        "--baseline", type=Path, help="another checkout of dustdata to alternate with (its stores must be identical)"
+    )
+    parser.add_argument("--no-rss", action="store_true", help="skip the 10 s / 60 s peak-RSS comparison")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
@@ -169,8 +201,10 @@ def main() -> None:
         build_capture(capture, args.sweeps, 1500)
         os.sync()  # the capture's write-back would slow whichever command comes first
         print(f"capture: {capture.stat().st_size / 1e6:.0f} MB, {args.sweeps} sweeps, IP-fragmented (MTU 1500)")
-        headline(capture, tmp, args.runs)
+        headline(capture, tmp, args.runs, args.baseline)
         capture.unlink()
+        if args.no_rss:
+            return
         peaks = {}
         for seconds in (10, 60):
             path = tmp / f"rss-{seconds}.pcap"

@@ -23,7 +23,9 @@ def _capture(lengths: list[int], *, little_endian: bool = True) -> np.ndarray:
     return np.frombuffer(b"".join(parts), dtype=np.uint8)
 
 
-def _chain(data: np.ndarray, start: int, max_bytes: int, capacity: int, *, little_endian: bool) -> tuple[list[int], int]:
+def _chain(
+    data: np.ndarray, start: int, max_bytes: int, capacity: int, *, little_endian: bool
+) -> tuple[list[int], int]:
     """The reference: follow each length field in turn."""
     order = "<I" if little_endian else ">I"
     offsets: list[int] = []
@@ -51,7 +53,7 @@ def _walk_all(data: np.ndarray, max_bytes: int, capacity: int, *, little_endian:
             chunk = data[offset : offset + 64]
             assert head[: len(chunk)].tolist() == chunk.tolist()
             assert not head[len(chunk) :].any()
-        if not len(offsets) or end >= len(data) or expected and expected_end - expected[-1] - 16 > LIMIT:
+        if not len(offsets) or end >= len(data) or (expected and expected_end - expected[-1] - 16 > LIMIT):
             return
         # Every third window resumes at its last record, as a window cut before a fragment train does.
         position = int(offsets[-1]) if turn % 3 == 2 and len(offsets) > 1 else end

@@ -18,11 +18,11 @@ from dustdata.errors import MetadataError
 from dustdata.formats.ouster import returns
 from dustdata.formats.ouster.points import XYZLut
 from dustdata.formats.ouster.profiles import PixelField
-from dustdata.formats.ouster.sweeps import PacketGrouper, PixelLayout, SweepAssembler, SweepStats
+from dustdata.formats.ouster.sweeps import PacketGrouper, SweepAssembler, SweepStats
 from dustdata.frame import LABEL_UNLABELED, POINT_COLUMNS, Frame
 
 if TYPE_CHECKING:
-    from collections.abc import Iterable, Iterator, Mapping
+    from collections.abc import Iterable, Iterator
 
     import numpy.typing as npt
 
@@ -49,8 +49,8 @@ class _EchoFields:
 class FrameBuilder:
     """Turns staggered sweeps into Frames: drop zero ranges, XYZ, destaggered indices.
 
-    Per-pixel tables give each return its destaggered image column, its XYZ
-    ray and where its bytes are in either sweep layout; the field specs say
+    Per-pixel tables give each return its destaggered image column and its
+    XYZ ray (the sweep's layout gives its pixel words); the field specs say
     where each field sits in the pixel words. Points are ordered by echo,
     then as measured (column by column, beams top to bottom).
     """
@@ -59,7 +59,6 @@ class FrameBuilder:
     spec: npt.NDArray[np.int64]  # (echo, range/reflectivity/intensity/near-IR, word/bit/mask/shift)
     column: npt.NDArray[np.uint16]  # pixel -> destaggered image column
     geometry: npt.NDArray[np.float32]  # (W * H, 8): unit direction x, y, z (per mm), offset x, y, z (metres), 0, 0
-    pixel_word: Mapping[str, npt.NDArray[np.intp]]  # per layout: pixel -> its first 32-bit word
 
     @classmethod
     def from_info(cls, info: SensorInfo) -> FrameBuilder:
@@ -97,7 +96,6 @@ class FrameBuilder:
             spec=np.array(spec, dtype=np.int64),
             column=column.astype(np.uint16),
             geometry=np.concatenate([direction, offset, np.zeros((len(direction), 2))], axis=1, dtype=np.float32),
-            pixel_word={name: PixelLayout.of(info, name).pixel_offset >> 2 for name in ("packets", "columns")},
         )
 
     def build(self, sweep: RawSweep, recording: str, frame: int) -> Frame:
@@ -108,8 +106,7 @@ class FrameBuilder:
         """
         valid = sweep.valid
         words = returns.SweepWords(
-            words=sweep.data.view("<u4"),
-            pixel_word=self.pixel_word[sweep.layout.name],
+            pixels=sweep.layout.pixel_words(sweep.data),
             valid=valid,
             timestamp=sweep.timestamp.astype(np.int64),
             height=self.info.pixels_per_column,

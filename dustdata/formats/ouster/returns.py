@@ -38,16 +38,15 @@ def field_spec(pixel_field: PixelField) -> tuple[int, int, int, int]:
 
 @dataclass(frozen=True)
 class SweepWords:
-    """One sweep's pixel words and where each pixel's are, with what the points need per pixel.
+    """One sweep's pixel words, with what the points need per pixel.
 
-    ``pixel_word`` gives each pixel's first word in ``words`` (pixels in
-    arrival order, measurement id * height + beam); ``geometry`` holds per
+    ``pixels`` holds one row of 32-bit words per pixel, in arrival order
+    (measurement id * height + beam); ``geometry`` holds per
     pixel the unit direction (per mm) and the offset (metres), xyz = range *
     direction + offset in float32; ``image_column`` the destaggered column.
     """
 
-    words: npt.NDArray[np.uint32]
-    pixel_word: npt.NDArray[np.intp]
+    pixels: npt.NDArray[np.uint32]  # (W * H, words per pixel)
     valid: npt.NDArray[np.bool_]  # (W,) columns that arrived valid
     timestamp: npt.NDArray[np.int64]  # (W,)
     height: int
@@ -55,12 +54,11 @@ class SweepWords:
     image_column: npt.NDArray[np.uint16]  # (W * H,)
 
 
-def _read(words: npt.NDArray[np.uint32], first_word: npt.NDArray[np.intp], spec_row: npt.NDArray[np.int64]) -> Any:
-    """One field of the pixels whose first word is ``first_word``, as uint32 (shifted and masked in place)."""
+def _read(words: npt.NDArray[np.uint32], spec_row: npt.NDArray[np.int64]) -> Any:
+    """One field of pixels given as rows of words, as uint32 (shifted and masked)."""
     word, bit, mask, shift = (int(value) for value in spec_row)
-    values = words.take(first_word + word if word else first_word)
-    if bit:
-        values >>= np.uint32(bit)
+    column = words[:, word]
+    values = column >> np.uint32(bit) if bit else column.copy()
     if bit + mask.bit_length() < 32:
         values &= np.uint32(mask)
     if shift:
@@ -74,7 +72,7 @@ def _returns(sweep: SweepWords, spec: npt.NDArray[np.int64]) -> list[tuple[npt.N
     valid_pixel = None if every_column else np.repeat(sweep.valid, sweep.height)
     found = []
     for echo in range(spec.shape[0]):
-        ranges = _read(sweep.words, sweep.pixel_word, spec[echo, RANGE])
+        ranges = _read(sweep.pixels, spec[echo, RANGE])
         kept = ranges != 0
         if valid_pixel is not None:
             kept &= valid_pixel
@@ -107,9 +105,9 @@ def decode_points(sweep: SweepWords, spec: npt.NDArray[np.int64], dtypes: dict[s
             coordinate = points[name][part]
             np.multiply(range_f, ray[:, axis], out=coordinate)
             np.add(coordinate, ray[:, axis + 3], out=coordinate)
-        first_word = sweep.pixel_word.take(pixels)
+        words = sweep.pixels.take(pixels, axis=0)
         for name, row in _FIELD_COLUMNS:
-            points[name][part] = _read(sweep.words, first_word, spec[echo, row])
+            points[name][part] = _read(words, spec[echo, row])
         if beam_bits >= 0:  # always for Ouster sensors: shifts instead of divisions
             measurement, beam = pixels >> beam_bits, pixels & (height - 1)
         else:

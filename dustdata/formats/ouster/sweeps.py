@@ -41,20 +41,37 @@ class PixelLayout:
     name: str
     column_offset: npt.NDArray[np.intp]  # (W,) where each column's header starts
     pixel_offset: npt.NDArray[np.intp]  # (W * H,) where each pixel starts
+    grid: tuple[tuple[int, ...], tuple[int, ...], int]  # the pixels' 32-bit words as a view: shape, strides, offset
 
     @classmethod
     def of(cls, info: SensorInfo, name: str) -> PixelLayout:
         """The ``packets`` or ``columns`` layout of a sensor's sweeps."""
         packet_format = PacketFormat(info)
         profile = info.profile
-        width = info.columns_per_frame
+        width, height, column_bytes = info.columns_per_frame, info.pixels_per_column, packet_format.column_bytes
+        pixel = ((height, profile.pixel_bytes // 4), (profile.pixel_bytes, 4))
+        grid: tuple[tuple[int, ...], tuple[int, ...], int]
         if name == "packets":
-            column_offset = packet_format.column_offsets(-(-width // info.columns_per_packet))[:width]
+            packets = -(-width // info.columns_per_packet)
+            column_offset = packet_format.column_offsets(packets)[:width]
+            grid = (
+                (packets, info.columns_per_packet, *pixel[0]),
+                (packet_format.size, column_bytes, *pixel[1]),
+                profile.packet_header_bytes() + profile.column_header_bytes(),
+            )
         else:
-            column_offset = np.arange(width, dtype=np.intp) * packet_format.column_bytes
-        beam_offset = profile.column_header_bytes() + np.arange(info.pixels_per_column) * profile.pixel_bytes
+            column_offset = np.arange(width, dtype=np.intp) * column_bytes
+            grid = ((width, *pixel[0]), (column_bytes, *pixel[1]), profile.column_header_bytes())
+        beam_offset = profile.column_header_bytes() + np.arange(height) * profile.pixel_bytes
         pixel_offset = (column_offset[:, None] + beam_offset[None, :]).reshape(-1)
-        return cls(name=name, column_offset=column_offset, pixel_offset=pixel_offset.astype(np.intp))
+        return cls(name=name, column_offset=column_offset, pixel_offset=pixel_offset.astype(np.intp), grid=grid)
+
+    def pixel_words(self, data: npt.NDArray[np.uint8]) -> npt.NDArray[np.uint32]:
+        """A sweep's pixels as the rows of one array, (W * H, 32-bit words per pixel), in arrival order: one copy."""
+        shape, strides, offset = self.grid
+        words = np.ndarray(shape, dtype="<u4", buffer=data, offset=offset, strides=strides)
+        width = len(self.column_offset)
+        return np.ascontiguousarray(words).reshape(-1, shape[-1])[: width * shape[-2]]
 
 
 @dataclass
@@ -226,6 +243,7 @@ class SweepAssembler:
         self._packets_layout = PixelLayout.of(info, "packets")
         self._columns_layout = PixelLayout.of(info, "columns")
         self._in_order = np.arange(info.columns_per_frame, dtype=np.intp)
+        self._arrival: dict[int, npt.NDArray[np.intp]] = {}  # column offsets by packet count (nearly always one)
 
     def sweeps(self, groups: Iterable[tuple[int, list[Packet]]]) -> Iterator[RawSweep]:
         """Sweeps of a stream of packet groups; the newest is held back until the next arrives."""
@@ -276,7 +294,9 @@ class SweepAssembler:
         # One run of packets (all of a sweep, copied together by the reader) needs no join.
         data = np.frombuffer(packets[0] if len(packets) == 1 else b"".join(packets), dtype=np.uint8)
         count = len(data) // self.format.size
-        arrival = self.format.column_offsets(count)
+        arrival = self._arrival.get(count)
+        if arrival is None:
+            arrival = self._arrival.setdefault(count, self.format.column_offsets(count))
         measurement = self.format.column_header(data, arrival, "MEASUREMENT_ID").astype(np.intp)
         if len(measurement) and int(measurement.max()) >= width:
             raise self._measurement_error(frame_id, measurement)
