@@ -1,7 +1,8 @@
 """Ingest speed, store size and memory, measured as a user meets them: each a whole process.
 
-Builds an IP-fragmented OS0-32 dual-return capture by repeating the shared
-sweep with advancing frame ids (300 sweeps: 168 MB), then prints (asserts nothing):
+Builds IP-fragmented OS0-32 dual-return captures by repeating the shared
+sweep with advancing frame ids (300 sweeps: 168 MB; 50 sweeps: 28 MB, where
+start-up weighs most), then prints for each (asserts nothing):
 - headline: the whole ``dustdata ingest`` command (interpreter start, imports,
   decoding, writing the store) against the whole process of ouster-sdk 1.0.1
   decoding the same file with XYZ ($OUSTER_PYTHON), the two alternated (with
@@ -13,13 +14,14 @@ sweep with advancing frame ids (300 sweeps: 168 MB), then prints (asserts nothin
 - the store's size in bytes per point and against the capture's size;
 - peak RSS of ingesting a 10 s and a 60 s capture (must not grow with length).
 
-Usage: .venv/bin/python benchmarks/ingest.py [--sweeps 300] [--runs 5] [--baseline CHECKOUT] [--no-rss]
+Usage: .venv/bin/python benchmarks/ingest.py [--sweeps 300 50] [--runs 5] [--baseline CHECKOUT] [--no-rss]
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -188,7 +190,13 @@ def _store_points(run: ProcessRun) -> int:
 
 def main() -> None:
     parser = argparse.ArgumentParser()
-    parser.add_argument("--sweeps", type=int, default=300, help="sweeps of the fragmented capture (300: 168 MB)")
+    parser.add_argument(
+        "--sweeps",
+        type=int,
+        nargs="+",
+        default=[300, 50],
+        help="sweeps of each fragmented capture measured (300: 168 MB; 50: 28 MB, where start-up weighs most)",
+    )
     parser.add_argument("--runs", type=int, default=5, help="alternated runs of each command")
     parser.add_argument(
         "--baseline", type=Path, help="another checkout of dustdata to alternate with (its stores must be identical)"
@@ -197,22 +205,29 @@ def main() -> None:
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
-        capture = tmp / "fragmented.pcap"
-        build_capture(capture, args.sweeps, 1500)
-        os.sync()  # the capture's write-back would slow whichever command comes first
-        print(f"capture: {capture.stat().st_size / 1e6:.0f} MB, {args.sweeps} sweeps, IP-fragmented (MTU 1500)")
-        headline(capture, tmp, args.runs, args.baseline)
-        capture.unlink()
-        if args.no_rss:
-            return
-        peaks = {}
-        for seconds in (10, 60):
-            path = tmp / f"rss-{seconds}.pcap"
-            build_capture(path, seconds * 10, 1500)
-            peaks[seconds] = run_process(ingest_command(path, tmp / f"rss-{seconds}")).peak_rss_mib
-            path.unlink()
-        ratio = peaks[60] / peaks[10]
-        print(f"peak RSS dustdata ingest: 10 s {peaks[10]:.0f} MiB, 60 s {peaks[60]:.0f} MiB ({ratio:.2f}x)")
+        for sweeps in args.sweeps:
+            work = tmp / f"sweeps-{sweeps}"
+            work.mkdir()
+            capture = work / "fragmented.pcap"
+            build_capture(capture, sweeps, 1500)
+            os.sync()  # the capture's write-back would slow whichever command comes first
+            print(f"capture: {capture.stat().st_size / 1e6:.0f} MB, {sweeps} sweeps, IP-fragmented (MTU 1500)")
+            headline(capture, work, args.runs, args.baseline)
+            shutil.rmtree(work)
+        if not args.no_rss:
+            peak_rss(tmp)
+
+
+def peak_rss(tmp: Path) -> None:
+    """Peak RSS of ingesting a 10 s and a 60 s capture: it must not grow with the length."""
+    peaks = {}
+    for seconds in (10, 60):
+        path = tmp / f"rss-{seconds}.pcap"
+        build_capture(path, seconds * 10, 1500)
+        peaks[seconds] = run_process(ingest_command(path, tmp / f"rss-{seconds}")).peak_rss_mib
+        path.unlink()
+    ratio = peaks[60] / peaks[10]
+    print(f"peak RSS dustdata ingest: 10 s {peaks[10]:.0f} MiB, 60 s {peaks[60]:.0f} MiB ({ratio:.2f}x)")
 
 
 if __name__ == "__main__":
