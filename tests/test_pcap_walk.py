@@ -105,3 +105,9 @@ def test_patterns_up_to_the_longest_period() -> None:
     """A train of MAX_PERIOD distinct lengths is learnt and guessed."""
     train = [100 + 10 * index for index in range(MAX_PERIOD)]
     _walk_all(_capture(train * 12), 4 << 20, 2048, little_endian=True)
+
+
+def test_pattern_that_keeps_breaking_is_learnt_anew() -> None:
+    """A pattern learnt from the first records, then broken every few records by a longer one."""
+    lengths = [1480, 600] * 60 + [1480, 600, 1480, 90] * 300
+    _walk_all(_capture(lengths), 4 << 20, 2048, little_endian=True)

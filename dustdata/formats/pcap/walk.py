@@ -27,6 +27,9 @@ if TYPE_CHECKING:
 MAX_PERIOD = 48
 #: Records walked one by one before the pattern is looked for again.
 LEARN_RECORDS = 2 * MAX_PERIOD
+#: A guess that breaks before this many records cost more than walking them; twice in a row, the
+#: pattern is learnt anew.
+MIN_GUESSED = 8
 
 
 class RecordWalk:
@@ -42,7 +45,7 @@ class RecordWalk:
         self._unpack = struct.Struct("<I" if little_endian else ">I").unpack_from
         self._pattern: list[int] = []  # record steps (16 + length) of one period
         self._phase = 0  # where in the pattern the next record is
-        self._misses = 0  # guesses in a row broken at their first record
+        self._misses = 0  # guesses in a row broken before MIN_GUESSED records
         self._tiled = np.empty(0, dtype=np.int64)  # the pattern repeated, as long as a window
         self._last: npt.NDArray[np.int64] = np.empty(0, dtype=np.int64)  # the last window's offsets
 
@@ -97,11 +100,11 @@ class RecordWalk:
         wrong = np.flatnonzero(actual != steps)
         taken = int(wrong[0]) + 1 if len(wrong) else inside
         last_step = int(actual[taken - 1])
-        self._misses = self._misses + 1 if taken == 1 and len(wrong) else 0
+        self._misses = self._misses + 1 if len(wrong) and taken < MIN_GUESSED else 0
         if not len(wrong):
             self._phase = (self._phase + taken) % period
         elif self._misses > 1:
-            self._pattern = []  # broken at once twice in a row: a new pattern, learnt record by record
+            self._pattern = []  # broken early twice in a row: a new pattern, learnt record by record
         else:
             # The breaking record was inserted: the pattern goes on after it with the record it expected.
             self._phase = (self._phase + taken - 1) % period
