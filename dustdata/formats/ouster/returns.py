@@ -1,11 +1,12 @@
 """A sweep's pixel words as points, in numpy: list the returns with a range, then read only theirs.
 
-One gather reads every pixel's range, echo by echo; the returns with a range
-(a third of a dusty dual-return sweep's) are listed in measurement order, and
-each point column is then read or computed for those alone, written into its
-slice of the output. numpy is not a compiled loop, but it needs no compiler
+Every pixel's range is read from one copy of the sweep's pixel words (a row
+per pixel), echo by echo; the returns with a range (a third of a dusty
+dual-return sweep's) are listed in measurement order, their rows gathered
+once, and each point column is read or computed for those alone, written into
+its slice of the output. numpy is not a compiled loop, but it needs no compiler
 loaded when a command starts: the numba kernels this replaced decoded a sweep
-about 1.3x faster once loaded, and took 0.5 s of CPU to import and load, more
+about 1.4x faster once loaded, and took 0.5 s of CPU to import and load, more
 than they saved on a recording shorter than a few minutes (docs/performance.md).
 Results are bit-identical: the same float32 operations in the same order.
 """
