@@ -10,19 +10,19 @@ have no point column and are dropped (they stay readable in a
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from dustdata.errors import MetadataError
-from dustdata.formats.ouster import kernels
+from dustdata.formats.ouster import returns
 from dustdata.formats.ouster.points import XYZLut
 from dustdata.formats.ouster.profiles import PixelField
-from dustdata.formats.ouster.sweeps import PacketGrouper, PixelLayout, SweepAssembler, SweepStats
+from dustdata.formats.ouster.sweeps import PacketGrouper, SweepAssembler, SweepStats
 from dustdata.frame import LABEL_UNLABELED, POINT_COLUMNS, Frame
 
 if TYPE_CHECKING:
-    from collections.abc import Iterable, Iterator, Mapping
+    from collections.abc import Iterable, Iterator
 
     import numpy.typing as npt
 
@@ -49,8 +49,8 @@ class _EchoFields:
 class FrameBuilder:
     """Turns staggered sweeps into Frames: drop zero ranges, XYZ, destaggered indices.
 
-    Per-pixel tables give each return its destaggered image column, its XYZ
-    ray and where its bytes are in either sweep layout; the field specs say
+    Per-pixel tables give each return its destaggered image column and its
+    XYZ ray (the sweep's layout gives its pixel words); the field specs say
     where each field sits in the pixel words. Points are ordered by echo,
     then as measured (column by column, beams top to bottom).
     """
@@ -59,7 +59,6 @@ class FrameBuilder:
     spec: npt.NDArray[np.int64]  # (echo, range/reflectivity/intensity/near-IR, word/bit/mask/shift)
     column: npt.NDArray[np.uint16]  # pixel -> destaggered image column
     geometry: npt.NDArray[np.float32]  # (W * H, 8): unit direction x, y, z (per mm), offset x, y, z (metres), 0, 0
-    pixel_word: Mapping[str, npt.NDArray[np.intp]]  # per layout: pixel -> its first 32-bit word
 
     @classmethod
     def from_info(cls, info: SensorInfo) -> FrameBuilder:
@@ -87,7 +86,7 @@ class FrameBuilder:
         near_ir = profile.field("NEAR_IR") or _ABSENT
         spec = [
             [
-                kernels.field_spec(pixel_field)
+                returns.field_spec(pixel_field)
                 for pixel_field in (fields.range, fields.reflectivity, fields.intensity, near_ir)
             ]
             for fields in echo_fields
@@ -97,56 +96,30 @@ class FrameBuilder:
             spec=np.array(spec, dtype=np.int64),
             column=column.astype(np.uint16),
             geometry=np.concatenate([direction, offset, np.zeros((len(direction), 2))], axis=1, dtype=np.float32),
-            pixel_word={name: PixelLayout.of(info, name).pixel_offset >> 2 for name in ("packets", "columns")},
         )
 
     def build(self, sweep: RawSweep, recording: str, frame: int) -> Frame:
         """The Frame of one sweep: every return with range > 0 of both echoes.
 
         Returns are taken in the order (echo, measurement id, beam), which is
-        the order they were measured in; two compiled passes
-        (:mod:`dustdata.formats.ouster.kernels`) list the returns kept, then write their points.
+        the order they were measured in (:mod:`dustdata.formats.ouster.returns`).
         """
-        height = self.info.pixels_per_column
-        words = sweep.data.view("<u4")
-        pixel_word = self.pixel_word[sweep.layout.name]
-        selected = np.empty(len(self.spec) * len(pixel_word) + 1, dtype=np.intp)
-        counts = np.zeros(len(self.spec), dtype=np.intp)
-        count = kernels.select_returns(words, pixel_word, sweep.valid, self.spec, height, selected, counts)
-        xyz = np.empty((3, count), dtype=np.float32)
-        points: dict[str, npt.NDArray[Any]] = {
-            name: np.empty(count, dtype=POINT_COLUMNS[name])
-            for name in ("ring", "column", "echo", "t_ns", "range_mm", "intensity", "reflectivity", "ambient")
-        }
-        kernels.fill_points(
-            words,
-            pixel_word,
-            selected,
-            counts,
-            self.spec,
-            height,
-            height.bit_length() - 1 if height & (height - 1) == 0 else -1,
-            self.geometry,
-            self.column,
-            sweep.timestamp.astype(np.int64),
-            points["ring"],
-            points["column"],
-            points["echo"],
-            points["t_ns"],
-            xyz,
-            points["range_mm"],
-            points["intensity"],
-            points["reflectivity"],
-            points["ambient"],
+        valid = sweep.valid
+        words = returns.SweepWords(
+            pixels=sweep.layout.pixel_words(sweep.data),
+            valid=valid,
+            timestamp=sweep.timestamp.astype(np.int64),
+            height=self.info.pixels_per_column,
+            geometry=self.geometry,
+            image_column=self.column,
         )
+        points = returns.decode_points(words, self.spec, POINT_COLUMNS)
+        count = len(points["x"])
         points |= {
-            "x": xyz[0],
-            "y": xyz[1],
-            "z": xyz[2],
             "label": np.full(count, LABEL_UNLABELED, dtype=np.uint8),
             "label_source": np.zeros(count, dtype=np.uint8),
         }
-        times = sweep.timestamp[sweep.valid]
+        times = sweep.timestamp[valid]
         return Frame(
             recording=recording,
             frame=frame,
