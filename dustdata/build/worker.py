@@ -31,7 +31,13 @@ from dustdata.frame import LABEL_DUST
 from dustdata.sources import BAG_SUFFIXES, open_source
 from dustdata.steps.distance import filter_distance
 from dustdata.steps.echoes import merge_echoes
-from dustdata.steps.prelabel import MovingReference, StaticReference, prelabel_moving, prelabel_static
+from dustdata.steps.prelabel import (
+    MovingReference,
+    SolidObjects,
+    StaticReference,
+    prelabel_moving,
+    prelabel_static,
+)
 from dustdata.steps.temporal import TemporalFeatures
 
 if TYPE_CHECKING:
@@ -208,4 +214,5 @@ def _reference_labeler(task: RecordingTask, method: str, source: Source) -> Call
     moving = MovingReference.build(frames, params.prelabel)
     if len(moving.map_points) == 0:
         raise BuildError(f"recording {recording.name}: the reference map is empty (no reference frames or points)")
-    return lambda frame: prelabel_moving(frame, moving, params.prelabel)
+    solid = SolidObjects(params.prelabel)  # remembers the recording's previous sweeps: frames in order
+    return lambda frame: prelabel_moving(frame, moving, params.prelabel, solid)

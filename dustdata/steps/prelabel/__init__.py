@@ -3,21 +3,25 @@
 - :mod:`~dustdata.steps.prelabel.params`: parameters, cue codes, the label encoding;
 - :mod:`~dustdata.steps.prelabel.static`: the static sensor's reference range image;
 - :mod:`~dustdata.steps.prelabel.static_cues`: second return and spatial coherence;
-- :mod:`~dustdata.steps.prelabel.moving`: the moving sensor's reference map in the world frame.
+- :mod:`~dustdata.steps.prelabel.moving`: the moving sensor's reference map in the world frame;
+- :mod:`~dustdata.steps.prelabel.moving_cues`: local surface model, second return and solid objects.
 """
 
 from __future__ import annotations
 
 from dustdata.steps.prelabel.moving import MovingReference, prelabel_moving, to_world, voxel_keys
+from dustdata.steps.prelabel.moving_cues import LocalSurfaces, SolidObjects
 from dustdata.steps.prelabel.params import Cue, PrelabelMethod, PrelabelParams, SubsetKind
 from dustdata.steps.prelabel.static import StaticReference, prelabel_static
 from dustdata.steps.prelabel.static_cues import solid_foreground, veiling_returns
 
 __all__ = [
     "Cue",
+    "LocalSurfaces",
     "MovingReference",
     "PrelabelMethod",
     "PrelabelParams",
+    "SolidObjects",
     "StaticReference",
     "SubsetKind",
     "prelabel_moving",

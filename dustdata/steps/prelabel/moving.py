@@ -17,6 +17,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from dustdata.frame import LABEL_DUST, LABEL_NONDUST
+from dustdata.steps.prelabel.moving_cues import LocalSurfaces, SolidObjects, off_surface, second_returns_behind
 from dustdata.steps.prelabel.params import Cue, low_confidence_label, with_labels
 
 if TYPE_CHECKING:
@@ -64,6 +65,7 @@ class MovingReference:
     observed_voxel_m: float
     tree: Any
     cells: _SupportCells
+    surfaces: LocalSurfaces | None = None
 
     @classmethod
     def build(cls, frames: Iterable[Frame], params: PrelabelParams) -> MovingReference:
@@ -83,6 +85,9 @@ class MovingReference:
             observed_voxel_m=params.observed_voxel_m,
             tree=tree,
             cells=_SupportCells.build(map_points, params.zeta_m),
+            surfaces=LocalSurfaces.build(map_points, tree, params.surface_radius_m)
+            if tree is not None and (params.surface_model or params.map_second_return)
+            else None,
         )
 
     def observed(self, world: npt.NDArray[np.float64]) -> npt.NDArray[np.bool_]:
@@ -218,8 +223,14 @@ def _ray_voxels(
     return voxel_keys(along, voxel_m)
 
 
-def prelabel_moving(frame: Frame, reference: MovingReference, params: PrelabelParams) -> Frame:
-    """Label a frame against the reference map (world coordinates via the frame's pose)."""
+def prelabel_moving(
+    frame: Frame, reference: MovingReference, params: PrelabelParams, solid: SolidObjects | None = None
+) -> Frame:
+    """Label a frame against the reference map (world coordinates via the frame's pose).
+
+    ``solid`` carries the previous sweeps of the recording (frames in order);
+    without it the solid-object cue is off for this frame.
+    """
     world = to_world(frame)
     distance = reference.support_distance(world, params.delta, _SCORE_SPAN * params.zeta_m)
     supported = distance <= params.zeta_m
@@ -241,4 +252,44 @@ def prelabel_moving(frame: Frame, reference: MovingReference, params: PrelabelPa
         np.where(observed, LABEL_DUST, low_confidence_label(params.unobserved_score)),
     ).astype(np.uint8)
     cue = np.where(supported | observed, Cue.MAP_SUPPORT, Cue.UNOBSERVED).astype(np.uint8)
+    range_m = frame.points["range_mm"].astype(np.float64) / 1000.0
+    _near_surface_dust(frame, world, range_m, supported, reference, params, (label, score, cue))
+    if solid is not None and params.map_solid:
+        found, persistent = solid(frame, world, range_m, label == LABEL_DUST)
+        label[found] = LABEL_NONDUST
+        score[found] = params.solid_score
+        cue[found] = np.where(persistent[found], Cue.PERSISTENT_SURFACE, Cue.MAP_COHERENCE)
     return with_labels(frame, label, score.astype(np.float32), cue)
+
+
+def _near_surface_dust(
+    frame: Frame,
+    world: npt.NDArray[np.float64],
+    range_m: npt.NDArray[np.float64],
+    supported: npt.NDArray[np.bool_],
+    reference: MovingReference,
+    params: PrelabelParams,
+    decided: tuple[npt.NDArray[np.uint8], npt.NDArray[np.float64], npt.NDArray[np.uint8]],
+) -> None:
+    """Supported first returns off the map's local surface, or with a second return on the map behind: dust.
+
+    ``decided`` (label, score, cue) is updated in place.
+    """
+    label, score, cue = decided
+    surfaces = reference.surfaces
+    if surfaces is None or reference.tree is None or not (params.surface_model or params.map_second_return):
+        return
+    first = np.flatnonzero(supported & (frame.points["echo"] == 0))
+    off, along = off_surface(world[first], range_m[first], reference.tree, surfaces, params)
+    if params.map_second_return:
+        behind = second_returns_behind(frame, range_m, supported, params.map_second_return_margin_m)[first]
+        with np.errstate(invalid="ignore"):
+            veiled = first[behind & ~(along <= params.map_second_return_offset_m) & ~(off & params.surface_model)]
+        label[veiled] = LABEL_DUST
+        score[veiled] = 0.75
+        cue[veiled] = Cue.MAP_SECOND_RETURN
+    if params.surface_model:
+        hugging = first[off]
+        label[hugging] = LABEL_DUST
+        score[hugging] = 0.75
+        cue[hugging] = Cue.SURFACE_MODEL

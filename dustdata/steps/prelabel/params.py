@@ -38,6 +38,14 @@ class Cue(IntEnum):
     MAP_SUPPORT = 5
     #: moving: space the reference never observed (``unobserved_score``)
     UNOBSERVED = 6
+    #: moving: a supported first return off the map's local surface, along its normal (dust)
+    SURFACE_MODEL = 20
+    #: moving: a first return with a second return on the map behind it (dust)
+    MAP_SECOND_RETURN = 21
+    #: moving: part of a 3-D component seeded by a surface that persists across sweeps (not dust)
+    PERSISTENT_SURFACE = 22
+    #: moving: part of a 3-D component seeded by range-image coherence (not dust)
+    MAP_COHERENCE = 23
 
 
 SubsetKind = Literal["static", "moving"]
@@ -75,6 +83,23 @@ class PrelabelParams:
     observed_voxel_m: float = 0.5
     ray_stride: int = 8
     unobserved_score: float = 0.5
+    # moving sensor: local surface model, second return and solid objects (docs/prelabel.md)
+    surface_model: bool = True
+    surface_radius_m: float = 0.3
+    surface_margin_abs_m: float = 0.04
+    surface_margin_rel: float = 0.003
+    surface_thickness_factor: float = 3.0
+    map_second_return: bool = True
+    map_second_return_margin_m: float = 0.1
+    map_second_return_offset_m: float = 0.02
+    map_solid: bool = True
+    map_coherence: bool = True
+    persistence_frames: int = 5
+    persistence_radius_m: float = 0.4
+    persistence_thickness_m: float = 0.02
+    persistence_min_neighbours: int = 8
+    component_link_m: float = 0.3
+    component_seed_share: float = 0.2
 
     def resolved_method(self, kind: SubsetKind) -> Literal["range_image", "map"]:
         """The method a subset of ``kind`` uses: ``auto`` is range image when static."""

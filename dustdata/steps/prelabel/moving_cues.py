@@ -1,0 +1,228 @@
+"""Moving-sensor cues that revise the map's support test.
+
+- the **local surface model**: dust hugging a surface is within ``zeta_m`` of
+  map points but off the surface they sample (distance along the map's
+  normal);
+- the **second return**: dust is semi-transparent, so a second return on the
+  map behind a first return marks that first return as dust;
+- **solid objects**: people and vehicles the reference never saw are
+  foreground too. A surface that persists across sweeps in the world frame
+  (parked objects stay put; dust moves and flickers) or that is smooth in the
+  range image seeds its 3-D component, and seeded components are not dust.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+from dustdata.frame import UNKNOWN_INDEX
+from dustdata.steps.prelabel.static_cues import solid_foreground
+
+if TYPE_CHECKING:
+    import numpy.typing as npt
+
+    from dustdata.frame import Frame
+    from dustdata.steps.prelabel.params import PrelabelParams
+
+#: Map neighbours that fit a map point's local plane (and the chunk of map points fitted at once).
+_PLANE_NEIGHBOURS = 16
+_PLANE_CHUNK = 1 << 15
+#: Neighbours (current and previous sweeps) whose spread tells a persistent surface.
+_PERSISTENCE_NEIGHBOURS = 24
+#: Fewest neighbours a local plane is fitted to.
+_MIN_PLANE_POINTS = 3
+
+
+def local_planes(
+    points: npt.NDArray[np.float64], neighbours: npt.NDArray[np.intp], valid: npt.NDArray[np.bool_]
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """Unit normal, centroid and thickness (smallest standard deviation) of each row's neighbours (PCA).
+
+    ``neighbours`` (m, k) indexes ``points``; ``valid`` says which slots hold
+    a neighbour. Rows with fewer than three neighbours get a NaN normal.
+    """
+    count = valid.sum(axis=1)
+    weight = valid[..., np.newaxis].astype(np.float64)
+    gathered = points[np.where(valid, neighbours, 0)]
+    centroid = (gathered * weight).sum(axis=1) / np.maximum(count, 1)[:, np.newaxis]
+    centred = (gathered - centroid[:, np.newaxis, :]) * weight
+    covariance = np.einsum("mki,mkj->mij", centred, centred) / np.maximum(count, 1)[:, np.newaxis, np.newaxis]
+    eigenvalues, eigenvectors = np.linalg.eigh(covariance)
+    normal = eigenvectors[:, :, 0]
+    normal[count < _MIN_PLANE_POINTS] = np.nan
+    thickness = np.sqrt(np.maximum(eigenvalues[:, 0], 0.0))
+    return normal, centroid, thickness
+
+
+@dataclass(frozen=True, slots=True)
+class LocalSurfaces:
+    """Per map point, the plane its neighbourhood within ``surface_radius_m`` fits: normal, offset, thickness.
+
+    Computed once when the reference is built; a return's distance to the
+    surface is ``|normal . p - offset|`` of its nearest map point.
+    """
+
+    normals: npt.NDArray[np.float32]
+    offsets: npt.NDArray[np.float64]
+    thickness_m: npt.NDArray[np.float32]
+
+    @classmethod
+    def build(cls, map_points: npt.NDArray[np.float64], tree: Any, radius_m: float) -> LocalSurfaces:
+        """Fit every map point's plane, a chunk of map points at a time (bounded memory)."""
+        count = len(map_points)
+        normals = np.full((count, 3), np.nan, dtype=np.float32)
+        offsets = np.zeros(count, dtype=np.float64)
+        thickness = np.zeros(count, dtype=np.float32)
+        for start in range(0, count, _PLANE_CHUNK):
+            chunk = map_points[start : start + _PLANE_CHUNK]
+            distance, index = tree.query(chunk, k=min(_PLANE_NEIGHBOURS, count), distance_upper_bound=radius_m)
+            distance = np.asarray(distance).reshape(len(chunk), -1)
+            index = np.asarray(index).reshape(len(chunk), -1)
+            normal, centroid, spread = local_planes(map_points, index, np.isfinite(distance))
+            stop = start + len(chunk)
+            normals[start:stop] = normal
+            offsets[start:stop] = np.einsum("ij,ij->i", normal, centroid)
+            thickness[start:stop] = spread
+        return cls(normals, offsets, thickness)
+
+    def distance(self, world: npt.NDArray[np.float64], nearest: npt.NDArray[np.intp]) -> npt.NDArray[np.float64]:
+        """Distance of each point along its nearest map point's normal (NaN where no plane was fitted)."""
+        normal = self.normals[nearest].astype(np.float64)
+        along: npt.NDArray[np.float64] = np.abs(np.einsum("ij,ij->i", world, normal) - self.offsets[nearest])
+        return along
+
+
+def off_surface(
+    world: npt.NDArray[np.float64],
+    range_m: npt.NDArray[np.float64],
+    tree: Any,
+    surfaces: LocalSurfaces,
+    params: PrelabelParams,
+) -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.float64]]:
+    """Which points lie off the map's local surface, and their distance along its normal.
+
+    The margin is ``max(surface_margin_abs_m, surface_margin_rel * range,
+    surface_thickness_factor * thickness)``: range noise and the map's point
+    spacing grow with range, and a rough or curved patch of the map (an edge,
+    a corner) is thicker than its fitted plane says.
+    """
+    if len(world) == 0:
+        return np.zeros(0, dtype=bool), np.zeros(0)
+    _, nearest = tree.query(world)
+    nearest = np.asarray(nearest, dtype=np.intp)
+    along = surfaces.distance(world, nearest)
+    margin = np.maximum(
+        np.maximum(params.surface_margin_abs_m, params.surface_margin_rel * range_m),
+        params.surface_thickness_factor * surfaces.thickness_m[nearest],
+    )
+    with np.errstate(invalid="ignore"):
+        off: npt.NDArray[np.bool_] = along > margin
+    return off, along
+
+
+def second_returns_behind(
+    frame: Frame, range_m: npt.NDArray[np.float64], supported: npt.NDArray[np.bool_], margin_m: float
+) -> npt.NDArray[np.bool_]:
+    """First returns whose pixel has a supported second return more than ``margin_m`` farther along the beam."""
+    points = frame.points
+    result = np.zeros(frame.n_points, dtype=bool)
+    echo = points["echo"]
+    known = (points["ring"] != UNKNOWN_INDEX) & (points["column"] != UNKNOWN_INDEX)
+    second = np.flatnonzero(known & supported & (echo == 1))
+    if len(second) == 0:
+        return result
+    first = np.flatnonzero(known & (echo == 0))
+    shape = (int(points["ring"][known].max()) + 1, int(points["column"][known].max()) + 1)
+    behind = np.full(shape, np.nan)
+    behind[points["ring"][second], points["column"][second]] = range_m[second]
+    farther = behind[points["ring"][first], points["column"][first]] - range_m[first]
+    with np.errstate(invalid="ignore"):
+        result[first] = farther > margin_m
+    return result
+
+
+class SolidObjects:
+    """Tells solid objects among one recording's dust candidates, frame by frame (frames in order).
+
+    It keeps the dust candidates of the last ``persistence_frames`` sweeps in
+    the world frame. A candidate whose neighbourhood over those sweeps is a
+    thin surface (at most ``persistence_thickness_m`` thick, with
+    ``persistence_min_neighbours`` neighbours within ``persistence_radius_m``)
+    persists: a parked vehicle is sampled at the same place sweep after sweep,
+    dust returns scatter through the plume. Candidates smooth in the range
+    image (``solid_foreground``) are seeds too: a walking person is a surface
+    within one sweep. Candidates are joined into 3-D components (links up to
+    ``component_link_m``), and components of which ``component_seed_share``
+    are seeds are solid.
+    """
+
+    def __init__(self, params: PrelabelParams) -> None:
+        """Start a recording: no previous sweeps."""
+        self.params = params
+        self.history: deque[npt.NDArray[np.float64]] = deque(maxlen=max(params.persistence_frames, 0))
+
+    def __call__(
+        self,
+        frame: Frame,
+        world: npt.NDArray[np.float64],
+        range_m: npt.NDArray[np.float64],
+        candidates: npt.NDArray[np.bool_],
+    ) -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.bool_]]:
+        """The candidates that are solid, and which of those a persistent surface (not coherence) decided."""
+        params = self.params
+        index = np.flatnonzero(candidates)
+        solid = np.zeros(frame.n_points, dtype=bool)
+        persistent = np.zeros(frame.n_points, dtype=bool)
+        points = world[index]
+        seeded_by_surface = self._persistent(points)
+        self.history.append(points)
+        seeded_by_coherence = np.zeros(len(index), dtype=bool)
+        if params.map_coherence and len(index):
+            seeded_by_coherence = solid_foreground(frame, range_m, candidates, params)[index]
+        seeds = seeded_by_surface | seeded_by_coherence
+        if not seeds.any():
+            return solid, persistent
+        component = _components(points, params.component_link_m)
+        sizes = np.bincount(component)
+        share = np.bincount(component, weights=seeds) / sizes
+        surface_share = np.bincount(component, weights=seeded_by_surface) / sizes
+        member = share[component] >= params.component_seed_share
+        solid[index] = member
+        persistent[index] = member & (surface_share[component] > 0)
+        return solid, persistent
+
+    def _persistent(self, points: npt.NDArray[np.float64]) -> npt.NDArray[np.bool_]:
+        """Candidates on a thin surface made of this sweep's and the previous sweeps' candidates."""
+        params = self.params
+        if not self.history or len(points) == 0:
+            return np.zeros(len(points), dtype=bool)
+        pool = np.concatenate([*self.history, points])
+        tree = cKDTree(pool)
+        distance, neighbours = tree.query(
+            points, k=min(_PERSISTENCE_NEIGHBOURS, len(pool)), distance_upper_bound=params.persistence_radius_m
+        )
+        distance = np.asarray(distance).reshape(len(points), -1)
+        valid = np.isfinite(distance)
+        _, _, thickness = local_planes(pool, np.asarray(neighbours).reshape(len(points), -1), valid)
+        thin: npt.NDArray[np.bool_] = (valid.sum(axis=1) >= params.persistence_min_neighbours) & (
+            thickness <= params.persistence_thickness_m
+        )
+        return thin
+
+
+def _components(points: npt.NDArray[np.float64], link_m: float) -> npt.NDArray[np.int32]:
+    """Connected-component id of each point, points linked when closer than ``link_m``."""
+    pairs = cKDTree(points).query_pairs(link_m, output_type="ndarray")
+    graph = coo_matrix(
+        (np.ones(len(pairs), dtype=np.int8), (pairs[:, 0], pairs[:, 1])), shape=(len(points), len(points))
+    )
+    _, component = connected_components(graph, directed=False)
+    labels: npt.NDArray[np.int32] = component.astype(np.int32)
+    return labels
