@@ -17,7 +17,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from dustdata.frame import LABEL_DUST, LABEL_NONDUST
-from dustdata.steps.prelabel.moving_cues import LocalSurfaces, SolidObjects, off_surface, second_returns_behind
+from dustdata.steps.prelabel.moving_cues import LocalSurfaces, SolidObjects, off_surface, second_return_gap
 from dustdata.steps.prelabel.params import Cue, low_confidence_label, with_labels
 
 if TYPE_CHECKING:
@@ -255,10 +255,11 @@ def prelabel_moving(
     range_m = frame.points["range_mm"].astype(np.float64) / 1000.0
     _near_surface_dust(frame, world, range_m, supported, reference, params, (label, score, cue))
     if solid is not None and params.map_solid:
-        found, persistent = solid(frame, world, range_m, label == LABEL_DUST)
+        decided = solid(frame, world, range_m, label == LABEL_DUST)
+        found = decided != Cue.NONE
         label[found] = LABEL_NONDUST
         score[found] = params.solid_score
-        cue[found] = np.where(persistent[found], Cue.PERSISTENT_SURFACE, Cue.MAP_COHERENCE)
+        cue[found] = decided[found]
     return with_labels(frame, label, score.astype(np.float32), cue)
 
 
@@ -282,8 +283,8 @@ def _near_surface_dust(
     first = np.flatnonzero(supported & (frame.points["echo"] == 0))
     off, along = off_surface(world[first], range_m[first], reference.tree, surfaces, params)
     if params.map_second_return:
-        behind = second_returns_behind(frame, range_m, supported, params.map_second_return_margin_m)[first]
         with np.errstate(invalid="ignore"):
+            behind = second_return_gap(frame, range_m, supported)[first] > params.map_second_return_margin_m
             veiled = first[behind & ~(along <= params.map_second_return_offset_m) & ~(off & params.surface_model)]
         label[veiled] = LABEL_DUST
         score[veiled] = 0.75

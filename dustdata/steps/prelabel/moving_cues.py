@@ -23,6 +23,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from dustdata.frame import UNKNOWN_INDEX
+from dustdata.steps.prelabel.params import Cue
 from dustdata.steps.prelabel.static_cues import solid_foreground
 
 if TYPE_CHECKING:
@@ -127,40 +128,44 @@ def off_surface(
     return off, along
 
 
-def second_returns_behind(
-    frame: Frame, range_m: npt.NDArray[np.float64], supported: npt.NDArray[np.bool_], margin_m: float
-) -> npt.NDArray[np.bool_]:
-    """First returns whose pixel has a supported second return more than ``margin_m`` farther along the beam."""
+def second_return_gap(
+    frame: Frame, range_m: npt.NDArray[np.float64], seconds: npt.NDArray[np.bool_]
+) -> npt.NDArray[np.float64]:
+    """Per point, how much farther along its beam the pixel's second return (one of ``seconds``) is.
+
+    NaN for second returns, points without a (ring, column) and first returns
+    whose pixel has no second return among ``seconds``.
+    """
     points = frame.points
-    result = np.zeros(frame.n_points, dtype=bool)
+    gap = np.full(frame.n_points, np.nan)
     echo = points["echo"]
     known = (points["ring"] != UNKNOWN_INDEX) & (points["column"] != UNKNOWN_INDEX)
-    second = np.flatnonzero(known & supported & (echo == 1))
+    second = np.flatnonzero(known & seconds & (echo == 1))
     if len(second) == 0:
-        return result
+        return gap
     first = np.flatnonzero(known & (echo == 0))
     shape = (int(points["ring"][known].max()) + 1, int(points["column"][known].max()) + 1)
     behind = np.full(shape, np.nan)
     behind[points["ring"][second], points["column"][second]] = range_m[second]
-    farther = behind[points["ring"][first], points["column"][first]] - range_m[first]
-    with np.errstate(invalid="ignore"):
-        result[first] = farther > margin_m
-    return result
+    gap[first] = behind[points["ring"][first], points["column"][first]] - range_m[first]
+    return gap
 
 
 class SolidObjects:
     """Tells solid objects among one recording's dust candidates, frame by frame (frames in order).
 
     It keeps the dust candidates of the last ``persistence_frames`` sweeps in
-    the world frame. A candidate whose neighbourhood over those sweeps is a
-    thin surface (at most ``persistence_thickness_m`` thick, with
-    ``persistence_min_neighbours`` neighbours within ``persistence_radius_m``)
-    persists: a parked vehicle is sampled at the same place sweep after sweep,
-    dust returns scatter through the plume. Candidates smooth in the range
-    image (``solid_foreground``) are seeds too: a walking person is a surface
-    within one sweep. Candidates are joined into 3-D components (links up to
-    ``component_link_m``), and components of which ``component_seed_share``
-    are seeds are solid.
+    the world frame. A candidate whose neighbourhood over those sweeps and
+    this one (up to 24 neighbours within ``persistence_radius_m``, at least
+    ``persistence_min_neighbours``) is a thin surface (at most
+    ``persistence_thickness_m`` thick) **persists**: a parked vehicle is
+    sampled at the same place sweep after sweep, dust returns scatter through
+    the plume. Candidates smooth in the range image (``solid_foreground``)
+    are seeds too. Candidates are joined into 3-D components (links up to
+    ``component_link_m``); components of which ``component_seed_share`` are
+    seeds are solid, and so are **opaque** components: at least
+    ``opaque_min_points`` first returns and not one with a second return
+    (dust is semi-transparent; only in sweeps that have second returns).
     """
 
     def __init__(self, params: PrelabelParams) -> None:
@@ -174,29 +179,33 @@ class SolidObjects:
         world: npt.NDArray[np.float64],
         range_m: npt.NDArray[np.float64],
         candidates: npt.NDArray[np.bool_],
-    ) -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.bool_]]:
-        """The candidates that are solid, and which of those a persistent surface (not coherence) decided."""
+    ) -> npt.NDArray[np.uint8]:
+        """Per point the cue that found it solid among ``candidates`` (``Cue.NONE`` where none did)."""
         params = self.params
         index = np.flatnonzero(candidates)
-        solid = np.zeros(frame.n_points, dtype=bool)
-        persistent = np.zeros(frame.n_points, dtype=bool)
+        decided = np.full(frame.n_points, Cue.NONE, dtype=np.uint8)
         points = world[index]
-        seeded_by_surface = self._persistent(points)
+        persistent = self._persistent(points)
         self.history.append(points)
-        seeded_by_coherence = np.zeros(len(index), dtype=bool)
-        if params.map_coherence and len(index):
-            seeded_by_coherence = solid_foreground(frame, range_m, candidates, params)[index]
-        seeds = seeded_by_surface | seeded_by_coherence
-        if not seeds.any():
-            return solid, persistent
+        if len(index) == 0:
+            return decided
+        coherent = np.zeros(len(index), dtype=bool)
+        if params.map_coherence:
+            coherent = solid_foreground(frame, range_m, candidates, params)[index]
         component = _components(points, params.component_link_m)
         sizes = np.bincount(component)
-        share = np.bincount(component, weights=seeds) / sizes
-        surface_share = np.bincount(component, weights=seeded_by_surface) / sizes
-        member = share[component] >= params.component_seed_share
-        solid[index] = member
-        persistent[index] = member & (surface_share[component] > 0)
-        return solid, persistent
+        opaque = np.zeros(len(sizes), dtype=bool)
+        if params.opaque_min_points > 0 and np.any(frame.points["echo"] == 1):
+            veiling = ~np.isnan(second_return_gap(frame, range_m, frame.points["echo"] == 1)[index])
+            opaque = (sizes >= params.opaque_min_points) & (np.bincount(component, weights=veiling) == 0)
+        solid = (np.bincount(component, weights=persistent | coherent) / sizes >= params.component_seed_share) | opaque
+        cue = np.where(
+            np.bincount(component, weights=persistent) > 0,
+            Cue.PERSISTENT_SURFACE,
+            np.where(opaque, Cue.OPAQUE, Cue.MAP_COHERENCE),
+        )
+        decided[index] = np.where(solid[component], cue[component], Cue.NONE)
+        return decided
 
     def _persistent(self, points: npt.NDArray[np.float64]) -> npt.NDArray[np.bool_]:
         """Candidates on a thin surface made of this sweep's and the previous sweeps' candidates."""
@@ -204,12 +213,10 @@ class SolidObjects:
         if not self.history or len(points) == 0:
             return np.zeros(len(points), dtype=bool)
         pool = np.concatenate([*self.history, points])
-        tree = cKDTree(pool)
-        distance, neighbours = tree.query(
+        distance, neighbours = cKDTree(pool).query(
             points, k=min(_PERSISTENCE_NEIGHBOURS, len(pool)), distance_upper_bound=params.persistence_radius_m
         )
-        distance = np.asarray(distance).reshape(len(points), -1)
-        valid = np.isfinite(distance)
+        valid = np.isfinite(np.asarray(distance).reshape(len(points), -1))
         _, _, thickness = local_planes(pool, np.asarray(neighbours).reshape(len(points), -1), valid)
         thin: npt.NDArray[np.bool_] = (valid.sum(axis=1) >= params.persistence_min_neighbours) & (
             thickness <= params.persistence_thickness_m

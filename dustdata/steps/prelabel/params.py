@@ -46,6 +46,8 @@ class Cue(IntEnum):
     PERSISTENT_SURFACE = 22
     #: moving: part of a 3-D component seeded by range-image coherence (not dust)
     MAP_COHERENCE = 23
+    #: moving: a 3-D component of at least ``opaque_min_points`` first returns without a second return (not dust)
+    OPAQUE = 24
 
 
 SubsetKind = Literal["static", "moving"]
@@ -100,6 +102,7 @@ class PrelabelParams:
     persistence_min_neighbours: int = 8
     component_link_m: float = 0.3
     component_seed_share: float = 0.2
+    opaque_min_points: int = 12
 
     def resolved_method(self, kind: SubsetKind) -> Literal["range_image", "map"]:
         """The method a subset of ``kind`` uses: ``auto`` is range image when static."""
