@@ -151,6 +151,38 @@ def second_return_gap(
     return gap
 
 
+def vertical_surfaces(frame: Frame, candidates: npt.NDArray[np.bool_], params: PrelabelParams) -> npt.NDArray[np.bool_]:
+    """Candidates on an upright surface: others above or below in the range image at the same horizontal distance.
+
+    People, carts and vehicles stand upright, so the beams of one column that
+    hit them return at the same distance from the sensor's vertical axis
+    (the sensor frame's z is up). Counted over the candidates up to
+    ``vertical_rings`` rings away in the same and the adjacent columns
+    (either way round: dark objects leave pixels empty); a point with
+    ``vertical_min_agreeing`` within ``vertical_tol_m`` is on one. Dust's
+    returns scatter in depth.
+    """
+    points = frame.points
+    chosen = np.flatnonzero(candidates & (points["ring"] != UNKNOWN_INDEX) & (points["column"] != UNKNOWN_INDEX))
+    result = np.zeros(frame.n_points, dtype=bool)
+    if len(chosen) == 0:
+        return result
+    reach = params.vertical_rings
+    ring = points["ring"][chosen].astype(np.intp) + reach
+    column = points["column"][chosen].astype(np.intp)
+    columns = int(column.max()) + 2
+    horizontal = np.hypot(points["x"][chosen], points["y"][chosen]).astype(np.float32)
+    image = np.full((2, int(ring.max()) + reach + 1, columns), np.nan, dtype=np.float32)
+    image[points["echo"][chosen].astype(np.intp).clip(0, 1), ring, column] = horizontal
+    agreeing = np.zeros(len(chosen), dtype=np.int16)
+    for d_ring in (*range(-reach, 0), *range(1, reach + 1)):
+        for d_column in (-1, 0, 1):
+            neighbour = image[:, ring + d_ring, (column + d_column) % columns]
+            agreeing += (np.abs(neighbour - horizontal) < params.vertical_tol_m).sum(axis=0, dtype=np.int16)
+    result[chosen] = agreeing >= params.vertical_min_agreeing
+    return result
+
+
 class SolidObjects:
     """Tells solid objects among one recording's dust candidates, frame by frame (frames in order).
 
@@ -191,20 +223,24 @@ class SolidObjects:
             return decided
         coherent = np.zeros(len(index), dtype=bool)
         if params.map_coherence:
-            coherent = solid_foreground(frame, range_m, candidates, params)[index]
+            smooth = solid_foreground(frame, range_m, candidates, params)
+            coherent = (smooth | vertical_surfaces(frame, candidates, params))[index]
         component = _components(points, params.component_link_m)
         sizes = np.bincount(component)
         opaque = np.zeros(len(sizes), dtype=bool)
         if params.opaque_min_points > 0 and np.any(frame.points["echo"] == 1):
             veiling = ~np.isnan(second_return_gap(frame, range_m, frame.points["echo"] == 1)[index])
             opaque = (sizes >= params.opaque_min_points) & (np.bincount(component, weights=veiling) == 0)
-        solid = (np.bincount(component, weights=persistent | coherent) / sizes >= params.component_seed_share) | opaque
+        direct = persistent | coherent | opaque[component]
+        share = _neighbourhood_share(points, direct, params.seed_radius_m)
+        seeded = share >= params.component_seed_share
+        solid = (np.bincount(component, weights=seeded) / sizes >= params.component_seed_share) | opaque
         cue = np.where(
             np.bincount(component, weights=persistent) > 0,
             Cue.PERSISTENT_SURFACE,
             np.where(opaque, Cue.OPAQUE, Cue.MAP_COHERENCE),
         )
-        decided[index] = np.where(solid[component], cue[component], Cue.NONE)
+        decided[index] = np.where(solid[component] | (share >= params.point_seed_share), cue[component], Cue.NONE)
         return decided
 
     def _persistent(self, points: npt.NDArray[np.float64]) -> npt.NDArray[np.bool_]:
@@ -233,3 +269,22 @@ def _components(points: npt.NDArray[np.float64], link_m: float) -> npt.NDArray[n
     _, component = connected_components(graph, directed=False)
     labels: npt.NDArray[np.int32] = component.astype(np.int32)
     return labels
+
+
+def _neighbourhood_share(
+    points: npt.NDArray[np.float64], seeds: npt.NDArray[np.bool_], radius_m: float
+) -> npt.NDArray[np.float64]:
+    """Per point, the share of seeds among the points within ``radius_m`` (itself included).
+
+    A sparse, fragmented object (a dark-clad walker) is mostly seeds around
+    each of its points; a seed that happens to be in a dense plume is one of many.
+    """
+    if not seeds.any():
+        return np.zeros(len(points))
+    pairs = cKDTree(points).query_pairs(radius_m, output_type="ndarray")
+    counted = np.ones(len(points)) + np.bincount(pairs.ravel(), minlength=len(points))
+    seeded = seeds.astype(np.float64)
+    seeded += np.bincount(pairs[:, 0], weights=seeds[pairs[:, 1]], minlength=len(points))
+    seeded += np.bincount(pairs[:, 1], weights=seeds[pairs[:, 0]], minlength=len(points))
+    share: npt.NDArray[np.float64] = seeded / counted
+    return share

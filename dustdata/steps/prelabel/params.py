@@ -103,6 +103,11 @@ class PrelabelParams:
     component_link_m: float = 0.3
     component_seed_share: float = 0.2
     opaque_min_points: int = 12
+    seed_radius_m: float = 0.5
+    point_seed_share: float = 0.3
+    vertical_rings: int = 2
+    vertical_tol_m: float = 0.03
+    vertical_min_agreeing: int = 2
 
     def resolved_method(self, kind: SubsetKind) -> Literal["range_image", "map"]:
         """The method a subset of ``kind`` uses: ``auto`` is range image when static."""
