@@ -9,11 +9,12 @@
 
 from __future__ import annotations
 
-from dustdata.steps.prelabel.moving import MovingReference, prelabel_moving, to_world, voxel_keys
+from dustdata.steps.prelabel.moving import MovingReference, prelabel_moving, to_world
 from dustdata.steps.prelabel.moving_cues import LocalSurfaces, SolidObjects
 from dustdata.steps.prelabel.params import Cue, PrelabelMethod, PrelabelParams, SubsetKind
 from dustdata.steps.prelabel.static import StaticReference, prelabel_static
 from dustdata.steps.prelabel.static_cues import solid_foreground, veiling_returns
+from dustdata.steps.prelabel.voxels import voxel_keys
 
 __all__ = [
     "Cue",

@@ -19,6 +19,7 @@ from scipy.spatial import cKDTree
 from dustdata.frame import LABEL_DUST, LABEL_NONDUST
 from dustdata.steps.prelabel.moving_cues import LocalSurfaces, SolidObjects, off_surface, second_return_gap
 from dustdata.steps.prelabel.params import Cue, low_confidence_label, with_labels
+from dustdata.steps.prelabel.voxels import voxel_keys
 
 if TYPE_CHECKING:
     from collections.abc import Iterable
@@ -28,9 +29,6 @@ if TYPE_CHECKING:
     from dustdata.frame import Frame
     from dustdata.steps.prelabel.params import PrelabelParams
 
-#: Bits per axis of a packed voxel key (keys cover +-2**20 voxels).
-_KEY_BITS = 21
-_KEY_OFFSET = 1 << (_KEY_BITS - 1)
 #: Reduce buffered reference points (voxel sums, observed keys) once this many are held.
 _MERGE_POINTS = 1 << 20
 #: Unsupported returns score from 0.5 at ``zeta`` to 1 at this multiple of it (bounds the tree search).
@@ -46,14 +44,6 @@ def to_world(frame: Frame) -> npt.NDArray[np.float64]:
         # elementwise beats a (n, 3) x (3, 3) matmul by a wide margin here
         world[:, row] = pose[row, 0] * x + pose[row, 1] * y + pose[row, 2] * z + pose[row, 3]
     return world
-
-
-def voxel_keys(xyz: npt.NDArray[np.float64], voxel_m: float) -> npt.NDArray[np.int64]:
-    """Pack integer voxel coordinates into one int64 per point."""
-    cells = np.floor(xyz / voxel_m).astype(np.int64) + _KEY_OFFSET
-    cells = np.clip(cells, 0, (1 << _KEY_BITS) - 1)
-    keys: npt.NDArray[np.int64] = (cells[:, 0] << (2 * _KEY_BITS)) | (cells[:, 1] << _KEY_BITS) | cells[:, 2]
-    return keys
 
 
 @dataclass(frozen=True, slots=True)
@@ -85,7 +75,7 @@ class MovingReference:
             observed_voxel_m=params.observed_voxel_m,
             tree=tree,
             cells=_SupportCells.build(map_points, params.zeta_m),
-            surfaces=LocalSurfaces.build(map_points, tree, params.surface_radius_m)
+            surfaces=LocalSurfaces.build(map_points, params.surface_cell_m)
             if tree is not None and (params.surface_model or params.map_second_return)
             else None,
         )
@@ -281,7 +271,7 @@ def _near_surface_dust(
     if surfaces is None or reference.tree is None or not (params.surface_model or params.map_second_return):
         return
     first = np.flatnonzero(supported & (frame.points["echo"] == 0))
-    off, along = off_surface(world[first], range_m[first], reference.tree, surfaces, params)
+    off, along = off_surface(world[first], range_m[first], surfaces, params)
     if params.map_second_return:
         with np.errstate(invalid="ignore"):
             behind = second_return_gap(frame, range_m, supported)[first] > params.map_second_return_margin_m

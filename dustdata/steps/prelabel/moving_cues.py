@@ -13,9 +13,10 @@
 
 from __future__ import annotations
 
+import itertools
 from collections import deque
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.sparse import coo_matrix
@@ -25,6 +26,7 @@ from scipy.spatial import cKDTree
 from dustdata.frame import UNKNOWN_INDEX
 from dustdata.steps.prelabel.params import Cue
 from dustdata.steps.prelabel.static_cues import solid_foreground
+from dustdata.steps.prelabel.voxels import neighbour_keys, voxel_keys
 
 if TYPE_CHECKING:
     import numpy.typing as npt
@@ -32,13 +34,15 @@ if TYPE_CHECKING:
     from dustdata.frame import Frame
     from dustdata.steps.prelabel.params import PrelabelParams
 
-#: Map neighbours that fit a map point's local plane (and the chunk of map points fitted at once).
-_PLANE_NEIGHBOURS = 16
-_PLANE_CHUNK = 1 << 15
 #: Neighbours (current and previous sweeps) whose spread tells a persistent surface.
 _PERSISTENCE_NEIGHBOURS = 24
 #: Fewest neighbours a local plane is fitted to.
 _MIN_PLANE_POINTS = 3
+#: The 26 cells around a cell, nearest first.
+_NEAREST_FIRST = sorted(
+    (offset for offset in itertools.product((-1, 0, 1), (-1, 0, 1), (-1, 0, 1)) if any(offset)),
+    key=lambda offset: sum(abs(step) for step in offset),
+)
 
 
 def local_planes(
@@ -64,46 +68,73 @@ def local_planes(
 
 @dataclass(frozen=True, slots=True)
 class LocalSurfaces:
-    """Per map point, the plane its neighbourhood within ``surface_radius_m`` fits: normal, offset, thickness.
+    """Per map cell of ``cell_m``, the plane the map points of the 3 x 3 x 3 cells around it fit.
 
-    Computed once when the reference is built; a return's distance to the
-    surface is ``|normal . p - offset|`` of its nearest map point.
+    Computed once when the reference is built, from per-cell point moments
+    (count, sums, sums of products: one pass, no neighbour search); a
+    return's distance to the surface is ``|normal . p - offset|`` of its cell.
     """
 
+    keys: npt.NDArray[np.int64]
     normals: npt.NDArray[np.float32]
     offsets: npt.NDArray[np.float64]
     thickness_m: npt.NDArray[np.float32]
+    cell_m: float
 
     @classmethod
-    def build(cls, map_points: npt.NDArray[np.float64], tree: Any, radius_m: float) -> LocalSurfaces:
-        """Fit every map point's plane, a chunk of map points at a time (bounded memory)."""
-        count = len(map_points)
-        normals = np.full((count, 3), np.nan, dtype=np.float32)
-        offsets = np.zeros(count, dtype=np.float64)
-        thickness = np.zeros(count, dtype=np.float32)
-        for start in range(0, count, _PLANE_CHUNK):
-            chunk = map_points[start : start + _PLANE_CHUNK]
-            distance, index = tree.query(chunk, k=min(_PLANE_NEIGHBOURS, count), distance_upper_bound=radius_m)
-            distance = np.asarray(distance).reshape(len(chunk), -1)
-            index = np.asarray(index).reshape(len(chunk), -1)
-            normal, centroid, spread = local_planes(map_points, index, np.isfinite(distance))
-            stop = start + len(chunk)
-            normals[start:stop] = normal
-            offsets[start:stop] = np.einsum("ij,ij->i", normal, centroid)
-            thickness[start:stop] = spread
-        return cls(normals, offsets, thickness)
+    def build(cls, map_points: npt.NDArray[np.float64], cell_m: float) -> LocalSurfaces:
+        """Sum the moments of each cell's neighbourhood and take its covariance's eigenvectors."""
+        origin = map_points.mean(axis=0) if len(map_points) else np.zeros(3)
+        local = map_points - origin  # moments about the map's centre keep float64 precise
+        keys, inverse = np.unique(voxel_keys(map_points, cell_m), return_inverse=True)
+        pairs = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]
+        weights = [None, *(local[:, axis] for axis in range(3)), *(local[:, i] * local[:, j] for i, j in pairs)]
+        moments = np.stack([np.bincount(inverse, weights=w, minlength=len(keys)) for w in weights], axis=1)
+        summed = np.zeros_like(moments)
+        for offset in itertools.product((-1, 0, 1), (-1, 0, 1), (-1, 0, 1)):
+            neighbour = neighbour_keys(keys, offset)
+            slot = np.minimum(np.searchsorted(keys, neighbour), max(len(keys) - 1, 0))
+            hit = keys[slot] == neighbour
+            summed[hit] += moments[slot[hit]]
+        count = np.maximum(summed[:, 0], 1.0)
+        mean = summed[:, 1:4] / count[:, np.newaxis]
+        covariance = np.empty((len(keys), 3, 3))
+        for column, (i, j) in enumerate(pairs):
+            covariance[:, i, j] = covariance[:, j, i] = summed[:, 4 + column] / count - mean[:, i] * mean[:, j]
+        eigenvalues, eigenvectors = np.linalg.eigh(covariance)
+        normals = eigenvectors[:, :, 0]
+        normals[summed[:, 0] < _MIN_PLANE_POINTS] = np.nan
+        offsets = np.einsum("ij,ij->i", normals, mean + origin)
+        thickness = np.sqrt(np.maximum(eigenvalues[:, 0], 0.0))
+        return cls(keys, normals.astype(np.float32), offsets, thickness.astype(np.float32), cell_m)
 
-    def distance(self, world: npt.NDArray[np.float64], nearest: npt.NDArray[np.intp]) -> npt.NDArray[np.float64]:
-        """Distance of each point along its nearest map point's normal (NaN where no plane was fitted)."""
-        normal = self.normals[nearest].astype(np.float64)
-        along: npt.NDArray[np.float64] = np.abs(np.einsum("ij,ij->i", world, normal) - self.offsets[nearest])
-        return along
+    def distance(self, world: npt.NDArray[np.float64]) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+        """Each point's distance along its cell's normal and the cell's thickness (NaN: no plane in that cell)."""
+        along = np.full(len(world), np.nan)
+        thickness = np.full(len(world), np.nan)
+        if len(self.keys) == 0:
+            return along, thickness
+        keys = voxel_keys(world, self.cell_m)
+        slot = np.minimum(np.searchsorted(self.keys, keys), len(self.keys) - 1)
+        hit = self.keys[slot] == keys
+        for offset in _NEAREST_FIRST:  # a point in an empty cell takes the plane of the nearest cell around
+            missing = np.flatnonzero(~hit)
+            if len(missing) == 0:
+                break
+            shifted = neighbour_keys(keys[missing], offset)
+            found = np.minimum(np.searchsorted(self.keys, shifted), len(self.keys) - 1)
+            now = self.keys[found] == shifted
+            slot[missing[now]] = found[now]
+            hit[missing[now]] = True
+        normal = self.normals[slot[hit]].astype(np.float64)
+        along[hit] = np.abs(np.einsum("ij,ij->i", world[hit], normal) - self.offsets[slot[hit]])
+        thickness[hit] = self.thickness_m[slot[hit]]
+        return along, thickness
 
 
 def off_surface(
     world: npt.NDArray[np.float64],
     range_m: npt.NDArray[np.float64],
-    tree: Any,
     surfaces: LocalSurfaces,
     params: PrelabelParams,
 ) -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.float64]]:
@@ -112,16 +143,13 @@ def off_surface(
     The margin is ``max(surface_margin_abs_m, surface_margin_rel * range,
     surface_thickness_factor * thickness)``: range noise and the map's point
     spacing grow with range, and a rough or curved patch of the map (an edge,
-    a corner) is thicker than its fitted plane says.
+    a corner) is thicker than its fitted plane says. Points in cells without
+    map points are not off the surface (no plane to tell).
     """
-    if len(world) == 0:
-        return np.zeros(0, dtype=bool), np.zeros(0)
-    _, nearest = tree.query(world)
-    nearest = np.asarray(nearest, dtype=np.intp)
-    along = surfaces.distance(world, nearest)
+    along, thickness = surfaces.distance(world)
     margin = np.maximum(
         np.maximum(params.surface_margin_abs_m, params.surface_margin_rel * range_m),
-        params.surface_thickness_factor * surfaces.thickness_m[nearest],
+        params.surface_thickness_factor * thickness,
     )
     with np.errstate(invalid="ignore"):
         off: npt.NDArray[np.bool_] = along > margin

@@ -87,7 +87,7 @@ class PrelabelParams:
     unobserved_score: float = 0.5
     # moving sensor: local surface model, second return and solid objects (docs/prelabel.md)
     surface_model: bool = True
-    surface_radius_m: float = 0.3
+    surface_cell_m: float = 0.1
     surface_margin_abs_m: float = 0.04
     surface_margin_rel: float = 0.003
     surface_thickness_factor: float = 3.0
@@ -96,10 +96,10 @@ class PrelabelParams:
     map_second_return_offset_m: float = 0.02
     map_solid: bool = True
     map_coherence: bool = True
-    persistence_frames: int = 5
-    persistence_radius_m: float = 0.4
+    persistence_frames: int = 10
+    persistence_radius_m: float = 0.6
     persistence_thickness_m: float = 0.02
-    persistence_min_neighbours: int = 8
+    persistence_min_neighbours: int = 6
     component_link_m: float = 0.3
     component_seed_share: float = 0.2
     opaque_min_points: int = 12

@@ -1,0 +1,29 @@
+"""Integer voxel coordinates packed into one int64 key per point (the world map's cells)."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+if TYPE_CHECKING:
+    import numpy.typing as npt
+
+#: Bits per axis of a packed voxel key (keys cover +-2**20 voxels).
+KEY_BITS = 21
+KEY_OFFSET = 1 << (KEY_BITS - 1)
+
+
+def voxel_keys(xyz: npt.NDArray[np.float64], voxel_m: float) -> npt.NDArray[np.int64]:
+    """Pack integer voxel coordinates into one int64 per point."""
+    cells = np.floor(xyz / voxel_m).astype(np.int64) + KEY_OFFSET
+    cells = np.clip(cells, 0, (1 << KEY_BITS) - 1)
+    keys: npt.NDArray[np.int64] = (cells[:, 0] << (2 * KEY_BITS)) | (cells[:, 1] << KEY_BITS) | cells[:, 2]
+    return keys
+
+
+def neighbour_keys(keys: npt.NDArray[np.int64], offset: tuple[int, int, int]) -> npt.NDArray[np.int64]:
+    """Keys of the voxels ``offset`` (cells along x, y, z) away (fields wrap at the key range's edge)."""
+    step = (offset[0] << (2 * KEY_BITS)) + (offset[1] << KEY_BITS) + offset[2]
+    shifted: npt.NDArray[np.int64] = keys + np.int64(step)
+    return shifted
