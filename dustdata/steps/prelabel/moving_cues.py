@@ -45,25 +45,38 @@ _NEAREST_FIRST = sorted(
 )
 
 
-def local_planes(
+def local_thickness(
     points: npt.NDArray[np.float64], neighbours: npt.NDArray[np.intp], valid: npt.NDArray[np.bool_]
-) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.float64]]:
-    """Unit normal, centroid and thickness (smallest standard deviation) of each row's neighbours (PCA).
+) -> npt.NDArray[np.float64]:
+    """Thickness (smallest standard deviation, PCA) of each row's neighbours; ``valid`` marks the slots in use."""
+    count = np.maximum(valid.sum(axis=1), 1)[:, np.newaxis]
+    gathered = points[np.where(valid, neighbours, 0)] * valid[..., np.newaxis]
+    mean = gathered.sum(axis=1) / count
+    centred = (gathered - mean[:, np.newaxis, :]) * valid[..., np.newaxis]
+    pairs = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
+    moments = np.stack([(centred[..., i] * centred[..., j]).sum(axis=1) for i, j in pairs], axis=1) / count
+    return np.sqrt(np.maximum(smallest_eigenvalue(moments), 0.0))
 
-    ``neighbours`` (m, k) indexes ``points``; ``valid`` says which slots hold
-    a neighbour. Rows with fewer than three neighbours get a NaN normal.
+
+def smallest_eigenvalue(moments: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    """Smallest eigenvalue of symmetric 3 x 3 matrices given as (xx, yy, zz, xy, xz, yz) rows, in closed form.
+
+    The trigonometric solution of the characteristic cubic: much faster than a
+    batched ``eigh`` for the few thousand small matrices of a sweep.
     """
-    count = valid.sum(axis=1)
-    weight = valid[..., np.newaxis].astype(np.float64)
-    gathered = points[np.where(valid, neighbours, 0)]
-    centroid = (gathered * weight).sum(axis=1) / np.maximum(count, 1)[:, np.newaxis]
-    centred = (gathered - centroid[:, np.newaxis, :]) * weight
-    covariance = np.einsum("mki,mkj->mij", centred, centred) / np.maximum(count, 1)[:, np.newaxis, np.newaxis]
-    eigenvalues, eigenvectors = np.linalg.eigh(covariance)
-    normal = eigenvectors[:, :, 0]
-    normal[count < _MIN_PLANE_POINTS] = np.nan
-    thickness = np.sqrt(np.maximum(eigenvalues[:, 0], 0.0))
-    return normal, centroid, thickness
+    xx, yy, zz, xy, xz, yz = moments.T
+    mean = (xx + yy + zz) / 3.0
+    off = xy**2 + xz**2 + yz**2
+    spread = np.sqrt(((xx - mean) ** 2 + (yy - mean) ** 2 + (zz - mean) ** 2 + 2.0 * off) / 6.0)
+    scale = np.where(spread > 0, spread, 1.0)
+    a, b, c = (xx - mean) / scale, (yy - mean) / scale, (zz - mean) / scale
+    d, e, f = xy / scale, xz / scale, yz / scale
+    half_det = (a * (b * c - f * f) - d * (d * c - f * e) + e * (d * f - b * e)) / 2.0
+    angle = np.arccos(np.clip(half_det, -1.0, 1.0)) / 3.0
+    smallest: npt.NDArray[np.float64] = np.where(
+        spread > 0, mean + 2.0 * spread * np.cos(angle + 2.0 * np.pi / 3.0), mean
+    )
+    return smallest
 
 
 @dataclass(frozen=True, slots=True)
@@ -281,7 +294,7 @@ class SolidObjects:
             points, k=min(_PERSISTENCE_NEIGHBOURS, len(pool)), distance_upper_bound=params.persistence_radius_m
         )
         valid = np.isfinite(np.asarray(distance).reshape(len(points), -1))
-        _, _, thickness = local_planes(pool, np.asarray(neighbours).reshape(len(points), -1), valid)
+        thickness = local_thickness(pool, np.asarray(neighbours).reshape(len(points), -1), valid)
         thin: npt.NDArray[np.bool_] = (valid.sum(axis=1) >= params.persistence_min_neighbours) & (
             thickness <= params.persistence_thickness_m
         )
