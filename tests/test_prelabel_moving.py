@@ -1,0 +1,166 @@
+"""The moving sensor's cues: local surface model, second return on the map, solid objects across sweeps."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dustdata.dataset.config import load_config
+from dustdata.errors import ConfigError
+from dustdata.frame import LABEL_DUST, LABEL_NONDUST, UNKNOWN_INDEX, Frame, make_points
+from dustdata.steps.prelabel import Cue, LocalSurfaces, MovingReference, PrelabelParams, SolidObjects, prelabel_moving
+from dustdata.steps.prelabel.moving_cues import smallest_eigenvalue
+
+from test_config import ISSUE_EXAMPLE, write
+
+PARAMS = PrelabelParams()
+#: The sensor 1 m above a flat floor at z = -1 (x 1-10 m, y -3-3 m), sensor frame = world frame.
+FLOOR_SPACING_M = 0.05
+
+
+def cloud(xyz: np.ndarray, **columns: object) -> Frame:
+    """A frame of ``xyz`` points seen from the origin (identity pose); ring/column unknown unless given."""
+    count = len(xyz)
+    values: dict[str, object] = {
+        "ring": np.full(count, UNKNOWN_INDEX),
+        "column": np.full(count, UNKNOWN_INDEX),
+        **columns,
+    }
+    range_mm = np.rint(np.linalg.norm(xyz, axis=1) * 1000.0)
+    points = make_points(count, x=xyz[:, 0], y=xyz[:, 1], z=xyz[:, 2], range_mm=range_mm, **values)  # type: ignore[arg-type]
+    return Frame("r", 0, 0, 0, 1, points)
+
+
+def floor_reference(params: PrelabelParams = PARAMS) -> MovingReference:
+    x, y = np.meshgrid(np.arange(1.0, 10.0, FLOOR_SPACING_M), np.arange(-3.0, 3.0, FLOOR_SPACING_M))
+    floor = np.stack([x.ravel(), y.ravel(), np.full(x.size, -1.0)], axis=1)
+    return MovingReference.build([cloud(floor)], params)
+
+
+def test_dust_hugging_the_floor_is_off_the_local_surface() -> None:
+    reference = floor_reference()
+    # 10 cm above the floor (a map point within zeta_m: supported) and 5 mm above it
+    probe = cloud(np.array([[3.0, 0.0, -0.9], [3.02, 0.01, -0.995]]))
+    labeled = prelabel_moving(probe, reference, PARAMS)
+    assert labeled.points["label"].tolist() == [LABEL_DUST, LABEL_NONDUST]
+    assert labeled.points["prelabel_cue"].tolist() == [Cue.SURFACE_MODEL, Cue.MAP_SUPPORT]
+    without = prelabel_moving(
+        probe, floor_reference(replace(PARAMS, surface_model=False)), replace(PARAMS, surface_model=False)
+    )
+    assert without.points["label"].tolist() == [LABEL_NONDUST, LABEL_NONDUST]
+
+
+def test_local_surfaces_measure_along_the_normal_of_a_tilted_plane() -> None:
+    u, v = np.meshgrid(np.arange(0.0, 2.0, 0.04), np.arange(0.0, 2.0, 0.04))
+    normal = np.array([0.0, -0.6, 0.8])  # a slope: z rises 0.75 m per metre of y
+    plane = np.stack([u.ravel(), v.ravel(), 0.75 * v.ravel()], axis=1)
+    surfaces = LocalSurfaces.build(plane, 0.1)
+    probe = plane[[400, 900]] + np.array([[0.0], [0.07]]) * normal
+    along, thickness = surfaces.distance(probe)
+    assert along == pytest.approx([0.0, 0.07], abs=2e-3)
+    assert (thickness < 0.005).all()
+
+
+def test_smallest_eigenvalue_in_closed_form_matches_numpy() -> None:
+    matrices = np.random.default_rng(3).normal(size=(200, 3, 3))
+    matrices = matrices @ matrices.transpose(0, 2, 1)
+    matrices[0] = np.diag([2.0, 2.0, 2.0])  # repeated eigenvalue
+    moments = np.stack([matrices[:, i, j] for i, j in ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))], axis=1)
+    assert smallest_eigenvalue(moments) == pytest.approx(np.linalg.eigvalsh(matrices)[:, 0], abs=1e-9)
+
+
+def test_a_second_return_on_the_floor_behind_a_first_return_makes_it_dust() -> None:
+    reference = floor_reference()
+    first = np.array([3.0, 0.0, -0.965])  # 3.5 cm above the floor: inside the surface model's margin
+    behind = first / 0.965  # the same beam, on at the floor (11 cm farther)
+    pixel = {"ring": [5, 5], "column": [7, 7], "echo": [0, 1]}
+    veiled = prelabel_moving(cloud(np.stack([first, behind]), **pixel), reference, PARAMS)
+    assert veiled.points["label"].tolist() == [LABEL_DUST, LABEL_NONDUST]
+    assert veiled.points["prelabel_cue"][0] == Cue.MAP_SECOND_RETURN
+    alone = prelabel_moving(cloud(first[np.newaxis], ring=[5], column=[7], echo=[0]), reference, PARAMS)
+    assert alone.points["label"].tolist() == [LABEL_NONDUST]
+    switched_off = replace(PARAMS, map_second_return=False)
+    assert prelabel_moving(cloud(np.stack([first, behind]), **pixel), reference, switched_off).points[
+        "label"
+    ].tolist() == [LABEL_NONDUST, LABEL_NONDUST]
+
+
+def parked_and_dust_sweeps(count: int, seed: int) -> list[tuple[Frame, np.ndarray]]:
+    """Sweeps of a parked dark wall (a third of its returns each sweep) and a flickering dust cloud."""
+    rng = np.random.default_rng(seed)
+    y, z = np.meshgrid(np.arange(-0.5, 0.5, 0.05), np.arange(-0.75, -0.45, 0.05))
+    wall = np.stack([np.full(y.size, 4.0), y.ravel(), z.ravel()], axis=1)
+    sweeps = []
+    for _ in range(count):
+        seen = wall[rng.uniform(size=len(wall)) < 1 / 3] + rng.normal(0.0, 0.004, (1, 3))
+        dust = rng.uniform([2.0, 0.5, -0.75], [3.0, 1.5, -0.25], (150, 3))
+        is_wall = np.concatenate([np.ones(len(seen), bool), np.zeros(len(dust), bool)])
+        sweeps.append((cloud(np.concatenate([seen, dust])), is_wall))
+    return sweeps
+
+
+def label_sweeps(sweeps: list[tuple[Frame, np.ndarray]], params: PrelabelParams) -> list[Frame]:
+    reference = floor_reference(params)
+    solid = SolidObjects(params)
+    return [prelabel_moving(frame, reference, params, solid) for frame, _ in sweeps]
+
+
+def test_a_parked_object_persists_across_sweeps_and_dust_does_not() -> None:
+    sweeps = parked_and_dust_sweeps(8, seed=5)
+    labeled = label_sweeps(sweeps, PARAMS)
+    first_label = labeled[0].points["label"]
+    assert (first_label[sweeps[0][1]] == LABEL_DUST).all()  # one sweep: no history yet
+    for frame, (_, is_wall) in list(zip(labeled, sweeps, strict=True))[3:]:
+        label, cue = frame.points["label"], frame.points["prelabel_cue"]
+        assert np.mean(label[is_wall] == LABEL_NONDUST) >= 0.9
+        assert (cue[is_wall & (label == LABEL_NONDUST)] == Cue.PERSISTENT_SURFACE).all()
+        assert np.mean(label[~is_wall] == LABEL_DUST) >= 0.95
+    off = label_sweeps(sweeps, replace(PARAMS, map_solid=False))
+    assert all(
+        (frame.points["label"][is_wall] == LABEL_DUST).all() for frame, (_, is_wall) in zip(off, sweeps, strict=True)
+    )
+
+
+def test_solid_objects_are_deterministic_in_frame_order() -> None:
+    sweeps = parked_and_dust_sweeps(6, seed=9)
+    first, again = label_sweeps(sweeps, PARAMS), label_sweeps(sweeps, PARAMS)
+    for one, other in zip(first, again, strict=True):
+        for name in ("label", "prelabel_score", "prelabel_cue"):
+            assert np.array_equal(one.points[name], other.points[name])
+
+
+def test_an_opaque_component_is_solid_and_a_veiling_one_is_dust() -> None:
+    rng = np.random.default_rng(2)
+    opaque = rng.uniform([3.0, -1.2, -0.7], [3.3, -0.9, -0.4], (20, 3))
+    plume = rng.uniform([3.0, 0.9, -0.7], [3.3, 1.2, -0.4], (20, 3))
+    behind = plume[:5] / -plume[:5, 2:3]  # the floor behind five dust returns (second returns)
+    xyz = np.concatenate([opaque, plume, behind])
+    ring = np.concatenate([np.arange(40) % 16, np.arange(20, 25) % 16])
+    column = np.concatenate([np.arange(40) // 16 * 3, np.arange(20, 25) // 16 * 3])
+    echo = np.concatenate([np.zeros(40, int), np.ones(5, int)])
+    frame = cloud(xyz, ring=ring, column=column, echo=echo)
+    params = replace(PARAMS, persistence_frames=0, map_coherence=False)
+    labeled = prelabel_moving(frame, floor_reference(params), params, SolidObjects(params))
+    label, cue = labeled.points["label"], labeled.points["prelabel_cue"]
+    assert (label[:20] == LABEL_NONDUST).all()
+    assert (cue[:20] == Cue.OPAQUE).all()
+    assert (label[20:40] == LABEL_DUST).all()
+    single_return = cloud(xyz[:40], ring=ring[:40], column=column[:40], echo=echo[:40])
+    # a sweep without any second return says nothing about transparency
+    unjudged = prelabel_moving(single_return, floor_reference(params), params, SolidObjects(params))
+    assert (unjudged.points["label"][:40] == LABEL_DUST).all()
+
+
+def test_moving_cue_parameters_are_validated(tmp_path: Path) -> None:
+    old = "prelabel = { delta = 3 }"
+    assert old in ISSUE_EXAMPLE
+    changed = "prelabel = { delta = 3, surface_model = false, persistence_frames = 4 }"
+    config = load_config(write(tmp_path, ISSUE_EXAMPLE.replace(old, changed, 1)))
+    assert config.recordings[1].params.prelabel.surface_model is False
+    assert config.recordings[1].params.prelabel.persistence_frames == 4
+    bad = write(tmp_path, ISSUE_EXAMPLE.replace(old, "prelabel = { persistence_frames = -1 }", 1))
+    with pytest.raises(ConfigError, match=r"recordings\[1\]\.prelabel\.persistence_frames"):
+        load_config(bad)
