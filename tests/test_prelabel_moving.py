@@ -7,14 +7,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_config import ISSUE_EXAMPLE, write
 
 from dustdata.dataset.config import load_config
 from dustdata.errors import ConfigError
 from dustdata.frame import LABEL_DUST, LABEL_NONDUST, UNKNOWN_INDEX, Frame, make_points
 from dustdata.steps.prelabel import Cue, LocalSurfaces, MovingReference, PrelabelParams, SolidObjects, prelabel_moving
 from dustdata.steps.prelabel.moving_cues import smallest_eigenvalue
-
-from test_config import ISSUE_EXAMPLE, write
 
 PARAMS = PrelabelParams()
 #: The sensor 1 m above a flat floor at z = -1 (x 1-10 m, y -3-3 m), sensor frame = world frame.
