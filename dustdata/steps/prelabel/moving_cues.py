@@ -290,7 +290,7 @@ class SolidObjects:
         if not self.history or len(points) == 0:
             return np.zeros(len(points), dtype=bool)
         pool = np.concatenate([*self.history, points])
-        distance, neighbours = cKDTree(pool).query(
+        distance, neighbours = cKDTree(pool, balanced_tree=False, compact_nodes=False).query(
             points, k=min(_PERSISTENCE_NEIGHBOURS, len(pool)), distance_upper_bound=params.persistence_radius_m
         )
         valid = np.isfinite(np.asarray(distance).reshape(len(points), -1))
