@@ -163,3 +163,12 @@ def test_moving_cue_parameters_are_validated(tmp_path: Path) -> None:
     bad = write(tmp_path, ISSUE_EXAMPLE.replace(old, "prelabel = { persistence_frames = -1 }", 1))
     with pytest.raises(ConfigError, match=r"recordings\[1\]\.prelabel\.persistence_frames"):
         load_config(bad)
+
+
+def test_an_empty_sweep_between_sweeps_is_labeled_and_kept_in_order() -> None:
+    reference, solid = floor_reference(), SolidObjects(PARAMS)
+    lone = cloud(np.array([[3.0, 0.0, -0.5]]))
+    assert prelabel_moving(cloud(np.zeros((0, 3))), reference, PARAMS, solid).n_points == 0
+    assert prelabel_moving(lone, reference, PARAMS, solid).points["label"].tolist() == [LABEL_DUST]
+    assert prelabel_moving(cloud(np.zeros((0, 3))), reference, PARAMS, solid).n_points == 0
+    assert len(solid.history) == 3
