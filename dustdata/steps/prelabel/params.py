@@ -87,7 +87,7 @@ class PrelabelParams:
     unobserved_score: float = 0.5
     # moving sensor: local surface model, second return and solid objects (docs/prelabel.md)
     surface_model: bool = True
-    surface_cell_m: float = 0.1
+    surface_cell_m: float = 0.15
     surface_margin_abs_m: float = 0.04
     surface_margin_rel: float = 0.003
     surface_thickness_factor: float = 3.0
