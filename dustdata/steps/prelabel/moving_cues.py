@@ -281,7 +281,8 @@ class SolidObjects:
             Cue.PERSISTENT_SURFACE,
             np.where(opaque, Cue.OPAQUE, Cue.MAP_COHERENCE),
         )
-        decided[index] = np.where(solid[component] | (share >= params.point_seed_share), cue[component], Cue.NONE)
+        alone = (share >= params.point_seed_share) | (direct & seeded)
+        decided[index] = np.where(solid[component] | alone, cue[component], Cue.NONE)
         return decided
 
     def _persistent(self, points: npt.NDArray[np.float64]) -> npt.NDArray[np.bool_]:
