@@ -233,12 +233,16 @@ class SolidObjects:
     ``persistence_min_neighbours``) is a thin surface (at most
     ``persistence_thickness_m`` thick) **persists**: a parked vehicle is
     sampled at the same place sweep after sweep, dust returns scatter through
-    the plume. Candidates smooth in the range image (``solid_foreground``)
-    are seeds too. Candidates are joined into 3-D components (links up to
-    ``component_link_m``); components of which ``component_seed_share`` are
-    seeds are solid, and so are **opaque** components: at least
+    the plume. Candidates smooth in the range image (``solid_foreground``) or
+    on an upright surface (:func:`vertical_surfaces`) are seeds too, and so
+    are **opaque** components (links up to ``component_link_m``): at least
     ``opaque_min_points`` first returns and not one with a second return
     (dust is semi-transparent; only in sweeps that have second returns).
+    Seeds count by their share of each candidate's ``seed_radius_m``
+    neighbourhood (a seed in a dense plume is one of many): a candidate with
+    ``point_seed_share`` seeds around it, a seed with ``component_seed_share``
+    around it, and the components of which ``component_seed_share`` of the
+    points have that many around them are solid.
     """
 
     def __init__(self, params: PrelabelParams) -> None:
