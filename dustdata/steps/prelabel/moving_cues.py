@@ -1,0 +1,336 @@
+"""Moving-sensor cues that revise the map's support test.
+
+- the **local surface model**: dust hugging a surface is within ``zeta_m`` of
+  map points but off the surface they sample (distance along the map's
+  normal);
+- the **second return**: dust is semi-transparent, so a second return on the
+  map behind a first return marks that first return as dust;
+- **solid objects**: people and vehicles the reference never saw are
+  foreground too. A surface that persists across sweeps in the world frame
+  (parked objects stay put; dust moves and flickers) or that is smooth in the
+  range image seeds its 3-D component, and seeded components are not dust.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections import deque
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+from dustdata.frame import UNKNOWN_INDEX
+from dustdata.steps.prelabel.params import Cue
+from dustdata.steps.prelabel.static_cues import solid_foreground
+from dustdata.steps.prelabel.voxels import neighbour_keys, voxel_keys
+
+if TYPE_CHECKING:
+    import numpy.typing as npt
+
+    from dustdata.frame import Frame
+    from dustdata.steps.prelabel.params import PrelabelParams
+
+#: Neighbours (current and previous sweeps) whose spread tells a persistent surface.
+_PERSISTENCE_NEIGHBOURS = 24
+#: Fewest neighbours a local plane is fitted to.
+_MIN_PLANE_POINTS = 3
+#: The 26 cells around a cell, nearest first.
+_NEAREST_FIRST = sorted(
+    (offset for offset in itertools.product((-1, 0, 1), (-1, 0, 1), (-1, 0, 1)) if any(offset)),
+    key=lambda offset: sum(abs(step) for step in offset),
+)
+
+
+def local_thickness(
+    points: npt.NDArray[np.float64], neighbours: npt.NDArray[np.intp], valid: npt.NDArray[np.bool_]
+) -> npt.NDArray[np.float64]:
+    """Thickness (smallest standard deviation, PCA) of each row's neighbours; ``valid`` marks the slots in use."""
+    count = np.maximum(valid.sum(axis=1), 1)[:, np.newaxis]
+    gathered = points[np.where(valid, neighbours, 0)] * valid[..., np.newaxis]
+    mean = gathered.sum(axis=1) / count
+    centred = (gathered - mean[:, np.newaxis, :]) * valid[..., np.newaxis]
+    pairs = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
+    moments = np.stack([(centred[..., i] * centred[..., j]).sum(axis=1) for i, j in pairs], axis=1) / count
+    return np.sqrt(np.maximum(smallest_eigenvalue(moments), 0.0))
+
+
+def smallest_eigenvalue(moments: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    """Smallest eigenvalue of symmetric 3 x 3 matrices given as (xx, yy, zz, xy, xz, yz) rows, in closed form.
+
+    The trigonometric solution of the characteristic cubic: much faster than a
+    batched ``eigh`` for the few thousand small matrices of a sweep.
+    """
+    xx, yy, zz, xy, xz, yz = moments.T
+    mean = (xx + yy + zz) / 3.0
+    off = xy**2 + xz**2 + yz**2
+    spread = np.sqrt(((xx - mean) ** 2 + (yy - mean) ** 2 + (zz - mean) ** 2 + 2.0 * off) / 6.0)
+    scale = np.where(spread > 0, spread, 1.0)
+    a, b, c = (xx - mean) / scale, (yy - mean) / scale, (zz - mean) / scale
+    d, e, f = xy / scale, xz / scale, yz / scale
+    half_det = (a * (b * c - f * f) - d * (d * c - f * e) + e * (d * f - b * e)) / 2.0
+    angle = np.arccos(np.clip(half_det, -1.0, 1.0)) / 3.0
+    smallest: npt.NDArray[np.float64] = np.where(
+        spread > 0, mean + 2.0 * spread * np.cos(angle + 2.0 * np.pi / 3.0), mean
+    )
+    return smallest
+
+
+@dataclass(frozen=True, slots=True)
+class LocalSurfaces:
+    """Per map cell of ``cell_m``, the plane the map points of the 3 x 3 x 3 cells around it fit.
+
+    Computed once when the reference is built, from per-cell point moments
+    (count, sums, sums of products: one pass, no neighbour search); a
+    return's distance to the surface is ``|normal . p - offset|`` of its cell.
+    """
+
+    keys: npt.NDArray[np.int64]
+    normals: npt.NDArray[np.float32]
+    offsets: npt.NDArray[np.float64]
+    thickness_m: npt.NDArray[np.float32]
+    cell_m: float
+
+    @classmethod
+    def build(cls, map_points: npt.NDArray[np.float64], cell_m: float) -> LocalSurfaces:
+        """Sum the moments of each cell's neighbourhood and take its covariance's eigenvectors."""
+        origin = map_points.mean(axis=0) if len(map_points) else np.zeros(3)
+        local = map_points - origin  # moments about the map's centre keep float64 precise
+        keys, inverse = np.unique(voxel_keys(map_points, cell_m), return_inverse=True)
+        pairs = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]
+        weights = [None, *(local[:, axis] for axis in range(3)), *(local[:, i] * local[:, j] for i, j in pairs)]
+        moments = np.stack([np.bincount(inverse, weights=w, minlength=len(keys)) for w in weights], axis=1)
+        summed = np.zeros_like(moments)
+        for offset in itertools.product((-1, 0, 1), (-1, 0, 1), (-1, 0, 1)):
+            neighbour = neighbour_keys(keys, offset)
+            slot = np.minimum(np.searchsorted(keys, neighbour), max(len(keys) - 1, 0))
+            hit = keys[slot] == neighbour
+            summed[hit] += moments[slot[hit]]
+        count = np.maximum(summed[:, 0], 1.0)
+        mean = summed[:, 1:4] / count[:, np.newaxis]
+        covariance = np.empty((len(keys), 3, 3))
+        for column, (i, j) in enumerate(pairs):
+            covariance[:, i, j] = covariance[:, j, i] = summed[:, 4 + column] / count - mean[:, i] * mean[:, j]
+        eigenvalues, eigenvectors = np.linalg.eigh(covariance)
+        normals = eigenvectors[:, :, 0]
+        normals[summed[:, 0] < _MIN_PLANE_POINTS] = np.nan
+        offsets = np.einsum("ij,ij->i", normals, mean + origin)
+        thickness = np.sqrt(np.maximum(eigenvalues[:, 0], 0.0))
+        return cls(keys, normals.astype(np.float32), offsets, thickness.astype(np.float32), cell_m)
+
+    def distance(self, world: npt.NDArray[np.float64]) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+        """Each point's distance along its cell's normal and the cell's thickness (NaN: no plane in that cell)."""
+        along = np.full(len(world), np.nan)
+        thickness = np.full(len(world), np.nan)
+        if len(self.keys) == 0:
+            return along, thickness
+        keys = voxel_keys(world, self.cell_m)
+        slot = np.minimum(np.searchsorted(self.keys, keys), len(self.keys) - 1)
+        hit = self.keys[slot] == keys
+        for offset in _NEAREST_FIRST:  # a point in an empty cell takes the plane of the nearest cell around
+            missing = np.flatnonzero(~hit)
+            if len(missing) == 0:
+                break
+            shifted = neighbour_keys(keys[missing], offset)
+            found = np.minimum(np.searchsorted(self.keys, shifted), len(self.keys) - 1)
+            now = self.keys[found] == shifted
+            slot[missing[now]] = found[now]
+            hit[missing[now]] = True
+        normal = self.normals[slot[hit]].astype(np.float64)
+        along[hit] = np.abs(np.einsum("ij,ij->i", world[hit], normal) - self.offsets[slot[hit]])
+        thickness[hit] = self.thickness_m[slot[hit]]
+        return along, thickness
+
+
+def off_surface(
+    world: npt.NDArray[np.float64],
+    range_m: npt.NDArray[np.float64],
+    surfaces: LocalSurfaces,
+    params: PrelabelParams,
+) -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.float64]]:
+    """Which points lie off the map's local surface, and their distance along its normal.
+
+    The margin is ``max(surface_margin_abs_m, surface_margin_rel * range,
+    surface_thickness_factor * thickness)``: range noise and the map's point
+    spacing grow with range, and a rough or curved patch of the map (an edge,
+    a corner) is thicker than its fitted plane says. Points in cells without
+    map points are not off the surface (no plane to tell).
+    """
+    along, thickness = surfaces.distance(world)
+    margin = np.maximum(
+        np.maximum(params.surface_margin_abs_m, params.surface_margin_rel * range_m),
+        params.surface_thickness_factor * thickness,
+    )
+    with np.errstate(invalid="ignore"):
+        off: npt.NDArray[np.bool_] = along > margin
+    return off, along
+
+
+def second_return_gap(
+    frame: Frame, range_m: npt.NDArray[np.float64], seconds: npt.NDArray[np.bool_]
+) -> npt.NDArray[np.float64]:
+    """Per point, how much farther along its beam the pixel's second return (one of ``seconds``) is.
+
+    NaN for second returns, points without a (ring, column) and first returns
+    whose pixel has no second return among ``seconds``.
+    """
+    points = frame.points
+    gap = np.full(frame.n_points, np.nan)
+    echo = points["echo"]
+    known = (points["ring"] != UNKNOWN_INDEX) & (points["column"] != UNKNOWN_INDEX)
+    second = np.flatnonzero(known & seconds & (echo == 1))
+    if len(second) == 0:
+        return gap
+    first = np.flatnonzero(known & (echo == 0))
+    shape = (int(points["ring"][known].max()) + 1, int(points["column"][known].max()) + 1)
+    behind = np.full(shape, np.nan)
+    behind[points["ring"][second], points["column"][second]] = range_m[second]
+    gap[first] = behind[points["ring"][first], points["column"][first]] - range_m[first]
+    return gap
+
+
+def vertical_surfaces(frame: Frame, candidates: npt.NDArray[np.bool_], params: PrelabelParams) -> npt.NDArray[np.bool_]:
+    """Candidates on an upright surface: others above or below in the range image at the same horizontal distance.
+
+    People, carts and vehicles stand upright, so the beams of one column that
+    hit them return at the same distance from the sensor's vertical axis
+    (the sensor frame's z is up). Counted over the candidates up to
+    ``vertical_rings`` rings away in the same and the adjacent columns
+    (either way round: dark objects leave pixels empty); a point with
+    ``vertical_min_agreeing`` within ``vertical_tol_m`` is on one. Dust's
+    returns scatter in depth.
+    """
+    points = frame.points
+    chosen = np.flatnonzero(candidates & (points["ring"] != UNKNOWN_INDEX) & (points["column"] != UNKNOWN_INDEX))
+    result = np.zeros(frame.n_points, dtype=bool)
+    if len(chosen) == 0:
+        return result
+    reach = params.vertical_rings
+    ring = points["ring"][chosen].astype(np.intp) + reach
+    column = points["column"][chosen].astype(np.intp)
+    columns = int(column.max()) + 2
+    horizontal = np.hypot(points["x"][chosen], points["y"][chosen]).astype(np.float32)
+    image = np.full((2, int(ring.max()) + reach + 1, columns), np.nan, dtype=np.float32)
+    image[points["echo"][chosen].astype(np.intp).clip(0, 1), ring, column] = horizontal
+    agreeing = np.zeros(len(chosen), dtype=np.int16)
+    for d_ring in (*range(-reach, 0), *range(1, reach + 1)):
+        for d_column in (-1, 0, 1):
+            neighbour = image[:, ring + d_ring, (column + d_column) % columns]
+            agreeing += (np.abs(neighbour - horizontal) < params.vertical_tol_m).sum(axis=0, dtype=np.int16)
+    result[chosen] = agreeing >= params.vertical_min_agreeing
+    return result
+
+
+class SolidObjects:
+    """Tells solid objects among one recording's dust candidates, frame by frame (frames in order).
+
+    It keeps the dust candidates of the last ``persistence_frames`` sweeps in
+    the world frame. A candidate whose neighbourhood over those sweeps and
+    this one (up to 24 neighbours within ``persistence_radius_m``, at least
+    ``persistence_min_neighbours``) is a thin surface (at most
+    ``persistence_thickness_m`` thick) **persists**: a parked vehicle is
+    sampled at the same place sweep after sweep, dust returns scatter through
+    the plume. Candidates smooth in the range image (``solid_foreground``) or
+    on an upright surface (:func:`vertical_surfaces`) are seeds too, and so
+    are **opaque** components (links up to ``component_link_m``): at least
+    ``opaque_min_points`` first returns and not one with a second return
+    (dust is semi-transparent; only in sweeps that have second returns).
+    Seeds count by their share of each candidate's ``seed_radius_m``
+    neighbourhood (a seed in a dense plume is one of many): a candidate with
+    ``point_seed_share`` seeds around it, a seed with ``component_seed_share``
+    around it, and the components of which ``component_seed_share`` of the
+    points have that many around them are solid.
+    """
+
+    def __init__(self, params: PrelabelParams) -> None:
+        """Start a recording: no previous sweeps."""
+        self.params = params
+        self.history: deque[npt.NDArray[np.float64]] = deque(maxlen=max(params.persistence_frames, 0))
+
+    def __call__(
+        self,
+        frame: Frame,
+        world: npt.NDArray[np.float64],
+        range_m: npt.NDArray[np.float64],
+        candidates: npt.NDArray[np.bool_],
+    ) -> npt.NDArray[np.uint8]:
+        """Per point the cue that found it solid among ``candidates`` (``Cue.NONE`` where none did)."""
+        params = self.params
+        index = np.flatnonzero(candidates)
+        decided = np.full(frame.n_points, Cue.NONE, dtype=np.uint8)
+        points = world[index]
+        persistent = self._persistent(points)
+        self.history.append(points)
+        if len(index) == 0:
+            return decided
+        coherent = np.zeros(len(index), dtype=bool)
+        if params.map_coherence:
+            smooth = solid_foreground(frame, range_m, candidates, params)
+            coherent = (smooth | vertical_surfaces(frame, candidates, params))[index]
+        component = _components(points, params.component_link_m)
+        sizes = np.bincount(component)
+        opaque = np.zeros(len(sizes), dtype=bool)
+        if params.opaque_min_points > 0 and np.any(frame.points["echo"] == 1):
+            veiling = ~np.isnan(second_return_gap(frame, range_m, frame.points["echo"] == 1)[index])
+            opaque = (sizes >= params.opaque_min_points) & (np.bincount(component, weights=veiling) == 0)
+        direct = persistent | coherent | opaque[component]
+        share = _neighbourhood_share(points, direct, params.seed_radius_m)
+        seeded = share >= params.component_seed_share
+        solid = (np.bincount(component, weights=seeded) / sizes >= params.component_seed_share) | opaque
+        cue = np.where(
+            np.bincount(component, weights=persistent) > 0,
+            Cue.PERSISTENT_SURFACE,
+            np.where(opaque, Cue.OPAQUE, Cue.MAP_COHERENCE),
+        )
+        alone = (share >= params.point_seed_share) | (direct & seeded)
+        decided[index] = np.where(solid[component] | alone, cue[component], Cue.NONE)
+        return decided
+
+    def _persistent(self, points: npt.NDArray[np.float64]) -> npt.NDArray[np.bool_]:
+        """Candidates on a thin surface made of this sweep's and the previous sweeps' candidates."""
+        params = self.params
+        if not self.history or len(points) == 0:
+            return np.zeros(len(points), dtype=bool)
+        pool = np.concatenate([*self.history, points])
+        distance, neighbours = cKDTree(pool, balanced_tree=False, compact_nodes=False).query(
+            points, k=min(_PERSISTENCE_NEIGHBOURS, len(pool)), distance_upper_bound=params.persistence_radius_m
+        )
+        valid = np.isfinite(np.asarray(distance).reshape(len(points), -1))
+        thickness = local_thickness(pool, np.asarray(neighbours).reshape(len(points), -1), valid)
+        thin: npt.NDArray[np.bool_] = (valid.sum(axis=1) >= params.persistence_min_neighbours) & (
+            thickness <= params.persistence_thickness_m
+        )
+        return thin
+
+
+def _components(points: npt.NDArray[np.float64], link_m: float) -> npt.NDArray[np.int32]:
+    """Connected-component id of each point, points linked when closer than ``link_m``."""
+    pairs = cKDTree(points).query_pairs(link_m, output_type="ndarray")
+    graph = coo_matrix(
+        (np.ones(len(pairs), dtype=np.int8), (pairs[:, 0], pairs[:, 1])), shape=(len(points), len(points))
+    )
+    _, component = connected_components(graph, directed=False)
+    labels: npt.NDArray[np.int32] = component.astype(np.int32)
+    return labels
+
+
+def _neighbourhood_share(
+    points: npt.NDArray[np.float64], seeds: npt.NDArray[np.bool_], radius_m: float
+) -> npt.NDArray[np.float64]:
+    """Per point, the share of seeds among the points within ``radius_m`` (itself included).
+
+    A sparse, fragmented object (a dark-clad walker) is mostly seeds around
+    each of its points; a seed that happens to be in a dense plume is one of many.
+    """
+    if not seeds.any():
+        return np.zeros(len(points))
+    pairs = cKDTree(points).query_pairs(radius_m, output_type="ndarray")
+    counted = np.ones(len(points)) + np.bincount(pairs.ravel(), minlength=len(points))
+    seeded = seeds.astype(np.float64)
+    seeded += np.bincount(pairs[:, 0], weights=seeds[pairs[:, 1]], minlength=len(points))
+    seeded += np.bincount(pairs[:, 1], weights=seeds[pairs[:, 0]], minlength=len(points))
+    share: npt.NDArray[np.float64] = seeded / counted
+    return share
