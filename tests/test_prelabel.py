@@ -88,7 +88,7 @@ def test_depth_edges_do_not_light_up_with_a_neighbourhood() -> None:
     jitter = grid_frame(np.where(np.arange(32) == 10, 2.0, 0.0)[np.newaxis].repeat(8, axis=0))
     with_window = prelabel_static(jitter, StaticReference.build([grid_frame(surface)], PARAMS), PARAMS)
     assert (with_window.points["label"] == LABEL_NONDUST).all()
-    no_window = replace(PARAMS, neighbourhood=(0, 0))
+    no_window = replace(RANGE_ONLY, neighbourhood=(0, 0))  # the range test alone: the column is a smooth line
     without = prelabel_static(jitter, StaticReference.build([grid_frame(surface)], no_window), no_window)
     assert (without.points["label"] == LABEL_DUST).all()
 

@@ -59,12 +59,15 @@ class PrelabelParams:
     max_reference_frames: int = 32
     # static sensor: foreground that forms a smooth connected surface is a solid object, not dust
     coherence: bool = True
-    coherence_window: tuple[int, int] = (1, 2)
-    coherence_tol_abs_m: float = 0.05
-    coherence_tol_rel: float = 0.01
-    coherence_min_neighbours: int = 4
+    coherence_window: tuple[int, int] = (2, 3)
+    coherence_tol_abs_m: float = 0.08
+    coherence_tol_rel: float = 0.03
+    coherence_min_neighbours: int = 2
+    coherence_min_share: float = 0.3
     min_component_points: int = 8
     solid_score: float = 0.2
+    reflectivity: bool = True
+    reflectivity_tol: float = 0.3
     # static sensor: a first return close in front of the surface with a second return at the surface is dust
     second_return: bool = True
     second_return_margin_m: float = 0.06

@@ -154,13 +154,15 @@ def prelabel_static(frame: Frame, reference: StaticReference, params: PrelabelPa
     label[seen] = np.where(deficit > margin, LABEL_DUST, LABEL_NONDUST)
     score[unseen] = params.unseen_score
     label[unseen] = low_confidence_label(params.unseen_score)
+    veiled = None
     if params.second_return:
-        veiled = veiling_returns(frame, range_m, reference.pixel_surface_m, params, seen & (label == LABEL_NONDUST))
-        label[veiled] = LABEL_DUST
-        score[veiled] = np.maximum(score[veiled], 0.75)
-        cue[veiled] = Cue.SECOND_RETURN
+        veiled = veiling_returns(frame, range_m, reference.pixel_surface_m, params, seen)
+        revised = veiled & (label == LABEL_NONDUST)
+        label[revised] = LABEL_DUST
+        score[revised] = np.maximum(score[revised], 0.75)
+        cue[revised] = Cue.SECOND_RETURN
     if params.coherence:
-        solid = solid_foreground(frame, range_m, label == LABEL_DUST, params, reference.shape)
+        solid = solid_foreground(frame, range_m, label == LABEL_DUST, params, reference.shape, veiled)
         label[solid] = LABEL_NONDUST
         score[solid] = params.solid_score
         cue[solid] = Cue.COHERENCE

@@ -61,17 +61,23 @@ def solid_foreground(
     foreground: npt.NDArray[np.bool_],
     params: PrelabelParams,
     shape: tuple[int, int] = (0, 0),
+    dust_proof: npt.NDArray[np.bool_] | None = None,
 ) -> npt.NDArray[np.bool_]:
     """Foreground points on a connected, smooth surface (a person, a cart): solid objects, not dust.
 
     Dust is speckle: the ranges of neighbouring dust returns disagree, since
-    each return comes from anywhere in the plume along its beam. A point with
-    at least ``coherence_min_neighbours`` foreground neighbours (either echo,
-    in the ``coherence_window``) within ``max(coherence_tol_abs_m,
-    coherence_tol_rel * range)`` is a core point; core points and the
-    foreground points agreeing with one are grown into 8-connected components,
-    and components of at least ``min_component_points`` pixels are solid.
-    ``shape`` is the sensor's (rings, columns): columns wrap around at its width.
+    each return comes from anywhere in the plume along its beam. A point whose
+    foreground neighbours (either echo, in the ``coherence_window``) agree
+    within ``max(coherence_tol_abs_m, coherence_tol_rel * range)``, at least
+    ``coherence_min_neighbours`` of them and at least ``coherence_min_share`` of
+    those present, is a core point: a share, not a count, so a dark surface
+    with two in three pixels dropped out still qualifies, while a dense plume
+    (many neighbours, few agreeing) does not. Core points and the points
+    agreeing with one are members; members within half a window of each other
+    form a component, and components of at least ``min_component_points``
+    points are solid. ``dust_proof`` points (a second return at the surface
+    behind: semi-transparent) are never members. ``shape`` is the sensor's
+    (rings, columns): columns wrap around at its width.
     """
     points = frame.points
     chosen = foreground & (points["echo"] < 2) & (points["ring"] != UNKNOWN_INDEX)
@@ -82,39 +88,88 @@ def solid_foreground(
     column = points["column"][chosen].astype(np.intp)
     echo = points["echo"][chosen].astype(np.intp)
     rings, columns = max(shape[0], int(ring.max()) + 1), max(shape[1], int(column.max()) + 1)
-    pad = params.coherence_window[0]
+    ring_half, column_half = params.coherence_window
     point_range = range_m[chosen].astype(np.float32)
     tolerance = np.maximum(params.coherence_tol_abs_m, params.coherence_tol_rel * point_range)
-    image = np.full((2, rings + 2 * pad, columns), np.nan, dtype=np.float32)  # rings padded: no wrap there
-    image[echo, ring + pad, column] = point_range
+    image = np.full((2, rings + 2 * ring_half, columns), np.nan, dtype=np.float32)  # rings padded: no wrap there
+    image[echo, ring + ring_half, column] = point_range
     offsets = [
         (d_ring, d_column)
-        for d_ring in range(-pad, pad + 1)
-        for d_column in range(-params.coherence_window[1], params.coherence_window[1] + 1)
+        for d_ring in range(-ring_half, ring_half + 1)
+        for d_column in range(-column_half, column_half + 1)
         if d_ring or d_column
     ]
     # only the foreground points are visited: each against its neighbours' two echoes (flat pixel indices)
-    row = (ring + pad) * columns
+    row = (ring + ring_half) * columns
     shifted_columns = {d_column: (column + d_column) % columns for _, d_column in offsets}
     neighbours = [row + d_ring * columns + shifted_columns[d_column] for d_ring, d_column in offsets]
     flat = image.reshape(2, -1)
+    agree = _Agreement(point_range, tolerance, echo, row + column, flat.shape)
+    if params.reflectivity:
+        agree.add_reflectivity(points["reflectivity"][chosen], params.reflectivity_tol)
     agreeing = np.zeros(len(point_range), dtype=np.int16)
+    present = np.zeros(len(point_range), dtype=np.int16)
     for index in neighbours:
-        agreeing += (np.abs(flat[:, index] - point_range) < tolerance).sum(axis=0, dtype=np.int16)
-    core = agreeing >= params.coherence_min_neighbours
+        present += (~np.isnan(flat[:, index])).sum(axis=0, dtype=np.int16)
+        agreeing += agree.with_neighbours(flat, index).sum(axis=0, dtype=np.int16)
+    eligible = np.ones(len(point_range), dtype=bool) if dust_proof is None else ~dust_proof[chosen]
+    core = eligible & (agreeing >= params.coherence_min_neighbours) & (agreeing >= params.coherence_min_share * present)
     member = core.copy()
     core_flat = np.full_like(flat, np.nan)
     core_flat[echo[core], row[core] + column[core]] = point_range[core]
     for index in neighbours:
-        member |= (np.abs(core_flat[:, index] - point_range) < tolerance).any(axis=0)
-    mask = np.zeros((rings, columns), dtype=bool)
-    mask[ring[member], column[member]] = True
-    components, count = ndimage.label(mask, structure=np.ones((3, 3), dtype=bool))
-    sizes = np.bincount(components.ravel(), minlength=count + 1)
+        member |= agree.with_neighbours(core_flat, index).any(axis=0)
+    member &= eligible
+    mask = np.zeros((rings, columns), dtype=np.uint8)
+    mask[ring[member], column[member]] = 1
+    link = (2 * ((ring_half + 1) // 2) + 1, 2 * ((column_half + 1) // 2) + 1)
+    linked = ndimage.maximum_filter(mask, size=link, mode=("constant", "wrap"))
+    components, count = ndimage.label(linked, structure=np.ones((3, 3), dtype=bool))
+    member_component = components[ring[member], column[member]]
+    sizes = np.bincount(member_component, minlength=count + 1)
     big = sizes >= params.min_component_points
     big[0] = False
-    solid[chosen] = member & big[components[ring, column]]
+    flags = np.zeros(len(point_range), dtype=bool)
+    flags[member] = big[member_component]
+    solid[chosen] = flags
     return solid
 
 
-# --------------------------------------------------------------------------- moving sensor
+class _Agreement:
+    """Whether foreground points agree with the neighbours at given pixels: in range and, optionally, reflectivity.
+
+    A solid surface returns at about one reflectivity (a dark coat, a hi-vis
+    vest); dust returns vary with how much of the beam the particles fill, so
+    two dust returns that agree in range by chance mostly differ in it.
+    """
+
+    def __init__(
+        self,
+        point_range: npt.NDArray[np.float32],
+        tolerance: npt.NDArray[np.float32],
+        echo: npt.NDArray[np.intp],
+        pixel: npt.NDArray[np.intp],
+        shape: tuple[int, ...],
+    ) -> None:
+        self.point_range = point_range
+        self.tolerance = tolerance
+        self.echo = echo
+        self.pixel = pixel
+        self.shape = shape
+        self.log_reflectivity: npt.NDArray[np.float32] | None = None
+        self.image: npt.NDArray[np.float32] | None = None
+        self.reflectivity_tol = 0.0
+
+    def add_reflectivity(self, reflectivity: npt.NDArray[np.uint16], tolerance: float) -> None:
+        """Also require log reflectivities within ``tolerance`` (sources without reflectivity: all zero, all agree)."""
+        self.log_reflectivity = np.log(np.maximum(reflectivity, 1).astype(np.float32))
+        self.image = np.zeros(self.shape, dtype=np.float32)
+        self.image[self.echo, self.pixel] = self.log_reflectivity
+        self.reflectivity_tol = tolerance
+
+    def with_neighbours(self, ranges: npt.NDArray[np.float32], index: npt.NDArray[np.intp]) -> npt.NDArray[np.bool_]:
+        """(2, N): whether each point agrees with the two echoes of the pixel ``index`` in ``ranges``."""
+        agrees: npt.NDArray[np.bool_] = np.abs(ranges[:, index] - self.point_range) < self.tolerance
+        if self.image is not None and self.log_reflectivity is not None:
+            agrees &= np.abs(self.image[:, index] - self.log_reflectivity) < self.reflectivity_tol
+        return agrees
