@@ -31,7 +31,7 @@ from dustdata.frame import LABEL_DUST
 from dustdata.sources import BAG_SUFFIXES, open_source
 from dustdata.steps.distance import filter_distance
 from dustdata.steps.echoes import merge_echoes
-from dustdata.steps.prelabel import MovingReference, StaticReference, prelabel_moving, prelabel_static
+from dustdata.steps.prelabel import MovingReference, StaticLabeler, StaticReference, prelabel_moving
 from dustdata.steps.temporal import TemporalFeatures
 
 if TYPE_CHECKING:
@@ -204,7 +204,7 @@ def _reference_labeler(task: RecordingTask, method: str, source: Source) -> Call
                 f"recording {recording.name}: the reference has no returns with a (ring, column) pixel; "
                 'an unorganized cloud needs prelabel.method = "map"'
             )
-        return lambda frame: prelabel_static(frame, static, params.prelabel)
+        return StaticLabeler(static, params.prelabel)  # stateful: one per recording, frames in order
     moving = MovingReference.build(frames, params.prelabel)
     if len(moving.map_points) == 0:
         raise BuildError(f"recording {recording.name}: the reference map is empty (no reference frames or points)")

@@ -528,9 +528,10 @@ def _params(merged: Mapping[str, Any], path: Path, where: str) -> Params:
     if "neighbourhood" in prelabel_values:
         rings, columns = prelabel_values["neighbourhood"]
         prelabel_values["neighbourhood"] = (int(rings), int(columns))
-    if "coherence_window" in prelabel_values:
-        rings, columns = prelabel_values["coherence_window"]
-        prelabel_values["coherence_window"] = (int(rings), int(columns))
+    for window in ("coherence_window", "persistence_window"):
+        if window in prelabel_values:
+            rings, columns = prelabel_values[window]
+            prelabel_values[window] = (int(rings), int(columns))
     crop = values.pop("crop_box", None)
     temporal = values.pop("temporal", False)
     if temporal is not False:
@@ -558,6 +559,7 @@ def _params_json(params: Params) -> dict[str, Any]:
     values = asdict(params)
     values["prelabel"]["neighbourhood"] = list(params.prelabel.neighbourhood)
     values["prelabel"]["coherence_window"] = list(params.prelabel.coherence_window)
+    values["prelabel"]["persistence_window"] = list(params.prelabel.persistence_window)
     if params.temporal is None:
         del values["temporal"]  # off: the effective config (and every hash of it) as before the key existed
     if params.crop_box is not None:

@@ -2,7 +2,7 @@
 
 - :mod:`~dustdata.steps.prelabel.params`: parameters, cue codes, the label encoding;
 - :mod:`~dustdata.steps.prelabel.static`: the static sensor's reference range image;
-- :mod:`~dustdata.steps.prelabel.static_cues`: second return and spatial coherence;
+- :mod:`~dustdata.steps.prelabel.static_cues`: second return, spatial coherence, persistence;
 - :mod:`~dustdata.steps.prelabel.moving`: the moving sensor's reference map in the world frame.
 """
 
@@ -10,16 +10,19 @@ from __future__ import annotations
 
 from dustdata.steps.prelabel.moving import MovingReference, prelabel_moving, to_world, voxel_keys
 from dustdata.steps.prelabel.params import Cue, PrelabelMethod, PrelabelParams, SubsetKind
-from dustdata.steps.prelabel.static import StaticReference, prelabel_static
-from dustdata.steps.prelabel.static_cues import solid_foreground, veiling_returns
+from dustdata.steps.prelabel.static import StaticLabeler, StaticReference, prelabel_static
+from dustdata.steps.prelabel.static_cues import SolidImage, persisting_solid, solid_foreground, veiling_returns
 
 __all__ = [
     "Cue",
     "MovingReference",
     "PrelabelMethod",
     "PrelabelParams",
+    "SolidImage",
+    "StaticLabeler",
     "StaticReference",
     "SubsetKind",
+    "persisting_solid",
     "prelabel_moving",
     "prelabel_static",
     "solid_foreground",

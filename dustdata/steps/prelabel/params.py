@@ -38,6 +38,8 @@ class Cue(IntEnum):
     MAP_SUPPORT = 5
     #: moving: space the reference never observed (``unobserved_score``)
     UNOBSERVED = 6
+    #: static: next to a solid object of the previous sweep at about its range (not dust)
+    TEMPORAL = 7
 
 
 SubsetKind = Literal["static", "moving"]
@@ -68,6 +70,10 @@ class PrelabelParams:
     solid_score: float = 0.2
     reflectivity: bool = True
     reflectivity_tol: float = 0.3
+    # static sensor: foreground next to last sweep's solid objects continues them (stateful, frames in order)
+    persistence: bool = True
+    persistence_window: tuple[int, int] = (1, 2)
+    persistence_tol_m: float = 0.3
     # static sensor: a first return close in front of the surface with a second return at the surface is dust
     second_return: bool = True
     second_return_margin_m: float = 0.06

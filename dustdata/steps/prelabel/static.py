@@ -19,7 +19,7 @@ from scipy import ndimage
 
 from dustdata.frame import LABEL_DUST, LABEL_NONDUST, LABEL_UNLABELED, UNKNOWN_INDEX
 from dustdata.steps.prelabel.params import Cue, low_confidence_label, with_labels
-from dustdata.steps.prelabel.static_cues import solid_foreground, veiling_returns
+from dustdata.steps.prelabel.static_cues import SolidImage, persisting_solid, solid_foreground, veiling_returns
 
 if TYPE_CHECKING:
     from collections.abc import Iterable
@@ -130,8 +130,14 @@ def _range_image(frame: Frame) -> npt.NDArray[np.uint16]:
     return image
 
 
-def prelabel_static(frame: Frame, reference: StaticReference, params: PrelabelParams) -> Frame:
-    """Label a static sensor's frame against its reference range image."""
+def prelabel_static(
+    frame: Frame, reference: StaticReference, params: PrelabelParams, previous: SolidImage | None = None
+) -> Frame:
+    """Label a static sensor's frame against its reference range image.
+
+    ``previous`` holds the solid objects of the recording's previous sweep (the
+    persistence cue; :class:`StaticLabeler` keeps it from frame to frame).
+    """
     points = frame.points
     rings, columns = reference.shape
     ring = points["ring"].astype(np.intp)
@@ -161,9 +167,36 @@ def prelabel_static(frame: Frame, reference: StaticReference, params: PrelabelPa
         label[revised] = LABEL_DUST
         score[revised] = np.maximum(score[revised], 0.75)
         cue[revised] = Cue.SECOND_RETURN
+    solid_cues = []
     if params.coherence:
-        solid = solid_foreground(frame, range_m, label == LABEL_DUST, params, reference.shape, veiled)
+        solid_cues.append(
+            (solid_foreground(frame, range_m, label == LABEL_DUST, params, reference.shape, veiled), Cue.COHERENCE)
+        )
+    if params.persistence and previous is not None:
+        candidates = label == LABEL_DUST
+        if veiled is not None:
+            candidates &= ~veiled
+        solid_cues.append((persisting_solid(frame, range_m, candidates, previous, params), Cue.TEMPORAL))
+    for solid, solid_cue in reversed(solid_cues):  # coherence decides where both do
         label[solid] = LABEL_NONDUST
         score[solid] = params.solid_score
-        cue[solid] = Cue.COHERENCE
+        cue[solid] = solid_cue
     return with_labels(frame, label, score.astype(np.float32), cue)
+
+
+class StaticLabeler:
+    """Labels one recording's frames, given in order, against its reference (it remembers the last sweep's solids)."""
+
+    def __init__(self, reference: StaticReference, params: PrelabelParams) -> None:
+        """Start a recording: its first frame has no previous sweep."""
+        self.reference = reference
+        self.params = params
+        self.previous: SolidImage | None = None
+
+    def __call__(self, frame: Frame) -> Frame:
+        """The labeled frame; its coherent components seed the next frame's persistence cue."""
+        labeled = prelabel_static(frame, self.reference, self.params, self.previous)
+        if self.params.persistence:
+            coherent = labeled.points["prelabel_cue"] == Cue.COHERENCE
+            self.previous = SolidImage.of(labeled, coherent, self.reference.shape, self.params)
+        return labeled

@@ -1,4 +1,4 @@
-"""Static-sensor cues that revise the range test: the second return and spatial coherence.
+"""Static-sensor cues that revise the range test: the second return, spatial coherence and persistence.
 
 "Differs from the reference" is not "dust": people and carts that come in after
 the reference are foreground too. These cues look at the foreground itself.
@@ -6,6 +6,7 @@ the reference are foreground too. These cues look at the foreground itself.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -173,3 +174,68 @@ class _Agreement:
         if self.image is not None and self.log_reflectivity is not None:
             agrees &= np.abs(self.image[:, index] - self.log_reflectivity) < self.reflectivity_tol
         return agrees
+
+
+@dataclass(frozen=True, slots=True)
+class SolidImage:
+    """The solid-object returns of the previous sweep as range and log-reflectivity images (both echoes)."""
+
+    range_m: npt.NDArray[np.float32]  # (2, rings + 2 * pad, columns), NaN where no solid return
+    log_reflectivity: npt.NDArray[np.float32]
+    pad: int
+
+    @classmethod
+    def of(
+        cls, frame: Frame, solid: npt.NDArray[np.bool_], shape: tuple[int, int], params: PrelabelParams
+    ) -> SolidImage:
+        """The ``solid`` points of a labeled ``frame`` (``shape``: the reference's rings and columns)."""
+        points = frame.points
+        pad = params.persistence_window[0]
+        chosen = solid & (points["echo"] < 2) & (points["ring"] < shape[0]) & (points["column"] < shape[1])
+        ring = points["ring"][chosen].astype(np.intp) + pad
+        column = points["column"][chosen].astype(np.intp)
+        echo = points["echo"][chosen].astype(np.intp)
+        range_image = np.full((2, shape[0] + 2 * pad, shape[1]), np.nan, dtype=np.float32)
+        range_image[echo, ring, column] = points["range_mm"][chosen] / np.float32(1000.0)
+        reflectivity = np.zeros_like(range_image)
+        reflectivity[echo, ring, column] = np.log(np.maximum(points["reflectivity"][chosen], 1).astype(np.float32))
+        return cls(range_image, reflectivity, pad)
+
+
+def persisting_solid(
+    frame: Frame,
+    range_m: npt.NDArray[np.float64],
+    candidates: npt.NDArray[np.bool_],
+    previous: SolidImage,
+    params: PrelabelParams,
+) -> npt.NDArray[np.bool_]:
+    """Of ``candidates``, the points next to a solid return of the previous sweep at about their range.
+
+    A person or a cart moves as one piece, at walking speed: a fragment too
+    small for a component this sweep (its pixels dropped out) continues what
+    the coherence cue called solid a sweep ago, within ``persistence_window``
+    pixels and ``persistence_tol_m`` in range (and the reflectivity tolerance
+    when the reflectivity cue is on). Only the previous sweep's coherent
+    components seed it, never its own finds, so it cannot creep into a plume.
+    """
+    points = frame.points
+    result = np.zeros(frame.n_points, dtype=bool)
+    rings, columns = previous.range_m.shape[1] - 2 * previous.pad, previous.range_m.shape[2]
+    index = np.flatnonzero(candidates & (points["ring"] < rings) & (points["column"] < columns))
+    if len(index) == 0:
+        return result
+    ring = points["ring"][index].astype(np.intp) + previous.pad
+    column = points["column"][index].astype(np.intp)
+    point_range = range_m[index].astype(np.float32)
+    log_reflectivity = np.log(np.maximum(points["reflectivity"][index], 1).astype(np.float32))
+    found = np.zeros(len(index), dtype=bool)
+    ring_half, column_half = params.persistence_window
+    for d_ring in range(-ring_half, ring_half + 1):
+        for d_column in range(-column_half, column_half + 1):
+            at = (slice(None), ring + d_ring, (column + d_column) % columns)
+            agrees = np.abs(previous.range_m[at] - point_range) < params.persistence_tol_m
+            if params.reflectivity:
+                agrees &= np.abs(previous.log_reflectivity[at] - log_reflectivity) < params.reflectivity_tol
+            found |= agrees.any(axis=0)
+    result[index] = found
+    return result
