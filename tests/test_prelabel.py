@@ -9,7 +9,14 @@ from dustdata.dataset.config import PrelabelParams
 from dustdata.frame import LABEL_DUST, LABEL_NONDUST, LABEL_UNLABELED, SOURCE_NONE, SOURCE_PRELABEL, Frame, make_points
 from dustdata.steps.distance import filter_distance
 from dustdata.steps.echoes import merge_echoes
-from dustdata.steps.prelabel import MovingReference, StaticReference, prelabel_moving, prelabel_static
+from dustdata.steps.prelabel import (
+    Cue,
+    MovingReference,
+    StaticLabeler,
+    StaticReference,
+    prelabel_moving,
+    prelabel_static,
+)
 
 import build_scene
 
@@ -68,7 +75,7 @@ def test_static_prelabel_finds_dust_in_front_of_the_reference() -> None:
     assert (second == LABEL_NONDUST).all()
 
 
-def grid_frame(ranges_m: np.ndarray, echo: int = 0) -> Frame:
+def grid_frame(ranges_m: np.ndarray, echo: int = 0, reflectivity: np.ndarray | None = None, index: int = 0) -> Frame:
     rings, columns = ranges_m.shape
     ring, column = np.meshgrid(np.arange(rings), np.arange(columns), indexing="ij")
     valid = ranges_m.ravel() > 0
@@ -78,8 +85,9 @@ def grid_frame(ranges_m: np.ndarray, echo: int = 0) -> Frame:
         column=column.ravel()[valid],
         echo=np.full(int(valid.sum()), echo),
         range_mm=np.rint(ranges_m.ravel()[valid] * 1000),
+        reflectivity=np.zeros(int(valid.sum())) if reflectivity is None else reflectivity.ravel()[valid],
     )
-    return Frame("r", 0, 0, 0, 1, points)
+    return Frame("r", index, index, 0, 1, points)
 
 
 def test_depth_edges_do_not_light_up_with_a_neighbourhood() -> None:
@@ -212,3 +220,87 @@ def test_moving_delta_requires_that_many_map_points() -> None:
     assert prelabel_moving(probe, reference, params).points["label"][0] == LABEL_NONDUST
     strict = replace(params, delta=2)
     assert prelabel_moving(probe, reference, strict).points["label"][0] == LABEL_DUST
+
+
+def dark_surface(rng: np.random.Generator, rows: slice, columns: slice, range_m: float) -> np.ndarray:
+    """A smooth surface (8 x 8 pixels here) with two in three pixels dropped out, as a dark coat returns."""
+    ranges = np.zeros((16, 64))
+    patch = ranges[rows, columns]
+    kept = rng.uniform(0.0, 1.0, patch.shape) < 1 / 3
+    patch[kept] = range_m + 0.005 * np.arange(patch.shape[1])[np.newaxis].repeat(patch.shape[0], axis=0)[kept]
+    return ranges
+
+
+def test_a_dark_surface_with_dropouts_is_solid_by_the_share_of_agreeing_neighbours() -> None:
+    reference = StaticReference.build([grid_frame(np.full((16, 64), 8.0))] * 3, PARAMS)
+    rng = np.random.default_rng(3)
+    ranges = dark_surface(rng, slice(2, 14), slice(10, 20), 3.0)
+    cloud = rng.uniform(0.0, 1.0, (16, 24)) < 0.7  # a dense plume: many neighbours present, few agree
+    ranges[:, 30:54] = np.where(cloud, rng.uniform(2.0, 4.0, (16, 24)), 0.0)
+    labeled = prelabel_static(grid_frame(ranges, reflectivity=np.full((16, 64), 7.0)), reference, PARAMS)
+    person = labeled.points["column"] < 25
+    assert person.sum() > 20
+    assert (labeled.points["label"][person] == LABEL_NONDUST).mean() > 0.9
+    assert (labeled.points["prelabel_cue"][person & (labeled.points["label"] == LABEL_NONDUST)] == Cue.COHERENCE).all()
+    assert (labeled.points["label"][~person] == LABEL_DUST).mean() > 0.95
+
+
+def test_a_smooth_patch_of_spread_reflectivity_stays_dust() -> None:
+    """Dust that happens to agree in range does not agree in reflectivity; a solid surface does."""
+    reference = StaticReference.build([grid_frame(np.full((16, 64), 8.0))] * 3, PARAMS)
+    rng = np.random.default_rng(4)
+    ranges = np.zeros((16, 64))
+    ranges[4:12, 10:18] = rng.uniform(3.0, 3.4, (8, 8))  # a dense plume core: neighbours agree in range by chance
+    spread = np.clip(np.exp(rng.normal(np.log(6.0), 0.55, (16, 64))), 1, 45).round()
+    dusty = prelabel_static(grid_frame(ranges, reflectivity=spread), reference, PARAMS)
+    assert (dusty.points["label"] == LABEL_DUST).mean() > 0.8
+    blind = prelabel_static(grid_frame(ranges, reflectivity=spread), reference, replace(PARAMS, reflectivity=False))
+    assert (blind.points["label"] == LABEL_NONDUST).mean() > 0.5
+    ranges[4:12, 10:18] = 3.0
+    coat = np.clip(np.exp(rng.normal(np.log(7.0), 0.08, (16, 64))), 1, 45).round()
+    solid = prelabel_static(grid_frame(ranges, reflectivity=coat), reference, PARAMS)
+    assert (solid.points["label"] == LABEL_NONDUST).all()
+
+
+def test_a_smooth_patch_seen_through_to_the_surface_stays_dust() -> None:
+    """A second return at the surface behind each return: semi-transparent, so not a solid object."""
+    reference = StaticReference.build([grid_frame(np.full((16, 64), 8.0))] * 3, PARAMS)
+    ring, column = np.meshgrid(np.arange(4, 12), np.arange(10, 18), indexing="ij")
+    count = ring.size
+    sheet = make_points(
+        2 * count,
+        ring=np.tile(ring.ravel(), 2),
+        column=np.tile(column.ravel(), 2),
+        echo=np.repeat([0, 1], count),
+        range_mm=np.repeat([3000, 8000], count),
+    )
+    labeled = prelabel_static(Frame("r", 0, 0, 0, 1, sheet), reference, PARAMS)
+    first = labeled.points["echo"] == 0
+    assert (labeled.points["label"][first] == LABEL_DUST).all()
+    assert (labeled.points["label"][~first] == LABEL_NONDUST).all()  # the wall behind
+    opaque = replace(PARAMS, second_return=False)
+    assert (prelabel_static(Frame("r", 0, 0, 0, 1, sheet), reference, opaque).points["label"][first] == 0).all()
+
+
+def test_a_fragment_continuing_last_sweeps_solid_object_is_solid() -> None:
+    reference = StaticReference.build([grid_frame(np.full((16, 64), 8.0))] * 3, PARAMS)
+    whole = np.zeros((16, 64))
+    whole[2:14, 10:18] = 3.0  # a person, every pixel returning
+    fragment = np.zeros((16, 64))
+    fragment[[5, 9], [13, 15]] = 3.1  # a sweep later, two pixels of the person (the rest dropped out), 10 cm on
+    fragment[[6, 10], [40, 44]] = [2.5, 3.3]  # dust far from it
+    fragment[12, 16] = 4.0  # next to the person, but a metre behind
+    labeler = StaticLabeler(reference, PARAMS)
+    first = labeler(grid_frame(whole, index=0))
+    assert (first.points["prelabel_cue"] == Cue.COHERENCE).all()
+    second = labeler(grid_frame(fragment, index=1))
+    column, label = second.points["column"], second.points["label"]
+    near = np.isin(column, [13, 15])
+    assert (label[near] == LABEL_NONDUST).all()
+    assert (second.points["prelabel_cue"][near] == Cue.TEMPORAL).all()
+    assert (label[~near] == LABEL_DUST).all()
+    alone = prelabel_static(grid_frame(fragment, index=1), reference, PARAMS)  # no previous sweep
+    assert (alone.points["label"] == LABEL_DUST).all()
+    forgetful = StaticLabeler(reference, replace(PARAMS, persistence=False))
+    forgetful(grid_frame(whole, index=0))
+    assert (forgetful(grid_frame(fragment, index=1)).points["label"] == LABEL_DUST).all()

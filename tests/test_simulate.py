@@ -25,7 +25,7 @@ from dustdata.simulate.dust import Release, make_puffs, puffs_at
 from dustdata.simulate.presets import DUAL, SINGLE, RecordingSpec, SensorSpec, get_preset
 from dustdata.simulate.raw import write_pcap_recording
 from dustdata.simulate.recording import plan_recording, simulate_sweeps, stable_seed
-from dustdata.simulate.scenes import lab_room
+from dustdata.simulate.scenes import HAMMER, lab_room
 from dustdata.simulate.sensor import make_sensor
 from dustdata.simulate.sweep import (
     Conditions,
@@ -272,16 +272,53 @@ def test_confounders_come_in_after_the_lead_in_and_the_truth_names_them() -> Non
     names = [mover.name for mover in plan.scene.movers]
     assert {"person walking (bright)", "person walking (dark)", "cart (dark)", "person standing (dark)"} <= set(names)
     lead_in_end = plan.sweep_start_s(plan.lead_in_sweeps)
-    assert all(mover.t_start_s >= lead_in_end for mover in plan.scene.movers)
+    walking = [number for number, mover in enumerate(plan.scene.movers) if not mover.period_s]
+    assert all(plan.scene.movers[number].t_start_s >= lead_in_end for number in walking)
     stander = names.index("person standing (dark)")
     sweeps = list(simulate_sweeps(plan))
     seen = [set(np.unique(sweep.target[sweep.range_mm > 0]).tolist()) for sweep in sweeps]
-    movers = set(range(first + 1, first + len(names) + 1))
+    movers = {first + number + 1 for number in walking}
     assert not any(ids & movers for ids in seen[: plan.lead_in_sweeps])
     assert movers <= set().union(*seen[plan.lead_in_sweeps :])  # every confounder is seen
     assert first + stander + 1 in seen[-1]  # the person who walked in still stands at the end
     label, target = sweeps[-1].label, sweeps[-1].target
     assert not target[label == LABEL_DUST].any()
+
+
+def test_the_breaker_rests_through_the_lead_in_then_swings_its_hammer() -> None:
+    spec = RecordingSpec("machine", "interior-1", SensorSpec(32, "512x10", DUAL), 5.0, lead_in_s=1.0, confounders=True)
+    plan = plan_recording(spec, MINI.subset("interior-1"), 2)
+    assert HAMMER.name not in [box.name for box in plan.scene.boxes]  # the moving part stands in for it
+    hammer = next(mover for mover in plan.scene.movers if mover.replaces == HAMMER.name)
+    assert hammer.name == "breaker hammer (moving)"
+    lead_in_end = plan.sweep_start_s(plan.lead_in_sweeps)
+    at_rest = hammer.box_at(lead_in_end - 0.5)
+    assert at_rest is not None
+    assert np.allclose(at_rest.lo, HAMMER.lo)
+    assert np.allclose(at_rest.hi, HAMMER.hi)
+    swung = hammer.box_at(hammer.t_end_s + hammer.period_s / 2)
+    assert swung is not None
+    assert np.allclose(np.subtract(swung.lo, HAMMER.lo), hammer.stroke)
+    assert hammer.t_end_s >= lead_in_end  # it starts moving after the dust-free lead-in
+    plain = plan_recording(replace(spec, confounders=False), MINI.subset("interior-1"), 2)
+    assert HAMMER in plain.scene.boxes  # without confounders the hammer is part of the static scene
+    parts = [len(plan.scene.boxes) + number + 1 for number, mover in enumerate(plan.scene.movers) if mover.period_s]
+    assert len(parts) == 2  # the boom and the hammer
+    reference = None
+    moved = 0
+    for sweep in simulate_sweeps(plan):
+        hit = np.isin(sweep.target[0], parts) & (sweep.range_mm[0] > 0)
+        if sweep.index < plan.lead_in_sweeps:
+            reference = hit if reference is None else reference | hit
+        elif reference is not None:
+            moved += int((hit & ~reference).sum())
+    assert moved > 10  # after the lead-in the machine returns from pixels where it never was
+
+
+def test_uchile_mini_has_confounders_in_a_static_recording_of_every_static_subset() -> None:
+    with_confounders = {recording.subset for recording in MINI.recordings if recording.confounders}
+    static = {subset.name for subset in MINI.subsets if subset.kind == "static"}
+    assert with_confounders == static
 
 
 def test_dust_near_surfaces_comes_closer_to_them_than_the_usual_gap() -> None:

@@ -1,6 +1,8 @@
 """Presets: which recordings to simulate, shaped like UCHILE-Dust's five subsets.
 
-``uchile-mini`` is small enough to simulate and build in about two minutes;
+``uchile-mini`` is small enough to simulate and build in about two minutes (one
+static recording a subset has the scene's confounders: people walking and
+standing, dark and bright clothing, a cart, the lab's breaker hammer moving);
 ``uchile-full-scale`` has the paper's 58 recordings and ~14,000 sweeps (subset
 sizes and split targets approximating its Table 3) for benchmarks.
 """
@@ -125,15 +127,15 @@ def _mini() -> Preset:
     dense = SensorSpec(128, "512x10", DUAL)
     recordings = (
         RecordingSpec("int1-r01", "interior-1", wide, 8.0, person=True),
-        RecordingSpec("int1-r02", "interior-1", narrow, 8.0),
+        RecordingSpec("int1-r02", "interior-1", narrow, 8.0, confounders=True),
         RecordingSpec("int1-r03", "interior-1", single, 6.0, lead_in_s=0.5, reference="int1-clean"),
         RecordingSpec("int1-clean", "interior-1", single, 3.0, lead_in_s=3.0, releases=0, clean=True),
-        RecordingSpec("int2-r01", "interior-2", dense, 5.0, releases=1),
+        RecordingSpec("int2-r01", "interior-2", dense, 5.0, releases=1, confounders=True),
         RecordingSpec("int2-r02", "interior-2", narrow, 8.0, person=True),
         RecordingSpec("ext1-r01", "exterior-1", narrow, 10.0, person=True, releases=3),
-        RecordingSpec("ext1-r02", "exterior-1", wide, 6.0, lead_in_s=0.5, reference="ext1-clean"),
+        RecordingSpec("ext1-r02", "exterior-1", wide, 6.0, lead_in_s=0.5, reference="ext1-clean", confounders=True),
         RecordingSpec("ext1-clean", "exterior-1", wide, 3.0, lead_in_s=3.0, releases=0, clean=True),
-        RecordingSpec("ext2-r01", "exterior-2", narrow, 8.0),
+        RecordingSpec("ext2-r01", "exterior-2", narrow, 8.0, confounders=True),
         RecordingSpec("ext2-r02", "exterior-2", single, 6.0, person=True),
         RecordingSpec("caren-r01", "caren", narrow, 8.0, raw_format="rosbag1", reference="caren-clean"),
         RecordingSpec("caren-r02", "caren", narrow, 8.0, raw_format="mcap", reference="caren-clean"),

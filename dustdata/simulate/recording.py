@@ -157,13 +157,17 @@ def _releases(
 
 
 def _scene_with_walk(scene: Scene, spec: RecordingSpec) -> Scene:
-    """The scene with its person crossing once after the lead-in, or nobody; plus its confounders if asked."""
+    """The scene with its person crossing once after the lead-in, or nobody; plus its confounders if asked.
+
+    Confounders include machine parts that move after the lead-in: they replace their static box.
+    """
     movers: list[Mover] = []
     if spec.person and scene.movers:
         template = scene.movers[0]
         length = float(np.hypot(template.end[0] - template.start[0], template.end[1] - template.start[1]))
         t_start = FIRST_SWEEP_S + spec.lead_in_s + 0.35 * (spec.duration_s - spec.lead_in_s)
         movers.append(replace(template, t_start_s=t_start, t_end_s=t_start + length / WALK_MPS))
+    boxes = scene.boxes
     if spec.confounders:
         offset = FIRST_SWEEP_S + spec.lead_in_s
         movers.extend(
@@ -175,7 +179,9 @@ def _scene_with_walk(scene: Scene, spec: RecordingSpec) -> Scene:
             )
             for mover in scene.confounders
         )
-    return replace(scene, movers=tuple(movers))
+        replaced = {mover.replaces for mover in scene.confounders if mover.replaces}
+        boxes = tuple(box for box in boxes if box.name not in replaced)  # machine parts move instead
+    return replace(scene, boxes=boxes, movers=tuple(movers))
 
 
 def _all_releases(

@@ -40,11 +40,14 @@ class Box:
 
 @dataclass(frozen=True, slots=True)
 class Mover:
-    """A box (a person, a cart) walking from ``start`` to ``end`` between two times (seconds).
+    """A box (a person, a cart, a machine's moving part) walking from ``start`` to ``end`` between two times (seconds).
 
     ``t_leave_s`` (default ``t_end_s``) is when it leaves the scene: a person
     who walks in and then stands stays at ``end`` until then; a parked cart
-    has ``start == end``.
+    has ``start == end``. A machine's part (``stroke`` and ``period_s`` set)
+    swings from its place by ``stroke`` and back every ``period_s`` after
+    ``t_end_s``; it sits ``base_z`` above the ground and stands in for the
+    static box named ``replaces`` (the part at rest, as the reference saw it).
     """
 
     size: tuple[float, float, float]
@@ -55,6 +58,10 @@ class Mover:
     reflectivity: float
     name: str = "person"
     t_leave_s: float | None = None
+    stroke: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    period_s: float = 0.0
+    base_z: float = 0.0
+    replaces: str = ""
 
     def box_at(self, t_s: float) -> Box | None:
         """The box at time ``t_s``, or None when the mover is not in the scene."""
@@ -63,11 +70,15 @@ class Mover:
             return None
         walk_s = self.t_end_s - self.t_start_s
         share = min((t_s - self.t_start_s) / max(walk_s, 1e-9), 1.0) if math.isfinite(walk_s) else 0.0
-        x = self.start[0] + share * (self.end[0] - self.start[0])
-        y = self.start[1] + share * (self.end[1] - self.start[1])
+        swing = 0.0
+        if self.period_s > 0 and t_s > self.t_end_s:
+            swing = 0.5 * (1.0 - math.cos(2.0 * math.pi * (t_s - self.t_end_s) / self.period_s))
+        x = self.start[0] + share * (self.end[0] - self.start[0]) + swing * self.stroke[0]
+        y = self.start[1] + share * (self.end[1] - self.start[1]) + swing * self.stroke[1]
+        z = self.base_z + swing * self.stroke[2]
         half_x, half_y = self.size[0] / 2, self.size[1] / 2
         return Box(
-            (x - half_x, y - half_y, 0.0), (x + half_x, y + half_y, self.size[2]), self.reflectivity, SOLID, self.name
+            (x - half_x, y - half_y, z), (x + half_x, y + half_y, z + self.size[2]), self.reflectivity, SOLID, self.name
         )
 
 
@@ -230,6 +241,9 @@ def person(start: tuple[float, float], end: tuple[float, float], reflectivity: f
 #: Reflectivity of bright clothing (a hi-vis vest), dark clothing and a dark cart; dust's is about 6.
 BRIGHT = 140.0
 DARK = 7.0
+#: The lab's rock breaker boom and hammer at rest (the reference sees them there; with confounders they move).
+BOOM = Box((3.6, 0.5, 2.0), (5.6, 0.7, 2.2), 70.0, SOLID, "breaker boom")
+HAMMER = Box((5.4, 0.45, 0.8), (5.7, 0.75, 2.0), 6.0, SOLID, "breaker hammer (dark)")
 #: Size of a person and of a pushed cart (m).
 PERSON_SIZE = (0.45, 0.3, 1.75)
 CART_SIZE = (0.9, 0.6, 0.9)
@@ -257,6 +271,26 @@ def parked(centre: tuple[float, float], size: tuple[float, float, float], name: 
     return Mover(size, centre, centre, -math.inf, math.inf, DARK, name)
 
 
+def machine_part(box: Box, stroke: tuple[float, float, float], period_s: float, t_s: float) -> Mover:
+    """The static ``box`` set moving: it swings by ``stroke`` and back every ``period_s`` from ``t_s`` on."""
+    centre = ((box.lo[0] + box.hi[0]) / 2, (box.lo[1] + box.hi[1]) / 2)
+    size = (box.hi[0] - box.lo[0], box.hi[1] - box.lo[1], box.hi[2] - box.lo[2])
+    return Mover(
+        size,
+        centre,
+        centre,
+        -math.inf,
+        t_s,
+        box.reflectivity,
+        f"{box.name.split(' (')[0]} (moving)",
+        math.inf,
+        stroke=stroke,
+        period_s=period_s,
+        base_z=box.lo[2],
+        replaces=box.name,
+    )
+
+
 def lab_room() -> Scene:
     """Interior 1: a concrete lab with a rock breaker in the middle and a glass partition."""
     concrete = 45.0
@@ -264,8 +298,8 @@ def lab_room() -> Scene:
         Box((-6.0, -4.0, 0.0), (8.0, 5.0, 3.5), concrete, ROOM, "room"),
         Box((3.0, 0.0, 0.0), (4.2, 1.2, 1.0), 70.0, SOLID, "breaker pedestal"),
         Box((3.4, 0.4, 1.0), (3.8, 0.8, 2.2), 70.0, SOLID, "breaker column"),
-        Box((3.6, 0.5, 2.0), (5.6, 0.7, 2.2), 70.0, SOLID, "breaker boom"),
-        Box((5.4, 0.45, 0.8), (5.7, 0.75, 2.0), 6.0, SOLID, "breaker hammer (dark)"),
+        BOOM,
+        HAMMER,
         Box((4.8, -0.6, 0.0), (6.4, 1.6, 0.6), 30.0, SOLID, "rock pile"),
         Box((-3.0, -3.5, 0.8), (-2.99, 0.5, 2.8), 150.0, GLASS, "glass partition"),
         Box((-5.5, -3.0, 0.0), (-4.5, -1.0, 1.8), 90.0, SOLID, "cabinet behind glass"),
@@ -287,6 +321,8 @@ def lab_room() -> Scene:
             walker((-1.0, -3.0), (2.5, 3.0), DARK, (1.0, 6.0), "person walking (dark)"),
             cart((-4.5, 2.5), (0.5, 2.5), (1.0, 5.0)),
             stander((7.0, -2.0), (4.5, -2.0), (0.3, 2.3)),
+            machine_part(BOOM, (0.0, 1.0, 0.0), 3.0, 0.5),  # the breaker's boom swings the hammer aside
+            machine_part(HAMMER, (0.0, 1.0, -0.3), 3.0, 0.5),  # ... and the hammer strikes
         ),
         near_dust_zone=((6.9, -2.5, 0.3), (7.5, 2.0, 1.2)),
     )
