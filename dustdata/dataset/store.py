@@ -69,7 +69,7 @@ POINT_FIELD_DOCS: dict[str, str] = {
     "prelabel_score": "optional: dust score of the pre-labeler in [0, 1]",
     "prelabel_cue": (
         "optional: which cue decided the pre-label: 0 none, 1 surface, 2 unseen, 3 second return,"
-        " 4 coherence, 5 map support, 6 unobserved (docs/prelabel.md)"
+        " 4 coherence, 5 map support, 6 unobserved, 7 persistence (docs/prelabel.md)"
     ),
     **{
         f"prev_d{axis}": f"optional (temporal): {axis} minus that of the nearest point of the previous frame, metres"

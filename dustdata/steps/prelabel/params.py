@@ -66,7 +66,7 @@ class PrelabelParams:
     coherence_tol_rel: float = 0.03
     coherence_min_neighbours: int = 2
     coherence_min_share: float = 0.3
-    min_component_points: int = 8
+    min_component_points: int = 5
     solid_score: float = 0.2
     reflectivity: bool = True
     reflectivity_tol: float = 0.3
