@@ -87,42 +87,21 @@ def solid_foreground(
         return solid
     ring = points["ring"][chosen].astype(np.intp)
     column = points["column"][chosen].astype(np.intp)
-    echo = points["echo"][chosen].astype(np.intp)
     rings, columns = max(shape[0], int(ring.max()) + 1), max(shape[1], int(column.max()) + 1)
-    ring_half, column_half = params.coherence_window
-    point_range = range_m[chosen].astype(np.float32)
-    tolerance = np.maximum(params.coherence_tol_abs_m, params.coherence_tol_rel * point_range)
-    image = np.full((2, rings + 2 * ring_half, columns), np.nan, dtype=np.float32)  # rings padded: no wrap there
-    image[echo, ring + ring_half, column] = point_range
-    offsets = [
-        (d_ring, d_column)
-        for d_ring in range(-ring_half, ring_half + 1)
-        for d_column in range(-column_half, column_half + 1)
-        if d_ring or d_column
-    ]
-    # only the foreground points are visited: each against its neighbours' two echoes (flat pixel indices)
-    row = (ring + ring_half) * columns
-    shifted_columns = {d_column: (column + d_column) % columns for _, d_column in offsets}
-    neighbours = [row + d_ring * columns + shifted_columns[d_column] for d_ring, d_column in offsets]
-    flat = image.reshape(2, -1)
-    agree = _Agreement(point_range, tolerance, echo, row + column, flat.shape)
-    if params.reflectivity:
-        agree.add_reflectivity(points["reflectivity"][chosen], params.reflectivity_tol)
-    agreeing = np.zeros(len(point_range), dtype=np.int16)
-    present = np.zeros(len(point_range), dtype=np.int16)
-    for index in neighbours:
-        present += (~np.isnan(flat[:, index])).sum(axis=0, dtype=np.int16)
-        agreeing += agree.with_neighbours(flat, index).sum(axis=0, dtype=np.int16)
-    eligible = np.ones(len(point_range), dtype=bool) if dust_proof is None else ~dust_proof[chosen]
+    window = _Window(frame, chosen, range_m, params, (rings, columns))
+    agreeing, present = window.count(window.range_image)
+    eligible = np.ones(len(ring), dtype=bool) if dust_proof is None else ~dust_proof[chosen]
     core = eligible & (agreeing >= params.coherence_min_neighbours) & (agreeing >= params.coherence_min_share * present)
     member = core.copy()
-    core_flat = np.full_like(flat, np.nan)
-    core_flat[echo[core], row[core] + column[core]] = point_range[core]
-    for index in neighbours:
-        member |= agree.with_neighbours(core_flat, index).any(axis=0)
-    member &= eligible
+    joining = np.flatnonzero(eligible & ~core & (agreeing > 0))  # only these can agree with a core point
+    if len(joining):
+        core_image = np.full_like(window.range_image, np.nan)
+        core_slots = window.slot(np.flatnonzero(core))
+        core_image[core_slots] = window.range_image[core_slots]
+        member[joining] = window.count(core_image, joining)[0] > 0
     mask = np.zeros((rings, columns), dtype=np.uint8)
     mask[ring[member], column[member]] = 1
+    ring_half, column_half = params.coherence_window
     link = (2 * ((ring_half + 1) // 2) + 1, 2 * ((column_half + 1) // 2) + 1)
     linked = ndimage.maximum_filter(mask, size=link, mode=("constant", "wrap"))
     components, count = ndimage.label(linked, structure=np.ones((3, 3), dtype=bool))
@@ -130,50 +109,86 @@ def solid_foreground(
     sizes = np.bincount(member_component, minlength=count + 1)
     big = sizes >= params.min_component_points
     big[0] = False
-    flags = np.zeros(len(point_range), dtype=bool)
+    flags = np.zeros(len(ring), dtype=bool)
     flags[member] = big[member_component]
     solid[chosen] = flags
     return solid
 
 
-class _Agreement:
-    """Whether foreground points agree with the neighbours at given pixels: in range and, optionally, reflectivity.
+class _Window:
+    """Foreground points against the pixels of their ``coherence_window``: agreement in range and reflectivity.
 
-    A solid surface returns at about one reflectivity (a dark coat, a hi-vis
-    vest); dust returns vary with how much of the beam the particles fill, so
-    two dust returns that agree in range by chance mostly differ in it.
+    The range image holds both echoes, flat (echo, padded ring, column), so
+    each neighbour offset is one gather of the points' two neighbouring
+    returns. A solid surface returns at about one reflectivity (a dark coat, a
+    hi-vis vest); dust returns vary with how much of the beam the particles
+    fill, so two dust returns that agree in range by chance mostly differ in
+    it (sources without reflectivity: all zero, all agree).
     """
 
     def __init__(
         self,
-        point_range: npt.NDArray[np.float32],
-        tolerance: npt.NDArray[np.float32],
-        echo: npt.NDArray[np.intp],
-        pixel: npt.NDArray[np.intp],
-        shape: tuple[int, ...],
+        frame: Frame,
+        chosen: npt.NDArray[np.bool_],
+        range_m: npt.NDArray[np.float64],
+        params: PrelabelParams,
+        shape: tuple[int, int],
     ) -> None:
-        self.point_range = point_range
-        self.tolerance = tolerance
-        self.echo = echo
-        self.pixel = pixel
-        self.shape = shape
+        points = frame.points
+        ring_half, column_half = params.coherence_window
+        rings, self.columns = shape
+        self.plane = (rings + 2 * ring_half) * self.columns  # rings padded: no wrap there
+        self.ring = points["ring"][chosen].astype(np.intp) + ring_half
+        self.column = points["column"][chosen].astype(np.intp)
+        self.echo = points["echo"][chosen].astype(np.intp)
+        self.point_range = range_m[chosen].astype(np.float32)
+        self.tolerance = np.maximum(params.coherence_tol_abs_m, params.coherence_tol_rel * self.point_range)
+        self.offsets = [
+            (d_ring, d_column)
+            for d_ring in range(-ring_half, ring_half + 1)
+            for d_column in range(-column_half, column_half + 1)
+            if d_ring or d_column
+        ]
+        self.range_image = np.full(2 * self.plane, np.nan, dtype=np.float32)
+        own = self.slot(np.arange(len(self.echo)))
+        self.range_image[own] = self.point_range
         self.log_reflectivity: npt.NDArray[np.float32] | None = None
-        self.image: npt.NDArray[np.float32] | None = None
-        self.reflectivity_tol = 0.0
+        self.reflectivity_image = np.zeros(0, dtype=np.float32)
+        self.reflectivity_tol = params.reflectivity_tol
+        if params.reflectivity:
+            self.log_reflectivity = np.log(np.maximum(points["reflectivity"][chosen], 1).astype(np.float32))
+            self.reflectivity_image = np.zeros(2 * self.plane, dtype=np.float32)
+            self.reflectivity_image[own] = self.log_reflectivity
 
-    def add_reflectivity(self, reflectivity: npt.NDArray[np.uint16], tolerance: float) -> None:
-        """Also require log reflectivities within ``tolerance`` (sources without reflectivity: all zero, all agree)."""
-        self.log_reflectivity = np.log(np.maximum(reflectivity, 1).astype(np.float32))
-        self.image = np.zeros(self.shape, dtype=np.float32)
-        self.image[self.echo, self.pixel] = self.log_reflectivity
-        self.reflectivity_tol = tolerance
+    def slot(self, which: npt.NDArray[np.intp]) -> npt.NDArray[np.intp]:
+        """Flat image index of the points ``which`` (their own echo)."""
+        slots: npt.NDArray[np.intp] = (
+            self.echo[which] * self.plane + self.ring[which] * self.columns + self.column[which]
+        )
+        return slots
 
-    def with_neighbours(self, ranges: npt.NDArray[np.float32], index: npt.NDArray[np.intp]) -> npt.NDArray[np.bool_]:
-        """(2, N): whether each point agrees with the two echoes of the pixel ``index`` in ``ranges``."""
-        agrees: npt.NDArray[np.bool_] = np.abs(ranges[:, index] - self.point_range) < self.tolerance
-        if self.image is not None and self.log_reflectivity is not None:
-            agrees &= np.abs(self.image[:, index] - self.log_reflectivity) < self.reflectivity_tol
-        return agrees
+    def count(
+        self, ranges: npt.NDArray[np.float32], which: npt.NDArray[np.intp] | None = None
+    ) -> tuple[npt.NDArray[np.int16], npt.NDArray[np.int16]]:
+        """Per point (of ``which``, default all): neighbours in ``ranges`` that agree, and neighbours present."""
+        chosen = np.arange(len(self.echo)) if which is None else which
+        point_range = np.tile(self.point_range[chosen], 2)
+        tolerance = np.tile(self.tolerance[chosen], 2)
+        reflectivity = None if self.log_reflectivity is None else np.tile(self.log_reflectivity[chosen], 2)
+        base = self.ring[chosen] * self.columns
+        agreeing = np.zeros(2 * len(chosen), dtype=np.int16)
+        present = np.zeros(2 * len(chosen), dtype=np.int16)
+        for d_ring, d_column in self.offsets:
+            pixel = base + d_ring * self.columns + (self.column[chosen] + d_column) % self.columns
+            index = np.concatenate([pixel, pixel + self.plane])
+            values = ranges.take(index)
+            present += ~np.isnan(values)
+            agrees = np.abs(values - point_range) < tolerance
+            if reflectivity is not None:
+                agrees &= np.abs(self.reflectivity_image.take(index) - reflectivity) < self.reflectivity_tol
+            agreeing += agrees
+        half = len(chosen)
+        return agreeing[:half] + agreeing[half:], present[:half] + present[half:]
 
 
 @dataclass(frozen=True, slots=True)
@@ -183,6 +198,7 @@ class SolidImage:
     range_m: npt.NDArray[np.float32]  # (2, rings + 2 * pad, columns), NaN where no solid return
     log_reflectivity: npt.NDArray[np.float32]
     pad: int
+    near: npt.NDArray[np.bool_]  # (rings, columns): a solid return within the persistence window
 
     @classmethod
     def of(
@@ -199,7 +215,11 @@ class SolidImage:
         range_image[echo, ring, column] = points["range_mm"][chosen] / np.float32(1000.0)
         reflectivity = np.zeros_like(range_image)
         reflectivity[echo, ring, column] = np.log(np.maximum(points["reflectivity"][chosen], 1).astype(np.float32))
-        return cls(range_image, reflectivity, pad)
+        mask = np.zeros(shape, dtype=np.uint8)
+        mask[ring - pad, column] = 1
+        window = (2 * pad + 1, 2 * params.persistence_window[1] + 1)
+        near = ndimage.maximum_filter(mask, size=window, mode=("constant", "wrap")).astype(bool)
+        return cls(range_image, reflectivity, pad, near)
 
 
 def persisting_solid(
@@ -222,6 +242,7 @@ def persisting_solid(
     result = np.zeros(frame.n_points, dtype=bool)
     rings, columns = previous.range_m.shape[1] - 2 * previous.pad, previous.range_m.shape[2]
     index = np.flatnonzero(candidates & (points["ring"] < rings) & (points["column"] < columns))
+    index = index[previous.near[points["ring"][index], points["column"][index]]]  # only next to last sweep's solids
     if len(index) == 0:
         return result
     ring = points["ring"][index].astype(np.intp) + previous.pad
