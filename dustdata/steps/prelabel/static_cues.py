@@ -141,6 +141,7 @@ class _Window:
         self.ring = points["ring"][chosen].astype(np.intp) + ring_half
         self.column = points["column"][chosen].astype(np.intp)
         self.echo = points["echo"][chosen].astype(np.intp)
+        self.two_echoes = bool(self.echo.any())
         self.point_range = range_m[chosen].astype(np.float32)
         self.tolerance = np.maximum(params.coherence_tol_abs_m, params.coherence_tol_rel * self.point_range)
         self.offsets = [
@@ -172,22 +173,29 @@ class _Window:
     ) -> tuple[npt.NDArray[np.int16], npt.NDArray[np.int16]]:
         """Per point (of ``which``, default all): neighbours in ``ranges`` that agree, and neighbours present."""
         chosen = np.arange(len(self.echo)) if which is None else which
-        point_range = np.tile(self.point_range[chosen], 2)
-        tolerance = np.tile(self.tolerance[chosen], 2)
-        reflectivity = None if self.log_reflectivity is None else np.tile(self.log_reflectivity[chosen], 2)
+        echoes = 2 if self.two_echoes else 1  # no second-echo foreground: one plane to look at
+        point_range = np.tile(self.point_range[chosen], echoes)
+        tolerance = np.tile(self.tolerance[chosen], echoes)
+        reflectivity = None if self.log_reflectivity is None else np.tile(self.log_reflectivity[chosen], echoes)
         base = self.ring[chosen] * self.columns
-        agreeing = np.zeros(2 * len(chosen), dtype=np.int16)
-        present = np.zeros(2 * len(chosen), dtype=np.int16)
+        agreeing = np.zeros(echoes * len(chosen), dtype=np.int16)
+        present = np.zeros(echoes * len(chosen), dtype=np.int16)
         for d_ring, d_column in self.offsets:
             pixel = base + d_ring * self.columns + (self.column[chosen] + d_column) % self.columns
-            index = np.concatenate([pixel, pixel + self.plane])
+            index = np.concatenate([pixel, pixel + self.plane]) if echoes == 2 else pixel
             values = ranges.take(index)
             present += ~np.isnan(values)
             agrees = np.abs(values - point_range) < tolerance
-            if reflectivity is not None:
-                agrees &= np.abs(self.reflectivity_image.take(index) - reflectivity) < self.reflectivity_tol
+            if reflectivity is not None:  # only where the ranges agree (few): their reflectivities too
+                where = np.flatnonzero(agrees)
+                differ = (
+                    np.abs(self.reflectivity_image.take(index[where]) - reflectivity[where]) >= self.reflectivity_tol
+                )
+                agrees[where[differ]] = False
             agreeing += agrees
         half = len(chosen)
+        if echoes == 1:
+            return agreeing, present
         return agreeing[:half] + agreeing[half:], present[:half] + present[half:]
 
 
