@@ -2,7 +2,7 @@
 
 - :mod:`~dustdata.steps.prelabel.params`: parameters, cue codes, the label encoding;
 - :mod:`~dustdata.steps.prelabel.static`: the static sensor's reference range image;
-- :mod:`~dustdata.steps.prelabel.static_cues`: second return and spatial coherence;
+- :mod:`~dustdata.steps.prelabel.static_cues`: second return, spatial coherence, persistence;
 - :mod:`~dustdata.steps.prelabel.moving`: the moving sensor's reference map in the world frame;
 - :mod:`~dustdata.steps.prelabel.moving_cues`: local surface model, second return and solid objects.
 """
@@ -12,8 +12,8 @@ from __future__ import annotations
 from dustdata.steps.prelabel.moving import MovingReference, prelabel_moving, to_world
 from dustdata.steps.prelabel.moving_cues import LocalSurfaces, SolidObjects
 from dustdata.steps.prelabel.params import Cue, PrelabelMethod, PrelabelParams, SubsetKind
-from dustdata.steps.prelabel.static import StaticReference, prelabel_static
-from dustdata.steps.prelabel.static_cues import solid_foreground, veiling_returns
+from dustdata.steps.prelabel.static import StaticLabeler, StaticReference, prelabel_static
+from dustdata.steps.prelabel.static_cues import SolidImage, persisting_solid, solid_foreground, veiling_returns
 from dustdata.steps.prelabel.voxels import voxel_keys
 
 __all__ = [
@@ -22,9 +22,12 @@ __all__ = [
     "MovingReference",
     "PrelabelMethod",
     "PrelabelParams",
+    "SolidImage",
     "SolidObjects",
+    "StaticLabeler",
     "StaticReference",
     "SubsetKind",
+    "persisting_solid",
     "prelabel_moving",
     "prelabel_static",
     "solid_foreground",

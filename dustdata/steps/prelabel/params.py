@@ -38,6 +38,8 @@ class Cue(IntEnum):
     MAP_SUPPORT = 5
     #: moving: space the reference never observed (``unobserved_score``)
     UNOBSERVED = 6
+    #: static: next to a solid object of the previous sweep at about its range (not dust)
+    TEMPORAL = 7
     #: moving: a supported first return off the map's local surface, along its normal (dust)
     SURFACE_MODEL = 20
     #: moving: a first return with a second return on the map behind it (dust)
@@ -69,12 +71,19 @@ class PrelabelParams:
     max_reference_frames: int = 32
     # static sensor: foreground that forms a smooth connected surface is a solid object, not dust
     coherence: bool = True
-    coherence_window: tuple[int, int] = (1, 2)
-    coherence_tol_abs_m: float = 0.05
-    coherence_tol_rel: float = 0.01
-    coherence_min_neighbours: int = 4
-    min_component_points: int = 8
+    coherence_window: tuple[int, int] = (2, 3)
+    coherence_tol_abs_m: float = 0.08
+    coherence_tol_rel: float = 0.03
+    coherence_min_neighbours: int = 2
+    coherence_min_share: float = 0.3
+    min_component_points: int = 5
     solid_score: float = 0.2
+    reflectivity: bool = True
+    reflectivity_tol: float = 0.3
+    # static sensor: foreground next to last sweep's solid objects continues them (stateful, frames in order)
+    persistence: bool = True
+    persistence_window: tuple[int, int] = (1, 2)
+    persistence_tol_m: float = 0.3
     # static sensor: a first return close in front of the surface with a second return at the surface is dust
     second_return: bool = True
     second_return_margin_m: float = 0.06
