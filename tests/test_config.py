@@ -240,3 +240,23 @@ def test_message_fields_stay_out_of_the_effective_config(tmp_path: Path) -> None
     assert set(static.effective()) == {"name", "subset", "kind", "source", "reference", "truth", "params"}
     assert set(static.effective()["source"]) == {"path", "meta", "frames", "topics"}
     assert set(static.effective()["reference"]) == {"path", "meta", "frames", "topics"}
+
+
+def test_every_prelabel_parameter_is_in_the_schema() -> None:
+    # a parameter missing from the schema could not be set in a config (additionalProperties: false)
+    from dataclasses import fields  # noqa: PLC0415
+
+    from dustdata.steps.prelabel import PrelabelParams  # noqa: PLC0415
+
+    table = config_schema()["$defs"]["params"]["properties"]["prelabel"]["properties"]
+    assert {field.name for field in fields(PrelabelParams)} == set(table)
+
+
+def test_map_coherence_window_is_read_as_a_pair(tmp_path: Path) -> None:
+    text = ISSUE_EXAMPLE.replace(
+        "prelabel = { zeta_m = 0.3, delta = 2 }",
+        "prelabel = { zeta_m = 0.3, delta = 2, map_coherence_window = [2, 3], map_coherence_min_points = 5 }",
+    )
+    moving = load_config(write(tmp_path, text)).recordings[1].params.prelabel
+    assert moving.map_coherence_window == (2, 3)
+    assert moving.map_coherence_min_points == 5

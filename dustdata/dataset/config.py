@@ -528,7 +528,7 @@ def _params(merged: Mapping[str, Any], path: Path, where: str) -> Params:
     if "neighbourhood" in prelabel_values:
         rings, columns = prelabel_values["neighbourhood"]
         prelabel_values["neighbourhood"] = (int(rings), int(columns))
-    for window in ("coherence_window", "persistence_window"):
+    for window in ("coherence_window", "persistence_window", "map_coherence_window"):
         if window in prelabel_values:
             rings, columns = prelabel_values[window]
             prelabel_values[window] = (int(rings), int(columns))
@@ -560,6 +560,7 @@ def _params_json(params: Params) -> dict[str, Any]:
     values["prelabel"]["neighbourhood"] = list(params.prelabel.neighbourhood)
     values["prelabel"]["coherence_window"] = list(params.prelabel.coherence_window)
     values["prelabel"]["persistence_window"] = list(params.prelabel.persistence_window)
+    values["prelabel"]["map_coherence_window"] = list(params.prelabel.map_coherence_window)
     if params.temporal is None:
         del values["temporal"]  # off: the effective config (and every hash of it) as before the key existed
     if params.crop_box is not None:

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import itertools
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -224,6 +224,25 @@ def vertical_surfaces(frame: Frame, candidates: npt.NDArray[np.bool_], params: P
     return result
 
 
+def map_coherence_params(params: PrelabelParams) -> PrelabelParams:
+    """The coherence parameters a moving sensor's range image is tested with (``map_coherence_*``).
+
+    The count rule, without the static cue's share rule and reflectivity: the moving seeds are
+    checked against their 3-D neighbourhood afterwards, and the static defaults (tuned for
+    dropouts of dark surfaces seen from a fixed pixel) marked a moving sensor's dust cloud solid.
+    """
+    return replace(
+        params,
+        coherence_window=params.map_coherence_window,
+        coherence_tol_abs_m=params.map_coherence_tol_abs_m,
+        coherence_tol_rel=params.map_coherence_tol_rel,
+        coherence_min_neighbours=params.map_coherence_min_neighbours,
+        coherence_min_share=0.0,
+        min_component_points=params.map_coherence_min_points,
+        reflectivity=False,
+    )
+
+
 class SolidObjects:
     """Tells solid objects among one recording's dust candidates, frame by frame (frames in order).
 
@@ -268,7 +287,7 @@ class SolidObjects:
             return decided
         coherent = np.zeros(len(index), dtype=bool)
         if params.map_coherence:
-            smooth = solid_foreground(frame, range_m, candidates, params)
+            smooth = solid_foreground(frame, range_m, candidates, map_coherence_params(params))
             coherent = (smooth | vertical_surfaces(frame, candidates, params))[index]
         component = _components(points, params.component_link_m)
         sizes = np.bincount(component)

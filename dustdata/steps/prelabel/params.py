@@ -117,6 +117,11 @@ class PrelabelParams:
     vertical_rings: int = 2
     vertical_tol_m: float = 0.03
     vertical_min_agreeing: int = 2
+    map_coherence_window: tuple[int, int] = (1, 2)
+    map_coherence_tol_abs_m: float = 0.05
+    map_coherence_tol_rel: float = 0.01
+    map_coherence_min_neighbours: int = 4
+    map_coherence_min_points: int = 8
 
     def resolved_method(self, kind: SubsetKind) -> Literal["range_image", "map"]:
         """The method a subset of ``kind`` uses: ``auto`` is range image when static."""
