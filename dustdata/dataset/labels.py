@@ -94,6 +94,10 @@ def labeled_recordings(store: Path) -> list[str]:
     return sorted(path.name.removeprefix("recording=") for path in root.glob("recording=*") if path.is_dir())
 
 
+#: Bit position of the frame index in a point key (ring, column and echo fill the bits below it).
+FRAME_SHIFT = 40
+
+
 def point_keys(
     frame: npt.NDArray[np.integer],
     ring: npt.NDArray[np.integer],
@@ -102,7 +106,7 @@ def point_keys(
 ) -> npt.NDArray[np.int64]:
     """Pack (frame, ring, column, echo) into one sortable int64."""
     keys: npt.NDArray[np.int64] = (
-        (frame.astype(np.int64) << 40)
+        (frame.astype(np.int64) << FRAME_SHIFT)
         | (ring.astype(np.int64) << 24)
         | (column.astype(np.int64) << 8)
         | echo.astype(np.int64)

@@ -23,11 +23,9 @@ from typing import TYPE_CHECKING, Any, Self
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.compute as pc
-import pyarrow.dataset as ds
 import pyarrow.parquet as pq
 
-from dustdata.dataset.labels import point_keys
+from dustdata.dataset.labels import FRAME_SHIFT, point_keys
 from dustdata.errors import BuildError
 from dustdata.files import atomic_path
 from dustdata.frame import LABEL_DUST
@@ -194,25 +192,30 @@ class TruthLookup:
 
     @classmethod
     def load(cls, path: Path, recording: str) -> TruthLookup:
-        """Read the dust and confounder keys of ``recording`` (all rows when the file has no ``recording`` column)."""
+        """Read the dust and confounder keys of ``recording`` (all rows when the file has no ``recording`` column).
+
+        One pass over the file, batch by batch: what it holds at a time is one batch's
+        columns and the keys found so far, whatever the recording's length.
+        """
         try:
             schema = pq.read_schema(path)
+            file = pq.ParquetFile(path, read_dictionary=["recording"] if "recording" in schema.names else None)
         except (OSError, ValueError) as error:
             raise BuildError(f"{path}: cannot read ground truth: {error}") from error
         missing = [name for name in TRUTH_KEY_COLUMNS if name not in schema.names]
         if missing:
             raise BuildError(f"{path}: ground truth lacks columns {missing}")
-        mine = (pc.field("recording") == recording) if "recording" in schema.names else pc.scalar(value=True)
-        dataset = ds.dataset(path, format="parquet")
-        dust = _keys(dataset, (pc.field("label") == LABEL_DUST) & mine)
-        if "object" not in schema.names:
-            return cls(dust)
+        wanted: list[int] | None = None
+        if "object" in schema.names:
+            try:
+                objects = json.loads((schema.metadata or {}).get(OBJECTS_METADATA, b"[]"))
+                wanted = [number + 1 for number, entry in enumerate(objects) if entry["confounder"]]
+            except (ValueError, TypeError, KeyError) as error:
+                raise BuildError(f"{path}: ground truth has a malformed object list: {error}") from error
         try:
-            objects = json.loads((schema.metadata or {}).get(OBJECTS_METADATA, b"[]"))
-            wanted = [number + 1 for number, entry in enumerate(objects) if entry["confounder"]]
-        except (ValueError, TypeError, KeyError) as error:
-            raise BuildError(f"{path}: ground truth has a malformed object list: {error}") from error
-        confounders = _keys(dataset, pc.field("object").isin(wanted) & mine) if wanted else np.zeros(0, np.int64)
+            dust, confounders = _read_keys(file, recording if "recording" in schema.names else None, wanted)
+        except (OSError, ValueError, pa.ArrowException) as error:
+            raise BuildError(f"{path}: cannot read ground truth: {error}") from error
         return cls(dust, confounders)
 
     def dust(self, frame: Frame) -> npt.NDArray[np.bool_]:
@@ -224,26 +227,92 @@ class TruthLookup:
         return None if self.confounder_keys is None else _member(self.confounder_keys, frame)
 
 
-def _keys(dataset: ds.Dataset, where: pc.Expression) -> npt.NDArray[np.int64]:
-    """Sorted point keys of the rows matching ``where``, read batch by batch."""
-    needed = ["frame", "ring", "column", "echo"]
-    parts: list[npt.NDArray[np.int64]] = []
-    batches = dataset.to_batches(
-        columns=needed, filter=where, batch_size=1 << 18, batch_readahead=0, fragment_readahead=0, use_threads=False
-    )
-    for batch in batches:
-        values = {name: batch.column(name).to_numpy(zero_copy_only=False) for name in needed}
-        parts.append(point_keys(values["frame"], values["ring"], values["column"], values["echo"]))
+def _read_keys(
+    file: pq.ParquetFile, recording: str | None, confounder_objects: list[int] | None
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64] | None]:
+    """Sorted point keys of ``recording``'s dust rows and of its rows on ``confounder_objects``.
+
+    ``recording`` None takes every row; ``confounder_objects`` None: the file has no ``object``
+    column (no confounder keys). Row groups whose statistics show only other recordings are skipped.
+    """
+    needed = ["frame", "ring", "column", "echo", "label"]
+    if recording is not None:
+        needed.append("recording")
+    if confounder_objects is not None:
+        needed.append("object")
+    dust_parts: list[npt.NDArray[np.int64]] = []
+    confounder_parts: list[npt.NDArray[np.int64]] = []
+    groups = _row_groups_of(file, recording)
+    batches = file.iter_batches(batch_size=1 << 18, row_groups=groups, columns=needed, use_threads=False)
+    for batch in batches if groups else ():
+        columns = {name: _numpy(batch.column(name)) for name in needed if name != "recording"}
+        mine = None if recording is None else _is_recording(batch.column("recording"), recording)
+        dust = columns["label"] == LABEL_DUST
+        dust_parts.append(_masked_keys(columns, dust if mine is None else dust & mine))
+        if confounder_objects:
+            on_confounder = np.isin(columns["object"], confounder_objects)
+            confounder_parts.append(_masked_keys(columns, on_confounder if mine is None else on_confounder & mine))
+    confounders = None if confounder_objects is None else _sorted(confounder_parts)
+    return _sorted(dust_parts), confounders
+
+
+def _row_groups_of(file: pq.ParquetFile, recording: str | None) -> list[int]:
+    """Row groups that may hold ``recording`` (by their ``recording`` column's min and max)."""
+    metadata = file.metadata
+    groups = list(range(metadata.num_row_groups))
+    if recording is None:
+        return groups
+    index = file.schema_arrow.get_field_index("recording")
+    kept = []
+    for group in groups:
+        statistics = metadata.row_group(group).column(index).statistics
+        if statistics is not None and statistics.has_min_max:
+            low, high = statistics.min, statistics.max
+            if isinstance(low, str) and isinstance(high, str) and not low <= recording <= high:
+                continue
+        kept.append(group)
+    return kept
+
+
+def _numpy(column: pa.Array[Any]) -> npt.NDArray[Any]:
+    """A column as numpy (a null becomes NaN, which equals no label, object or key)."""
+    values: npt.NDArray[Any] = column.to_numpy(zero_copy_only=False)
+    return values
+
+
+def _is_recording(column: pa.Array[Any], recording: str) -> npt.NDArray[np.bool_]:
+    """True for the rows of ``recording`` (read as a dictionary: each distinct name compared once)."""
+    if isinstance(column, pa.DictionaryArray):
+        names = np.array([name == recording for name in column.dictionary.to_pylist()] + [False], dtype=bool)
+        hit: npt.NDArray[np.bool_] = names[column.indices.fill_null(len(names) - 1).to_numpy()]
+        return hit
+    return np.array([name == recording for name in column.to_pylist()], dtype=bool)
+
+
+def _masked_keys(columns: dict[str, npt.NDArray[Any]], mask: npt.NDArray[np.bool_]) -> npt.NDArray[np.int64]:
+    """Point keys of the rows where ``mask`` is true."""
+    chosen = {name: columns[name][mask] for name in ("frame", "ring", "column", "echo")}
+    return point_keys(chosen["frame"], chosen["ring"], chosen["column"], chosen["echo"])
+
+
+def _sorted(parts: list[npt.NDArray[np.int64]]) -> npt.NDArray[np.int64]:
     keys = np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)
     return np.sort(keys)
 
 
 def _member(sorted_keys: npt.NDArray[np.int64], frame: Frame) -> npt.NDArray[np.bool_]:
-    """True for the frame's points whose key is in ``sorted_keys``."""
-    if len(sorted_keys) == 0:
+    """True for the frame's points whose key is in ``sorted_keys``.
+
+    Only the frame's own keys are searched: a key's top bits are its frame, so they are
+    one run of ``sorted_keys``, found by two scalar searches.
+    """
+    index = source_frame(frame)
+    first, end = np.searchsorted(sorted_keys, [index << FRAME_SHIFT, (index + 1) << FRAME_SHIFT])
+    if first == end:
         return np.zeros(frame.n_points, dtype=bool)
-    index = np.full(frame.n_points, source_frame(frame), dtype=np.int64)
-    keys = point_keys(index, frame.points["ring"], frame.points["column"], frame.points["echo"])
-    slot = np.minimum(np.searchsorted(sorted_keys, keys), len(sorted_keys) - 1)
-    hit: npt.NDArray[np.bool_] = sorted_keys[slot] == keys
+    run = sorted_keys[first:end]
+    points = frame.points
+    keys = point_keys(np.full(frame.n_points, index, dtype=np.int64), points["ring"], points["column"], points["echo"])
+    slot = np.minimum(np.searchsorted(run, keys), len(run) - 1)
+    hit: npt.NDArray[np.bool_] = run[slot] == keys
     return hit
