@@ -14,30 +14,42 @@ per-step profile of a ``--jobs 1`` build (benchmarks/step_profile.py).
    points/s and the build's peak RSS, for ``--jobs`` 1 and the default.
 2. Peak RSS of building a 10 s and a 60 s synthetic recording (static and
    moving, 20 reference frames): memory must not grow with the recording's
-   length (target: 60 s <= 1.2 x 10 s).
+   length (target: 60 s <= 1.1 x 10 s).
+
+``--against DIR`` (another commit's work tree, e.g. ``git worktree add``) runs
+every measurement with that checkout too: its whole commands alternate with
+this one's, and the step profiles and peak RSS are printed side by side. CPU
+time (user + system) counts every process of a build, the fork server's
+workers included (this process adopts them as a sub-reaper).
 
 Each build runs in its own process; peak RSS is that of the largest process
 (the build or one worker) and of all of them together (sampled every 20 ms). Prints figures; asserts nothing.
 
-Usage: .venv/bin/python benchmarks/build.py [--skip-simulator] [--jobs N] [--runs 3]
+Usage: .venv/bin/python benchmarks/build.py [--skip-simulator] [--jobs N] [--runs 3] [--config TOML] [--against DIR]
 """
 
 from __future__ import annotations
 
 import argparse
+import ctypes
 import json
 import os
 import subprocess
 import sys
 import tempfile
 import time
+from contextlib import suppress
 from pathlib import Path
+from statistics import median
 
 ROOT = Path(__file__).resolve().parents[1]
 TESTS = ROOT / "tests"
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from processes import alternate, best, least_cpu, middle, run_process  # noqa: E402
+from processes import ProcessRun, alternate, best, least_cpu, middle, run_process  # noqa: E402
+
+#: ``prctl`` option: orphaned descendants are re-parented to this process (Linux).
+PR_SET_CHILD_SUBREAPER = 36
 
 #: Seconds of recording per sweep (the simulated sensors run at 10 Hz).
 SWEEP_S = 0.1
@@ -112,10 +124,12 @@ print(json.dumps({{
 """
 
 
-def run_build(config: Path, out: Path, *, jobs: int | None, synthetic: bool) -> dict[str, object]:
-    """Build in a child process; return its report plus the child's peak RSS."""
+def run_build(
+    config: Path, out: Path, *, jobs: int | None, synthetic: bool, env: dict[str, str] | None = None
+) -> dict[str, object]:
+    """Build in a child process (``env``: another checkout's); return its report plus the child's peak RSS."""
     script = BUILD_SCRIPT.format(tests=str(TESTS), synthetic=synthetic, config=str(config), out=str(out), jobs=jobs)
-    completed = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=False)
+    completed = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=False, env=env)
     if completed.returncode != 0:
         raise SystemExit(f"build failed:\n{completed.stderr}")
     report: dict[str, object] = json.loads(completed.stdout.strip().splitlines()[-1])
@@ -213,40 +227,92 @@ def kept_frames(out: Path) -> tuple[int, int, int]:
     return frames.num_rows, int(sum(frames.column("n_points").to_pylist())), size
 
 
-def cold_headline(config: Path, tmp: Path, jobs_values: list[int], runs: int) -> None:
-    """Whole ``dustdata build`` commands, alternated between the --jobs values."""
+def adopt_orphans() -> None:
+    """Make this process the reaper of its orphaned descendants (Linux), so their CPU time is counted.
+
+    The local executor's workers are children of multiprocessing's fork server, which the
+    build never waits for: without this, ``wait4`` would report the build process alone.
+    """
+    with suppress(OSError, AttributeError):
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(PR_SET_CHILD_SUBREAPER, 1, 0, 0, 0)
+
+
+def run_tree(argv: list[str], env: dict[str, str] | None = None) -> ProcessRun:
+    """:func:`run_process` plus the CPU time of descendants left running when it exited (the fork server)."""
+    run = run_process(argv, env=env)
+    cpu = run.cpu_s
+    while True:
+        try:
+            _, _, usage = os.wait4(-1, 0)
+        except ChildProcessError:
+            break
+        cpu += usage.ru_utime + usage.ru_stime
+    return ProcessRun(run.wall_s, run.peak_rss_mib, run.stdout, cpu)
+
+
+def checkout_env(checkout: Path) -> dict[str, str]:
+    """The environment that runs ``dustdata`` from ``checkout`` (another commit's work tree)."""
+    return {**os.environ, "PYTHONPATH": str(checkout)}
+
+
+def cold_headline(config: Path, tmp: Path, jobs_values: list[int], runs: int, checkouts: dict[str, Path]) -> None:
+    """Whole ``dustdata build`` commands, alternated between the --jobs values and the checkouts."""
     commands = {
-        jobs: (
-            lambda jobs=jobs: run_process(
-                [*BUILD_COMMAND, str(config), "--out", str(tmp / f"cold-{jobs}"), "--force", "--jobs", str(jobs)]
+        (name, jobs): (
+            lambda jobs=jobs, name=name, checkout=checkout: run_tree(
+                [
+                    *BUILD_COMMAND,
+                    str(config),
+                    "--out",
+                    str(tmp / f"cold-{name}-{jobs}"),
+                    "--force",
+                    "--jobs",
+                    str(jobs),
+                ],
+                env=checkout_env(checkout),
             )
         )
         for jobs in jobs_values
+        for name, checkout in checkouts.items()
     }
     results = alternate(commands, runs)  # type: ignore[arg-type]
-    for jobs, runs_of in results.items():
-        frames, points, size = kept_frames(tmp / f"cold-{jobs}")
+    for (name, jobs), runs_of in results.items():
+        frames, points, size = kept_frames(tmp / f"cold-{name}-{jobs}")
         seconds = frames * SWEEP_S
         print(
-            f"HEADLINE dustdata build --jobs {jobs}, whole command: best {best(runs_of):.2f} s "
+            f"HEADLINE {name}: dustdata build --jobs {jobs}, whole command: best {best(runs_of):.2f} s "
             f"(median {middle(runs_of):.2f} s of {runs}) = {seconds / best(runs_of):.1f}x real time "
             f"({frames} kept frames = {seconds:.0f} s), {points / best(runs_of) / 1e6:.2f} M points/s, "
-            f"CPU {least_cpu(runs_of):.1f} s, "
+            f"CPU best {least_cpu(runs_of):.1f} s (median {median(run.cpu_s for run in runs_of):.1f} s, "
+            "all processes), "
             f"peak RSS {max(run.peak_rss_mib for run in runs_of):.0f} MiB (build process)"
         )
     print(f"  store points/: {size / 1e6:.0f} MB for {points / 1e6:.2f} M points = {size / points:.1f} B/point")
 
 
-def step_profile(config: Path, out: Path) -> None:
-    """Print where a ``--jobs 1`` build spends its time."""
+def step_profile(config: Path, out: Path, checkouts: dict[str, Path]) -> None:
+    """Print where a ``--jobs 1`` build spends its CPU time, step by step, for each checkout side by side."""
     script = Path(__file__).with_name("step_profile.py")
-    run = run_process([sys.executable, str(script), str(config), str(out)])
-    report_ = json.loads(run.stdout.strip().splitlines()[-1])
-    steps: dict[str, float] = report_["steps"]
-    wall = float(report_["wall_s"])
-    print(f"per-step profile, --jobs 1, one process ({run.wall_s:.2f} s whole process, {wall:.2f} s after start-up):")
-    for step, seconds in sorted(steps.items(), key=lambda item: -item[1]):
-        print(f"  {step:18s} {seconds:6.2f} s  {seconds / wall:5.1%}")
+    reports = {}
+    for name, checkout in checkouts.items():
+        run = run_process([sys.executable, str(script), str(config), str(out / name)], env=checkout_env(checkout))
+        reports[name] = (run, json.loads(run.stdout.strip().splitlines()[-1]))
+    names = list(reports)
+    print("per-step profile, --jobs 1, one process, CPU s (exclusive per step):")
+    print(f"  {'step':18s} " + " ".join(f"{name:>16s}" for name in names))
+    first = reports[names[0]][1]["steps"]
+    for step in sorted(first, key=lambda key: -first[key]):
+        cells = []
+        for name in names:
+            steps, total = reports[name][1]["steps"], reports[name][1]["cpu_s"]
+            seconds = float(steps.get(step, 0.0))
+            cells.append(f"{seconds:6.2f} s {seconds / total:6.1%}")
+        print(f"  {step:18s} " + " ".join(f"{cell:>16s}" for cell in cells))
+    totals = [f"{reports[name][1]['cpu_s']:6.2f} s {'':7s}" for name in names]
+    print(f"  {'whole process':18s} " + " ".join(f"{cell:>16s}" for cell in totals))
+    walls = [f"{reports[name][0].wall_s:6.2f} s wall" for name in names]
+    print(f"  {'':18s} " + " ".join(f"{cell:>16s}" for cell in walls))
 
 
 def main() -> None:
@@ -255,7 +321,12 @@ def main() -> None:
     parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
     parser.add_argument("--runs", type=int, default=3, help="alternated whole-command runs per --jobs value")
     parser.add_argument("--config", type=Path, help="an uchile-mini dataset.toml already simulated (default: simulate)")
+    parser.add_argument(
+        "--against", type=Path, help="another commit's work tree: its whole commands alternate with this one's"
+    )
     args = parser.parse_args()
+    adopt_orphans()
+    checkouts = {"this": ROOT} | ({"against": args.against.resolve()} if args.against else {})
     with tempfile.TemporaryDirectory(prefix="dustdata-bench-") as tmp_text:
         tmp = Path(tmp_text)
         config = None if args.skip_simulator else (args.config or simulate_mini(tmp))
@@ -263,8 +334,8 @@ def main() -> None:
         if config is None:
             config = write_synthetic_elsewhere(tmp / "end-to-end", seconds=30.0, full_reference=True)
         else:
-            cold_headline(config, tmp, sorted({1, args.jobs}), args.runs)
-            step_profile(config, tmp / "profiled")
+            cold_headline(config, tmp, sorted({1, args.jobs}), args.runs, checkouts)
+            step_profile(config, tmp / "profiled", checkouts)
         for jobs in sorted({1, args.jobs}):
             out = tmp / f"built-{jobs}"
             result = run_build(config, out, jobs=jobs, synthetic=synthetic)
@@ -272,14 +343,23 @@ def main() -> None:
             report(f"warm (build_dataset() after imports) {name} --jobs {jobs}", result, recording_seconds(out))
         print(result["table"])
 
+        memory_by_length(tmp, checkouts)
+
+
+def memory_by_length(tmp: Path, checkouts: dict[str, Path]) -> None:
+    """Peak RSS of building a 10 s and a 60 s synthetic recording, for each checkout."""
+    configs = {
+        seconds: write_synthetic_elsewhere(tmp / f"length-{seconds:.0f}", seconds, full_reference=False)
+        for seconds in (10.0, 60.0)
+    }
+    for name, checkout in checkouts.items():
         peaks = {}
-        for seconds in (10.0, 60.0):
-            root = tmp / f"length-{seconds:.0f}"
-            length_config = write_synthetic_elsewhere(root, seconds, full_reference=False)
-            result = run_build(length_config, root / "out", jobs=1, synthetic=True)
+        for seconds, length_config in configs.items():
+            out = length_config.parent / f"out-{name}"
+            result = run_build(length_config, out, jobs=1, synthetic=True, env=checkout_env(checkout))
             peaks[seconds] = float(result["peak_rss_mib"])  # type: ignore[arg-type]
-            report(f"{seconds:.0f} s synthetic recording", result, recording_seconds(root / "out"))
-        print(f"peak RSS 60 s / 10 s = {peaks[60.0] / peaks[10.0]:.2f} (target <= 1.1)")
+            report(f"{name}: {seconds:.0f} s synthetic recording", result, recording_seconds(out))
+        print(f"{name}: peak RSS 60 s / 10 s = {peaks[60.0] / peaks[10.0]:.2f} (target <= 1.1)")
 
 
 if __name__ == "__main__":

@@ -1,11 +1,15 @@
-"""Where a ``dustdata build --jobs 1`` spends its time, step by step: run as a script, prints JSON.
+"""Where a ``dustdata build --jobs 1`` spends its CPU time, step by step: run as a script, prints JSON.
 
-Wraps the steps the worker calls (decode, align, merge, filter, pre-label,
-truth, write, input hashing) with timers that charge each moment to the
-innermost step running, so nested steps are not counted twice. The imports
-made before the build starts are "imports"; what no step claims (config,
-state, lazy imports) is "other". One process, the recordings one after the
-other, so the steps' seconds add up to the wall time after start-up.
+Wraps the steps the worker calls (open sources, decode, align, merge, filter,
+pre-label, truth, write, input hashing) with timers that charge the main
+thread's CPU time to the innermost step running, so nested steps are not
+counted twice. The Parquet encoding the store's writer does on its second
+thread is "write (encoder thread)"; CPU of other threads (pyarrow's, numba's)
+is "other threads". The imports made before the build starts are "imports";
+what no step claims (config, state, lazy imports) is "other". One process, the
+recordings one after the other, so the steps add up to the process's CPU time
+(``cpu_s``) after start-up; ``wall_s`` is beside it. CPU, not wall, because the
+machine is shared: someone else's load stretches wall time, not CPU time.
 
 Usage: python benchmarks/step_profile.py CONFIG OUT
 """
@@ -15,6 +19,7 @@ from __future__ import annotations
 import functools
 import json
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -29,10 +34,10 @@ class Stopwatch:
     def __init__(self) -> None:
         self.seconds: dict[str, float] = {}
         self._stack: list[str] = []
-        self._since = time.perf_counter()
+        self._since = time.thread_time()
 
     def _switch(self) -> None:
-        now = time.perf_counter()
+        now = time.thread_time()
         if self._stack:
             step = self._stack[-1]
             self.seconds[step] = self.seconds.get(step, 0.0) + now - self._since
@@ -77,9 +82,28 @@ class Stopwatch:
 
         return timed
 
+    def off_thread(self, step: str, function: Callable[..., Any]) -> Callable[..., Any]:
+        """``function`` timed as ``step`` in the main thread, as ``step (encoder thread)`` elsewhere."""
+        main = threading.main_thread()
+
+        @functools.wraps(function)
+        def timed(*args: Any, **kwargs: Any) -> Any:
+            if threading.current_thread() is main:
+                return self.call(step, function)(*args, **kwargs)
+            started = time.thread_time()
+            try:
+                return function(*args, **kwargs)
+            finally:
+                bucket = f"{step} (encoder thread)"
+                self.seconds[bucket] = self.seconds.get(bucket, 0.0) + time.thread_time() - started
+
+        return timed
+
 
 def install(watch: Stopwatch) -> None:
     """Wrap the steps where the build worker and the sources look them up."""
+    import pyarrow.parquet as pq  # noqa: PLC0415
+
     from dustdata.build import pipeline, worker  # noqa: PLC0415
     from dustdata.dataset.store import RecordingWriter  # noqa: PLC0415
     from dustdata.dataset.truth import TruthLookup  # noqa: PLC0415
@@ -87,6 +111,8 @@ def install(watch: Stopwatch) -> None:
     from dustdata.sources.rosbag import source as bag_source  # noqa: PLC0415
     from dustdata.steps.prelabel import MovingReference, StaticReference  # noqa: PLC0415
 
+    pq.ParquetWriter.write_table = watch.off_thread("write", pq.ParquetWriter.write_table)  # type: ignore[method-assign]
+    worker._Sources.open = classmethod(watch.call("open sources", worker._Sources.open.__func__))  # type: ignore[method-assign]  # noqa: SLF001
     PcapSource.frames = watch.generator("decode", PcapSource.frames)  # type: ignore[method-assign]
     bag_source.BagSource.frames = watch.generator("decode", bag_source.BagSource.frames)  # type: ignore[method-assign]
     bag_source.posed_frames = watch.generator("align", bag_source.posed_frames)
@@ -109,6 +135,7 @@ def install(watch: Stopwatch) -> None:
 
 def main() -> None:
     started = time.perf_counter()
+    cpu_started = time.process_time()
     watch = Stopwatch()
     watch.enter("imports")
     install(watch)
@@ -119,7 +146,9 @@ def main() -> None:
     watch.enter("other")
     build_dataset(Path(sys.argv[1]), Path(sys.argv[2]), jobs=1, force=True, exporters=EXPORTERS)
     watch.leave()
-    print(json.dumps({"wall_s": time.perf_counter() - started, "steps": watch.seconds}))
+    cpu = time.process_time() - cpu_started
+    watch.seconds["other threads"] = max(cpu - sum(watch.seconds.values()), 0.0)
+    print(json.dumps({"wall_s": time.perf_counter() - started, "cpu_s": cpu, "steps": watch.seconds}))
 
 
 if __name__ == "__main__":
