@@ -34,6 +34,7 @@ import argparse
 import ctypes
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -251,6 +252,12 @@ def run_tree(argv: list[str], env: dict[str, str] | None = None) -> ProcessRun:
     return ProcessRun(run.wall_s, run.peak_rss_mib, run.stdout, cpu)
 
 
+def fresh(out: Path) -> Path:
+    """``out``, emptied: a first build, which hashes every input (a rebuild reuses the last hashes)."""
+    shutil.rmtree(out, ignore_errors=True)
+    return out
+
+
 def checkout_env(checkout: Path) -> dict[str, str]:
     """The environment that runs ``dustdata`` from ``checkout`` (another commit's work tree)."""
     return {**os.environ, "PYTHONPATH": str(checkout)}
@@ -265,8 +272,7 @@ def cold_headline(config: Path, tmp: Path, jobs_values: list[int], runs: int, ch
                     *BUILD_COMMAND,
                     str(config),
                     "--out",
-                    str(tmp / f"cold-{name}-{jobs}"),
-                    "--force",
+                    str(fresh(tmp / f"cold-{name}-{jobs}")),
                     "--jobs",
                     str(jobs),
                 ],
