@@ -116,7 +116,9 @@ def install(watch: Stopwatch) -> None:
     PcapSource.frames = watch.generator("decode", PcapSource.frames)  # type: ignore[method-assign]
     bag_source.BagSource.frames = watch.generator("decode", bag_source.BagSource.frames)  # type: ignore[method-assign]
     bag_source.posed_frames = watch.generator("align", bag_source.posed_frames)
-    worker.merge_echoes = watch.call("merge", worker.merge_echoes)
+    for merge in ("echo_mask", "merge_echoes"):  # the step's name before and after the echo mask
+        if hasattr(worker, merge):
+            setattr(worker, merge, watch.call("merge", getattr(worker, merge)))
     worker.filter_distance = watch.call("filter", worker.filter_distance)
     worker.prelabel_static = watch.call("pre-label", worker.prelabel_static)
     worker.prelabel_moving = watch.call("pre-label", worker.prelabel_moving)

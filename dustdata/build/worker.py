@@ -30,7 +30,7 @@ from dustdata.errors import BuildError, DustdataError
 from dustdata.frame import LABEL_DUST
 from dustdata.sources import BAG_SUFFIXES, open_source
 from dustdata.steps.distance import filter_distance
-from dustdata.steps.echoes import merge_echoes
+from dustdata.steps.echoes import echo_mask
 from dustdata.steps.prelabel import MovingReference, StaticReference, prelabel_moving, prelabel_static
 from dustdata.steps.temporal import TemporalFeatures
 
@@ -161,8 +161,8 @@ def _build(
     temporal = TemporalFeatures(params.temporal)  # frames pass through unless the config asks for them
     with RecordingWriter(task.out, recording.name) as writer:
         for frame in recording.source.select(source.frames(recording.name)):
-            merged = merge_echoes(frame, params.echoes, params.echo_tolerance_mm)
-            kept = filter_distance(merged, params.min_range_m, params.max_range_m, params.crop_box)
+            merged = echo_mask(frame, params.echoes, params.echo_tolerance_mm)
+            kept = filter_distance(frame, params.min_range_m, params.max_range_m, params.crop_box, merged)
             labeled = labeler(kept)
             if truth is not None and summary.truth is not None:
                 summary.truth.add(labeled.points["label"] == LABEL_DUST, truth.dust(labeled), truth.confounder(labeled))

@@ -41,6 +41,17 @@ def distance_mask(
     return keep
 
 
-def filter_distance(frame: Frame, min_range_m: float, max_range_m: float, crop_box: CropBox | None) -> Frame:
-    """Drop points outside ``[min_range_m, max_range_m]`` or inside ``crop_box``."""
-    return frame.select(distance_mask(frame, min_range_m, max_range_m, crop_box))
+def filter_distance(
+    frame: Frame,
+    min_range_m: float,
+    max_range_m: float,
+    crop_box: CropBox | None,
+    chosen: npt.NDArray[np.bool_] | None = None,
+) -> Frame:
+    """Drop points outside ``[min_range_m, max_range_m]`` or inside ``crop_box``.
+
+    ``chosen``: only these points are candidates (an earlier step's mask, such as the
+    echo merge's), so that the frame is copied once for both steps.
+    """
+    keep = distance_mask(frame, min_range_m, max_range_m, crop_box)
+    return frame.select(keep if chosen is None else keep & chosen)

@@ -22,6 +22,8 @@ if TYPE_CHECKING:
     from dustdata.frame import Frame
 
 EchoMode = Literal["first", "second", "merge"]
+#: Pixel images up to this many pixels per point of the frame pair returns by position, not by sorting.
+IMAGE_PIXELS_PER_POINT = 4
 
 
 def pixel_keys(frame: Frame) -> npt.NDArray[np.int64]:
@@ -34,19 +36,29 @@ def pixel_keys(frame: Frame) -> npt.NDArray[np.int64]:
 
 def merge_echoes(frame: Frame, mode: EchoMode, tolerance_mm: float) -> Frame:
     """Keep the returns ``mode`` asks for; ``merge`` drops repeated second returns."""
-    echo = frame.points["echo"]
-    keep = frame.points["range_mm"] > 0
+    return frame.select(echo_mask(frame, mode, tolerance_mm))
+
+
+def echo_mask(frame: Frame, mode: EchoMode, tolerance_mm: float) -> npt.NDArray[np.bool_]:
+    """True for the returns :func:`merge_echoes` keeps (to combine with other masks into one copy)."""
+    echo: npt.NDArray[np.uint8] = frame.points["echo"]
+    keep: npt.NDArray[np.bool_] = frame.points["range_mm"] > 0
     if mode == "first":
-        return frame.select(keep & (echo == 0))
-    if mode == "second":
-        return frame.select(keep & (echo == 1))
-    if mode != "merge":
+        keep &= echo == 0
+    elif mode == "second":
+        keep &= echo == 1
+    elif mode == "merge":
+        keep &= ~_repeated_second_returns(frame, keep, tolerance_mm)
+    else:
         raise ValueError(f"unknown echo mode {mode!r}")
-    return frame.select(keep & ~_repeated_second_returns(frame, keep, tolerance_mm))
+    return keep
 
 
 def _repeated_second_returns(frame: Frame, valid: npt.NDArray[np.bool_], tolerance_mm: float) -> npt.NDArray[np.bool_]:
-    """Mask of valid second returns whose pixel has a valid first return at nearly the same range."""
+    """Mask of valid second returns whose pixel has a valid first return at nearly the same range.
+
+    A second return is compared with the first of the valid first returns at its pixel.
+    """
     points = frame.points
     echo = points["echo"]
     known = (points["ring"] != UNKNOWN_INDEX) & (points["column"] != UNKNOWN_INDEX)
@@ -55,14 +67,42 @@ def _repeated_second_returns(frame: Frame, valid: npt.NDArray[np.bool_], toleran
     repeated = np.zeros(frame.n_points, dtype=bool)
     if len(first) == 0 or len(second) == 0:
         return repeated
-    keys = pixel_keys(frame)
+    paired_first = _first_return_at_pixel(points["ring"], points["column"], first, second)
+    paired = paired_first >= 0
+    gap = np.abs(
+        points["range_mm"][second[paired]].astype(np.int64) - points["range_mm"][paired_first[paired]].astype(np.int64)
+    )
+    repeated[second[paired][gap <= tolerance_mm]] = True
+    return repeated
+
+
+def _first_return_at_pixel(
+    ring: npt.NDArray[np.uint16],
+    column: npt.NDArray[np.uint16],
+    first: npt.NDArray[np.intp],
+    second: npt.NDArray[np.intp],
+) -> npt.NDArray[np.intp]:
+    """For each of the ``second`` returns, the earliest of the ``first`` returns at its pixel (-1: none).
+
+    An image of the pixels when it is small (an organized sweep: rings x columns) and
+    no pixel has two first returns; otherwise sorted pixel keys.
+    """
+    width = int(column[first].max()) + 1
+    pixels = (int(ring[first].max()) + 1) * width
+    if pixels <= IMAGE_PIXELS_PER_POINT * len(ring) + (1 << 16):
+        first_pixel = ring[first].astype(np.intp) * width + column[first]
+        image = np.full(pixels, -1, dtype=np.intp)
+        image[first_pixel] = first
+        if np.array_equal(image[first_pixel], first):  # one first return per pixel
+            second_ring, second_column = ring[second].astype(np.intp), column[second].astype(np.intp)
+            inside = (second_ring * width + second_column < pixels) & (second_column < width)
+            found = np.full(len(second), -1, dtype=np.intp)
+            found[inside] = image[second_ring[inside] * width + second_column[inside]]
+            return found
+    keys = (ring.astype(np.int64) << 16) | column.astype(np.int64)
     order = np.argsort(keys[first], kind="stable")
     first_keys = keys[first][order]
-    first_range = points["range_mm"][first][order].astype(np.int64)
-    slot = np.searchsorted(first_keys, keys[second])
-    inside = slot < len(first_keys)
-    slot_clipped = np.minimum(slot, len(first_keys) - 1)
-    paired = inside & (first_keys[slot_clipped] == keys[second])
-    gap = np.abs(points["range_mm"][second].astype(np.int64) - first_range[slot_clipped])
-    repeated[second[paired & (gap <= tolerance_mm)]] = True
-    return repeated
+    slot = np.minimum(np.searchsorted(first_keys, keys[second]), len(first_keys) - 1)
+    matched: npt.NDArray[np.intp] = first[order][slot]
+    matched[first_keys[slot] != keys[second]] = -1
+    return matched
