@@ -105,6 +105,7 @@ def install(watch: Stopwatch) -> None:
     import pyarrow.parquet as pq  # noqa: PLC0415
 
     from dustdata.build import pipeline, worker  # noqa: PLC0415
+    from dustdata.dataset import manifest  # noqa: PLC0415
     from dustdata.dataset.store import RecordingWriter  # noqa: PLC0415
     from dustdata.dataset.truth import TruthLookup  # noqa: PLC0415
     from dustdata.sources.ouster_pcap import PcapSource  # noqa: PLC0415
@@ -125,7 +126,10 @@ def install(watch: Stopwatch) -> None:
     for reference in (StaticReference, MovingReference):
         reference.build = classmethod(watch.call("pre-label", reference.build.__func__))  # type: ignore[method-assign]
     TruthLookup.load = classmethod(watch.call("truth", TruthLookup.load.__func__))  # type: ignore[method-assign]
-    TruthLookup.dust = watch.call("truth", TruthLookup.dust)  # type: ignore[method-assign]
+    for lookup in ("dust", "confounder", "classify"):  # classify: both at once, after this change
+        if hasattr(TruthLookup, lookup):
+            setattr(TruthLookup, lookup, watch.call("truth", getattr(TruthLookup, lookup)))
+    manifest.TruthCounts.add = watch.call("truth", manifest.TruthCounts.add)  # type: ignore[method-assign]
     worker.hash_inputs = watch.call("hash inputs", worker.hash_inputs)
     RecordingWriter.add = watch.call("write", RecordingWriter.add)  # type: ignore[method-assign]
     RecordingWriter.finish = watch.call("write", RecordingWriter.finish)  # type: ignore[method-assign]

@@ -165,7 +165,7 @@ def _build(
             kept = filter_distance(frame, params.min_range_m, params.max_range_m, params.crop_box, merged)
             labeled = labeler(kept)
             if truth is not None and summary.truth is not None:
-                summary.truth.add(labeled.points["label"] == LABEL_DUST, truth.dust(labeled), truth.confounder(labeled))
+                summary.truth.add(labeled.points["label"] == LABEL_DUST, *truth.classify(labeled))
             final = temporal(manual.apply(labeled))
             summary.add(final)
             writer.add(final)

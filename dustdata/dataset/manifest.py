@@ -57,10 +57,13 @@ class TruthCounts:
         confounder: npt.NDArray[np.bool_] | None = None,
     ) -> None:
         """Count one frame's points (``confounder``: which points are on a confounder, when known)."""
-        self.true_positive += int(np.count_nonzero(predicted & actual))
-        self.false_positive += int(np.count_nonzero(predicted & ~actual))
-        self.false_negative += int(np.count_nonzero(~predicted & actual))
-        self.true_negative += int(np.count_nonzero(~predicted & ~actual))
+        both = int(np.count_nonzero(predicted & actual))
+        predicted_only = int(np.count_nonzero(predicted)) - both
+        actual_only = int(np.count_nonzero(actual)) - both
+        self.true_positive += both
+        self.false_positive += predicted_only
+        self.false_negative += actual_only
+        self.true_negative += len(predicted) - both - predicted_only - actual_only
         if confounder is not None:
             self.confounder_points = (self.confounder_points or 0) + int(np.count_nonzero(confounder))
             self.confounder_as_dust = (self.confounder_as_dust or 0) + int(np.count_nonzero(confounder & predicted))

@@ -220,11 +220,43 @@ class TruthLookup:
 
     def dust(self, frame: Frame) -> npt.NDArray[np.bool_]:
         """True for the frame's points that are dust in the ground truth."""
-        return _member(self.dust_keys, frame)
+        return self.classify(frame)[0]
 
     def confounder(self, frame: Frame) -> npt.NDArray[np.bool_] | None:
         """True for the frame's points on a confounder (None when the truth does not know objects)."""
-        return None if self.confounder_keys is None else _member(self.confounder_keys, frame)
+        return self.classify(frame)[1]
+
+    def classify(self, frame: Frame) -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.bool_] | None]:
+        """:meth:`dust` and :meth:`confounder` of a frame, its points' keys computed once for both."""
+        keys = _FrameKeys(frame)
+        return keys.member(self.dust_keys), None if self.confounder_keys is None else keys.member(self.confounder_keys)
+
+
+class _FrameKeys:
+    """A frame's point keys below the frame bits, computed when first needed.
+
+    A key's top bits are its frame, so the frame's keys are one run of a sorted key array,
+    found by two scalar searches; only that run is searched.
+    """
+
+    def __init__(self, frame: Frame) -> None:
+        self.frame = frame
+        self.index = source_frame(frame)
+        self._local: npt.NDArray[np.int64] | None = None
+
+    def member(self, sorted_keys: npt.NDArray[np.int64]) -> npt.NDArray[np.bool_]:
+        """True for the frame's points whose key is in ``sorted_keys``."""
+        base = self.index << FRAME_SHIFT
+        first, end = np.searchsorted(sorted_keys, [base, base + (1 << FRAME_SHIFT)])
+        if first == end:
+            return np.zeros(self.frame.n_points, dtype=bool)
+        run = sorted_keys[first:end] - base
+        if self._local is None:
+            points = self.frame.points
+            self._local = point_keys(np.zeros(1, dtype=np.int64), points["ring"], points["column"], points["echo"])
+        slot = np.minimum(np.searchsorted(run, self._local), len(run) - 1)
+        hit: npt.NDArray[np.bool_] = run[slot] == self._local
+        return hit
 
 
 def _read_keys(
@@ -298,21 +330,3 @@ def _masked_keys(columns: dict[str, npt.NDArray[Any]], mask: npt.NDArray[np.bool
 def _sorted(parts: list[npt.NDArray[np.int64]]) -> npt.NDArray[np.int64]:
     keys = np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)
     return np.sort(keys)
-
-
-def _member(sorted_keys: npt.NDArray[np.int64], frame: Frame) -> npt.NDArray[np.bool_]:
-    """True for the frame's points whose key is in ``sorted_keys``.
-
-    Only the frame's own keys are searched: a key's top bits are its frame, so they are
-    one run of ``sorted_keys``, found by two scalar searches.
-    """
-    index = source_frame(frame)
-    first, end = np.searchsorted(sorted_keys, [index << FRAME_SHIFT, (index + 1) << FRAME_SHIFT])
-    if first == end:
-        return np.zeros(frame.n_points, dtype=bool)
-    run = sorted_keys[first:end]
-    points = frame.points
-    keys = point_keys(np.full(frame.n_points, index, dtype=np.int64), points["ring"], points["column"], points["echo"])
-    slot = np.minimum(np.searchsorted(run, keys), len(run) - 1)
-    hit: npt.NDArray[np.bool_] = run[slot] == keys
-    return hit
