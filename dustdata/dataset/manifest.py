@@ -145,15 +145,15 @@ class RecordingSummary:
 
     def add(self, frame: Frame) -> None:
         """Count one written frame."""
-        label = frame.points["label"]
+        labels = np.bincount(frame.points["label"], minlength=max(LABEL_DUST, LABEL_NONDUST, LABEL_UNLABELED) + 1)
         self.frames += 1
         self.points += frame.n_points
-        self.dust += int(np.count_nonzero(label == LABEL_DUST))
-        self.nondust += int(np.count_nonzero(label == LABEL_NONDUST))
-        self.unlabeled += int(np.count_nonzero(label == LABEL_UNLABELED))
+        self.dust += int(labels[LABEL_DUST])
+        self.nondust += int(labels[LABEL_NONDUST])
+        self.unlabeled += int(labels[LABEL_UNLABELED])
         self.manual += int(np.count_nonzero(frame.points["label_source"] == SOURCE_MANUAL))
-        counts = np.bincount(np.minimum(frame.points["echo"], 1), minlength=2)
-        self.echoes = [self.echoes[0] + int(counts[0]), self.echoes[1] + int(counts[1])]
+        first = int(np.count_nonzero(frame.points["echo"] == 0))
+        self.echoes = [self.echoes[0] + first, self.echoes[1] + frame.n_points - first]
 
     def to_json(self) -> dict[str, Any]:
         """JSON form (also what the per-recording state file stores)."""
