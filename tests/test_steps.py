@@ -2,7 +2,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import assume, given
 from hypothesis import strategies as st
 
 from dustdata.dataset.config import CropBox
@@ -12,6 +12,7 @@ from dustdata.steps.echoes import merge_echoes
 from dustdata.steps.extract import (
     SOURCE_FRAME_ATTR,
     EmptySelectionError,
+    continues_after,
     parse_frame_slice,
     select_frames,
     source_frame,
@@ -70,6 +71,51 @@ def test_select_frames_skips_incomplete_sweeps_before_slicing() -> None:
     frames = [frame_of(0, complete=False, range_mm=[1])] + [frame_of(index, range_mm=[1]) for index in range(1, 5)]
     picked = list(select_frames(iter(frames), parse_frame_slice("1:")))
     assert [frame.attrs[SOURCE_FRAME_ATTR] for frame in picked] == ["2", "3", "4"]
+
+
+@given(
+    first_stop=st.integers(0, 8),
+    first_step=st.integers(1, 3),
+    gap=st.integers(0, 3),
+    then_stop=bounds,
+    then_step=st.integers(1, 3),
+    length=st.integers(0, 12),
+)
+def test_one_pass_serves_a_reference_and_the_frames_after_it(
+    first_stop: int, first_step: int, gap: int, then_stop: int | None, then_step: int, length: int
+) -> None:
+    """What the build does for ``reference.frames = "0:20"``, ``frames = "20:"``: as if read twice."""
+    frames = [frame_of(index, range_mm=[1000]) for index in range(length)]
+    frames.insert(length // 3, frame_of(99, complete=False, range_mm=[1000]))
+    first, then = slice(0, first_stop, first_step), slice(first_stop + gap, then_stop, then_step)
+    assume(first_stop > 0 and not (then_stop is not None and 0 <= then_stop <= then.start))  # what parsing rejects
+    assert continues_after(first, then)
+    stream = iter(frames)
+    read = list(select_frames(stream, first))
+    consumed = len(frames) - len(list(frames_left := list(stream)))
+    skipped = sum(frame.complete for frame in frames[:consumed])
+    named = "x.toml: recordings[0].frames = '?'"
+    expected = list(range(length))[then]
+    assert [source_frame(frame) for frame in read] == list(range(length))[first]
+    continued = select_frames(iter(frames_left), then, named=named, skipped=skipped)
+    if expected:
+        assert [source_frame(frame) for frame in continued] == expected
+        assert [frame.frame for frame in select_frames(iter(frames_left), then, skipped=skipped)] == list(
+            range(len(expected))
+        )
+    else:
+        with pytest.raises(EmptySelectionError, match=f"the recording has {length} complete frames"):
+            list(continued)
+
+
+def test_continues_after_needs_a_known_end_before_the_next_start() -> None:
+    assert continues_after(parse_frame_slice("0:20"), parse_frame_slice("20:"))
+    assert continues_after(parse_frame_slice("5:10"), parse_frame_slice("12:-3"))
+    assert not continues_after(parse_frame_slice("0:20"), parse_frame_slice("10:"))  # overlaps
+    assert not continues_after(parse_frame_slice(":"), parse_frame_slice("20:"))  # reads to the end
+    assert not continues_after(parse_frame_slice("-20:"), parse_frame_slice("20:"))  # counted from the end
+    assert not continues_after(parse_frame_slice("0:-5"), parse_frame_slice("20:"))
+    assert not continues_after(parse_frame_slice("0:20"), parse_frame_slice("-20:"))
 
 
 def test_merge_drops_repeated_second_returns_and_zero_ranges() -> None:

@@ -31,11 +31,12 @@ from dustdata.frame import LABEL_DUST
 from dustdata.sources import BAG_SUFFIXES, open_source
 from dustdata.steps.distance import filter_distance
 from dustdata.steps.echoes import echo_mask
+from dustdata.steps.extract import continues_after
 from dustdata.steps.prelabel import MovingReference, StaticReference, prelabel_moving, prelabel_static
 from dustdata.steps.temporal import TemporalFeatures
 
 if TYPE_CHECKING:
-    from collections.abc import Callable
+    from collections.abc import Callable, Iterator
 
     from dustdata.dataset.config import RecordingConfig, SourceSpec
     from dustdata.frame import Frame
@@ -152,7 +153,8 @@ def _build(
     recording = task.recording
     params = recording.params
     method = params.prelabel.resolved_method(recording.kind)
-    labeler = _reference_labeler(task, method, sources.reference)
+    reference_frames, data_frames = _passes(recording, sources)
+    labeler = _reference_labeler(task, method, reference_frames)
     manual = ManualLabels.load(task.out, recording.name)
     truth = None if recording.truth is None else TruthLookup.load(recording.truth, recording.name)
     if truth is not None:
@@ -160,7 +162,7 @@ def _build(
     source = sources.data
     temporal = TemporalFeatures(params.temporal)  # frames pass through unless the config asks for them
     with RecordingWriter(task.out, recording.name) as writer:
-        for frame in recording.source.select(source.frames(recording.name)):
+        for frame in data_frames():
             merged = echo_mask(frame, params.echoes, params.echo_tolerance_mm)
             kept = filter_distance(frame, params.min_range_m, params.max_range_m, params.crop_box, merged)
             labeled = labeler(kept)
@@ -185,15 +187,41 @@ def _build(
     return writer.rows, Staged(state, part)
 
 
-def _reference_labeler(task: RecordingTask, method: str, source: Source) -> Callable[[Frame], Frame]:
-    """Build the reference model and return the frame labeler that uses it."""
+class _CompleteCount:
+    """Passes a source's frames through, counting the complete ones (what frame selections count)."""
+
+    def __init__(self, frames: Iterator[Frame]) -> None:
+        self.frames = frames
+        self.count = 0
+
+    def __iter__(self) -> Iterator[Frame]:
+        return self
+
+    def __next__(self) -> Frame:
+        frame = next(self.frames)
+        self.count += frame.complete
+        return frame
+
+
+def _passes(recording: RecordingConfig, sources: _Sources) -> tuple[Iterator[Frame], Callable[[], Iterator[Frame]]]:
+    """The reference's selected frames, and a function that gives the data's once the reference is built.
+
+    When the reference is the data's own source and ends where the data starts
+    (``reference = { frames = "0:20" }``, ``frames = "20:"``), the data goes on from
+    the reference's pass instead of decoding the reference's frames again.
+    """
+    name, reference, data = recording.name, recording.reference, recording.source
+    if sources.reference is not sources.data or not continues_after(reference.selection(), data.selection()):
+        return reference.select(sources.reference.frames(name)), lambda: data.select(sources.data.frames(name))
+    stream = _CompleteCount(iter(sources.data.frames(name)))
+    return reference.select(stream), lambda: data.select(stream, skipped=stream.count)
+
+
+def _reference_labeler(task: RecordingTask, method: str, selected: Iterator[Frame]) -> Callable[[Frame], Frame]:
+    """Build the reference model from its ``selected`` frames and return the frame labeler that uses it."""
     recording = task.recording
     params = recording.params
-    spec = recording.reference
-    frames = (
-        filter_distance(frame, params.min_range_m, params.max_range_m, params.crop_box)
-        for frame in spec.select(source.frames(recording.name))
-    )
+    frames = (filter_distance(frame, params.min_range_m, params.max_range_m, params.crop_box) for frame in selected)
     if method == "range_image":
         try:
             static = StaticReference.build(frames, params.prelabel)

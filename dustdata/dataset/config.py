@@ -111,13 +111,16 @@ class SourceSpec:
         """The frame slice (validated at load time)."""
         return parse_frame_slice(self.frames)
 
-    def select(self, frames: Iterable[Frame]) -> Iterator[Frame]:
+    def select(self, frames: Iterable[Frame], *, skipped: int = 0) -> Iterator[Frame]:
         """The frames :meth:`selection` picks; a selection that picks none is an error naming its key.
+
+        ``skipped``: ``frames`` go on from a pass that read the first ``skipped`` complete frames.
 
         Raises:
             EmptySelectionError: the recording has no frame the slice selects.
         """
-        return select_frames(frames, self.selection(), named=f"{self._where(self.frames_key)} = {self.frames!r}")
+        named = f"{self._where(self.frames_key)} = {self.frames!r}"
+        return select_frames(frames, self.selection(), named=named, skipped=skipped)
 
     def check_files(self) -> None:
         """Raise when the source file or its metadata file does not exist.

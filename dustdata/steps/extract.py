@@ -68,25 +68,51 @@ class EmptySelectionError(DustdataError):
     """A frame selection picked nothing from a recording."""
 
 
-def select_frames(frames: Iterable[Frame], selection: slice, *, named: str | None = None) -> Iterator[Frame]:
+def select_frames(
+    frames: Iterable[Frame], selection: slice, *, named: str | None = None, skipped: int = 0
+) -> Iterator[Frame]:
     """Yield the complete frames ``selection`` picks, renumbered from 0.
 
     Incomplete sweeps are skipped before slicing, so indices count complete
     sweeps as the source yields them. With ``named`` (how the user wrote the
     selection, e.g. ``"dataset.toml: recordings[3].frames = '500:'"``), a
     selection that picks nothing raises instead of yielding nothing.
+    ``skipped``: ``frames`` continue a stream whose first ``skipped`` complete
+    frames were read already (see :func:`continues_after`).
 
     Raises:
         EmptySelectionError: ``named`` is given and no frame was picked.
     """
     counted = _Counter(frame for frame in frames if frame.complete)
     index = -1
-    for index, frame in enumerate(_slice_stream(iter(counted), selection)):
+    for index, frame in enumerate(_slice_stream(iter(counted), _shifted(selection, skipped))):
         attrs = {**frame.attrs, SOURCE_FRAME_ATTR: str(frame.frame)}
         yield frame.with_meta(frame=index, attrs=attrs)
     if index < 0 and named is not None:
-        available = counted.drain()
+        available = counted.drain() + skipped
         raise EmptySelectionError(f"{named} selects no frames: the recording has {available} complete frames")
+
+
+def continues_after(first: slice, then: slice) -> bool:
+    """True when ``then`` picks only frames after those ``first`` reads, counted from the start.
+
+    ``first`` must then end at a known index (not counted from the end), so that one pass
+    over a source can serve ``first`` and go on to ``then`` (``select_frames(..., skipped=)``).
+    """
+    first_start = 0 if first.start is None else first.start
+    then_start = 0 if then.start is None else then.start
+    return first_start >= 0 and first.stop is not None and 0 <= first.stop <= then_start
+
+
+def _shifted(selection: slice, skipped: int) -> slice:
+    """``selection`` over a stream that lost its first ``skipped`` items (indices from the end stay)."""
+    if not skipped:
+        return selection
+    start = 0 if selection.start is None else selection.start
+    if not 0 <= skipped <= start:
+        raise ValueError(f"cannot shift frames {selection} by the {skipped} read already")
+    stop = selection.stop
+    return slice(start - skipped, stop - skipped if stop is not None and stop >= 0 else stop, selection.step)
 
 
 class _Counter:
