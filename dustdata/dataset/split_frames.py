@@ -121,12 +121,18 @@ def _dust_per_frame(
 
 
 def _count_dust(build: Path, name: str, frames: IntArray) -> IntArray:
-    """One recording's dust points per frame (in the order of ``frames``), from its point file."""
+    """One recording's dust points per frame (in the order of ``frames``), from its point file.
+
+    Read batch by batch: memory does not grow with the recording's length.
+    """
     part = build / POINTS_DIR / f"recording={name}" / PART_NAME
+    last = int(frames.max())
+    counts = np.zeros(last + 1, dtype=np.int64)
     try:
-        table = pq.read_table(part, columns=["frame", "label"])
+        with pq.ParquetFile(part) as points:
+            for batch in points.iter_batches(batch_size=1 << 18, columns=["frame", "label"]):
+                dusty = batch.column("frame").to_numpy()[batch.column("label").to_numpy() == LABEL_DUST]
+                counts += np.bincount(dusty[dusty <= last], minlength=last + 1)
     except (OSError, ValueError) as error:
         raise StoreError(f"{part}: cannot read the point file ({error})") from error
-    dusty = table.column("label").to_numpy() == LABEL_DUST
-    counts = np.bincount(table.column("frame").to_numpy()[dusty], minlength=int(frames.max()) + 1)
-    return counts[frames].astype(np.int64)
+    return counts[frames]
