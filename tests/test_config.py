@@ -1,12 +1,14 @@
 from __future__ import annotations
 
 import json
+from dataclasses import fields
 from pathlib import Path
 
 import pytest
 
 from dustdata.dataset.config import config_schema, key_path, load_config
 from dustdata.errors import ConfigError
+from dustdata.steps.prelabel import PrelabelParams
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -244,10 +246,6 @@ def test_message_fields_stay_out_of_the_effective_config(tmp_path: Path) -> None
 
 def test_every_prelabel_parameter_is_in_the_schema() -> None:
     # a parameter missing from the schema could not be set in a config (additionalProperties: false)
-    from dataclasses import fields  # noqa: PLC0415
-
-    from dustdata.steps.prelabel import PrelabelParams  # noqa: PLC0415
-
     table = config_schema()["$defs"]["params"]["properties"]["prelabel"]["properties"]
     assert {field.name for field in fields(PrelabelParams)} == set(table)
 

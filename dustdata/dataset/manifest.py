@@ -57,10 +57,13 @@ class TruthCounts:
         confounder: npt.NDArray[np.bool_] | None = None,
     ) -> None:
         """Count one frame's points (``confounder``: which points are on a confounder, when known)."""
-        self.true_positive += int(np.count_nonzero(predicted & actual))
-        self.false_positive += int(np.count_nonzero(predicted & ~actual))
-        self.false_negative += int(np.count_nonzero(~predicted & actual))
-        self.true_negative += int(np.count_nonzero(~predicted & ~actual))
+        both = int(np.count_nonzero(predicted & actual))
+        predicted_only = int(np.count_nonzero(predicted)) - both
+        actual_only = int(np.count_nonzero(actual)) - both
+        self.true_positive += both
+        self.false_positive += predicted_only
+        self.false_negative += actual_only
+        self.true_negative += len(predicted) - both - predicted_only - actual_only
         if confounder is not None:
             self.confounder_points = (self.confounder_points or 0) + int(np.count_nonzero(confounder))
             self.confounder_as_dust = (self.confounder_as_dust or 0) + int(np.count_nonzero(confounder & predicted))
@@ -142,15 +145,15 @@ class RecordingSummary:
 
     def add(self, frame: Frame) -> None:
         """Count one written frame."""
-        label = frame.points["label"]
+        labels = np.bincount(frame.points["label"], minlength=max(LABEL_DUST, LABEL_NONDUST, LABEL_UNLABELED) + 1)
         self.frames += 1
         self.points += frame.n_points
-        self.dust += int(np.count_nonzero(label == LABEL_DUST))
-        self.nondust += int(np.count_nonzero(label == LABEL_NONDUST))
-        self.unlabeled += int(np.count_nonzero(label == LABEL_UNLABELED))
+        self.dust += int(labels[LABEL_DUST])
+        self.nondust += int(labels[LABEL_NONDUST])
+        self.unlabeled += int(labels[LABEL_UNLABELED])
         self.manual += int(np.count_nonzero(frame.points["label_source"] == SOURCE_MANUAL))
-        counts = np.bincount(np.minimum(frame.points["echo"], 1), minlength=2)
-        self.echoes = [self.echoes[0] + int(counts[0]), self.echoes[1] + int(counts[1])]
+        first = int(np.count_nonzero(frame.points["echo"] == 0))
+        self.echoes = [self.echoes[0] + first, self.echoes[1] + frame.n_points - first]
 
     def to_json(self) -> dict[str, Any]:
         """JSON form (also what the per-recording state file stores)."""
