@@ -315,10 +315,11 @@ def test_the_breaker_rests_through_the_lead_in_then_swings_its_hammer() -> None:
     assert moved > 10  # after the lead-in the machine returns from pixels where it never was
 
 
-def test_uchile_mini_has_confounders_in_a_static_recording_of_every_static_subset() -> None:
+def test_uchile_mini_has_confounders_in_a_recording_of_every_subset() -> None:
     with_confounders = {recording.subset for recording in MINI.recordings if recording.confounders}
-    static = {subset.name for subset in MINI.subsets if subset.kind == "static"}
-    assert with_confounders == static
+    assert with_confounders == {subset.name for subset in MINI.subsets}
+    # never in a clean reference: what the reference saw is not foreground
+    assert not any(recording.confounders for recording in MINI.recordings if recording.clean)
 
 
 def test_dust_near_surfaces_comes_closer_to_them_than_the_usual_gap() -> None:

@@ -138,7 +138,7 @@ def _mini() -> Preset:
         RecordingSpec("ext2-r01", "exterior-2", narrow, 8.0, confounders=True),
         RecordingSpec("ext2-r02", "exterior-2", single, 6.0, person=True),
         RecordingSpec("caren-r01", "caren", narrow, 8.0, raw_format="rosbag1", reference="caren-clean"),
-        RecordingSpec("caren-r02", "caren", narrow, 8.0, raw_format="mcap", reference="caren-clean"),
+        RecordingSpec("caren-r02", "caren", narrow, 8.0, raw_format="mcap", reference="caren-clean", confounders=True),
         RecordingSpec("caren-r03", "caren", narrow, 6.0, raw_format="sqlite3", reference="caren-clean", releases=1),
         RecordingSpec("caren-clean", "caren", narrow, 8.0, lead_in_s=8.0, releases=0, raw_format="mcap", clean=True),
     )
