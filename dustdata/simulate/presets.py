@@ -10,7 +10,10 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 from typing import Literal
 
+import numpy as np
+
 from dustdata.errors import DustdataError
+from dustdata.formats.ouster.profiles import LIDAR_MODES
 
 RawFormat = Literal["pcap", "rosbag1", "mcap", "sqlite3"]
 SubsetKind = Literal["static", "moving"]
@@ -64,6 +67,18 @@ class RecordingSpec:
     clean: bool = False
     confounders: bool = False
     near_surface_dust: bool = False
+    release_mass: float | None = None  # None: the subset's; a preset's knob for its dust share
+
+    @property
+    def built_sweeps(self) -> int:
+        """Sweeps the build keeps: all but the lead-in's, or all when a clean recording is the reference."""
+        rate = LIDAR_MODES[self.sensor.mode][1]
+        sweeps = max(1, int(self.duration_s * rate))
+        if self.clean:
+            return 0
+        if self.reference is not None:
+            return sweeps
+        return sweeps - min(sweeps, int(np.ceil(self.lead_in_s * rate)))
 
     @property
     def file_stem(self) -> str:
@@ -160,54 +175,115 @@ def _confounders() -> Preset:
     return Preset("uchile-confounders", SUBSETS, tuple(recordings))
 
 
-#: Recordings and sweeps per subset of the full-scale preset: 58 recordings, 14,158 sweeps once the
-#: shortest are lengthened to 15 s (UCHILE-Dust: 14,117 point clouds).
+#: Recordings and point clouds (built sweeps) per subset of the full-scale preset: UCHILE-Dust's
+#: Table 3, 58 recordings and 14,117 point clouds. Lead-ins and clean references come on top.
 FULL_SCALE_SIZES = {
-    "interior-1": (14, 3230),
-    "interior-2": (12, 2740),
-    "exterior-1": (12, 2930),
-    "exterior-2": (10, 2350),
-    "caren": (10, 2540),
+    "interior-1": (10, 1874),
+    "interior-2": (12, 1740),
+    "exterior-1": (10, 1529),
+    "exterior-2": (13, 1885),
+    "caren": (13, 7089),
+}
+
+
+@dataclass(frozen=True)
+class FullScaleLook:
+    """How a full-scale subset reaches Table 3's points per cloud and dust share.
+
+    ``dense_share`` of the subset's point clouds come from OS0-32 2048x10
+    recordings, the rest from 1024x10 ones: the mix lands the average number of
+    points per cloud the build keeps near the paper's. ``release_mass`` and one
+    release every ``release_every_s`` set the dust share.
+    """
+
+    dense_share: float
+    release_mass: float
+    release_every_s: float
+
+
+#: Calibrated with a ``--scale 0.05`` simulate and build (docs/simulate.md).
+FULL_SCALE_LOOKS = {
+    "interior-1": FullScaleLook(0.15, 16.0, 5.0),
+    "interior-2": FullScaleLook(0.20, 80.0, 2.5),
+    "exterior-1": FullScaleLook(0.21, 55.0, 5.0),
+    "exterior-2": FullScaleLook(0.67, 9.0, 5.0),
+    "caren": FullScaleLook(0.84, 31.0, 5.0),
 }
 _CAREN_FORMATS: tuple[RawFormat, ...] = ("rosbag1", "mcap", "sqlite3")
+#: Lead-in of a full-scale static recording (s): its dust-free reference.
+FULL_SCALE_LEAD_IN_S = 2.0
+#: Shortest full-scale recording (s), lead-in included.
+FULL_SCALE_SHORTEST_S = 15.0
+
+
+def split_sweeps(total: int, count: int, minimum: int) -> list[int]:
+    """``total`` sweeps over ``count`` recordings, each at least ``minimum``, of unequal lengths, summing exactly."""
+    if count == 0:
+        return []
+    spare = total - count * minimum
+    weights = [1.0 + (index * 7 % 5) * 0.25 for index in range(count)]
+    ideal = [spare * weight / sum(weights) for weight in weights]
+    sweeps = [int(value) for value in ideal]
+    by_remainder = sorted(range(count), key=lambda index: (sweeps[index] - ideal[index], index))
+    for index in by_remainder[: spare - sum(sweeps)]:
+        sweeps[index] += 1
+    return [minimum + value for value in sweeps]
+
+
+def _full_scale_subset(subset: SubsetSpec) -> list[RecordingSpec]:
+    """A subset's recordings: the dense-sensor ones first, lengths summing to Table 3's point clouds."""
+    count, clouds = FULL_SCALE_SIZES[subset.name]
+    look = FULL_SCALE_LOOKS[subset.name]
+    dense_count = max(1, round(look.dense_share * count))
+    dense_clouds = round(look.dense_share * clouds)
+    sensors = [SensorSpec(32, "2048x10", DUAL)] * dense_count + [SensorSpec(32, "1024x10", DUAL)] * (
+        count - dense_count
+    )
+    moving = subset.kind == "moving"
+    lead_in_s = FULL_SCALE_LEAD_IN_S
+    minimum = round((FULL_SCALE_SHORTEST_S - (0.0 if moving else lead_in_s)) * 10)
+    built = split_sweeps(dense_clouds, dense_count, minimum) + split_sweeps(
+        clouds - dense_clouds, count - dense_count, minimum
+    )
+    recordings = []
+    for index, (sensor, sweeps) in enumerate(zip(sensors, built, strict=True)):
+        duration = sweeps / 10.0 + (0.0 if moving else lead_in_s)
+        recordings.append(
+            RecordingSpec(
+                f"{subset.short}-r{index + 1:02d}",
+                subset.name,
+                sensor,
+                round(duration, 1),
+                lead_in_s=lead_in_s,
+                releases=max(1, round((duration - lead_in_s) / look.release_every_s)),
+                person=index % 3 == 1,
+                raw_format=_CAREN_FORMATS[index % 3] if moving else "pcap",
+                reference=f"{subset.short}-clean" if moving else None,
+                release_mass=look.release_mass,
+            )
+        )
+    if moving:
+        longest = max(recording.duration_s for recording in recordings)
+        clean = SensorSpec(32, "2048x10", DUAL)
+        recordings.append(
+            RecordingSpec(
+                f"{subset.short}-clean",
+                subset.name,
+                clean,
+                longest,
+                lead_in_s=longest,
+                releases=0,
+                raw_format="mcap",
+                clean=True,
+            )
+        )
+    return recordings
 
 
 def _full_scale() -> Preset:
-    sensor = SensorSpec(32, "1024x10", DUAL)
     recordings: list[RecordingSpec] = []
     for subset in SUBSETS:
-        count, sweeps = FULL_SCALE_SIZES[subset.name]
-        weights = [1.0 + (index * 7 % 5) * 0.5 for index in range(count)]
-        total_s = sweeps / 10.0
-        moving = subset.kind == "moving"
-        for index, weight in enumerate(weights):
-            duration = min(max(total_s * weight / sum(weights), 15.0), 120.0)
-            recordings.append(
-                RecordingSpec(
-                    f"{subset.short}-r{index + 1:02d}",
-                    subset.name,
-                    sensor,
-                    round(duration, 1),
-                    releases=max(1, round(duration / 10.0)),
-                    person=index % 3 == 1,
-                    raw_format=_CAREN_FORMATS[index % 3] if moving else "pcap",
-                    reference=f"{subset.short}-clean" if moving else None,
-                )
-            )
-        if moving:
-            longest = max(recording.duration_s for recording in recordings if recording.subset == subset.name)
-            recordings.append(
-                RecordingSpec(
-                    f"{subset.short}-clean",
-                    subset.name,
-                    sensor,
-                    longest,
-                    lead_in_s=longest,
-                    releases=0,
-                    raw_format="mcap",
-                    clean=True,
-                )
-            )
+        recordings += _full_scale_subset(subset)
     return Preset("uchile-full-scale", SUBSETS, tuple(recordings))
 
 

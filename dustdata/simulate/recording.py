@@ -119,7 +119,7 @@ def _releases(
     for number in range(spec.releases):
         t_start = start + number * window / spec.releases + rng.uniform(0.0, 0.4)
         local = rng.uniform(lo, hi)
-        mass = subset.release_mass * rng.uniform(0.7, 1.3)
+        mass = (subset.release_mass if spec.release_mass is None else spec.release_mass) * rng.uniform(0.7, 1.3)
         if motion is not None:
             x, y, yaw = (float(value[0]) for value in motion.planar([t_start]))
             rotation = yaw_rotation(np.array([yaw]))[0]
