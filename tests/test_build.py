@@ -312,12 +312,14 @@ class FakeRay:
         self.calls: list[str] = []
         self.initialized = False
         self.results: dict[int, object] = {}
+        self.options: dict[str, object] = {}
 
     def is_initialized(self) -> bool:
         return self.initialized
 
     def init(self, address: str | None = None, **options: object) -> None:
         self.calls.append(f"init {address}")
+        self.options = options
         self.initialized = True
 
     def shutdown(self) -> None:
@@ -356,6 +358,17 @@ def test_ray_executor_gives_the_same_bytes(
     assert result.ok  # type: ignore[attr-defined]
     assert fake.calls == ["init ray://head:10001", "submit", "submit", "submit", "shutdown"]
     assert tree_bytes(out) == tree_bytes(built[0])
+    assert "_system_config" not in fake.options  # a cluster's settings are its own
+
+
+def test_a_local_ray_instance_runs_its_workers_at_our_priority(
+    dataset: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    fake = FakeRay()
+    monkeypatch.setitem(sys.modules, "ray", fake)
+    assert build(dataset, tmp_path / "ray", executor="ray").ok  # type: ignore[attr-defined]
+    assert fake.calls[0] == "init None"
+    assert fake.options["_system_config"] == {"worker_niceness": 0}  # Ray's default, 15, starves them on a busy machine
 
 
 def test_ray_missing_is_a_clear_error(dataset: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

@@ -197,6 +197,8 @@ def run_ray(
     started_here = not ray.is_initialized()
     if started_here:
         options: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False}
+        if address is None:  # a local instance: Ray would run its workers at nice 15, behind everything else
+            options["_system_config"] = {"worker_niceness": 0}
         ray.init(address=address, **options)
     try:
         remote = ray.remote(function)
