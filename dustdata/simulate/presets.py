@@ -201,13 +201,13 @@ class FullScaleLook:
     release_every_s: float
 
 
-#: Calibrated on one 12 s recording per sensor and subset, simulated and built (docs/simulate.md).
+#: Calibrated on full-length recordings, simulated and built (docs/simulate.md).
 FULL_SCALE_LOOKS = {
-    "interior-1": FullScaleLook(0.15, 10.0, 5.0),
-    "interior-2": FullScaleLook(0.17, 34.0, 2.5),
-    "exterior-1": FullScaleLook(0.19, 19.0, 5.0),
-    "exterior-2": FullScaleLook(0.69, 4.4, 5.0),
-    "caren": FullScaleLook(0.70, 14.0, 5.0),
+    "interior-1": FullScaleLook(0.15, 5.6, 5.0),
+    "interior-2": FullScaleLook(0.17, 28.0, 2.5),
+    "exterior-1": FullScaleLook(0.20, 16.0, 5.0),
+    "exterior-2": FullScaleLook(0.72, 4.8, 5.0),
+    "caren": FullScaleLook(0.70, 4.8, 5.0),
 }
 _CAREN_FORMATS: tuple[RawFormat, ...] = ("rosbag1", "mcap", "sqlite3")
 #: Lead-in of a full-scale static recording (s): its dust-free reference.
