@@ -1,8 +1,9 @@
 """Presets: which recordings to simulate, shaped like UCHILE-Dust's five subsets.
 
 ``uchile-mini`` is small enough to simulate and build in about two minutes;
-``uchile-full-scale`` has the paper's 58 recordings and ~14,000 sweeps (subset
-sizes and split targets approximating its Table 3) for benchmarks.
+``uchile-full-scale`` has the recordings, point clouds, points per cloud and
+dust shares of each subset in the paper's Table 3 (58 recordings, 14,117
+point clouds) for benchmarks.
 """
 
 from __future__ import annotations
