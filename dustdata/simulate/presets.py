@@ -204,10 +204,10 @@ class FullScaleLook:
 
 #: Calibrated on full-length recordings, simulated and built (docs/simulate.md).
 FULL_SCALE_LOOKS = {
-    "interior-1": FullScaleLook(0.15, 5.6, 5.0),
-    "interior-2": FullScaleLook(0.17, 28.0, 2.5),
-    "exterior-1": FullScaleLook(0.20, 16.0, 5.0),
-    "exterior-2": FullScaleLook(0.72, 4.8, 5.0),
+    "interior-1": FullScaleLook(0.15, 4.5, 5.0),
+    "interior-2": FullScaleLook(0.17, 20.0, 2.5),
+    "exterior-1": FullScaleLook(0.20, 12.7, 5.0),
+    "exterior-2": FullScaleLook(0.72, 6.4, 5.0),
     "caren": FullScaleLook(0.70, 4.8, 5.0),
 }
 _CAREN_FORMATS: tuple[RawFormat, ...] = ("rosbag1", "mcap", "sqlite3")
