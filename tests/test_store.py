@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -13,6 +14,7 @@ import pytest
 from dustdata.dataset.store import (
     FRAMES_FILE,
     PART_NAME,
+    POINT_FIELD_DOCS,
     RecordingWriter,
     iter_frames,
     new_store,
@@ -24,6 +26,7 @@ from dustdata.dataset.store import (
 )
 from dustdata.errors import StoreError
 from dustdata.frame import Frame, make_points
+from dustdata.steps.prelabel import Cue
 
 SCHEMAS = Path(__file__).resolve().parents[1] / "schemas"
 
@@ -191,3 +194,9 @@ def test_a_failed_background_write_names_the_file(tmp_path: Path, monkeypatch: p
     with pytest.raises(StoreError, match=match), new_store(tmp_path / "s") as tmp:
         write_frames(tmp, write_recording(tmp, "rec", (frame(index, 150) for index in range(3))))
     assert list(tmp_path.iterdir()) == []
+
+
+def test_the_cue_column_documents_every_cue_code() -> None:
+    # the store's column description lists the codes by hand (the store does not import the steps)
+    listed = {int(code) for code in re.findall(r"(\d+) [a-z]", POINT_FIELD_DOCS["prelabel_cue"])}
+    assert listed == {int(cue) for cue in Cue}
