@@ -121,7 +121,10 @@ def install(watch: Stopwatch) -> None:
         if hasattr(worker, merge):
             setattr(worker, merge, watch.call("merge", getattr(worker, merge)))
     worker.filter_distance = watch.call("filter", worker.filter_distance)
-    worker.prelabel_static = watch.call("pre-label", worker.prelabel_static)
+    if hasattr(worker, "prelabel_static"):  # before the stateful static labeler
+        worker.prelabel_static = watch.call("pre-label", worker.prelabel_static)
+    if hasattr(worker, "StaticLabeler"):
+        worker.StaticLabeler.__call__ = watch.call("pre-label", worker.StaticLabeler.__call__)  # type: ignore[method-assign]
     worker.prelabel_moving = watch.call("pre-label", worker.prelabel_moving)
     for reference in (StaticReference, MovingReference):
         reference.build = classmethod(watch.call("pre-label", reference.build.__func__))  # type: ignore[method-assign]
