@@ -19,7 +19,7 @@ from scipy.spatial import cKDTree
 from dustdata.frame import LABEL_DUST, LABEL_NONDUST
 from dustdata.steps.prelabel.moving_cues import LocalSurfaces, SolidObjects, off_surface, second_return_gap
 from dustdata.steps.prelabel.params import Cue, low_confidence_label, with_labels
-from dustdata.steps.prelabel.voxels import voxel_keys
+from dustdata.steps.prelabel.voxels import reduce_voxels, voxel_keys
 
 if TYPE_CHECKING:
     from collections.abc import Iterable
@@ -122,7 +122,7 @@ class _SupportCells:
     @classmethod
     def build(cls, map_points: npt.NDArray[np.float64], zeta_m: float) -> _SupportCells:
         side = zeta_m / np.sqrt(3.0) * (1.0 - 1e-9)
-        keys, sums, counts = _reduce(voxel_keys(map_points, side), map_points, np.ones(len(map_points), np.int64))
+        keys, sums, counts = reduce_voxels(voxel_keys(map_points, side), map_points, np.ones(len(map_points), np.int64))
         return cls(keys, counts, sums / np.maximum(counts, 1)[:, np.newaxis], side)
 
     def lookup(self, world: npt.NDArray[np.float64], delta: int) -> npt.NDArray[np.float64]:
@@ -157,23 +157,12 @@ class _VoxelSums:
         keys = np.concatenate([part[0] for part in self.parts])
         sums = np.concatenate([part[1] for part in self.parts])
         counts = np.concatenate([part[2] for part in self.parts])
-        return _reduce(keys, sums, counts)
+        return reduce_voxels(keys, sums, counts)
 
     def centroids(self) -> npt.NDArray[np.float64]:
         _, sums, counts = self._merged()
         centroids: npt.NDArray[np.float64] = sums / np.maximum(counts, 1)[:, np.newaxis]
         return centroids
-
-
-def _reduce(
-    keys: npt.NDArray[np.int64], sums: npt.NDArray[np.float64], counts: npt.NDArray[np.int64]
-) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float64], npt.NDArray[np.int64]]:
-    unique, inverse = np.unique(keys, return_inverse=True)
-    reduced: npt.NDArray[np.float64] = np.stack(
-        [np.bincount(inverse, weights=sums[:, axis], minlength=len(unique)) for axis in range(3)], axis=1
-    )
-    summed: npt.NDArray[np.int64] = np.bincount(inverse, weights=counts, minlength=len(unique)).astype(np.int64)
-    return unique, reduced, summed
 
 
 class _KeySet:

@@ -27,3 +27,15 @@ def neighbour_keys(keys: npt.NDArray[np.int64], offset: tuple[int, int, int]) ->
     step = (offset[0] << (2 * KEY_BITS)) + (offset[1] << KEY_BITS) + offset[2]
     shifted: npt.NDArray[np.int64] = keys + np.int64(step)
     return shifted
+
+
+def reduce_voxels(
+    keys: npt.NDArray[np.int64], sums: npt.NDArray[np.float64], counts: npt.NDArray[np.int64]
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float64], npt.NDArray[np.int64]]:
+    """Per unique key: the sum of the (n, 3) ``sums`` and of ``counts`` (voxel centroids are sums / counts)."""
+    unique, inverse = np.unique(keys, return_inverse=True)
+    reduced: npt.NDArray[np.float64] = np.stack(
+        [np.bincount(inverse, weights=sums[:, axis], minlength=len(unique)) for axis in range(3)], axis=1
+    )
+    summed: npt.NDArray[np.int64] = np.bincount(inverse, weights=counts, minlength=len(unique)).astype(np.int64)
+    return unique, reduced, summed

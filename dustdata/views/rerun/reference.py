@@ -20,6 +20,7 @@ import rerun as rr
 
 from dustdata.frame import LABEL_NONDUST, UNKNOWN_INDEX
 from dustdata.steps.prelabel import PrelabelParams, StaticReference, to_world, voxel_keys
+from dustdata.steps.prelabel.voxels import reduce_voxels
 
 if TYPE_CHECKING:
     from collections.abc import Iterable
@@ -125,17 +126,6 @@ class StaticModel:
             stream.log(entities.reference_image, rr.DepthImage(image, meter=100.0), static=True, strict=True)
 
 
-def _reduce(
-    keys: npt.NDArray[np.int64], sums: npt.NDArray[np.float64], counts: npt.NDArray[np.int64]
-) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float64], npt.NDArray[np.int64]]:
-    unique, inverse = np.unique(keys, return_inverse=True)
-    reduced: npt.NDArray[np.float64] = np.stack(
-        [np.bincount(inverse, weights=sums[:, axis], minlength=len(unique)) for axis in range(3)], axis=1
-    )
-    summed: npt.NDArray[np.int64] = np.bincount(inverse, weights=counts, minlength=len(unique)).astype(np.int64)
-    return unique, reduced, summed
-
-
 @dataclass(frozen=True, slots=True)
 class MovingModel:
     """A moving sensor's reference map: voxel centroids of the non-dust points, world frame."""
@@ -152,11 +142,11 @@ class MovingModel:
             parts.append((voxel_keys(world, REFERENCE_VOXEL_M), world, np.ones(len(world), dtype=np.int64)))
             buffered += len(world)
             if buffered >= _MERGE_POINTS:
-                parts = [_reduce(*(np.concatenate(columns) for columns in zip(*parts, strict=True)))]
+                parts = [reduce_voxels(*(np.concatenate(columns) for columns in zip(*parts, strict=True)))]
                 buffered = 0
         if not parts:
             return cls(np.zeros((0, 3)))
-        _, sums, counts = _reduce(*(np.concatenate(columns) for columns in zip(*parts, strict=True)))
+        _, sums, counts = reduce_voxels(*(np.concatenate(columns) for columns in zip(*parts, strict=True)))
         return cls(sums / np.maximum(counts, 1)[:, np.newaxis])
 
     def log(self, stream: rr.RecordingStream, entities: RecordingEntities) -> None:
