@@ -19,7 +19,7 @@ from scipy.spatial import cKDTree
 from dustdata.frame import LABEL_DUST, LABEL_NONDUST
 from dustdata.steps.prelabel.moving_cues import LocalSurfaces, SolidObjects, off_surface, second_return_gap
 from dustdata.steps.prelabel.params import Cue, low_confidence_label, with_labels
-from dustdata.steps.prelabel.voxels import reduce_voxels, voxel_keys
+from dustdata.steps.prelabel.voxels import find_keys, reduce_voxels, voxel_keys
 
 if TYPE_CHECKING:
     from collections.abc import Iterable
@@ -82,11 +82,7 @@ class MovingReference:
 
     def observed(self, world: npt.NDArray[np.float64]) -> npt.NDArray[np.bool_]:
         """True where a reference ray passed through or ended in the point's coarse voxel."""
-        keys = voxel_keys(world, self.observed_voxel_m)
-        if len(self.observed_keys) == 0:
-            return np.zeros(len(keys), dtype=bool)
-        slot = np.minimum(np.searchsorted(self.observed_keys, keys), len(self.observed_keys) - 1)
-        hit: npt.NDArray[np.bool_] = self.observed_keys[slot] == keys
+        _, hit = find_keys(self.observed_keys, voxel_keys(world, self.observed_voxel_m))
         return hit
 
     def support_distance(self, world: npt.NDArray[np.float64], delta: int, bound: float) -> npt.NDArray[np.float64]:
@@ -130,9 +126,8 @@ class _SupportCells:
         result = np.full(len(world), np.nan)
         if len(self.keys) == 0:
             return result
-        keys = voxel_keys(world, self.side_m)
-        slot = np.minimum(np.searchsorted(self.keys, keys), len(self.keys) - 1)
-        hit = (self.keys[slot] == keys) & (self.counts[slot] >= delta)
+        slot, found = find_keys(self.keys, voxel_keys(world, self.side_m))
+        hit = found & (self.counts[slot] >= delta)
         result[hit] = np.linalg.norm(world[hit] - self.centroids[slot[hit]], axis=1)
         return result
 

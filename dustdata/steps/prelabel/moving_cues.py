@@ -26,7 +26,7 @@ from scipy.spatial import cKDTree
 from dustdata.frame import UNKNOWN_INDEX
 from dustdata.steps.prelabel.params import Cue
 from dustdata.steps.prelabel.static_cues import solid_foreground
-from dustdata.steps.prelabel.voxels import neighbour_keys, voxel_keys
+from dustdata.steps.prelabel.voxels import find_keys, neighbour_keys, voxel_keys
 
 if TYPE_CHECKING:
     import numpy.typing as npt
@@ -105,9 +105,7 @@ class LocalSurfaces:
         moments = np.stack([np.bincount(inverse, weights=w, minlength=len(keys)) for w in weights], axis=1)
         summed = np.zeros_like(moments)
         for offset in itertools.product((-1, 0, 1), (-1, 0, 1), (-1, 0, 1)):
-            neighbour = neighbour_keys(keys, offset)
-            slot = np.minimum(np.searchsorted(keys, neighbour), max(len(keys) - 1, 0))
-            hit = keys[slot] == neighbour
+            slot, hit = find_keys(keys, neighbour_keys(keys, offset))
             summed[hit] += moments[slot[hit]]
         count = np.maximum(summed[:, 0], 1.0)
         mean = summed[:, 1:4] / count[:, np.newaxis]
@@ -128,15 +126,12 @@ class LocalSurfaces:
         if len(self.keys) == 0:
             return along, thickness
         keys = voxel_keys(world, self.cell_m)
-        slot = np.minimum(np.searchsorted(self.keys, keys), len(self.keys) - 1)
-        hit = self.keys[slot] == keys
+        slot, hit = find_keys(self.keys, keys)
         for offset in _NEAREST_FIRST:  # a point in an empty cell takes the plane of the nearest cell around
             missing = np.flatnonzero(~hit)
             if len(missing) == 0:
                 break
-            shifted = neighbour_keys(keys[missing], offset)
-            found = np.minimum(np.searchsorted(self.keys, shifted), len(self.keys) - 1)
-            now = self.keys[found] == shifted
+            found, now = find_keys(self.keys, neighbour_keys(keys[missing], offset))
             slot[missing[now]] = found[now]
             hit[missing[now]] = True
         normal = self.normals[slot[hit]].astype(np.float64)

@@ -39,3 +39,14 @@ def reduce_voxels(
     )
     summed: npt.NDArray[np.int64] = np.bincount(inverse, weights=counts, minlength=len(unique)).astype(np.int64)
     return unique, reduced, summed
+
+
+def find_keys(
+    sorted_keys: npt.NDArray[np.int64], keys: npt.NDArray[np.int64]
+) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.bool_]]:
+    """Slot of each of ``keys`` in ``sorted_keys`` and whether it is there (a slot is valid only where found)."""
+    if len(sorted_keys) == 0:
+        return np.zeros(len(keys), dtype=np.intp), np.zeros(len(keys), dtype=bool)
+    slot = np.minimum(np.searchsorted(sorted_keys, keys), len(sorted_keys) - 1)
+    found: npt.NDArray[np.bool_] = sorted_keys[slot] == keys
+    return slot, found
