@@ -284,14 +284,15 @@ class SolidObjects:
         if params.map_coherence:
             smooth = solid_foreground(frame, range_m, candidates, map_coherence_params(params))
             coherent = (smooth | vertical_surfaces(frame, candidates, params))[index]
-        component = _components(points, params.component_link_m)
+        tree = cKDTree(points)  # one tree for the components and the seed shares
+        component = _components(tree, params.component_link_m)
         sizes = np.bincount(component)
         opaque = np.zeros(len(sizes), dtype=bool)
         if params.opaque_min_points > 0 and np.any(frame.points["echo"] == 1):
             veiling = ~np.isnan(second_return_gap(frame, range_m, frame.points["echo"] == 1)[index])
             opaque = (sizes >= params.opaque_min_points) & (np.bincount(component, weights=veiling) == 0)
         direct = persistent | coherent | opaque[component]
-        share = _neighbourhood_share(points, direct, params.seed_radius_m)
+        share = _neighbourhood_share(tree, direct, params.seed_radius_m)
         seeded = share >= params.component_seed_share
         solid = (np.bincount(component, weights=seeded) / sizes >= params.component_seed_share) | opaque
         cue = np.where(
@@ -320,31 +321,28 @@ class SolidObjects:
         return thin
 
 
-def _components(points: npt.NDArray[np.float64], link_m: float) -> npt.NDArray[np.int32]:
-    """Connected-component id of each point, points linked when closer than ``link_m``."""
-    pairs = cKDTree(points).query_pairs(link_m, output_type="ndarray")
-    graph = coo_matrix(
-        (np.ones(len(pairs), dtype=np.int8), (pairs[:, 0], pairs[:, 1])), shape=(len(points), len(points))
-    )
+def _components(tree: cKDTree, link_m: float) -> npt.NDArray[np.int32]:
+    """Connected-component id of each of the tree's points, points linked when closer than ``link_m``."""
+    count = tree.n
+    pairs = tree.query_pairs(link_m, output_type="ndarray")
+    graph = coo_matrix((np.ones(len(pairs), dtype=np.int8), (pairs[:, 0], pairs[:, 1])), shape=(count, count))
     _, component = connected_components(graph, directed=False)
     labels: npt.NDArray[np.int32] = component.astype(np.int32)
     return labels
 
 
-def _neighbourhood_share(
-    points: npt.NDArray[np.float64], seeds: npt.NDArray[np.bool_], radius_m: float
-) -> npt.NDArray[np.float64]:
-    """Per point, the share of seeds among the points within ``radius_m`` (itself included).
+def _neighbourhood_share(tree: cKDTree, seeds: npt.NDArray[np.bool_], radius_m: float) -> npt.NDArray[np.float64]:
+    """Per point of the tree, the share of seeds among the points within ``radius_m`` (itself included).
 
     A sparse, fragmented object (a dark-clad walker) is mostly seeds around
     each of its points; a seed that happens to be in a dense plume is one of many.
     """
     if not seeds.any():
-        return np.zeros(len(points))
-    pairs = cKDTree(points).query_pairs(radius_m, output_type="ndarray")
-    counted = np.ones(len(points)) + np.bincount(pairs.ravel(), minlength=len(points))
+        return np.zeros(tree.n)
+    pairs = tree.query_pairs(radius_m, output_type="ndarray")
+    counted = np.ones(tree.n) + np.bincount(pairs.ravel(), minlength=tree.n)
     seeded = seeds.astype(np.float64)
-    seeded += np.bincount(pairs[:, 0], weights=seeds[pairs[:, 1]], minlength=len(points))
-    seeded += np.bincount(pairs[:, 1], weights=seeds[pairs[:, 0]], minlength=len(points))
+    seeded += np.bincount(pairs[:, 0], weights=seeds[pairs[:, 1]], minlength=tree.n)
+    seeded += np.bincount(pairs[:, 1], weights=seeds[pairs[:, 0]], minlength=tree.n)
     share: npt.NDArray[np.float64] = seeded / counted
     return share
