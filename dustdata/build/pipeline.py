@@ -36,6 +36,7 @@ from dustdata.build.executors import default_jobs, run_tasks
 from dustdata.build.outputs import write_outputs
 from dustdata.build.progress import progress_sink
 from dustdata.build.publish import keep_last_good, publish
+from dustdata.build.references import ReferenceCache
 from dustdata.build.result import BuildResult, RecordingOutcome
 from dustdata.build.state import STATE_DIR, STORE_RECORD, cached_outcome, read_state, unchanged, write_store_record
 from dustdata.build.worker import RecordingTask, build_recording, describe_error
@@ -101,7 +102,7 @@ def build_dataset(
         ) as sink:
             tasks = [_with_progress(task, sink) for task in tasks]
             results = run_tasks(
-                build_recording,
+                partial(build_recording, references=ReferenceCache()),  # reused in-process (one job)
                 tasks,
                 executor=executor,
                 jobs=workers,

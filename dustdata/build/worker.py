@@ -6,6 +6,7 @@ state to record; the build process publishes both (:mod:`dustdata.build.publish`
 
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -44,6 +45,7 @@ from dustdata.steps.temporal import TemporalFeatures
 if TYPE_CHECKING:
     from collections.abc import Callable, Iterator
 
+    from dustdata.build.references import ReferenceCache
     from dustdata.dataset.config import RecordingConfig, SourceSpec
     from dustdata.frame import Frame
     from dustdata.sources.base import Source
@@ -118,8 +120,12 @@ def describe_error(error: BaseException) -> str:
     return f"{type(error).__name__}: {error}"
 
 
-def build_recording(task: RecordingTask) -> RecordingOutcome:
-    """Build one recording into a staged point file; never raises for a bad recording."""
+def build_recording(task: RecordingTask, references: ReferenceCache | None = None) -> RecordingOutcome:
+    """Build one recording into a staged point file; never raises for a bad recording.
+
+    ``references``: moving reference maps built by earlier tasks of this process, reused
+    by recordings with the same reference.
+    """
     started = time.monotonic()
     recording = task.recording
     try:
@@ -146,21 +152,27 @@ def build_recording(task: RecordingTask) -> RecordingOutcome:
             effective_config_sha256=recording.effective_sha256(),
             inputs=inputs,
         )
-        rows, staged = _build(task, summary, stats, sources)
+        rows, staged = _build(task, summary, stats, sources, references)
     except Exception as error:  # noqa: BLE001 - reported as this recording's failure
         return RecordingOutcome(recording.name, None, error=describe_error(error))
     return RecordingOutcome(recording.name, summary, rows, seconds=time.monotonic() - started, staged=staged)
 
 
 def _build(
-    task: RecordingTask, summary: RecordingSummary, stats: dict[str, Any], sources: _Sources
+    task: RecordingTask,
+    summary: RecordingSummary,
+    stats: dict[str, Any],
+    sources: _Sources,
+    references: ReferenceCache | None = None,
 ) -> tuple[list[dict[str, Any]], Staged]:
     """Stream the recording through the steps into a staged point file; ``summary`` is filled in."""
     recording = task.recording
     params = recording.params
     method = params.prelabel.resolved_method(recording.kind)
     reference_frames, data_frames = _passes(recording, sources)
-    labeler = _reference_labeler(task, method, reference_frames)
+    key = None if references is None else _reference_key(recording, sources, summary.inputs)
+    cached = None if references is None or key is None else (references, key)
+    labeler = _reference_labeler(task, method, reference_frames, cached)
     manual = ManualLabels.load(task.out, recording.name)
     truth = None if recording.truth is None else TruthLookup.load(recording.truth, recording.name)
     if truth is not None:
@@ -223,8 +235,14 @@ def _passes(recording: RecordingConfig, sources: _Sources) -> tuple[Iterator[Fra
     return reference.select(stream), lambda: data.select(stream, skipped=stream.count)
 
 
-def _reference_labeler(task: RecordingTask, method: str, selected: Iterator[Frame]) -> Callable[[Frame], Frame]:
-    """Build the reference model from its ``selected`` frames and return the frame labeler that uses it."""
+def _reference_labeler(
+    task: RecordingTask, method: str, selected: Iterator[Frame], cached: tuple[ReferenceCache, str] | None = None
+) -> Callable[[Frame], Frame]:
+    """Build the reference model from its ``selected`` frames and return the frame labeler that uses it.
+
+    ``cached`` (cache, key): a moving reference map is taken from the cache when built
+    before (``selected`` is then not read) and kept there otherwise.
+    """
     recording = task.recording
     params = recording.params
     frames = (filter_distance(frame, params.min_range_m, params.max_range_m, params.crop_box) for frame in selected)
@@ -239,8 +257,41 @@ def _reference_labeler(task: RecordingTask, method: str, selected: Iterator[Fram
                 'an unorganized cloud needs prelabel.method = "map"'
             )
         return StaticLabeler(static, params.prelabel)  # stateful: one per recording, frames in order
-    moving = MovingReference.build(frames, params.prelabel)
+    moving = None if cached is None else cached[0].get(cached[1])
+    if not isinstance(moving, MovingReference):
+        moving = MovingReference.build(frames, params.prelabel)
+        if cached is not None:
+            cached[0].put(cached[1], moving)
     if len(moving.map_points) == 0:
         raise BuildError(f"recording {recording.name}: the reference map is empty (no reference frames or points)")
     solid = SolidObjects(params.prelabel)  # remembers the recording's previous sweeps: frames in order
     return lambda frame: prelabel_moving(frame, moving, params.prelabel, solid)
+
+
+def _reference_key(recording: RecordingConfig, sources: _Sources, inputs: list[dict[str, Any]]) -> str | None:
+    """What the recording's reference model depends on, as a key; None when it must be built here.
+
+    A reference read from the data's own source is not shared (its pass may be the
+    start of the data's stream). The key: the reference's files and their digests,
+    its frame selection and source options, the range filter and the pre-label parameters.
+    """
+    if sources.reference is sources.data:
+        return None
+    digests = {entry["path"]: entry["sha256"] for entry in inputs if entry["root"] == "config"}
+    files = [
+        (str(Path(path).resolve()), digests.get(recording.relative(Path(path)) or ""))
+        for path in sources.reference.input_files()
+    ]
+    if any(digest is None for _, digest in files):
+        return None
+    params, spec = recording.params, recording.reference
+    options = {key: repr(value) for key, value in source_options(recording, spec).items()}
+    settings = [
+        spec.frames,
+        options,
+        params.min_range_m,
+        params.max_range_m,
+        repr(params.crop_box),
+        repr(params.prelabel),
+    ]
+    return json.dumps([__version__, files, settings], sort_keys=True)
