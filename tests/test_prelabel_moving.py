@@ -153,6 +153,27 @@ def test_an_opaque_component_is_solid_and_a_veiling_one_is_dust() -> None:
     assert (unjudged.points["label"][:40] == LABEL_DUST).all()
 
 
+def test_a_second_return_behind_dust_and_off_the_map_is_a_solid_surface() -> None:
+    rng = np.random.default_rng(3)
+    walker = rng.uniform([5.0, -0.2, -0.85], [5.05, 0.2, -0.6], (6, 3))  # a few returns of a dark-clad walker
+    dust = walker * 0.6  # dust on the same beams, 2 m in front
+    near = walker[:2] * 0.61  # second returns only 5 cm behind their first: a dust cloud's depth
+    xyz = np.concatenate([dust, walker, dust[:2], near])
+    ring = np.concatenate([np.arange(6), np.arange(6), [8, 9], [8, 9]])
+    echo = np.concatenate([np.zeros(6, int), np.ones(6, int), np.zeros(2, int), np.ones(2, int)])
+    frame = cloud(xyz, ring=ring, column=np.full(16, 4), echo=echo)
+    params = replace(PARAMS, persistence_frames=0, map_coherence=False, opaque_min_points=0)
+    labeled = prelabel_moving(frame, floor_reference(params), params, SolidObjects(params))
+    label, cue = labeled.points["label"], labeled.points["prelabel_cue"]
+    assert (label[:6] == LABEL_DUST).all()
+    assert (label[6:12] == LABEL_NONDUST).all()
+    assert (cue[6:12] == Cue.BEHIND_VEIL).all()
+    assert (label[12:] == LABEL_DUST).all()  # closer behind than behind_veil_gap_m
+    off = replace(params, map_behind_veil=False)
+    unseen = prelabel_moving(frame, floor_reference(off), off, SolidObjects(off))
+    assert (unseen.points["label"] == LABEL_DUST).all()
+
+
 def test_moving_cue_parameters_are_validated(tmp_path: Path) -> None:
     old = "prelabel = { delta = 3 }"
     assert old in ISSUE_EXAMPLE

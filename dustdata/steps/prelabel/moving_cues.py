@@ -187,6 +187,31 @@ def second_return_gap(
     return gap
 
 
+def behind_veil(
+    frame: Frame, range_m: npt.NDArray[np.float64], candidates: npt.NDArray[np.bool_], gap_m: float
+) -> npt.NDArray[np.bool_]:
+    """Second returns among ``candidates`` at least ``gap_m`` behind their pixel's first return, a candidate too.
+
+    Dust is semi-transparent: the beam goes on through it and returns from the
+    surface behind. When that surface is not on the map either, it is something
+    the reference never saw, seen through the dust (a dark-clad walker in the
+    plume, whose own first returns are few), not more dust.
+    """
+    points = frame.points
+    result = np.zeros(frame.n_points, dtype=bool)
+    known = candidates & (points["ring"] != UNKNOWN_INDEX) & (points["column"] != UNKNOWN_INDEX)
+    second = np.flatnonzero(known & (points["echo"] == 1))
+    if len(second) == 0:
+        return result
+    first = np.flatnonzero(known & (points["echo"] == 0))
+    shape = (int(points["ring"][known].max()) + 1, int(points["column"][known].max()) + 1)
+    front = np.full(shape, np.nan)
+    front[points["ring"][first], points["column"][first]] = range_m[first]
+    with np.errstate(invalid="ignore"):
+        result[second] = range_m[second] - front[points["ring"][second], points["column"][second]] >= gap_m
+    return result
+
+
 def vertical_surfaces(frame: Frame, candidates: npt.NDArray[np.bool_], params: PrelabelParams) -> npt.NDArray[np.bool_]:
     """Candidates on an upright surface: others above or below in the range image at the same horizontal distance.
 
@@ -291,7 +316,10 @@ class SolidObjects:
         if params.opaque_min_points > 0 and np.any(frame.points["echo"] == 1):
             veiling = ~np.isnan(second_return_gap(frame, range_m, frame.points["echo"] == 1)[index])
             opaque = (sizes >= params.opaque_min_points) & (np.bincount(component, weights=veiling) == 0)
-        direct = persistent | coherent | opaque[component]
+        veiled = np.zeros(len(index), dtype=bool)
+        if params.map_behind_veil:
+            veiled = behind_veil(frame, range_m, candidates, params.behind_veil_gap_m)[index]
+        direct = persistent | coherent | opaque[component] | veiled
         share = _neighbourhood_share(tree, direct, params.seed_radius_m)
         seeded = share >= params.component_seed_share
         solid = (np.bincount(component, weights=seeded) / sizes >= params.component_seed_share) | opaque
@@ -302,6 +330,7 @@ class SolidObjects:
         )
         alone = (share >= params.point_seed_share) | (direct & seeded)
         decided[index] = np.where(solid[component] | alone, cue[component], Cue.NONE)
+        decided[index[veiled]] = Cue.BEHIND_VEIL
         return decided
 
     def _persistent(self, points: npt.NDArray[np.float64]) -> npt.NDArray[np.bool_]:

@@ -50,6 +50,8 @@ class Cue(IntEnum):
     MAP_COHERENCE = 23
     #: moving: a 3-D component of at least ``opaque_min_points`` first returns without a second return (not dust)
     OPAQUE = 24
+    #: moving: a second return off the map behind a dust candidate's first return: a surface seen through dust
+    BEHIND_VEIL = 25
 
 
 SubsetKind = Literal["static", "moving"]
@@ -112,6 +114,8 @@ class PrelabelParams:
     component_link_m: float = 0.3
     component_seed_share: float = 0.2
     opaque_min_points: int = 12
+    map_behind_veil: bool = True
+    behind_veil_gap_m: float = 0.3
     seed_radius_m: float = 0.5
     point_seed_share: float = 0.3
     vertical_rings: int = 2
