@@ -63,6 +63,17 @@ def test_local_surfaces_measure_along_the_normal_of_a_tilted_plane() -> None:
     assert (thickness < 0.005).all()
 
 
+def test_support_distance_skips_only_points_without_map_points_in_reach() -> None:
+    reference = floor_reference()
+    world = np.random.default_rng(4).uniform([0.0, -4.0, -1.6], [11.0, 4.0, 0.0], (4000, 3))
+    bound = 1.5 * PARAMS.zeta_m
+    with_cells = reference.support_distance(world, 2, bound)
+    searched = replace(reference, near=None).support_distance(world, 2, bound)
+    assert np.array_equal(with_cells, searched)
+    assert np.isfinite(with_cells).any()
+    assert np.isinf(with_cells).any()
+
+
 def test_smallest_eigenvalue_in_closed_form_matches_numpy() -> None:
     matrices = np.random.default_rng(3).normal(size=(200, 3, 3))
     matrices = matrices @ matrices.transpose(0, 2, 1)

@@ -10,6 +10,7 @@ gets ``unobserved_score``.
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -19,7 +20,7 @@ from scipy.spatial import cKDTree
 from dustdata.frame import LABEL_DUST, LABEL_NONDUST
 from dustdata.steps.prelabel.moving_cues import LocalSurfaces, SolidObjects, off_surface, second_return_gap
 from dustdata.steps.prelabel.params import Cue, low_confidence_label, with_labels
-from dustdata.steps.prelabel.voxels import find_keys, reduce_voxels, voxel_keys
+from dustdata.steps.prelabel.voxels import find_keys, neighbour_keys, reduce_voxels, voxel_keys
 
 if TYPE_CHECKING:
     from collections.abc import Iterable
@@ -56,6 +57,7 @@ class MovingReference:
     tree: Any
     cells: _SupportCells
     surfaces: LocalSurfaces | None = None
+    near: _NearCells | None = None
 
     @classmethod
     def build(cls, frames: Iterable[Frame], params: PrelabelParams) -> MovingReference:
@@ -75,6 +77,7 @@ class MovingReference:
             observed_voxel_m=params.observed_voxel_m,
             tree=tree,
             cells=_SupportCells.build(map_points, params.zeta_m),
+            near=_NearCells.build(map_points, _SCORE_SPAN * params.zeta_m),
             surfaces=LocalSurfaces.build(map_points, params.surface_cell_m)
             if tree is not None and (params.surface_model or params.map_second_return)
             else None,
@@ -99,6 +102,8 @@ class MovingReference:
         resolved = ~np.isnan(in_cell)
         distance[resolved] = in_cell[resolved]
         rest = np.flatnonzero(~resolved)
+        if self.near is not None and bound <= self.near.side_m:
+            rest = rest[self.near.contains(world[rest])]  # the others have no map point within ``bound``
         if len(rest):
             found, _ = self.tree.query(world[rest], k=delta, distance_upper_bound=bound)
             found = np.asarray(found, dtype=np.float64)
@@ -130,6 +135,30 @@ class _SupportCells:
         hit = found & (self.counts[slot] >= delta)
         result[hit] = np.linalg.norm(world[hit] - self.centroids[slot[hit]], axis=1)
         return result
+
+
+@dataclass(frozen=True, slots=True)
+class _NearCells:
+    """Cubes of side ``side_m`` with a map point in them or in one of the 26 around them.
+
+    A point whose cube is not one of them has no map point within ``side_m``:
+    its k-d tree search, bounded there, would find none.
+    """
+
+    keys: npt.NDArray[np.int64]
+    side_m: float
+
+    @classmethod
+    def build(cls, map_points: npt.NDArray[np.float64], side_m: float) -> _NearCells:
+        occupied = np.unique(voxel_keys(map_points, side_m))
+        steps = (-1, 0, 1)
+        around = [neighbour_keys(occupied, offset) for offset in itertools.product(steps, steps, steps)]
+        return cls(np.unique(np.concatenate(around)), side_m)
+
+    def contains(self, world: npt.NDArray[np.float64]) -> npt.NDArray[np.bool_]:
+        """True where the point's cube is near the map."""
+        _, hit = find_keys(self.keys, voxel_keys(world, self.side_m))
+        return hit
 
 
 class _VoxelSums:
