@@ -95,10 +95,8 @@ class _RangeStack:
         samples = stack.reshape(-1, rings, columns)
         del stack
         n_valid = (samples != _NO_RETURN_CM).sum(axis=0)
-        ordered = np.where(samples == _NO_RETURN_CM, np.uint16(0xFFFF), samples)
-        ordered.sort(axis=0)
         pick = np.floor(params.surface_quantile * np.maximum(n_valid - 1, 0)).astype(np.intp)
-        surface_cm = np.take_along_axis(ordered, pick[np.newaxis], axis=0)[0]
+        surface_cm = _order_statistic(samples, pick)
         valid = (n_valid > 0) & (return_fraction >= params.min_return_fraction)
         pixel_surface = np.where(valid, surface_cm.astype(np.float32) / 100.0, np.float32(np.nan)).astype(np.float32)
         rings_half, columns_half = params.neighbourhood
@@ -113,6 +111,28 @@ class _RangeStack:
             return_fraction=return_fraction,
             n_frames=len(self.images),
         )
+
+
+def _order_statistic(samples: npt.NDArray[np.uint16], pick: npt.NDArray[np.intp]) -> npt.NDArray[np.uint16]:
+    """Per pixel of ``samples`` (sample, ring, column), the ``pick``-th smallest return (no return counts as last).
+
+    The ranks asked for are low (a low quantile), so instead of sorting every
+    pixel's samples this steps through each pixel's distinct values from the
+    smallest, a few passes over all pixels at once: the answer is the first
+    value with more than ``pick`` samples at or below it.
+    """
+    values = np.where(samples == _NO_RETURN_CM, np.uint16(0xFFFF), samples)
+    result = np.full(pick.shape, 0xFFFF, dtype=np.uint16)
+    open_pixels = np.ones(pick.shape, dtype=bool)
+    value = values.min(axis=0)
+    for _ in range(int(pick.max(initial=0)) + 1):
+        reached = open_pixels & ((values <= value).sum(axis=0, dtype=np.intp) > pick)
+        result[reached] = value[reached]
+        open_pixels &= ~reached
+        if not open_pixels.any():
+            break
+        value = np.where(values > value, values, np.uint16(0xFFFF)).min(axis=0)
+    return result
 
 
 def _range_image(frame: Frame) -> npt.NDArray[np.uint16]:
@@ -143,26 +163,22 @@ def prelabel_static(
     ring = points["ring"].astype(np.intp)
     column = points["column"].astype(np.intp)
     known = (ring < rings) & (column < columns)
-    surface = np.full(frame.n_points, np.nan, dtype=np.float64)
-    surface[known] = reference.surface_m[ring[known], column[known]]
+    pixel = np.where(known, ring * columns + column, 0)
+    surface = np.where(known, reference.surface_m.ravel().take(pixel), np.float32(np.nan)).astype(np.float64)
     range_m = points["range_mm"].astype(np.float64) / 1000.0
-    seen = known & np.isfinite(surface)
+    seen = np.isfinite(surface)  # NaN where not known
     unseen = known & ~seen
-
-    score = np.full(frame.n_points, 0.5, dtype=np.float64)
-    label = np.full(frame.n_points, LABEL_UNLABELED, dtype=np.uint8)
-    cue = np.full(frame.n_points, Cue.NONE, dtype=np.uint8)
-    cue[seen] = Cue.SURFACE
-    cue[unseen] = Cue.UNSEEN
-    margin = np.maximum(params.margin_abs_m, params.margin_rel * surface[seen])
-    deficit = surface[seen] - range_m[seen]
-    score[seen] = np.clip(deficit / (2.0 * margin), 0.0, 1.0)
-    label[seen] = np.where(deficit > margin, LABEL_DUST, LABEL_NONDUST)
+    margin = np.maximum(params.margin_abs_m, params.margin_rel * surface)
+    with np.errstate(invalid="ignore"):  # inf and NaN surfaces: not seen, decided below
+        deficit = surface - range_m
+        score = np.where(seen, np.clip(deficit / (2.0 * margin), 0.0, 1.0), 0.5)
+        label = np.where(seen, np.where(deficit > margin, LABEL_DUST, LABEL_NONDUST), LABEL_UNLABELED).astype(np.uint8)
+    cue = np.where(seen, np.uint8(Cue.SURFACE), np.where(unseen, np.uint8(Cue.UNSEEN), np.uint8(Cue.NONE)))
     score[unseen] = params.unseen_score
     label[unseen] = low_confidence_label(params.unseen_score)
     veiled = None
     if params.second_return:
-        veiled = veiling_returns(frame, range_m, reference.pixel_surface_m, params, seen)
+        veiled = veiling_returns(frame, range_m, reference.pixel_surface_m, params, seen, pixel)
         revised = veiled & (label == LABEL_NONDUST)
         label[revised] = LABEL_DUST
         score[revised] = np.maximum(score[revised], 0.75)

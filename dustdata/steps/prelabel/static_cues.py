@@ -7,7 +7,7 @@ the reference are foreground too. These cues look at the foreground itself.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from scipy import ndimage
@@ -27,12 +27,14 @@ def veiling_returns(
     pixel_surface_m: npt.NDArray[np.float32],
     params: PrelabelParams,
     candidates: npt.NDArray[np.bool_],
+    pixel: npt.NDArray[np.intp] | None = None,
 ) -> npt.NDArray[np.bool_]:
     """Of ``candidates`` (pixels in the reference), first returns in front of their pixel's surface with a second there.
 
     Dust is semi-transparent: the beam goes on and the surface behind returns
     too. That tells dust a few centimetres off a wall or the floor, inside the
     range margin, from the wall itself (a single return at the surface).
+    ``pixel`` is each point's flat index in the reference image, if known.
     """
     points = frame.points
     result = np.zeros(frame.n_points, dtype=bool)
@@ -40,17 +42,20 @@ def veiling_returns(
     is_second = np.flatnonzero(candidates & (echo == 1))
     if len(is_second) == 0:
         return result
-    second = np.full(pixel_surface_m.shape, np.nan, dtype=np.float32)
-    second[points["ring"][is_second], points["column"][is_second]] = range_m[is_second]
+    if pixel is None:
+        pixel = points["ring"].astype(np.intp) * pixel_surface_m.shape[1] + points["column"]
+    second = np.full(pixel_surface_m.size, np.nan, dtype=np.float32)
+    second[pixel[is_second]] = range_m[is_second]
     first = np.flatnonzero(candidates & (echo == 0))
-    behind = second[points["ring"][first], points["column"][first]].astype(np.float64)
+    first_pixel = pixel[first]
+    behind = second.take(first_pixel)
     paired = ~np.isnan(behind)
-    first, behind = first[paired], behind[paired]
-    pixel_surface = pixel_surface_m[points["ring"][first], points["column"][first]].astype(np.float64)
+    first, first_pixel, behind64 = first[paired], first_pixel[paired], behind[paired].astype(np.float64)
+    pixel_surface = pixel_surface_m.ravel().take(first_pixel).astype(np.float64)
     margin = np.maximum(params.margin_abs_m, params.margin_rel * pixel_surface)
     with np.errstate(invalid="ignore"):
         veiling = (pixel_surface - range_m[first] > params.second_return_margin_m) & (
-            np.abs(behind - pixel_surface) < margin
+            np.abs(behind64 - pixel_surface) < margin
         )
     result[first] = veiling
     return result
@@ -88,24 +93,21 @@ def solid_foreground(
     ring = points["ring"][chosen].astype(np.intp)
     column = points["column"][chosen].astype(np.intp)
     rings, columns = max(shape[0], int(ring.max()) + 1), max(shape[1], int(column.max()) + 1)
-    window = _Window(frame, chosen, range_m, params, (rings, columns))
-    agreeing, present = window.count(window.range_image)
+    pairs = _NeighbourPairs(frame, chosen, range_m, params, (rings, columns))
+    agreeing, present = pairs.counts()
     eligible = np.ones(len(ring), dtype=bool) if dust_proof is None else ~dust_proof[chosen]
     core = eligible & (agreeing >= params.coherence_min_neighbours) & (agreeing >= params.coherence_min_share * present)
-    member = core.copy()
-    joining = np.flatnonzero(eligible & ~core & (agreeing > 0))  # only these can agree with a core point
-    if len(joining):
-        core_image = np.full_like(window.range_image, np.nan)
-        core_slots = window.slot(np.flatnonzero(core))
-        core_image[core_slots] = window.range_image[core_slots]
-        member[joining] = window.count(core_image, joining)[0] > 0
-    mask = np.zeros((rings, columns), dtype=np.uint8)
-    mask[ring[member], column[member]] = 1
+    member = core | (eligible & pairs.agree_with(core))
     ring_half, column_half = params.coherence_window
-    link = (2 * ((ring_half + 1) // 2) + 1, 2 * ((column_half + 1) // 2) + 1)
-    linked = ndimage.maximum_filter(mask, size=link, mode=("constant", "wrap"))
+    member_ring, member_column = ring[member], column[member]
+    if len(member_ring) == 0:
+        return solid
+    link = ((ring_half + 1) // 2, (column_half + 1) // 2)  # half of the window links members
+    lowest = max(int(member_ring.min()) - link[0], 0)  # rows beyond the members' stay empty
+    highest = min(int(member_ring.max()) + link[0] + 1, rings)
+    linked = _dilated(member_ring - lowest, member_column, link, (highest - lowest, columns))
     components, count = ndimage.label(linked, structure=np.ones((3, 3), dtype=bool))
-    member_component = components[ring[member], column[member]]
+    member_component = components[member_ring - lowest, member_column]
     sizes = np.bincount(member_component, minlength=count + 1)
     big = sizes >= params.min_component_points
     big[0] = False
@@ -115,15 +117,102 @@ def solid_foreground(
     return solid
 
 
-class _Window:
-    """Foreground points against the pixels of their ``coherence_window``: agreement in range and reflectivity.
+def _dilated(
+    ring: npt.NDArray[np.intp], column: npt.NDArray[np.intp], half: tuple[int, int], shape: tuple[int, int]
+) -> npt.NDArray[np.bool_]:
+    """The pixels within ``half`` (rings, columns) of a marked one (rings end at the image, columns wrap around)."""
+    ring_half, column_half = half
+    rings, columns = shape
+    marked = np.zeros((rings + 2 * ring_half, columns), dtype=bool)
+    marked[ring + ring_half, column] = True
+    wrapped = marked.take(np.arange(-column_half, columns + column_half) % columns, axis=1)
+    across = wrapped[:, :columns].copy()
+    for shift in range(1, 2 * column_half + 1):
+        across |= wrapped[:, shift : shift + columns]
+    result = across[:rings].copy()
+    for shift in range(1, 2 * ring_half + 1):
+        result |= across[shift : shift + rings]
+    return result
 
-    The range image holds both echoes, flat (echo, padded ring, column), so
-    each neighbour offset is one gather of the points' two neighbouring
-    returns. A solid surface returns at about one reflectivity (a dark coat, a
-    hi-vis vest); dust returns vary with how much of the beam the particles
-    fill, so two dust returns that agree in range by chance mostly differ in
-    it (sources without reflectivity: all zero, all agree).
+
+def _padded_image(
+    values: npt.NDArray[np.generic],
+    echo: npt.NDArray[np.intp],
+    ring: npt.NDArray[np.intp],
+    column: npt.NDArray[np.intp],
+    pad: tuple[int, int],
+    shape: tuple[int, int],
+    fill: float,
+    planes: int = 2,
+) -> npt.NDArray[Any]:
+    """``values`` at their (echo, ring, column) pixels, flat, padded by ``pad``: empty rings, wrapped-around columns."""
+    ring_pad, column_pad = pad
+    rings, columns = shape
+    width = columns + 2 * column_pad
+    image = np.full((planes, rings + 2 * ring_pad, width), fill, dtype=values.dtype)
+    turns = column_pad // columns + 1
+    for turn in range(-turns, turns + 1):  # a column appears once more on each side it wraps to
+        at = column + column_pad + turn * columns
+        inside = (at >= 0) & (at < width)
+        image[echo[inside], ring[inside] + ring_pad, at[inside]] = values[inside]
+    return image.ravel()
+
+
+def _pairs(
+    ring: npt.NDArray[np.intp],
+    column: npt.NDArray[np.intp],
+    echo: npt.NDArray[np.intp],
+    window: tuple[int, int],
+    shape: tuple[int, int],
+) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.intp]]:
+    """Every unordered pair of returns (indices) in different pixels within ``window`` (rings, columns) of each other.
+
+    First echoes find their first-echo neighbours through half the window (the
+    other half is the same pairs seen from their other end); second echoes,
+    usually few, find their first-echo neighbours through the whole window and
+    their second-echo ones through half of it.
+    """
+    ring_half, column_half = window
+    rings, columns = shape
+    width = columns + 2 * column_half
+    planes = 2 if echo.any() else 1
+    index = np.arange(len(echo), dtype=np.int32)
+    wrapped = _padded_image(index, echo, ring, column, window, shape, -1, planes)
+    pixel = (ring + ring_half) * width + column + column_half
+    offsets = [
+        (d_ring, d_column)
+        for d_ring in range(-ring_half, ring_half + 1)
+        for d_column in range(-column_half, column_half + 1)
+        if d_ring or d_column
+    ]
+    half = np.array([d_ring * width + d_column for d_ring, d_column in offsets if (d_ring, d_column) > (0, 0)])
+    whole = np.array([d_ring * width + d_column for d_ring, d_column in offsets])
+    plane = (rings + 2 * ring_half) * width
+    firsts, seconds = [], []
+    for source, shifts in ((echo == 0, half), (echo == 1, whole), (echo == 1, half + plane)):
+        if planes == 1 and shifts is not half:
+            break
+        which = np.flatnonzero(source)
+        neighbour = wrapped.take(pixel[which, np.newaxis] + shifts)
+        present = neighbour >= 0
+        firsts.append(np.repeat(which, np.count_nonzero(present, axis=1)))
+        seconds.append(neighbour[present])
+    return np.concatenate(firsts), np.concatenate(seconds).astype(np.intp)
+
+
+class _NeighbourPairs:
+    """Pairs of foreground returns within each other's ``coherence_window``, and which of them agree.
+
+    Each unordered pair is found once, through half the window's offsets (the
+    other half is the same pair seen from its other end), in an index image of
+    both echoes, padded by the window (rings: nothing beyond; columns: wrapped
+    around), so one gather per offset and echo finds every neighbour present.
+    The range difference is symmetric; the tolerance is the point's own, so
+    each pair agrees in either direction. A solid surface returns at about one
+    reflectivity (a dark coat, a hi-vis vest); dust returns vary with how much
+    of the beam the particles fill, so two dust returns that agree in range by
+    chance mostly differ in it (sources without reflectivity: all zero, all
+    agree).
     """
 
     def __init__(
@@ -135,77 +224,51 @@ class _Window:
         shape: tuple[int, int],
     ) -> None:
         points = frame.points
-        ring_half, column_half = params.coherence_window
-        rings, self.columns = shape
-        self.plane = (rings + 2 * ring_half) * self.columns  # rings padded: no wrap there
-        self.ring = points["ring"][chosen].astype(np.intp) + ring_half
-        self.column = points["column"][chosen].astype(np.intp)
-        self.echo = points["echo"][chosen].astype(np.intp)
-        self.two_echoes = bool(self.echo.any())
-        self.point_range = range_m[chosen].astype(np.float32)
-        self.tolerance = np.maximum(params.coherence_tol_abs_m, params.coherence_tol_rel * self.point_range)
-        self.offsets = [
-            (d_ring, d_column)
-            for d_ring in range(-ring_half, ring_half + 1)
-            for d_column in range(-column_half, column_half + 1)
-            if d_ring or d_column
-        ]
-        self.range_image = np.full(2 * self.plane, np.nan, dtype=np.float32)
-        own = self.slot(np.arange(len(self.echo)))
-        self.range_image[own] = self.point_range
-        self.log_reflectivity: npt.NDArray[np.float32] | None = None
-        self.reflectivity_image = np.zeros(0, dtype=np.float32)
-        self.reflectivity_tol = params.reflectivity_tol
+        ring = points["ring"][chosen].astype(np.intp)
+        column = points["column"][chosen].astype(np.intp)
+        echo = points["echo"][chosen].astype(np.intp)
+        self.n_points = len(echo)
+        self.first, self.second = _pairs(ring, column, echo, params.coherence_window, shape)
+        point_range = range_m[chosen].astype(np.float32)
+        tolerance = np.maximum(params.coherence_tol_abs_m, params.coherence_tol_rel * point_range)
+        difference = np.abs(point_range[self.first] - point_range[self.second])
+        self.first_agrees = difference < tolerance[self.first]
+        self.second_agrees = difference < tolerance[self.second]
         if params.reflectivity:
-            self.log_reflectivity = np.log(np.maximum(points["reflectivity"][chosen], 1).astype(np.float32))
-            self.reflectivity_image = np.zeros(2 * self.plane, dtype=np.float32)
-            self.reflectivity_image[own] = self.log_reflectivity
+            log_reflectivity = np.log(np.maximum(points["reflectivity"][chosen], 1).astype(np.float32))
+            alike = np.abs(log_reflectivity[self.first] - log_reflectivity[self.second]) < params.reflectivity_tol
+            self.first_agrees &= alike
+            self.second_agrees &= alike
 
-    def slot(self, which: npt.NDArray[np.intp]) -> npt.NDArray[np.intp]:
-        """Flat image index of the points ``which`` (their own echo)."""
-        slots: npt.NDArray[np.intp] = (
-            self.echo[which] * self.plane + self.ring[which] * self.columns + self.column[which]
-        )
-        return slots
+    def counts(self) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.intp]]:
+        """Per point: neighbours that agree with it, and neighbours present."""
+        size = self.n_points
+        agreeing = np.bincount(self.first[self.first_agrees], minlength=size)
+        agreeing += np.bincount(self.second[self.second_agrees], minlength=size)
+        present = np.bincount(self.first, minlength=size) + np.bincount(self.second, minlength=size)
+        return agreeing, present
 
-    def count(
-        self, ranges: npt.NDArray[np.float32], which: npt.NDArray[np.intp] | None = None
-    ) -> tuple[npt.NDArray[np.int16], npt.NDArray[np.int16]]:
-        """Per point (of ``which``, default all): neighbours in ``ranges`` that agree, and neighbours present."""
-        chosen = np.arange(len(self.echo)) if which is None else which
-        echoes = 2 if self.two_echoes else 1  # no second-echo foreground: one plane to look at
-        point_range = np.tile(self.point_range[chosen], echoes)
-        tolerance = np.tile(self.tolerance[chosen], echoes)
-        reflectivity = None if self.log_reflectivity is None else np.tile(self.log_reflectivity[chosen], echoes)
-        base = self.ring[chosen] * self.columns
-        agreeing = np.zeros(echoes * len(chosen), dtype=np.int16)
-        present = np.zeros(echoes * len(chosen), dtype=np.int16)
-        for d_ring, d_column in self.offsets:
-            pixel = base + d_ring * self.columns + (self.column[chosen] + d_column) % self.columns
-            index = np.concatenate([pixel, pixel + self.plane]) if echoes == 2 else pixel
-            values = ranges.take(index)
-            present += ~np.isnan(values)
-            agrees = np.abs(values - point_range) < tolerance
-            if reflectivity is not None:  # only where the ranges agree (few): their reflectivities too
-                where = np.flatnonzero(agrees)
-                differ = (
-                    np.abs(self.reflectivity_image.take(index[where]) - reflectivity[where]) >= self.reflectivity_tol
-                )
-                agrees[where[differ]] = False
-            agreeing += agrees
-        half = len(chosen)
-        if echoes == 1:
-            return agreeing, present
-        return agreeing[:half] + agreeing[half:], present[:half] + present[half:]
+    def agree_with(self, chosen: npt.NDArray[np.bool_]) -> npt.NDArray[np.bool_]:
+        """Per point: whether a neighbour among ``chosen`` agrees with it."""
+        result = np.zeros(self.n_points, dtype=bool)
+        result[self.first[self.first_agrees & chosen[self.second]]] = True
+        result[self.second[self.second_agrees & chosen[self.first]]] = True
+        return result
 
 
 @dataclass(frozen=True, slots=True)
 class SolidImage:
-    """The solid-object returns of the previous sweep as range and log-reflectivity images (both echoes)."""
+    """The solid-object returns of the previous sweep as range and log-reflectivity images (both echoes).
 
-    range_m: npt.NDArray[np.float32]  # (2, rings + 2 * pad, columns), NaN where no solid return
+    The images are flat (echo, ring, column), padded by the persistence window:
+    rings by empty pixels, columns by the columns they wrap around to, so each
+    window offset is one gather.
+    """
+
+    range_m: npt.NDArray[np.float32]  # NaN where no solid return
     log_reflectivity: npt.NDArray[np.float32]
-    pad: int
+    pad: tuple[int, int]  # (rings, columns) added on each side
+    shape: tuple[int, int]  # (rings, columns) of the sensor
     near: npt.NDArray[np.bool_]  # (rings, columns): a solid return within the persistence window
 
     @classmethod
@@ -214,20 +277,41 @@ class SolidImage:
     ) -> SolidImage:
         """The ``solid`` points of a labeled ``frame`` (``shape``: the reference's rings and columns)."""
         points = frame.points
-        pad = params.persistence_window[0]
+        ring_pad, column_pad = params.persistence_window
         chosen = solid & (points["echo"] < 2) & (points["ring"] < shape[0]) & (points["column"] < shape[1])
-        ring = points["ring"][chosen].astype(np.intp) + pad
+        ring = points["ring"][chosen].astype(np.intp)
         column = points["column"][chosen].astype(np.intp)
         echo = points["echo"][chosen].astype(np.intp)
-        range_image = np.full((2, shape[0] + 2 * pad, shape[1]), np.nan, dtype=np.float32)
-        range_image[echo, ring, column] = points["range_mm"][chosen] / np.float32(1000.0)
-        reflectivity = np.zeros_like(range_image)
-        reflectivity[echo, ring, column] = np.log(np.maximum(points["reflectivity"][chosen], 1).astype(np.float32))
-        mask = np.zeros(shape, dtype=np.uint8)
-        mask[ring - pad, column] = 1
-        window = (2 * pad + 1, 2 * params.persistence_window[1] + 1)
-        near = ndimage.maximum_filter(mask, size=window, mode=("constant", "wrap")).astype(bool)
-        return cls(range_image, reflectivity, pad, near)
+        pad = (ring_pad, column_pad)
+        near = _dilated(ring, column, pad, shape)
+        if len(ring) == 0:  # nothing persists: no image needed
+            return cls(np.zeros(0, dtype=np.float32), np.zeros(0, dtype=np.float32), pad, shape, near)
+        at = (echo, ring, column, pad, shape)
+        range_image = _padded_image((points["range_mm"][chosen] / np.float32(1000.0)).astype(np.float32), *at, np.nan)
+        log_reflectivity = np.log(np.maximum(points["reflectivity"][chosen], 1).astype(np.float32))
+        reflectivity = _padded_image(log_reflectivity, *at, 0.0) if params.reflectivity else log_reflectivity[:0]
+        return cls(range_image, reflectivity, pad, shape, near)
+
+    def offsets(self) -> npt.NDArray[np.intp]:
+        """Flat offsets of the window's pixels, both echoes, from a pixel of the first echo."""
+        ring_pad, column_pad = self.pad
+        width = self.shape[1] + 2 * column_pad
+        plane = (self.shape[0] + 2 * ring_pad) * width
+        return np.array(
+            [
+                echo * plane + d_ring * width + d_column
+                for echo in range(2)
+                for d_ring in range(-ring_pad, ring_pad + 1)
+                for d_column in range(-column_pad, column_pad + 1)
+            ],
+            dtype=np.intp,
+        )
+
+    def pixel(self, ring: npt.NDArray[np.intp], column: npt.NDArray[np.intp]) -> npt.NDArray[np.intp]:
+        """Flat index of (ring, column) pixels in the first echo's padded image."""
+        ring_pad, column_pad = self.pad
+        index: npt.NDArray[np.intp] = (ring + ring_pad) * (self.shape[1] + 2 * column_pad) + column + column_pad
+        return index
 
 
 def persisting_solid(
@@ -248,23 +332,17 @@ def persisting_solid(
     """
     points = frame.points
     result = np.zeros(frame.n_points, dtype=bool)
-    rings, columns = previous.range_m.shape[1] - 2 * previous.pad, previous.range_m.shape[2]
+    rings, columns = previous.shape
     index = np.flatnonzero(candidates & (points["ring"] < rings) & (points["column"] < columns))
     index = index[previous.near[points["ring"][index], points["column"][index]]]  # only next to last sweep's solids
     if len(index) == 0:
         return result
-    ring = points["ring"][index].astype(np.intp) + previous.pad
-    column = points["column"][index].astype(np.intp)
-    point_range = range_m[index].astype(np.float32)
-    log_reflectivity = np.log(np.maximum(points["reflectivity"][index], 1).astype(np.float32))
-    found = np.zeros(len(index), dtype=bool)
-    ring_half, column_half = params.persistence_window
-    for d_ring in range(-ring_half, ring_half + 1):
-        for d_column in range(-column_half, column_half + 1):
-            at = (slice(None), ring + d_ring, (column + d_column) % columns)
-            agrees = np.abs(previous.range_m[at] - point_range) < params.persistence_tol_m
-            if params.reflectivity:
-                agrees &= np.abs(previous.log_reflectivity[at] - log_reflectivity) < params.reflectivity_tol
-            found |= agrees.any(axis=0)
-    result[index] = found
+    window = previous.pixel(points["ring"][index].astype(np.intp), points["column"][index].astype(np.intp))
+    window = window[:, np.newaxis] + previous.offsets()
+    point_range = range_m[index].astype(np.float32)[:, np.newaxis]
+    agrees = np.abs(previous.range_m.take(window) - point_range) < params.persistence_tol_m
+    if params.reflectivity:
+        log_reflectivity = np.log(np.maximum(points["reflectivity"][index], 1).astype(np.float32))[:, np.newaxis]
+        agrees &= np.abs(previous.log_reflectivity.take(window) - log_reflectivity) < params.reflectivity_tol
+    result[index] = agrees.any(axis=1)
     return result
