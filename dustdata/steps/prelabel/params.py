@@ -40,6 +40,10 @@ class Cue(IntEnum):
     UNOBSERVED = 6
     #: static: next to a solid object of the previous sweep at about its range (not dust)
     TEMPORAL = 7
+    #: static: a small smooth component continuing a smooth component of the previous sweep (not dust)
+    PERSISTENT_COMPONENT = 8
+    #: static: in front of its own pixel's surface and of every neighbour's, behind the neighbourhood minimum (dust)
+    OWN_SURFACE = 9
     #: moving: a supported first return off the map's local surface, along its normal (dust)
     SURFACE_MODEL = 20
     #: moving: a first return with a second return on the map behind it (dust)
@@ -69,6 +73,7 @@ class PrelabelParams:
     min_return_fraction: float = 0.1
     unseen_score: float = 0.9
     max_reference_frames: int = 32
+    surface_match: bool = True  # in front of its own pixel's surface, explained by no neighbour's: dust
     # static sensor: foreground that forms a smooth connected surface is a solid object, not dust
     coherence: bool = True
     coherence_window: tuple[int, int] = (2, 3)
@@ -76,14 +81,20 @@ class PrelabelParams:
     coherence_tol_rel: float = 0.03
     coherence_min_neighbours: int = 2
     coherence_min_share: float = 0.3
-    min_component_points: int = 5
+    min_component_points: int = 4
     solid_score: float = 0.2
     reflectivity: bool = True
     reflectivity_tol: float = 0.3
+    occlusion: bool = True  # neighbours in front of a point do not count against it
+    occlusion_share: float = 0.5
+    ridge: bool = True  # a steady run along a ring (a thin object seen lengthwise) joins a component
+    ridge_gap: int = 2
     # static sensor: foreground next to last sweep's solid objects continues them (stateful, frames in order)
     persistence: bool = True
     persistence_window: tuple[int, int] = (1, 2)
     persistence_tol_m: float = 0.3
+    persistent_components: bool = True  # a small component continuing one of the previous sweep is solid
+    small_component_points: int = 3
     # static sensor: a first return close in front of the surface with a second return at the surface is dust
     second_return: bool = True
     second_return_margin_m: float = 0.06

@@ -19,7 +19,13 @@ from scipy import ndimage
 
 from dustdata.frame import LABEL_DUST, LABEL_NONDUST, LABEL_UNLABELED, UNKNOWN_INDEX
 from dustdata.steps.prelabel.params import Cue, low_confidence_label, with_labels
-from dustdata.steps.prelabel.static_cues import SolidImage, persisting_solid, solid_foreground, veiling_returns
+from dustdata.steps.prelabel.static_cues import (
+    Components,
+    SolidImage,
+    coherent_components,
+    persisting_solid,
+    veiling_returns,
+)
 
 if TYPE_CHECKING:
     from collections.abc import Iterable
@@ -151,13 +157,71 @@ def _range_image(frame: Frame) -> npt.NDArray[np.uint16]:
 
 
 def prelabel_static(
-    frame: Frame, reference: StaticReference, params: PrelabelParams, previous: SolidImage | None = None
+    frame: Frame,
+    reference: StaticReference,
+    params: PrelabelParams,
+    previous: SolidImage | None = None,
+    previous_components: SolidImage | None = None,
 ) -> Frame:
     """Label a static sensor's frame against its reference range image.
 
     ``previous`` holds the solid objects of the recording's previous sweep (the
-    persistence cue; :class:`StaticLabeler` keeps it from frame to frame).
+    persistence cue), ``previous_components`` all its coherent components, the
+    small ones too (the persistent-component cue); :class:`StaticLabeler`
+    keeps both from frame to frame.
     """
+    return _labeled(frame, reference, params, previous, previous_components)[0]
+
+
+def _labeled(
+    frame: Frame,
+    reference: StaticReference,
+    params: PrelabelParams,
+    previous: SolidImage | None,
+    previous_components: SolidImage | None,
+) -> tuple[Frame, Components]:
+    """The labeled frame and its coherent components."""
+    range_m, pixel, seen, label, score, cue = _range_test(frame, reference, params)
+    veiled = None
+    if params.second_return:
+        veiled = veiling_returns(frame, range_m, reference.pixel_surface_m, params, seen, pixel)
+        revised = veiled & (label == LABEL_NONDUST)
+        label[revised] = LABEL_DUST
+        score[revised] = np.maximum(score[revised], 0.75)
+        cue[revised] = Cue.SECOND_RETURN
+    components = Components.none(frame.n_points)
+    if params.coherence:
+        components = coherent_components(frame, range_m, label == LABEL_DUST, params, reference.shape, veiled)
+    solid_cues = []  # later ones decide where two do
+    if params.persistence and previous is not None:
+        candidates = label == LABEL_DUST
+        if veiled is not None:
+            candidates &= ~veiled
+        solid_cues.append((persisting_solid(frame, range_m, candidates, previous, params), Cue.TEMPORAL))
+    if params.persistent_components and previous_components is not None and components.small.any():
+        continuing = persisting_solid(frame, range_m, components.small, previous_components, params)
+        grown = np.zeros(int(components.component.max()) + 1, dtype=bool)
+        grown[components.component[continuing]] = True
+        solid_cues.append((components.small & grown[components.component], Cue.PERSISTENT_COMPONENT))
+    solid_cues.append((components.solid, Cue.COHERENCE))
+    for solid, solid_cue in solid_cues:
+        label[solid] = LABEL_NONDUST
+        score[solid] = params.solid_score
+        cue[solid] = solid_cue
+    return with_labels(frame, label, score.astype(np.float32), cue), components
+
+
+def _range_test(
+    frame: Frame, reference: StaticReference, params: PrelabelParams
+) -> tuple[
+    npt.NDArray[np.float64],
+    npt.NDArray[np.intp],
+    npt.NDArray[np.bool_],
+    npt.NDArray[np.uint8],
+    npt.NDArray[np.float64],
+    npt.NDArray[np.uint8],
+]:
+    """Range (m), reference pixel, whether the reference saw it, and label, score and cue of the range test."""
     points = frame.points
     rings, columns = reference.shape
     ring = points["ring"].astype(np.intp)
@@ -174,30 +238,53 @@ def prelabel_static(
         score = np.where(seen, np.clip(deficit / (2.0 * margin), 0.0, 1.0), 0.5)
         label = np.where(seen, np.where(deficit > margin, LABEL_DUST, LABEL_NONDUST), LABEL_UNLABELED).astype(np.uint8)
     cue = np.where(seen, np.uint8(Cue.SURFACE), np.where(unseen, np.uint8(Cue.UNSEEN), np.uint8(Cue.NONE)))
+    if params.surface_match:
+        unexplained = _unexplained(reference, params, range_m, pixel, seen & (label == LABEL_NONDUST))
+        label[unexplained] = LABEL_DUST
+        score[unexplained] = np.maximum(score[unexplained], 0.75)
+        cue[unexplained] = Cue.OWN_SURFACE
     score[unseen] = params.unseen_score
     label[unseen] = low_confidence_label(params.unseen_score)
-    veiled = None
-    if params.second_return:
-        veiled = veiling_returns(frame, range_m, reference.pixel_surface_m, params, seen, pixel)
-        revised = veiled & (label == LABEL_NONDUST)
-        label[revised] = LABEL_DUST
-        score[revised] = np.maximum(score[revised], 0.75)
-        cue[revised] = Cue.SECOND_RETURN
-    solid_cues = []
-    if params.coherence:
-        solid_cues.append(
-            (solid_foreground(frame, range_m, label == LABEL_DUST, params, reference.shape, veiled), Cue.COHERENCE)
-        )
-    if params.persistence and previous is not None:
-        candidates = label == LABEL_DUST
-        if veiled is not None:
-            candidates &= ~veiled
-        solid_cues.append((persisting_solid(frame, range_m, candidates, previous, params), Cue.TEMPORAL))
-    for solid, solid_cue in reversed(solid_cues):  # coherence decides where both do
-        label[solid] = LABEL_NONDUST
-        score[solid] = params.solid_score
-        cue[solid] = solid_cue
-    return with_labels(frame, label, score.astype(np.float32), cue)
+    return range_m, pixel, seen, label, score, cue
+
+
+def _unexplained(
+    reference: StaticReference,
+    params: PrelabelParams,
+    range_m: npt.NDArray[np.float64],
+    pixel: npt.NDArray[np.intp],
+    candidates: npt.NDArray[np.bool_],
+) -> npt.NDArray[np.bool_]:
+    """Of ``candidates`` (not in front of the neighbourhood surface), returns no reference surface explains.
+
+    The neighbourhood minimum hides dust at depth edges and over floors seen at
+    grazing angles (the ring below is nearer): a return in front of its own
+    pixel's surface by more than the margin that is not within the margin of
+    any neighbour's own surface either is dust.
+    """
+    rings, columns = reference.shape
+    own = reference.pixel_surface_m.ravel()
+    with np.errstate(invalid="ignore"):
+        index = np.flatnonzero(candidates)
+        own_surface = own.take(pixel[index]).astype(np.float64)
+        margin = np.maximum(params.margin_abs_m, params.margin_rel * own_surface)
+        index = index[own_surface - range_m[index] > margin]  # NaN (no own surface): explained
+    result = np.zeros(len(range_m), dtype=bool)
+    if len(index) == 0:
+        return result
+    ring, column = np.divmod(pixel[index], columns)
+    point_range = range_m[index]
+    explained = np.zeros(len(index), dtype=bool)
+    rings_half, columns_half = params.neighbourhood
+    for d_ring in range(-rings_half, rings_half + 1):
+        for d_column in range(-columns_half, columns_half + 1):
+            neighbour_ring = np.clip(ring + d_ring, 0, rings - 1)
+            surface = own.take(neighbour_ring * columns + (column + d_column) % columns).astype(np.float64)
+            margin = np.maximum(params.margin_abs_m, params.margin_rel * surface)
+            with np.errstate(invalid="ignore"):
+                explained |= np.abs(surface - point_range) <= margin
+    result[index[~explained]] = True
+    return result
 
 
 class StaticLabeler:
@@ -208,11 +295,15 @@ class StaticLabeler:
         self.reference = reference
         self.params = params
         self.previous: SolidImage | None = None
+        self.previous_components: SolidImage | None = None
 
     def __call__(self, frame: Frame) -> Frame:
-        """The labeled frame; its coherent components seed the next frame's persistence cue."""
-        labeled = prelabel_static(frame, self.reference, self.params, self.previous)
-        if self.params.persistence:
+        """The labeled frame; its coherent components seed the next frame's persistence cues."""
+        labeled, components = _labeled(frame, self.reference, self.params, self.previous, self.previous_components)
+        shape, params = self.reference.shape, self.params
+        if params.persistence:
             coherent = labeled.points["prelabel_cue"] == Cue.COHERENCE
-            self.previous = SolidImage.of(labeled, coherent, self.reference.shape, self.params)
+            self.previous = SolidImage.of(labeled, coherent, shape, params)
+        if params.persistent_components:
+            self.previous_components = SolidImage.of(labeled, components.solid | components.small, shape, params)
         return labeled

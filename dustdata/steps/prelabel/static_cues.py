@@ -85,23 +85,57 @@ def solid_foreground(
     behind: semi-transparent) are never members. ``shape`` is the sensor's
     (rings, columns): columns wrap around at its width.
     """
+    return coherent_components(frame, range_m, foreground, params, shape, dust_proof).solid
+
+
+@dataclass(frozen=True, slots=True)
+class Components:
+    """The spatial-coherence cue's components, per point of the frame."""
+
+    solid: npt.NDArray[np.bool_]  # members of components of at least ``min_component_points``
+    small: npt.NDArray[np.bool_]  # members of smaller ones, of at least ``small_component_points``
+    component: npt.NDArray[np.intp]  # the component of each member (0: none)
+
+    @classmethod
+    def none(cls, n_points: int) -> Components:
+        """No components."""
+        empty = np.zeros(n_points, dtype=bool)
+        return cls(empty, empty, np.zeros(n_points, dtype=np.intp))
+
+
+def coherent_components(
+    frame: Frame,
+    range_m: npt.NDArray[np.float64],
+    foreground: npt.NDArray[np.bool_],
+    params: PrelabelParams,
+    shape: tuple[int, int] = (0, 0),
+    dust_proof: npt.NDArray[np.bool_] | None = None,
+) -> Components:
+    """The components of :func:`solid_foreground`, the small ones too (the persistent-component cue)."""
     points = frame.points
     chosen = foreground & (points["echo"] < 2) & (points["ring"] != UNKNOWN_INDEX)
-    solid = np.zeros(frame.n_points, dtype=bool)
-    if np.count_nonzero(chosen) < params.min_component_points:
-        return solid
+    smallest = min(params.min_component_points, params.small_component_points)
+    if np.count_nonzero(chosen) < smallest:
+        return Components.none(frame.n_points)
     ring = points["ring"][chosen].astype(np.intp)
     column = points["column"][chosen].astype(np.intp)
     rings, columns = max(shape[0], int(ring.max()) + 1), max(shape[1], int(column.max()) + 1)
     pairs = _NeighbourPairs(frame, chosen, range_m, params, (rings, columns))
     agreeing, present = pairs.counts()
     eligible = np.ones(len(ring), dtype=bool) if dust_proof is None else ~dust_proof[chosen]
-    core = eligible & (agreeing >= params.coherence_min_neighbours) & (agreeing >= params.coherence_min_share * present)
+    core = eligible & (agreeing >= params.coherence_min_neighbours)
+    smooth = agreeing >= params.coherence_min_share * present
+    behind = points["echo"][chosen] == 1  # seen through whatever returned first in its pixel
+    if params.occlusion and not smooth[core & behind].all():
+        smooth |= behind & (agreeing >= params.occlusion_share * (present - pairs.in_front()))
+    core &= smooth
     member = core | (eligible & pairs.agree_with(core))
+    if params.ridge:
+        member |= _ridge_members(frame, chosen, range_m, params, (rings, columns)) & eligible
     ring_half, column_half = params.coherence_window
     member_ring, member_column = ring[member], column[member]
     if len(member_ring) == 0:
-        return solid
+        return Components.none(frame.n_points)
     link = ((ring_half + 1) // 2, (column_half + 1) // 2)  # half of the window links members
     lowest = max(int(member_ring.min()) - link[0], 0)  # rows beyond the members' stay empty
     highest = min(int(member_ring.max()) + link[0] + 1, rings)
@@ -109,12 +143,72 @@ def solid_foreground(
     components, count = ndimage.label(linked, structure=np.ones((3, 3), dtype=bool))
     member_component = components[member_ring - lowest, member_column]
     sizes = np.bincount(member_component, minlength=count + 1)
-    big = sizes >= params.min_component_points
-    big[0] = False
-    flags = np.zeros(len(ring), dtype=bool)
-    flags[member] = big[member_component]
-    solid[chosen] = flags
-    return solid
+    sizes[0] = 0
+    member_index = np.flatnonzero(chosen)[member]
+    solid = np.zeros(frame.n_points, dtype=bool)
+    solid[member_index] = sizes[member_component] >= params.min_component_points
+    small = np.zeros(frame.n_points, dtype=bool)
+    small[member_index] = ~solid[member_index] & (sizes[member_component] >= params.small_component_points)
+    component = np.zeros(frame.n_points, dtype=np.intp)
+    component[member_index] = member_component
+    return Components(solid, small, component)
+
+
+def _ridge_members(
+    frame: Frame,
+    chosen: npt.NDArray[np.bool_],
+    range_m: npt.NDArray[np.float64],
+    params: PrelabelParams,
+    shape: tuple[int, int],
+) -> npt.NDArray[np.bool_]:
+    """Of the ``chosen`` points, those on a straight run along their ring (with their nearest neighbours there).
+
+    A thin object seen lengthwise (the breaker's boom: one ring high) changes
+    range from column to column by more than the tolerance, but steadily: a
+    point whose nearest neighbours along the ring (same echo, within
+    ``ridge_gap`` columns on each side) predict its range by linear
+    interpolation, within the coherence tolerance, and agree in reflectivity,
+    is on a ridge; three dust returns in a row rarely line up.
+    """
+    points = frame.points
+    ring = points["ring"][chosen].astype(np.intp)
+    column = points["column"][chosen].astype(np.intp)
+    echo = points["echo"][chosen].astype(np.intp)
+    gap = params.ridge_gap
+    width = shape[1] + 2 * gap
+    index = _padded_image(np.arange(len(ring), dtype=np.int32), echo, ring, column, (0, gap), shape, -1)
+    pixel = (echo * shape[0] + ring) * width + column + gap
+    sides = []
+    for direction in (-1, 1):
+        nearest = np.full(len(ring), -1, dtype=np.intp)
+        distance = np.zeros(len(ring), dtype=np.intp)
+        for step in range(gap, 0, -1):  # the nearest wins: it is written last
+            found = index.take(pixel + direction * step)
+            nearest = np.where(found >= 0, found, nearest)
+            distance = np.where(found >= 0, step, distance)
+        sides.append((nearest, distance))
+    (left, left_distance), (right, right_distance) = sides
+    on_ridge = np.flatnonzero((left >= 0) & (right >= 0))
+    left, right = left[on_ridge], right[on_ridge]
+    point_range = range_m[chosen].astype(np.float32)
+    weight = left_distance[on_ridge] / (left_distance[on_ridge] + right_distance[on_ridge])
+    predicted = point_range[left] + (point_range[right] - point_range[left]) * weight.astype(np.float32)
+    tolerance = np.maximum(params.coherence_tol_abs_m, params.coherence_tol_rel * point_range[on_ridge])
+    steep = np.abs(point_range[right] - point_range[left]) >= tolerance  # flat runs: the range rule's
+    straight = steep & (np.abs(point_range[on_ridge] - predicted) < tolerance)
+    if params.reflectivity:
+        log_reflectivity = np.log(np.maximum(points["reflectivity"][chosen], 1).astype(np.float32))
+        own = log_reflectivity[on_ridge]
+        straight &= np.abs(log_reflectivity[left] - own) < params.reflectivity_tol
+        straight &= np.abs(log_reflectivity[right] - own) < params.reflectivity_tol
+    lined = np.zeros(len(ring), dtype=bool)
+    lined[on_ridge[straight]] = True
+    run = straight & (lined[left] | lined[right])  # four or more in a row
+    member = np.zeros(len(ring), dtype=bool)
+    member[on_ridge[run]] = True
+    member[left[run]] = True
+    member[right[run]] = True
+    return member
 
 
 def _dilated(
@@ -234,6 +328,8 @@ class _NeighbourPairs:
         difference = np.abs(point_range[self.first] - point_range[self.second])
         self.first_agrees = difference < tolerance[self.first]
         self.second_agrees = difference < tolerance[self.second]
+        self.second_nearer = point_range[self.second] < point_range[self.first]
+        self.first_in_range, self.second_in_range = self.first_agrees.copy(), self.second_agrees.copy()
         if params.reflectivity:
             log_reflectivity = np.log(np.maximum(points["reflectivity"][chosen], 1).astype(np.float32))
             alike = np.abs(log_reflectivity[self.first] - log_reflectivity[self.second]) < params.reflectivity_tol
@@ -247,6 +343,13 @@ class _NeighbourPairs:
         agreeing += np.bincount(self.second[self.second_agrees], minlength=size)
         present = np.bincount(self.first, minlength=size) + np.bincount(self.second, minlength=size)
         return agreeing, present
+
+    def in_front(self) -> npt.NDArray[np.intp]:
+        """Per point: neighbours nearer than it by more than its tolerance (dust in front of a surface hides it)."""
+        size = self.n_points
+        front: npt.NDArray[np.intp] = np.bincount(self.first[self.second_nearer & ~self.first_in_range], minlength=size)
+        front += np.bincount(self.second[~self.second_nearer & ~self.second_in_range], minlength=size)
+        return front
 
     def agree_with(self, chosen: npt.NDArray[np.bool_]) -> npt.NDArray[np.bool_]:
         """Per point: whether a neighbour among ``chosen`` agrees with it."""

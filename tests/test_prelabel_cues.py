@@ -1,0 +1,137 @@
+"""The static cues added against solid objects: occlusion, ridge, persistent components, own surface."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+
+from dustdata.frame import LABEL_DUST, LABEL_NONDUST, Frame, make_points
+from dustdata.steps.prelabel import Cue, PrelabelParams, StaticLabeler, StaticReference, prelabel_static
+
+PARAMS = PrelabelParams()
+WALL_M = 8.0
+
+
+def wall_reference(wall_m: float = WALL_M) -> StaticReference:
+    return StaticReference.build([sweep(np.full((16, 64), wall_m))] * 3, PARAMS)
+
+
+def sweep(
+    ranges_m: np.ndarray,
+    reflectivity: np.ndarray | None = None,
+    second_m: np.ndarray | None = None,
+    second_reflectivity: np.ndarray | None = None,
+    index: int = 0,
+) -> Frame:
+    """A frame from range images of the first and (optionally) second echo; 0 is no return."""
+    rings, columns = ranges_m.shape
+    ring, column = np.meshgrid(np.arange(rings), np.arange(columns), indexing="ij")
+    layers = [(ranges_m, reflectivity, 0)]
+    if second_m is not None:
+        layers.append((second_m, second_reflectivity, 1))
+    parts = []
+    for ranges, brightness, echo in layers:
+        valid = ranges.ravel() > 0
+        values = np.full(ranges.shape, 50.0) if brightness is None else brightness
+        parts.append(
+            (
+                ring.ravel()[valid],
+                column.ravel()[valid],
+                np.full(valid.sum(), echo),
+                ranges.ravel()[valid],
+                values.ravel()[valid],
+            )
+        )
+    stacked = [np.concatenate(columns_) for columns_ in zip(*parts, strict=True)]
+    points = make_points(
+        len(stacked[0]),
+        ring=stacked[0],
+        column=stacked[1],
+        echo=stacked[2],
+        range_mm=np.rint(stacked[3] * 1000),
+        reflectivity=stacked[4],
+    )
+    return Frame("r", index, index, 0, 1, points)
+
+
+def plume(rng: np.random.Generator, shape: tuple[int, int], near_m: float, far_m: float, fill: float) -> np.ndarray:
+    """Dust: returns from anywhere in the plume, ``fill`` of the pixels returning."""
+    return np.where(rng.uniform(0.0, 1.0, shape) < fill, rng.uniform(near_m, far_m, shape), 0.0)
+
+
+def test_a_person_behind_a_plume_is_solid_by_the_neighbours_not_in_front() -> None:
+    """Second returns of a dark person behind dust: most neighbours are the dust in front, which hides, not contradicts."""
+    rng = np.random.default_rng(11)
+    reference = wall_reference()
+    first = plume(rng, (16, 64), 1.0, 3.0, 0.95)
+    first_reflectivity = rng.uniform(2.0, 30.0, (16, 64))
+    second = np.zeros((16, 64))
+    person = (slice(3, 13), slice(20, 28))
+    behind = rng.uniform(0.0, 1.0, second[person].shape) < 0.3  # dark: most of it drops out
+    second[person] = np.where(behind & (first[person] > 0), 5.0 + rng.normal(0.0, 0.01, behind.shape), 0.0)
+    frame = sweep(first, first_reflectivity, second, np.full((16, 64), 7.0))
+    labeled = prelabel_static(frame, reference, PARAMS)
+    echo = labeled.points["echo"]
+    person_returns = echo == 1
+    assert person_returns.sum() > 15
+    assert (labeled.points["label"][person_returns] == LABEL_NONDUST).mean() > 0.8
+    assert (labeled.points["label"][~person_returns] == LABEL_DUST).mean() > 0.95  # the plume in front
+    without = prelabel_static(frame, reference, replace(PARAMS, occlusion=False))
+    assert (without.points["label"][person_returns] == LABEL_DUST).mean() > 0.9
+
+
+def test_a_thin_boom_seen_lengthwise_is_solid_along_its_ring() -> None:
+    """One ring high, its range grows by more than the tolerance from column to column, but steadily."""
+    reference = wall_reference()
+    ranges = np.zeros((16, 64))
+    ranges[7, 20:32] = 3.0 + 0.2 * np.arange(12)  # 20 cm a column: neighbours never agree in range
+    rng = np.random.default_rng(4)
+    ranges[:, 40:60] = plume(rng, (16, 20), 2.0, 4.0, 0.6)
+    reflectivity = np.where(np.arange(64) < 35, 60.0, 0.0)[np.newaxis].repeat(16, axis=0)
+    reflectivity[:, 40:60] = rng.uniform(2.0, 30.0, (16, 20))
+    labeled = prelabel_static(sweep(ranges, reflectivity), reference, PARAMS)
+    boom = labeled.points["column"] < 35
+    assert (labeled.points["label"][boom] == LABEL_NONDUST).all()
+    assert (labeled.points["prelabel_cue"][boom] == Cue.COHERENCE).all()
+    assert (labeled.points["label"][~boom] == LABEL_DUST).mean() > 0.95
+    without = prelabel_static(sweep(ranges, reflectivity), reference, replace(PARAMS, ridge=False))
+    assert (without.points["label"][boom] == LABEL_DUST).all()
+
+
+def test_a_small_component_is_solid_only_when_it_continues_one_of_the_previous_sweep() -> None:
+    """Three returns of a far, dark person: too few for a component, but the same three returned a sweep ago."""
+    reference = wall_reference(20.0)
+    far = np.zeros((16, 64))
+    far[[6, 7, 7], [20, 20, 21]] = [9.70, 9.72, 9.75]
+    labeler = StaticLabeler(reference, PARAMS)
+    first = labeler(sweep(far, index=0))
+    assert (first.points["label"] == LABEL_DUST).all()  # nothing to continue yet
+    moved = np.zeros((16, 64))
+    moved[[6, 7, 7], [21, 21, 22]] = [9.65, 9.66, 9.70]  # a sweep later, 5 cm nearer, a column on
+    moved[[2, 3, 3], [50, 50, 51]] = [4.0, 4.02, 4.01]  # a new small smooth patch elsewhere
+    second = labeler(sweep(moved, index=1))
+    continuing = second.points["column"] < 30
+    assert (second.points["label"][continuing] == LABEL_NONDUST).all()
+    assert (second.points["prelabel_cue"][continuing] == Cue.PERSISTENT_COMPONENT).all()
+    assert (second.points["label"][~continuing] == LABEL_DUST).all()
+    forgetful = StaticLabeler(reference, replace(PARAMS, persistent_components=False))
+    forgetful(sweep(far, index=0))
+    assert (forgetful(sweep(moved, index=1)).points["label"] == LABEL_DUST).all()
+
+
+def test_dust_behind_the_neighbourhood_minimum_but_explained_by_no_surface_is_dust() -> None:
+    """Floor seen at a grazing angle: the ring below is nearer, so the neighbourhood minimum hides dust above it."""
+    floor = np.repeat(np.linspace(3.0, 15.0, 16)[:, np.newaxis], 64, axis=1)  # each ring 0.8 m farther
+    reference = StaticReference.build([sweep(floor)] * 3, PARAMS)
+    probe = floor.copy()
+    probe[8, 30] = floor[8, 30] - 0.45  # dust: 45 cm in front of its pixel, 35 cm behind the ring below
+    probe[9, 30] = floor[9, 30] - 0.1  # the floor itself, within the margin
+    labeled = prelabel_static(sweep(probe), reference, PARAMS)
+    ring, column, label = labeled.points["ring"], labeled.points["column"], labeled.points["label"]
+    dust = (ring == 8) & (column == 30)
+    assert label[dust].tolist() == [LABEL_DUST]
+    assert labeled.points["prelabel_cue"][dust].tolist() == [Cue.OWN_SURFACE]
+    assert (label[~dust] == LABEL_NONDUST).all()
+    minimum = prelabel_static(sweep(probe), reference, replace(PARAMS, surface_match=False))
+    assert (minimum.points["label"] == LABEL_NONDUST).all()
