@@ -6,7 +6,7 @@ the reference are foreground too. These cues look at the foreground itself.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -84,8 +84,13 @@ def solid_foreground(
     points are solid. ``dust_proof`` points (a second return at the surface
     behind: semi-transparent) are never members. ``shape`` is the sensor's
     (rings, columns): columns wrap around at its width.
+
+    The occlusion and ridge rules of :func:`coherent_components` are left out
+    here (the moving sensor's range image uses this): they are the static
+    sensor's, tuned where each pixel looks at the same surface.
     """
-    return coherent_components(frame, range_m, foreground, params, shape, dust_proof).solid
+    plain = replace(params, occlusion=False, ridge=False)
+    return coherent_components(frame, range_m, foreground, plain, shape, dust_proof).solid
 
 
 @dataclass(frozen=True, slots=True)
