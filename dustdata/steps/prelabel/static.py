@@ -47,13 +47,16 @@ class StaticReference:
     (``inf`` where neither the pixel nor its neighbours returned);
     ``pixel_surface_m`` the pixel's own robust surface (``nan`` if it never
     returned often enough); ``return_fraction`` the fraction of reference
-    frames in which the pixel returned.
+    frames in which the pixel returned; ``hiding`` marks the pixels whose own
+    surface is far enough behind the neighbourhood surface that the minimum
+    can hide dust there (``surface_match``).
     """
 
     surface_m: npt.NDArray[np.float32]
     pixel_surface_m: npt.NDArray[np.float32]
     return_fraction: npt.NDArray[np.float32]
     n_frames: int
+    hiding: npt.NDArray[np.bool_]
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -116,7 +119,28 @@ class _RangeStack:
             pixel_surface_m=pixel_surface,
             return_fraction=return_fraction,
             n_frames=len(self.images),
+            hiding=_hiding(pixel_surface, surface, params),
         )
+
+
+def _hiding(
+    pixel_surface: npt.NDArray[np.float32], surface: npt.NDArray[np.float32], params: PrelabelParams
+) -> npt.NDArray[np.bool_]:
+    """Pixels where a return behind the neighbourhood surface can still be in front of its own (by the margins).
+
+    Not in front of the neighbourhood surface ``s`` means at most its margin
+    in front; more than its own margin in front of its own surface ``p`` then
+    needs ``p - s`` above the difference of the margins (a millimetre of
+    slack for rounding: this only preselects).
+    """
+    own = pixel_surface.astype(np.float64)
+    least = surface.astype(np.float64)
+    with np.errstate(invalid="ignore"):
+        margins = np.maximum(params.margin_abs_m, params.margin_rel * own) - np.maximum(
+            params.margin_abs_m, params.margin_rel * least
+        )
+        hiding: npt.NDArray[np.bool_] = own - least > margins - 1e-3
+    return hiding
 
 
 def _order_statistic(samples: npt.NDArray[np.uint16], pick: npt.NDArray[np.intp]) -> npt.NDArray[np.uint16]:
@@ -265,7 +289,7 @@ def _unexplained(
     rings, columns = reference.shape
     own = reference.pixel_surface_m.ravel()
     with np.errstate(invalid="ignore"):
-        index = np.flatnonzero(candidates)
+        index = np.flatnonzero(candidates & reference.hiding.ravel().take(pixel))
         own_surface = own.take(pixel[index]).astype(np.float64)
         margin = np.maximum(params.margin_abs_m, params.margin_rel * own_surface)
         index = index[own_surface - range_m[index] > margin]  # NaN (no own surface): explained
