@@ -22,10 +22,21 @@ this one's, and the step profiles and peak RSS are printed side by side. CPU
 time (user + system) counts every process of a build, the fork server's
 workers included (this process adopts them as a sub-reaper).
 
+``--against-set key=value`` (repeatable) alternates this checkout's build with
+this checkout's build of the same data with those ``[defaults] prelabel``
+settings (TOML values) changed, e.g. every cue off (``coherence=false``,
+``reflectivity=false``, ``persistence=false``, ``second_return=false``,
+``surface_model=false``, ``map_second_return=false``, ``map_solid=false``,
+``map_coherence=false``; docs/prelabel.md): what the cues cost in real-time
+factor, printed as the change of the best whole command. The changed config is
+written into a temporary folder beside links to the config's own folder's
+entries (its recordings stay where they are). With ``--config`` only.
+
 Each build runs in its own process; peak RSS is that of the largest process
 (the build or one worker) and of all of them together (sampled every 20 ms). Prints figures; asserts nothing.
 
 Usage: .venv/bin/python benchmarks/build.py [--skip-simulator] [--jobs N] [--runs 3] [--config TOML] [--against DIR]
+       [--against-set key=value ...]
 """
 
 from __future__ import annotations
@@ -39,6 +50,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import tomllib
 from contextlib import suppress
 from pathlib import Path
 from statistics import median
@@ -263,14 +275,49 @@ def checkout_env(checkout: Path) -> dict[str, str]:
     return {**os.environ, "PYTHONPATH": str(checkout)}
 
 
-def cold_headline(config: Path, tmp: Path, jobs_values: list[int], runs: int, checkouts: dict[str, Path]) -> None:
-    """Whole ``dustdata build`` commands, alternated between the --jobs values and the checkouts."""
+def with_prelabel_settings(config: Path, settings: list[str], folder: Path) -> Path:
+    """``config`` with ``settings`` (``key=value``, TOML values) in its ``[defaults] prelabel`` table, in ``folder``.
+
+    ``folder`` gets links to every other entry of the config's folder, so that the
+    config's relative paths (recordings, truth) still resolve.
+    """
+    text = config.read_text(encoding="utf-8")
+    if "prelabel" in tomllib.loads(text).get("defaults", {}):
+        raise SystemExit(f"{config}: [defaults] already has a prelabel table; --against-set adds one")
+    table = "prelabel = { " + ", ".join(settings) + " }"
+    lines = text.splitlines(keepends=True)
+    if "[defaults]\n" in lines:
+        at = lines.index("[defaults]\n") + 1
+        lines[at:at] = [table + "\n"]
+    else:
+        lines = ["[defaults]\n", table + "\n", "\n", *lines]
+    changed = "".join(lines)
+    try:
+        parsed = tomllib.loads(changed)["defaults"]["prelabel"]
+    except tomllib.TOMLDecodeError as error:
+        raise SystemExit(f"--against-set {settings}: not TOML key=value pairs ({error})") from error
+    folder.mkdir(parents=True, exist_ok=True)
+    for entry in sorted(config.parent.resolve().iterdir()):
+        if entry.name != config.name:
+            (folder / entry.name).symlink_to(entry)
+    (folder / config.name).write_text(changed, encoding="utf-8")
+    print(f"against-set: prelabel = {parsed}")
+    return folder / config.name
+
+
+def cold_headline(
+    configs: dict[str, Path], tmp: Path, jobs_values: list[int], runs: int, checkouts: dict[str, Path]
+) -> None:
+    """Whole ``dustdata build`` commands, alternated between the --jobs values and the variants.
+
+    A variant (``checkouts`` and ``configs`` share its name) is a checkout building a config.
+    """
     commands = {
         (name, jobs): (
             lambda jobs=jobs, name=name, checkout=checkout: run_tree(
                 [
                     *BUILD_COMMAND,
-                    str(config),
+                    str(configs[name]),
                     "--out",
                     str(fresh(tmp / f"cold-{name}-{jobs}")),
                     "--jobs",
@@ -295,14 +342,23 @@ def cold_headline(config: Path, tmp: Path, jobs_values: list[int], runs: int, ch
             f"peak RSS {max(run.peak_rss_mib for run in runs_of):.0f} MiB (build process)"
         )
     print(f"  store points/: {size / 1e6:.0f} MB for {points / 1e6:.2f} M points = {size / points:.1f} B/point")
+    if "this" in checkouts and "set" in checkouts:
+        for jobs in jobs_values:
+            ours, changed = best(results[("this", jobs)]), best(results[("set", jobs)])
+            print(
+                f"  --jobs {jobs}: real-time factor of this against the --against-set build: "
+                f"{changed / ours - 1:+.1%} (best {ours:.2f} s against {changed:.2f} s)"
+            )
 
 
-def step_profile(config: Path, out: Path, checkouts: dict[str, Path]) -> None:
-    """Print where a ``--jobs 1`` build spends its CPU time, step by step, for each checkout side by side."""
+def step_profile(configs: dict[str, Path], out: Path, checkouts: dict[str, Path]) -> None:
+    """Print where a ``--jobs 1`` build spends its CPU time, step by step, for each variant side by side."""
     script = Path(__file__).with_name("step_profile.py")
     reports = {}
     for name, checkout in checkouts.items():
-        run = run_process([sys.executable, str(script), str(config), str(out / name)], env=checkout_env(checkout))
+        run = run_process(
+            [sys.executable, str(script), str(configs[name]), str(out / name)], env=checkout_env(checkout)
+        )
         reports[name] = (run, json.loads(run.stdout.strip().splitlines()[-1]))
     names = list(reports)
     print("per-step profile, --jobs 1, one process, CPU s (exclusive per step):")
@@ -330,7 +386,16 @@ def main() -> None:
     parser.add_argument(
         "--against", type=Path, help="another commit's work tree: its whole commands alternate with this one's"
     )
+    parser.add_argument(
+        "--against-set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="[defaults] prelabel setting (TOML value) of a build of this checkout to alternate with; repeatable",
+    )
     args = parser.parse_args()
+    if args.against_set and args.config is None:
+        parser.error("--against-set needs --config (the settings are added to that config)")
     adopt_orphans()
     checkouts = {"this": ROOT} | ({"against": args.against.resolve()} if args.against else {})
     with tempfile.TemporaryDirectory(prefix="dustdata-bench-") as tmp_text:
@@ -340,8 +405,12 @@ def main() -> None:
         if config is None:
             config = write_synthetic_elsewhere(tmp / "end-to-end", seconds=30.0, full_reference=True)
         else:
-            cold_headline(config, tmp, sorted({1, args.jobs}), args.runs, checkouts)
-            step_profile(config, tmp / "profiled", checkouts)
+            variants = dict(checkouts) | ({"set": ROOT} if args.against_set else {})
+            configs = dict.fromkeys(checkouts, config)
+            if args.against_set:
+                configs["set"] = with_prelabel_settings(config, args.against_set, tmp / "against-set")
+            cold_headline(configs, tmp, sorted({1, args.jobs}), args.runs, variants)
+            step_profile(configs, tmp / "profiled", variants)
         for jobs in sorted({1, args.jobs}):
             out = tmp / f"built-{jobs}"
             result = run_build(config, out, jobs=jobs, synthetic=synthetic)

@@ -11,6 +11,7 @@ kill them before the build exits (:mod:`dustdata.build.lifetime`).
 from __future__ import annotations
 
 import multiprocessing
+import multiprocessing.forkserver
 import os
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
@@ -39,6 +40,19 @@ def default_jobs() -> int:
         return max(len(os.sched_getaffinity(0)), 1)
     except AttributeError:  # pragma: no cover - not Linux
         return max(os.cpu_count() or 1, 1)
+
+
+def start_fork_server(jobs: int | None, executor: str = "local") -> None:
+    """Start the local pool's fork server now, when the build will run a pool.
+
+    The server imports the build modules (:data:`_PRELOAD`, about a second) in its own
+    process: started before the build process's own imports, the two run side by side
+    instead of one after the other. Without it the server starts with the first pool.
+    """
+    if executor != "local" or (jobs or default_jobs()) <= 1:
+        return
+    multiprocessing.get_context("forkserver").set_forkserver_preload(list(_PRELOAD))
+    multiprocessing.forkserver.ensure_running()
 
 
 def run_tasks(
