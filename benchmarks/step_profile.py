@@ -4,8 +4,9 @@ Wraps the steps the worker calls (open sources, decode, align, merge, filter,
 pre-label, truth, write, input hashing) with timers that charge the main
 thread's CPU time to the innermost step running, so nested steps are not
 counted twice. The Parquet encoding the store's writer does on its second
-thread is "write (encoder thread)"; CPU of other threads (pyarrow's, numba's)
-is "other threads". The imports made before the build starts are "imports";
+thread is "write (encoder thread)", input hashing on a thread of its own (a
+first build) "hash inputs (hash thread)"; CPU of other threads (pyarrow's,
+numba's) is "other threads". The imports made before the build starts are "imports";
 what no step claims (config, state, lazy imports) is "other". One process, the
 recordings one after the other, so the steps add up to the process's CPU time
 (``cpu_s``) after start-up; ``wall_s`` is beside it. CPU, not wall, because the
@@ -82,8 +83,8 @@ class Stopwatch:
 
         return timed
 
-    def off_thread(self, step: str, function: Callable[..., Any]) -> Callable[..., Any]:
-        """``function`` timed as ``step`` in the main thread, as ``step (encoder thread)`` elsewhere."""
+    def off_thread(self, step: str, function: Callable[..., Any], thread: str = "encoder") -> Callable[..., Any]:
+        """``function`` timed as ``step`` in the main thread, as ``step (<thread> thread)`` elsewhere."""
         main = threading.main_thread()
 
         @functools.wraps(function)
@@ -94,7 +95,7 @@ class Stopwatch:
             try:
                 return function(*args, **kwargs)
             finally:
-                bucket = f"{step} (encoder thread)"
+                bucket = f"{step} ({thread} thread)"
                 self.seconds[bucket] = self.seconds.get(bucket, 0.0) + time.thread_time() - started
 
         return timed
@@ -133,7 +134,8 @@ def install(watch: Stopwatch) -> None:
         if hasattr(TruthLookup, lookup):
             setattr(TruthLookup, lookup, watch.call("truth", getattr(TruthLookup, lookup)))
     manifest.TruthCounts.add = watch.call("truth", manifest.TruthCounts.add)  # type: ignore[method-assign]
-    worker.hash_inputs = watch.call("hash inputs", worker.hash_inputs)
+    # a first build hashes on a thread of its own beside the build
+    worker.hash_inputs = watch.off_thread("hash inputs", worker.hash_inputs, thread="hash")
     RecordingWriter.add = watch.call("write", RecordingWriter.add)  # type: ignore[method-assign]
     RecordingWriter.finish = watch.call("write", RecordingWriter.finish)  # type: ignore[method-assign]
     pipeline.publish = watch.call("write", pipeline.publish)

@@ -30,8 +30,18 @@ T = TypeVar("T")
 R = TypeVar("R")
 
 EXECUTORS = ("local", "ray")
-#: Modules the local pool's fork server imports once for all its workers.
-_PRELOAD = ("numpy", "pyarrow.parquet", "scipy.spatial", "dustdata.build.lifetime", "dustdata.build.worker")
+#: Modules the local pool's fork server imports once for all its workers: the sources too, which
+#: the worker imports only when it opens one (their imports, some tenths of a second, are then paid
+#: once, not per worker).
+_PRELOAD = (
+    "numpy",
+    "pyarrow.parquet",
+    "scipy.spatial",
+    "dustdata.build.lifetime",
+    "dustdata.build.worker",
+    "dustdata.sources.ouster_pcap",
+    "dustdata.sources.rosbag.source",
+)
 
 
 def default_jobs() -> int:

@@ -7,6 +7,8 @@ state to record; the build process publishes both (:mod:`dustdata.build.publish`
 from __future__ import annotations
 
 import time
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -127,34 +129,74 @@ def build_recording(task: RecordingTask) -> RecordingOutcome:
         recording.check_inputs()
         sources = _Sources.open(recording, task.opener)
         files = _input_files(recording, task.out, sources)
-        inputs, stats = hash_inputs(files, previous.get("stats", {}) if previous else {})
+        cached_stats = previous.get("stats", {}) if previous else {}
+        if task.force or previous is None:
+            # Nothing to compare the hashes with: hash beside the build, on a second thread
+            # (hashing releases the GIL), rather than before it.
+            with ThreadPoolExecutor(max_workers=1, thread_name_prefix="dustdata-hash") as hashing:
+                hashed = hashing.submit(hash_inputs, files, cached_stats)
+                summary = _summary(recording, fingerprint="", inputs=[])
+                rows, part = _build(task, summary, sources)
+                with _dropped_on_error(part):
+                    inputs, stats = hashed.result()
+            summary.fingerprint, summary.inputs = recording_fingerprint(recording, inputs), inputs
+            return _built(recording, summary, rows, _state(summary, part, stats), started)
+        inputs, stats = hash_inputs(files, cached_stats)
         fingerprint = recording_fingerprint(recording, inputs)
-        if (
-            not task.force
-            and previous is not None
-            and previous.get("fingerprint") == fingerprint
-            and verify_partition(task.out, recording.name, previous)
-        ):
+        if previous.get("fingerprint") == fingerprint and verify_partition(task.out, recording.name, previous):
             # same content (e.g. a file touched): refresh the recorded stats, keep the partition
             refreshed = worker_fields(previous) | {"stats": stats, "effective_sha256": recording.effective_sha256()}
             return cached_outcome(recording.name, previous, Staged(refreshed))
-        summary = RecordingSummary(
-            name=recording.name,
-            subset=recording.subset,
-            kind=recording.kind,
-            fingerprint=fingerprint,
-            effective_config_sha256=recording.effective_sha256(),
-            inputs=inputs,
-        )
-        rows, staged = _build(task, summary, stats, sources)
+        summary = _summary(recording, fingerprint=fingerprint, inputs=inputs)
+        rows, part = _build(task, summary, sources)
+        return _built(recording, summary, rows, _state(summary, part, stats), started)
     except Exception as error:  # noqa: BLE001 - reported as this recording's failure
         return RecordingOutcome(recording.name, None, error=describe_error(error))
+
+
+def _summary(recording: RecordingConfig, *, fingerprint: str, inputs: list[dict[str, Any]]) -> RecordingSummary:
+    """An empty summary of ``recording``, filled in by :func:`_build`."""
+    return RecordingSummary(
+        name=recording.name,
+        subset=recording.subset,
+        kind=recording.kind,
+        fingerprint=fingerprint,
+        effective_config_sha256=recording.effective_sha256(),
+        inputs=inputs,
+    )
+
+
+@contextmanager
+def _dropped_on_error(part: Path) -> Iterator[None]:
+    """Remove the staged point file ``part`` when the block fails: the recording is not built."""
+    try:
+        yield
+    except BaseException:
+        part.unlink(missing_ok=True)
+        raise
+
+
+def _state(summary: RecordingSummary, part: Path, stats: dict[str, Any]) -> Staged:
+    """The staged point file with the state to record for it."""
+    with _dropped_on_error(part):
+        files = record_partition(part, summary.name)
+    state = {
+        "tool": __version__,
+        "fingerprint": summary.fingerprint,
+        "effective_sha256": summary.effective_config_sha256,
+        "files": files,
+        "stats": stats,
+    }
+    return Staged(state, part)
+
+
+def _built(
+    recording: RecordingConfig, summary: RecordingSummary, rows: list[dict[str, Any]], staged: Staged, started: float
+) -> RecordingOutcome:
     return RecordingOutcome(recording.name, summary, rows, seconds=time.monotonic() - started, staged=staged)
 
 
-def _build(
-    task: RecordingTask, summary: RecordingSummary, stats: dict[str, Any], sources: _Sources
-) -> tuple[list[dict[str, Any]], Staged]:
+def _build(task: RecordingTask, summary: RecordingSummary, sources: _Sources) -> tuple[list[dict[str, Any]], Path]:
     """Stream the recording through the steps into a staged point file; ``summary`` is filled in."""
     recording = task.recording
     params = recording.params
@@ -181,16 +223,9 @@ def _build(
                 task.progress.put((recording.name, 1, final.n_points, source.progress_fraction(), False))
         part = writer.finish()
         manual.warn_unmatched()
-        state = {
-            "tool": __version__,
-            "fingerprint": summary.fingerprint,
-            "effective_sha256": summary.effective_config_sha256,
-            "files": record_partition(part, recording.name),
-            "stats": stats,
-        }
         if task.progress is not None:
             task.progress.put((recording.name, 0, 0, 1.0, True))
-    return writer.rows, Staged(state, part)
+    return writer.rows, part
 
 
 class _CompleteCount:

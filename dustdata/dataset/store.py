@@ -405,7 +405,8 @@ def read_frames(store: Path) -> pa.Table:
     if not path.is_file():
         msg = f"{store}: not a dustdata store (no {FRAMES_FILE})"
         raise StoreError(msg)
-    return pq.read_table(path)
+    with pq.ParquetFile(path) as frames:  # not pq.read_table: that imports pyarrow.dataset (0.15 s)
+        return frames.read()
 
 
 def open_points(store: Path) -> ds.Dataset:
