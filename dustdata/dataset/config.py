@@ -24,8 +24,6 @@ from importlib import resources
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
-import jsonschema
-
 from dustdata.errors import ConfigError
 from dustdata.steps.distance import CropBox
 from dustdata.steps.extract import parse_frame_slice, select_frames
@@ -34,6 +32,8 @@ from dustdata.steps.temporal import TemporalParams
 
 if TYPE_CHECKING:
     from collections.abc import Iterable, Iterator, Mapping, Sequence
+
+    import jsonschema
 
     from dustdata.frame import Frame
 
@@ -310,6 +310,8 @@ def validate_document(document: Mapping[str, Any], path: Path) -> None:
     Numbers must be finite: TOML allows ``nan`` and ``inf``, which the schema's
     bounds do not catch and no parameter means.
     """
+    import jsonschema  # noqa: PLC0415 - only where configs are loaded, not in the build's workers
+
     _check_finite(document, path)
     validator = jsonschema.Draft202012Validator(config_schema())
     errors = sorted(validator.iter_errors(document), key=lambda error: (len(error.absolute_path), _sort_key(error)))
