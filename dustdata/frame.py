@@ -121,14 +121,8 @@ class Frame:
         return 0
 
     def select(self, mask: npt.NDArray[np.bool_] | npt.NDArray[np.intp]) -> Frame:
-        """Keep the points chosen by a boolean mask or index array.
-
-        A mask is turned into indices once rather than searched again for every column.
-        """
-        chosen: npt.NDArray[Any] = np.asarray(mask)
-        if chosen.dtype == np.bool_ and chosen.shape == (self.n_points,):
-            chosen = np.flatnonzero(chosen)
-        return replace(self, points={name: values[chosen] for name, values in self.points.items()})
+        """Keep the points chosen by a boolean mask or index array."""
+        return replace(self, points={name: values[mask] for name, values in self.points.items()})
 
     def with_points(self, **columns: npt.NDArray[Any]) -> Frame:
         """Return a copy with columns added or replaced."""
