@@ -112,9 +112,11 @@ def build(
     config: Path, out: Path, *, jobs: int | None, executor: str, ray_address: str | None, force: bool, keep_going: bool
 ) -> None:
     """Build the labeled dataset CONFIG describes into OUT, its split manifests and its [exports]."""
+    from dustdata.build import STATE_DIR  # noqa: PLC0415
     from dustdata.build.executors import start_fork_server  # noqa: PLC0415 - light, before the heavy imports
 
-    start_fork_server(jobs, executor)  # its imports run beside the ones below
+    # a first or forced build runs every recording in the pool: its imports run beside the ones below
+    start_fork_server(jobs, executor, every_recording=force or not (out / STATE_DIR).is_dir())
     from dustdata.build.pipeline import build_dataset  # noqa: PLC0415
     from dustdata.views.exports import EXPORTERS  # noqa: PLC0415
 

@@ -1,4 +1,4 @@
-"""The local pool's fork server is started early only when the build will run a local pool."""
+"""The local pool's fork server is started early only when a first or forced build will run a local pool."""
 
 from __future__ import annotations
 
@@ -17,13 +17,15 @@ start_fork_server(1)
 one_job = servers()
 start_fork_server(2, "ray")
 ray = servers()
+start_fork_server(2, every_recording=False)  # a rebuild: it may need no pool
+rebuild = servers()
 start_fork_server(2)
 pool = servers()
 start_fork_server(2)  # already running: not a second one
-print(json.dumps([one_job, ray, pool, servers()]))
+print(json.dumps([one_job, ray, rebuild, pool, servers()]))
 """
 
 
-def test_fork_server_starts_only_for_a_local_pool_and_once() -> None:
+def test_fork_server_starts_only_for_a_first_build_in_a_local_pool_and_once() -> None:
     completed = subprocess.run([sys.executable, "-c", PROBE], capture_output=True, text=True, check=True)
-    assert json.loads(completed.stdout) == [0, 0, 1, 1]
+    assert json.loads(completed.stdout) == [0, 0, 0, 1, 1]

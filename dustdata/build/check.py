@@ -20,9 +20,9 @@ from typing import TYPE_CHECKING, Any
 
 import pyarrow.parquet as pq
 
+from dustdata.build import STATE_DIR
 from dustdata.build.pipeline import LOCK_FILE
 from dustdata.build.state import (
-    STATE_DIR,
     STORE_FILES,
     STORE_RECORD,
     part_relative,

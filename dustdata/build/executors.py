@@ -52,14 +52,16 @@ def default_jobs() -> int:
         return max(os.cpu_count() or 1, 1)
 
 
-def start_fork_server(jobs: int | None, executor: str = "local") -> None:
+def start_fork_server(jobs: int | None, executor: str = "local", *, every_recording: bool = True) -> None:
     """Start the local pool's fork server now, when the build will run a pool.
 
     The server imports the build modules (:data:`_PRELOAD`, about a second) in its own
     process: started before the build process's own imports, the two run side by side
     instead of one after the other. Without it the server starts with the first pool.
+    Only for a build that will rebuild ``every_recording`` (a first or forced one): a
+    rebuild may run no pool at all, and would pay the server's imports for nothing.
     """
-    if executor != "local" or (jobs or default_jobs()) <= 1:
+    if not every_recording or executor != "local" or (jobs or default_jobs()) <= 1:
         return
     multiprocessing.get_context("forkserver").set_forkserver_preload(list(_PRELOAD))
     multiprocessing.forkserver.ensure_running()

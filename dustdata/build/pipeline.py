@@ -32,12 +32,13 @@ from functools import partial
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from dustdata.build import STATE_DIR
 from dustdata.build.executors import default_jobs, run_tasks
 from dustdata.build.outputs import write_outputs
 from dustdata.build.progress import progress_sink
 from dustdata.build.publish import keep_last_good, publish
 from dustdata.build.result import BuildResult, RecordingOutcome
-from dustdata.build.state import STATE_DIR, STORE_RECORD, cached_outcome, read_state, unchanged, write_store_record
+from dustdata.build.state import STORE_RECORD, cached_outcome, read_state, unchanged, write_store_record
 from dustdata.build.worker import RecordingTask, build_recording, describe_error
 from dustdata.dataset.config import RecordingConfig, load_config
 from dustdata.dataset.label_keys import migrate_label_files

@@ -24,6 +24,7 @@ import time
 from typing import TYPE_CHECKING, Any
 
 from dustdata import __version__
+from dustdata.build import STATE_DIR
 from dustdata.build.result import RecordingOutcome, Staged
 from dustdata.dataset.config import RecordingConfig, canonical_json
 from dustdata.dataset.integrity import FileRecord, changed_since, file_sha256, verify
@@ -36,7 +37,6 @@ if TYPE_CHECKING:
     from collections.abc import Callable, Iterable, Sequence
     from pathlib import Path
 
-STATE_DIR = ".state"
 #: The store-level record in ``STATE_DIR``: checksums of ``frames.parquet`` and ``manifest.json``.
 STORE_RECORD = "_store.json"
 #: Files the store record covers, written by the build's last step.
