@@ -312,18 +312,25 @@ def _numpy(column: pa.Array[Any]) -> npt.NDArray[Any]:
     return values
 
 
-def _is_recording(column: pa.Array[Any], recording: str) -> npt.NDArray[np.bool_]:
-    """True for the rows of ``recording`` (read as a dictionary: each distinct name compared once)."""
+def _is_recording(column: pa.Array[Any], recording: str) -> npt.NDArray[np.bool_] | None:
+    """True for the rows of ``recording`` (read as a dictionary: each distinct name compared once).
+
+    None when every row is the recording's (a truth file of one recording): no mask to apply.
+    """
     if isinstance(column, pa.DictionaryArray):
-        names = np.array([name == recording for name in column.dictionary.to_pylist()] + [False], dtype=bool)
+        dictionary = column.dictionary.to_pylist()
+        if dictionary == [recording] and column.null_count == 0:
+            return None
+        names = np.array([name == recording for name in dictionary] + [False], dtype=bool)
         hit: npt.NDArray[np.bool_] = names[column.indices.fill_null(len(names) - 1).to_numpy()]
         return hit
     return np.array([name == recording for name in column.to_pylist()], dtype=bool)
 
 
 def _masked_keys(columns: dict[str, npt.NDArray[Any]], mask: npt.NDArray[np.bool_]) -> npt.NDArray[np.int64]:
-    """Point keys of the rows where ``mask`` is true."""
-    chosen = {name: columns[name][mask] for name in ("frame", "ring", "column", "echo")}
+    """Point keys of the rows where ``mask`` is true (few: the mask is turned into indices once)."""
+    rows = np.flatnonzero(mask)
+    chosen = {name: columns[name][rows] for name in ("frame", "ring", "column", "echo")}
     return point_keys(chosen["frame"], chosen["ring"], chosen["column"], chosen["echo"])
 
 
