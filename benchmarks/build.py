@@ -301,6 +301,13 @@ def with_prelabel_settings(config: Path, settings: list[str], folder: Path) -> P
         if entry.name != config.name:
             (folder / entry.name).symlink_to(entry)
     (folder / config.name).write_text(changed, encoding="utf-8")
+    from dustdata.dataset.config import load_config  # noqa: PLC0415 - this checkout's, as the build runs it
+    from dustdata.errors import ConfigError  # noqa: PLC0415
+
+    try:
+        load_config(folder / config.name)  # an unknown key or a bad value fails here, before any build
+    except ConfigError as error:
+        raise SystemExit(f"--against-set {' '.join(settings)}: {error}") from error
     print(f"against-set: prelabel = {parsed}")
     return folder / config.name
 
