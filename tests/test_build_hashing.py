@@ -1,0 +1,61 @@
+"""A first build hashes its inputs on a thread beside the build: same records, and a failed hash builds nothing."""
+
+from __future__ import annotations
+
+import json
+from typing import TYPE_CHECKING, Any
+
+from test_build import build, make_dataset
+
+from dustdata.build import STATE_DIR, worker
+from dustdata.dataset.config import load_config
+
+import build_scene
+
+if TYPE_CHECKING:
+    from pathlib import Path
+
+    import pytest
+
+
+def _recorded(out: Path) -> dict[str, Any]:
+    """Every recording's fingerprint and input hashes, as its state records them."""
+    states = {path.stem: json.loads(path.read_text()) for path in sorted((out / STATE_DIR).glob("*.json"))}
+    return {
+        name: (state["fingerprint"], state["summary"]["inputs"], state["stats"])
+        for name, state in states.items()
+        if "fingerprint" in state
+    }
+
+
+def test_hashes_beside_the_build_are_those_a_rebuild_checks(tmp_path: Path) -> None:
+    config = make_dataset(tmp_path / "data")
+    out = tmp_path / "out"
+    assert build(config, out, jobs=1).ok  # type: ignore[attr-defined]
+    first = _recorded(out)
+    assert set(first) == {"s1", "s2", "m1"}
+    assert all(inputs and fingerprint for fingerprint, inputs, _ in first.values())
+    rebuilt = build(config, out, jobs=1)
+    assert [outcome.name for outcome in rebuilt.outcomes if outcome.error is None] == ["s1", "s2", "m1"]  # type: ignore[attr-defined]
+    assert "0 recordings built" in rebuilt.describe()  # type: ignore[attr-defined]
+    assert _recorded(out) == first
+
+
+def test_a_failed_hash_fails_the_recording_and_leaves_no_point_file(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The worker itself drops its staged point file (before the build process cleans up)."""
+    config = load_config(make_dataset(tmp_path / "data"))
+    out = tmp_path / "out"
+    (out / STATE_DIR).mkdir(parents=True)
+
+    def unreadable(*_args: object) -> object:
+        raise OSError(13, "Permission denied")
+
+    monkeypatch.setattr(worker, "hash_inputs", unreadable)
+    for recording in config.recordings:
+        outcome = worker.build_recording(worker.RecordingTask(recording, out, opener=build_scene.open_scene))
+        assert outcome.failed
+        assert outcome.error is not None
+        assert "Permission denied" in outcome.error
+    assert [path for path in out.rglob("*") if path.is_file()] == []
