@@ -89,11 +89,9 @@ def test_changed_reference_file_is_not_reused(tmp_path: Path) -> None:
     build(config, tmp_path / "first", jobs=1)
     recording = next(item for item in load_config(config).recordings if item.name == "m1")
     sources = worker._Sources.open(recording, build_scene.open_scene)
-    files = worker._input_files(recording, tmp_path / "first", sources)
-    key = worker._reference_key(recording, sources, worker.hash_inputs(files, {})[0])
+    key = worker._reference_key(recording, sources)
     build_scene.write_scene(tmp_path / "data/raw/clean.scene", frames=8, seed=8, speed_m_s=0.5, dust_probability=0.0)
-    files = worker._input_files(recording, tmp_path / "first", sources)
-    changed = worker._reference_key(recording, sources, worker.hash_inputs(files, {})[0])
+    changed = worker._reference_key(recording, sources)
     assert key is not None
     assert changed is not None
     assert key != changed
