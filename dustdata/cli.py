@@ -283,7 +283,10 @@ def verify(release_dir: Path) -> None:
 @cli.command()
 @click.argument("out", type=click.Path(path_type=Path))
 @click.option(
-    "--preset", default="uchile-mini", show_default=True, help="uchile-mini, uchile-full-scale or uchile-confounders"
+    "--preset",
+    default="uchile-mini",
+    show_default=True,
+    help="uchile-mini, uchile-full-scale, uchile-confounders or uchile-confounders-dense",
 )
 @click.option("--seed", type=int, default=0, show_default=True, help="same seed, same bytes")
 @click.option("--scale", type=click.FloatRange(0, 1, min_open=True), default=1.0, help="share of each recording")

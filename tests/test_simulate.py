@@ -226,6 +226,39 @@ def test_dense_plumes_hide_the_surface_behind() -> None:
     assert lost_share(dense) > lost_share(thin) + 0.1
 
 
+def test_second_dust_share_gives_dense_plumes_a_dust_second_return_behind_the_first() -> None:
+    sensor, off, _ = lab_sweep(32, "512x10", DUAL, mass=60.0)
+    scene = lab_room()
+    rng = np.random.default_rng(1)
+    puffs = make_puffs([Release((2.2, 0.2, 1.0), 0.0, 2.0, 60.0)], scene, rng)
+    origin, direction = rays_in_world(sensor, np.eye(3), np.asarray(scene.sensor_position))
+    view = static_view(scene.static_boxes(), origin, direction, rng.uniform(size=len(origin)))
+    dense = Conditions(view, scene.movers_at(0.0), puffs_at(puffs, 2.5), scene.ambient, 2, second_dust_share=1.0)
+    on = to_sweep(
+        sensor, simulate_returns(origin, direction, dense, np.random.default_rng(7)), 0, 9, off.column_timestamp_ns
+    )
+    twice = (on.label[0] == LABEL_DUST) & (on.label[1] == LABEL_DUST) & (on.range_mm[1] > 0)
+    assert twice.sum() > 50
+    assert not ((off.label[0] == LABEL_DUST) & (off.label[1] == LABEL_DUST) & (off.range_mm[1] > 0)).any()
+    gap_mm = on.range_mm[1][twice].astype(np.int64) - on.range_mm[0][twice]
+    assert gap_mm.min() >= 499  # at least SECOND_DUST_MIN_GAP_M behind the first
+    assert (on.target[1][twice] == 0).all()  # dust hits no object
+    # the first returns are the knob-off ones: the second dust is drawn after everything else
+    assert np.array_equal(on.range_mm[0], off.range_mm[0])
+    assert np.array_equal(on.label[0], off.label[0])
+    # where no second dust echo came, the second return is what it was
+    alone = ~twice
+    assert np.array_equal(on.range_mm[1][alone & (on.range_mm[1] > 0)], off.range_mm[1][alone & (on.range_mm[1] > 0)])
+
+
+def test_dense_confounders_preset_turns_the_knob_on_for_dusty_recordings_only() -> None:
+    plain = get_preset("uchile-confounders")
+    dense = get_preset("uchile-confounders-dense")
+    assert [recording.name for recording in dense.recordings] == [recording.name for recording in plain.recordings]
+    assert all(recording.second_dust_share == 0 for recording in plain.recordings + MINI.recordings)
+    assert all((recording.second_dust_share > 0) != recording.clean for recording in dense.recordings)
+
+
 def test_glass_passes_beams_on_and_mirrors_some_and_dark_surfaces_drop_returns() -> None:
     sensor = make_sensor(32, "1024x10", DUAL)
     scene = lab_room()

@@ -56,6 +56,9 @@ class RecordingSpec:
     brings the scene's people and carts in after the lead-in (parked ones are
     there throughout); ``near_surface_dust`` adds releases next to a wall or
     the floor, whose dust comes within a few centimetres of the surface.
+    ``second_dust_share`` above 0 lets dense plumes give a second dust return
+    behind the first (``Conditions`` in ``simulate/sweep.py``); 0 keeps at most
+    one dust return a beam.
     """
 
     name: str
@@ -71,6 +74,7 @@ class RecordingSpec:
     confounders: bool = False
     near_surface_dust: bool = False
     release_mass: float | None = None  # None: the subset's; a preset's knob for its dust share
+    second_dust_share: float = 0.0
 
     @property
     def built_sweeps(self) -> int:
@@ -290,7 +294,26 @@ def _full_scale() -> Preset:
     return Preset("uchile-full-scale", SUBSETS, tuple(recordings))
 
 
-PRESETS = {"uchile-mini": _mini, "uchile-full-scale": _full_scale, "uchile-confounders": _confounders}
+def _confounders_dense() -> Preset:
+    """``uchile-confounders`` with dense plumes: a second dust return where the plume behind the first is deep."""
+    base = _confounders()
+    recordings = tuple(
+        recording if recording.clean else replace(recording, second_dust_share=DENSE_SECOND_DUST_SHARE)
+        for recording in base.recordings
+    )
+    return replace(base, name="uchile-confounders-dense", recordings=recordings)
+
+
+#: ``second_dust_share`` of ``uchile-confounders-dense``: the depth left behind a first dust return echoes as it would
+#: in front.
+DENSE_SECOND_DUST_SHARE = 1.0
+
+PRESETS = {
+    "uchile-mini": _mini,
+    "uchile-full-scale": _full_scale,
+    "uchile-confounders": _confounders,
+    "uchile-confounders-dense": _confounders_dense,
+}
 
 
 def get_preset(name: str) -> Preset:

@@ -266,6 +266,7 @@ def simulate_sweeps(plan: RecordingPlan) -> Iterator[Sweep]:
             ambient=plan.scene.ambient,
             echoes=sensor.echoes,
             **({"dust_gap_abs_m": NEAR_DUST_GAP_M, "dust_gap_rel": 0.0} if plan.spec.near_surface_dust else {}),
+            second_dust_share=plan.spec.second_dust_share,
         )
         returns = simulate_returns(origin, direction, conditions, rng)
         frame_id = plan.first_frame_id + index

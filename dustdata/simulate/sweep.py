@@ -40,6 +40,8 @@ SIGNAL_GAIN = 120.0
 GLASS_SPECULAR_COS = 0.985
 #: Share of oblique glass beams that return a mirror ghost instead of passing clean.
 GHOST_SHARE = 0.3
+#: A second dust echo lies at least this far behind the first: closer echoes merge into one pulse (m).
+SECOND_DUST_MIN_GAP_M = 0.5
 
 
 @dataclass(frozen=True)
@@ -102,6 +104,13 @@ class Conditions:
     ``dust_gap_abs_m`` and ``dust_gap_rel`` keep dust returns that far in front
     of the surface behind them; a recording with dust next to walls and floors
     narrows the gap.
+
+    ``second_dust_share`` (0 = off, the default) lets a dense plume give a
+    second dust return: behind the first dust return the beam goes on through
+    the optical depth left, which returns again with probability
+    ``second_dust_share * (1 - exp(-depth left))``, placed by the same density
+    model at least ``second_dust_min_gap_m`` behind the first. It takes a
+    second-echo slot from the surface behind when its signal is the stronger.
     """
 
     view: StaticView
@@ -112,6 +121,8 @@ class Conditions:
     range_noise_m: float = 0.008
     dust_gap_abs_m: float = DUST_GAP_ABS_M
     dust_gap_rel: float = DUST_GAP_REL
+    second_dust_share: float = 0.0
+    second_dust_min_gap_m: float = SECOND_DUST_MIN_GAP_M
 
 
 @dataclass(frozen=True)
@@ -129,6 +140,40 @@ class Returns:
 def _signal(reflectivity: npt.NDArray[np.float64], distance: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
     result: npt.NDArray[np.float64] = SIGNAL_GAIN * reflectivity / (np.minimum(distance, 1e6) ** 2 + 1.0)
     return result
+
+
+def _second_dust(
+    conditions: Conditions,
+    origin: npt.NDArray[np.float64],
+    direction: npt.NDArray[np.float64],
+    dust_t: npt.NDArray[np.float64],
+    dust_end: npt.NDArray[np.float64],
+    surface_signal: npt.NDArray[np.float64],
+    rng: np.random.Generator,
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """Range, reflectivity and signal of a second dust return behind the first (inf range = none).
+
+    The beam goes on through the plume behind its first dust return; the depth
+    left there returns again as the first return did, scaled by
+    ``second_dust_share``. Where the surface behind echoes stronger (a thin
+    veil in front of a bright wall) it keeps the second slot instead.
+    """
+    count = len(origin)
+    second_t = np.full(count, np.inf)
+    t_lo = np.where(np.isfinite(dust_t), dust_t, 0.0) + conditions.second_dust_min_gap_m
+    room = np.flatnonzero(np.isfinite(dust_t) & (dust_end > t_lo))
+    left = optical_depth(conditions.puffs, origin[room], direction[room], t_lo[room], dust_end[room])
+    chance = conditions.second_dust_share * -np.expm1(-left)
+    echoing = room[(rng.uniform(0.0, 1.0, len(room)) < chance) & (left > 0)]
+    if len(echoing):
+        placed = place_returns(
+            conditions.puffs, origin[echoing], direction[echoing], t_lo[echoing], dust_end[echoing], rng
+        )
+        second_t[echoing] = np.clip(placed, t_lo[echoing], dust_end[echoing])
+    refl = np.clip(rng.lognormal(np.log(6.0), 0.55, count), 1.0, 45.0)
+    signal = _signal(refl, second_t) * rng.uniform(0.3, 1.0, count) * 0.5  # dimmed by the dust in front
+    second_t = np.where(signal > surface_signal, second_t, np.inf)
+    return second_t, refl, signal
 
 
 def simulate_returns(
@@ -166,6 +211,7 @@ def simulate_returns(
     # dust: depth along the free part of each beam, a return where the dust is, the surface behind dimmed
     dust_t = np.full(count, np.inf)
     depth = np.zeros(count)
+    dust_end = np.zeros(count)
     if len(conditions.puffs.mass):
         t_lo = np.full(count, DUST_MIN_RANGE_M)
         finite = np.isfinite(surface_t)
@@ -173,7 +219,7 @@ def simulate_returns(
         gap = conditions.dust_gap_abs_m + conditions.dust_gap_rel * bounded
         t_hi = np.where(finite, bounded - gap, DUST_MAX_RANGE_M)
         t_hi = np.minimum(t_hi, glass_t - conditions.dust_gap_abs_m)
-        t_hi = np.maximum(t_hi, t_lo)
+        t_hi = dust_end = np.maximum(t_hi, t_lo)
         depth = optical_depth(conditions.puffs, origin, direction, t_lo, t_hi)
         dusty = np.flatnonzero((rng.uniform(0.0, 1.0, count) < -np.expm1(-depth)) & (depth > 0))
         if len(dusty):
@@ -185,15 +231,24 @@ def simulate_returns(
     dust_refl = np.clip(rng.lognormal(np.log(6.0), 0.55, count), 1.0, 45.0)
     dust_signal = _signal(dust_refl, dust_t) * rng.uniform(0.3, 1.0, count)
 
-    candidates_t = np.stack([dust_t, pane_t, np.where(has_surface, np.maximum(measured_t, 0.05), np.inf)])
-    candidates_refl = np.stack([dust_refl, pane_refl, surface_refl])
-    candidates_signal = np.stack([dust_signal, _signal(pane_refl, pane_t), surface_signal])
-    candidates_label = np.array([LABEL_DUST, LABEL_NONDUST, LABEL_NONDUST], dtype=np.uint8)
-    candidates_target = np.stack([np.zeros(count, dtype=np.int64), view.pane_ident + 1, hits.ident + 1])
+    surface_echo_t = np.where(has_surface, np.maximum(measured_t, 0.05), np.inf)
+    ambient = conditions.ambient * rng.lognormal(0.0, 0.2, count)
+    # drawn last, so a recording with the knob on has the same first dust returns as without it
+    second_t, second_refl, second_signal = np.full(count, np.inf), np.zeros(count), np.zeros(count)
+    if conditions.second_dust_share > 0 and np.isfinite(dust_t).any():
+        second_t, second_refl, second_signal = _second_dust(
+            conditions, origin, direction, dust_t, dust_end, np.where(has_surface, surface_signal, 0.0), rng
+        )
+        surface_echo_t = np.where(np.isfinite(second_t), np.inf, surface_echo_t)  # the stronger dust echo took its slot
+    candidates_t = np.stack([dust_t, pane_t, surface_echo_t, second_t])
+    candidates_refl = np.stack([dust_refl, pane_refl, surface_refl, second_refl])
+    candidates_signal = np.stack([dust_signal, _signal(pane_refl, pane_t), surface_signal, second_signal])
+    candidates_label = np.array([LABEL_DUST, LABEL_NONDUST, LABEL_NONDUST, LABEL_DUST], dtype=np.uint8)
+    no_target = np.zeros(count, dtype=np.int64)
+    candidates_target = np.stack([no_target, view.pane_ident + 1, hits.ident + 1, no_target])
     order = np.argsort(candidates_t, axis=0, kind="stable")[: conditions.echoes]
     picked_t = np.take_along_axis(candidates_t, order, axis=0)
     present = np.isfinite(picked_t)
-    ambient = conditions.ambient * rng.lognormal(0.0, 0.2, count)
     sky = ~np.isfinite(surface_t) & (direction[:, 2] > 0)
     return Returns(
         range_m=np.where(present, picked_t, 0.0),
