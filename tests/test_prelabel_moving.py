@@ -164,25 +164,39 @@ def test_an_opaque_component_is_solid_and_a_veiling_one_is_dust() -> None:
     assert (unjudged.points["label"][:40] == LABEL_DUST).all()
 
 
-def test_a_second_return_behind_dust_and_off_the_map_is_a_solid_surface() -> None:
+def veiled_walker_and_deep_plume() -> Frame:
+    """A walker seen through dust, a pixel pair with its second return just behind, a plume echoing twice."""
     rng = np.random.default_rng(3)
     walker = rng.uniform([5.0, -0.2, -0.85], [5.05, 0.2, -0.6], (6, 3))  # a few returns of a dark-clad walker
     dust = walker * 0.6  # dust on the same beams, 2 m in front
     near = walker[:2] * 0.61  # second returns only 5 cm behind their first: a dust cloud's depth
-    xyz = np.concatenate([dust, walker, dust[:2], near])
-    ring = np.concatenate([np.arange(6), np.arange(6), [8, 9], [8, 9]])
-    echo = np.concatenate([np.zeros(6, int), np.ones(6, int), np.zeros(2, int), np.ones(2, int)])
-    frame = cloud(xyz, ring=ring, column=np.full(16, 4), echo=echo)
+    beam = np.array([1.0, 0.3, -0.1]) / np.linalg.norm([1.0, 0.3, -0.1])
+    plume_front = np.outer([3.0, 3.1, 2.9, 3.05, 2.95, 3.0], beam) + rng.normal(0.0, 0.01, (6, 3))
+    plume_deep = np.outer([3.6, 4.4, 5.2, 4.0, 4.8, 3.9], beam)  # deeper dust echoes, scattered in depth
+    xyz = np.concatenate([dust, walker, dust[:2], near, plume_front, plume_deep])
+    ring = np.concatenate([[0, 1, 2] * 2, [0, 1, 2] * 2, [8, 9], [8, 9], [12, 13, 14] * 2, [12, 13, 14] * 2])
+    column = np.concatenate([[4, 4, 4, 5, 5, 5] * 2, [4, 4], [4, 4], [4, 4, 4, 5, 5, 5] * 2])
+    echo = np.concatenate([np.zeros(6, int), np.ones(6, int), [0, 0], [1, 1], np.zeros(6, int), np.ones(6, int)])
+    return cloud(xyz, ring=ring, column=column, echo=echo)
+
+
+def test_a_second_return_behind_dust_and_off_the_map_is_a_solid_surface() -> None:
+    frame = veiled_walker_and_deep_plume()
     params = replace(PARAMS, persistence_frames=0, map_coherence=False, opaque_min_points=0)
     labeled = prelabel_moving(frame, floor_reference(params), params, SolidObjects(params))
     label, cue = labeled.points["label"], labeled.points["prelabel_cue"]
     assert (label[:6] == LABEL_DUST).all()
     assert (label[6:12] == LABEL_NONDUST).all()
     assert (cue[6:12] == Cue.BEHIND_VEIL).all()
-    assert (label[12:] == LABEL_DUST).all()  # closer behind than behind_veil_gap_m
+    assert (label[12:16] == LABEL_DUST).all()  # closer behind than behind_veil_gap_m
+    assert (label[16:] == LABEL_DUST).all()  # a dense plume's second echoes: no surface around them
     off = replace(params, map_behind_veil=False)
     unseen = prelabel_moving(frame, floor_reference(off), off, SolidObjects(off))
     assert (unseen.points["label"] == LABEL_DUST).all()
+    # without asking for a surface around the return behind, the plume's deeper echoes turn solid
+    alone = replace(params, behind_veil_min_agreeing=0)
+    trusting = prelabel_moving(frame, floor_reference(alone), alone, SolidObjects(alone)).points
+    assert (trusting["prelabel_cue"][22:] == Cue.BEHIND_VEIL).all()
 
 
 def test_moving_cue_parameters_are_validated(tmp_path: Path) -> None:

@@ -29,6 +29,9 @@ from dustdata.steps.prelabel.static_cues import solid_foreground
 from dustdata.steps.prelabel.voxels import find_keys, neighbour_keys, voxel_keys
 
 if TYPE_CHECKING:
+    from collections.abc import Mapping
+    from typing import Any
+
     import numpy.typing as npt
 
     from dustdata.frame import Frame
@@ -188,14 +191,17 @@ def second_return_gap(
 
 
 def behind_veil(
-    frame: Frame, range_m: npt.NDArray[np.float64], candidates: npt.NDArray[np.bool_], gap_m: float
+    frame: Frame, range_m: npt.NDArray[np.float64], candidates: npt.NDArray[np.bool_], params: PrelabelParams
 ) -> npt.NDArray[np.bool_]:
-    """Second returns among ``candidates`` at least ``gap_m`` behind their pixel's first return, a candidate too.
+    """Second returns among ``candidates`` well behind their pixel's first return, a candidate too, on a surface.
 
     Dust is semi-transparent: the beam goes on through it and returns from the
     surface behind. When that surface is not on the map either, it is something
     the reference never saw, seen through the dust (a dark-clad walker in the
-    plume, whose own first returns are few), not more dust.
+    plume, whose own first returns are few), not more dust. A dense plume
+    echoes twice, though, its second echo deeper in the dust: so, unless
+    ``behind_veil_min_agreeing`` is 0, the return behind counts only where the
+    candidates around it in the range image (either echo) look like a surface.
     """
     points = frame.points
     result = np.zeros(frame.n_points, dtype=bool)
@@ -208,7 +214,46 @@ def behind_veil(
     front = np.full(shape, np.nan)
     front[points["ring"][first], points["column"][first]] = range_m[first]
     with np.errstate(invalid="ignore"):
-        result[second] = range_m[second] - front[points["ring"][second], points["column"][second]] >= gap_m
+        behind = range_m[second] - front[points["ring"][second], points["column"][second]] >= params.behind_veil_gap_m
+    second = second[behind]
+    if params.behind_veil_min_agreeing > 0 and len(second):
+        second = second[_on_surface(points, range_m, np.flatnonzero(known), second, params)]
+    result[second] = True
+    return result
+
+
+def _on_surface(
+    points: Mapping[str, npt.NDArray[Any]],
+    range_m: npt.NDArray[np.float64],
+    chosen: npt.NDArray[np.intp],
+    tested: npt.NDArray[np.intp],
+    params: PrelabelParams,
+) -> npt.NDArray[np.bool_]:
+    """Which ``tested`` returns look like an opaque surface among the ``chosen`` returns around them.
+
+    Around a surface, ``behind_veil_min_agreeing`` returns lie at its range and
+    none lies more than ``behind_veil_gap_m`` behind it (nothing is seen through
+    it); a second echo from inside a plume has the plume's other echoes around
+    it, in front and behind.
+    """
+    rings, columns = params.map_coherence_window
+    ring = points["ring"].astype(np.intp) + rings
+    column = points["column"].astype(np.intp)
+    width = int(column[chosen].max()) + 1
+    image = np.full((2, int(ring[chosen].max()) + rings + 1, width), np.nan, dtype=np.float32)
+    image[points["echo"][chosen].astype(np.intp).clip(0, 1), ring[chosen], column[chosen]] = range_m[chosen]
+    own = range_m[tested].astype(np.float32)
+    tol = (params.map_coherence_tol_abs_m + params.map_coherence_tol_rel * own).astype(np.float32)
+    agreeing = np.zeros(len(tested), dtype=np.int16)
+    deeper = np.zeros(len(tested), dtype=np.int16)
+    for d_ring in range(-rings, rings + 1):
+        for d_column in range(-columns, columns + 1):
+            if d_ring == 0 and d_column == 0:
+                continue
+            neighbour = image[:, ring[tested] + d_ring, (column[tested] + d_column) % width] - own
+            agreeing += (np.abs(neighbour) <= tol).sum(axis=0, dtype=np.int16)
+            deeper += (neighbour > tol + params.behind_veil_gap_m).sum(axis=0, dtype=np.int16)
+    result: npt.NDArray[np.bool_] = (agreeing >= params.behind_veil_min_agreeing) & (deeper == 0)
     return result
 
 
@@ -318,7 +363,7 @@ class SolidObjects:
             opaque = (sizes >= params.opaque_min_points) & (np.bincount(component, weights=veiling) == 0)
         veiled = np.zeros(len(index), dtype=bool)
         if params.map_behind_veil:
-            veiled = behind_veil(frame, range_m, candidates, params.behind_veil_gap_m)[index]
+            veiled = behind_veil(frame, range_m, candidates, params)[index]
         direct = persistent | coherent | opaque[component] | veiled
         share = _neighbourhood_share(tree, direct, params.seed_radius_m)
         seeded = share >= params.component_seed_share

@@ -127,6 +127,7 @@ class PrelabelParams:
     opaque_min_points: int = 12
     map_behind_veil: bool = True
     behind_veil_gap_m: float = 0.3
+    behind_veil_min_agreeing: int = 1  # neighbours at its range, none deeper: a surface, not a deeper dust echo
     seed_radius_m: float = 0.5
     point_seed_share: float = 0.3
     vertical_rings: int = 2
