@@ -3,7 +3,8 @@
 Simulates a preset (default ``uchile-confounders``: per subset one recording
 with people walking, a person walking in and standing, dark and bright
 clothing and a dark cart, and one with dust next to walls and floors; seed
-fixed), builds it and prints, against the ground truth,
+fixed; ``uchile-confounders-dense``: the same with dense plumes, whose beams
+can echo twice in the dust), builds it and prints, against the ground truth,
 
 - dust precision and recall,
 - the share of confounder returns (solid objects absent from the reference:
