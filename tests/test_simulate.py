@@ -15,6 +15,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from dustdata.cli import main as cli_main
+from dustdata.errors import DustdataError
 from dustdata.formats.ouster.encode import encode_sweep, stagger
 from dustdata.formats.ouster.packets import PacketFormat
 from dustdata.formats.ouster.points import destagger
@@ -257,6 +258,8 @@ def test_dense_confounders_preset_turns_the_knob_on_for_dusty_recordings_only() 
     assert [recording.name for recording in dense.recordings] == [recording.name for recording in plain.recordings]
     assert all(recording.second_dust_share == 0 for recording in plain.recordings + MINI.recordings)
     assert all((recording.second_dust_share > 0) != recording.clean for recording in dense.recordings)
+    with pytest.raises(DustdataError, match="second_dust_share must be in"):
+        RecordingSpec("thick", "interior-1", SensorSpec(), 5.0, second_dust_share=1.5)
 
 
 def test_glass_passes_beams_on_and_mirrors_some_and_dark_surfaces_drop_returns() -> None:

@@ -76,6 +76,12 @@ class RecordingSpec:
     release_mass: float | None = None  # None: the subset's; a preset's knob for its dust share
     second_dust_share: float = 0.0
 
+    def __post_init__(self) -> None:
+        """Refuse a share that is not one."""
+        if not 0.0 <= self.second_dust_share <= 1.0:
+            share = self.second_dust_share
+            raise DustdataError(f"recording {self.name}: second_dust_share must be in [0, 1], got {share}")
+
     @property
     def built_sweeps(self) -> int:
         """Sweeps the build keeps: all but the lead-in's, or all when a clean recording is the reference."""
