@@ -1,4 +1,4 @@
-"""The static cues added against solid objects: occlusion, ridge, persistent components, own surface."""
+"""The static cues added against solid objects: occlusion, ridge, persistent components, own surface, steadiness."""
 
 from __future__ import annotations
 
@@ -115,9 +115,12 @@ def test_a_small_component_is_solid_only_when_it_continues_one_of_the_previous_s
     assert (second.points["label"][continuing] == LABEL_NONDUST).all()
     assert (second.points["prelabel_cue"][continuing] == Cue.PERSISTENT_COMPONENT).all()
     assert (second.points["label"][~continuing] == LABEL_DUST).all()
-    forgetful = StaticLabeler(reference, replace(PARAMS, persistent_components=False))
+    forgetful = StaticLabeler(reference, replace(PARAMS, persistent_components=False, steady_foreground=False))
     forgetful(sweep(far, index=0))
     assert (forgetful(sweep(moved, index=1)).points["label"] == LABEL_DUST).all()
+    steady = StaticLabeler(reference, replace(PARAMS, persistent_components=False))  # the steady cue finds it too
+    steady(sweep(far, index=0))
+    assert (steady(sweep(moved, index=1)).points["prelabel_cue"][continuing] == Cue.STEADY_FOREGROUND).all()
 
 
 def test_dust_behind_the_neighbourhood_minimum_but_explained_by_no_surface_is_dust() -> None:
@@ -135,3 +138,41 @@ def test_dust_behind_the_neighbourhood_minimum_but_explained_by_no_surface_is_du
     assert (label[~dust] == LABEL_NONDUST).all()
     minimum = prelabel_static(sweep(probe), reference, replace(PARAMS, surface_match=False))
     assert (minimum.points["label"] == LABEL_NONDUST).all()
+
+
+def test_a_far_dark_person_returning_two_pixels_a_sweep_is_steady_foreground_and_a_plume_is_not() -> None:
+    """Two returns a sweep from a 3 x 3 patch: never a component, but over the sweeps its neighbours agree."""
+    rng = np.random.default_rng(21)
+    reference = wall_reference(20.0)
+    person_pixels = [(ring, column) for ring in range(6, 9) for column in range(20, 23)]
+    labeler = StaticLabeler(reference, PARAMS)
+    plain = StaticLabeler(reference, replace(PARAMS, steady_foreground=False))
+    person_labels, plume_labels, plain_labels, cues = [], [], [], []
+    for index in range(8):
+        ranges = np.zeros((16, 64))
+        ranges[:, 40:60] = plume(rng, (16, 20), 2.0, 6.0, 0.5)
+        for pick in rng.choice(len(person_pixels), 2, replace=False):
+            ranges[person_pixels[pick]] = 9.7 + rng.normal(0.0, 0.02)
+        reflectivity = np.where(ranges > 9.0, 7.0, rng.uniform(2.0, 30.0, ranges.shape))
+        frame = sweep(ranges, reflectivity, index=index)
+        labeled, unaided = labeler(frame), plain(frame)
+        person = labeled.points["column"] < 30
+        if index >= 3:  # a few sweeps to add up
+            person_labels.append(labeled.points["label"][person])
+            cues.append(labeled.points["prelabel_cue"][person])
+            plain_labels.append(unaided.points["label"][person])
+        plume_labels.append(labeled.points["label"][~person])
+    assert (np.concatenate(person_labels) == LABEL_NONDUST).mean() > 0.8
+    assert (np.concatenate(cues)[np.concatenate(person_labels) == LABEL_NONDUST] == Cue.STEADY_FOREGROUND).all()
+    assert (np.concatenate(plain_labels) == LABEL_DUST).all()  # the other cues see two returns: dust
+    assert (np.concatenate(plume_labels) == LABEL_DUST).mean() > 0.97
+
+
+def test_the_steady_cue_needs_the_previous_sweeps() -> None:
+    """The same two returns in a fresh labeler (no history) have too few neighbours: dust."""
+    reference = wall_reference(20.0)
+    ranges = np.zeros((16, 64))
+    ranges[[6, 7], [20, 21]] = [9.70, 9.71]
+    frame = sweep(ranges, np.full((16, 64), 7.0))
+    assert (StaticLabeler(reference, PARAMS)(frame).points["label"] == LABEL_DUST).all()
+    assert (prelabel_static(frame, reference, PARAMS, previous_foreground=[]).points["label"] == LABEL_DUST).all()

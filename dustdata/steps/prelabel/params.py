@@ -44,6 +44,8 @@ class Cue(IntEnum):
     PERSISTENT_COMPONENT = 8
     #: static: in front of its own pixel's surface and of every neighbour's, behind the neighbourhood minimum (dust)
     OWN_SURFACE = 9
+    #: static: foreground whose neighbours over this and the last sweeps mostly agree with it (not dust)
+    STEADY_FOREGROUND = 10
     #: moving: a supported first return off the map's local surface, along its normal (dust)
     SURFACE_MODEL = 20
     #: moving: a first return with a second return on the map behind it (dust)
@@ -97,6 +99,10 @@ class PrelabelParams:
     persistence_tol_m: float = 0.3
     persistent_components: bool = True  # a small component continuing one of the previous sweep is solid
     small_component_points: int = 3
+    steady_foreground: bool = True  # foreground whose neighbours over the last sweeps mostly agree is solid
+    steady_sweeps: int = 4
+    steady_min_agreeing: int = 3
+    steady_share: float = 0.5
     # static sensor: a first return close in front of the surface with a second return at the surface is dust
     second_return: bool = True
     second_return_margin_m: float = 0.06

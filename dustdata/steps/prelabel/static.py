@@ -24,11 +24,12 @@ from dustdata.steps.prelabel.static_cues import (
     SolidImage,
     coherent_components,
     persisting_solid,
+    steady_foreground,
     veiling_returns,
 )
 
 if TYPE_CHECKING:
-    from collections.abc import Iterable
+    from collections.abc import Iterable, Sequence
 
     import numpy.typing as npt
 
@@ -186,25 +187,28 @@ def prelabel_static(
     params: PrelabelParams,
     previous: SolidImage | None = None,
     previous_components: SolidImage | None = None,
+    previous_foreground: Sequence[SolidImage] = (),
 ) -> Frame:
     """Label a static sensor's frame against its reference range image.
 
     ``previous`` holds the solid objects of the recording's previous sweep (the
     persistence cue), ``previous_components`` all its coherent components, the
-    small ones too (the persistent-component cue); :class:`StaticLabeler`
-    keeps both from frame to frame.
+    small ones too (the persistent-component cue), ``previous_foreground`` the
+    foreground of the last sweeps, latest first (the steady-foreground cue);
+    :class:`StaticLabeler` keeps them from frame to frame.
     """
-    return _labeled(frame, reference, params, previous, previous_components)[0]
+    return _labeled(frame, reference, params, (previous, previous_components), previous_foreground)[0]
 
 
 def _labeled(
     frame: Frame,
     reference: StaticReference,
     params: PrelabelParams,
-    previous: SolidImage | None,
-    previous_components: SolidImage | None,
-) -> tuple[Frame, Components]:
-    """The labeled frame and its coherent components."""
+    previous_solids: tuple[SolidImage | None, SolidImage | None],
+    previous_foreground: Sequence[SolidImage],
+) -> tuple[Frame, Components, SolidImage | None]:
+    """The labeled frame, its coherent components and its foreground image (if the steady cue is on)."""
+    previous, previous_components = previous_solids
     range_m, pixel, seen, label, score, cue = _range_test(frame, reference, params)
     veiled = None
     if params.second_return:
@@ -228,11 +232,23 @@ def _labeled(
         grown[components.component[continuing]] = True
         solid_cues.append((components.small & grown[components.component], Cue.PERSISTENT_COMPONENT))
     solid_cues.append((components.solid, Cue.COHERENCE))
+    foreground = label == LABEL_DUST
     for solid, solid_cue in solid_cues:
         label[solid] = LABEL_NONDUST
         score[solid] = params.solid_score
         cue[solid] = solid_cue
-    return with_labels(frame, label, score.astype(np.float32), cue), components
+    image = None
+    if params.steady_foreground:
+        image = SolidImage.of(frame, foreground, reference.shape, params)
+        candidates = label == LABEL_DUST
+        if veiled is not None:
+            candidates &= ~veiled
+        history = [image, *previous_foreground[: params.steady_sweeps]]
+        steady = steady_foreground(frame, range_m, candidates, history, params)
+        label[steady] = LABEL_NONDUST
+        score[steady] = params.solid_score
+        cue[steady] = Cue.STEADY_FOREGROUND
+    return with_labels(frame, label, score.astype(np.float32), cue), components, image
 
 
 def _range_test(
@@ -312,7 +328,7 @@ def _unexplained(
 
 
 class StaticLabeler:
-    """Labels one recording's frames, given in order, against its reference (it remembers the last sweep's solids)."""
+    """Labels one recording's frames, given in order, against its reference (it remembers the last sweeps)."""
 
     def __init__(self, reference: StaticReference, params: PrelabelParams) -> None:
         """Start a recording: its first frame has no previous sweep."""
@@ -320,11 +336,15 @@ class StaticLabeler:
         self.params = params
         self.previous: SolidImage | None = None
         self.previous_components: SolidImage | None = None
+        self.previous_foreground: list[SolidImage] = []  # latest first
 
     def __call__(self, frame: Frame) -> Frame:
         """The labeled frame; its coherent components seed the next frame's persistence cues."""
-        labeled, components = _labeled(frame, self.reference, self.params, self.previous, self.previous_components)
+        solids = (self.previous, self.previous_components)
+        labeled, components, foreground = _labeled(frame, self.reference, self.params, solids, self.previous_foreground)
         shape, params = self.reference.shape, self.params
+        if foreground is not None:
+            self.previous_foreground = [foreground, *self.previous_foreground][: params.steady_sweeps]
         if params.persistence:
             coherent = labeled.points["prelabel_cue"] == Cue.COHERENCE
             self.previous = SolidImage.of(labeled, coherent, shape, params)

@@ -1,4 +1,4 @@
-"""Static-sensor cues that revise the range test: the second return, spatial coherence and persistence.
+"""Static-sensor cues that revise the range test: the second return, spatial coherence, persistence, steadiness.
 
 "Differs from the reference" is not "dust": people and carts that come in after
 the reference are foreground too. These cues look at the foreground itself.
@@ -415,6 +415,11 @@ class SolidImage:
             dtype=np.intp,
         )
 
+    def plane_size(self) -> int:
+        """Pixels of one echo's padded image."""
+        ring_pad, column_pad = self.pad
+        return (self.shape[0] + 2 * ring_pad) * (self.shape[1] + 2 * column_pad)
+
     def pixel(self, ring: npt.NDArray[np.intp], column: npt.NDArray[np.intp]) -> npt.NDArray[np.intp]:
         """Flat index of (ring, column) pixels in the first echo's padded image."""
         ring_pad, column_pad = self.pad
@@ -453,4 +458,62 @@ def persisting_solid(
         log_reflectivity = np.log(np.maximum(points["reflectivity"][index], 1).astype(np.float32))[:, np.newaxis]
         agrees &= np.abs(previous.log_reflectivity.take(window) - log_reflectivity) < params.reflectivity_tol
     result[index] = agrees.any(axis=1)
+    return result
+
+
+def steady_foreground(
+    frame: Frame,
+    range_m: npt.NDArray[np.float64],
+    candidates: npt.NDArray[np.bool_],
+    history: list[SolidImage],
+    params: PrelabelParams,
+) -> npt.NDArray[np.bool_]:
+    """Of ``candidates``, the points whose foreground neighbours over the last sweeps mostly agree with them.
+
+    A far or dark object (a standing person at 10 m, a dark cart) returns one
+    to three pixels a sweep, too few for a component and too few neighbours
+    for a core point; but it stays at about the same pixels and range from
+    sweep to sweep, so over a few sweeps its neighbours add up and agree. Dust
+    fills the same window with returns at any depth of the plume: its share
+    of agreeing ones stays low. ``history`` holds the foreground of this sweep
+    (first; the point itself is left out) and of the ``steady_sweeps``
+    previous ones. A point is steady when, of the foreground returns in its
+    ``persistence_window`` over them (both echoes), at least
+    ``steady_min_agreeing`` and at least ``steady_share`` agree within the
+    coherence tolerance (and the reflectivity tolerance), one of them at least
+    in a previous sweep.
+    """
+    points = frame.points
+    result = np.zeros(frame.n_points, dtype=bool)
+    if len(history) < 2:  # no previous sweep: a single sweep is the coherence cue's
+        return result
+    rings, columns = history[0].shape
+    index = np.flatnonzero(candidates & (points["ring"] < rings) & (points["column"] < columns))
+    if len(index) == 0:
+        return result
+    pixel = history[0].pixel(points["ring"][index].astype(np.intp), points["column"][index].astype(np.intp))
+    offsets = history[0].offsets()
+    point_range = range_m[index].astype(np.float32)[:, np.newaxis]
+    tolerance = np.maximum(params.coherence_tol_abs_m, params.coherence_tol_rel * point_range)
+    log_reflectivity = np.log(np.maximum(points["reflectivity"][index], 1).astype(np.float32))[:, np.newaxis]
+    centre = np.flatnonzero(np.isin(offsets, (0, history[0].plane_size())))  # this pixel, both echoes
+    agreeing = np.zeros(len(index), dtype=np.intp)
+    present = np.zeros(len(index), dtype=np.intp)
+    earlier = np.zeros(len(index), dtype=np.intp)  # agreeing returns of previous sweeps
+    for sweep, image in enumerate(history):
+        if len(image.range_m) == 0:
+            continue
+        shifts = np.delete(offsets, centre) if sweep == 0 else offsets
+        window = pixel[:, np.newaxis] + shifts
+        neighbour_range = image.range_m.take(window)
+        found = ~np.isnan(neighbour_range)
+        agrees = np.abs(neighbour_range - point_range) < tolerance
+        if params.reflectivity:
+            agrees &= np.abs(image.log_reflectivity.take(window) - log_reflectivity) < params.reflectivity_tol
+        present += np.count_nonzero(found, axis=1)
+        agreeing += np.count_nonzero(agrees, axis=1)  # NaN never agrees
+        if sweep:
+            earlier += np.count_nonzero(agrees, axis=1)
+    steady = (agreeing >= params.steady_min_agreeing) & (agreeing >= params.steady_share * present)
+    result[index] = steady & (earlier > 0)
     return result
