@@ -481,7 +481,8 @@ def steady_foreground(
     ``persistence_window`` over them (both echoes), at least
     ``steady_min_agreeing`` and at least ``steady_share`` agree within the
     coherence tolerance (and the reflectivity tolerance), one of them at least
-    in a previous sweep.
+    in a previous sweep. With the occlusion rule, returns in front of a second
+    return do not count for it (the plume it is seen through).
     """
     points = frame.points
     result = np.zeros(frame.n_points, dtype=bool)
@@ -497,6 +498,7 @@ def steady_foreground(
     tolerance = np.maximum(params.coherence_tol_abs_m, params.coherence_tol_rel * point_range)
     log_reflectivity = np.log(np.maximum(points["reflectivity"][index], 1).astype(np.float32))[:, np.newaxis]
     centre = np.flatnonzero(np.isin(offsets, (0, history[0].plane_size())))  # this pixel, both echoes
+    hidden = (points["echo"][index] == 1)[:, np.newaxis] if params.occlusion else None
     agreeing = np.zeros(len(index), dtype=np.intp)
     present = np.zeros(len(index), dtype=np.intp)
     earlier = np.zeros(len(index), dtype=np.intp)  # agreeing returns of previous sweeps
@@ -507,6 +509,8 @@ def steady_foreground(
         window = pixel[:, np.newaxis] + shifts
         neighbour_range = image.range_m.take(window)
         found = ~np.isnan(neighbour_range)
+        if hidden is not None:  # dust in front of a second return hides it, it does not contradict it
+            found &= ~(hidden & (neighbour_range < point_range - tolerance))
         agrees = np.abs(neighbour_range - point_range) < tolerance
         if params.reflectivity:
             agrees &= np.abs(image.log_reflectivity.take(window) - log_reflectivity) < params.reflectivity_tol
