@@ -468,7 +468,7 @@ def steady_foreground(
     history: list[SolidImage],
     params: PrelabelParams,
 ) -> npt.NDArray[np.bool_]:
-    """Of ``candidates``, the points whose foreground neighbours over the last sweeps mostly agree with them.
+    """Of ``candidates``, the sparse points whose foreground neighbours over the last sweeps mostly agree with them.
 
     A far or dark object (a standing person at 10 m, a dark cart) returns one
     to three pixels a sweep, too few for a component and too few neighbours
@@ -477,21 +477,56 @@ def steady_foreground(
     fills the same window with returns at any depth of the plume: its share
     of agreeing ones stays low. ``history`` holds the foreground of this sweep
     (first; the point itself is left out) and of the ``steady_sweeps``
-    previous ones. A point is steady when, of the foreground returns in its
-    ``persistence_window`` over them (both echoes), at least
-    ``steady_min_agreeing`` and at least ``steady_share`` agree within the
-    coherence tolerance (and the reflectivity tolerance), one of them at least
-    in a previous sweep. With the occlusion rule, returns in front of a second
-    return do not count for it (the plume it is seen through).
+    previous ones. Only points with at most ``steady_max_neighbours``
+    foreground returns in their ``persistence_window`` this sweep are looked
+    at (a handful of pixels: what the coherence cue cannot see). Such a point
+    is steady when, of the foreground returns in that window over the sweeps
+    (both echoes), at least ``steady_min_agreeing`` and at least
+    ``steady_share`` agree within the coherence tolerance (and the
+    reflectivity tolerance), one of them at least in a previous sweep. With
+    the occlusion rule, returns in front of a second return do not count for
+    it (the plume it is seen through).
     """
     points = frame.points
     result = np.zeros(frame.n_points, dtype=bool)
-    if len(history) < 2:  # no previous sweep: a single sweep is the coherence cue's
+    if len(history) < 2 or len(history[0].range_m) == 0:  # a single sweep is the coherence cue's
         return result
     rings, columns = history[0].shape
     index = np.flatnonzero(candidates & (points["ring"] < rings) & (points["column"] < columns))
+    ring, column = points["ring"][index].astype(np.intp), points["column"][index].astype(np.intp)
+    sparse = (_window_counts(history[0])[ring, column] <= params.steady_max_neighbours) | (points["echo"][index] == 1)
+    index = index[sparse]  # second returns: the returns in front of them may not count, decided below
     if len(index) == 0:
         return result
+    agreeing_now, present_now, agreeing_before, present_before = _steady_counts(frame, range_m, index, history, params)
+    agreeing, present = agreeing_now + agreeing_before, present_now + present_before
+    steady = (agreeing >= params.steady_min_agreeing) & (agreeing >= params.steady_share * present)
+    result[index] = steady & (agreeing_before > 0) & (present_now <= params.steady_max_neighbours)
+    return result
+
+
+def _window_counts(image: SolidImage) -> npt.NDArray[np.intp]:
+    """Per (ring, column): the returns of ``image`` in the pixel's window, both echoes, the pixel's own left out."""
+    ring_pad, column_pad = image.pad
+    rings, columns = image.shape
+    occupied = (~np.isnan(image.range_m)).reshape(2, rings + 2 * ring_pad, -1).sum(axis=0, dtype=np.intp)
+    counts = np.zeros((rings, columns), dtype=np.intp)
+    for d_ring in range(2 * ring_pad + 1):
+        for d_column in range(2 * column_pad + 1):
+            counts += occupied[d_ring : d_ring + rings, d_column : d_column + columns]
+    own: npt.NDArray[np.intp] = occupied[ring_pad : ring_pad + rings, column_pad : column_pad + columns]
+    return counts - own
+
+
+def _steady_counts(
+    frame: Frame,
+    range_m: npt.NDArray[np.float64],
+    index: npt.NDArray[np.intp],
+    history: list[SolidImage],
+    params: PrelabelParams,
+) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.intp], npt.NDArray[np.intp], npt.NDArray[np.intp]]:
+    """Per point of ``index``: agreeing and present returns in its window this sweep and in the earlier sweeps."""
+    points = frame.points
     pixel = history[0].pixel(points["ring"][index].astype(np.intp), points["column"][index].astype(np.intp))
     offsets = history[0].offsets()
     point_range = range_m[index].astype(np.float32)[:, np.newaxis]
@@ -499,25 +534,18 @@ def steady_foreground(
     log_reflectivity = np.log(np.maximum(points["reflectivity"][index], 1).astype(np.float32))[:, np.newaxis]
     centre = np.flatnonzero(np.isin(offsets, (0, history[0].plane_size())))  # this pixel, both echoes
     hidden = (points["echo"][index] == 1)[:, np.newaxis] if params.occlusion else None
-    agreeing = np.zeros(len(index), dtype=np.intp)
-    present = np.zeros(len(index), dtype=np.intp)
-    earlier = np.zeros(len(index), dtype=np.intp)  # agreeing returns of previous sweeps
+    counts = np.zeros((2, 2, len(index)), dtype=np.intp)  # (this sweep, earlier) x (agreeing, present)
     for sweep, image in enumerate(history):
         if len(image.range_m) == 0:
             continue
-        shifts = np.delete(offsets, centre) if sweep == 0 else offsets
-        window = pixel[:, np.newaxis] + shifts
+        window = pixel[:, np.newaxis] + (np.delete(offsets, centre) if sweep == 0 else offsets)
         neighbour_range = image.range_m.take(window)
         found = ~np.isnan(neighbour_range)
         if hidden is not None:  # dust in front of a second return hides it, it does not contradict it
             found &= ~(hidden & (neighbour_range < point_range - tolerance))
-        agrees = np.abs(neighbour_range - point_range) < tolerance
+        agrees = np.abs(neighbour_range - point_range) < tolerance  # NaN never agrees
         if params.reflectivity:
             agrees &= np.abs(image.log_reflectivity.take(window) - log_reflectivity) < params.reflectivity_tol
-        present += np.count_nonzero(found, axis=1)
-        agreeing += np.count_nonzero(agrees, axis=1)  # NaN never agrees
-        if sweep:
-            earlier += np.count_nonzero(agrees, axis=1)
-    steady = (agreeing >= params.steady_min_agreeing) & (agreeing >= params.steady_share * present)
-    result[index] = steady & (earlier > 0)
-    return result
+        counts[min(sweep, 1), 0] += np.count_nonzero(agrees, axis=1)
+        counts[min(sweep, 1), 1] += np.count_nonzero(found, axis=1)
+    return counts[0, 0], counts[0, 1], counts[1, 0], counts[1, 1]
