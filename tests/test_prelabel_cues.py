@@ -147,7 +147,8 @@ def test_a_far_dark_person_returning_two_pixels_a_sweep_is_steady_foreground_and
     person_pixels = [(ring, column) for ring in range(6, 9) for column in range(20, 23)]
     labeler = StaticLabeler(reference, PARAMS)
     plain = StaticLabeler(reference, replace(PARAMS, steady_foreground=False))
-    person_labels, plume_labels, plain_labels, cues = [], [], [], []
+    lonely = StaticLabeler(reference, replace(PARAMS, steady_max_neighbours=0))  # only returns alone in their window
+    person_labels, plume_labels, plain_labels, lonely_labels, cues = [], [], [], [], []
     for index in range(8):
         ranges = np.zeros((16, 64))
         ranges[:, 40:60] = plume(rng, (16, 20), 2.0, 6.0, 0.5)
@@ -155,16 +156,19 @@ def test_a_far_dark_person_returning_two_pixels_a_sweep_is_steady_foreground_and
             ranges[person_pixels[pick]] = 9.7 + rng.normal(0.0, 0.02)
         reflectivity = np.where(ranges > 9.0, 7.0, rng.uniform(2.0, 30.0, ranges.shape))
         frame = sweep(ranges, reflectivity, index=index)
-        labeled, unaided = labeler(frame), plain(frame)
+        labeled, unaided, alone = labeler(frame), plain(frame), lonely(frame)
         person = labeled.points["column"] < 30
         if index >= 3:  # a few sweeps to add up
             person_labels.append(labeled.points["label"][person])
+            lonely_labels.append(alone.points["label"][person])
             cues.append(labeled.points["prelabel_cue"][person])
             plain_labels.append(unaided.points["label"][person])
         plume_labels.append(labeled.points["label"][~person])
     assert (np.concatenate(person_labels) == LABEL_NONDUST).mean() > 0.8
     assert (np.concatenate(cues)[np.concatenate(person_labels) == LABEL_NONDUST] == Cue.STEADY_FOREGROUND).all()
     assert (np.concatenate(plain_labels) == LABEL_DUST).all()  # the other cues see two returns: dust
+    lonely_solid = (np.concatenate(lonely_labels) == LABEL_NONDUST).mean()
+    assert lonely_solid < (np.concatenate(person_labels) == LABEL_NONDUST).mean()  # the pair's neighbour: too many
     assert (np.concatenate(plume_labels) == LABEL_DUST).mean() > 0.97
 
 
