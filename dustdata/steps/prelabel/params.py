@@ -102,7 +102,7 @@ class PrelabelParams:
     steady_foreground: bool = True  # foreground whose neighbours over the last sweeps mostly agree is solid
     steady_sweeps: int = 4
     steady_min_agreeing: int = 3
-    steady_share: float = 0.5
+    steady_share: float = 0.4
     steady_max_neighbours: int = 4  # only points this sparse in their sweep
     # static sensor: a first return close in front of the surface with a second return at the surface is dust
     second_return: bool = True
