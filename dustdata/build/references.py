@@ -3,8 +3,8 @@
 Several recordings of a drive are often compared with one dust-free reference
 drive (``reference = { path = "raw/clean" }``); building its map once per build
 process, not once per recording, saves decoding and accumulating its sweeps.
-The cache is keyed by everything the model depends on (the reference's file
-digests, its frame selection, the source options, the range filter and the
+The cache is keyed by everything the model depends on (the reference's
+files (path, size and times), its frame selection, the source options, the range filter and the
 pre-label parameters), so a hit gives the very model a fresh build would.
 It is an object the task runner owns and hands to each task; pickled into
 another process it arrives empty (a worker builds what it needs itself).
