@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import fcntl
+import inspect
 import json
 import os
 import signal
@@ -327,13 +328,15 @@ class FakeRay:
         self.initialized = False
 
     def remote(self, function: object) -> object:
+        if not inspect.isfunction(function):  # as Ray's decorator: a partial or a callable object is refused
+            raise TypeError("The @ray.remote decorator must be applied to either a function or a class.")
         fake = self
 
         class Remote:
-            def remote(self, task: object) -> object:
+            def remote(self, *args: object) -> object:
                 fake.calls.append("submit")
                 ref = len(fake.results)
-                fake.results[ref] = function(task)  # type: ignore[operator]
+                fake.results[ref] = function(*args)
                 return ref
 
         return Remote()

@@ -227,8 +227,8 @@ def run_ray(
             options["_system_config"] = {"worker_niceness": 0}
         ray.init(address=address, **options)
     try:
-        remote = ray.remote(function)
-        refs = [remote.remote(task) for task in tasks]
+        remote: Any = ray.remote(_apply)  # Ray takes functions only, not a partial with bound arguments
+        refs = [remote.remote(function, task) for task in tasks]
         index_of = {ref: index for index, ref in enumerate(refs)}
         results: list[R | None] = [None] * len(tasks)
         pending = list(refs)
@@ -245,6 +245,11 @@ def run_ray(
     finally:
         if started_here:
             ray.shutdown()
+
+
+def _apply(function: Callable[[T], R], task: T) -> R:
+    """``function(task)``: what a Ray worker runs (``function`` may be a partial)."""
+    return function(task)
 
 
 def _cancel_ray(ray: Any, refs: list[Any], *, force: bool = False) -> None:
