@@ -388,10 +388,10 @@ class SolidObjects:
             points, k=min(_PERSISTENCE_NEIGHBOURS, len(pool)), distance_upper_bound=params.persistence_radius_m
         )
         valid = np.isfinite(np.asarray(distance).reshape(len(points), -1))
-        thickness = local_thickness(pool, np.asarray(neighbours).reshape(len(points), -1), valid)
-        thin: npt.NDArray[np.bool_] = (valid.sum(axis=1) >= params.persistence_min_neighbours) & (
-            thickness <= params.persistence_thickness_m
-        )
+        crowded = np.flatnonzero(valid.sum(axis=1) >= params.persistence_min_neighbours)
+        neighbours = np.asarray(neighbours).reshape(len(points), -1)[crowded]  # the others cannot persist
+        thin = np.zeros(len(points), dtype=bool)
+        thin[crowded] = local_thickness(pool, neighbours, valid[crowded]) <= params.persistence_thickness_m
         return thin
 
 

@@ -16,9 +16,13 @@ KEY_OFFSET = 1 << (KEY_BITS - 1)
 
 def voxel_keys(xyz: npt.NDArray[np.float64], voxel_m: float) -> npt.NDArray[np.int64]:
     """Pack integer voxel coordinates into one int64 per point."""
-    cells = np.floor(xyz / voxel_m).astype(np.int64) + KEY_OFFSET
-    cells = np.clip(cells, 0, (1 << KEY_BITS) - 1)
-    keys: npt.NDArray[np.int64] = (cells[:, 0] << (2 * KEY_BITS)) | (cells[:, 1] << KEY_BITS) | cells[:, 2]
+    scaled = np.divide(xyz, voxel_m)
+    cells = np.floor(scaled, out=scaled).astype(np.int64)  # in place: one temporary, not four
+    cells += KEY_OFFSET
+    np.clip(cells, 0, (1 << KEY_BITS) - 1, out=cells)
+    keys: npt.NDArray[np.int64] = cells[:, 0] << (2 * KEY_BITS)
+    keys |= cells[:, 1] << KEY_BITS
+    keys |= cells[:, 2]
     return keys
 
 
