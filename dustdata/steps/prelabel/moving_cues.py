@@ -130,13 +130,14 @@ class LocalSurfaces:
             return along, thickness
         keys = voxel_keys(world, self.cell_m)
         slot, hit = find_keys(self.keys, keys)
+        missing = np.flatnonzero(~hit)
         for offset in _NEAREST_FIRST:  # a point in an empty cell takes the plane of the nearest cell around
-            missing = np.flatnonzero(~hit)
             if len(missing) == 0:
                 break
             found, now = find_keys(self.keys, neighbour_keys(keys[missing], offset))
             slot[missing[now]] = found[now]
             hit[missing[now]] = True
+            missing = missing[~now]
         normal = self.normals[slot[hit]].astype(np.float64)
         along[hit] = np.abs(np.einsum("ij,ij->i", world[hit], normal) - self.offsets[slot[hit]])
         thickness[hit] = self.thickness_m[slot[hit]]

@@ -247,14 +247,11 @@ def _padded_image(
     """``values`` at their (echo, ring, column) pixels, flat, padded by ``pad``: empty rings, wrapped-around columns."""
     ring_pad, column_pad = pad
     rings, columns = shape
-    width = columns + 2 * column_pad
-    image = np.full((planes, rings + 2 * ring_pad, width), fill, dtype=values.dtype)
-    turns = column_pad // columns + 1
-    for turn in range(-turns, turns + 1):  # a column appears once more on each side it wraps to
-        at = column + column_pad + turn * columns
-        inside = (at >= 0) & (at < width)
-        image[echo[inside], ring[inside] + ring_pad, at[inside]] = values[inside]
-    return image.ravel()
+    image = np.full((planes, rings + 2 * ring_pad, columns), fill, dtype=values.dtype)
+    image[echo, ring + ring_pad, column] = values
+    # a column appears once more on each side it wraps to
+    padded: npt.NDArray[Any] = image.take(np.arange(-column_pad, columns + column_pad) % columns, axis=2)
+    return padded.ravel()
 
 
 def _pairs(
@@ -510,10 +507,12 @@ def _window_counts(image: SolidImage) -> npt.NDArray[np.intp]:
     ring_pad, column_pad = image.pad
     rings, columns = image.shape
     occupied = (~np.isnan(image.range_m)).reshape(2, rings + 2 * ring_pad, -1).sum(axis=0, dtype=np.intp)
-    counts = np.zeros((rings, columns), dtype=np.intp)
-    for d_ring in range(2 * ring_pad + 1):
-        for d_column in range(2 * column_pad + 1):
-            counts += occupied[d_ring : d_ring + rings, d_column : d_column + columns]
+    across = occupied[:, :columns].copy()  # the window's sum, separably: columns, then rings (integers: exact)
+    for d_column in range(1, 2 * column_pad + 1):
+        across += occupied[:, d_column : d_column + columns]
+    counts = across[:rings].copy()
+    for d_ring in range(1, 2 * ring_pad + 1):
+        counts += across[d_ring : d_ring + rings]
     own: npt.NDArray[np.intp] = occupied[ring_pad : ring_pad + rings, column_pad : column_pad + columns]
     return counts - own
 
