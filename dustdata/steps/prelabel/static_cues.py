@@ -510,7 +510,7 @@ def _window_counts(image: SolidImage) -> npt.NDArray[np.intp]:
     across = occupied[:, :columns].copy()  # the window's sum, separably: columns, then rings (integers: exact)
     for d_column in range(1, 2 * column_pad + 1):
         across += occupied[:, d_column : d_column + columns]
-    counts = across[:rings].copy()
+    counts: npt.NDArray[np.intp] = across[:rings].copy()
     for d_ring in range(1, 2 * ring_pad + 1):
         counts += across[d_ring : d_ring + rings]
     own: npt.NDArray[np.intp] = occupied[ring_pad : ring_pad + rings, column_pad : column_pad + columns]
