@@ -239,7 +239,7 @@ def _labeled(
         cue[solid] = solid_cue
     image = None
     if params.steady_foreground:
-        image = SolidImage.of(frame, foreground, reference.shape, params)
+        image = SolidImage.of(frame, foreground, reference.shape, params, with_near=False)
         candidates = label == LABEL_DUST
         if veiled is not None:
             candidates &= ~veiled

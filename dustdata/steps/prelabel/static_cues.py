@@ -374,13 +374,22 @@ class SolidImage:
     log_reflectivity: npt.NDArray[np.float32]
     pad: tuple[int, int]  # (rings, columns) added on each side
     shape: tuple[int, int]  # (rings, columns) of the sensor
-    near: npt.NDArray[np.bool_]  # (rings, columns): a solid return within the persistence window
+    near: npt.NDArray[np.bool_]  # (rings, columns): a solid return within the persistence window (or empty)
 
     @classmethod
     def of(
-        cls, frame: Frame, solid: npt.NDArray[np.bool_], shape: tuple[int, int], params: PrelabelParams
+        cls,
+        frame: Frame,
+        solid: npt.NDArray[np.bool_],
+        shape: tuple[int, int],
+        params: PrelabelParams,
+        with_near: bool = True,
     ) -> SolidImage:
-        """The ``solid`` points of a labeled ``frame`` (``shape``: the reference's rings and columns)."""
+        """The ``solid`` points of a labeled ``frame`` (``shape``: the reference's rings and columns).
+
+        ``with_near=False`` leaves ``near`` empty: the steady cue's images never
+        seed :func:`persisting_solid`, so their dilation would be wasted.
+        """
         points = frame.points
         ring_pad, column_pad = params.persistence_window
         chosen = solid & (points["echo"] < 2) & (points["ring"] < shape[0]) & (points["column"] < shape[1])
@@ -388,7 +397,7 @@ class SolidImage:
         column = points["column"][chosen].astype(np.intp)
         echo = points["echo"][chosen].astype(np.intp)
         pad = (ring_pad, column_pad)
-        near = _dilated(ring, column, pad, shape)
+        near = _dilated(ring, column, pad, shape) if with_near else np.zeros((0, 0), dtype=bool)
         if len(ring) == 0:  # nothing persists: no image needed
             return cls(np.zeros(0, dtype=np.float32), np.zeros(0, dtype=np.float32), pad, shape, near)
         at = (echo, ring, column, pad, shape)
