@@ -327,16 +327,17 @@ class _NeighbourPairs:
         self.first, self.second = _pairs(ring, column, echo, params.coherence_window, shape)
         point_range = range_m[chosen].astype(np.float32)
         tolerance = np.maximum(params.coherence_tol_abs_m, params.coherence_tol_rel * point_range)
-        difference = np.abs(point_range[self.first] - point_range[self.second])
+        first_range, second_range = point_range[self.first], point_range[self.second]  # gathered once
+        difference = np.abs(first_range - second_range)
         self.first_agrees = difference < tolerance[self.first]
         self.second_agrees = difference < tolerance[self.second]
-        self.second_nearer = point_range[self.second] < point_range[self.first]
-        self.first_in_range, self.second_in_range = self.first_agrees.copy(), self.second_agrees.copy()
-        if params.reflectivity:
+        self.second_nearer = second_range < first_range
+        self.first_in_range, self.second_in_range = self.first_agrees, self.second_agrees
+        if params.reflectivity:  # new arrays: the agreement in range stays as it is
             log_reflectivity = np.log(np.maximum(points["reflectivity"][chosen], 1).astype(np.float32))
             alike = np.abs(log_reflectivity[self.first] - log_reflectivity[self.second]) < params.reflectivity_tol
-            self.first_agrees &= alike
-            self.second_agrees &= alike
+            self.first_agrees = self.first_in_range & alike
+            self.second_agrees = self.second_in_range & alike
 
     def counts(self) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.intp]]:
         """Per point: neighbours that agree with it, and neighbours present."""
