@@ -132,8 +132,10 @@ class _SupportCells:
         if len(self.keys) == 0:
             return result
         slot, found = find_keys(self.keys, voxel_keys(world, self.side_m))
-        hit = found & (self.counts[slot] >= delta)
-        result[hit] = np.linalg.norm(world[hit] - self.centroids[slot[hit]], axis=1)
+        hit = np.flatnonzero(found & (self.counts[slot] >= delta))
+        offset = world[hit] - self.centroids[slot[hit]]
+        x, y, z = offset.T  # the sum in ``np.linalg.norm``'s order, without its slow 3-long reduction
+        result[hit] = np.sqrt((x * x + y * y) + z * z)
         return result
 
 

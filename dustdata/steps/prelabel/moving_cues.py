@@ -138,9 +138,11 @@ class LocalSurfaces:
             slot[missing[now]] = found[now]
             hit[missing[now]] = True
             missing = missing[~now]
-        normal = self.normals[slot[hit]].astype(np.float64)
-        along[hit] = np.abs(np.einsum("ij,ij->i", world[hit], normal) - self.offsets[slot[hit]])
-        thickness[hit] = self.thickness_m[slot[hit]]
+        hit_index = np.flatnonzero(hit)  # rows by index: much cheaper than a mask on (n, 3)
+        hit_slot = slot[hit_index]
+        normal = self.normals[hit_slot].astype(np.float64)
+        along[hit_index] = np.abs(np.einsum("ij,ij->i", world[hit_index], normal) - self.offsets[hit_slot])
+        thickness[hit_index] = self.thickness_m[hit_slot]
         return along, thickness
 
 
