@@ -239,7 +239,9 @@ def prelabel_moving(
     world = to_world(frame)
     distance = reference.support_distance(world, params.delta, _SCORE_SPAN * params.zeta_m)
     supported = distance <= params.zeta_m
-    observed = reference.observed(world)
+    unsupported = np.flatnonzero(~supported)  # only these are told observed or not (most returns are supported)
+    observed = np.zeros(frame.n_points, dtype=bool)
+    observed[unsupported] = reference.observed(world[unsupported])
     score = np.where(
         supported,
         0.5 * distance / params.zeta_m,
