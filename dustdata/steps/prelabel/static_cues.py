@@ -247,11 +247,18 @@ def _padded_image(
     """``values`` at their (echo, ring, column) pixels, flat, padded by ``pad``: empty rings, wrapped-around columns."""
     ring_pad, column_pad = pad
     rings, columns = shape
-    image = np.full((planes, rings + 2 * ring_pad, columns), fill, dtype=values.dtype)
-    image[echo, ring + ring_pad, column] = values
-    # a column appears once more on each side it wraps to
-    padded: npt.NDArray[Any] = image.take(np.arange(-column_pad, columns + column_pad) % columns, axis=2)
-    return padded.ravel()
+    width = columns + 2 * column_pad
+    image = np.full((planes, rings + 2 * ring_pad, width), fill, dtype=values.dtype)
+    if column_pad > columns:  # a column appears once more on each side it wraps to
+        for turn in range(-(column_pad // columns + 1), column_pad // columns + 2):
+            at = column + column_pad + turn * columns
+            inside = (at >= 0) & (at < width)
+            image[echo[inside], ring[inside] + ring_pad, at[inside]] = values[inside]
+        return image.ravel()
+    image[echo, ring + ring_pad, column + column_pad] = values  # once, then the wrapped columns copied
+    image[:, :, :column_pad] = image[:, :, columns : columns + column_pad]
+    image[:, :, column_pad + columns :] = image[:, :, column_pad : 2 * column_pad]
+    return image.ravel()
 
 
 def _pairs(
