@@ -132,8 +132,10 @@ class _SupportCells:
         if len(self.keys) == 0:
             return result
         slot, found = find_keys(self.keys, voxel_keys(world, self.side_m))
-        hit = found & (self.counts[slot] >= delta)
-        result[hit] = np.linalg.norm(world[hit] - self.centroids[slot[hit]], axis=1)
+        hit = np.flatnonzero(found & (self.counts[slot] >= delta))
+        offset = world[hit] - self.centroids[slot[hit]]
+        x, y, z = offset.T  # the sum in ``np.linalg.norm``'s order, without its slow 3-long reduction
+        result[hit] = np.sqrt((x * x + y * y) + z * z)
         return result
 
 
@@ -237,7 +239,9 @@ def prelabel_moving(
     world = to_world(frame)
     distance = reference.support_distance(world, params.delta, _SCORE_SPAN * params.zeta_m)
     supported = distance <= params.zeta_m
-    observed = reference.observed(world)
+    unsupported = np.flatnonzero(~supported)  # only these are told observed or not (most returns are supported)
+    observed = np.zeros(frame.n_points, dtype=bool)
+    observed[unsupported] = reference.observed(world[unsupported])
     score = np.where(
         supported,
         0.5 * distance / params.zeta_m,

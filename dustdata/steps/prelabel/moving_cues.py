@@ -130,16 +130,19 @@ class LocalSurfaces:
             return along, thickness
         keys = voxel_keys(world, self.cell_m)
         slot, hit = find_keys(self.keys, keys)
+        missing = np.flatnonzero(~hit)
         for offset in _NEAREST_FIRST:  # a point in an empty cell takes the plane of the nearest cell around
-            missing = np.flatnonzero(~hit)
             if len(missing) == 0:
                 break
             found, now = find_keys(self.keys, neighbour_keys(keys[missing], offset))
             slot[missing[now]] = found[now]
             hit[missing[now]] = True
-        normal = self.normals[slot[hit]].astype(np.float64)
-        along[hit] = np.abs(np.einsum("ij,ij->i", world[hit], normal) - self.offsets[slot[hit]])
-        thickness[hit] = self.thickness_m[slot[hit]]
+            missing = missing[~now]
+        hit_index = np.flatnonzero(hit)  # rows by index: much cheaper than a mask on (n, 3)
+        hit_slot = slot[hit_index]
+        normal = self.normals[hit_slot].astype(np.float64)
+        along[hit_index] = np.abs(np.einsum("ij,ij->i", world[hit_index], normal) - self.offsets[hit_slot])
+        thickness[hit_index] = self.thickness_m[hit_slot]
         return along, thickness
 
 
@@ -388,10 +391,10 @@ class SolidObjects:
             points, k=min(_PERSISTENCE_NEIGHBOURS, len(pool)), distance_upper_bound=params.persistence_radius_m
         )
         valid = np.isfinite(np.asarray(distance).reshape(len(points), -1))
-        thickness = local_thickness(pool, np.asarray(neighbours).reshape(len(points), -1), valid)
-        thin: npt.NDArray[np.bool_] = (valid.sum(axis=1) >= params.persistence_min_neighbours) & (
-            thickness <= params.persistence_thickness_m
-        )
+        crowded = np.flatnonzero(valid.sum(axis=1) >= params.persistence_min_neighbours)
+        neighbours = np.asarray(neighbours).reshape(len(points), -1)[crowded]  # the others cannot persist
+        thin = np.zeros(len(points), dtype=bool)
+        thin[crowded] = local_thickness(pool, neighbours, valid[crowded]) <= params.persistence_thickness_m
         return thin
 
 

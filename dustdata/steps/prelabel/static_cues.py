@@ -249,11 +249,15 @@ def _padded_image(
     rings, columns = shape
     width = columns + 2 * column_pad
     image = np.full((planes, rings + 2 * ring_pad, width), fill, dtype=values.dtype)
-    turns = column_pad // columns + 1
-    for turn in range(-turns, turns + 1):  # a column appears once more on each side it wraps to
-        at = column + column_pad + turn * columns
-        inside = (at >= 0) & (at < width)
-        image[echo[inside], ring[inside] + ring_pad, at[inside]] = values[inside]
+    if column_pad > columns:  # a column appears once more on each side it wraps to
+        for turn in range(-(column_pad // columns + 1), column_pad // columns + 2):
+            at = column + column_pad + turn * columns
+            inside = (at >= 0) & (at < width)
+            image[echo[inside], ring[inside] + ring_pad, at[inside]] = values[inside]
+        return image.ravel()
+    image[echo, ring + ring_pad, column + column_pad] = values  # once, then the wrapped columns copied
+    image[:, :, :column_pad] = image[:, :, columns : columns + column_pad]
+    image[:, :, column_pad + columns :] = image[:, :, column_pad : 2 * column_pad]
     return image.ravel()
 
 
@@ -330,16 +334,17 @@ class _NeighbourPairs:
         self.first, self.second = _pairs(ring, column, echo, params.coherence_window, shape)
         point_range = range_m[chosen].astype(np.float32)
         tolerance = np.maximum(params.coherence_tol_abs_m, params.coherence_tol_rel * point_range)
-        difference = np.abs(point_range[self.first] - point_range[self.second])
+        first_range, second_range = point_range[self.first], point_range[self.second]  # gathered once
+        difference = np.abs(first_range - second_range)
         self.first_agrees = difference < tolerance[self.first]
         self.second_agrees = difference < tolerance[self.second]
-        self.second_nearer = point_range[self.second] < point_range[self.first]
-        self.first_in_range, self.second_in_range = self.first_agrees.copy(), self.second_agrees.copy()
-        if params.reflectivity:
+        self.second_nearer = second_range < first_range
+        self.first_in_range, self.second_in_range = self.first_agrees, self.second_agrees
+        if params.reflectivity:  # new arrays: the agreement in range stays as it is
             log_reflectivity = np.log(np.maximum(points["reflectivity"][chosen], 1).astype(np.float32))
             alike = np.abs(log_reflectivity[self.first] - log_reflectivity[self.second]) < params.reflectivity_tol
-            self.first_agrees &= alike
-            self.second_agrees &= alike
+            self.first_agrees = self.first_in_range & alike
+            self.second_agrees = self.second_in_range & alike
 
     def counts(self) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.intp]]:
         """Per point: neighbours that agree with it, and neighbours present."""
@@ -377,13 +382,22 @@ class SolidImage:
     log_reflectivity: npt.NDArray[np.float32]
     pad: tuple[int, int]  # (rings, columns) added on each side
     shape: tuple[int, int]  # (rings, columns) of the sensor
-    near: npt.NDArray[np.bool_]  # (rings, columns): a solid return within the persistence window
+    near: npt.NDArray[np.bool_]  # (rings, columns): a solid return within the persistence window (or empty)
 
     @classmethod
     def of(
-        cls, frame: Frame, solid: npt.NDArray[np.bool_], shape: tuple[int, int], params: PrelabelParams
+        cls,
+        frame: Frame,
+        solid: npt.NDArray[np.bool_],
+        shape: tuple[int, int],
+        params: PrelabelParams,
+        with_near: bool = True,
     ) -> SolidImage:
-        """The ``solid`` points of a labeled ``frame`` (``shape``: the reference's rings and columns)."""
+        """The ``solid`` points of a labeled ``frame`` (``shape``: the reference's rings and columns).
+
+        ``with_near=False`` leaves ``near`` empty: the steady cue's images never
+        seed :func:`persisting_solid`, so their dilation would be wasted.
+        """
         points = frame.points
         ring_pad, column_pad = params.persistence_window
         chosen = solid & (points["echo"] < 2) & (points["ring"] < shape[0]) & (points["column"] < shape[1])
@@ -391,7 +405,7 @@ class SolidImage:
         column = points["column"][chosen].astype(np.intp)
         echo = points["echo"][chosen].astype(np.intp)
         pad = (ring_pad, column_pad)
-        near = _dilated(ring, column, pad, shape)
+        near = _dilated(ring, column, pad, shape) if with_near else np.zeros((0, 0), dtype=bool)
         if len(ring) == 0:  # nothing persists: no image needed
             return cls(np.zeros(0, dtype=np.float32), np.zeros(0, dtype=np.float32), pad, shape, near)
         at = (echo, ring, column, pad, shape)
@@ -510,10 +524,12 @@ def _window_counts(image: SolidImage) -> npt.NDArray[np.intp]:
     ring_pad, column_pad = image.pad
     rings, columns = image.shape
     occupied = (~np.isnan(image.range_m)).reshape(2, rings + 2 * ring_pad, -1).sum(axis=0, dtype=np.intp)
-    counts = np.zeros((rings, columns), dtype=np.intp)
-    for d_ring in range(2 * ring_pad + 1):
-        for d_column in range(2 * column_pad + 1):
-            counts += occupied[d_ring : d_ring + rings, d_column : d_column + columns]
+    across = occupied[:, :columns].copy()  # the window's sum, separably: columns, then rings (integers: exact)
+    for d_column in range(1, 2 * column_pad + 1):
+        across += occupied[:, d_column : d_column + columns]
+    counts: npt.NDArray[np.intp] = across[:rings].copy()
+    for d_ring in range(1, 2 * ring_pad + 1):
+        counts += across[d_ring : d_ring + rings]
     own: npt.NDArray[np.intp] = occupied[ring_pad : ring_pad + rings, column_pad : column_pad + columns]
     return counts - own
 
