@@ -108,3 +108,19 @@ def test_cache_keeps_the_latest_and_pickles_empty() -> None:
     assert cache.get("2") is models[2]
     assert len(cache) == 2
     assert len(pickle.loads(pickle.dumps(cache))) == 0
+
+
+def test_get_or_build_keeps_by_key_and_builds_unkeyed_each_time() -> None:
+    cache = ReferenceCache()
+    builds: list[int] = []
+
+    def build() -> list[int]:
+        builds.append(len(builds))
+        return [len(builds)]
+
+    first = cache.get_or_build("a", build, list)
+    assert cache.get_or_build("a", build, list) is first
+    assert cache.get_or_build(None, build, list) is not cache.get_or_build(None, build, list)
+    cache.put("b", object())  # a model of another kind under the key is not returned as this kind
+    assert isinstance(cache.get_or_build("b", build, list), list)
+    assert len(builds) == 4

@@ -13,7 +13,12 @@ another process it arrives empty (a worker builds what it needs itself).
 from __future__ import annotations
 
 from collections import OrderedDict
-from typing import Any
+from typing import TYPE_CHECKING, Any, TypeVar
+
+if TYPE_CHECKING:
+    from collections.abc import Callable
+
+Model = TypeVar("Model")
 
 #: References kept: recordings sharing one usually follow each other.
 _KEPT = 2
@@ -39,6 +44,16 @@ class ReferenceCache:
         self._models.move_to_end(key)
         while len(self._models) > _KEPT:
             self._models.popitem(last=False)
+
+    def get_or_build(self, key: str | None, build: Callable[[], Model], kind: type[Model]) -> Model:
+        """The ``kind`` model kept for ``key``, else ``build()`` kept for it (``key`` None: built, not kept)."""
+        model = None if key is None else self.get(key)
+        if isinstance(model, kind):
+            return model
+        built = build()
+        if key is not None:
+            self.put(key, built)
+        return built
 
     def __len__(self) -> int:
         """How many models are kept."""

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from dustdata import __version__
+from dustdata.build.references import ReferenceCache
 from dustdata.build.result import RecordingOutcome, Staged
 from dustdata.build.state import (
     cached_outcome,
@@ -47,7 +48,6 @@ from dustdata.steps.temporal import TemporalFeatures
 if TYPE_CHECKING:
     from collections.abc import Callable, Iterator
 
-    from dustdata.build.references import ReferenceCache
     from dustdata.dataset.config import RecordingConfig, SourceSpec
     from dustdata.frame import Frame
     from dustdata.sources.base import Source
@@ -210,9 +210,13 @@ def _build(
     params = recording.params
     method = params.prelabel.resolved_method(recording.kind)
     reference_frames, data_frames = _passes(recording, sources)
-    key = None if references is None else _reference_key(recording, sources)
-    cached = None if references is None or key is None else (references, key)
-    labeler = _reference_labeler(task, method, reference_frames, cached)
+    labeler = _reference_labeler(
+        task,
+        method,
+        reference_frames,
+        ReferenceCache() if references is None else references,
+        _reference_key(recording, sources),
+    )
     manual = ManualLabels.load(task.out, recording.name)
     truth = None if recording.truth is None else TruthLookup.load(recording.truth, recording.name)
     if truth is not None:
@@ -269,12 +273,12 @@ def _passes(recording: RecordingConfig, sources: _Sources) -> tuple[Iterator[Fra
 
 
 def _reference_labeler(
-    task: RecordingTask, method: str, selected: Iterator[Frame], cached: tuple[ReferenceCache, str] | None = None
+    task: RecordingTask, method: str, selected: Iterator[Frame], references: ReferenceCache, key: str | None
 ) -> Callable[[Frame], Frame]:
     """Build the reference model from its ``selected`` frames and return the frame labeler that uses it.
 
-    ``cached`` (cache, key): a moving reference map is taken from the cache when built
-    before (``selected`` is then not read) and kept there otherwise.
+    A moving reference map is taken from ``references`` when built there before for
+    ``key`` (``selected`` is then not read), and kept there otherwise.
     """
     recording = task.recording
     params = recording.params
@@ -290,11 +294,7 @@ def _reference_labeler(
                 'an unorganized cloud needs prelabel.method = "map"'
             )
         return StaticLabeler(static, params.prelabel)  # stateful: one per recording, frames in order
-    moving = None if cached is None else cached[0].get(cached[1])
-    if not isinstance(moving, MovingReference):
-        moving = MovingReference.build(frames, params.prelabel)
-        if cached is not None:
-            cached[0].put(cached[1], moving)
+    moving = references.get_or_build(key, lambda: MovingReference.build(frames, params.prelabel), MovingReference)
     if len(moving.map_points) == 0:
         raise BuildError(f"recording {recording.name}: the reference map is empty (no reference frames or points)")
     solid = SolidObjects(params.prelabel)  # remembers the recording's previous sweeps: frames in order
@@ -314,8 +314,9 @@ def _reference_key(recording: RecordingConfig, sources: _Sources) -> str | None:
         return None
     files = []
     for path in sources.reference.input_files():
-        status = Path(path).resolve().stat()
-        files.append((str(Path(path).resolve()), status.st_size, status.st_mtime_ns, status.st_ctime_ns))
+        resolved = Path(path).resolve()
+        status = resolved.stat()
+        files.append((str(resolved), status.st_size, status.st_mtime_ns, status.st_ctime_ns))
     params, spec = recording.params, recording.reference
     options = {key: repr(value) for key, value in source_options(recording, spec).items()}
     settings = [
