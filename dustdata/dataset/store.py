@@ -72,7 +72,8 @@ POINT_FIELD_DOCS: dict[str, str] = {
         " 4 coherence, 5 map support, 6 unobserved, 7 persistence, 8 persistent component, 9 own surface,"
         " 10 steady foreground,"
         " 20 surface model, 21 map second return,"
-        " 22 persistent surface, 23 map coherence, 24 opaque, 25 behind veil (docs/prelabel.md)"
+        " 22 persistent surface, 23 map coherence, 24 opaque, 25 behind veil, 26 continued object"
+        " (docs/prelabel.md)"
     ),
     **{
         f"prev_d{axis}": f"optional (temporal): {axis} minus that of the nearest point of the previous frame, metres"

@@ -8,7 +8,9 @@
 - **solid objects**: people and vehicles the reference never saw are
   foreground too. A surface that persists across sweeps in the world frame
   (parked objects stay put; dust moves and flickers) or that is smooth in the
-  range image seeds its 3-D component, and seeded components are not dust.
+  range image seeds its 3-D component, and seeded components are not dust;
+- **continued objects** (:class:`ContinuedObjects`): a solid object does not
+  vanish between two sweeps.
 """
 
 from __future__ import annotations
@@ -336,6 +338,7 @@ class SolidObjects:
         """Start a recording: no previous sweeps."""
         self.params = params
         self.history: deque[npt.NDArray[np.float64]] = deque(maxlen=max(params.persistence_frames, 0))
+        self.continued = ContinuedObjects(params)
 
     def __call__(
         self,
@@ -352,6 +355,7 @@ class SolidObjects:
         persistent = self._persistent(points)
         self.history.append(points)
         if len(index) == 0:
+            self.continued(frame, range_m, index, points, decided)
             return decided
         coherent = np.zeros(len(index), dtype=bool)
         if params.map_coherence:
@@ -379,6 +383,7 @@ class SolidObjects:
         alone = (share >= params.point_seed_share) | (direct & seeded)
         decided[index] = np.where(solid[component] | alone, cue[component], Cue.NONE)
         decided[index[veiled]] = Cue.BEHIND_VEIL
+        self.continued(frame, range_m, index, points, decided)
         return decided
 
     def _persistent(self, points: npt.NDArray[np.float64]) -> npt.NDArray[np.bool_]:
@@ -423,3 +428,47 @@ def _neighbourhood_share(tree: cKDTree, seeds: npt.NDArray[np.bool_], radius_m: 
     seeded += np.bincount(pairs[:, 1], weights=seeds[pairs[:, 0]], minlength=tree.n)
     share: npt.NDArray[np.float64] = seeded / counted
     return share
+
+
+class ContinuedObjects:
+    """Continues the previous sweep's solid finds into this sweep (world frame, frames in order).
+
+    A dark-clad walker returns only a few beams a sweep. The solid-object cues
+    find it in the sweeps where enough of them line up and miss it in the
+    sweeps between, where its returns are single points in clear air; but it is
+    still there, at most a walking step per sweep period away. So a candidate
+    within ``continuity_radius_m`` of a return found solid in the previous sweep
+    continues that object, unless its beam shows it semi-transparent (a first
+    return with a second return behind: the beam went on through). Only the
+    cues' own finds are carried on, never what this cue continued, so it cannot
+    feed on itself and creep into a plume sweep after sweep.
+    """
+
+    def __init__(self, params: PrelabelParams) -> None:
+        """Start a recording: no previous sweep."""
+        self.params = params
+        self.previous: npt.NDArray[np.float64] = np.zeros((0, 3))
+
+    def __call__(
+        self,
+        frame: Frame,
+        range_m: npt.NDArray[np.float64],
+        index: npt.NDArray[np.intp],
+        points: npt.NDArray[np.float64],
+        decided: npt.NDArray[np.uint8],
+    ) -> None:
+        """Mark the candidates (``index``, world ``points``) that continue last sweep's finds; ``decided`` in place.
+
+        Then keep this sweep's finds (``decided`` before this cue) for the next sweep.
+        """
+        found = decided[index] != Cue.NONE
+        if self.params.map_continuity and len(self.previous) and len(index):
+            open_index = np.flatnonzero(~found)
+            see_through = ~np.isnan(second_return_gap(frame, range_m, frame.points["echo"] == 1)[index[open_index]])
+            open_index = open_index[~see_through]
+            if len(open_index):
+                distance, _ = cKDTree(self.previous).query(
+                    points[open_index], distance_upper_bound=self.params.continuity_radius_m
+                )
+                decided[index[open_index[np.isfinite(distance)]]] = Cue.CONTINUED_OBJECT
+        self.previous = points[found]

@@ -58,6 +58,8 @@ class Cue(IntEnum):
     OPAQUE = 24
     #: moving: a second return off the map behind a dust candidate's first return: a surface seen through dust
     BEHIND_VEIL = 25
+    #: moving: within ``continuity_radius_m`` of a return found solid in the previous sweep, not see-through (not dust)
+    CONTINUED_OBJECT = 26
 
 
 SubsetKind = Literal["static", "moving"]
@@ -135,6 +137,8 @@ class PrelabelParams:
     map_behind_veil: bool = True
     behind_veil_gap_m: float = 0.3
     behind_veil_min_agreeing: int = 1  # neighbours at its range, none deeper: a surface, not a deeper dust echo
+    map_continuity: bool = True  # a candidate next to last sweep's solid finds continues that object
+    continuity_radius_m: float = 0.2  # 2 m/s at 10 Hz: a brisk walk in one sweep period
     seed_radius_m: float = 0.5
     point_seed_share: float = 0.3
     vertical_rings: int = 2

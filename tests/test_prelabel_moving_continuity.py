@@ -1,0 +1,86 @@
+"""The moving sensor's continued objects: last sweep's solid finds carry on into this sweep."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from typing import TYPE_CHECKING
+
+import numpy as np
+import pytest
+from test_config import ISSUE_EXAMPLE, write
+from test_prelabel_moving import cloud, floor_reference
+
+from dustdata.dataset.config import load_config
+from dustdata.errors import ConfigError
+from dustdata.frame import LABEL_DUST, LABEL_NONDUST
+from dustdata.steps.prelabel import Cue, PrelabelParams, SolidObjects, prelabel_moving
+
+if TYPE_CHECKING:
+    from pathlib import Path
+
+    from dustdata.frame import Frame
+
+#: Only the opaque cue finds solid objects here (no persistence, no range-image coherence).
+PARAMS = replace(PrelabelParams(), persistence_frames=0, map_coherence=False)
+STEP = np.array([0.1, 0.0, 0.0])  # a walker's step in one sweep period
+
+
+def sweep(walker: np.ndarray, see_through: np.ndarray) -> Frame:
+    """The walker's first returns, first returns with the floor behind them (see-through), those second returns."""
+    behind = see_through / -see_through[:, 2:3]  # the floor along each see-through beam
+    xyz = np.concatenate([walker, see_through, behind])
+    first = len(walker) + len(see_through)
+    ring = np.concatenate([np.arange(first), np.arange(len(walker), first)]) % 32
+    column = np.concatenate([np.arange(first), np.arange(len(walker), first)]) // 32
+    echo = np.concatenate([np.zeros(first, int), np.ones(len(see_through), int)])
+    return cloud(xyz, ring=ring, column=column, echo=echo)
+
+
+def walking_sweeps() -> tuple[Frame, Frame, Frame]:
+    """A dark walker whole (20 returns), then only 3 returns a step on, then those 3 another step on."""
+    rng = np.random.default_rng(4)
+    y, z = np.meshgrid(np.linspace(-1.2, -0.9, 5), np.linspace(-0.7, -0.475, 4))
+    body = np.stack([np.full(y.size, 3.0), y.ravel(), z.ravel()], axis=1)  # its front, 7.5 cm between returns
+    plume = rng.uniform([3.0, 0.9, -0.7], [3.3, 1.2, -0.4], (5, 3))  # dust whose beams go on to the floor
+    near = body[3:4] + np.array([0.0, 0.1, 0.0])  # a see-through return next to the walker
+    return (
+        sweep(body, plume),
+        sweep(body[:3] + STEP, np.concatenate([near, plume])),
+        sweep(body[:3] + 2 * STEP, plume),
+    )
+
+
+def label(frames: tuple[Frame, ...], params: PrelabelParams) -> list[Frame]:
+    reference, solid = floor_reference(params), SolidObjects(params)
+    return [prelabel_moving(frame, reference, params, solid) for frame in frames]
+
+
+def test_a_sparse_walker_continues_last_sweeps_solid_object() -> None:
+    whole, sparse, again = label(walking_sweeps(), PARAMS)
+    assert (whole.points["prelabel_cue"][:20] == Cue.OPAQUE).all()
+    assert (whole.points["label"][20:25] == LABEL_DUST).all()
+    assert sparse.points["label"][:3].tolist() == [LABEL_NONDUST] * 3
+    assert (sparse.points["prelabel_cue"][:3] == Cue.CONTINUED_OBJECT).all()
+    assert sparse.points["prelabel_score"][:3].tolist() == pytest.approx([PARAMS.solid_score] * 3)
+    assert (sparse.points["label"][3:9] == LABEL_DUST).all()  # see-through next to the walker, and the plume
+    # what the cue continued is not carried on: it does not feed on itself
+    assert (again.points["label"][:3] == LABEL_DUST).all()
+
+
+def test_without_continuity_the_sparse_walker_is_dust() -> None:
+    _, sparse, _ = label(walking_sweeps(), replace(PARAMS, map_continuity=False))
+    assert (sparse.points["label"][:3] == LABEL_DUST).all()
+    _, short, _ = label(walking_sweeps(), replace(PARAMS, continuity_radius_m=0.09))
+    assert (short.points["label"][:3] == LABEL_DUST).all()  # it stepped 0.1 m, farther than the radius
+
+
+def test_continuity_parameters_are_validated(tmp_path: Path) -> None:
+    old = "prelabel = { delta = 3 }"
+    changed = "prelabel = { delta = 3, map_continuity = false, continuity_radius_m = 0.3 }"
+    moving = load_config(write(tmp_path, ISSUE_EXAMPLE.replace(old, changed, 1))).recordings[1].params.prelabel
+    assert moving.map_continuity is False
+    assert moving.continuity_radius_m == 0.3
+    for bad in ("continuity_radius_m = 0", 'map_continuity = "yes"'):
+        config = write(tmp_path, ISSUE_EXAMPLE.replace(old, f"prelabel = {{ {bad} }}", 1))
+        with pytest.raises(ConfigError, match=r"recordings\[1\]\.prelabel\.(continuity_radius_m|map_continuity)"):
+            load_config(config)
