@@ -14,6 +14,7 @@ from dustdata.dataset.config import load_config
 from dustdata.errors import ConfigError
 from dustdata.frame import LABEL_DUST, LABEL_NONDUST
 from dustdata.steps.prelabel import Cue, PrelabelParams, SolidObjects, prelabel_moving
+from dustdata.steps.prelabel.moving_cues import ContinuedObjects
 
 if TYPE_CHECKING:
     from pathlib import Path
@@ -80,7 +81,34 @@ def test_continuity_parameters_are_validated(tmp_path: Path) -> None:
     moving = load_config(write(tmp_path, ISSUE_EXAMPLE.replace(old, changed, 1))).recordings[1].params.prelabel
     assert moving.map_continuity is False
     assert moving.continuity_radius_m == 0.3
-    for bad in ("continuity_radius_m = 0", 'map_continuity = "yes"'):
+    for bad in ("continuity_radius_m = 0", "continuity_see_through_share = 1.5", 'map_continuity = "yes"'):
         config = write(tmp_path, ISSUE_EXAMPLE.replace(old, f"prelabel = {{ {bad} }}", 1))
-        with pytest.raises(ConfigError, match=r"recordings\[1\]\.prelabel\.(continuity_radius_m|map_continuity)"):
+        with pytest.raises(ConfigError, match=r"recordings\[1\]\.prelabel\.(continuity_|map_continuity)"):
             load_config(config)
+
+
+def found_sweep(see_through: int) -> tuple[Frame, np.ndarray]:
+    """Ten returns found solid (one component), ``see_through`` of them first returns with a second return behind."""
+    y, z = np.meshgrid(np.linspace(-0.2, 0.2, 5), np.array([-0.5, -0.4]))
+    found = np.stack([np.full(y.size, 4.0), y.ravel(), z.ravel()], axis=1)
+    behind = found[:see_through] * 1.5
+    xyz = np.concatenate([found, behind])
+    pixel = np.concatenate([np.arange(10), np.arange(see_through)])
+    echo = np.concatenate([np.zeros(10, int), np.ones(see_through, int)])
+    return cloud(xyz, ring=pixel, column=pixel, echo=echo), found
+
+
+@pytest.mark.parametrize(("see_through", "continued"), [(1, True), (5, False)])
+def test_a_found_component_seen_through_is_not_carried_on(see_through: int, continued: bool) -> None:
+    objects = ContinuedObjects(PARAMS)
+    frame, found = found_sweep(see_through)
+    decided = np.full(frame.n_points, Cue.NONE, dtype=np.uint8)
+    decided[:10] = Cue.MAP_COHERENCE
+    index = np.arange(10)
+    range_m = frame.points["range_mm"] / 1000.0
+    objects(frame, range_m, index, found, decided, np.zeros(10, dtype=np.int32))
+    step = cloud(found[:2] + STEP, ring=np.arange(2), column=np.arange(2))  # two returns a step on, nothing found
+    after = np.full(2, Cue.NONE, dtype=np.uint8)
+    objects(step, step.points["range_mm"] / 1000.0, np.arange(2), found[:2] + STEP, after, np.zeros(2, np.int32))
+    assert bool((after == Cue.CONTINUED_OBJECT).all()) is continued  # 1 in 10 seen through: within the share
+    assert bool((after == Cue.NONE).all()) is not continued

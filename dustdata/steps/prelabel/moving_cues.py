@@ -355,7 +355,7 @@ class SolidObjects:
         persistent = self._persistent(points)
         self.history.append(points)
         if len(index) == 0:
-            self.continued(frame, range_m, index, points, decided)
+            self.continued(frame, range_m, index, points, decided, np.zeros(0, dtype=np.int32))
             return decided
         coherent = np.zeros(len(index), dtype=bool)
         if params.map_coherence:
@@ -383,7 +383,7 @@ class SolidObjects:
         alone = (share >= params.point_seed_share) | (direct & seeded)
         decided[index] = np.where(solid[component] | alone, cue[component], Cue.NONE)
         decided[index[veiled]] = Cue.BEHIND_VEIL
-        self.continued(frame, range_m, index, points, decided)
+        self.continued(frame, range_m, index, points, decided, component)
         return decided
 
     def _persistent(self, points: npt.NDArray[np.float64]) -> npt.NDArray[np.bool_]:
@@ -439,9 +439,11 @@ class ContinuedObjects:
     still there, at most a walking step per sweep period away. So a candidate
     within ``continuity_radius_m`` of a return found solid in the previous sweep
     continues that object, unless its beam shows it semi-transparent (a first
-    return with a second return behind: the beam went on through). Only the
-    cues' own finds are carried on, never what this cue continued, so it cannot
-    feed on itself and creep into a plume sweep after sweep.
+    return with a second return behind: the beam went on through). A body is
+    opaque: a found component of which more than ``continuity_see_through_share``
+    of the found returns were seen through is a patch of plume the cues took for
+    an object, and is not carried on. Nor is what this cue continued, so it
+    cannot feed on itself and creep into a plume sweep after sweep.
     """
 
     def __init__(self, params: PrelabelParams) -> None:
@@ -456,19 +458,24 @@ class ContinuedObjects:
         index: npt.NDArray[np.intp],
         points: npt.NDArray[np.float64],
         decided: npt.NDArray[np.uint8],
+        component: npt.NDArray[np.int32],
     ) -> None:
-        """Mark the candidates (``index``, world ``points``) that continue last sweep's finds; ``decided`` in place.
+        """Mark the candidates (``index``, world ``points``, ``component``) continuing last sweep's finds, in place.
 
-        Then keep this sweep's finds (``decided`` before this cue) for the next sweep.
+        Then keep this sweep's opaque finds (``decided`` before this cue) for the next sweep.
         """
+        params = self.params
+        if not params.map_continuity or len(index) == 0:
+            self.previous = np.zeros((0, 3))
+            return
         found = decided[index] != Cue.NONE
-        if self.params.map_continuity and len(self.previous) and len(index):
-            open_index = np.flatnonzero(~found)
-            see_through = ~np.isnan(second_return_gap(frame, range_m, frame.points["echo"] == 1)[index[open_index]])
-            open_index = open_index[~see_through]
-            if len(open_index):
-                distance, _ = cKDTree(self.previous).query(
-                    points[open_index], distance_upper_bound=self.params.continuity_radius_m
-                )
-                decided[index[open_index[np.isfinite(distance)]]] = Cue.CONTINUED_OBJECT
-        self.previous = points[found]
+        see_through = ~np.isnan(second_return_gap(frame, range_m, frame.points["echo"] == 1)[index])
+        open_index = np.flatnonzero(~found & ~see_through)
+        if len(self.previous) and len(open_index):
+            distance, _ = cKDTree(self.previous).query(
+                points[open_index], distance_upper_bound=params.continuity_radius_m
+            )
+            decided[index[open_index[np.isfinite(distance)]]] = Cue.CONTINUED_OBJECT
+        found_count = np.bincount(component, weights=found)
+        clear = np.bincount(component, weights=found & see_through) <= params.continuity_see_through_share * found_count
+        self.previous = points[found & clear[component]]

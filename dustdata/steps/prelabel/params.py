@@ -139,6 +139,7 @@ class PrelabelParams:
     behind_veil_min_agreeing: int = 1  # neighbours at its range, none deeper: a surface, not a deeper dust echo
     map_continuity: bool = True  # a candidate next to last sweep's solid finds continues that object
     continuity_radius_m: float = 0.2  # 2 m/s at 10 Hz: a brisk walk in one sweep period
+    continuity_see_through_share: float = 0.2  # found components seen through more than this are not carried on
     seed_radius_m: float = 0.5
     point_seed_share: float = 0.3
     vertical_rings: int = 2
