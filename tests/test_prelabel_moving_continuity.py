@@ -81,7 +81,8 @@ def test_continuity_parameters_are_validated(tmp_path: Path) -> None:
     moving = load_config(write(tmp_path, ISSUE_EXAMPLE.replace(old, changed, 1))).recordings[1].params.prelabel
     assert moving.map_continuity is False
     assert moving.continuity_radius_m == 0.3
-    for bad in ("continuity_radius_m = 0", "continuity_see_through_share = 1.5", 'map_continuity = "yes"'):
+    bad_values = ("continuity_radius_m = 0", "continuity_see_through_share = 1.5", "continuity_behind_share = -0.1")
+    for bad in (*bad_values, 'map_continuity = "yes"'):
         config = write(tmp_path, ISSUE_EXAMPLE.replace(old, f"prelabel = {{ {bad} }}", 1))
         with pytest.raises(ConfigError, match=r"recordings\[1\]\.prelabel\.(continuity_|map_continuity)"):
             load_config(config)
@@ -98,17 +99,30 @@ def found_sweep(see_through: int) -> tuple[Frame, np.ndarray]:
     return cloud(xyz, ring=pixel, column=pixel, echo=echo), found
 
 
-@pytest.mark.parametrize(("see_through", "continued"), [(1, True), (5, False)])
-def test_a_found_component_seen_through_is_not_carried_on(see_through: int, continued: bool) -> None:
-    objects = ContinuedObjects(PARAMS)
-    frame, found = found_sweep(see_through)
+def carried_on(frame: Frame, found: np.ndarray, params: PrelabelParams) -> bool:
+    """Whether ``found`` (the frame's first ten points, one component, found solid) continues into a step on."""
+    objects = ContinuedObjects(params)
     decided = np.full(frame.n_points, Cue.NONE, dtype=np.uint8)
     decided[:10] = Cue.MAP_COHERENCE
-    index = np.arange(10)
-    range_m = frame.points["range_mm"] / 1000.0
-    objects(frame, range_m, index, found, decided, np.zeros(10, dtype=np.int32))
-    step = cloud(found[:2] + STEP, ring=np.arange(2), column=np.arange(2))  # two returns a step on, nothing found
+    objects(frame, frame.points["range_mm"] / 1000.0, np.arange(10), found, decided, np.zeros(10, dtype=np.int32))
+    step = cloud(found[:2] + STEP, ring=np.arange(2), column=np.arange(2))
     after = np.full(2, Cue.NONE, dtype=np.uint8)
     objects(step, step.points["range_mm"] / 1000.0, np.arange(2), found[:2] + STEP, after, np.zeros(2, np.int32))
-    assert bool((after == Cue.CONTINUED_OBJECT).all()) is continued  # 1 in 10 seen through: within the share
-    assert bool((after == Cue.NONE).all()) is not continued
+    return bool((after == Cue.CONTINUED_OBJECT).all())
+
+
+def test_a_found_component_seen_only_behind_something_is_not_carried_on() -> None:
+    _, found = found_sweep(0)
+    front = found[:8] * 0.5  # first returns in front of eight of the found (their second returns): not candidates
+    xyz = np.concatenate([found, front])
+    pixel = np.concatenate([np.arange(10), np.arange(8)])
+    echo = np.concatenate([np.ones(8, int), np.zeros(2, int), np.zeros(8, int)])
+    frame = cloud(xyz, ring=pixel, column=pixel, echo=echo)
+    assert not carried_on(frame, found, PARAMS)  # 8 of 10 second returns: more than continuity_behind_share
+    assert carried_on(frame, found, replace(PARAMS, continuity_behind_share=0.8))
+
+
+@pytest.mark.parametrize(("see_through", "continued"), [(1, True), (5, False)])
+def test_a_found_component_seen_through_is_not_carried_on(see_through: int, continued: bool) -> None:
+    frame, found = found_sweep(see_through)
+    assert carried_on(frame, found, PARAMS) is continued  # 1 in 10 seen through is within the share, 5 are not

@@ -442,8 +442,11 @@ class ContinuedObjects:
     return with a second return behind: the beam went on through). A body is
     opaque: a found component of which more than ``continuity_see_through_share``
     of the found returns were seen through is a patch of plume the cues took for
-    an object, and is not carried on. Nor is what this cue continued, so it
-    cannot feed on itself and creep into a plume sweep after sweep.
+    an object, and is not carried on. Nor is one of which more than
+    ``continuity_behind_share`` are second returns, seen only behind something
+    else: a dense plume echoes twice, and its deeper echoes are now and then
+    found solid. Nor is what this cue continued, so it cannot feed on itself
+    and creep into a plume sweep after sweep.
     """
 
     def __init__(self, params: PrelabelParams) -> None:
@@ -476,6 +479,21 @@ class ContinuedObjects:
                 points[open_index], distance_upper_bound=params.continuity_radius_m
             )
             decided[index[open_index[np.isfinite(distance)]]] = Cue.CONTINUED_OBJECT
+        self.previous = points[found & self._carried(component, found, see_through, frame.points["echo"][index] == 1)]
+
+    def _carried(
+        self,
+        component: npt.NDArray[np.int32],
+        found: npt.NDArray[np.bool_],
+        see_through: npt.NDArray[np.bool_],
+        behind: npt.NDArray[np.bool_],
+    ) -> npt.NDArray[np.bool_]:
+        """Per candidate, whether its component's finds are few enough seen through or behind to carry on."""
         found_count = np.bincount(component, weights=found)
-        clear = np.bincount(component, weights=found & see_through) <= params.continuity_see_through_share * found_count
-        self.previous = points[found & clear[component]]
+        seen = (
+            np.bincount(component, weights=found & see_through)
+            <= self.params.continuity_see_through_share * found_count
+        )
+        shown = np.bincount(component, weights=found & behind) <= self.params.continuity_behind_share * found_count
+        carried: npt.NDArray[np.bool_] = (seen & shown)[component]
+        return carried

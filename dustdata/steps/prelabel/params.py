@@ -140,6 +140,7 @@ class PrelabelParams:
     map_continuity: bool = True  # a candidate next to last sweep's solid finds continues that object
     continuity_radius_m: float = 0.2  # 2 m/s at 10 Hz: a brisk walk in one sweep period
     continuity_see_through_share: float = 0.2  # found components seen through more than this are not carried on
+    continuity_behind_share: float = 0.7  # nor those more than this of second returns (seen behind something)
     seed_radius_m: float = 0.5
     point_seed_share: float = 0.3
     vertical_rings: int = 2
