@@ -4,7 +4,7 @@
 - :mod:`~dustdata.steps.prelabel.static`: the static sensor's reference range image;
 - :mod:`~dustdata.steps.prelabel.static_cues`: second return, spatial coherence, persistence;
 - :mod:`~dustdata.steps.prelabel.moving`: the moving sensor's reference map in the world frame;
-- :mod:`~dustdata.steps.prelabel.moving_cues`: local surface model, second return and solid objects.
+- :mod:`~dustdata.steps.prelabel.moving_cues`: local surface model, second return, solid and continued objects.
 """
 
 from __future__ import annotations

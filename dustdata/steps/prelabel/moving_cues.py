@@ -465,7 +465,7 @@ class ContinuedObjects:
     ) -> None:
         """Mark the candidates (``index``, world ``points``, ``component``) continuing last sweep's finds, in place.
 
-        Then keep this sweep's opaque finds (``decided`` before this cue) for the next sweep.
+        Then keep for the next sweep this sweep's finds (``decided`` before this cue) that may be carried on.
         """
         params = self.params
         if not params.map_continuity or len(index) == 0:
