@@ -12,9 +12,9 @@ from test_prelabel_moving import cloud, floor_reference
 
 from dustdata.dataset.config import load_config
 from dustdata.errors import ConfigError
-from dustdata.frame import LABEL_DUST, LABEL_NONDUST
+from dustdata.frame import LABEL_DUST, LABEL_NONDUST, UNKNOWN_INDEX
 from dustdata.steps.prelabel import Cue, PrelabelParams, SolidObjects, prelabel_moving
-from dustdata.steps.prelabel.moving_cues import ContinuedObjects
+from dustdata.steps.prelabel.moving_cues import ContinuedObjects, second_return_gap, seen_through
 
 if TYPE_CHECKING:
     from pathlib import Path
@@ -104,10 +104,10 @@ def carried_on(frame: Frame, found: np.ndarray, params: PrelabelParams) -> bool:
     objects = ContinuedObjects(params)
     decided = np.full(frame.n_points, Cue.NONE, dtype=np.uint8)
     decided[:10] = Cue.MAP_COHERENCE
-    objects(frame, frame.points["range_mm"] / 1000.0, np.arange(10), found, decided, np.zeros(10, dtype=np.int32))
+    objects(frame, np.arange(10), found, decided, np.zeros(10, dtype=np.int32))
     step = cloud(found[:2] + STEP, ring=np.arange(2), column=np.arange(2))
     after = np.full(2, Cue.NONE, dtype=np.uint8)
-    objects(step, step.points["range_mm"] / 1000.0, np.arange(2), found[:2] + STEP, after, np.zeros(2, np.int32))
+    objects(step, np.arange(2), found[:2] + STEP, after, np.zeros(2, np.int32))
     return bool((after == Cue.CONTINUED_OBJECT).all())
 
 
@@ -126,3 +126,17 @@ def test_a_found_component_seen_only_behind_something_is_not_carried_on() -> Non
 def test_a_found_component_seen_through_is_not_carried_on(see_through: int, continued: bool) -> None:
     frame, found = found_sweep(see_through)
     assert carried_on(frame, found, PARAMS) is continued  # 1 in 10 seen through is within the share, 5 are not
+
+
+def test_seen_through_is_a_finite_second_return_gap() -> None:
+    rng = np.random.default_rng(6)
+    count = 400
+    ring, column = rng.integers(0, 8, count), rng.integers(0, 16, count)
+    echo = rng.integers(0, 2, count)
+    ring[:20] = UNKNOWN_INDEX
+    xyz = rng.uniform(1.0, 5.0, (count, 3))
+    frame = cloud(xyz, ring=ring, column=column, echo=echo)
+    index = np.flatnonzero(rng.uniform(size=count) < 0.5)
+    gap = second_return_gap(frame, frame.points["range_mm"] / 1000.0, frame.points["echo"] == 1)
+    assert np.array_equal(seen_through(frame, index), ~np.isnan(gap[index]))
+    assert seen_through(frame, index).any()

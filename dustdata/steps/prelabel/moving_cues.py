@@ -355,7 +355,7 @@ class SolidObjects:
         persistent = self._persistent(points)
         self.history.append(points)
         if len(index) == 0:
-            self.continued(frame, range_m, index, points, decided, np.zeros(0, dtype=np.int32))
+            self.continued(frame, index, points, decided, np.zeros(0, dtype=np.int32))
             return decided
         coherent = np.zeros(len(index), dtype=bool)
         if params.map_coherence:
@@ -383,7 +383,7 @@ class SolidObjects:
         alone = (share >= params.point_seed_share) | (direct & seeded)
         decided[index] = np.where(solid[component] | alone, cue[component], Cue.NONE)
         decided[index[veiled]] = Cue.BEHIND_VEIL
-        self.continued(frame, range_m, index, points, decided, component)
+        self.continued(frame, index, points, decided, component)
         return decided
 
     def _persistent(self, points: npt.NDArray[np.float64]) -> npt.NDArray[np.bool_]:
@@ -430,6 +430,27 @@ def _neighbourhood_share(tree: cKDTree, seeds: npt.NDArray[np.bool_], radius_m: 
     return share
 
 
+def seen_through(frame: Frame, index: npt.NDArray[np.intp]) -> npt.NDArray[np.bool_]:
+    """Which of the points at ``index`` are first returns whose pixel has a second return (the beam went on).
+
+    The same as a finite :func:`second_return_gap` over every second return, for
+    a few points: a pixel mask of the second returns, no range image.
+    """
+    points = frame.points
+    ring, column, echo = points["ring"], points["column"], points["echo"]
+    second = np.flatnonzero((echo == 1) & (ring != UNKNOWN_INDEX) & (column != UNKNOWN_INDEX))
+    result = np.zeros(len(index), dtype=bool)
+    if len(second) == 0 or len(index) == 0:
+        return result
+    tested = index[(echo[index] == 0) & (ring[index] != UNKNOWN_INDEX) & (column[index] != UNKNOWN_INDEX)]
+    rings = int(max(ring[second].max(), ring[tested].max(initial=0))) + 1
+    columns = int(max(column[second].max(), column[tested].max(initial=0))) + 1
+    behind = np.zeros((rings, columns), dtype=bool)
+    behind[ring[second], column[second]] = True
+    result[np.searchsorted(index, tested)] = behind[ring[tested], column[tested]]
+    return result
+
+
 class ContinuedObjects:
     """Continues the previous sweep's solid finds into this sweep (world frame, frames in order).
 
@@ -457,7 +478,6 @@ class ContinuedObjects:
     def __call__(
         self,
         frame: Frame,
-        range_m: npt.NDArray[np.float64],
         index: npt.NDArray[np.intp],
         points: npt.NDArray[np.float64],
         decided: npt.NDArray[np.uint8],
@@ -472,10 +492,10 @@ class ContinuedObjects:
             self.previous = np.zeros((0, 3))
             return
         found = decided[index] != Cue.NONE
-        see_through = ~np.isnan(second_return_gap(frame, range_m, frame.points["echo"] == 1)[index])
+        see_through = seen_through(frame, index)
         open_index = np.flatnonzero(~found & ~see_through)
         if len(self.previous) and len(open_index):
-            distance, _ = cKDTree(self.previous).query(
+            distance, _ = cKDTree(self.previous, balanced_tree=False, compact_nodes=False).query(
                 points[open_index], distance_upper_bound=params.continuity_radius_m
             )
             decided[index[open_index[np.isfinite(distance)]]] = Cue.CONTINUED_OBJECT
