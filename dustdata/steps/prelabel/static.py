@@ -306,23 +306,23 @@ def _unexplained(
     own = reference.pixel_surface_m.ravel()
     with np.errstate(invalid="ignore"):
         index = np.flatnonzero(candidates & reference.hiding.ravel().take(pixel))
-        own_surface = own.take(pixel[index]).astype(np.float64)
+        own_surface = own.take(pixel.take(index)).astype(np.float64)
         margin = np.maximum(params.margin_abs_m, params.margin_rel * own_surface)
-        index = index[own_surface - range_m[index] > margin]  # NaN (no own surface): explained
+        index = index[own_surface - range_m.take(index) > margin]  # NaN (no own surface): explained
     result = np.zeros(len(range_m), dtype=bool)
     if len(index) == 0:
         return result
-    ring, column = np.divmod(pixel[index], columns)
-    point_range = range_m[index]
-    explained = np.zeros(len(index), dtype=bool)
+    ring, column = np.divmod(pixel.take(index), columns)
     rings_half, columns_half = params.neighbourhood
-    for d_ring in range(-rings_half, rings_half + 1):
-        for d_column in range(-columns_half, columns_half + 1):
-            neighbour_ring = np.clip(ring + d_ring, 0, rings - 1)
-            surface = own.take(neighbour_ring * columns + (column + d_column) % columns).astype(np.float64)
-            margin = np.maximum(params.margin_abs_m, params.margin_rel * surface)
-            with np.errstate(invalid="ignore"):
-                explained |= np.abs(surface - point_range) <= margin
+    neighbour_ring = np.clip(ring[:, np.newaxis] + np.arange(-rings_half, rings_half + 1), 0, rings - 1)
+    neighbour_column = (column[:, np.newaxis] + np.arange(-columns_half, columns_half + 1)) % columns
+    neighbour = (neighbour_ring * columns)[:, :, np.newaxis] + neighbour_column[
+        :, np.newaxis, :
+    ]  # (point, ring, column)
+    surface = own.take(neighbour).astype(np.float64)
+    margin = np.maximum(params.margin_abs_m, params.margin_rel * surface)
+    with np.errstate(invalid="ignore"):
+        explained = (np.abs(surface - range_m.take(index)[:, np.newaxis, np.newaxis]) <= margin).any(axis=(1, 2))
     result[index[~explained]] = True
     return result
 

@@ -47,10 +47,10 @@ def veiling_returns(
     second = np.full(pixel_surface_m.size, np.nan, dtype=np.float32)
     second[pixel[is_second]] = range_m[is_second]
     first = np.flatnonzero(candidates & (echo == 0))
-    first_pixel = pixel[first]
+    first_pixel = pixel.take(first)
     behind = second.take(first_pixel)
-    paired = ~np.isnan(behind)
-    first, first_pixel, behind64 = first[paired], first_pixel[paired], behind[paired].astype(np.float64)
+    paired = np.flatnonzero(~np.isnan(behind))
+    first, first_pixel, behind64 = first.take(paired), first_pixel.take(paired), behind.take(paired).astype(np.float64)
     pixel_surface = pixel_surface_m.ravel().take(first_pixel).astype(np.float64)
     margin = np.maximum(params.margin_abs_m, params.margin_rel * pixel_surface)
     with np.errstate(invalid="ignore"):
@@ -122,21 +122,21 @@ def coherent_components(
     smallest = min(params.min_component_points, params.small_component_points)
     if np.count_nonzero(chosen) < smallest:
         return Components.none(frame.n_points)
-    ring = points["ring"][chosen].astype(np.intp)
-    column = points["column"][chosen].astype(np.intp)
+    returns = _Returns.of(frame, np.flatnonzero(chosen), range_m, params.reflectivity)
+    ring, column = returns.ring, returns.column
     rings, columns = max(shape[0], int(ring.max()) + 1), max(shape[1], int(column.max()) + 1)
-    pairs = _NeighbourPairs(frame, chosen, range_m, params, (rings, columns))
+    pairs = _NeighbourPairs(returns, params, (rings, columns))
     agreeing, present = pairs.counts()
-    eligible = np.ones(len(ring), dtype=bool) if dust_proof is None else ~dust_proof[chosen]
+    eligible = np.ones(len(ring), dtype=bool) if dust_proof is None else ~dust_proof.take(returns.index)
     core = eligible & (agreeing >= params.coherence_min_neighbours)
     smooth = agreeing >= params.coherence_min_share * present
-    behind = points["echo"][chosen] == 1  # seen through whatever returned first in its pixel
+    behind = returns.echo == 1  # seen through whatever returned first in its pixel
     if params.occlusion and not smooth[core & behind].all():
         smooth |= behind & (agreeing >= params.occlusion_share * (present - pairs.in_front()))
     core &= smooth
     member = core | (eligible & pairs.agree_with(core))
     if params.ridge:
-        member |= _ridge_members(frame, chosen, range_m, params, (rings, columns)) & eligible
+        member |= _ridge_members(returns, params, (rings, columns)) & eligible
     ring_half, column_half = params.coherence_window
     member_ring, member_column = ring[member], column[member]
     if len(member_ring) == 0:
@@ -149,7 +149,7 @@ def coherent_components(
     member_component = components[member_ring - lowest, member_column]
     sizes = np.bincount(member_component, minlength=count + 1)
     sizes[0] = 0
-    member_index = np.flatnonzero(chosen)[member]
+    member_index = returns.index[member]
     solid = np.zeros(frame.n_points, dtype=bool)
     solid[member_index] = sizes[member_component] >= params.min_component_points
     small = np.zeros(frame.n_points, dtype=bool)
@@ -159,13 +159,31 @@ def coherent_components(
     return Components(solid, small, component)
 
 
-def _ridge_members(
-    frame: Frame,
-    chosen: npt.NDArray[np.bool_],
-    range_m: npt.NDArray[np.float64],
-    params: PrelabelParams,
-    shape: tuple[int, int],
-) -> npt.NDArray[np.bool_]:
+@dataclass(frozen=True, slots=True)
+class _Returns:
+    """The returns the coherence cue looks at, their columns gathered once for its pair and ridge searches."""
+
+    index: npt.NDArray[np.intp]  # in the frame
+    ring: npt.NDArray[np.intp]
+    column: npt.NDArray[np.intp]
+    echo: npt.NDArray[np.intp]
+    range_m: npt.NDArray[np.float32]
+    log_reflectivity: npt.NDArray[np.float32]  # empty without the reflectivity cue
+
+    @classmethod
+    def of(
+        cls, frame: Frame, index: npt.NDArray[np.intp], range_m: npt.NDArray[np.float64], reflectivity: bool
+    ) -> _Returns:
+        """The returns at ``index`` of ``frame`` (``reflectivity``: with their log-reflectivity)."""
+        points = frame.points
+        ring, column, echo = (points[name].take(index).astype(np.intp) for name in ("ring", "column", "echo"))
+        log_reflectivity = np.zeros(0, dtype=np.float32)
+        if reflectivity:
+            log_reflectivity = np.log(np.maximum(points["reflectivity"].take(index), 1).astype(np.float32))
+        return cls(index, ring, column, echo, range_m.take(index).astype(np.float32), log_reflectivity)
+
+
+def _ridge_members(returns: _Returns, params: PrelabelParams, shape: tuple[int, int]) -> npt.NDArray[np.bool_]:
     """Of the ``chosen`` points, those on a straight run along their ring (with their nearest neighbours there).
 
     A thin object seen lengthwise (the breaker's boom: one ring high) changes
@@ -175,34 +193,33 @@ def _ridge_members(
     interpolation, within the coherence tolerance, and agree in reflectivity,
     is on a ridge; three dust returns in a row rarely line up.
     """
-    points = frame.points
-    ring = points["ring"][chosen].astype(np.intp)
-    column = points["column"][chosen].astype(np.intp)
-    echo = points["echo"][chosen].astype(np.intp)
+    ring, column, echo = returns.ring, returns.column, returns.echo
     gap = params.ridge_gap
     width = shape[1] + 2 * gap
     index = _padded_image(np.arange(len(ring), dtype=np.int32), echo, ring, column, (0, gap), shape, -1)
     pixel = (echo * shape[0] + ring) * width + column + gap
     sides = []
     for direction in (-1, 1):
-        nearest = np.full(len(ring), -1, dtype=np.intp)
-        distance = np.zeros(len(ring), dtype=np.intp)
-        for step in range(gap, 0, -1):  # the nearest wins: it is written last
+        nearest = index.take(pixel + direction * gap)  # -1: none
+        distance = np.where(nearest >= 0, gap, 0)
+        for step in range(gap - 1, 0, -1):  # the nearest wins: it is written last
             found = index.take(pixel + direction * step)
-            nearest = np.where(found >= 0, found, nearest)
-            distance = np.where(found >= 0, step, distance)
+            hit = found >= 0
+            nearest = np.where(hit, found, nearest)
+            distance = np.where(hit, step, distance)
         sides.append((nearest, distance))
     (left, left_distance), (right, right_distance) = sides
     on_ridge = np.flatnonzero((left >= 0) & (right >= 0))
-    left, right = left[on_ridge], right[on_ridge]
-    point_range = range_m[chosen].astype(np.float32)
-    weight = left_distance[on_ridge] / (left_distance[on_ridge] + right_distance[on_ridge])
+    left, right = left.take(on_ridge), right.take(on_ridge)
+    point_range = returns.range_m
+    left_distance, right_distance = left_distance.take(on_ridge), right_distance.take(on_ridge)
+    weight = left_distance / (left_distance + right_distance)
     predicted = point_range[left] + (point_range[right] - point_range[left]) * weight.astype(np.float32)
     tolerance = np.maximum(params.coherence_tol_abs_m, params.coherence_tol_rel * point_range[on_ridge])
     steep = np.abs(point_range[right] - point_range[left]) >= tolerance  # flat runs: the range rule's
     straight = steep & (np.abs(point_range[on_ridge] - predicted) < tolerance)
     if params.reflectivity:
-        log_reflectivity = np.log(np.maximum(points["reflectivity"][chosen], 1).astype(np.float32))
+        log_reflectivity = returns.log_reflectivity
         own = log_reflectivity[on_ridge]
         straight &= np.abs(log_reflectivity[left] - own) < params.reflectivity_tol
         straight &= np.abs(log_reflectivity[right] - own) < params.reflectivity_tol
@@ -222,9 +239,15 @@ def _dilated(
     """The pixels within ``half`` (rings, columns) of a marked one (rings end at the image, columns wrap around)."""
     ring_half, column_half = half
     rings, columns = shape
-    marked = np.zeros((rings + 2 * ring_half, columns), dtype=bool)
-    marked[ring + ring_half, column] = True
-    wrapped = marked.take(np.arange(-column_half, columns + column_half) % columns, axis=1)
+    if column_half > columns:  # a column appears more than once on a side: wrapped by index
+        marked = np.zeros((rings + 2 * ring_half, columns), dtype=bool)
+        marked[ring + ring_half, column] = True
+        wrapped = marked.take(np.arange(-column_half, columns + column_half) % columns, axis=1)
+    else:  # marked in place, then the columns the pads wrap around to copied
+        wrapped = np.zeros((rings + 2 * ring_half, columns + 2 * column_half), dtype=bool)
+        wrapped[ring + ring_half, column + column_half] = True
+        wrapped[:, :column_half] = wrapped[:, columns : columns + column_half]
+        wrapped[:, column_half + columns :] = wrapped[:, column_half : 2 * column_half]
     across = wrapped[:, :columns].copy()
     for shift in range(1, 2 * column_half + 1):
         across |= wrapped[:, shift : shift + columns]
@@ -282,24 +305,22 @@ def _pairs(
     index = np.arange(len(echo), dtype=np.int32)
     wrapped = _padded_image(index, echo, ring, column, window, shape, -1, planes)
     pixel = (ring + ring_half) * width + column + column_half
-    offsets = [
-        (d_ring, d_column)
-        for d_ring in range(-ring_half, ring_half + 1)
-        for d_column in range(-column_half, column_half + 1)
-        if d_ring or d_column
-    ]
-    half = np.array([d_ring * width + d_column for d_ring, d_column in offsets if (d_ring, d_column) > (0, 0)])
-    whole = np.array([d_ring * width + d_column for d_ring, d_column in offsets])
+    window_offsets = np.arange(-ring_half, ring_half + 1)[:, np.newaxis] * width + np.arange(
+        -column_half, column_half + 1
+    )
+    centre = window_offsets.size // 2  # offsets in (ring, column) order: the later half pairs with the earlier
+    half = window_offsets.ravel()[centre + 1 :]
+    whole = np.delete(window_offsets.ravel(), centre)
     plane = (rings + 2 * ring_half) * width
     firsts, seconds = [], []
     for source, shifts in ((echo == 0, half), (echo == 1, whole), (echo == 1, half + plane)):
         if planes == 1 and shifts is not half:
             break
         which = np.flatnonzero(source)
-        neighbour = wrapped.take(pixel[which, np.newaxis] + shifts)
-        present = neighbour >= 0
-        firsts.append(np.repeat(which, np.count_nonzero(present, axis=1)))
-        seconds.append(neighbour[present])
+        neighbour = wrapped.take(pixel.take(which)[:, np.newaxis] + shifts)
+        present = np.flatnonzero(neighbour >= 0)  # row by row: the pairs in the order of their first
+        firsts.append(which.take(present // len(shifts)))
+        seconds.append(neighbour.ravel().take(present))
     return np.concatenate(firsts), np.concatenate(seconds).astype(np.intp)
 
 
@@ -318,31 +339,22 @@ class _NeighbourPairs:
     agree).
     """
 
-    def __init__(
-        self,
-        frame: Frame,
-        chosen: npt.NDArray[np.bool_],
-        range_m: npt.NDArray[np.float64],
-        params: PrelabelParams,
-        shape: tuple[int, int],
-    ) -> None:
-        points = frame.points
-        ring = points["ring"][chosen].astype(np.intp)
-        column = points["column"][chosen].astype(np.intp)
-        echo = points["echo"][chosen].astype(np.intp)
-        self.n_points = len(echo)
-        self.first, self.second = _pairs(ring, column, echo, params.coherence_window, shape)
-        point_range = range_m[chosen].astype(np.float32)
+    def __init__(self, returns: _Returns, params: PrelabelParams, shape: tuple[int, int]) -> None:
+        self.n_points = len(returns.echo)
+        self.first, self.second = _pairs(returns.ring, returns.column, returns.echo, params.coherence_window, shape)
+        point_range = returns.range_m
         tolerance = np.maximum(params.coherence_tol_abs_m, params.coherence_tol_rel * point_range)
-        first_range, second_range = point_range[self.first], point_range[self.second]  # gathered once
+        first_range, second_range = point_range.take(self.first), point_range.take(self.second)  # gathered once
         difference = np.abs(first_range - second_range)
-        self.first_agrees = difference < tolerance[self.first]
-        self.second_agrees = difference < tolerance[self.second]
+        self.first_agrees = difference < tolerance.take(self.first)
+        self.second_agrees = difference < tolerance.take(self.second)
         self.second_nearer = second_range < first_range
         self.first_in_range, self.second_in_range = self.first_agrees, self.second_agrees
         if params.reflectivity:  # new arrays: the agreement in range stays as it is
-            log_reflectivity = np.log(np.maximum(points["reflectivity"][chosen], 1).astype(np.float32))
-            alike = np.abs(log_reflectivity[self.first] - log_reflectivity[self.second]) < params.reflectivity_tol
+            log_reflectivity = returns.log_reflectivity
+            alike = (
+                np.abs(log_reflectivity.take(self.first) - log_reflectivity.take(self.second)) < params.reflectivity_tol
+            )
             self.first_agrees = self.first_in_range & alike
             self.second_agrees = self.second_in_range & alike
 
@@ -400,34 +412,31 @@ class SolidImage:
         """
         points = frame.points
         ring_pad, column_pad = params.persistence_window
-        chosen = solid & (points["echo"] < 2) & (points["ring"] < shape[0]) & (points["column"] < shape[1])
-        ring = points["ring"][chosen].astype(np.intp)
-        column = points["column"][chosen].astype(np.intp)
-        echo = points["echo"][chosen].astype(np.intp)
+        chosen = np.flatnonzero(solid)
+        ring, column, echo = (points[name].take(chosen) for name in ("ring", "column", "echo"))
+        inside = (echo < 2) & (ring < shape[0]) & (column < shape[1])
+        chosen = chosen[inside]
+        ring, column, echo = ring[inside].astype(np.intp), column[inside].astype(np.intp), echo[inside].astype(np.intp)
         pad = (ring_pad, column_pad)
         near = _dilated(ring, column, pad, shape) if with_near else np.zeros((0, 0), dtype=bool)
         if len(ring) == 0:  # nothing persists: no image needed
             return cls(np.zeros(0, dtype=np.float32), np.zeros(0, dtype=np.float32), pad, shape, near)
         at = (echo, ring, column, pad, shape)
-        range_image = _padded_image((points["range_mm"][chosen] / np.float32(1000.0)).astype(np.float32), *at, np.nan)
-        log_reflectivity = np.log(np.maximum(points["reflectivity"][chosen], 1).astype(np.float32))
-        reflectivity = _padded_image(log_reflectivity, *at, 0.0) if params.reflectivity else log_reflectivity[:0]
+        range_mm = points["range_mm"].take(chosen)
+        range_image = _padded_image((range_mm / np.float32(1000.0)).astype(np.float32), *at, np.nan)
+        reflectivity = np.zeros(0, dtype=np.float32)
+        if params.reflectivity:
+            log_reflectivity = np.log(np.maximum(points["reflectivity"].take(chosen), 1).astype(np.float32))
+            reflectivity = _padded_image(log_reflectivity, *at, 0.0)
         return cls(range_image, reflectivity, pad, shape, near)
 
     def offsets(self) -> npt.NDArray[np.intp]:
         """Flat offsets of the window's pixels, both echoes, from a pixel of the first echo."""
         ring_pad, column_pad = self.pad
         width = self.shape[1] + 2 * column_pad
-        plane = (self.shape[0] + 2 * ring_pad) * width
-        return np.array(
-            [
-                echo * plane + d_ring * width + d_column
-                for echo in range(2)
-                for d_ring in range(-ring_pad, ring_pad + 1)
-                for d_column in range(-column_pad, column_pad + 1)
-            ],
-            dtype=np.intp,
-        )
+        window = np.arange(-ring_pad, ring_pad + 1)[:, np.newaxis] * width + np.arange(-column_pad, column_pad + 1)
+        offsets: npt.NDArray[np.intp] = (np.array([0, self.plane_size()])[:, np.newaxis] + window.ravel()).ravel()
+        return offsets
 
     def plane_size(self) -> int:
         """Pixels of one echo's padded image."""
@@ -460,16 +469,19 @@ def persisting_solid(
     points = frame.points
     result = np.zeros(frame.n_points, dtype=bool)
     rings, columns = previous.shape
-    index = np.flatnonzero(candidates & (points["ring"] < rings) & (points["column"] < columns))
-    index = index[previous.near[points["ring"][index], points["column"][index]]]  # only next to last sweep's solids
-    if len(index) == 0:
+    index = np.flatnonzero(candidates)
+    ring, column = points["ring"].take(index).astype(np.intp), points["column"].take(index).astype(np.intp)
+    inside = np.flatnonzero((ring < rings) & (column < columns))
+    index, ring, column = index.take(inside), ring.take(inside), column.take(inside)
+    near = np.flatnonzero(previous.near[ring, column])  # only next to last sweep's solids
+    if len(near) == 0:
         return result
-    window = previous.pixel(points["ring"][index].astype(np.intp), points["column"][index].astype(np.intp))
-    window = window[:, np.newaxis] + previous.offsets()
-    point_range = range_m[index].astype(np.float32)[:, np.newaxis]
+    index = index.take(near)
+    window = previous.pixel(ring.take(near), column.take(near))[:, np.newaxis] + previous.offsets()
+    point_range = range_m.take(index).astype(np.float32)[:, np.newaxis]
     agrees = np.abs(previous.range_m.take(window) - point_range) < params.persistence_tol_m
     if params.reflectivity:
-        log_reflectivity = np.log(np.maximum(points["reflectivity"][index], 1).astype(np.float32))[:, np.newaxis]
+        log_reflectivity = np.log(np.maximum(points["reflectivity"].take(index), 1).astype(np.float32))[:, np.newaxis]
         agrees &= np.abs(previous.log_reflectivity.take(window) - log_reflectivity) < params.reflectivity_tol
     result[index] = agrees.any(axis=1)
     return result
@@ -506,10 +518,12 @@ def steady_foreground(
     if len(history) < 2 or len(history[0].range_m) == 0:  # a single sweep is the coherence cue's
         return result
     rings, columns = history[0].shape
-    index = np.flatnonzero(candidates & (points["ring"] < rings) & (points["column"] < columns))
-    ring, column = points["ring"][index].astype(np.intp), points["column"][index].astype(np.intp)
-    sparse = (_window_counts(history[0])[ring, column] <= params.steady_max_neighbours) | (points["echo"][index] == 1)
-    index = index[sparse]  # second returns: the returns in front of them may not count, decided below
+    index = np.flatnonzero(candidates)
+    ring, column = points["ring"].take(index), points["column"].take(index)
+    inside = np.flatnonzero((ring < rings) & (column < columns))
+    index, ring, column = index.take(inside), ring.take(inside).astype(np.intp), column.take(inside).astype(np.intp)
+    sparse = _window_counts(history[0])[ring, column] <= params.steady_max_neighbours
+    index = index[sparse | (points["echo"].take(index) == 1)]  # second returns: the returns in front may not count
     if len(index) == 0:
         return result
     agreeing_now, present_now, agreeing_before, present_before = _steady_counts(frame, range_m, index, history, params)
@@ -519,19 +533,20 @@ def steady_foreground(
     return result
 
 
-def _window_counts(image: SolidImage) -> npt.NDArray[np.intp]:
+def _window_counts(image: SolidImage) -> npt.NDArray[np.unsignedinteger[Any]]:
     """Per (ring, column): the returns of ``image`` in the pixel's window, both echoes, the pixel's own left out."""
     ring_pad, column_pad = image.pad
     rings, columns = image.shape
-    occupied = (~np.isnan(image.range_m)).reshape(2, rings + 2 * ring_pad, -1).sum(axis=0, dtype=np.intp)
+    most = np.min_scalar_type(2 * (2 * ring_pad + 1) * (2 * column_pad + 1))  # the window's count fits (uint8)
+    occupied = (~np.isnan(image.range_m)).reshape(2, rings + 2 * ring_pad, -1).sum(axis=0, dtype=most)
     across = occupied[:, :columns].copy()  # the window's sum, separably: columns, then rings (integers: exact)
     for d_column in range(1, 2 * column_pad + 1):
         across += occupied[:, d_column : d_column + columns]
-    counts: npt.NDArray[np.intp] = across[:rings].copy()
+    counts: npt.NDArray[np.unsignedinteger[Any]] = across[:rings].copy()
     for d_ring in range(1, 2 * ring_pad + 1):
         counts += across[d_ring : d_ring + rings]
-    own: npt.NDArray[np.intp] = occupied[ring_pad : ring_pad + rings, column_pad : column_pad + columns]
-    return counts - own
+    counts -= occupied[ring_pad : ring_pad + rings, column_pad : column_pad + columns]  # within the count: no wrap
+    return counts
 
 
 def _steady_counts(
@@ -541,27 +556,35 @@ def _steady_counts(
     history: list[SolidImage],
     params: PrelabelParams,
 ) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.intp], npt.NDArray[np.intp], npt.NDArray[np.intp]]:
-    """Per point of ``index``: agreeing and present returns in its window this sweep and in the earlier sweeps."""
+    """Per point of ``index``: agreeing and present returns in its window this sweep and in the earlier sweeps.
+
+    The sweeps' windows are gathered into one block (sweep, point, offset), so
+    each test runs once for all of them.
+    """
     points = frame.points
-    pixel = history[0].pixel(points["ring"][index].astype(np.intp), points["column"][index].astype(np.intp))
+    ring, column = points["ring"].take(index).astype(np.intp), points["column"].take(index).astype(np.intp)
     offsets = history[0].offsets()
-    point_range = range_m[index].astype(np.float32)[:, np.newaxis]
+    window = history[0].pixel(ring, column)[:, np.newaxis] + offsets
+    point_range = range_m.take(index).astype(np.float32)[:, np.newaxis]
     tolerance = np.maximum(params.coherence_tol_abs_m, params.coherence_tol_rel * point_range)
-    log_reflectivity = np.log(np.maximum(points["reflectivity"][index], 1).astype(np.float32))[:, np.newaxis]
-    centre = np.flatnonzero(np.isin(offsets, (0, history[0].plane_size())))  # this pixel, both echoes
-    hidden = (points["echo"][index] == 1)[:, np.newaxis] if params.occlusion else None
-    counts = np.zeros((2, 2, len(index)), dtype=np.intp)  # (this sweep, earlier) x (agreeing, present)
-    for sweep, image in enumerate(history):
-        if len(image.range_m) == 0:
-            continue
-        window = pixel[:, np.newaxis] + (np.delete(offsets, centre) if sweep == 0 else offsets)
-        neighbour_range = image.range_m.take(window)
-        found = ~np.isnan(neighbour_range)
-        if hidden is not None:  # dust in front of a second return hides it, it does not contradict it
-            found &= ~(hidden & (neighbour_range < point_range - tolerance))
-        agrees = np.abs(neighbour_range - point_range) < tolerance  # NaN never agrees
-        if params.reflectivity:
-            agrees &= np.abs(image.log_reflectivity.take(window) - log_reflectivity) < params.reflectivity_tol
-        counts[min(sweep, 1), 0] += np.count_nonzero(agrees, axis=1)
-        counts[min(sweep, 1), 1] += np.count_nonzero(found, axis=1)
-    return counts[0, 0], counts[0, 1], counts[1, 0], counts[1, 1]
+    sweeps = [sweep for sweep, image in enumerate(history) if len(image.range_m)]
+    if not sweeps:
+        nothing = np.zeros(len(index), dtype=np.intp)
+        return nothing, nothing, nothing, nothing
+    neighbour_range = np.stack([history[sweep].range_m.take(window) for sweep in sweeps])
+    found = ~np.isnan(neighbour_range)
+    if params.occlusion:  # dust in front of a second return hides it, it does not contradict it
+        hidden = (points["echo"].take(index) == 1)[:, np.newaxis]
+        found &= ~(hidden & (neighbour_range < point_range - tolerance))
+    agrees = np.abs(neighbour_range - point_range) < tolerance  # NaN never agrees
+    if params.reflectivity:
+        log_reflectivity = np.log(np.maximum(points["reflectivity"].take(index), 1).astype(np.float32))[:, np.newaxis]
+        neighbour_reflectivity = np.stack([history[sweep].log_reflectivity.take(window) for sweep in sweeps])
+        agrees &= np.abs(neighbour_reflectivity - log_reflectivity) < params.reflectivity_tol
+    now = np.array(sweeps) == 0
+    if now[0]:  # this sweep: the point's own pixel (both echoes) is left out
+        own = [len(offsets) // 4, len(offsets) // 2 + len(offsets) // 4]
+        found[0][:, own] = False
+        agrees[0][:, own] = False
+    agreeing, present = np.count_nonzero(agrees, axis=2), np.count_nonzero(found, axis=2)
+    return agreeing[now].sum(axis=0), present[now].sum(axis=0), agreeing[~now].sum(axis=0), present[~now].sum(axis=0)
