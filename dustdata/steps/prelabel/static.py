@@ -308,13 +308,15 @@ def _unexplained(
         index = np.flatnonzero(candidates & reference.hiding.ravel().take(pixel))
         own_surface = own.take(pixel.take(index)).astype(np.float64)
         margin = np.maximum(params.margin_abs_m, params.margin_rel * own_surface)
-        index = index[own_surface - range_m.take(index) > margin]  # NaN (no own surface): explained
+        index = index.take(
+            np.flatnonzero(own_surface - range_m.take(index) > margin)
+        )  # NaN (no own surface): explained
     result = np.zeros(len(range_m), dtype=bool)
     if len(index) == 0:
         return result
     ring, column = np.divmod(pixel.take(index), columns)
     rings_half, columns_half = params.neighbourhood
-    neighbour_ring = np.clip(ring[:, np.newaxis] + np.arange(-rings_half, rings_half + 1), 0, rings - 1)
+    neighbour_ring = np.minimum(np.maximum(ring[:, np.newaxis] + np.arange(-rings_half, rings_half + 1), 0), rings - 1)
     neighbour_column = (column[:, np.newaxis] + np.arange(-columns_half, columns_half + 1)) % columns
     neighbour = (neighbour_ring * columns)[:, :, np.newaxis] + neighbour_column[
         :, np.newaxis, :
@@ -349,5 +351,9 @@ class StaticLabeler:
             coherent = labeled.points["prelabel_cue"] == Cue.COHERENCE
             self.previous = SolidImage.of(labeled, coherent, shape, params)
         if params.persistent_components:
-            self.previous_components = SolidImage.of(labeled, components.solid | components.small, shape, params)
+            members = components.solid | components.small
+            if params.persistence and np.array_equal(members, coherent):  # no small ones: the same image
+                self.previous_components = self.previous
+            else:
+                self.previous_components = SolidImage.of(labeled, members, shape, params)
         return labeled

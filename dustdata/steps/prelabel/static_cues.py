@@ -144,9 +144,12 @@ def coherent_components(
     link = ((ring_half + 1) // 2, (column_half + 1) // 2)  # half of the window links members
     lowest = max(int(member_ring.min()) - link[0], 0)  # rows beyond the members' stay empty
     highest = min(int(member_ring.max()) + link[0] + 1, rings)
-    linked = _dilated(member_ring - lowest, member_column, link, (highest - lowest, columns))
-    components, count = ndimage.label(linked, structure=np.ones((3, 3), dtype=bool))
-    member_component = components[member_ring - lowest, member_column]
+    left, right = int(member_column.min()) - link[1], int(member_column.max()) + link[1] + 1
+    if left < 0 or right > columns:  # linked around the wrap: the whole width
+        left, right = 0, columns
+    linked = _dilated(member_ring - lowest, member_column - left, link, (highest - lowest, right - left))
+    components, count = ndimage.label(linked, structure=np.ones((3, 3), dtype=bool))  # raster order: as uncropped
+    member_component = components[member_ring - lowest, member_column - left]
     sizes = np.bincount(member_component, minlength=count + 1)
     sizes[0] = 0
     member_index = returns.index[member]
@@ -271,7 +274,8 @@ def _padded_image(
     ring_pad, column_pad = pad
     rings, columns = shape
     width = columns + 2 * column_pad
-    image = np.full((planes, rings + 2 * ring_pad, width), fill, dtype=values.dtype)
+    image = np.empty((planes, rings + 2 * ring_pad, width), dtype=values.dtype)
+    image.fill(fill)  # faster than np.full
     if column_pad > columns:  # a column appears once more on each side it wraps to
         for turn in range(-(column_pad // columns + 1), column_pad // columns + 2):
             at = column + column_pad + turn * columns
@@ -361,24 +365,31 @@ class _NeighbourPairs:
     def counts(self) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.intp]]:
         """Per point: neighbours that agree with it, and neighbours present."""
         size = self.n_points
-        agreeing = np.bincount(self.first[self.first_agrees], minlength=size)
-        agreeing += np.bincount(self.second[self.second_agrees], minlength=size)
+        agreeing = np.bincount(_where(self.first, self.first_agrees), minlength=size)
+        agreeing += np.bincount(_where(self.second, self.second_agrees), minlength=size)
         present = np.bincount(self.first, minlength=size) + np.bincount(self.second, minlength=size)
         return agreeing, present
 
     def in_front(self) -> npt.NDArray[np.intp]:
         """Per point: neighbours nearer than it by more than its tolerance (dust in front of a surface hides it)."""
         size = self.n_points
-        front: npt.NDArray[np.intp] = np.bincount(self.first[self.second_nearer & ~self.first_in_range], minlength=size)
-        front += np.bincount(self.second[~self.second_nearer & ~self.second_in_range], minlength=size)
+        behind_first = self.second_nearer & ~self.first_in_range
+        front: npt.NDArray[np.intp] = np.bincount(_where(self.first, behind_first), minlength=size)
+        front += np.bincount(_where(self.second, ~self.second_nearer & ~self.second_in_range), minlength=size)
         return front
 
     def agree_with(self, chosen: npt.NDArray[np.bool_]) -> npt.NDArray[np.bool_]:
         """Per point: whether a neighbour among ``chosen`` agrees with it."""
         result = np.zeros(self.n_points, dtype=bool)
-        result[self.first[self.first_agrees & chosen[self.second]]] = True
-        result[self.second[self.second_agrees & chosen[self.first]]] = True
+        result[_where(self.first, self.first_agrees & chosen.take(self.second))] = True
+        result[_where(self.second, self.second_agrees & chosen.take(self.first))] = True
         return result
+
+
+def _where(values: npt.NDArray[np.intp], mask: npt.NDArray[np.bool_]) -> npt.NDArray[np.intp]:
+    """``values[mask]``, through the mask's indices: several times faster on long, mixed masks."""
+    selected: npt.NDArray[np.intp] = values.take(np.flatnonzero(mask))
+    return selected
 
 
 @dataclass(frozen=True, slots=True)
@@ -418,7 +429,9 @@ class SolidImage:
         chosen = chosen[inside]
         ring, column, echo = ring[inside].astype(np.intp), column[inside].astype(np.intp), echo[inside].astype(np.intp)
         pad = (ring_pad, column_pad)
-        near = _dilated(ring, column, pad, shape) if with_near else np.zeros((0, 0), dtype=bool)
+        near = np.zeros((0, 0), dtype=bool)
+        if with_near:
+            near = _dilated(ring, column, pad, shape) if len(ring) else np.zeros(shape, dtype=bool)
         if len(ring) == 0:  # nothing persists: no image needed
             return cls(np.zeros(0, dtype=np.float32), np.zeros(0, dtype=np.float32), pad, shape, near)
         at = (echo, ring, column, pad, shape)
