@@ -217,9 +217,10 @@ def _labeled(
         label[revised] = LABEL_DUST
         score[revised] = np.maximum(score[revised], 0.75)
         cue[revised] = Cue.SECOND_RETURN
-    components = Components.none(frame.n_points)
     if params.coherence:
         components = coherent_components(frame, range_m, label == LABEL_DUST, params, reference.shape, veiled)
+    else:
+        components = Components.none(frame.n_points)
     solid_cues = []  # later ones decide where two do
     if params.persistence and previous is not None:
         candidates = label == LABEL_DUST

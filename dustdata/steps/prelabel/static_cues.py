@@ -39,13 +39,15 @@ def veiling_returns(
     points = frame.points
     result = np.zeros(frame.n_points, dtype=bool)
     echo = points["echo"]
-    is_second = np.flatnonzero(candidates & (echo == 1))
+    is_second = np.flatnonzero(echo == 1)  # few: listed first, then filtered
+    is_second = is_second[candidates.take(is_second)]
     if len(is_second) == 0:
         return result
     if pixel is None:
         pixel = points["ring"].astype(np.intp) * pixel_surface_m.shape[1] + points["column"]
-    second = np.full(pixel_surface_m.size, np.nan, dtype=np.float32)
-    second[pixel[is_second]] = range_m[is_second]
+    second = np.empty(pixel_surface_m.size, dtype=np.float32)
+    second.fill(np.nan)
+    second[pixel.take(is_second)] = range_m.take(is_second)
     first = np.flatnonzero(candidates & (echo == 0))
     first_pixel = pixel.take(first)
     behind = second.take(first_pixel)
@@ -118,11 +120,12 @@ def coherent_components(
 ) -> Components:
     """The components of :func:`solid_foreground`, the small ones too (the persistent-component cue)."""
     points = frame.points
-    chosen = foreground & (points["echo"] < 2) & (points["ring"] != UNKNOWN_INDEX)
+    chosen = np.flatnonzero(foreground)  # usually a small share: listed first, then filtered
+    chosen = chosen[(points["echo"].take(chosen) < 2) & (points["ring"].take(chosen) != UNKNOWN_INDEX)]
     smallest = min(params.min_component_points, params.small_component_points)
-    if np.count_nonzero(chosen) < smallest:
+    if len(chosen) < smallest:
         return Components.none(frame.n_points)
-    returns = _Returns.of(frame, np.flatnonzero(chosen), range_m, params.reflectivity)
+    returns = _Returns.of(frame, chosen, range_m, params.reflectivity)
     ring, column = returns.ring, returns.column
     rings, columns = max(shape[0], int(ring.max()) + 1), max(shape[1], int(column.max()) + 1)
     pairs = _NeighbourPairs(returns, params, (rings, columns))
@@ -297,10 +300,10 @@ def _pairs(
 ) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.intp]]:
     """Every unordered pair of returns (indices) in different pixels within ``window`` (rings, columns) of each other.
 
-    First echoes find their first-echo neighbours through half the window (the
-    other half is the same pairs seen from their other end); second echoes,
-    usually few, find their first-echo neighbours through the whole window and
-    their second-echo ones through half of it.
+    Each return finds the neighbours of its own echo through half the window
+    (the other half is the same pairs seen from their other end), all in one
+    gather; second echoes, usually few, then find their first-echo neighbours
+    through the whole window.
     """
     ring_half, column_half = window
     rings, columns = shape
@@ -312,19 +315,19 @@ def _pairs(
     window_offsets = np.arange(-ring_half, ring_half + 1)[:, np.newaxis] * width + np.arange(
         -column_half, column_half + 1
     )
-    centre = window_offsets.size // 2  # offsets in (ring, column) order: the later half pairs with the earlier
-    half = window_offsets.ravel()[centre + 1 :]
-    whole = np.delete(window_offsets.ravel(), centre)
+    offsets = window_offsets.ravel()
+    centre = len(offsets) // 2  # offsets in (ring, column) order: the later half pairs with the earlier
+    half, whole = offsets[centre + 1 :], np.concatenate((offsets[:centre], offsets[centre + 1 :]))
     plane = (rings + 2 * ring_half) * width
-    firsts, seconds = [], []
-    for source, shifts in ((echo == 0, half), (echo == 1, whole), (echo == 1, half + plane)):
-        if planes == 1 and shifts is not half:
-            break
-        which = np.flatnonzero(source)
-        neighbour = wrapped.take(pixel.take(which)[:, np.newaxis] + shifts)
-        present = np.flatnonzero(neighbour >= 0)  # row by row: the pairs in the order of their first
-        firsts.append(which.take(present // len(shifts)))
-        seconds.append(neighbour.ravel().take(present))
+    own_echo = wrapped.take((pixel + echo * plane)[:, np.newaxis] + half)
+    present = np.flatnonzero(own_echo >= 0)  # row by row: the pairs in the order of their first
+    firsts, seconds = [present // len(half)], [own_echo.ravel().take(present)]
+    if planes == 2:
+        which = np.flatnonzero(echo == 1)
+        first_echo = wrapped.take(pixel.take(which)[:, np.newaxis] + whole)
+        present = np.flatnonzero(first_echo >= 0)
+        firsts.append(which.take(present // len(whole)))
+        seconds.append(first_echo.ravel().take(present))
     return np.concatenate(firsts), np.concatenate(seconds).astype(np.intp)
 
 
