@@ -305,13 +305,11 @@ def _unexplained(
     """
     rings, columns = reference.shape
     own = reference.pixel_surface_m.ravel()
-    with np.errstate(invalid="ignore"):
-        index = np.flatnonzero(candidates & reference.hiding.ravel().take(pixel))
-        own_surface = own.take(pixel.take(index)).astype(np.float64)
+    with np.errstate(invalid="ignore"):  # over every point: most are candidates, and hiding is most pixels
+        own_surface = own.take(pixel).astype(np.float64)
         margin = np.maximum(params.margin_abs_m, params.margin_rel * own_surface)
-        index = index.take(
-            np.flatnonzero(own_surface - range_m.take(index) > margin)
-        )  # NaN (no own surface): explained
+        in_front = own_surface - range_m > margin  # NaN (no own surface): explained
+        index = np.flatnonzero(in_front & candidates & reference.hiding.ravel().take(pixel))
     result = np.zeros(len(range_m), dtype=bool)
     if len(index) == 0:
         return result

@@ -139,7 +139,7 @@ def coherent_components(
     core &= smooth
     member = core | (eligible & pairs.agree_with(core))
     if params.ridge:
-        member |= _ridge_members(returns, params, (rings, columns)) & eligible
+        member |= _ridge_members(returns, params, (rings, columns), pairs.indexed) & eligible
     ring_half, column_half = params.coherence_window
     member_ring, member_column = ring[member], column[member]
     if len(member_ring) == 0:
@@ -189,21 +189,25 @@ class _Returns:
         return cls(index, ring, column, echo, range_m.take(index).astype(np.float32), log_reflectivity)
 
 
-def _ridge_members(returns: _Returns, params: PrelabelParams, shape: tuple[int, int]) -> npt.NDArray[np.bool_]:
-    """Of the ``chosen`` points, those on a straight run along their ring (with their nearest neighbours there).
+def _ridge_members(
+    returns: _Returns, params: PrelabelParams, shape: tuple[int, int], indexed: _IndexImage | None = None
+) -> npt.NDArray[np.bool_]:
+    """Of the ``returns``, those on a straight run along their ring (with their nearest neighbours there).
 
     A thin object seen lengthwise (the breaker's boom: one ring high) changes
     range from column to column by more than the tolerance, but steadily: a
     point whose nearest neighbours along the ring (same echo, within
     ``ridge_gap`` columns on each side) predict its range by linear
     interpolation, within the coherence tolerance, and agree in reflectivity,
-    is on a ridge; three dust returns in a row rarely line up.
+    is on a ridge; three dust returns in a row rarely line up. ``indexed``: the
+    returns' index image of the pair search, used when its columns are padded
+    by at least the gap.
     """
     ring, column, echo = returns.ring, returns.column, returns.echo
     gap = params.ridge_gap
-    width = shape[1] + 2 * gap
-    index = _padded_image(np.arange(len(ring), dtype=np.int32), echo, ring, column, (0, gap), shape, -1)
-    pixel = (echo * shape[0] + ring) * width + column + gap
+    if indexed is None or indexed.pad[1] < gap:
+        indexed = _IndexImage.of(ring, column, echo, (0, gap), shape)
+    index, pixel = indexed.image, indexed.pixel
     sides = []
     for direction in (-1, 1):
         nearest = index.take(pixel + direction * gap)  # -1: none
@@ -291,27 +295,51 @@ def _padded_image(
     return image.ravel()
 
 
+@dataclass(frozen=True, slots=True)
+class _IndexImage:
+    """Returns' indices at their (echo, ring, column) pixels (-1: none), flat and padded, and each one's own pixel."""
+
+    image: npt.NDArray[np.int32]
+    pixel: npt.NDArray[np.intp]
+    pad: tuple[int, int]  # (rings, columns)
+
+    @classmethod
+    def of(
+        cls,
+        ring: npt.NDArray[np.intp],
+        column: npt.NDArray[np.intp],
+        echo: npt.NDArray[np.intp],
+        pad: tuple[int, int],
+        shape: tuple[int, int],
+        planes: int = 2,
+    ) -> _IndexImage:
+        """The image of these returns (``shape``: rings, columns), padded as :func:`_padded_image` pads."""
+        ring_pad, column_pad = pad
+        rings, columns = shape
+        image = _padded_image(np.arange(len(echo), dtype=np.int32), echo, ring, column, pad, shape, -1, planes)
+        pixel = (echo * (rings + 2 * ring_pad) + ring + ring_pad) * (columns + 2 * column_pad) + column + column_pad
+        return cls(image, pixel, pad)
+
+
 def _pairs(
     ring: npt.NDArray[np.intp],
     column: npt.NDArray[np.intp],
     echo: npt.NDArray[np.intp],
     window: tuple[int, int],
     shape: tuple[int, int],
-) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.intp]]:
+) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.intp], _IndexImage]:
     """Every unordered pair of returns (indices) in different pixels within ``window`` (rings, columns) of each other.
 
     Each return finds the neighbours of its own echo through half the window
     (the other half is the same pairs seen from their other end), all in one
     gather; second echoes, usually few, then find their first-echo neighbours
-    through the whole window.
+    through the whole window. Also returns the index image it searched.
     """
     ring_half, column_half = window
     rings, columns = shape
     width = columns + 2 * column_half
-    planes = 2 if echo.any() else 1
-    index = np.arange(len(echo), dtype=np.int32)
-    wrapped = _padded_image(index, echo, ring, column, window, shape, -1, planes)
-    pixel = (ring + ring_half) * width + column + column_half
+    indexed = _IndexImage.of(ring, column, echo, window, shape, 2 if echo.any() else 1)
+    wrapped = indexed.image
     window_offsets = np.arange(-ring_half, ring_half + 1)[:, np.newaxis] * width + np.arange(
         -column_half, column_half + 1
     )
@@ -319,16 +347,16 @@ def _pairs(
     centre = len(offsets) // 2  # offsets in (ring, column) order: the later half pairs with the earlier
     half, whole = offsets[centre + 1 :], np.concatenate((offsets[:centre], offsets[centre + 1 :]))
     plane = (rings + 2 * ring_half) * width
-    own_echo = wrapped.take((pixel + echo * plane)[:, np.newaxis] + half)
+    own_echo = wrapped.take(indexed.pixel[:, np.newaxis] + half)
     present = np.flatnonzero(own_echo >= 0)  # row by row: the pairs in the order of their first
     firsts, seconds = [present // len(half)], [own_echo.ravel().take(present)]
-    if planes == 2:
-        which = np.flatnonzero(echo == 1)
-        first_echo = wrapped.take(pixel.take(which)[:, np.newaxis] + whole)
+    which = np.flatnonzero(echo == 1)
+    if len(which):  # their first-echo neighbours, in the first echo's plane
+        first_echo = wrapped.take((indexed.pixel.take(which) - plane)[:, np.newaxis] + whole)
         present = np.flatnonzero(first_echo >= 0)
         firsts.append(which.take(present // len(whole)))
         seconds.append(first_echo.ravel().take(present))
-    return np.concatenate(firsts), np.concatenate(seconds).astype(np.intp)
+    return np.concatenate(firsts), np.concatenate(seconds).astype(np.intp), indexed
 
 
 class _NeighbourPairs:
@@ -348,7 +376,9 @@ class _NeighbourPairs:
 
     def __init__(self, returns: _Returns, params: PrelabelParams, shape: tuple[int, int]) -> None:
         self.n_points = len(returns.echo)
-        self.first, self.second = _pairs(returns.ring, returns.column, returns.echo, params.coherence_window, shape)
+        self.first, self.second, self.indexed = _pairs(
+            returns.ring, returns.column, returns.echo, params.coherence_window, shape
+        )
         point_range = returns.range_m
         tolerance = np.maximum(params.coherence_tol_abs_m, params.coherence_tol_rel * point_range)
         first_range, second_range = point_range.take(self.first), point_range.take(self.second)  # gathered once
@@ -450,9 +480,16 @@ class SolidImage:
         """Flat offsets of the window's pixels, both echoes, from a pixel of the first echo."""
         ring_pad, column_pad = self.pad
         width = self.shape[1] + 2 * column_pad
-        window = np.arange(-ring_pad, ring_pad + 1)[:, np.newaxis] * width + np.arange(-column_pad, column_pad + 1)
-        offsets: npt.NDArray[np.intp] = (np.array([0, self.plane_size()])[:, np.newaxis] + window.ravel()).ravel()
-        return offsets
+        plane = (self.shape[0] + 2 * ring_pad) * width
+        return np.array(
+            [
+                echo * plane + d_ring * width + d_column
+                for echo in range(2)
+                for d_ring in range(-ring_pad, ring_pad + 1)
+                for d_column in range(-column_pad, column_pad + 1)
+            ],
+            dtype=np.intp,
+        )
 
     def plane_size(self) -> int:
         """Pixels of one echo's padded image."""
