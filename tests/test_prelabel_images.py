@@ -1,0 +1,88 @@
+"""The static cues' image helpers against brute force: neighbour pairs, dilation, the shared ridge image."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from dustdata.frame import Frame, make_points
+from dustdata.steps.prelabel import PrelabelParams
+from dustdata.steps.prelabel.static_cues import _dilated, _pairs, _Returns, _ridge_members
+
+
+def scatter(rng: np.random.Generator, shape: tuple[int, int], fill: float, second_share: float) -> np.ndarray:
+    """(ring, column, echo) of returns at a ``fill`` share of the pixels, second echoes at ``second_share`` of those."""
+    ring, column = np.nonzero(rng.uniform(size=shape) < fill)
+    firsts = np.stack([ring, column, np.zeros_like(ring)], axis=1)
+    second = rng.uniform(size=len(ring)) < second_share
+    seconds = np.stack([ring[second], column[second], np.ones(int(second.sum()), dtype=ring.dtype)], axis=1)
+    return np.concatenate([firsts, seconds]).astype(np.intp)
+
+
+def circular(offset: np.ndarray, columns: int) -> np.ndarray:
+    """Distance between columns on a ring of ``columns``."""
+    wrapped = np.abs(offset) % columns
+    return np.minimum(wrapped, columns - wrapped)
+
+
+@pytest.mark.parametrize("second_share", [0.0, 0.3])
+def test_pairs_are_every_pair_of_returns_in_different_pixels_within_the_window_once(second_share: float) -> None:
+    rng = np.random.default_rng(3)
+    shape, window = (9, 24), (2, 3)
+    returns = scatter(rng, shape, 0.4, second_share)
+    ring, column, echo = returns.T
+    first, second, _ = _pairs(ring, column, echo, window, shape)
+    found = sorted(zip(np.minimum(first, second).tolist(), np.maximum(first, second).tolist(), strict=True))
+    near = (np.abs(ring[:, None] - ring[None, :]) <= window[0]) & (
+        circular(column[:, None] - column[None, :], shape[1]) <= window[1]
+    )
+    other_pixel = (ring[:, None] != ring[None, :]) | (column[:, None] != column[None, :])
+    expected = sorted(zip(*np.nonzero(np.triu(near & other_pixel, k=1)), strict=True))
+    assert found == [(int(a), int(b)) for a, b in expected]
+    assert len(expected) > 50
+
+
+@pytest.mark.parametrize(("half", "columns"), [((1, 2), 16), ((2, 3), 40), ((1, 5), 4)])
+def test_dilation_marks_the_pixels_within_half_a_window_columns_wrapping_around(
+    half: tuple[int, int], columns: int
+) -> None:
+    rng = np.random.default_rng(5)
+    rings = 7
+    marked = np.nonzero(rng.uniform(size=(rings, columns)) < 0.08)
+    result = _dilated(marked[0].astype(np.intp), marked[1].astype(np.intp), half, (rings, columns))
+    ring, column = np.meshgrid(np.arange(rings), np.arange(columns), indexing="ij")
+    expected = np.zeros((rings, columns), dtype=bool)
+    for mark_ring, mark_column in zip(*marked, strict=True):
+        expected |= (np.abs(ring - mark_ring) <= half[0]) & (circular(column - mark_column, columns) <= half[1])
+    assert np.array_equal(result, expected)
+    assert result.sum() > len(marked[0]) > 0
+
+
+def test_the_ridge_search_finds_the_same_runs_in_the_pair_search_image_as_in_its_own() -> None:
+    rng = np.random.default_rng(7)
+    rings, columns = 6, 48
+    ring = np.repeat(np.arange(rings), columns)
+    column = np.tile(np.arange(columns), rings)
+    keep = rng.uniform(size=len(ring)) < 0.7  # a boom seen lengthwise: range changing steadily along each ring
+    range_m = (4.0 + 0.25 * column + 3.0 * ring)[keep] + rng.normal(0.0, 0.005, int(keep.sum()))
+    points = make_points(
+        int(keep.sum()),
+        ring=ring[keep],
+        column=column[keep],
+        range_mm=np.rint(range_m * 1000),
+        reflectivity=np.full(int(keep.sum()), 40),
+    )
+    frame = Frame("r", 0, 0, 0, 1, points)
+    params = PrelabelParams()
+    returns = _Returns.of(frame, np.arange(frame.n_points), points["range_mm"] / 1000.0, params.reflectivity)
+    _, _, indexed = _pairs(returns.ring, returns.column, returns.echo, params.coherence_window, (rings, columns))
+    shared = _ridge_members(returns, params, (rings, columns), indexed)
+    own = _ridge_members(returns, params, (rings, columns))
+    assert np.array_equal(shared, own)
+    assert shared.sum() > len(shared) // 2
+    wide = replace(params, ridge_gap=params.coherence_window[1] + 1)  # wider than the pair image's pad: its own
+    assert np.array_equal(
+        _ridge_members(returns, wide, (rings, columns), indexed), _ridge_members(returns, wide, (rings, columns))
+    )
