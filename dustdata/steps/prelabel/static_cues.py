@@ -356,6 +356,8 @@ def _pairs(
         present = np.flatnonzero(first_echo >= 0)
         firsts.append(which.take(present // len(whole)))
         seconds.append(first_echo.ravel().take(present))
+    if len(firsts) == 1:  # first echoes only: nothing to join
+        return firsts[0], seconds[0].astype(np.intp), indexed
     return np.concatenate(firsts), np.concatenate(seconds).astype(np.intp), indexed
 
 
@@ -394,12 +396,18 @@ class _NeighbourPairs:
             )
             self.first_agrees = self.first_in_range & alike
             self.second_agrees = self.second_in_range & alike
+        # (point, neighbour) of each pair that agrees for that end, listed once for counts and agree_with
+        agreeing = np.flatnonzero(self.first_agrees), np.flatnonzero(self.second_agrees)
+        self.agreeing = (
+            (self.first.take(agreeing[0]), self.second.take(agreeing[0])),
+            (self.second.take(agreeing[1]), self.first.take(agreeing[1])),
+        )
 
     def counts(self) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.intp]]:
         """Per point: neighbours that agree with it, and neighbours present."""
         size = self.n_points
-        agreeing = np.bincount(_where(self.first, self.first_agrees), minlength=size)
-        agreeing += np.bincount(_where(self.second, self.second_agrees), minlength=size)
+        (first_end, _), (second_end, _) = self.agreeing
+        agreeing = np.bincount(first_end, minlength=size) + np.bincount(second_end, minlength=size)
         present = np.bincount(self.first, minlength=size) + np.bincount(self.second, minlength=size)
         return agreeing, present
 
@@ -414,8 +422,8 @@ class _NeighbourPairs:
     def agree_with(self, chosen: npt.NDArray[np.bool_]) -> npt.NDArray[np.bool_]:
         """Per point: whether a neighbour among ``chosen`` agrees with it."""
         result = np.zeros(self.n_points, dtype=bool)
-        result[_where(self.first, self.first_agrees & chosen.take(self.second))] = True
-        result[_where(self.second, self.second_agrees & chosen.take(self.first))] = True
+        for point, neighbour in self.agreeing:
+            result[_where(point, chosen.take(neighbour))] = True
         return result
 
 
