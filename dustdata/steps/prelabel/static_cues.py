@@ -642,10 +642,14 @@ def _steady_counts(
         log_reflectivity = np.log(np.maximum(points["reflectivity"].take(index), 1).astype(np.float32))[:, np.newaxis]
         neighbour_reflectivity = np.stack([history[sweep].log_reflectivity.take(window) for sweep in sweeps])
         agrees &= np.abs(neighbour_reflectivity - log_reflectivity) < params.reflectivity_tol
-    now = np.array(sweeps) == 0
-    if now[0]:  # this sweep: the point's own pixel (both echoes) is left out
+    now = int(sweeps[0] == 0)  # blocks of this sweep (the first, when there) and of the earlier ones
+    if now:  # this sweep: the point's own pixel (both echoes) is left out
         own = [len(offsets) // 4, len(offsets) // 2 + len(offsets) // 4]
         found[0][:, own] = False
         agrees[0][:, own] = False
-    agreeing, present = np.count_nonzero(agrees, axis=2), np.count_nonzero(found, axis=2)
-    return agreeing[now].sum(axis=0), present[now].sum(axis=0), agreeing[~now].sum(axis=0), present[~now].sum(axis=0)
+    return (
+        np.count_nonzero(agrees[:now], axis=(0, 2)),
+        np.count_nonzero(found[:now], axis=(0, 2)),
+        np.count_nonzero(agrees[now:], axis=(0, 2)),
+        np.count_nonzero(found[now:], axis=(0, 2)),
+    )
