@@ -9,7 +9,8 @@ import pytest
 
 from dustdata.frame import Frame, make_points
 from dustdata.steps.prelabel import PrelabelParams
-from dustdata.steps.prelabel.static_cues import _dilated, _pairs, _Returns, _ridge_members
+from dustdata.steps.prelabel.pixel_images import dilated
+from dustdata.steps.prelabel.static_cues import _pairs, _Returns, _ridge_members
 
 
 def scatter(rng: np.random.Generator, shape: tuple[int, int], fill: float, second_share: float) -> np.ndarray:
@@ -51,7 +52,7 @@ def test_dilation_marks_the_pixels_within_half_a_window_columns_wrapping_around(
     rng = np.random.default_rng(5)
     rings = 7
     marked = np.nonzero(rng.uniform(size=(rings, columns)) < 0.08)
-    result = _dilated(marked[0].astype(np.intp), marked[1].astype(np.intp), half, (rings, columns))
+    result = dilated(marked[0].astype(np.intp), marked[1].astype(np.intp), half, (rings, columns))
     ring, column = np.meshgrid(np.arange(rings), np.arange(columns), indexing="ij")
     expected = np.zeros((rings, columns), dtype=bool)
     for mark_ring, mark_column in zip(*marked, strict=True):

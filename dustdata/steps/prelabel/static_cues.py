@@ -13,6 +13,7 @@ import numpy as np
 from scipy import ndimage
 
 from dustdata.frame import UNKNOWN_INDEX
+from dustdata.steps.prelabel.pixel_images import IndexImage, dilated, padded_image, take_where
 
 if TYPE_CHECKING:
     import numpy.typing as npt
@@ -150,7 +151,7 @@ def coherent_components(
     left, right = int(member_column.min()) - link[1], int(member_column.max()) + link[1] + 1
     if left < 0 or right > columns:  # linked around the wrap: the whole width
         left, right = 0, columns
-    linked = _dilated(member_ring - lowest, member_column - left, link, (highest - lowest, right - left))
+    linked = dilated(member_ring - lowest, member_column - left, link, (highest - lowest, right - left))
     components, count = ndimage.label(linked, structure=np.ones((3, 3), dtype=bool))  # raster order: as uncropped
     member_component = components[member_ring - lowest, member_column - left]
     sizes = np.bincount(member_component, minlength=count + 1)
@@ -190,7 +191,7 @@ class _Returns:
 
 
 def _ridge_members(
-    returns: _Returns, params: PrelabelParams, shape: tuple[int, int], indexed: _IndexImage | None = None
+    returns: _Returns, params: PrelabelParams, shape: tuple[int, int], indexed: IndexImage | None = None
 ) -> npt.NDArray[np.bool_]:
     """Of the ``returns``, those on a straight run along their ring (with their nearest neighbours there).
 
@@ -206,7 +207,7 @@ def _ridge_members(
     ring, column, echo = returns.ring, returns.column, returns.echo
     gap = params.ridge_gap
     if indexed is None or indexed.pad[1] < gap:
-        indexed = _IndexImage.of(ring, column, echo, (0, gap), shape)
+        indexed = IndexImage.of(ring, column, echo, (0, gap), shape)
     index, pixel = indexed.image, indexed.pixel
     sides = []
     for direction in (-1, 1):
@@ -243,91 +244,13 @@ def _ridge_members(
     return member
 
 
-def _dilated(
-    ring: npt.NDArray[np.intp], column: npt.NDArray[np.intp], half: tuple[int, int], shape: tuple[int, int]
-) -> npt.NDArray[np.bool_]:
-    """The pixels within ``half`` (rings, columns) of a marked one (rings end at the image, columns wrap around)."""
-    ring_half, column_half = half
-    rings, columns = shape
-    if column_half > columns:  # a column appears more than once on a side: wrapped by index
-        marked = np.zeros((rings + 2 * ring_half, columns), dtype=bool)
-        marked[ring + ring_half, column] = True
-        wrapped = marked.take(np.arange(-column_half, columns + column_half) % columns, axis=1)
-    else:  # marked in place, then the columns the pads wrap around to copied
-        wrapped = np.zeros((rings + 2 * ring_half, columns + 2 * column_half), dtype=bool)
-        wrapped[ring + ring_half, column + column_half] = True
-        wrapped[:, :column_half] = wrapped[:, columns : columns + column_half]
-        wrapped[:, column_half + columns :] = wrapped[:, column_half : 2 * column_half]
-    across = wrapped[:, :columns].copy()
-    for shift in range(1, 2 * column_half + 1):
-        across |= wrapped[:, shift : shift + columns]
-    result = across[:rings].copy()
-    for shift in range(1, 2 * ring_half + 1):
-        result |= across[shift : shift + rings]
-    return result
-
-
-def _padded_image(
-    values: npt.NDArray[np.generic],
-    echo: npt.NDArray[np.intp],
-    ring: npt.NDArray[np.intp],
-    column: npt.NDArray[np.intp],
-    pad: tuple[int, int],
-    shape: tuple[int, int],
-    fill: float,
-    planes: int = 2,
-) -> npt.NDArray[Any]:
-    """``values`` at their (echo, ring, column) pixels, flat, padded by ``pad``: empty rings, wrapped-around columns."""
-    ring_pad, column_pad = pad
-    rings, columns = shape
-    width = columns + 2 * column_pad
-    image = np.empty((planes, rings + 2 * ring_pad, width), dtype=values.dtype)
-    image.fill(fill)  # faster than np.full
-    if column_pad > columns:  # a column appears once more on each side it wraps to
-        for turn in range(-(column_pad // columns + 1), column_pad // columns + 2):
-            at = column + column_pad + turn * columns
-            inside = (at >= 0) & (at < width)
-            image[echo[inside], ring[inside] + ring_pad, at[inside]] = values[inside]
-        return image.ravel()
-    image[echo, ring + ring_pad, column + column_pad] = values  # once, then the wrapped columns copied
-    image[:, :, :column_pad] = image[:, :, columns : columns + column_pad]
-    image[:, :, column_pad + columns :] = image[:, :, column_pad : 2 * column_pad]
-    return image.ravel()
-
-
-@dataclass(frozen=True, slots=True)
-class _IndexImage:
-    """Returns' indices at their (echo, ring, column) pixels (-1: none), flat and padded, and each one's own pixel."""
-
-    image: npt.NDArray[np.int32]
-    pixel: npt.NDArray[np.intp]
-    pad: tuple[int, int]  # (rings, columns)
-
-    @classmethod
-    def of(
-        cls,
-        ring: npt.NDArray[np.intp],
-        column: npt.NDArray[np.intp],
-        echo: npt.NDArray[np.intp],
-        pad: tuple[int, int],
-        shape: tuple[int, int],
-        planes: int = 2,
-    ) -> _IndexImage:
-        """The image of these returns (``shape``: rings, columns), padded as :func:`_padded_image` pads."""
-        ring_pad, column_pad = pad
-        rings, columns = shape
-        image = _padded_image(np.arange(len(echo), dtype=np.int32), echo, ring, column, pad, shape, -1, planes)
-        pixel = (echo * (rings + 2 * ring_pad) + ring + ring_pad) * (columns + 2 * column_pad) + column + column_pad
-        return cls(image, pixel, pad)
-
-
 def _pairs(
     ring: npt.NDArray[np.intp],
     column: npt.NDArray[np.intp],
     echo: npt.NDArray[np.intp],
     window: tuple[int, int],
     shape: tuple[int, int],
-) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.intp], _IndexImage]:
+) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.intp], IndexImage]:
     """Every unordered pair of returns (indices) in different pixels within ``window`` (rings, columns) of each other.
 
     Each return finds the neighbours of its own echo through half the window
@@ -338,7 +261,7 @@ def _pairs(
     ring_half, column_half = window
     rings, columns = shape
     width = columns + 2 * column_half
-    indexed = _IndexImage.of(ring, column, echo, window, shape, 2 if echo.any() else 1)
+    indexed = IndexImage.of(ring, column, echo, window, shape, 2 if echo.any() else 1)
     wrapped = indexed.image
     window_offsets = np.arange(-ring_half, ring_half + 1)[:, np.newaxis] * width + np.arange(
         -column_half, column_half + 1
@@ -415,22 +338,16 @@ class _NeighbourPairs:
         """Per point: neighbours nearer than it by more than its tolerance (dust in front of a surface hides it)."""
         size = self.n_points
         behind_first = self.second_nearer & ~self.first_in_range
-        front: npt.NDArray[np.intp] = np.bincount(_where(self.first, behind_first), minlength=size)
-        front += np.bincount(_where(self.second, ~self.second_nearer & ~self.second_in_range), minlength=size)
+        front: npt.NDArray[np.intp] = np.bincount(take_where(self.first, behind_first), minlength=size)
+        front += np.bincount(take_where(self.second, ~self.second_nearer & ~self.second_in_range), minlength=size)
         return front
 
     def agree_with(self, chosen: npt.NDArray[np.bool_]) -> npt.NDArray[np.bool_]:
         """Per point: whether a neighbour among ``chosen`` agrees with it."""
         result = np.zeros(self.n_points, dtype=bool)
         for point, neighbour in self.agreeing:
-            result[_where(point, chosen.take(neighbour))] = True
+            result[take_where(point, chosen.take(neighbour))] = True
         return result
-
-
-def _where(values: npt.NDArray[np.intp], mask: npt.NDArray[np.bool_]) -> npt.NDArray[np.intp]:
-    """``values[mask]``, through the mask's indices: several times faster on long, mixed masks."""
-    selected: npt.NDArray[np.intp] = values.take(np.flatnonzero(mask))
-    return selected
 
 
 @dataclass(frozen=True, slots=True)
@@ -472,16 +389,16 @@ class SolidImage:
         pad = (ring_pad, column_pad)
         near = np.zeros((0, 0), dtype=bool)
         if with_near:
-            near = _dilated(ring, column, pad, shape) if len(ring) else np.zeros(shape, dtype=bool)
+            near = dilated(ring, column, pad, shape) if len(ring) else np.zeros(shape, dtype=bool)
         if len(ring) == 0:  # nothing persists: no image needed
             return cls(np.zeros(0, dtype=np.float32), np.zeros(0, dtype=np.float32), pad, shape, near)
         at = (echo, ring, column, pad, shape)
         range_mm = points["range_mm"].take(chosen)
-        range_image = _padded_image((range_mm / np.float32(1000.0)).astype(np.float32), *at, np.nan)
+        range_image = padded_image((range_mm / np.float32(1000.0)).astype(np.float32), *at, np.nan)
         reflectivity = np.zeros(0, dtype=np.float32)
         if params.reflectivity:
             log_reflectivity = np.log(np.maximum(points["reflectivity"].take(chosen), 1).astype(np.float32))
-            reflectivity = _padded_image(log_reflectivity, *at, 0.0)
+            reflectivity = padded_image(log_reflectivity, *at, 0.0)
         return cls(range_image, reflectivity, pad, shape, near)
 
     def offsets(self) -> npt.NDArray[np.intp]:
