@@ -217,9 +217,10 @@ def _labeled(
         label[revised] = LABEL_DUST
         score[revised] = np.maximum(score[revised], 0.75)
         cue[revised] = Cue.SECOND_RETURN
-    components = Components.none(frame.n_points)
     if params.coherence:
         components = coherent_components(frame, range_m, label == LABEL_DUST, params, reference.shape, veiled)
+    else:
+        components = Components.none(frame.n_points)
     solid_cues = []  # later ones decide where two do
     if params.persistence and previous is not None:
         candidates = label == LABEL_DUST
@@ -304,25 +305,25 @@ def _unexplained(
     """
     rings, columns = reference.shape
     own = reference.pixel_surface_m.ravel()
-    with np.errstate(invalid="ignore"):
-        index = np.flatnonzero(candidates & reference.hiding.ravel().take(pixel))
-        own_surface = own.take(pixel[index]).astype(np.float64)
+    with np.errstate(invalid="ignore"):  # over every point: most are candidates, and hiding is most pixels
+        own_surface = own.take(pixel).astype(np.float64)
         margin = np.maximum(params.margin_abs_m, params.margin_rel * own_surface)
-        index = index[own_surface - range_m[index] > margin]  # NaN (no own surface): explained
+        in_front = own_surface - range_m > margin  # NaN (no own surface): explained
+        index = np.flatnonzero(in_front & candidates & reference.hiding.ravel().take(pixel))
     result = np.zeros(len(range_m), dtype=bool)
     if len(index) == 0:
         return result
-    ring, column = np.divmod(pixel[index], columns)
-    point_range = range_m[index]
-    explained = np.zeros(len(index), dtype=bool)
+    ring, column = np.divmod(pixel.take(index), columns)
     rings_half, columns_half = params.neighbourhood
-    for d_ring in range(-rings_half, rings_half + 1):
-        for d_column in range(-columns_half, columns_half + 1):
-            neighbour_ring = np.clip(ring + d_ring, 0, rings - 1)
-            surface = own.take(neighbour_ring * columns + (column + d_column) % columns).astype(np.float64)
-            margin = np.maximum(params.margin_abs_m, params.margin_rel * surface)
-            with np.errstate(invalid="ignore"):
-                explained |= np.abs(surface - point_range) <= margin
+    neighbour_ring = np.minimum(np.maximum(ring[:, np.newaxis] + np.arange(-rings_half, rings_half + 1), 0), rings - 1)
+    neighbour_column = (column[:, np.newaxis] + np.arange(-columns_half, columns_half + 1)) % columns
+    neighbour = (neighbour_ring * columns)[:, :, np.newaxis] + neighbour_column[
+        :, np.newaxis, :
+    ]  # (point, ring, column)
+    surface = own.take(neighbour).astype(np.float64)
+    margin = np.maximum(params.margin_abs_m, params.margin_rel * surface)
+    with np.errstate(invalid="ignore"):
+        explained = (np.abs(surface - range_m.take(index)[:, np.newaxis, np.newaxis]) <= margin).any(axis=(1, 2))
     result[index[~explained]] = True
     return result
 
@@ -349,5 +350,9 @@ class StaticLabeler:
             coherent = labeled.points["prelabel_cue"] == Cue.COHERENCE
             self.previous = SolidImage.of(labeled, coherent, shape, params)
         if params.persistent_components:
-            self.previous_components = SolidImage.of(labeled, components.solid | components.small, shape, params)
+            members = components.solid | components.small
+            if params.persistence and np.array_equal(members, coherent):  # no small ones: the same image
+                self.previous_components = self.previous
+            else:
+                self.previous_components = SolidImage.of(labeled, members, shape, params)
         return labeled
