@@ -51,11 +51,30 @@ _NEAREST_FIRST = sorted(
 def local_thickness(
     points: npt.NDArray[np.float64], neighbours: npt.NDArray[np.intp], valid: npt.NDArray[np.bool_]
 ) -> npt.NDArray[np.float64]:
-    """Thickness (smallest standard deviation, PCA) of each row's neighbours; ``valid`` marks the slots in use."""
-    count = np.maximum(valid.sum(axis=1), 1)[:, np.newaxis]
-    gathered = points[np.where(valid, neighbours, 0)] * valid[..., np.newaxis]
-    mean = gathered.sum(axis=1) / count
-    centred = (gathered - mean[:, np.newaxis, :]) * valid[..., np.newaxis]
+    """Thickness (smallest standard deviation, PCA) of each row's neighbours; ``valid`` marks the slots in use.
+
+    Rows with every slot in use (most of them) skip the masks: multiplying by
+    one changes no bit, so both paths sum the same values in the same order.
+    """
+    thickness = np.empty(len(neighbours))
+    full = valid.all(axis=1)
+    rows = np.flatnonzero(full)
+    if len(rows):
+        gathered = points[neighbours[rows]]
+        gathered -= (gathered.sum(axis=1) / neighbours.shape[1])[:, np.newaxis, :]
+        thickness[rows] = _thickness(gathered, np.full((len(rows), 1), neighbours.shape[1]))
+    rest = np.flatnonzero(~full)
+    if len(rest):
+        valid = valid[rest]
+        count = np.maximum(valid.sum(axis=1), 1)[:, np.newaxis]
+        gathered = points[np.where(valid, neighbours[rest], 0)] * valid[..., np.newaxis]
+        mean = gathered.sum(axis=1) / count
+        thickness[rest] = _thickness((gathered - mean[:, np.newaxis, :]) * valid[..., np.newaxis], count)
+    return thickness
+
+
+def _thickness(centred: npt.NDArray[np.float64], count: npt.NDArray[np.int64]) -> npt.NDArray[np.float64]:
+    """Smallest standard deviation of each row's ``centred`` points (unused slots zero), ``count`` of them."""
     pairs = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
     moments = np.stack([(centred[..., i] * centred[..., j]).sum(axis=1) for i, j in pairs], axis=1) / count
     return np.sqrt(np.maximum(smallest_eigenvalue(moments), 0.0))
@@ -107,9 +126,13 @@ class LocalSurfaces:
         weights = [None, *(local[:, axis] for axis in range(3)), *(local[:, i] * local[:, j] for i, j in pairs)]
         moments = np.stack([np.bincount(inverse, weights=w, minlength=len(keys)) for w in weights], axis=1)
         summed = np.zeros_like(moments)
-        for offset in itertools.product((-1, 0, 1), (-1, 0, 1), (-1, 0, 1)):
+        for offset in itertools.product((-1, 0, 1), (-1, 0, 1), (-1, 0, 1)):  # each row summed in this order
+            if offset == (0, 0, 0):
+                summed += moments  # every cell is its own neighbour: no search
+                continue
             slot, hit = find_keys(keys, neighbour_keys(keys, offset))
-            summed[hit] += moments[slot[hit]]
+            rows = np.flatnonzero(hit)  # rows by index: cheaper than a mask on (n, 10)
+            summed[rows] += moments[slot[rows]]
         count = np.maximum(summed[:, 0], 1.0)
         mean = summed[:, 1:4] / count[:, np.newaxis]
         covariance = np.empty((len(keys), 3, 3))
@@ -138,10 +161,18 @@ class LocalSurfaces:
             slot[missing[now]] = found[now]
             hit[missing[now]] = True
             missing = missing[~now]
-        hit_index = np.flatnonzero(hit)  # rows by index: much cheaper than a mask on (n, 3)
-        hit_slot = slot[hit_index]
-        normal = self.normals[hit_slot].astype(np.float64)
-        along[hit_index] = np.abs(np.einsum("ij,ij->i", world[hit_index], normal) - self.offsets[hit_slot])
+        hit_index: npt.NDArray[np.intp] | slice = slice(None)  # every point, most often: no gather
+        hit_slot, rows = slot, world
+        if len(missing):
+            hit_index = np.flatnonzero(hit)  # rows by index: much cheaper than a mask on (n, 3)
+            hit_slot, rows = slot[hit_index], world[hit_index]
+        normal = self.normals[hit_slot]
+        x, y, z = rows.T
+        along_normal = x * normal[:, 0]  # the dot product in the order einsum sums it (x, z, y): bit-identical
+        along_normal += z * normal[:, 2]
+        along_normal += y * normal[:, 1]
+        along_normal -= self.offsets[hit_slot]
+        along[hit_index] = np.abs(along_normal, out=along_normal)
         thickness[hit_index] = self.thickness_m[hit_slot]
         return along, thickness
 
