@@ -19,7 +19,7 @@ from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.sparse import coo_matrix
+from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
@@ -278,15 +278,14 @@ def _on_surface(
     image[points["echo"][chosen].astype(np.intp).clip(0, 1), ring[chosen], column[chosen]] = range_m[chosen]
     own = range_m[tested].astype(np.float32)
     tol = (params.map_coherence_tol_abs_m + params.map_coherence_tol_rel * own).astype(np.float32)
-    agreeing = np.zeros(len(tested), dtype=np.int16)
-    deeper = np.zeros(len(tested), dtype=np.int16)
-    for d_ring in range(-rings, rings + 1):
-        for d_column in range(-columns, columns + 1):
-            if d_ring == 0 and d_column == 0:
-                continue
-            neighbour = image[:, ring[tested] + d_ring, (column[tested] + d_column) % width] - own
-            agreeing += (np.abs(neighbour) <= tol).sum(axis=0, dtype=np.int16)
-            deeper += (neighbour > tol + params.behind_veil_gap_m).sum(axis=0, dtype=np.int16)
+    offsets = np.array(
+        [(d_ring, d_column) for d_ring in range(-rings, rings + 1) for d_column in range(-columns, columns + 1)],
+        dtype=np.intp,
+    )
+    offsets = offsets[np.any(offsets != 0, axis=1)]  # every neighbour at once: (2, offsets, tested)
+    neighbour = image[:, ring[tested] + offsets[:, :1], (column[tested] + offsets[:, 1:]) % width] - own
+    agreeing = (np.abs(neighbour) <= tol).sum(axis=(0, 1))
+    deeper = (neighbour > tol + params.behind_veil_gap_m).sum(axis=(0, 1))
     result: npt.NDArray[np.bool_] = (agreeing >= params.behind_veil_min_agreeing) & (deeper == 0)
     return result
 
@@ -308,17 +307,17 @@ def vertical_surfaces(frame: Frame, candidates: npt.NDArray[np.bool_], params: P
     if len(chosen) == 0:
         return result
     reach = params.vertical_rings
-    ring = points["ring"][chosen].astype(np.intp) + reach
+    ring = points["ring"][chosen].astype(np.intp)
+    ring += reach - ring.min()  # the image holds the candidates' rings only, ``reach`` rings of margin
     column = points["column"][chosen].astype(np.intp)
     columns = int(column.max()) + 2
     horizontal = np.hypot(points["x"][chosen], points["y"][chosen]).astype(np.float32)
     image = np.full((2, int(ring.max()) + reach + 1, columns), np.nan, dtype=np.float32)
     image[points["echo"][chosen].astype(np.intp).clip(0, 1), ring, column] = horizontal
-    agreeing = np.zeros(len(chosen), dtype=np.int16)
-    for d_ring in (*range(-reach, 0), *range(1, reach + 1)):
-        for d_column in (-1, 0, 1):
-            neighbour = image[:, ring + d_ring, (column + d_column) % columns]
-            agreeing += (np.abs(neighbour - horizontal) < params.vertical_tol_m).sum(axis=0, dtype=np.int16)
+    d_ring = np.repeat(np.array([*range(-reach, 0), *range(1, reach + 1)], dtype=np.intp), 3)[:, np.newaxis]
+    d_column = np.tile(np.array([-1, 0, 1], dtype=np.intp), len(d_ring) // 3)[:, np.newaxis]
+    neighbour = image[:, ring + d_ring, (column + d_column) % columns]  # every offset at once: (2, offsets, n)
+    agreeing = (np.abs(neighbour - horizontal) < params.vertical_tol_m).sum(axis=(0, 1))
     result[chosen] = agreeing >= params.vertical_min_agreeing
     return result
 
@@ -433,7 +432,11 @@ def _components(tree: cKDTree, link_m: float) -> npt.NDArray[np.int32]:
     """Connected-component id of each of the tree's points, points linked when closer than ``link_m``."""
     count = tree.n
     pairs = tree.query_pairs(link_m, output_type="ndarray")
-    graph = coo_matrix((np.ones(len(pairs), dtype=np.int8), (pairs[:, 0], pairs[:, 1])), shape=(count, count))
+    # the graph as the float64 CSR matrix csgraph works on: built here, it needs no conversion there
+    links = np.zeros(count + 1, dtype=np.int32)
+    np.cumsum(np.bincount(pairs[:, 0], minlength=count), out=links[1:])
+    linked = pairs[np.argsort(pairs[:, 0], kind="stable"), 1].astype(np.int32)
+    graph = csr_matrix((np.ones(len(pairs)), linked, links), shape=(count, count))
     _, component = connected_components(graph, directed=False)
     labels: npt.NDArray[np.int32] = component.astype(np.int32)
     return labels
