@@ -128,14 +128,14 @@ class _SupportCells:
 
     def lookup(self, world: npt.NDArray[np.float64], delta: int) -> npt.NDArray[np.float64]:
         """Distance to the cell centroid where the cell holds ``delta`` map points, else ``nan``."""
-        result = np.full(len(world), np.nan)
         if len(self.keys) == 0:
-            return result
+            return np.full(len(world), np.nan)
         slot, found = find_keys(self.keys, voxel_keys(world, self.side_m))
-        hit = np.flatnonzero(found & (self.counts[slot] >= delta))
-        offset = world[hit] - self.centroids[slot[hit]]
-        x, y, z = offset.T  # the sum in ``np.linalg.norm``'s order, without its slow 3-long reduction
-        result[hit] = np.sqrt((x * x + y * y) + z * z)
+        found &= self.counts[slot] >= delta
+        centroid = self.centroids[slot]  # every point (most are found): no gathers by index
+        x, y, z = (world[:, axis] - centroid[:, axis] for axis in range(3))
+        result: npt.NDArray[np.float64] = np.sqrt((x * x + y * y) + z * z)  # ``np.linalg.norm``'s order
+        result[~found] = np.nan
         return result
 
 

@@ -147,10 +147,8 @@ class LocalSurfaces:
 
     def distance(self, world: npt.NDArray[np.float64]) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
         """Each point's distance along its cell's normal and the cell's thickness (NaN: no plane in that cell)."""
-        along = np.full(len(world), np.nan)
-        thickness = np.full(len(world), np.nan)
         if len(self.keys) == 0:
-            return along, thickness
+            return np.full(len(world), np.nan), np.full(len(world), np.nan)
         keys = voxel_keys(world, self.cell_m)
         slot, hit = find_keys(self.keys, keys)
         missing = np.flatnonzero(~hit)
@@ -159,21 +157,17 @@ class LocalSurfaces:
                 break
             found, now = find_keys(self.keys, neighbour_keys(keys[missing], offset))
             slot[missing[now]] = found[now]
-            hit[missing[now]] = True
             missing = missing[~now]
-        hit_index: npt.NDArray[np.intp] | slice = slice(None)  # every point, most often: no gather
-        hit_slot, rows = slot, world
-        if len(missing):
-            hit_index = np.flatnonzero(hit)  # rows by index: much cheaper than a mask on (n, 3)
-            hit_slot, rows = slot[hit_index], world[hit_index]
-        normal = self.normals[hit_slot]
-        x, y, z = rows.T
-        along_normal = x * normal[:, 0]  # the dot product in the order einsum sums it (x, z, y): bit-identical
-        along_normal += z * normal[:, 2]
-        along_normal += y * normal[:, 1]
-        along_normal -= self.offsets[hit_slot]
-        along[hit_index] = np.abs(along_normal, out=along_normal)
-        thickness[hit_index] = self.thickness_m[hit_slot]
+        normal = self.normals[slot]  # every point (most have a plane): no gathers by index
+        x, y, z = (world[:, axis] for axis in range(3))
+        along = x * normal[:, 0]  # the dot product in the order einsum sums it (x, z, y): bit-identical
+        along += z * normal[:, 2]
+        along += y * normal[:, 1]
+        along -= self.offsets[slot]
+        np.abs(along, out=along)
+        thickness = self.thickness_m[slot].astype(np.float64)
+        along[missing] = np.nan
+        thickness[missing] = np.nan
         return along, thickness
 
 
