@@ -1,17 +1,20 @@
-"""CPU of the moving-sensor pre-label cues, function by function, warm and in-process: run as a script.
+"""CPU of the moving-sensor pre-label, function by function, warm and in-process: run as a script.
 
 Builds CONFIG once (``--jobs 1``, into a temporary folder) and keeps what the
-worker hands to ``prelabel_moving`` (each moving recording's frames, its
-reference map and parameters); then labels those frames again ``--repeats``
-times, each recording with a fresh ``SolidObjects`` (frames in order), and
-times each cue function in thread CPU (a function's time includes the
-functions it calls). Prints per function the best and median over the repeats,
-and a SHA-256 of every relabeled frame's label, score and cue columns plus the
-local surface model: two checkouts whose digests agree labeled the recorded
-frames byte-identically. Warm (numba, scipy and the data loaded) and without
-the build around it: the whole command's figures are ``step_profile.py``'s.
+worker hands to the moving pre-labeler: each moving recording's reference
+frames, data frames and parameters. Then, ``--repeats`` times, builds each
+reference map again and labels the frames again (a fresh ``SolidObjects`` per
+recording, frames in order), timing each function below in thread CPU (a
+function's time includes the functions it calls). With ``--against CHECKOUT``
+the other checkout's ``moving.py`` and ``moving_cues.py`` (the rest of
+dustdata is this one's) are run too, alternating with this checkout's repeat
+by repeat, so both meet the same load. Prints per function the best and
+median over the repeats and a SHA-256 of every labeled frame's label, score
+and cue columns and of the reference maps' local surfaces: equal digests, the
+same bytes. Warm and without the build around it; the whole command's
+figures are ``step_profile.py``'s.
 
-Usage: python benchmarks/moving_cues.py CONFIG [--repeats N]
+Usage: python benchmarks/moving_cues.py CONFIG [--repeats N] [--against CHECKOUT]
 """
 
 from __future__ import annotations
@@ -20,30 +23,32 @@ import argparse
 import functools
 import hashlib
 import statistics
+import sys
 import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import ModuleType
 from typing import Any
 
 import numpy as np
 
-#: The functions timed: (module attribute path, label).
+#: The functions timed: (module, attribute path, label).
 TIMED = (
-    ("moving.prelabel_moving", "prelabel_moving (all of it)"),
-    ("moving.MovingReference.support_distance", "support_distance (also cues off)"),
-    ("moving._near_surface_dust", "_near_surface_dust"),
-    ("moving_cues.LocalSurfaces.distance", "  LocalSurfaces.distance"),
-    ("moving_cues.LocalSurfaces.build", "LocalSurfaces.build (per reference)"),
-    ("moving_cues.SolidObjects.__call__", "SolidObjects.__call__"),
-    ("moving_cues.SolidObjects._persistent", "  _persistent"),
-    ("moving_cues.local_thickness", "    local_thickness"),
-    ("moving_cues._components", "  _components"),
-    ("moving_cues._neighbourhood_share", "  _neighbourhood_share"),
-    ("moving_cues.vertical_surfaces", "  vertical_surfaces"),
-    ("moving_cues.solid_foreground", "  solid_foreground (static_cues)"),
-    ("moving_cues.behind_veil", "  behind_veil"),
-    ("moving_cues.second_return_gap", "second_return_gap (both callers)"),
+    ("moving", "prelabel_moving", "prelabel_moving (all of it)"),
+    ("moving", "MovingReference.support_distance", "support_distance (also cues off)"),
+    ("moving", "_near_surface_dust", "_near_surface_dust"),
+    ("moving_cues", "LocalSurfaces.distance", "  LocalSurfaces.distance"),
+    ("moving", "MovingReference.build", "MovingReference.build"),
+    ("moving_cues", "LocalSurfaces.build", "  LocalSurfaces.build"),
+    ("moving_cues", "SolidObjects.__call__", "SolidObjects.__call__"),
+    ("moving_cues", "SolidObjects._persistent", "  _persistent"),
+    ("moving_cues", "local_thickness", "    local_thickness"),
+    ("moving_cues", "_components", "  _components"),
+    ("moving_cues", "_neighbourhood_share", "  _neighbourhood_share"),
+    ("moving_cues", "vertical_surfaces", "  vertical_surfaces"),
+    ("moving_cues", "solid_foreground", "  solid_foreground (static_cues)"),
+    ("moving_cues", "behind_veil", "  behind_veil"),
 )
 
 
@@ -51,39 +56,61 @@ TIMED = (
 class Recorded:
     """One moving recording as the worker labeled it."""
 
-    reference: Any
+    reference_frames: list[Any]
     params: Any
     frames: list[Any] = field(default_factory=list)
 
 
 def record(config: Path) -> list[Recorded]:
-    """Build ``config`` and keep what ``prelabel_moving`` was called with, per recording."""
+    """Build ``config`` and keep the moving pre-labeler's inputs, per recording."""
     from dustdata.build import worker  # noqa: PLC0415
     from dustdata.build.pipeline import build_dataset  # noqa: PLC0415
 
     recordings: dict[int, Recorded] = {}
-    labeler = worker.prelabel_moving
+    reference_frames: dict[int, list[Any]] = {}
+    build, labeler = worker.MovingReference.build, worker.prelabel_moving
+
+    def keep_reference(frames: Any, params: Any) -> Any:
+        kept = list(frames)
+        reference = build(kept, params)
+        reference_frames[id(reference)] = kept
+        return reference
 
     def keep(frame: Any, reference: Any, params: Any, solid: Any = None) -> Any:
-        recordings.setdefault(id(solid), Recorded(reference, params)).frames.append(frame)
+        recorded = recordings.setdefault(id(solid), Recorded(reference_frames[id(reference)], params))
+        recorded.frames.append(frame)
         return labeler(frame, reference, params, solid)
 
+    worker.MovingReference.build = keep_reference  # type: ignore[method-assign]
     worker.prelabel_moving = keep
     try:
         with tempfile.TemporaryDirectory() as out:
             build_dataset(config, Path(out) / "build", jobs=1, force=True)
     finally:
+        worker.MovingReference.build = build  # type: ignore[method-assign]
         worker.prelabel_moving = labeler
     return list(recordings.values())
 
 
-def install(seconds: dict[str, float]) -> None:
-    """Wrap the timed functions where their callers look them up."""
-    from dustdata.steps.prelabel import moving, moving_cues  # noqa: PLC0415
+def foreign(checkout: Path) -> dict[str, ModuleType]:
+    """``checkout``'s moving.py and moving_cues.py, loaded under other names beside this checkout's."""
+    modules: dict[str, ModuleType] = {}
+    for name in ("moving_cues", "moving"):
+        path = checkout / "dustdata" / "steps" / "prelabel" / f"{name}.py"
+        source = path.read_text(encoding="utf-8").replace(
+            "from dustdata.steps.prelabel.moving_cues import", "from against_moving_cues import"
+        )
+        module = ModuleType(f"against_{name}")
+        sys.modules[module.__name__] = module  # dataclasses look their module up
+        exec(compile(source, str(path), "exec"), module.__dict__)
+        modules[name] = module
+    return modules
 
-    modules = {"moving": moving, "moving_cues": moving_cues}
-    for path, label in TIMED:
-        module_name, *owner_path, name = path.split(".")
+
+def install(modules: dict[str, ModuleType], seconds: dict[str, float]) -> None:
+    """Wrap the timed functions of ``modules`` where their callers look them up."""
+    for module_name, path, label in TIMED:
+        *owner_path, name = path.split(".")
         owner: Any = modules[module_name]
         for part in owner_path:
             owner = getattr(owner, part)
@@ -97,28 +124,27 @@ def install(seconds: dict[str, float]) -> None:
                 seconds[_label] = seconds.get(_label, 0.0) + time.thread_time() - started
 
         setattr(owner, name, functools.wraps(original)(timed))
-        if not owner_path:  # a module function: the other module may hold it under the same name
-            for other in modules.values():
-                if getattr(other, name, None) is original:
-                    setattr(other, name, getattr(owner, name))
+        for other in modules.values():  # a module function the other module imported under its name
+            if not owner_path and getattr(other, name, None) is original:
+                setattr(other, name, getattr(owner, name))
 
 
-def replay(recordings: list[Recorded]) -> str:
-    """Label every recorded frame again, in order; the digest of the labels and the surface model."""
-    from dustdata.steps.prelabel import moving, moving_cues  # noqa: PLC0415
-
+def replay(modules: dict[str, ModuleType], recordings: list[Recorded]) -> str:
+    """Build the references and label every recorded frame again, in order; the digest of the results."""
+    moving, moving_cues = modules["moving"], modules["moving_cues"]
     digest = hashlib.sha256()
-    modeled: set[int] = set()
+    references: dict[int, Any] = {}
     for recording in recordings:
-        reference = recording.reference
-        if reference.surfaces is not None and id(reference) not in modeled:  # the reference is built once
-            modeled.add(id(reference))
-            surfaces = moving_cues.LocalSurfaces.build(reference.map_points, recording.params.surface_cell_m)
-            for array in (surfaces.keys, surfaces.normals, surfaces.offsets, surfaces.thickness_m):
-                digest.update(np.ascontiguousarray(array).tobytes())
+        key = id(recording.reference_frames)  # the worker builds a shared reference once
+        if key not in references:
+            references[key] = moving.MovingReference.build(recording.reference_frames, recording.params)
+            surfaces = references[key].surfaces
+            if surfaces is not None:
+                for array in (surfaces.keys, surfaces.normals, surfaces.offsets, surfaces.thickness_m):
+                    digest.update(np.ascontiguousarray(array).tobytes())
         solid = moving_cues.SolidObjects(recording.params)
         for frame in recording.frames:
-            labeled = moving.prelabel_moving(frame, recording.reference, recording.params, solid)
+            labeled = moving.prelabel_moving(frame, references[key], recording.params, solid)
             for column in ("label", "prelabel_score", "prelabel_cue"):
                 digest.update(np.ascontiguousarray(labeled.points[column]).tobytes())
     return digest.hexdigest()
@@ -128,23 +154,33 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("config", type=Path)
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--against", type=Path, help="another checkout, alternated with this one")
     args = parser.parse_args()
     recordings = record(args.config)
+    from dustdata.steps.prelabel import moving, moving_cues  # noqa: PLC0415
+
+    checkouts = {"this": {"moving": moving, "moving_cues": moving_cues}}
+    if args.against is not None:
+        checkouts["against"] = foreign(args.against)
+    seconds = {name: dict[str, float]() for name in checkouts}
+    for name, modules in checkouts.items():
+        install(modules, seconds[name])
+    runs = {name: {label: list[float]() for _, _, label in TIMED} for name in checkouts}
+    digests = {name: set[str]() for name in checkouts}
+    for repeat in range(args.repeats):
+        for name in checkouts if repeat % 2 == 0 else reversed(checkouts):
+            seconds[name].clear()
+            digests[name].add(replay(checkouts[name], recordings))
+            for label, values in runs[name].items():
+                values.append(seconds[name].get(label, 0.0))
     frames = sum(len(recording.frames) for recording in recordings)
-    seconds: dict[str, float] = {}
-    install(seconds)
-    runs: dict[str, list[float]] = {label: [] for _, label in TIMED}
-    digests = set()
-    for _ in range(args.repeats):
-        seconds.clear()
-        digests.add(replay(recordings))
-        for label, values in runs.items():
-            values.append(seconds.get(label, 0.0))
-    print(f"{len(recordings)} moving recording(s), {frames} frames; thread CPU s over {args.repeats} repeats")
-    print(f"{'function':36s} {'best':>7s} {'median':>7s}")
-    for label, values in runs.items():
-        print(f"{label:36s} {min(values):7.3f} {statistics.median(values):7.3f}")
-    print("labels sha256:", " / ".join(sorted(digests)), "(differs between repeats!)" if len(digests) > 1 else "")
+    print(f"{len(recordings)} moving recording(s), {frames} frames; thread CPU s, best / median of {args.repeats}")
+    print(f"{'function':36s}" + "".join(f" {name + ' best':>13s} {'median':>7s}" for name in checkouts))
+    for _, _, label in TIMED:
+        cells = "".join(f" {min(runs[n][label]):13.3f} {statistics.median(runs[n][label]):7.3f}" for n in checkouts)
+        print(f"{label:36s}{cells}")
+    for name, found in digests.items():
+        print(f"{name}: sha256 {' / '.join(sorted(found))}{' (differs between repeats!)' if len(found) > 1 else ''}")
 
 
 if __name__ == "__main__":
