@@ -156,7 +156,16 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--against", type=Path, help="another checkout, alternated with this one")
     args = parser.parse_args()
-    recordings = record(args.config)
+    if args.against is not None and not (args.against / "dustdata" / "steps" / "prelabel" / "moving.py").is_file():
+        parser.error(f"{args.against}: not a dustdata checkout (no dustdata/steps/prelabel/moving.py)")
+    from dustdata.errors import DustdataError  # noqa: PLC0415
+
+    try:
+        recordings = record(args.config)
+    except DustdataError as error:
+        raise SystemExit(str(error)) from None
+    if not recordings:
+        raise SystemExit(f"{args.config}: no moving recording was pre-labeled against a map")
     from dustdata.steps.prelabel import moving, moving_cues  # noqa: PLC0415
 
     checkouts = {"this": {"moving": moving, "moving_cues": moving_cues}}
