@@ -21,7 +21,7 @@ from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.sparse import coo_matrix
+from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
@@ -53,11 +53,30 @@ _NEAREST_FIRST = sorted(
 def local_thickness(
     points: npt.NDArray[np.float64], neighbours: npt.NDArray[np.intp], valid: npt.NDArray[np.bool_]
 ) -> npt.NDArray[np.float64]:
-    """Thickness (smallest standard deviation, PCA) of each row's neighbours; ``valid`` marks the slots in use."""
-    count = np.maximum(valid.sum(axis=1), 1)[:, np.newaxis]
-    gathered = points[np.where(valid, neighbours, 0)] * valid[..., np.newaxis]
-    mean = gathered.sum(axis=1) / count
-    centred = (gathered - mean[:, np.newaxis, :]) * valid[..., np.newaxis]
+    """Thickness (smallest standard deviation, PCA) of each row's neighbours; ``valid`` marks the slots in use.
+
+    Rows with every slot in use (most of them) skip the masks: multiplying by
+    one changes no bit, so both paths sum the same values in the same order.
+    """
+    thickness = np.empty(len(neighbours))
+    full = valid.all(axis=1)
+    rows = np.flatnonzero(full)
+    if len(rows):
+        gathered = points[neighbours[rows]]
+        gathered -= (gathered.sum(axis=1) / neighbours.shape[1])[:, np.newaxis, :]
+        thickness[rows] = _thickness(gathered, np.full((len(rows), 1), neighbours.shape[1]))
+    rest = np.flatnonzero(~full)
+    if len(rest):
+        valid = valid[rest]
+        count = np.maximum(valid.sum(axis=1), 1)[:, np.newaxis]
+        gathered = points[np.where(valid, neighbours[rest], 0)] * valid[..., np.newaxis]
+        mean = gathered.sum(axis=1) / count
+        thickness[rest] = _thickness((gathered - mean[:, np.newaxis, :]) * valid[..., np.newaxis], count)
+    return thickness
+
+
+def _thickness(centred: npt.NDArray[np.float64], count: npt.NDArray[np.int64]) -> npt.NDArray[np.float64]:
+    """Smallest standard deviation of each row's ``centred`` points (unused slots zero), ``count`` of them."""
     pairs = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
     moments = np.stack([(centred[..., i] * centred[..., j]).sum(axis=1) for i, j in pairs], axis=1) / count
     return np.sqrt(np.maximum(smallest_eigenvalue(moments), 0.0))
@@ -109,9 +128,13 @@ class LocalSurfaces:
         weights = [None, *(local[:, axis] for axis in range(3)), *(local[:, i] * local[:, j] for i, j in pairs)]
         moments = np.stack([np.bincount(inverse, weights=w, minlength=len(keys)) for w in weights], axis=1)
         summed = np.zeros_like(moments)
-        for offset in itertools.product((-1, 0, 1), (-1, 0, 1), (-1, 0, 1)):
+        for offset in itertools.product((-1, 0, 1), (-1, 0, 1), (-1, 0, 1)):  # each row summed in this order
+            if offset == (0, 0, 0):
+                summed += moments  # every cell is its own neighbour: no search
+                continue
             slot, hit = find_keys(keys, neighbour_keys(keys, offset))
-            summed[hit] += moments[slot[hit]]
+            rows = np.flatnonzero(hit)  # rows by index: cheaper than a mask on (n, 10)
+            summed[rows] += moments[slot[rows]]
         count = np.maximum(summed[:, 0], 1.0)
         mean = summed[:, 1:4] / count[:, np.newaxis]
         covariance = np.empty((len(keys), 3, 3))
@@ -126,10 +149,8 @@ class LocalSurfaces:
 
     def distance(self, world: npt.NDArray[np.float64]) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
         """Each point's distance along its cell's normal and the cell's thickness (NaN: no plane in that cell)."""
-        along = np.full(len(world), np.nan)
-        thickness = np.full(len(world), np.nan)
         if len(self.keys) == 0:
-            return along, thickness
+            return np.full(len(world), np.nan), np.full(len(world), np.nan)
         keys = voxel_keys(world, self.cell_m)
         slot, hit = find_keys(self.keys, keys)
         missing = np.flatnonzero(~hit)
@@ -138,13 +159,17 @@ class LocalSurfaces:
                 break
             found, now = find_keys(self.keys, neighbour_keys(keys[missing], offset))
             slot[missing[now]] = found[now]
-            hit[missing[now]] = True
             missing = missing[~now]
-        hit_index = np.flatnonzero(hit)  # rows by index: much cheaper than a mask on (n, 3)
-        hit_slot = slot[hit_index]
-        normal = self.normals[hit_slot].astype(np.float64)
-        along[hit_index] = np.abs(np.einsum("ij,ij->i", world[hit_index], normal) - self.offsets[hit_slot])
-        thickness[hit_index] = self.thickness_m[hit_slot]
+        normal = self.normals[slot]  # every point (most have a plane): no gathers by index
+        x, y, z = (world[:, axis] for axis in range(3))
+        along = x * normal[:, 0]  # the dot product in the order einsum sums it (x, z, y): bit-identical
+        along += z * normal[:, 2]
+        along += y * normal[:, 1]
+        along -= self.offsets[slot]
+        np.abs(along, out=along)
+        thickness = self.thickness_m[slot].astype(np.float64)
+        along[missing] = np.nan
+        thickness[missing] = np.nan
         return along, thickness
 
 
@@ -249,15 +274,14 @@ def _on_surface(
     image[points["echo"][chosen].astype(np.intp).clip(0, 1), ring[chosen], column[chosen]] = range_m[chosen]
     own = range_m[tested].astype(np.float32)
     tol = (params.map_coherence_tol_abs_m + params.map_coherence_tol_rel * own).astype(np.float32)
-    agreeing = np.zeros(len(tested), dtype=np.int16)
-    deeper = np.zeros(len(tested), dtype=np.int16)
-    for d_ring in range(-rings, rings + 1):
-        for d_column in range(-columns, columns + 1):
-            if d_ring == 0 and d_column == 0:
-                continue
-            neighbour = image[:, ring[tested] + d_ring, (column[tested] + d_column) % width] - own
-            agreeing += (np.abs(neighbour) <= tol).sum(axis=0, dtype=np.int16)
-            deeper += (neighbour > tol + params.behind_veil_gap_m).sum(axis=0, dtype=np.int16)
+    offsets = np.array(
+        [(d_ring, d_column) for d_ring in range(-rings, rings + 1) for d_column in range(-columns, columns + 1)],
+        dtype=np.intp,
+    )
+    offsets = offsets[np.any(offsets != 0, axis=1)]  # every neighbour at once: (2, offsets, tested)
+    neighbour = image[:, ring[tested] + offsets[:, :1], (column[tested] + offsets[:, 1:]) % width] - own
+    agreeing = (np.abs(neighbour) <= tol).sum(axis=(0, 1))
+    deeper = (neighbour > tol + params.behind_veil_gap_m).sum(axis=(0, 1))
     result: npt.NDArray[np.bool_] = (agreeing >= params.behind_veil_min_agreeing) & (deeper == 0)
     return result
 
@@ -279,17 +303,17 @@ def vertical_surfaces(frame: Frame, candidates: npt.NDArray[np.bool_], params: P
     if len(chosen) == 0:
         return result
     reach = params.vertical_rings
-    ring = points["ring"][chosen].astype(np.intp) + reach
+    ring = points["ring"][chosen].astype(np.intp)
+    ring += reach - ring.min()  # the image holds the candidates' rings only, ``reach`` rings of margin
     column = points["column"][chosen].astype(np.intp)
     columns = int(column.max()) + 2
     horizontal = np.hypot(points["x"][chosen], points["y"][chosen]).astype(np.float32)
     image = np.full((2, int(ring.max()) + reach + 1, columns), np.nan, dtype=np.float32)
     image[points["echo"][chosen].astype(np.intp).clip(0, 1), ring, column] = horizontal
-    agreeing = np.zeros(len(chosen), dtype=np.int16)
-    for d_ring in (*range(-reach, 0), *range(1, reach + 1)):
-        for d_column in (-1, 0, 1):
-            neighbour = image[:, ring + d_ring, (column + d_column) % columns]
-            agreeing += (np.abs(neighbour - horizontal) < params.vertical_tol_m).sum(axis=0, dtype=np.int16)
+    d_ring = np.repeat(np.array([*range(-reach, 0), *range(1, reach + 1)], dtype=np.intp), 3)[:, np.newaxis]
+    d_column = np.tile(np.array([-1, 0, 1], dtype=np.intp), len(d_ring) // 3)[:, np.newaxis]
+    neighbour = image[:, ring + d_ring, (column + d_column) % columns]  # every offset at once: (2, offsets, n)
+    agreeing = (np.abs(neighbour - horizontal) < params.vertical_tol_m).sum(axis=(0, 1))
     result[chosen] = agreeing >= params.vertical_min_agreeing
     return result
 
@@ -407,7 +431,11 @@ def _components(tree: cKDTree, link_m: float) -> npt.NDArray[np.int32]:
     """Connected-component id of each of the tree's points, points linked when closer than ``link_m``."""
     count = tree.n
     pairs = tree.query_pairs(link_m, output_type="ndarray")
-    graph = coo_matrix((np.ones(len(pairs), dtype=np.int8), (pairs[:, 0], pairs[:, 1])), shape=(count, count))
+    # the graph as the float64 CSR matrix csgraph works on: built here, it needs no conversion there
+    links = np.zeros(count + 1, dtype=np.int32)
+    np.cumsum(np.bincount(pairs[:, 0], minlength=count), out=links[1:])
+    linked = pairs[np.argsort(pairs[:, 0], kind="stable"), 1].astype(np.int32)
+    graph = csr_matrix((np.ones(len(pairs)), linked, links), shape=(count, count))
     _, component = connected_components(graph, directed=False)
     labels: npt.NDArray[np.int32] = component.astype(np.int32)
     return labels
