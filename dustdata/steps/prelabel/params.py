@@ -46,6 +46,8 @@ class Cue(IntEnum):
     OWN_SURFACE = 9
     #: static: foreground whose neighbours over this and the last sweeps mostly agree with it (not dust)
     STEADY_FOREGROUND = 10
+    #: static: a lone return (no other dust around it) next to a solid object at about its depth (not dust)
+    ATTACHED = 11
     #: moving: a supported first return off the map's local surface, along its normal (dust)
     SURFACE_MODEL = 20
     #: moving: a first return with a second return on the map behind it (dust)
@@ -104,6 +106,10 @@ class PrelabelParams:
     steady_min_agreeing: int = 3
     steady_share: float = 0.4
     steady_max_neighbours: int = 4  # only points this sparse in their sweep
+    attached: bool = True  # a lone dust candidate next to a solid return at about its depth is solid
+    attached_max_dust: int = 2
+    attached_step_m: float = 0.7  # behind the solid return next to it ...
+    attached_front_m: float = 0.4  # ... or in front of it
     # static sensor: a first return close in front of the surface with a second return at the surface is dust
     second_return: bool = True
     second_return_margin_m: float = 0.06

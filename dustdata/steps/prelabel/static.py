@@ -19,6 +19,7 @@ from scipy import ndimage
 
 from dustdata.frame import LABEL_DUST, LABEL_NONDUST, LABEL_UNLABELED, UNKNOWN_INDEX
 from dustdata.steps.prelabel.params import Cue, low_confidence_label, with_labels
+from dustdata.steps.prelabel.static_attached import Anchors, attached_returns
 from dustdata.steps.prelabel.static_cues import (
     Components,
     SolidImage,
@@ -36,6 +37,8 @@ if TYPE_CHECKING:
     from dustdata.frame import Frame
     from dustdata.steps.prelabel.params import PrelabelParams
 
+_SOLID_CUES = np.isin(np.arange(256), [Cue.COHERENCE, Cue.TEMPORAL, Cue.PERSISTENT_COMPONENT, Cue.STEADY_FOREGROUND])
+_ANCHOR_CUES = _SOLID_CUES | (np.arange(256) == Cue.ATTACHED)  # by cue code: what anchors the attached cue
 _NO_RETURN_CM = np.uint16(0)
 _MAX_CM = 65534
 
@@ -206,6 +209,7 @@ def _labeled(
     params: PrelabelParams,
     previous_solids: tuple[SolidImage | None, SolidImage | None],
     previous_foreground: Sequence[SolidImage],
+    previous_attached: Anchors | None = None,
 ) -> tuple[Frame, Components, SolidImage | None]:
     """The labeled frame, its coherent components and its foreground image (if the steady cue is on)."""
     previous, previous_components = previous_solids
@@ -248,7 +252,37 @@ def _labeled(
         label[steady] = LABEL_NONDUST
         score[steady] = params.solid_score
         cue[steady] = Cue.STEADY_FOREGROUND
+    if params.attached:
+        _attach(frame, range_m, pixel, (label, score, cue), veiled, previous_attached, params, reference.shape)
     return with_labels(frame, label, score.astype(np.float32), cue), components, image
+
+
+def _attach(
+    frame: Frame,
+    range_m: npt.NDArray[np.float64],
+    pixel: npt.NDArray[np.intp],
+    decided: tuple[npt.NDArray[np.uint8], npt.NDArray[np.float64], npt.NDArray[np.uint8]],
+    veiled: npt.NDArray[np.bool_] | None,
+    previous: Anchors | None,
+    params: PrelabelParams,
+    shape: tuple[int, int],
+) -> None:
+    """Revise ``decided`` (label, score, cue) in place: lone dust returns attached to a solid object are solid."""
+    label, score, cue = decided
+    anchors = Anchors.of(frame, np.flatnonzero(_SOLID_CUES[cue]), shape)
+    if previous is not None:
+        anchors = anchors.joined(previous)
+    if len(anchors) == 0:
+        return
+    attached = attached_returns(frame, range_m, pixel, (label == LABEL_DUST, veiled), anchors, params, shape)
+    label[attached] = LABEL_NONDUST
+    score[attached] = params.solid_score
+    cue[attached] = Cue.ATTACHED
+
+
+def _anchors(labeled: Frame, shape: tuple[int, int]) -> Anchors:
+    """Every solid find of a labeled sweep, the attached cue's own too: anchors for the next sweep's attached cue."""
+    return Anchors.of(labeled, np.flatnonzero(_ANCHOR_CUES[labeled.points["prelabel_cue"]]), shape)
 
 
 def _range_test(
@@ -337,12 +371,17 @@ class StaticLabeler:
         self.previous: SolidImage | None = None
         self.previous_components: SolidImage | None = None
         self.previous_foreground: list[SolidImage] = []  # latest first
+        self.previous_attached: Anchors | None = None  # every solid find of the last sweep
 
     def __call__(self, frame: Frame) -> Frame:
         """The labeled frame; its coherent components seed the next frame's persistence cues."""
         solids = (self.previous, self.previous_components)
-        labeled, components, foreground = _labeled(frame, self.reference, self.params, solids, self.previous_foreground)
+        labeled, components, foreground = _labeled(
+            frame, self.reference, self.params, solids, self.previous_foreground, self.previous_attached
+        )
         shape, params = self.reference.shape, self.params
+        if params.attached:
+            self.previous_attached = _anchors(labeled, shape)
         if foreground is not None:
             self.previous_foreground = [foreground, *self.previous_foreground][: params.steady_sweeps]
         if params.persistence:
