@@ -301,6 +301,6 @@ def test_a_fragment_continuing_last_sweeps_solid_object_is_solid() -> None:
     assert (label[~near] == LABEL_DUST).all()
     alone = prelabel_static(grid_frame(fragment, index=1), reference, PARAMS)  # no previous sweep
     assert (alone.points["label"] == LABEL_DUST).all()
-    forgetful = StaticLabeler(reference, replace(PARAMS, persistence=False))
+    forgetful = StaticLabeler(reference, replace(PARAMS, persistence=False, attached=False))
     forgetful(grid_frame(whole, index=0))
     assert (forgetful(grid_frame(fragment, index=1)).points["label"] == LABEL_DUST).all()
