@@ -148,7 +148,9 @@ def test_a_far_dark_person_returning_two_pixels_a_sweep_is_steady_foreground_and
     steady_only = replace(PARAMS, attached=False)  # the attached cue would join the pair's other return to it
     labeler = StaticLabeler(reference, steady_only)
     plain = StaticLabeler(reference, replace(PARAMS, steady_foreground=False))
-    lonely = StaticLabeler(reference, replace(steady_only, steady_max_neighbours=0))  # only returns alone in their window
+    lonely = StaticLabeler(
+        reference, replace(steady_only, steady_max_neighbours=0)
+    )  # only returns alone in their window
     person_labels, plume_labels, plain_labels, lonely_labels, cues = [], [], [], [], []
     for index in range(8):
         ranges = np.zeros((16, 64))

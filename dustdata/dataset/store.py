@@ -70,7 +70,7 @@ POINT_FIELD_DOCS: dict[str, str] = {
     "prelabel_cue": (
         "optional: which cue decided the pre-label: 0 none, 1 surface, 2 unseen, 3 second return,"
         " 4 coherence, 5 map support, 6 unobserved, 7 persistence, 8 persistent component, 9 own surface,"
-        " 10 steady foreground,"
+        " 10 steady foreground, 11 attached,"
         " 20 surface model, 21 map second return,"
         " 22 persistent surface, 23 map coherence, 24 opaque, 25 behind veil (docs/prelabel.md)"
     ),

@@ -3,6 +3,7 @@
 - :mod:`~dustdata.steps.prelabel.params`: parameters, cue codes, the label encoding;
 - :mod:`~dustdata.steps.prelabel.static`: the static sensor's reference range image;
 - :mod:`~dustdata.steps.prelabel.static_cues`: second return, spatial coherence, persistence;
+- :mod:`~dustdata.steps.prelabel.static_attached`: lone returns attached to a solid object;
 - :mod:`~dustdata.steps.prelabel.moving`: the moving sensor's reference map in the world frame;
 - :mod:`~dustdata.steps.prelabel.moving_cues`: local surface model, second return and solid objects.
 """

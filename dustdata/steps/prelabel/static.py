@@ -19,7 +19,7 @@ from scipy import ndimage
 
 from dustdata.frame import LABEL_DUST, LABEL_NONDUST, LABEL_UNLABELED, UNKNOWN_INDEX
 from dustdata.steps.prelabel.params import Cue, low_confidence_label, with_labels
-from dustdata.steps.prelabel.static_attached import Anchors, attached_returns
+from dustdata.steps.prelabel.static_attached import AttachedMemory, Window, attached_returns
 from dustdata.steps.prelabel.static_cues import (
     Components,
     SolidImage,
@@ -37,8 +37,6 @@ if TYPE_CHECKING:
     from dustdata.frame import Frame
     from dustdata.steps.prelabel.params import PrelabelParams
 
-_SOLID_CUES = np.isin(np.arange(256), [Cue.COHERENCE, Cue.TEMPORAL, Cue.PERSISTENT_COMPONENT, Cue.STEADY_FOREGROUND])
-_ANCHOR_CUES = _SOLID_CUES | (np.arange(256) == Cue.ATTACHED)  # by cue code: what anchors the attached cue
 _NO_RETURN_CM = np.uint16(0)
 _MAX_CM = 65534
 
@@ -209,7 +207,7 @@ def _labeled(
     params: PrelabelParams,
     previous_solids: tuple[SolidImage | None, SolidImage | None],
     previous_foreground: Sequence[SolidImage],
-    previous_attached: Anchors | None = None,
+    attached_memory: AttachedMemory | None = None,
 ) -> tuple[Frame, Components, SolidImage | None]:
     """The labeled frame, its coherent components and its foreground image (if the steady cue is on)."""
     previous, previous_components = previous_solids
@@ -253,7 +251,7 @@ def _labeled(
         score[steady] = params.solid_score
         cue[steady] = Cue.STEADY_FOREGROUND
     if params.attached:
-        _attach(frame, range_m, pixel, (label, score, cue), veiled, previous_attached, params, reference.shape)
+        _attach(frame, range_m, pixel, (label, score, cue), veiled, attached_memory, params, reference.shape)
     return with_labels(frame, label, score.astype(np.float32), cue), components, image
 
 
@@ -263,26 +261,30 @@ def _attach(
     pixel: npt.NDArray[np.intp],
     decided: tuple[npt.NDArray[np.uint8], npt.NDArray[np.float64], npt.NDArray[np.uint8]],
     veiled: npt.NDArray[np.bool_] | None,
-    previous: Anchors | None,
+    memory: AttachedMemory | None,
     params: PrelabelParams,
     shape: tuple[int, int],
 ) -> None:
-    """Revise ``decided`` (label, score, cue) in place: lone dust returns attached to a solid object are solid."""
+    """Revise ``decided`` (label, score, cue) in place: lone dust returns attached to a solid object are solid.
+
+    The other cues' solid finds (not dust, by a cue other than the range test)
+    anchor it, with the previous sweep's that ``memory`` keeps (None: a
+    single frame); ``memory`` then keeps this sweep's, its own finds too.
+    """
     label, score, cue = decided
-    anchors = Anchors.of(frame, np.flatnonzero(_SOLID_CUES[cue]), shape)
-    if previous is not None:
-        anchors = anchors.joined(previous)
-    if len(anchors) == 0:
-        return
-    attached = attached_returns(frame, range_m, pixel, (label == LABEL_DUST, veiled), anchors, params, shape)
-    label[attached] = LABEL_NONDUST
-    score[attached] = params.solid_score
-    cue[attached] = Cue.ATTACHED
-
-
-def _anchors(labeled: Frame, shape: tuple[int, int]) -> Anchors:
-    """Every solid find of a labeled sweep, the attached cue's own too: anchors for the next sweep's attached cue."""
-    return Anchors.of(labeled, np.flatnonzero(_ANCHOR_CUES[labeled.points["prelabel_cue"]]), shape)
+    window = (
+        Window(params.coherence_window, shape) if memory is None else memory.window_for(params.coherence_window, shape)
+    )
+    found = window.anchors(frame, np.flatnonzero((label == LABEL_NONDUST) & (cue > Cue.UNSEEN)), pixel, range_m)
+    anchors = found if memory is None or memory.previous is None else found.joined(memory.previous)
+    attached = np.zeros(0, dtype=np.intp)
+    if len(anchors):
+        attached = attached_returns(frame, range_m, pixel, (label == LABEL_DUST, veiled), anchors, params, window)
+        label[attached] = LABEL_NONDUST
+        score[attached] = params.solid_score
+        cue[attached] = Cue.ATTACHED
+    if memory is not None:
+        memory.previous = found.joined(window.anchors(frame, attached, pixel, range_m))
 
 
 def _range_test(
@@ -371,17 +373,15 @@ class StaticLabeler:
         self.previous: SolidImage | None = None
         self.previous_components: SolidImage | None = None
         self.previous_foreground: list[SolidImage] = []  # latest first
-        self.previous_attached: Anchors | None = None  # every solid find of the last sweep
+        self.attached_memory = AttachedMemory()  # every solid find of the last sweep
 
     def __call__(self, frame: Frame) -> Frame:
         """The labeled frame; its coherent components seed the next frame's persistence cues."""
         solids = (self.previous, self.previous_components)
         labeled, components, foreground = _labeled(
-            frame, self.reference, self.params, solids, self.previous_foreground, self.previous_attached
+            frame, self.reference, self.params, solids, self.previous_foreground, self.attached_memory
         )
         shape, params = self.reference.shape, self.params
-        if params.attached:
-            self.previous_attached = _anchors(labeled, shape)
         if foreground is not None:
             self.previous_foreground = [foreground, *self.previous_foreground][: params.steady_sweeps]
         if params.persistence:

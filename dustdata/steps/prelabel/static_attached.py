@@ -26,37 +26,87 @@ if TYPE_CHECKING:
 
 @dataclass(frozen=True, slots=True)
 class Anchors:
-    """Solid returns of a sweep as (echo, ring, column, range) arrays: what the attached cue joins returns to."""
+    """Solid returns of a sweep, what the attached cue joins returns to: their pixels and ranges."""
 
-    echo: npt.NDArray[np.intp]
-    ring: npt.NDArray[np.intp]
-    column: npt.NDArray[np.intp]
+    at: npt.NDArray[np.intp]  # flat index into the window's padded image, both echoes
     range_m: npt.NDArray[np.float32]
-
-    @classmethod
-    def of(cls, frame: Frame, index: npt.NDArray[np.intp], shape: tuple[int, int]) -> Anchors:
-        """The returns ``index`` of ``frame`` (first and second returns in the (rings, columns) image only)."""
-        points = frame.points
-        index = index[(points["echo"][index] < 2) & (points["ring"][index] < shape[0]) & (points["column"][index] < shape[1])]
-        return cls(
-            points["echo"][index].astype(np.intp),
-            points["ring"][index].astype(np.intp),
-            points["column"][index].astype(np.intp),
-            (points["range_mm"][index] / np.float32(1000.0)).astype(np.float32),
-        )
 
     def __len__(self) -> int:
         """Number of anchor returns."""
-        return len(self.echo)
+        return len(self.at)
 
     def joined(self, other: Anchors) -> Anchors:
         """These anchors and ``other``'s."""
-        return Anchors(
-            np.concatenate([self.echo, other.echo]),
-            np.concatenate([self.ring, other.ring]),
-            np.concatenate([self.column, other.column]),
-            np.concatenate([self.range_m, other.range_m]),
-        )
+        return Anchors(np.concatenate([self.at, other.at]), np.concatenate([self.range_m, other.range_m]))
+
+
+class Window:
+    """The ``coherence_window`` over flat (echo, ring, column) images padded by it, for a (rings, columns) sensor.
+
+    Rings beyond the image return nothing, columns wrap around (the padding
+    columns repeat the other side), so a window is one gather of fixed
+    offsets. Built once per recording.
+    """
+
+    def __init__(self, half: tuple[int, int], shape: tuple[int, int]) -> None:
+        """The window of ``half`` (rings, columns) over a ``shape`` (rings, columns) image."""
+        self.half, self.shape = half, shape
+        ring_half, column_half = half
+        rings, columns = shape
+        self.width = columns + 2 * column_half
+        self.plane = (rings + 2 * ring_half) * self.width
+        d_ring = np.repeat(np.arange(-ring_half, ring_half + 1), 2 * column_half + 1)
+        d_column = np.tile(np.arange(-column_half, column_half + 1), 2 * ring_half + 1)
+        self.first = d_ring * self.width + d_column  # the first echo's window, the pixel itself included
+        self.whole = np.concatenate([self.first, self.first + self.plane])  # both echoes
+        self.others = self.whole[(self.whole != 0) & (self.whole != self.plane)]  # the pixel itself left out
+        ring, column = np.divmod(np.arange(rings * columns), columns)
+        self.padded = (ring + ring_half) * self.width + column + column_half  # of each flat (ring, column) pixel
+
+    def anchors(
+        self, frame: Frame, index: npt.NDArray[np.intp], pixel: npt.NDArray[np.intp], range_m: npt.NDArray[np.float64]
+    ) -> Anchors:
+        """The returns ``index`` of ``frame`` as anchors (first and second returns only).
+
+        ``pixel`` is each point's flat (ring, column) index, ``range_m`` its range.
+        """
+        echo = frame.points["echo"][index].astype(np.intp)
+        index, echo = index[echo < 2], echo[echo < 2]
+        return Anchors(echo * self.plane + self.padded.take(pixel[index]), range_m[index].astype(np.float32))
+
+    def near(self, anchors: Anchors) -> npt.NDArray[np.bool_]:
+        """Per pixel of the first echo's padded plane: whether an anchor (either echo) is in its window."""
+        near = np.zeros(self.plane, dtype=bool)  # windows stay inside the padding
+        near[(anchors.at % self.plane)[:, np.newaxis] + self.first] = True
+        rows = near.reshape(-1, self.width)
+        column_half, columns = self.half[1], self.shape[1]
+        rows[:, column_half : 2 * column_half] |= rows[:, columns + column_half :]  # what reached the padding wraps
+        rows[:, columns : columns + column_half] |= rows[:, :column_half]
+        return near
+
+    def image(self, at: npt.NDArray[np.intp], range_m: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
+        """Ranges at flat padded indices as an image of both echoes (NaN: none), the padding columns wrapped."""
+        image = np.full((2, self.plane // self.width, self.width), np.nan, dtype=np.float32)
+        image.ravel()[at] = range_m
+        column_half, columns = self.half[1], self.shape[1]
+        image[:, :, :column_half] = image[:, :, columns : columns + column_half]
+        image[:, :, column_half + columns :] = image[:, :, column_half : 2 * column_half]
+        return image.ravel()
+
+
+class AttachedMemory:
+    """The attached cue's state across a recording's sweeps (frames in order): the last sweep's solid finds."""
+
+    def __init__(self) -> None:
+        """A recording's start: no previous sweep."""
+        self.previous: Anchors | None = None
+        self.window: Window | None = None
+
+    def window_for(self, half: tuple[int, int], shape: tuple[int, int]) -> Window:
+        """The recording's window (built on the first sweep)."""
+        if self.window is None or self.window.half != half or self.window.shape != shape:
+            self.window = Window(half, shape)
+        return self.window
 
 
 def attached_returns(
@@ -66,15 +116,15 @@ def attached_returns(
     dust: tuple[npt.NDArray[np.bool_], npt.NDArray[np.bool_] | None],
     anchors: Anchors,
     params: PrelabelParams,
-    shape: tuple[int, int],
+    window: Window,
 ) -> npt.NDArray[np.intp]:
     """Of the returns still labeled dust, the lone ones attached to an anchor (indices).
 
-    ``pixel`` is each point's flat (ring, column) index in the ``shape``
+    ``pixel`` is each point's flat (ring, column) index in the sensor's
     image, ``dust`` the returns still labeled dust and those of them that
     never turn solid (seen through: a second return at the surface behind, or
-    None), ``anchors`` the returns the other cues called solid in
-    this sweep and every solid find of the previous sweep. Lone: at most
+    None), ``anchors`` the returns the other cues called solid in this sweep
+    and every solid find of the previous sweep. Lone: at most
     ``attached_max_dust`` of the other dust returns in its
     ``coherence_window`` (both echoes) disagree with it in range (by the
     coherence tolerance); with the occlusion rule, dust in front of a second
@@ -83,92 +133,28 @@ def attached_returns(
     ``attached_step_m`` in front of it or ``attached_front_m`` behind it (an
     object's parts step back from its nearest face: a handle, a far arm).
     """
-    points = frame.points
-    half = params.coherence_window
     dust_mask, dust_proof = dust
-    chosen = dust_mask & _box_any(anchors.ring, anchors.column, half, shape).ravel().take(pixel)
-    if dust_proof is not None:
-        chosen &= ~dust_proof
-    index = _first_two(points, np.flatnonzero(chosen))  # next to a solid object only
-    if len(index) == 0:
-        return index
-    ring, column = np.divmod(pixel[index], shape[1])
-    others = _first_two(points, np.flatnonzero(dust_mask))  # every dust return: the image of their ranges
-    other_ring, other_column = np.divmod(pixel[others], shape[1])
-    at = (points["echo"][others].astype(np.intp), other_ring, other_column)
-    neighbour = _RangeImage(at, range_m[others].astype(np.float32), half, shape).around(ring, column, with_centre=False)
-    point_range = range_m[index].astype(np.float32)[:, np.newaxis]
+    dust_index = np.flatnonzero(dust_mask)
+    echo = frame.points["echo"][dust_index].astype(np.intp)
+    if not (echo < 2).all():
+        dust_index, echo = dust_index[echo < 2], echo[echo < 2]
+    dust_pixel = window.padded.take(pixel[dust_index])
+    near = window.near(anchors).take(dust_pixel)
+    chosen = np.flatnonzero(near if dust_proof is None else near & ~dust_proof[dust_index])
+    if len(chosen) == 0:  # nothing next to a solid object
+        return chosen
+    dust_range = range_m[dust_index].astype(np.float32)
+    image = window.image(echo * window.plane + dust_pixel, dust_range)
+    centre = dust_pixel[chosen][:, np.newaxis]
+    point_range = dust_range[chosen][:, np.newaxis]
+    neighbour = image.take(centre + window.others)
     tolerance = np.maximum(params.coherence_tol_abs_m, params.coherence_tol_rel * point_range)
     with np.errstate(invalid="ignore"):  # NaN: no return, never counted
         contradicting = np.abs(neighbour - point_range) >= tolerance
         if params.occlusion:  # dust in front of a second return hides it
-            contradicting &= ~((points["echo"][index] == 1)[:, np.newaxis] & (neighbour < point_range))
+            contradicting &= ~((echo[chosen] == 1)[:, np.newaxis] & (neighbour < point_range))
         lone = np.count_nonzero(contradicting, axis=1) <= params.attached_max_dust
-        anchor_image = _RangeImage((anchors.echo, anchors.ring, anchors.column), anchors.range_m, half, shape)
-        step = point_range[lone] - anchor_image.around(ring[lone], column[lone], with_centre=True)
+        step = point_range[lone] - window.image(anchors.at, anchors.range_m).take(centre[lone] + window.whole)
         attached = ((step <= params.attached_step_m) & (step >= -params.attached_front_m)).any(axis=1)
-    return index[lone][attached]
-
-
-def _first_two(points: npt.NDArray[np.void], index: npt.NDArray[np.intp]) -> npt.NDArray[np.intp]:
-    """The first and second returns among ``index``."""
-    return index[points["echo"][index] < 2]
-
-
-def _box_any(
-    ring: npt.NDArray[np.intp], column: npt.NDArray[np.intp], half: tuple[int, int], shape: tuple[int, int]
-) -> npt.NDArray[np.bool_]:
-    """The (ring, column) pixels within ``half`` of a given one (rings end at the image, columns wrap around)."""
-    ring_half, column_half = half
-    rings, columns = shape
-    marked = np.zeros((rings + 2 * ring_half, columns), dtype=bool)
-    marked[ring + ring_half, column] = True
-    wrapped = marked.take(np.arange(-column_half, columns + column_half) % columns, axis=1)
-    across = wrapped[:, :columns].copy()
-    for shift in range(1, 2 * column_half + 1):
-        across |= wrapped[:, shift : shift + columns]
-    result = across[:rings].copy()
-    for shift in range(1, 2 * ring_half + 1):
-        result |= across[shift : shift + rings]
-    return result
-
-
-class _RangeImage:
-    """Returns at (echo, ring, column) as a flat range image (NaN: no return), read by windows around pixels.
-
-    Padded by the window: rings beyond the image return nothing, columns wrap
-    around (the padding columns repeat the other side), so a window is one
-    gather of fixed offsets.
-    """
-
-    def __init__(
-        self,
-        at: tuple[npt.NDArray[np.intp], npt.NDArray[np.intp], npt.NDArray[np.intp]],
-        range_m: npt.NDArray[np.float32],
-        half: tuple[int, int],
-        shape: tuple[int, int],
-    ) -> None:
-        echo, ring, column = at
-        ring_half, column_half = half
-        rings, columns = shape
-        self.half, self.width = half, columns + 2 * column_half
-        image = np.full((2, rings + 2 * ring_half, self.width), np.nan, dtype=np.float32)
-        image[echo, ring + ring_half, column + column_half] = range_m
-        image[:, :, :column_half] = image[:, :, columns : columns + column_half]
-        image[:, :, column_half + columns :] = image[:, :, column_half : 2 * column_half]
-        self.range_m: npt.NDArray[np.float32] = image.ravel()
-        plane = (rings + 2 * ring_half) * self.width
-        d_ring = np.repeat(np.arange(-ring_half, ring_half + 1), 2 * column_half + 1)
-        d_column = np.tile(np.arange(-column_half, column_half + 1), 2 * ring_half + 1)
-        offsets = d_ring * self.width + d_column
-        others = offsets != 0
-        self.with_centre = np.concatenate([offsets, offsets + plane])
-        self.without_centre = np.concatenate([offsets[others], offsets[others] + plane])
-
-    def around(
-        self, ring: npt.NDArray[np.intp], column: npt.NDArray[np.intp], *, with_centre: bool
-    ) -> npt.NDArray[np.float32]:
-        """Per (ring, column): the ranges in its window, both echoes (NaN: none), the pixel itself if asked."""
-        pixel = (ring + self.half[0]) * self.width + column + self.half[1]
-        offsets = self.with_centre if with_centre else self.without_centre
-        return self.range_m.take(pixel[:, np.newaxis] + offsets)
+    found: npt.NDArray[np.intp] = dust_index[chosen[lone][attached]]
+    return found
