@@ -1,13 +1,21 @@
-"""The static cues added against solid objects: occlusion, ridge, persistent components, own surface, steadiness."""
+"""The static cues added against solid objects: occlusion, ridge, persistent components, own surface, steadiness, attached."""
 
 from __future__ import annotations
 
 from dataclasses import replace
+from typing import TYPE_CHECKING
 
 import numpy as np
+import pytest
+from test_config import ISSUE_EXAMPLE, write
 
+from dustdata.dataset.config import load_config
+from dustdata.errors import ConfigError
 from dustdata.frame import LABEL_DUST, LABEL_NONDUST, Frame, make_points
 from dustdata.steps.prelabel import Cue, PrelabelParams, StaticLabeler, StaticReference, prelabel_static
+
+if TYPE_CHECKING:
+    from pathlib import Path
 
 PARAMS = PrelabelParams()
 WALL_M = 8.0
@@ -183,3 +191,60 @@ def test_the_steady_cue_needs_the_previous_sweeps() -> None:
     frame = sweep(ranges, np.full((16, 64), 7.0))
     assert (StaticLabeler(reference, PARAMS)(frame).points["label"] == LABEL_DUST).all()
     assert (prelabel_static(frame, reference, PARAMS, previous_foreground=[]).points["label"] == LABEL_DUST).all()
+
+
+def test_a_handle_behind_the_cart_body_is_attached_to_it_and_the_plume_beside_it_is_not() -> None:
+    """Two returns of a handle half a metre behind the body above it: too few for a component, no dust around."""
+    rng = np.random.default_rng(5)
+    reference = wall_reference()
+    ranges = np.zeros((16, 64))
+    ranges[6:12, 20:28] = 5.0 + rng.normal(0.0, 0.01, (6, 8))  # the body: a smooth component
+    ranges[4, [22, 23]] = [5.50, 5.52]  # the handle, 0.5 m behind it
+    ranges[5, 30] = 6.3  # 1.3 m behind the body: not part of it
+    ranges[:, 40:60] = plume(rng, (16, 20), 2.0, 6.0, 0.5)
+    ranges[12:16, 20:28] = plume(rng, (4, 8), 4.0, 6.0, 0.8)  # a plume right below the body, at about its depth
+    frame = sweep(ranges, np.full((16, 64), 7.0))
+    labeled = prelabel_static(frame, reference, PARAMS)
+    ring, column = labeled.points["ring"], labeled.points["column"]
+    label, cue = labeled.points["label"], labeled.points["prelabel_cue"]
+    handle = (ring == 4) & np.isin(column, [22, 23])
+    assert (label[handle] == LABEL_NONDUST).all()
+    assert (cue[handle] == Cue.ATTACHED).all()
+    assert label[(ring == 5) & (column == 30)].tolist() == [LABEL_DUST]
+    below = ring >= 12
+    without = prelabel_static(frame, reference, replace(PARAMS, attached=False))
+    assert (without.points["label"][handle] == LABEL_DUST).all()
+    assert (label[below] == without.points["label"][below]).all()  # plume returns have dust around: not lone
+    assert (label[below] == LABEL_DUST).mean() > 0.8  # (the coherence cue joins a few to the body)
+    assert (label[column >= 40] == LABEL_DUST).all()
+
+
+def test_a_return_next_to_the_last_sweeps_solid_object_is_attached_beyond_the_persistence_window() -> None:
+    """A walker moves three columns a sweep: its one return this sweep is beyond persistence, not beyond the window."""
+    reference = wall_reference(20.0)
+    whole = np.zeros((16, 64))
+    whole[6:11, 20:24] = 9.7  # a person, every pixel returning: a component
+    moved = np.zeros((16, 64))
+    moved[8, 26] = 9.75  # a sweep later, one return, three columns on
+    moved[3, 50] = 9.7  # dust far from it
+    labeler = StaticLabeler(reference, PARAMS)
+    assert (labeler(sweep(whole, index=0)).points["prelabel_cue"] == Cue.COHERENCE).all()
+    second = labeler(sweep(moved, index=1))
+    walker = second.points["column"] == 26
+    assert second.points["prelabel_cue"][walker].tolist() == [Cue.ATTACHED]
+    assert second.points["label"][~walker].tolist() == [LABEL_DUST]
+    unattached = StaticLabeler(reference, replace(PARAMS, attached=False))
+    unattached(sweep(whole, index=0))
+    assert (unattached(sweep(moved, index=1)).points["label"] == LABEL_DUST).all()
+    assert (prelabel_static(sweep(moved, index=1), reference, PARAMS).points["label"] == LABEL_DUST).all()
+
+
+def test_a_bad_attached_parameter_is_a_config_error(tmp_path: Path) -> None:
+    path = write(
+        tmp_path, ISSUE_EXAMPLE.replace("prelabel = { delta = 3 }", "prelabel = { attached_step_m = -0.5 }", 1)
+    )
+    with pytest.raises(ConfigError, match=r"recordings\[1\]\.prelabel\.attached_step_m"):
+        load_config(path)
+    path = write(tmp_path, ISSUE_EXAMPLE.replace("prelabel = { delta = 3 }", 'prelabel = { attached = "yes" }', 1))
+    with pytest.raises(ConfigError, match=r"recordings\[1\]\.prelabel\.attached"):
+        load_config(path)
