@@ -127,9 +127,9 @@ def attached_returns(
     and every solid find of the previous sweep. Lone: at most
     ``attached_max_dust`` of the other dust returns in its
     ``coherence_window`` (both echoes) disagree with it in range (by the
-    coherence tolerance); with the occlusion rule, dust in front of a second
-    return does not count (it hides the surface behind, it does not
-    contradict it). Attached: an anchor in the same window at most
+    coherence tolerance), dust in front of a second return included: letting
+    it hide instead (as the occlusion rule does) turned a dense plume's second
+    echoes solid. Attached: an anchor in the same window at most
     ``attached_step_m`` in front of it or ``attached_front_m`` behind it (an
     object's parts step back from its nearest face: a handle, a far arm).
     """
@@ -151,8 +151,6 @@ def attached_returns(
     tolerance = np.maximum(params.coherence_tol_abs_m, params.coherence_tol_rel * point_range)
     with np.errstate(invalid="ignore"):  # NaN: no return, never counted
         contradicting = np.abs(neighbour - point_range) >= tolerance
-        if params.occlusion:  # dust in front of a second return hides it
-            contradicting &= ~((echo[chosen] == 1)[:, np.newaxis] & (neighbour < point_range))
         lone = np.count_nonzero(contradicting, axis=1) <= params.attached_max_dust
         step = point_range[lone] - window.image(anchors.at, anchors.range_m).take(centre[lone] + window.whole)
         attached = ((step <= params.attached_step_m) & (step >= -params.attached_front_m)).any(axis=1)
