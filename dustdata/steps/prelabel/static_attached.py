@@ -59,7 +59,9 @@ class Window:
         d_column = np.tile(np.arange(-column_half, column_half + 1), 2 * ring_half + 1)
         self.first = d_ring * self.width + d_column  # the first echo's window, the pixel itself included
         self.whole = np.concatenate([self.first, self.first + self.plane])  # both echoes
-        self.others = self.whole[(self.whole != 0) & (self.whole != self.plane)]  # the pixel itself left out
+        others = (self.whole != 0) & (self.whole != self.plane)  # the pixel itself left out
+        inner = np.concatenate([(np.abs(d_ring) <= 1) & (np.abs(d_column) <= 1)] * 2)
+        self.staged = (self.whole[others & inner], self.whole[others])  # the 3 x 3 pixels, then the whole window
         ring, column = np.divmod(np.arange(rings * columns), columns)
         self.padded = (ring + ring_half) * self.width + column + column_half  # of each flat (ring, column) pixel
 
@@ -77,7 +79,11 @@ class Window:
     def near(self, anchors: Anchors) -> npt.NDArray[np.bool_]:
         """Per pixel of the first echo's padded plane: whether an anchor (either echo) is in its window."""
         near = np.zeros(self.plane, dtype=bool)  # windows stay inside the padding
-        near[(anchors.at % self.plane)[:, np.newaxis] + self.first] = True
+        if len(anchors) * len(self.first) <= self.plane:  # few: mark their windows
+            near[(anchors.at % self.plane)[:, np.newaxis] + self.first] = True
+        else:  # many (large objects): dilate their pixels, columns then rings
+            near[anchors.at % self.plane] = True
+            near = _dilated(near.reshape(-1, self.width), self.half).ravel()
         rows = near.reshape(-1, self.width)
         column_half, columns = self.half[1], self.shape[1]
         rows[:, column_half : 2 * column_half] |= rows[:, columns + column_half :]  # what reached the padding wraps
@@ -92,6 +98,19 @@ class Window:
         image[:, :, :column_half] = image[:, :, columns : columns + column_half]
         image[:, :, column_half + columns :] = image[:, :, column_half : 2 * column_half]
         return image.ravel()
+
+
+def _dilated(marked: npt.NDArray[np.bool_], half: tuple[int, int]) -> npt.NDArray[np.bool_]:
+    """``marked`` (rows, columns) or'ed with its shifts by up to ``half`` (nothing comes in from beyond the edges)."""
+    across = marked.copy()
+    for shift in range(1, half[1] + 1):
+        across[:, shift:] |= marked[:, :-shift]
+        across[:, :-shift] |= marked[:, shift:]
+    result = across.copy()
+    for shift in range(1, half[0] + 1):
+        result[shift:] |= across[:-shift]
+        result[:-shift] |= across[shift:]
+    return result
 
 
 class AttachedMemory:
@@ -147,11 +166,12 @@ def attached_returns(
     image = window.image(echo * window.plane + dust_pixel, dust_range)
     centre = dust_pixel[chosen][:, np.newaxis]
     point_range = dust_range[chosen][:, np.newaxis]
-    neighbour = image.take(centre + window.others)
     tolerance = np.maximum(params.coherence_tol_abs_m, params.coherence_tol_rel * point_range)
+    lone = np.ones(len(chosen), dtype=bool)
     with np.errstate(invalid="ignore"):  # NaN: no return, never counted
-        contradicting = np.abs(neighbour - point_range) >= tolerance
-        lone = np.count_nonzero(contradicting, axis=1) <= params.attached_max_dust
+        for offsets in window.staged:  # the nearest neighbours first: most plume returns fail there
+            contradicting = np.abs(image.take(centre[lone] + offsets) - point_range[lone]) >= tolerance[lone]
+            lone[lone] = np.count_nonzero(contradicting, axis=1) <= params.attached_max_dust
         step = point_range[lone] - window.image(anchors.at, anchors.range_m).take(centre[lone] + window.whole)
         attached = ((step <= params.attached_step_m) & (step >= -params.attached_front_m)).any(axis=1)
     found: npt.NDArray[np.intp] = dust_index[chosen[lone][attached]]
