@@ -19,6 +19,7 @@ from scipy import ndimage
 
 from dustdata.frame import LABEL_DUST, LABEL_NONDUST, LABEL_UNLABELED, UNKNOWN_INDEX
 from dustdata.steps.prelabel.params import Cue, low_confidence_label, with_labels
+from dustdata.steps.prelabel.static_attached import AttachedMemory, Window, attached_returns
 from dustdata.steps.prelabel.static_cues import (
     Components,
     SolidImage,
@@ -206,6 +207,7 @@ def _labeled(
     params: PrelabelParams,
     previous_solids: tuple[SolidImage | None, SolidImage | None],
     previous_foreground: Sequence[SolidImage],
+    attached_memory: AttachedMemory | None = None,
 ) -> tuple[Frame, Components, SolidImage | None]:
     """The labeled frame, its coherent components and its foreground image (if the steady cue is on)."""
     previous, previous_components = previous_solids
@@ -249,7 +251,41 @@ def _labeled(
         label[steady] = LABEL_NONDUST
         score[steady] = params.solid_score
         cue[steady] = Cue.STEADY_FOREGROUND
+    if params.attached:
+        _attach(frame, range_m, pixel, (label, score, cue), veiled, attached_memory, params, reference.shape)
     return with_labels(frame, label, score.astype(np.float32), cue), components, image
+
+
+def _attach(
+    frame: Frame,
+    range_m: npt.NDArray[np.float64],
+    pixel: npt.NDArray[np.intp],
+    decided: tuple[npt.NDArray[np.uint8], npt.NDArray[np.float64], npt.NDArray[np.uint8]],
+    veiled: npt.NDArray[np.bool_] | None,
+    memory: AttachedMemory | None,
+    params: PrelabelParams,
+    shape: tuple[int, int],
+) -> None:
+    """Revise ``decided`` (label, score, cue) in place: lone dust returns attached to a solid object are solid.
+
+    The other cues' solid finds (not dust, by a cue other than the range test)
+    anchor it, with the previous sweep's that ``memory`` keeps (None: a
+    single frame); ``memory`` then keeps this sweep's, its own finds too.
+    """
+    label, score, cue = decided
+    window = (
+        Window(params.coherence_window, shape) if memory is None else memory.window_for(params.coherence_window, shape)
+    )
+    found = window.anchors(frame, np.flatnonzero((label == LABEL_NONDUST) & (cue > Cue.UNSEEN)), pixel, range_m)
+    anchors = found if memory is None or memory.previous is None else found.joined(memory.previous)
+    attached = np.zeros(0, dtype=np.intp)
+    if len(anchors):
+        attached = attached_returns(frame, range_m, pixel, (label == LABEL_DUST, veiled), anchors, params, window)
+        label[attached] = LABEL_NONDUST
+        score[attached] = params.solid_score
+        cue[attached] = Cue.ATTACHED
+    if memory is not None:
+        memory.previous = found.joined(window.anchors(frame, attached, pixel, range_m))
 
 
 def _range_test(
@@ -338,11 +374,14 @@ class StaticLabeler:
         self.previous: SolidImage | None = None
         self.previous_components: SolidImage | None = None
         self.previous_foreground: list[SolidImage] = []  # latest first
+        self.attached_memory = AttachedMemory()  # every solid find of the last sweep
 
     def __call__(self, frame: Frame) -> Frame:
         """The labeled frame; its coherent components seed the next frame's persistence cues."""
         solids = (self.previous, self.previous_components)
-        labeled, components, foreground = _labeled(frame, self.reference, self.params, solids, self.previous_foreground)
+        labeled, components, foreground = _labeled(
+            frame, self.reference, self.params, solids, self.previous_foreground, self.attached_memory
+        )
         shape, params = self.reference.shape, self.params
         if foreground is not None:
             self.previous_foreground = [foreground, *self.previous_foreground][: params.steady_sweeps]

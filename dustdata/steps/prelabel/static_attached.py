@@ -1,0 +1,178 @@
+"""Static-sensor cue: a lone foreground return attached to a solid object is part of it.
+
+Dust comes in plumes: a dust return has other dust returns around it in the
+range image, at other depths. A return the other cues left as dust with
+(almost) no such neighbours, but next to a return they called solid, in this
+sweep or the previous one, at about its depth, belongs to that object: a
+cart's handle above its body and 0.4-0.5 m behind it, a walker's arm that
+moved a few columns, the one return of a dark head whose body the steady cue
+found a sweep ago. Only the other cues' finds anchor it, never its own in the
+same sweep, so it cannot spread through a plume.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+if TYPE_CHECKING:
+    import numpy.typing as npt
+
+    from dustdata.frame import Frame
+    from dustdata.steps.prelabel.params import PrelabelParams
+
+
+@dataclass(frozen=True, slots=True)
+class Anchors:
+    """Solid returns of a sweep, what the attached cue joins returns to: their pixels and ranges."""
+
+    at: npt.NDArray[np.intp]  # flat index into the window's padded image, both echoes
+    range_m: npt.NDArray[np.float32]
+
+    def __len__(self) -> int:
+        """Number of anchor returns."""
+        return len(self.at)
+
+    def joined(self, other: Anchors) -> Anchors:
+        """These anchors and ``other``'s."""
+        return Anchors(np.concatenate([self.at, other.at]), np.concatenate([self.range_m, other.range_m]))
+
+
+class Window:
+    """The ``coherence_window`` over flat (echo, ring, column) images padded by it, for a (rings, columns) sensor.
+
+    Rings beyond the image return nothing, columns wrap around (the padding
+    columns repeat the other side), so a window is one gather of fixed
+    offsets. Built once per recording.
+    """
+
+    def __init__(self, half: tuple[int, int], shape: tuple[int, int]) -> None:
+        """The window of ``half`` (rings, columns) over a ``shape`` (rings, columns) image."""
+        self.half, self.shape = half, shape
+        ring_half, column_half = half
+        rings, columns = shape
+        self.width = columns + 2 * column_half
+        self.plane = (rings + 2 * ring_half) * self.width
+        d_ring = np.repeat(np.arange(-ring_half, ring_half + 1), 2 * column_half + 1)
+        d_column = np.tile(np.arange(-column_half, column_half + 1), 2 * ring_half + 1)
+        self.first = d_ring * self.width + d_column  # the first echo's window, the pixel itself included
+        self.whole = np.concatenate([self.first, self.first + self.plane])  # both echoes
+        others = (self.whole != 0) & (self.whole != self.plane)  # the pixel itself left out
+        inner = np.concatenate([(np.abs(d_ring) <= 1) & (np.abs(d_column) <= 1)] * 2)
+        self.staged = (self.whole[others & inner], self.whole[others])  # the 3 x 3 pixels, then the whole window
+        ring, column = np.divmod(np.arange(rings * columns), columns)
+        self.padded = (ring + ring_half) * self.width + column + column_half  # of each flat (ring, column) pixel
+
+    def anchors(
+        self, frame: Frame, index: npt.NDArray[np.intp], pixel: npt.NDArray[np.intp], range_m: npt.NDArray[np.float64]
+    ) -> Anchors:
+        """The returns ``index`` of ``frame`` as anchors (first and second returns only).
+
+        ``pixel`` is each point's flat (ring, column) index, ``range_m`` its range.
+        """
+        echo = frame.points["echo"][index].astype(np.intp)
+        index, echo = index[echo < 2], echo[echo < 2]
+        return Anchors(echo * self.plane + self.padded.take(pixel[index]), range_m[index].astype(np.float32))
+
+    def near(self, anchors: Anchors) -> npt.NDArray[np.bool_]:
+        """Per pixel of the first echo's padded plane: whether an anchor (either echo) is in its window."""
+        near = np.zeros(self.plane, dtype=bool)  # windows stay inside the padding
+        if len(anchors) * len(self.first) <= self.plane:  # few: mark their windows
+            near[(anchors.at % self.plane)[:, np.newaxis] + self.first] = True
+        else:  # many (large objects): dilate their pixels, columns then rings
+            near[anchors.at % self.plane] = True
+            near = _dilated(near.reshape(-1, self.width), self.half).ravel()
+        rows = near.reshape(-1, self.width)
+        column_half, columns = self.half[1], self.shape[1]
+        rows[:, column_half : 2 * column_half] |= rows[:, columns + column_half :]  # what reached the padding wraps
+        rows[:, columns : columns + column_half] |= rows[:, :column_half]
+        return near
+
+    def image(self, at: npt.NDArray[np.intp], range_m: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
+        """Ranges at flat padded indices as an image of both echoes (NaN: none), the padding columns wrapped."""
+        image = np.full((2, self.plane // self.width, self.width), np.nan, dtype=np.float32)
+        image.ravel()[at] = range_m
+        column_half, columns = self.half[1], self.shape[1]
+        image[:, :, :column_half] = image[:, :, columns : columns + column_half]
+        image[:, :, column_half + columns :] = image[:, :, column_half : 2 * column_half]
+        return image.ravel()
+
+
+def _dilated(marked: npt.NDArray[np.bool_], half: tuple[int, int]) -> npt.NDArray[np.bool_]:
+    """``marked`` (rows, columns) or'ed with its shifts by up to ``half`` (nothing comes in from beyond the edges)."""
+    across = marked.copy()
+    for shift in range(1, half[1] + 1):
+        across[:, shift:] |= marked[:, :-shift]
+        across[:, :-shift] |= marked[:, shift:]
+    result = across.copy()
+    for shift in range(1, half[0] + 1):
+        result[shift:] |= across[:-shift]
+        result[:-shift] |= across[shift:]
+    return result
+
+
+class AttachedMemory:
+    """The attached cue's state across a recording's sweeps (frames in order): the last sweep's solid finds."""
+
+    def __init__(self) -> None:
+        """A recording's start: no previous sweep."""
+        self.previous: Anchors | None = None
+        self.window: Window | None = None
+
+    def window_for(self, half: tuple[int, int], shape: tuple[int, int]) -> Window:
+        """The recording's window (built on the first sweep)."""
+        if self.window is None or self.window.half != half or self.window.shape != shape:
+            self.window = Window(half, shape)
+        return self.window
+
+
+def attached_returns(
+    frame: Frame,
+    range_m: npt.NDArray[np.float64],
+    pixel: npt.NDArray[np.intp],
+    dust: tuple[npt.NDArray[np.bool_], npt.NDArray[np.bool_] | None],
+    anchors: Anchors,
+    params: PrelabelParams,
+    window: Window,
+) -> npt.NDArray[np.intp]:
+    """Of the returns still labeled dust, the lone ones attached to an anchor (indices).
+
+    ``pixel`` is each point's flat (ring, column) index in the sensor's
+    image, ``dust`` the returns still labeled dust and those of them that
+    never turn solid (seen through: a second return at the surface behind, or
+    None), ``anchors`` the returns the other cues called solid in this sweep
+    and every solid find of the previous sweep. Lone: at most
+    ``attached_max_dust`` of the other dust returns in its
+    ``coherence_window`` (both echoes) disagree with it in range (by the
+    coherence tolerance), dust in front of a second return included: letting
+    it hide instead (as the occlusion rule does) turned a dense plume's second
+    echoes solid. Attached: an anchor in the same window at most
+    ``attached_step_m`` in front of it or ``attached_front_m`` behind it (an
+    object's parts step back from its nearest face: a handle, a far arm).
+    """
+    dust_mask, dust_proof = dust
+    dust_index = np.flatnonzero(dust_mask)
+    echo = frame.points["echo"][dust_index].astype(np.intp)
+    if not (echo < 2).all():
+        dust_index, echo = dust_index[echo < 2], echo[echo < 2]
+    dust_pixel = window.padded.take(pixel[dust_index])
+    near = window.near(anchors).take(dust_pixel)
+    chosen = np.flatnonzero(near if dust_proof is None else near & ~dust_proof[dust_index])
+    if len(chosen) == 0:  # nothing next to a solid object
+        return chosen
+    dust_range = range_m[dust_index].astype(np.float32)
+    image = window.image(echo * window.plane + dust_pixel, dust_range)
+    centre = dust_pixel[chosen][:, np.newaxis]
+    point_range = dust_range[chosen][:, np.newaxis]
+    tolerance = np.maximum(params.coherence_tol_abs_m, params.coherence_tol_rel * point_range)
+    lone = np.ones(len(chosen), dtype=bool)
+    with np.errstate(invalid="ignore"):  # NaN: no return, never counted
+        for offsets in window.staged:  # the nearest neighbours first: most plume returns fail there
+            contradicting = np.abs(image.take(centre[lone] + offsets) - point_range[lone]) >= tolerance[lone]
+            lone[lone] = np.count_nonzero(contradicting, axis=1) <= params.attached_max_dust
+        step = point_range[lone] - window.image(anchors.at, anchors.range_m).take(centre[lone] + window.whole)
+        attached = ((step <= params.attached_step_m) & (step >= -params.attached_front_m)).any(axis=1)
+    found: npt.NDArray[np.intp] = dust_index[chosen[lone][attached]]
+    return found
