@@ -248,3 +248,35 @@ def test_a_bad_attached_parameter_is_a_config_error(tmp_path: Path) -> None:
     path = write(tmp_path, ISSUE_EXAMPLE.replace("prelabel = { delta = 3 }", 'prelabel = { attached = "yes" }', 1))
     with pytest.raises(ConfigError, match=r"recordings\[1\]\.prelabel\.attached"):
         load_config(path)
+
+
+def test_a_walkers_second_return_behind_a_plume_continuing_the_last_sweep_is_attached() -> None:
+    """Dust in front of a second return close in depth to the last sweep's person does not count against it."""
+    rng = np.random.default_rng(7)
+    reference = wall_reference(20.0)
+    whole = np.zeros((16, 64))
+    whole[6:11, 20:24] = 9.7  # a person, every pixel returning: a component
+    dusty = np.zeros((16, 64))
+    dusty[3:14, 16:30] = plume(rng, (11, 14), 3.0, 6.0, 1.0)  # a sweep later a plume hides it ...
+    second = np.zeros((16, 64))
+    second[8, 26] = 9.72  # ... but for one second return behind it, three columns on (beyond persistence)
+    second[8, 25] = 8.9  # a deeper dust echo at another depth
+    labeler = StaticLabeler(reference, PARAMS)
+    labeler(sweep(whole, index=0))
+    labeled = labeler(sweep(dusty, second_m=second, index=1))
+    echo, column = labeled.points["echo"], labeled.points["column"]
+    walker = (echo == 1) & (column == 26)
+    assert labeled.points["prelabel_cue"][walker].tolist() == [Cue.ATTACHED]
+    assert labeled.points["label"][(echo == 1) & (column == 25)].tolist() == [LABEL_DUST]
+    blind = StaticLabeler(reference, replace(PARAMS, attached_behind_tol_m=0.0))
+    blind(sweep(whole, index=0))
+    unexempted = blind(sweep(dusty, second_m=second, index=1)).points["label"]
+    assert unexempted[walker].tolist() == [LABEL_DUST]
+    assert (labeled.points["label"][~walker] == unexempted[~walker]).all()  # the plume stays as it was
+    assert (unexempted[echo == 0] == LABEL_DUST).mean() > 0.8
+
+
+def test_a_bad_attached_behind_tolerance_is_a_config_error(tmp_path: Path) -> None:
+    text = ISSUE_EXAMPLE.replace("prelabel = { delta = 3 }", "prelabel = { attached_behind_tol_m = -0.1 }", 1)
+    with pytest.raises(ConfigError, match=r"recordings\[1\]\.prelabel\.attached_behind_tol_m"):
+        load_config(write(tmp_path, text))

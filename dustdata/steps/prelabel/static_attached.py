@@ -133,7 +133,7 @@ def attached_returns(
     range_m: npt.NDArray[np.float64],
     pixel: npt.NDArray[np.intp],
     dust: tuple[npt.NDArray[np.bool_], npt.NDArray[np.bool_] | None],
-    anchors: Anchors,
+    anchored: tuple[Anchors, Anchors | None],
     params: PrelabelParams,
     window: Window,
 ) -> npt.NDArray[np.intp]:
@@ -142,16 +142,23 @@ def attached_returns(
     ``pixel`` is each point's flat (ring, column) index in the sensor's
     image, ``dust`` the returns still labeled dust and those of them that
     never turn solid (seen through: a second return at the surface behind, or
-    None), ``anchors`` the returns the other cues called solid in this sweep
-    and every solid find of the previous sweep. Lone: at most
+    None), ``anchored`` the anchors: the returns the other cues called solid
+    in this sweep and every solid find of the previous sweep, and the latter
+    alone (None: no previous sweep). Lone: at most
     ``attached_max_dust`` of the other dust returns in its
     ``coherence_window`` (both echoes) disagree with it in range (by the
-    coherence tolerance), dust in front of a second return included: letting
-    it hide instead (as the occlusion rule does) turned a dense plume's second
-    echoes solid. Attached: an anchor in the same window at most
+    coherence tolerance), dust in front of a second return included (letting
+    it hide instead, as the occlusion rule does, turned a dense plume's second
+    echoes solid) but for the exception below. Attached: an anchor in the same window at most
     ``attached_step_m`` in front of it or ``attached_front_m`` behind it (an
     object's parts step back from its nearest face: a handle, a far arm).
+
+    A second return within ``attached_behind_tol_m`` of a previous sweep's
+    solid find in its window continues an object seen through the plume (a
+    walker behind it): the dust in front of it does not count against it.
+    A dense plume's deeper echoes land at random depths and rarely match.
     """
+    anchors, previous = anchored
     dust_mask, dust_proof = dust
     dust_index = np.flatnonzero(dust_mask)
     echo = frame.points["echo"][dust_index].astype(np.intp)
@@ -168,11 +175,39 @@ def attached_returns(
     point_range = dust_range[chosen][:, np.newaxis]
     tolerance = np.maximum(params.coherence_tol_abs_m, params.coherence_tol_rel * point_range)
     lone = np.ones(len(chosen), dtype=bool)
+    behind = _behind_plume(echo[chosen], centre, point_range, previous, params, window)
     with np.errstate(invalid="ignore"):  # NaN: no return, never counted
         for offsets in window.staged:  # the nearest neighbours first: most plume returns fail there
-            contradicting = np.abs(image.take(centre[lone] + offsets) - point_range[lone]) >= tolerance[lone]
+            neighbour = image.take(centre[lone] + offsets)
+            contradicting = np.abs(neighbour - point_range[lone]) >= tolerance[lone]
+            if behind is not None:  # the plume in front of a walker seen through it
+                in_front = (offsets < window.plane // 2) & (neighbour < point_range[lone] - tolerance[lone])
+                contradicting &= ~(in_front & behind[lone][:, np.newaxis])
             lone[lone] = np.count_nonzero(contradicting, axis=1) <= params.attached_max_dust
         step = point_range[lone] - window.image(anchors.at, anchors.range_m).take(centre[lone] + window.whole)
         attached = ((step <= params.attached_step_m) & (step >= -params.attached_front_m)).any(axis=1)
     found: npt.NDArray[np.intp] = dust_index[chosen[lone][attached]]
     return found
+
+
+def _behind_plume(
+    echo: npt.NDArray[np.intp],
+    centre: npt.NDArray[np.intp],
+    point_range: npt.NDArray[np.float32],
+    previous: Anchors | None,
+    params: PrelabelParams,
+    window: Window,
+) -> npt.NDArray[np.bool_] | None:
+    """Per candidate: a second return close in depth to a previous sweep's solid find in its window (None: none is)."""
+    second = np.flatnonzero(echo == 1)
+    if params.attached_behind_tol_m <= 0 or previous is None or len(previous) == 0 or len(second) == 0:
+        return None
+    image = window.image(previous.at, previous.range_m)
+    with np.errstate(invalid="ignore"):  # NaN: no find there
+        step = np.abs(image.take(centre[second] + window.whole) - point_range[second])
+        close = (step <= params.attached_behind_tol_m).any(axis=1)
+    if not close.any():
+        return None
+    behind = np.zeros(len(echo), dtype=bool)
+    behind[second[close]] = True
+    return behind
