@@ -280,15 +280,7 @@ def _attach(
     anchors = found if memory is None or memory.previous is None else found.joined(memory.previous)
     attached = np.zeros(0, dtype=np.intp)
     if len(anchors):
-        attached = attached_returns(
-            frame,
-            range_m,
-            pixel,
-            (label == LABEL_DUST, veiled),
-            (anchors, None if memory is None else memory.previous),
-            params,
-            window,
-        )
+        attached = attached_returns(frame, range_m, pixel, (label == LABEL_DUST, veiled), anchors, params, window)
         label[attached] = LABEL_NONDUST
         score[attached] = params.solid_score
         cue[attached] = Cue.ATTACHED

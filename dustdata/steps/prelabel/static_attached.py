@@ -133,7 +133,7 @@ def attached_returns(
     range_m: npt.NDArray[np.float64],
     pixel: npt.NDArray[np.intp],
     dust: tuple[npt.NDArray[np.bool_], npt.NDArray[np.bool_] | None],
-    anchored: tuple[Anchors, Anchors | None],
+    anchors: Anchors,
     params: PrelabelParams,
     window: Window,
 ) -> npt.NDArray[np.intp]:
@@ -142,23 +142,22 @@ def attached_returns(
     ``pixel`` is each point's flat (ring, column) index in the sensor's
     image, ``dust`` the returns still labeled dust and those of them that
     never turn solid (seen through: a second return at the surface behind, or
-    None), ``anchored`` the anchors: the returns the other cues called solid
-    in this sweep and every solid find of the previous sweep, and the latter
-    alone (None: no previous sweep). Lone: at most
+    None), ``anchors`` the returns the other cues called solid in this sweep
+    and every solid find of the previous sweep. Lone: at most
     ``attached_max_dust`` of the other dust returns in its
     ``coherence_window`` (both echoes) disagree with it in range (by the
-    coherence tolerance), dust in front of a second return included (letting
-    it hide instead, as the occlusion rule does, turned a dense plume's second
-    echoes solid) but for the exception below. Attached: an anchor in the same window at most
-    ``attached_step_m`` in front of it or ``attached_front_m`` behind it (an
-    object's parts step back from its nearest face: a handle, a far arm).
+    coherence tolerance), dust in front of a second return included but for
+    the exception below (letting it hide, as the occlusion rule does, turned
+    a dense plume's second echoes solid). Attached: an anchor in the same
+    window at most ``attached_step_m`` in front of it or ``attached_front_m``
+    behind it (an object's parts step back from its nearest face: a handle,
+    a far arm).
 
-    A second return within ``attached_behind_tol_m`` of a previous sweep's
-    solid find in its window continues an object seen through the plume (a
-    walker behind it): the dust in front of it does not count against it.
-    A dense plume's deeper echoes land at random depths and rarely match.
+    A second return within ``attached_behind_tol_m`` of an anchor in its
+    window continues an object seen through the plume (a walker behind it):
+    the dust in front of it does not count against it. A dense plume's
+    deeper echoes land at random depths and rarely match so closely.
     """
-    anchors, previous = anchored
     dust_mask, dust_proof = dust
     dust_index = np.flatnonzero(dust_mask)
     echo = frame.points["echo"][dust_index].astype(np.intp)
@@ -175,7 +174,8 @@ def attached_returns(
     point_range = dust_range[chosen][:, np.newaxis]
     tolerance = np.maximum(params.coherence_tol_abs_m, params.coherence_tol_rel * point_range)
     lone = np.ones(len(chosen), dtype=bool)
-    behind = _behind_plume(echo[chosen], centre, point_range, previous, params, window)
+    anchor_image = window.image(anchors.at, anchors.range_m)
+    behind = _behind_plume(echo[chosen], centre, point_range, anchor_image, params, window)
     with np.errstate(invalid="ignore"):  # NaN: no return, never counted
         for offsets in window.staged:  # the nearest neighbours first: most plume returns fail there
             neighbour = image.take(centre[lone] + offsets)
@@ -184,7 +184,7 @@ def attached_returns(
                 in_front = (offsets < window.plane // 2) & (neighbour < point_range[lone] - tolerance[lone])
                 contradicting &= ~(in_front & behind[lone][:, np.newaxis])
             lone[lone] = np.count_nonzero(contradicting, axis=1) <= params.attached_max_dust
-        step = point_range[lone] - window.image(anchors.at, anchors.range_m).take(centre[lone] + window.whole)
+        step = point_range[lone] - anchor_image.take(centre[lone] + window.whole)
         attached = ((step <= params.attached_step_m) & (step >= -params.attached_front_m)).any(axis=1)
     found: npt.NDArray[np.intp] = dust_index[chosen[lone][attached]]
     return found
@@ -194,17 +194,16 @@ def _behind_plume(
     echo: npt.NDArray[np.intp],
     centre: npt.NDArray[np.intp],
     point_range: npt.NDArray[np.float32],
-    previous: Anchors | None,
+    anchor_image: npt.NDArray[np.float32],
     params: PrelabelParams,
     window: Window,
 ) -> npt.NDArray[np.bool_] | None:
-    """Per candidate: a second return close in depth to a previous sweep's solid find in its window (None: none is)."""
+    """Per candidate: a second return close in depth to an anchor (``anchor_image``) in its window (None: none is)."""
     second = np.flatnonzero(echo == 1)
-    if params.attached_behind_tol_m <= 0 or previous is None or len(previous) == 0 or len(second) == 0:
+    if params.attached_behind_tol_m <= 0 or len(second) == 0:
         return None
-    image = window.image(previous.at, previous.range_m)
-    with np.errstate(invalid="ignore"):  # NaN: no find there
-        step = np.abs(image.take(centre[second] + window.whole) - point_range[second])
+    with np.errstate(invalid="ignore"):  # NaN: no anchor there
+        step = np.abs(anchor_image.take(centre[second] + window.whole) - point_range[second])
         close = (step <= params.attached_behind_tol_m).any(axis=1)
     if not close.any():
         return None
