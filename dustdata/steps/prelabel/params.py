@@ -112,7 +112,7 @@ class PrelabelParams:
     attached_max_dust: int = 2
     attached_step_m: float = 0.7  # behind the solid return next to it ...
     attached_front_m: float = 0.4  # ... or in front of it
-    attached_behind_tol_m: float = 0.15  # a second return this close to a last sweep's find: seen through dust
+    attached_behind_tol_m: float = 0.15  # a second return this close to a solid find next to it: seen through dust
     # static sensor: a first return close in front of the surface with a second return at the surface is dust
     second_return: bool = True
     second_return_margin_m: float = 0.06
