@@ -44,6 +44,7 @@ TIMED = (
     ("moving_cues", "SolidObjects.__call__", "SolidObjects.__call__"),
     ("moving_cues", "SolidObjects._persistent", "  _persistent"),
     ("moving_cues", "local_thickness", "    local_thickness"),
+    ("moving_cues", "_thick_nearest", "    _thick_nearest"),
     ("moving_cues", "_components", "  _components"),
     ("moving_cues", "_neighbourhood_share", "  _neighbourhood_share"),
     ("moving_cues", "vertical_surfaces", "  vertical_surfaces"),
@@ -114,7 +115,9 @@ def install(modules: dict[str, ModuleType], seconds: dict[str, float]) -> None:
         owner: Any = modules[module_name]
         for part in owner_path:
             owner = getattr(owner, part)
-        original = getattr(owner, name)
+        original = getattr(owner, name, None)
+        if original is None:  # a function the other checkout does not have: printed as 0
+            continue
 
         def timed(*args: Any, _original: Any = original, _label: str = label, **kwargs: Any) -> Any:
             started = time.thread_time()

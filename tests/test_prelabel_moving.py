@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 from test_config import ISSUE_EXAMPLE, write
 
 from dustdata.dataset.config import load_config
@@ -218,3 +219,26 @@ def test_an_empty_sweep_between_sweeps_is_labeled_and_kept_in_order() -> None:
     assert prelabel_moving(lone, reference, PARAMS, solid).points["label"].tolist() == [LABEL_DUST]
     assert prelabel_moving(cloud(np.zeros((0, 3))), reference, PARAMS, solid).n_points == 0
     assert len(solid.history) == 3
+
+
+def test_the_persistence_screen_keeps_every_thin_neighbourhood() -> None:
+    """Screened by 12 neighbours, persistence equals the thickness of all 24 nearest, computed directly."""
+    rng = np.random.default_rng(3)
+    thin_m = 0.02
+    params = replace(PrelabelParams(), persistence_thickness_m=thin_m)
+    # a floor (thin), a slab near the limit and a plume (thick): every outcome of the screen occurs
+    floor = np.column_stack([rng.uniform(0, 2, 3000), rng.uniform(0, 2, 3000), rng.normal(0, 0.005, 3000)])
+    slab = np.column_stack([rng.uniform(3, 5, 3000), rng.uniform(0, 2, 3000), rng.normal(0, 0.03, 3000)])
+    plume = rng.uniform((6, 0, 0), (8, 2, 2), (3000, 3))
+    sweeps = [np.concatenate([floor, slab, plume])[part::3] for part in range(3)]
+    solid = SolidObjects(params)
+    solid.history.extend(sweeps[:2])
+    persistent = solid._persistent(sweeps[2])
+    pool = np.concatenate(sweeps)
+    distance, neighbours = cKDTree(pool).query(sweeps[2], k=24, distance_upper_bound=params.persistence_radius_m)
+    assert np.isfinite(distance).all()
+    centred = pool[neighbours] - pool[neighbours].mean(axis=1, keepdims=True)
+    thickness = np.sqrt(np.maximum(np.linalg.eigvalsh(np.einsum("nki,nkj->nij", centred, centred) / 24)[:, 0], 0))
+    clear = np.abs(thickness - thin_m) > 1e-9  # rounding may decide exact ties either way
+    assert np.array_equal(persistent[clear], (thickness <= thin_m)[clear])
+    assert 0 < persistent.sum() < len(persistent)

@@ -41,6 +41,8 @@ if TYPE_CHECKING:
 
 #: Neighbours (current and previous sweeps) whose spread tells a persistent surface.
 _PERSISTENCE_NEIGHBOURS = 24
+#: Nearest neighbours that tell most thick neighbourhoods before the search for all 24 (:func:`_thick_nearest`).
+_SCREEN_NEIGHBOURS = 12
 #: Fewest neighbours a local plane is fitted to.
 _MIN_PLANE_POINTS = 3
 #: The 26 cells around a cell, nearest first.
@@ -411,20 +413,63 @@ class SolidObjects:
         return decided
 
     def _persistent(self, points: npt.NDArray[np.float64]) -> npt.NDArray[np.bool_]:
-        """Candidates on a thin surface made of this sweep's and the previous sweeps' candidates."""
+        """Candidates on a thin surface made of this sweep's and the previous sweeps' candidates.
+
+        Most candidates are told thick by their nearest ``_SCREEN_NEIGHBOURS``
+        alone (:func:`_thick_nearest`, exact); only the rest are searched for
+        all 24 neighbours, with the same search and thickness as before.
+        """
         params = self.params
         if not self.history or len(points) == 0:
             return np.zeros(len(points), dtype=bool)
         pool = np.concatenate([*self.history, points])
-        distance, neighbours = cKDTree(pool, balanced_tree=False, compact_nodes=False).query(
-            points, k=min(_PERSISTENCE_NEIGHBOURS, len(pool)), distance_upper_bound=params.persistence_radius_m
-        )
-        valid = np.isfinite(np.asarray(distance).reshape(len(points), -1))
-        crowded = np.flatnonzero(valid.sum(axis=1) >= params.persistence_min_neighbours)
-        neighbours = np.asarray(neighbours).reshape(len(points), -1)[crowded]  # the others cannot persist
+        tree = cKDTree(pool, balanced_tree=False, compact_nodes=False)
+        count = min(_PERSISTENCE_NEIGHBOURS, len(pool))
+        open_rows = np.arange(len(points))
+        if params.persistence_min_neighbours <= _SCREEN_NEIGHBOURS + 1 < count:
+            distance, neighbours = tree.query(
+                points, k=_SCREEN_NEIGHBOURS + 1, distance_upper_bound=params.persistence_radius_m
+            )
+            crowded = np.isfinite(distance).sum(axis=1) >= params.persistence_min_neighbours
+            open_rows = np.flatnonzero(crowded & ~_thick_nearest(pool, distance, neighbours, count, params))
         thin = np.zeros(len(points), dtype=bool)
-        thin[crowded] = local_thickness(pool, neighbours, valid[crowded]) <= params.persistence_thickness_m
+        if len(open_rows) == 0:
+            return thin
+        distance, neighbours = tree.query(points[open_rows], k=count, distance_upper_bound=params.persistence_radius_m)
+        valid = np.isfinite(np.asarray(distance).reshape(len(open_rows), -1))
+        crowded = np.flatnonzero(valid.sum(axis=1) >= params.persistence_min_neighbours)
+        neighbours = np.asarray(neighbours).reshape(len(open_rows), -1)[crowded]  # the others cannot persist
+        thin[open_rows[crowded]] = local_thickness(pool, neighbours, valid[crowded]) <= params.persistence_thickness_m
         return thin
+
+
+def _thick_nearest(
+    pool: npt.NDArray[np.float64],
+    distance: npt.NDArray[np.float64],
+    neighbours: npt.NDArray[np.intp],
+    count: int,
+    params: PrelabelParams,
+) -> npt.NDArray[np.bool_]:
+    """Rows whose ``count`` nearest neighbours are surely thicker than ``persistence_thickness_m``, told from fewer.
+
+    ``distance`` and ``neighbours`` hold one neighbour more than is tested:
+    the neighbours strictly nearer than that one are among the ``count``
+    nearest whatever the ties. Such a subset S of the ``count`` nearest N
+    scatters about its own mean no more than N does about N's: ``|N| var_N
+    >= |S| var_S`` in every direction, so ``|N| lambda_min(N) >= |S|
+    lambda_min(S)``. A row is thick where ``|S| lambda_min(S)`` exceeds
+    ``count`` times the squared limit (with a margin far above rounding);
+    rows with ties or fewer neighbours in reach are left open.
+    """
+    thick = np.zeros(len(distance), dtype=bool)
+    rows = np.flatnonzero(np.isfinite(distance[:, -1]) & (distance[:, -2] < distance[:, -1]))
+    if len(rows) == 0:
+        return thick
+    tested = neighbours[rows, :-1]
+    spread = local_thickness(pool, tested, np.ones(tested.shape, dtype=bool)) ** 2 * tested.shape[1]
+    limit = count * params.persistence_thickness_m**2
+    thick[rows] = spread > limit * (1.0 + 1e-6) + 1e-12
+    return thick
 
 
 def _components(tree: cKDTree, link_m: float) -> npt.NDArray[np.int32]:
