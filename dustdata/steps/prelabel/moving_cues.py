@@ -450,25 +450,31 @@ def _thick_nearest(
     count: int,
     params: PrelabelParams,
 ) -> npt.NDArray[np.bool_]:
-    """Rows whose ``count`` nearest neighbours are surely thicker than ``persistence_thickness_m``, told from fewer.
+    """Rows whose ``count`` nearest neighbours in reach are surely thicker than ``persistence_thickness_m``.
 
-    ``distance`` and ``neighbours`` hold one neighbour more than is tested:
-    the neighbours strictly nearer than that one are among the ``count``
-    nearest whatever the ties. Such a subset S of the ``count`` nearest N
-    scatters about its own mean no more than N does about N's: ``|N| var_N
-    >= |S| var_S`` in every direction, so ``|N| lambda_min(N) >= |S|
-    lambda_min(S)``. A row is thick where ``|S| lambda_min(S)`` exceeds
-    ``count`` times the squared limit (with a margin far above rounding);
-    rows with ties or fewer neighbours in reach are left open.
+    ``distance`` and ``neighbours`` hold fewer neighbours than ``count``.
+    Where all are in reach, those strictly nearer than the last are among the
+    ``count`` nearest whatever the ties; where some are not, the ones in reach
+    are all there is. Such a subset S of the neighbourhood N scatters about
+    its own mean no more than N does about N's: ``|N| var_N >= |S| var_S`` in
+    every direction, so ``|N| lambda_min(N) >= |S| lambda_min(S)``. A row is
+    thick where ``|S| lambda_min(S)`` exceeds ``|N|`` (at most ``count``)
+    times the squared limit, with a margin far above rounding; rows with ties
+    are left open.
     """
     thick = np.zeros(len(distance), dtype=bool)
-    rows = np.flatnonzero(np.isfinite(distance[:, -1]) & (distance[:, -2] < distance[:, -1]))
-    if len(rows) == 0:
-        return thick
-    tested = neighbours[rows, :-1]
-    spread = local_thickness(pool, tested, np.ones(tested.shape, dtype=bool)) ** 2 * tested.shape[1]
-    limit = count * params.persistence_thickness_m**2
-    thick[rows] = spread > limit * (1.0 + 1e-6) + 1e-12
+    reached = np.isfinite(distance)
+    limit = params.persistence_thickness_m**2 * (1.0 + 1e-6)
+    rows = np.flatnonzero(reached[:, -1] & (distance[:, -2] < distance[:, -1]))
+    if len(rows):  # all in reach: the nearer ones, every slot in use
+        tested = neighbours[rows, :-1]
+        spread = local_thickness(pool, tested, np.ones(tested.shape, dtype=bool)) ** 2 * tested.shape[1]
+        thick[rows] = spread > count * limit + 1e-12
+    rows = np.flatnonzero(~reached[:, -1])
+    if len(rows):  # not all in reach: the neighbourhood itself
+        in_reach = reached[rows]
+        thickness = local_thickness(pool, np.where(in_reach, neighbours[rows], 0), in_reach)
+        thick[rows] = thickness**2 > limit + 1e-12
     return thick
 
 
