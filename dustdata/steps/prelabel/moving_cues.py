@@ -391,9 +391,9 @@ class SolidObjects:
         component = _components(tree, params.component_link_m)
         sizes = np.bincount(component)
         opaque = np.zeros(len(sizes), dtype=bool)
+        see_through = seen_through(frame, index)  # the opaque test's and the continuity's: computed once
         if params.opaque_min_points > 0 and np.any(frame.points["echo"] == 1):
-            veiling = ~np.isnan(second_return_gap(frame, range_m, frame.points["echo"] == 1)[index])
-            opaque = (sizes >= params.opaque_min_points) & (np.bincount(component, weights=veiling) == 0)
+            opaque = (sizes >= params.opaque_min_points) & (np.bincount(component, weights=see_through) == 0)
         veiled = np.zeros(len(index), dtype=bool)
         if params.map_behind_veil:
             veiled = behind_veil(frame, range_m, candidates, params)[index]
@@ -409,7 +409,7 @@ class SolidObjects:
         alone = (share >= params.point_seed_share) | (direct & seeded)
         decided[index] = np.where(solid[component] | alone, cue[component], Cue.NONE)
         decided[index[veiled]] = Cue.BEHIND_VEIL
-        self.continued(frame, index, points, decided, component)
+        self.continued(frame, index, points, decided, component, see_through)
         return decided
 
     def _persistent(self, points: npt.NDArray[np.float64]) -> npt.NDArray[np.bool_]:
@@ -561,17 +561,20 @@ class ContinuedObjects:
         points: npt.NDArray[np.float64],
         decided: npt.NDArray[np.uint8],
         component: npt.NDArray[np.int32],
+        see_through: npt.NDArray[np.bool_] | None = None,
     ) -> None:
         """Mark the candidates (``index``, world ``points``, ``component``) continuing last sweep's finds, in place.
 
         Then keep for the next sweep this sweep's finds (``decided`` before this cue) that may be carried on.
+        ``see_through`` is :func:`seen_through` of ``index`` when the caller has it.
         """
         params = self.params
         if not params.map_continuity or len(index) == 0:
             self.previous = np.zeros((0, 3))
             return
         found = decided[index] != Cue.NONE
-        see_through = seen_through(frame, index)
+        if see_through is None:
+            see_through = seen_through(frame, index)
         open_index = np.flatnonzero(~found & ~see_through)
         if len(self.previous) and len(open_index):
             distance, _ = cKDTree(self.previous, balanced_tree=False, compact_nodes=False).query(
