@@ -468,14 +468,30 @@ def _thick_nearest(
     rows = np.flatnonzero(reached[:, -1] & (distance[:, -2] < distance[:, -1]))
     if len(rows):  # all in reach: the nearer ones, every slot in use
         tested = neighbours[rows, :-1]
-        spread = local_thickness(pool, tested, np.ones(tested.shape, dtype=bool)) ** 2 * tested.shape[1]
-        thick[rows] = spread > count * limit + 1e-12
+        thick[rows] = _scatter_floor(pool, tested) > count * limit + 1e-12
     rows = np.flatnonzero(~reached[:, -1])
     if len(rows):  # not all in reach: the neighbourhood itself
         in_reach = reached[rows]
         thickness = local_thickness(pool, np.where(in_reach, neighbours[rows], 0), in_reach)
         thick[rows] = thickness**2 > limit + 1e-12
     return thick
+
+
+def _scatter_floor(pool: npt.NDArray[np.float64], neighbours: npt.NDArray[np.intp]) -> npt.NDArray[np.float64]:
+    """Per row, the smallest eigenvalue of its neighbours' scatter matrix (sum, not mean, of the products).
+
+    A bound for :func:`_thick_nearest`, not a thickness that is stored: each
+    axis is gathered on its own (contiguous rows), faster than the (n, k, 3)
+    gather of :func:`local_thickness`, whose bits it need not match.
+    """
+    axes = []
+    for axis in range(3):
+        gathered = np.ascontiguousarray(pool[:, axis])[neighbours]
+        gathered -= gathered.mean(axis=1, keepdims=True)
+        axes.append(gathered)
+    x, y, z = axes
+    moments = np.stack([(a * b).sum(axis=1) for a, b in ((x, x), (y, y), (z, z), (x, y), (x, z), (y, z))], axis=1)
+    return smallest_eigenvalue(moments)
 
 
 def _components(tree: cKDTree, link_m: float) -> npt.NDArray[np.int32]:
