@@ -41,6 +41,8 @@ if TYPE_CHECKING:
 
 #: Neighbours (current and previous sweeps) whose spread tells a persistent surface.
 _PERSISTENCE_NEIGHBOURS = 24
+#: Nearest neighbours that tell most thick neighbourhoods before the search for all 24 (:func:`_thick_nearest`).
+_SCREEN_NEIGHBOURS = 12
 #: Fewest neighbours a local plane is fitted to.
 _MIN_PLANE_POINTS = 3
 #: The 26 cells around a cell, nearest first.
@@ -389,9 +391,9 @@ class SolidObjects:
         component = _components(tree, params.component_link_m)
         sizes = np.bincount(component)
         opaque = np.zeros(len(sizes), dtype=bool)
+        see_through = seen_through(frame, index)  # the opaque test's and the continuity's: computed once
         if params.opaque_min_points > 0 and np.any(frame.points["echo"] == 1):
-            veiling = ~np.isnan(second_return_gap(frame, range_m, frame.points["echo"] == 1)[index])
-            opaque = (sizes >= params.opaque_min_points) & (np.bincount(component, weights=veiling) == 0)
+            opaque = (sizes >= params.opaque_min_points) & (np.bincount(component, weights=see_through) == 0)
         veiled = np.zeros(len(index), dtype=bool)
         if params.map_behind_veil:
             veiled = behind_veil(frame, range_m, candidates, params)[index]
@@ -407,24 +409,89 @@ class SolidObjects:
         alone = (share >= params.point_seed_share) | (direct & seeded)
         decided[index] = np.where(solid[component] | alone, cue[component], Cue.NONE)
         decided[index[veiled]] = Cue.BEHIND_VEIL
-        self.continued(frame, index, points, decided, component)
+        self.continued(frame, index, points, decided, component, see_through)
         return decided
 
     def _persistent(self, points: npt.NDArray[np.float64]) -> npt.NDArray[np.bool_]:
-        """Candidates on a thin surface made of this sweep's and the previous sweeps' candidates."""
+        """Candidates on a thin surface made of this sweep's and the previous sweeps' candidates.
+
+        Most candidates are told thick by their nearest ``_SCREEN_NEIGHBOURS``
+        alone (:func:`_thick_nearest`, exact); only the rest are searched for
+        all 24 neighbours, with the same search and thickness as before.
+        """
         params = self.params
         if not self.history or len(points) == 0:
             return np.zeros(len(points), dtype=bool)
         pool = np.concatenate([*self.history, points])
-        distance, neighbours = cKDTree(pool, balanced_tree=False, compact_nodes=False).query(
-            points, k=min(_PERSISTENCE_NEIGHBOURS, len(pool)), distance_upper_bound=params.persistence_radius_m
-        )
-        valid = np.isfinite(np.asarray(distance).reshape(len(points), -1))
-        crowded = np.flatnonzero(valid.sum(axis=1) >= params.persistence_min_neighbours)
-        neighbours = np.asarray(neighbours).reshape(len(points), -1)[crowded]  # the others cannot persist
+        tree = cKDTree(pool, balanced_tree=False, compact_nodes=False)
+        count = min(_PERSISTENCE_NEIGHBOURS, len(pool))
+        open_rows = np.arange(len(points))
+        if params.persistence_min_neighbours <= _SCREEN_NEIGHBOURS + 1 < count:
+            distance, neighbours = tree.query(
+                points, k=_SCREEN_NEIGHBOURS + 1, distance_upper_bound=params.persistence_radius_m
+            )
+            crowded = np.isfinite(distance).sum(axis=1) >= params.persistence_min_neighbours
+            open_rows = np.flatnonzero(crowded & ~_thick_nearest(pool, distance, neighbours, count, params))
         thin = np.zeros(len(points), dtype=bool)
-        thin[crowded] = local_thickness(pool, neighbours, valid[crowded]) <= params.persistence_thickness_m
+        if len(open_rows) == 0:
+            return thin
+        distance, neighbours = tree.query(points[open_rows], k=count, distance_upper_bound=params.persistence_radius_m)
+        valid = np.isfinite(np.asarray(distance).reshape(len(open_rows), -1))
+        crowded = np.flatnonzero(valid.sum(axis=1) >= params.persistence_min_neighbours)
+        neighbours = np.asarray(neighbours).reshape(len(open_rows), -1)[crowded]  # the others cannot persist
+        thin[open_rows[crowded]] = local_thickness(pool, neighbours, valid[crowded]) <= params.persistence_thickness_m
         return thin
+
+
+def _thick_nearest(
+    pool: npt.NDArray[np.float64],
+    distance: npt.NDArray[np.float64],
+    neighbours: npt.NDArray[np.intp],
+    count: int,
+    params: PrelabelParams,
+) -> npt.NDArray[np.bool_]:
+    """Rows whose ``count`` nearest neighbours in reach are surely thicker than ``persistence_thickness_m``.
+
+    ``distance`` and ``neighbours`` hold fewer neighbours than ``count``.
+    Where all are in reach, those strictly nearer than the last are among the
+    ``count`` nearest whatever the ties; where some are not, the ones in reach
+    are all there is. Such a subset S of the neighbourhood N scatters about
+    its own mean no more than N does about N's: ``|N| var_N >= |S| var_S`` in
+    every direction, so ``|N| lambda_min(N) >= |S| lambda_min(S)``. A row is
+    thick where ``|S| lambda_min(S)`` exceeds ``|N|`` (at most ``count``)
+    times the squared limit, with a margin far above rounding; rows with ties
+    are left open.
+    """
+    thick = np.zeros(len(distance), dtype=bool)
+    reached = np.isfinite(distance)
+    limit = params.persistence_thickness_m**2 * (1.0 + 1e-6)
+    rows = np.flatnonzero(reached[:, -1] & (distance[:, -2] < distance[:, -1]))
+    if len(rows):  # all in reach: the nearer ones, every slot in use
+        tested = neighbours[rows, :-1]
+        thick[rows] = _scatter_floor(pool, tested) > count * limit + 1e-12
+    rows = np.flatnonzero(~reached[:, -1])
+    if len(rows):  # not all in reach: the neighbourhood itself
+        in_reach = reached[rows]
+        thickness = local_thickness(pool, np.where(in_reach, neighbours[rows], 0), in_reach)
+        thick[rows] = thickness**2 > limit + 1e-12
+    return thick
+
+
+def _scatter_floor(pool: npt.NDArray[np.float64], neighbours: npt.NDArray[np.intp]) -> npt.NDArray[np.float64]:
+    """Per row, the smallest eigenvalue of its neighbours' scatter matrix (sum, not mean, of the products).
+
+    A bound for :func:`_thick_nearest`, not a thickness that is stored: each
+    axis is gathered on its own (contiguous rows), faster than the (n, k, 3)
+    gather of :func:`local_thickness`, whose bits it need not match.
+    """
+    axes = []
+    for axis in range(3):
+        gathered = np.ascontiguousarray(pool[:, axis])[neighbours]
+        gathered -= gathered.mean(axis=1, keepdims=True)
+        axes.append(gathered)
+    x, y, z = axes
+    moments = np.stack([(a * b).sum(axis=1) for a, b in ((x, x), (y, y), (z, z), (x, y), (x, z), (y, z))], axis=1)
+    return smallest_eigenvalue(moments)
 
 
 def _components(tree: cKDTree, link_m: float) -> npt.NDArray[np.int32]:
@@ -510,17 +577,20 @@ class ContinuedObjects:
         points: npt.NDArray[np.float64],
         decided: npt.NDArray[np.uint8],
         component: npt.NDArray[np.int32],
+        see_through: npt.NDArray[np.bool_] | None = None,
     ) -> None:
         """Mark the candidates (``index``, world ``points``, ``component``) continuing last sweep's finds, in place.
 
         Then keep for the next sweep this sweep's finds (``decided`` before this cue) that may be carried on.
+        ``see_through`` is :func:`seen_through` of ``index`` when the caller has it.
         """
         params = self.params
         if not params.map_continuity or len(index) == 0:
             self.previous = np.zeros((0, 3))
             return
         found = decided[index] != Cue.NONE
-        see_through = seen_through(frame, index)
+        if see_through is None:
+            see_through = seen_through(frame, index)
         open_index = np.flatnonzero(~found & ~see_through)
         if len(self.previous) and len(open_index):
             distance, _ = cKDTree(self.previous, balanced_tree=False, compact_nodes=False).query(
