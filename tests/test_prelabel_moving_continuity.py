@@ -14,7 +14,8 @@ from dustdata.dataset.config import load_config
 from dustdata.errors import ConfigError
 from dustdata.frame import LABEL_DUST, LABEL_NONDUST, UNKNOWN_INDEX
 from dustdata.steps.prelabel import Cue, PrelabelParams, SolidObjects, prelabel_moving
-from dustdata.steps.prelabel.moving_cues import ContinuedObjects, second_return_gap, seen_through
+from dustdata.steps.prelabel.moving_continuity import ContinuedObjects, seen_through
+from dustdata.steps.prelabel.moving_cues import second_return_gap
 
 if TYPE_CHECKING:
     from pathlib import Path
