@@ -25,8 +25,12 @@ def padded_image(
     shape: tuple[int, int],
     fill: float,
     planes: int = 2,
+    pixel: npt.NDArray[np.intp] | None = None,
 ) -> npt.NDArray[Any]:
-    """``values`` at their (echo, ring, column) pixels, flat, padded by ``pad``: empty rings, wrapped-around columns."""
+    """``values`` at their (echo, ring, column) pixels, flat, padded by ``pad``: empty rings, wrapped-around columns.
+
+    ``pixel``: the returns' :func:`padded_pixel` if known (one flat scatter, faster than three indices).
+    """
     ring_pad, column_pad = pad
     rings, columns = shape
     width = columns + 2 * column_pad
@@ -38,10 +42,28 @@ def padded_image(
             inside = (at >= 0) & (at < width)
             image[echo[inside], ring[inside] + ring_pad, at[inside]] = values[inside]
         return image.ravel()
-    image[echo, ring + ring_pad, column + column_pad] = values  # once, then the wrapped columns copied
+    if pixel is None:
+        pixel = padded_pixel(echo, ring, column, pad, shape)
+    image.ravel()[pixel] = values  # once, then the wrapped columns copied
     image[:, :, :column_pad] = image[:, :, columns : columns + column_pad]
     image[:, :, column_pad + columns :] = image[:, :, column_pad : 2 * column_pad]
     return image.ravel()
+
+
+def padded_pixel(
+    echo: npt.NDArray[np.intp],
+    ring: npt.NDArray[np.intp],
+    column: npt.NDArray[np.intp],
+    pad: tuple[int, int],
+    shape: tuple[int, int],
+) -> npt.NDArray[np.intp]:
+    """Flat index of (echo, ring, column) pixels in an image padded by ``pad`` (as :func:`padded_image` pads)."""
+    ring_pad, column_pad = pad
+    rings, columns = shape
+    pixel: npt.NDArray[np.intp] = (
+        (echo * (rings + 2 * ring_pad) + ring + ring_pad) * (columns + 2 * column_pad) + column + column_pad
+    )
+    return pixel
 
 
 @dataclass(frozen=True, slots=True)
@@ -63,10 +85,8 @@ class IndexImage:
         planes: int = 2,
     ) -> IndexImage:
         """The image of these returns (``shape``: rings, columns), padded as :func:`padded_image` pads."""
-        ring_pad, column_pad = pad
-        rings, columns = shape
-        image = padded_image(np.arange(len(echo), dtype=np.int32), echo, ring, column, pad, shape, -1, planes)
-        pixel = (echo * (rings + 2 * ring_pad) + ring + ring_pad) * (columns + 2 * column_pad) + column + column_pad
+        pixel = padded_pixel(echo, ring, column, pad, shape)
+        image = padded_image(np.arange(len(echo), dtype=np.int32), echo, ring, column, pad, shape, -1, planes, pixel)
         return cls(image, pixel, pad)
 
 

@@ -215,10 +215,7 @@ def _labeled(
     veiled = None
     if params.second_return:
         veiled = veiling_returns(frame, range_m, reference.pixel_surface_m, params, seen, pixel)
-        revised = veiled & (label == LABEL_NONDUST)
-        label[revised] = LABEL_DUST
-        score[revised] = np.maximum(score[revised], 0.75)
-        cue[revised] = Cue.SECOND_RETURN
+        _mark((label, score, cue), np.flatnonzero(veiled & (label == LABEL_NONDUST)), LABEL_DUST, Cue.SECOND_RETURN)
     if params.coherence:
         components = coherent_components(frame, range_m, label == LABEL_DUST, params, reference.shape, veiled)
     else:
@@ -237,9 +234,7 @@ def _labeled(
     solid_cues.append((components.solid, Cue.COHERENCE))
     foreground = label == LABEL_DUST
     for solid, solid_cue in solid_cues:
-        label[solid] = LABEL_NONDUST
-        score[solid] = params.solid_score
-        cue[solid] = solid_cue
+        _mark((label, score, cue), np.flatnonzero(solid), LABEL_NONDUST, solid_cue, params.solid_score)
     image = None
     if params.steady_foreground:
         image = SolidImage.of(frame, foreground, reference.shape, params, with_near=False)
@@ -247,10 +242,8 @@ def _labeled(
         if veiled is not None:
             candidates &= ~veiled
         history = [image, *previous_foreground[: params.steady_sweeps]]
-        steady = steady_foreground(frame, range_m, candidates, history, params)
-        label[steady] = LABEL_NONDUST
-        score[steady] = params.solid_score
-        cue[steady] = Cue.STEADY_FOREGROUND
+        steady = np.flatnonzero(steady_foreground(frame, range_m, candidates, history, params))
+        _mark((label, score, cue), steady, LABEL_NONDUST, Cue.STEADY_FOREGROUND, params.solid_score)
     if params.attached:
         _attach(frame, range_m, pixel, (label, score, cue), veiled, attached_memory, params, reference.shape)
     return with_labels(frame, label, score.astype(np.float32), cue), components, image
@@ -288,6 +281,23 @@ def _attach(
         memory.previous = found.joined(window.anchors(frame, attached, pixel, range_m))
 
 
+def _mark(
+    decided: tuple[npt.NDArray[np.uint8], npt.NDArray[np.float64], npt.NDArray[np.uint8]],
+    index: npt.NDArray[np.intp],
+    label_value: int,
+    cue_value: int,
+    score_value: float | None = None,
+) -> None:
+    """Set label and cue of the points at ``index`` of ``decided``, their score to ``score_value`` (None: >= 0.75).
+
+    Indices, not the mask: a long mask would be scanned once per array.
+    """
+    label, score, cue = decided
+    label[index] = label_value
+    score[index] = np.maximum(score.take(index), 0.75) if score_value is None else score_value
+    cue[index] = cue_value
+
+
 def _range_test(
     frame: Frame, reference: StaticReference, params: PrelabelParams
 ) -> tuple[
@@ -316,10 +326,8 @@ def _range_test(
         label = np.where(seen, np.where(deficit > margin, LABEL_DUST, LABEL_NONDUST), LABEL_UNLABELED).astype(np.uint8)
     cue = np.where(seen, np.uint8(Cue.SURFACE), np.where(unseen, np.uint8(Cue.UNSEEN), np.uint8(Cue.NONE)))
     if params.surface_match:
-        unexplained = _unexplained(reference, params, range_m, pixel, seen & (label == LABEL_NONDUST))
-        label[unexplained] = LABEL_DUST
-        score[unexplained] = np.maximum(score[unexplained], 0.75)
-        cue[unexplained] = Cue.OWN_SURFACE
+        unexplained = np.flatnonzero(_unexplained(reference, params, range_m, pixel, seen & (label == LABEL_NONDUST)))
+        _mark((label, score, cue), unexplained, LABEL_DUST, Cue.OWN_SURFACE)
     score[unseen] = params.unseen_score
     label[unseen] = low_confidence_label(params.unseen_score)
     return range_m, pixel, seen, label, score, cue

@@ -13,7 +13,7 @@ import numpy as np
 from scipy import ndimage
 
 from dustdata.frame import UNKNOWN_INDEX
-from dustdata.steps.prelabel.pixel_images import IndexImage, dilated, padded_image, take_where
+from dustdata.steps.prelabel.pixel_images import IndexImage, dilated, padded_image, padded_pixel, take_where
 
 if TYPE_CHECKING:
     import numpy.typing as npt
@@ -46,14 +46,15 @@ def veiling_returns(
         return result
     if pixel is None:
         pixel = points["ring"].astype(np.intp) * pixel_surface_m.shape[1] + points["column"]
+    second_pixel = pixel.take(is_second)
     second = np.empty(pixel_surface_m.size, dtype=np.float32)
     second.fill(np.nan)
-    second[pixel.take(is_second)] = range_m.take(is_second)
-    first = np.flatnonzero(candidates & (echo == 0))
+    second[second_pixel] = range_m.take(is_second)
+    has_second = np.zeros(pixel_surface_m.size, dtype=bool)  # the few first returns paired: found by a byte image
+    has_second[second_pixel] = True
+    first = np.flatnonzero(has_second.take(pixel) & candidates & (echo == 0))
     first_pixel = pixel.take(first)
-    behind = second.take(first_pixel)
-    paired = np.flatnonzero(~np.isnan(behind))
-    first, first_pixel, behind64 = first.take(paired), first_pixel.take(paired), behind.take(paired).astype(np.float64)
+    behind64 = second.take(first_pixel).astype(np.float64)
     pixel_surface = pixel_surface_m.ravel().take(first_pixel).astype(np.float64)
     margin = np.maximum(params.margin_abs_m, params.margin_rel * pixel_surface)
     with np.errstate(invalid="ignore"):
@@ -393,12 +394,13 @@ class SolidImage:
         if len(ring) == 0:  # nothing persists: no image needed
             return cls(np.zeros(0, dtype=np.float32), np.zeros(0, dtype=np.float32), pad, shape, near)
         at = (echo, ring, column, pad, shape)
+        pixel = padded_pixel(*at)  # scattered to by both images
         range_mm = points["range_mm"].take(chosen)
-        range_image = padded_image((range_mm / np.float32(1000.0)).astype(np.float32), *at, np.nan)
+        range_image = padded_image((range_mm / np.float32(1000.0)).astype(np.float32), *at, np.nan, pixel=pixel)
         reflectivity = np.zeros(0, dtype=np.float32)
         if params.reflectivity:
             log_reflectivity = np.log(np.maximum(points["reflectivity"].take(chosen), 1).astype(np.float32))
-            reflectivity = padded_image(log_reflectivity, *at, 0.0)
+            reflectivity = padded_image(log_reflectivity, *at, 0.0, pixel=pixel)
         return cls(range_image, reflectivity, pad, shape, near)
 
     def offsets(self) -> npt.NDArray[np.intp]:
