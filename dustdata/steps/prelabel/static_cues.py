@@ -306,25 +306,26 @@ class _NeighbourPairs:
             returns.ring, returns.column, returns.echo, params.coherence_window, shape
         )
         point_range = returns.range_m
-        tolerance = np.maximum(params.coherence_tol_abs_m, params.coherence_tol_rel * point_range)
-        first_range, second_range = point_range.take(self.first), point_range.take(self.second)  # gathered once
-        difference = np.abs(first_range - second_range)
-        self.first_agrees = difference < tolerance.take(self.first)
-        self.second_agrees = difference < tolerance.take(self.second)
-        self.second_nearer = second_range < first_range
-        self.first_in_range, self.second_in_range = self.first_agrees, self.second_agrees
-        if params.reflectivity:  # new arrays: the agreement in range stays as it is
+        tolerance_abs, tolerance_rel = params.coherence_tol_abs_m, params.coherence_tol_rel
+        self.tolerance = np.maximum(tolerance_abs, tolerance_rel * point_range)
+        self.first_range, self.second_range = point_range.take(self.first), point_range.take(self.second)
+        self.difference = np.abs(self.first_range - self.second_range)
+        # the tolerance grows with range: a pair outside its farther end's agrees for neither end (most pairs)
+        farther = np.maximum(self.first_range, self.second_range)
+        close = np.flatnonzero(self.difference < np.maximum(tolerance_abs, tolerance_rel * farther))
+        first, second, difference = self.first.take(close), self.second.take(close), self.difference.take(close)
+        first_agrees = difference < self.tolerance.take(first)
+        second_agrees = difference < self.tolerance.take(second)
+        if params.reflectivity:
             log_reflectivity = returns.log_reflectivity
-            alike = (
-                np.abs(log_reflectivity.take(self.first) - log_reflectivity.take(self.second)) < params.reflectivity_tol
-            )
-            self.first_agrees = self.first_in_range & alike
-            self.second_agrees = self.second_in_range & alike
+            alike = np.abs(log_reflectivity.take(first) - log_reflectivity.take(second)) < params.reflectivity_tol
+            first_agrees &= alike
+            second_agrees &= alike
         # (point, neighbour) of each pair that agrees for that end, listed once for counts and agree_with
-        agreeing = np.flatnonzero(self.first_agrees), np.flatnonzero(self.second_agrees)
+        agreeing = np.flatnonzero(first_agrees), np.flatnonzero(second_agrees)
         self.agreeing = (
-            (self.first.take(agreeing[0]), self.second.take(agreeing[0])),
-            (self.second.take(agreeing[1]), self.first.take(agreeing[1])),
+            (first.take(agreeing[0]), second.take(agreeing[0])),
+            (second.take(agreeing[1]), first.take(agreeing[1])),
         )
 
     def counts(self) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.intp]]:
@@ -338,9 +339,12 @@ class _NeighbourPairs:
     def in_front(self) -> npt.NDArray[np.intp]:
         """Per point: neighbours nearer than it by more than its tolerance (dust in front of a surface hides it)."""
         size = self.n_points
-        behind_first = self.second_nearer & ~self.first_in_range
+        first_in_range = self.difference < self.tolerance.take(self.first)  # in range, whatever the reflectivity
+        second_in_range = self.difference < self.tolerance.take(self.second)
+        second_nearer = self.second_range < self.first_range
+        behind_first = second_nearer & ~first_in_range
         front: npt.NDArray[np.intp] = np.bincount(take_where(self.first, behind_first), minlength=size)
-        front += np.bincount(take_where(self.second, ~self.second_nearer & ~self.second_in_range), minlength=size)
+        front += np.bincount(take_where(self.second, ~second_nearer & ~second_in_range), minlength=size)
         return front
 
     def agree_with(self, chosen: npt.NDArray[np.bool_]) -> npt.NDArray[np.bool_]:
