@@ -226,10 +226,11 @@ def _ridge_members(
     point_range = returns.range_m
     left_distance, right_distance = left_distance.take(on_ridge), right_distance.take(on_ridge)
     weight = left_distance / (left_distance + right_distance)
-    predicted = point_range[left] + (point_range[right] - point_range[left]) * weight.astype(np.float32)
-    tolerance = np.maximum(params.coherence_tol_abs_m, params.coherence_tol_rel * point_range[on_ridge])
-    steep = np.abs(point_range[right] - point_range[left]) >= tolerance  # flat runs: the range rule's
-    straight = steep & (np.abs(point_range[on_ridge] - predicted) < tolerance)
+    left_range, right_range, own_range = point_range.take(left), point_range.take(right), point_range.take(on_ridge)
+    predicted = left_range + (right_range - left_range) * weight.astype(np.float32)
+    tolerance = np.maximum(params.coherence_tol_abs_m, params.coherence_tol_rel * own_range)
+    steep = np.abs(right_range - left_range) >= tolerance  # flat runs: the range rule's
+    straight = steep & (np.abs(own_range - predicted) < tolerance)
     if params.reflectivity:
         log_reflectivity = returns.log_reflectivity
         own = log_reflectivity[on_ridge]
@@ -457,7 +458,7 @@ def persisting_solid(
     ring, column = points["ring"].take(index).astype(np.intp), points["column"].take(index).astype(np.intp)
     inside = np.flatnonzero((ring < rings) & (column < columns))
     index, ring, column = index.take(inside), ring.take(inside), column.take(inside)
-    near = np.flatnonzero(previous.near[ring, column])  # only next to last sweep's solids
+    near = np.flatnonzero(previous.near.ravel().take(ring * columns + column))  # only next to last sweep's solids
     if len(near) == 0:
         return result
     index = index.take(near)
@@ -506,7 +507,7 @@ def steady_foreground(
     ring, column = points["ring"].take(index), points["column"].take(index)
     inside = np.flatnonzero((ring < rings) & (column < columns))
     index, ring, column = index.take(inside), ring.take(inside).astype(np.intp), column.take(inside).astype(np.intp)
-    sparse = _window_counts(history[0])[ring, column] <= params.steady_max_neighbours
+    sparse = _window_counts(history[0]).ravel().take(ring * columns + column) <= params.steady_max_neighbours
     index = index[sparse | (points["echo"].take(index) == 1)]  # second returns: the returns in front may not count
     if len(index) == 0:
         return result
@@ -570,9 +571,5 @@ def _steady_counts(
         own = [len(offsets) // 4, len(offsets) // 2 + len(offsets) // 4]
         found[0][:, own] = False
         agrees[0][:, own] = False
-    return (
-        np.count_nonzero(agrees[:now], axis=(0, 2)),
-        np.count_nonzero(found[:now], axis=(0, 2)),
-        np.count_nonzero(agrees[now:], axis=(0, 2)),
-        np.count_nonzero(found[now:], axis=(0, 2)),
-    )
+    agreeing, present = agrees.sum(axis=2), found.sum(axis=2)  # (sweep, point)
+    return agreeing[:now].sum(axis=0), present[:now].sum(axis=0), agreeing[now:].sum(axis=0), present[now:].sum(axis=0)
