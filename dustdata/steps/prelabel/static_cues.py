@@ -390,8 +390,9 @@ class SolidImage:
         chosen = np.flatnonzero(solid)
         ring, column, echo = (points[name].take(chosen) for name in ("ring", "column", "echo"))
         inside = (echo < 2) & (ring < shape[0]) & (column < shape[1])
-        chosen = chosen[inside]
-        ring, column, echo = ring[inside].astype(np.intp), column[inside].astype(np.intp), echo[inside].astype(np.intp)
+        if not inside.all():  # usually all are: nothing to filter
+            chosen, ring, column, echo = chosen[inside], ring[inside], column[inside], echo[inside]
+        ring, column, echo = ring.astype(np.intp), column.astype(np.intp), echo.astype(np.intp)
         pad = (ring_pad, column_pad)
         near = np.zeros((0, 0), dtype=bool)
         if with_near:
@@ -456,8 +457,9 @@ def persisting_solid(
     rings, columns = previous.shape
     index = np.flatnonzero(candidates)
     ring, column = points["ring"].take(index).astype(np.intp), points["column"].take(index).astype(np.intp)
-    inside = np.flatnonzero((ring < rings) & (column < columns))
-    index, ring, column = index.take(inside), ring.take(inside), column.take(inside)
+    inside = (ring < rings) & (column < columns)
+    if not inside.all():  # usually all are: nothing to filter
+        index, ring, column = index[inside], ring[inside], column[inside]
     near = np.flatnonzero(previous.near.ravel().take(ring * columns + column))  # only next to last sweep's solids
     if len(near) == 0:
         return result
@@ -505,8 +507,10 @@ def steady_foreground(
     rings, columns = history[0].shape
     index = np.flatnonzero(candidates)
     ring, column = points["ring"].take(index), points["column"].take(index)
-    inside = np.flatnonzero((ring < rings) & (column < columns))
-    index, ring, column = index.take(inside), ring.take(inside).astype(np.intp), column.take(inside).astype(np.intp)
+    inside = (ring < rings) & (column < columns)
+    if not inside.all():  # usually all are: nothing to filter
+        index, ring, column = index[inside], ring[inside], column[inside]
+    ring, column = ring.astype(np.intp), column.astype(np.intp)
     sparse = _window_counts(history[0]).ravel().take(ring * columns + column) <= params.steady_max_neighbours
     index = index[sparse | (points["echo"].take(index) == 1)]  # second returns: the returns in front may not count
     if len(index) == 0:
