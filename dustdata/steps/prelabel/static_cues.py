@@ -13,7 +13,7 @@ import numpy as np
 from scipy import ndimage
 
 from dustdata.frame import UNKNOWN_INDEX
-from dustdata.steps.prelabel.pixel_images import IndexImage, dilated, padded_image, take_where
+from dustdata.steps.prelabel.pixel_images import IndexImage, dilated, padded_image, padded_pixel, take_where
 
 if TYPE_CHECKING:
     import numpy.typing as npt
@@ -46,14 +46,15 @@ def veiling_returns(
         return result
     if pixel is None:
         pixel = points["ring"].astype(np.intp) * pixel_surface_m.shape[1] + points["column"]
+    second_pixel = pixel.take(is_second)
     second = np.empty(pixel_surface_m.size, dtype=np.float32)
     second.fill(np.nan)
-    second[pixel.take(is_second)] = range_m.take(is_second)
-    first = np.flatnonzero(candidates & (echo == 0))
+    second[second_pixel] = range_m.take(is_second)
+    has_second = np.zeros(pixel_surface_m.size, dtype=bool)  # the few first returns paired: found by a byte image
+    has_second[second_pixel] = True
+    first = np.flatnonzero(has_second.take(pixel) & candidates & (echo == 0))
     first_pixel = pixel.take(first)
-    behind = second.take(first_pixel)
-    paired = np.flatnonzero(~np.isnan(behind))
-    first, first_pixel, behind64 = first.take(paired), first_pixel.take(paired), behind.take(paired).astype(np.float64)
+    behind64 = second.take(first_pixel).astype(np.float64)
     pixel_surface = pixel_surface_m.ravel().take(first_pixel).astype(np.float64)
     margin = np.maximum(params.margin_abs_m, params.margin_rel * pixel_surface)
     with np.errstate(invalid="ignore"):
@@ -225,10 +226,11 @@ def _ridge_members(
     point_range = returns.range_m
     left_distance, right_distance = left_distance.take(on_ridge), right_distance.take(on_ridge)
     weight = left_distance / (left_distance + right_distance)
-    predicted = point_range[left] + (point_range[right] - point_range[left]) * weight.astype(np.float32)
-    tolerance = np.maximum(params.coherence_tol_abs_m, params.coherence_tol_rel * point_range[on_ridge])
-    steep = np.abs(point_range[right] - point_range[left]) >= tolerance  # flat runs: the range rule's
-    straight = steep & (np.abs(point_range[on_ridge] - predicted) < tolerance)
+    left_range, right_range, own_range = point_range.take(left), point_range.take(right), point_range.take(on_ridge)
+    predicted = left_range + (right_range - left_range) * weight.astype(np.float32)
+    tolerance = np.maximum(params.coherence_tol_abs_m, params.coherence_tol_rel * own_range)
+    steep = np.abs(right_range - left_range) >= tolerance  # flat runs: the range rule's
+    straight = steep & (np.abs(own_range - predicted) < tolerance)
     if params.reflectivity:
         log_reflectivity = returns.log_reflectivity
         own = log_reflectivity[on_ridge]
@@ -305,25 +307,26 @@ class _NeighbourPairs:
             returns.ring, returns.column, returns.echo, params.coherence_window, shape
         )
         point_range = returns.range_m
-        tolerance = np.maximum(params.coherence_tol_abs_m, params.coherence_tol_rel * point_range)
-        first_range, second_range = point_range.take(self.first), point_range.take(self.second)  # gathered once
-        difference = np.abs(first_range - second_range)
-        self.first_agrees = difference < tolerance.take(self.first)
-        self.second_agrees = difference < tolerance.take(self.second)
-        self.second_nearer = second_range < first_range
-        self.first_in_range, self.second_in_range = self.first_agrees, self.second_agrees
-        if params.reflectivity:  # new arrays: the agreement in range stays as it is
+        tolerance_abs, tolerance_rel = params.coherence_tol_abs_m, params.coherence_tol_rel
+        self.tolerance = np.maximum(tolerance_abs, tolerance_rel * point_range)
+        self.first_range, self.second_range = point_range.take(self.first), point_range.take(self.second)
+        self.difference = np.abs(self.first_range - self.second_range)
+        # the tolerance grows with range: a pair outside its farther end's agrees for neither end (most pairs)
+        farther = np.maximum(self.first_range, self.second_range)
+        close = np.flatnonzero(self.difference < np.maximum(tolerance_abs, tolerance_rel * farther))
+        first, second, difference = self.first.take(close), self.second.take(close), self.difference.take(close)
+        first_agrees = difference < self.tolerance.take(first)
+        second_agrees = difference < self.tolerance.take(second)
+        if params.reflectivity:
             log_reflectivity = returns.log_reflectivity
-            alike = (
-                np.abs(log_reflectivity.take(self.first) - log_reflectivity.take(self.second)) < params.reflectivity_tol
-            )
-            self.first_agrees = self.first_in_range & alike
-            self.second_agrees = self.second_in_range & alike
+            alike = np.abs(log_reflectivity.take(first) - log_reflectivity.take(second)) < params.reflectivity_tol
+            first_agrees &= alike
+            second_agrees &= alike
         # (point, neighbour) of each pair that agrees for that end, listed once for counts and agree_with
-        agreeing = np.flatnonzero(self.first_agrees), np.flatnonzero(self.second_agrees)
+        agreeing = np.flatnonzero(first_agrees), np.flatnonzero(second_agrees)
         self.agreeing = (
-            (self.first.take(agreeing[0]), self.second.take(agreeing[0])),
-            (self.second.take(agreeing[1]), self.first.take(agreeing[1])),
+            (first.take(agreeing[0]), second.take(agreeing[0])),
+            (second.take(agreeing[1]), first.take(agreeing[1])),
         )
 
     def counts(self) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.intp]]:
@@ -337,9 +340,12 @@ class _NeighbourPairs:
     def in_front(self) -> npt.NDArray[np.intp]:
         """Per point: neighbours nearer than it by more than its tolerance (dust in front of a surface hides it)."""
         size = self.n_points
-        behind_first = self.second_nearer & ~self.first_in_range
+        first_in_range = self.difference < self.tolerance.take(self.first)  # in range, whatever the reflectivity
+        second_in_range = self.difference < self.tolerance.take(self.second)
+        second_nearer = self.second_range < self.first_range
+        behind_first = second_nearer & ~first_in_range
         front: npt.NDArray[np.intp] = np.bincount(take_where(self.first, behind_first), minlength=size)
-        front += np.bincount(take_where(self.second, ~self.second_nearer & ~self.second_in_range), minlength=size)
+        front += np.bincount(take_where(self.second, ~second_nearer & ~second_in_range), minlength=size)
         return front
 
     def agree_with(self, chosen: npt.NDArray[np.bool_]) -> npt.NDArray[np.bool_]:
@@ -384,8 +390,9 @@ class SolidImage:
         chosen = np.flatnonzero(solid)
         ring, column, echo = (points[name].take(chosen) for name in ("ring", "column", "echo"))
         inside = (echo < 2) & (ring < shape[0]) & (column < shape[1])
-        chosen = chosen[inside]
-        ring, column, echo = ring[inside].astype(np.intp), column[inside].astype(np.intp), echo[inside].astype(np.intp)
+        if not inside.all():  # usually all are: nothing to filter
+            chosen, ring, column, echo = chosen[inside], ring[inside], column[inside], echo[inside]
+        ring, column, echo = ring.astype(np.intp), column.astype(np.intp), echo.astype(np.intp)
         pad = (ring_pad, column_pad)
         near = np.zeros((0, 0), dtype=bool)
         if with_near:
@@ -393,12 +400,13 @@ class SolidImage:
         if len(ring) == 0:  # nothing persists: no image needed
             return cls(np.zeros(0, dtype=np.float32), np.zeros(0, dtype=np.float32), pad, shape, near)
         at = (echo, ring, column, pad, shape)
+        pixel = padded_pixel(*at)  # scattered to by both images
         range_mm = points["range_mm"].take(chosen)
-        range_image = padded_image((range_mm / np.float32(1000.0)).astype(np.float32), *at, np.nan)
+        range_image = padded_image((range_mm / np.float32(1000.0)).astype(np.float32), *at, np.nan, pixel=pixel)
         reflectivity = np.zeros(0, dtype=np.float32)
         if params.reflectivity:
             log_reflectivity = np.log(np.maximum(points["reflectivity"].take(chosen), 1).astype(np.float32))
-            reflectivity = padded_image(log_reflectivity, *at, 0.0)
+            reflectivity = padded_image(log_reflectivity, *at, 0.0, pixel=pixel)
         return cls(range_image, reflectivity, pad, shape, near)
 
     def offsets(self) -> npt.NDArray[np.intp]:
@@ -449,9 +457,10 @@ def persisting_solid(
     rings, columns = previous.shape
     index = np.flatnonzero(candidates)
     ring, column = points["ring"].take(index).astype(np.intp), points["column"].take(index).astype(np.intp)
-    inside = np.flatnonzero((ring < rings) & (column < columns))
-    index, ring, column = index.take(inside), ring.take(inside), column.take(inside)
-    near = np.flatnonzero(previous.near[ring, column])  # only next to last sweep's solids
+    inside = (ring < rings) & (column < columns)
+    if not inside.all():  # usually all are: nothing to filter
+        index, ring, column = index[inside], ring[inside], column[inside]
+    near = np.flatnonzero(previous.near.ravel().take(ring * columns + column))  # only next to last sweep's solids
     if len(near) == 0:
         return result
     index = index.take(near)
@@ -498,9 +507,11 @@ def steady_foreground(
     rings, columns = history[0].shape
     index = np.flatnonzero(candidates)
     ring, column = points["ring"].take(index), points["column"].take(index)
-    inside = np.flatnonzero((ring < rings) & (column < columns))
-    index, ring, column = index.take(inside), ring.take(inside).astype(np.intp), column.take(inside).astype(np.intp)
-    sparse = _window_counts(history[0])[ring, column] <= params.steady_max_neighbours
+    inside = (ring < rings) & (column < columns)
+    if not inside.all():  # usually all are: nothing to filter
+        index, ring, column = index[inside], ring[inside], column[inside]
+    ring, column = ring.astype(np.intp), column.astype(np.intp)
+    sparse = _window_counts(history[0]).ravel().take(ring * columns + column) <= params.steady_max_neighbours
     index = index[sparse | (points["echo"].take(index) == 1)]  # second returns: the returns in front may not count
     if len(index) == 0:
         return result
@@ -564,9 +575,5 @@ def _steady_counts(
         own = [len(offsets) // 4, len(offsets) // 2 + len(offsets) // 4]
         found[0][:, own] = False
         agrees[0][:, own] = False
-    return (
-        np.count_nonzero(agrees[:now], axis=(0, 2)),
-        np.count_nonzero(found[:now], axis=(0, 2)),
-        np.count_nonzero(agrees[now:], axis=(0, 2)),
-        np.count_nonzero(found[now:], axis=(0, 2)),
-    )
+    agreeing, present = agrees.sum(axis=2), found.sum(axis=2)  # (sweep, point)
+    return agreeing[:now].sum(axis=0), present[:now].sum(axis=0), agreeing[now:].sum(axis=0), present[now:].sum(axis=0)
