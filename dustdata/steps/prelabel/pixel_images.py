@@ -42,12 +42,23 @@ def padded_image(
             inside = (at >= 0) & (at < width)
             image[echo[inside], ring[inside] + ring_pad, at[inside]] = values[inside]
         return image.ravel()
-    if pixel is None:
-        pixel = padded_pixel(echo, ring, column, pad, shape)
-    image.ravel()[pixel] = values  # once, then the wrapped columns copied
+    return scattered(values, padded_pixel(echo, ring, column, pad, shape) if pixel is None else pixel, image, pad)
+
+
+def scattered(
+    values: npt.NDArray[np.generic], pixel: npt.NDArray[np.intp], image: npt.NDArray[Any], pad: tuple[int, int]
+) -> npt.NDArray[Any]:
+    """``values`` written into the filled (planes, rings, columns) padded ``image`` at flat :func:`padded_pixel`, flat.
+
+    Once, then the padding columns copied from the other side (a pad no wider than the image).
+    """
+    column_pad = pad[1]
+    columns = image.shape[2] - 2 * column_pad
+    image.ravel()[pixel] = values
     image[:, :, :column_pad] = image[:, :, columns : columns + column_pad]
     image[:, :, column_pad + columns :] = image[:, :, column_pad : 2 * column_pad]
-    return image.ravel()
+    flat: npt.NDArray[Any] = image.ravel()
+    return flat
 
 
 def padded_pixel(

@@ -17,6 +17,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from dustdata.steps.prelabel.pixel_images import dilated, padded_pixel, scattered
+
 if TYPE_CHECKING:
     import numpy.typing as npt
 
@@ -63,7 +65,7 @@ class Window:
         inner = np.concatenate([(np.abs(d_ring) <= 1) & (np.abs(d_column) <= 1)] * 2)
         self.staged = (self.whole[others & inner], self.whole[others])  # the 3 x 3 pixels, then the whole window
         ring, column = np.divmod(np.arange(rings * columns), columns)
-        self.padded = (ring + ring_half) * self.width + column + column_half  # of each flat (ring, column) pixel
+        self.padded = padded_pixel(np.zeros_like(ring), ring, column, half, shape)  # of each flat (ring, column) pixel
 
     def anchors(
         self, frame: Frame, index: npt.NDArray[np.intp], pixel: npt.NDArray[np.intp], range_m: npt.NDArray[np.float64]
@@ -77,40 +79,14 @@ class Window:
         return Anchors(echo * self.plane + self.padded.take(pixel[index]), range_m[index].astype(np.float32))
 
     def near(self, anchors: Anchors) -> npt.NDArray[np.bool_]:
-        """Per pixel of the first echo's padded plane: whether an anchor (either echo) is in its window."""
-        near = np.zeros(self.plane, dtype=bool)  # windows stay inside the padding
-        if len(anchors) * len(self.first) <= self.plane:  # few: mark their windows
-            near[(anchors.at % self.plane)[:, np.newaxis] + self.first] = True
-        else:  # many (large objects): dilate their pixels, columns then rings
-            near[anchors.at % self.plane] = True
-            near = _dilated(near.reshape(-1, self.width), self.half).ravel()
-        rows = near.reshape(-1, self.width)
-        column_half, columns = self.half[1], self.shape[1]
-        rows[:, column_half : 2 * column_half] |= rows[:, columns + column_half :]  # what reached the padding wraps
-        rows[:, columns : columns + column_half] |= rows[:, :column_half]
-        return near
+        """Per flat (ring, column) pixel: whether an anchor (either echo) is in its window."""
+        ring, column = np.divmod(anchors.at % self.plane, self.width)
+        return dilated(ring - self.half[0], column - self.half[1], self.half, self.shape).ravel()
 
     def image(self, at: npt.NDArray[np.intp], range_m: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
         """Ranges at flat padded indices as an image of both echoes (NaN: none), the padding columns wrapped."""
         image = np.full((2, self.plane // self.width, self.width), np.nan, dtype=np.float32)
-        image.ravel()[at] = range_m
-        column_half, columns = self.half[1], self.shape[1]
-        image[:, :, :column_half] = image[:, :, columns : columns + column_half]
-        image[:, :, column_half + columns :] = image[:, :, column_half : 2 * column_half]
-        return image.ravel()
-
-
-def _dilated(marked: npt.NDArray[np.bool_], half: tuple[int, int]) -> npt.NDArray[np.bool_]:
-    """``marked`` (rows, columns) or'ed with its shifts by up to ``half`` (nothing comes in from beyond the edges)."""
-    across = marked.copy()
-    for shift in range(1, half[1] + 1):
-        across[:, shift:] |= marked[:, :-shift]
-        across[:, :-shift] |= marked[:, shift:]
-    result = across.copy()
-    for shift in range(1, half[0] + 1):
-        result[shift:] |= across[:-shift]
-        result[:-shift] |= across[shift:]
-    return result
+        return scattered(range_m, at, image, self.half)
 
 
 class AttachedMemory:
@@ -164,7 +140,7 @@ def attached_returns(
     if not (echo < 2).all():
         dust_index, echo = dust_index[echo < 2], echo[echo < 2]
     dust_pixel = window.padded.take(pixel[dust_index])
-    near = window.near(anchors).take(dust_pixel)
+    near = window.near(anchors).take(pixel[dust_index])
     chosen = np.flatnonzero(near if dust_proof is None else near & ~dust_proof[dust_index])
     if len(chosen) == 0:  # nothing next to a solid object
         return chosen
