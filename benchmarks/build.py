@@ -18,7 +18,8 @@ per-step profile of a ``--jobs 1`` build (benchmarks/step_profile.py).
 
 ``--against DIR`` (another commit's work tree, e.g. ``git worktree add``) runs
 every measurement with that checkout too: its whole commands alternate with
-this one's, and the step profiles and peak RSS are printed side by side. CPU
+this one's, the step profiles and peak RSS are printed side by side, and the
+change of the real-time factor (best whole command) against it is printed. CPU
 time (user + system) counts every process of a build, the fork server's
 workers included (this process adopts them as a sub-reaper).
 
@@ -349,12 +350,14 @@ def cold_headline(
             f"peak RSS {max(run.peak_rss_mib for run in runs_of):.0f} MiB (build process)"
         )
     print(f"  store points/: {size / 1e6:.0f} MB for {points / 1e6:.2f} M points = {size / points:.1f} B/point")
-    if "this" in checkouts and "set" in checkouts:
+    for other, what in (("against", "the --against checkout's build"), ("set", "the --against-set build")):
+        if "this" not in checkouts or other not in checkouts:
+            continue
         for jobs in jobs_values:
-            ours, changed = best(results[("this", jobs)]), best(results[("set", jobs)])
+            ours, theirs = best(results[("this", jobs)]), best(results[(other, jobs)])
             print(
-                f"  --jobs {jobs}: real-time factor of this against the --against-set build: "
-                f"{changed / ours - 1:+.1%} (best {ours:.2f} s against {changed:.2f} s)"
+                f"  --jobs {jobs}: real-time factor of this against {what}: "
+                f"{theirs / ours - 1:+.1%} (best {ours:.2f} s against {theirs:.2f} s)"
             )
 
 

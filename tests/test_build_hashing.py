@@ -1,4 +1,4 @@
-"""A first build hashes its inputs on a thread beside the build: same records, and a failed hash builds nothing."""
+"""A first build hashes its inputs on a thread beside the build (shared between workers): same records, and a failed hash builds nothing."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ from typing import TYPE_CHECKING, Any
 
 from test_build import build, make_dataset
 
-from dustdata.build import STATE_DIR, worker
+from dustdata.build import STATE_DIR, state, worker
 from dustdata.dataset.config import load_config
 
 import build_scene
@@ -59,3 +59,26 @@ def test_a_failed_hash_fails_the_recording_and_leaves_no_point_file(
         assert outcome.error is not None
         assert "Permission denied" in outcome.error
     assert [path for path in out.rglob("*") if path.is_file()] == []
+
+
+def test_workers_sharing_a_folder_read_a_file_once(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    reference = tmp_path / "clean.bin"
+    reference.write_bytes(bytes(range(256)) * 4096)
+    files = [("config", "clean.bin", reference)]
+    alone = state.hash_inputs(files, {})
+    read: list[Path] = []
+    original = state.file_sha256
+
+    def counting(path: Path) -> str:
+        read.append(path)
+        return original(path)
+
+    monkeypatch.setattr(state, "file_sha256", counting)
+    shared = tmp_path / "shared"
+    shared.mkdir()
+    assert state.hash_inputs(files, {}, shared) == alone  # the first worker hashes it
+    assert state.hash_inputs(files, {}, shared) == alone  # the next loads what it stored
+    assert read == [reference]
+    reference.write_bytes(b"changed")  # another size and time: hashed again, not taken from the folder
+    assert state.hash_inputs(files, {}, shared)[0][0]["sha256"] == original(reference)
+    assert read == [reference, reference]

@@ -1,14 +1,15 @@
-"""Moving reference maps are built once per build process for recordings that share them."""
+"""Moving reference maps are built once per build for recordings that share them (in one process or a pool)."""
 
 from __future__ import annotations
 
 import pickle
+import threading
 from typing import TYPE_CHECKING, Any
 
 from test_build import build, tree_bytes
 
-from dustdata.build import worker
-from dustdata.build.references import ReferenceCache
+from dustdata.build import STATE_DIR, pipeline, worker
+from dustdata.build.references import ReferenceCache, shared_model
 from dustdata.dataset.config import load_config
 
 import build_scene
@@ -79,8 +80,9 @@ def test_shared_reference_is_built_once_per_key_and_gives_the_same_bytes(
     build(config, tmp_path / "one", jobs=1)
     assert built == [0.2, 0.3]  # m2 reuses m1's map; m3's parameters differ
     monkeypatch.undo()
-    build(config, tmp_path / "pool", jobs=2)  # each worker builds its own: the bytes a fresh build gives
+    build(config, tmp_path / "pool", jobs=2)  # the workers share the map through the build's folder
     assert tree_bytes(tmp_path / "one") == tree_bytes(tmp_path / "pool")
+    assert not list((tmp_path / "pool" / STATE_DIR).glob(".references*"))  # removed when the build ends
 
 
 def test_changed_reference_file_is_not_reused(tmp_path: Path) -> None:
@@ -124,3 +126,62 @@ def test_get_or_build_keeps_by_key_and_builds_unkeyed_each_time() -> None:
     cache.put("b", object())  # a model of another kind under the key is not returned as this kind
     assert isinstance(cache.get_or_build("b", build, list), list)
     assert len(builds) == 4
+
+
+def test_pool_tasks_share_a_reference_and_the_first_user_starts_first(tmp_path: Path) -> None:
+    config = _dataset(tmp_path / "data")
+    tasks = [worker.RecordingTask(recording, tmp_path / "out") for recording in load_config(config).recordings]
+    folder = tmp_path / "shared"
+    scheduled = pipeline._scheduled(tasks, folder)
+    names = [task.recording.name for task in scheduled]
+    assert names[0] == "m1"  # the reference counts towards its first recording only
+    assert all(task.reference_folder == folder for task in scheduled)
+    assert folder.is_dir()
+    single = pipeline._scheduled(tasks[1:2], tmp_path / "unused")
+    assert single[0].reference_folder is None  # nobody else uses its reference
+    assert not (tmp_path / "unused").exists()
+
+
+def test_shared_model_is_built_once_while_others_wait(tmp_path: Path) -> None:
+    building, release = threading.Event(), threading.Event()
+    builds: list[str] = []
+
+    def slow_build() -> list[int]:
+        builds.append(threading.current_thread().name)
+        building.set()
+        release.wait(timeout=10)
+        return [1, 2, 3]
+
+    results: dict[str, list[int]] = {}
+
+    def run(name: str) -> None:
+        results[name] = ReferenceCache().get_or_build("key", slow_build, list, tmp_path)  # a cache per "process"
+
+    first = threading.Thread(target=run, args=("first",), name="first")
+    first.start()
+    assert building.wait(timeout=10)
+    second = threading.Thread(target=run, args=("second",), name="second")
+    second.start()
+    second.join(timeout=0.3)
+    assert second.is_alive()  # waits for the builder's lock instead of building too
+    release.set()
+    first.join(timeout=10)
+    second.join(timeout=10)
+    assert builds == ["first"]
+    assert results == {"first": [1, 2, 3], "second": [1, 2, 3]}
+    assert not list(tmp_path.glob(".*tmp*"))  # written under a temporary name, renamed
+
+
+def test_shared_model_builds_here_when_the_folder_cannot_be_used(tmp_path: Path) -> None:
+    builds: list[int] = []
+
+    def build_model() -> list[int]:
+        builds.append(1)
+        return [len(builds)]
+
+    gone = tmp_path / "gone"
+    assert shared_model(gone, "key", build_model, list) == [1]
+    assert shared_model(gone, "key", build_model, list) == [2]
+    (tmp_path / "other").mkdir()
+    shared_model(tmp_path / "other", "key", lambda: {"a": 1}, dict)
+    assert shared_model(tmp_path / "other", "key", build_model, list) == [3]  # another kind stored: built

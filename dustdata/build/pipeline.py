@@ -28,6 +28,7 @@ import shutil
 import time
 from concurrent.futures.process import BrokenProcessPool
 from contextlib import contextmanager, suppress
+from dataclasses import replace
 from functools import partial
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -47,7 +48,7 @@ from dustdata.dataset.manifest import manifest_document, write_manifest
 from dustdata.dataset.splits import SplitPlan, Splits, split_build
 from dustdata.dataset.store import POINTS_DIR, write_frames
 from dustdata.errors import BuildError
-from dustdata.files import claim_folder
+from dustdata.files import claim_folder, temporary_sibling
 from dustdata.progress import interactive
 from dustdata.sources import open_source
 
@@ -95,12 +96,16 @@ def build_dataset(
         planned = [_plan(recording, out, opener, force=force) for recording in config.recordings]
         tasks = [item for item in planned if isinstance(item, RecordingTask)]
         workers = min(jobs or default_jobs(), max(len(tasks), 1)) if executor == "local" else jobs
+        shared = None
         if executor != "local" or (workers or 1) > 1:
-            # in parallel, biggest first: a long recording started last would leave the other workers idle
-            tasks.sort(key=lambda task: -_input_bytes(task.recording))
-        with progress_sink(
-            enabled=bool(tasks) and interactive() and executor == "local", pool=(workers or 1) > 1
-        ) as sink:
+            shared = temporary_sibling(out / STATE_DIR / "references")  # removed with the other temporaries
+            tasks = _scheduled(tasks, shared)
+        with (
+            progress_sink(
+                enabled=bool(tasks) and interactive() and executor == "local", pool=(workers or 1) > 1
+            ) as sink,
+            _removed_after(shared),
+        ):
             tasks = [_with_progress(task, sink) for task in tasks]
             results = run_tasks(
                 partial(build_recording, references=ReferenceCache()),  # reused in-process (one job)
@@ -153,10 +158,48 @@ def _outcome(item: RecordingTask | RecordingOutcome, by_name: dict[str, Recordin
     return by_name[name] or RecordingOutcome(name, None, error="not built: the build stopped at the first failure")
 
 
-def _input_bytes(recording: RecordingConfig) -> int:
+def _scheduled(tasks: list[RecordingTask], shared: Path) -> list[RecordingTask]:
+    """The tasks for a pool, biggest first, those whose moving reference others use too sharing it in ``shared``.
+
+    Biggest first: a long recording started last would leave the other workers idle.
+    A shared reference counts towards the first of its recordings only (the others
+    load it), so those others start later, when it is likely built.
+    """
+    users: dict[Path, list[int]] = {}
+    for index, task in enumerate(tasks):
+        recording = task.recording
+        if recording.reference.path != recording.source.path and _maps(recording):
+            users.setdefault(recording.reference.path.resolve(), []).append(index)
+    later = {index for indices in users.values() if len(indices) > 1 for index in indices[1:]}
+    sharing = {index for indices in users.values() if len(indices) > 1 for index in indices}
+    if sharing:
+        shared.mkdir(parents=True, exist_ok=True)
+    sized = [
+        (-_input_bytes(task.recording, with_reference=index not in later), index, task)
+        for index, task in enumerate(tasks)
+    ]
+    return [replace(task, reference_folder=shared) if index in sharing else task for _, index, task in sorted(sized)]
+
+
+def _maps(recording: RecordingConfig) -> bool:
+    """Whether the recording is labeled against a reference map (the model workers can share)."""
+    return recording.params.prelabel.resolved_method(recording.kind) == "map"
+
+
+@contextmanager
+def _removed_after(folder: Path | None) -> Iterator[None]:
+    """Remove ``folder`` (the build's own temporary) when the block ends, however it ends."""
+    try:
+        yield
+    finally:
+        if folder is not None:
+            shutil.rmtree(folder, ignore_errors=True)
+
+
+def _input_bytes(recording: RecordingConfig, *, with_reference: bool = True) -> int:
     """Size of the recording's raw input (its reference too): how long its task will take, roughly."""
     total = 0
-    for path in {recording.source.path, recording.reference.path}:
+    for path in {recording.source.path, recording.reference.path if with_reference else recording.source.path}:
         with suppress(OSError):
             files = sorted(path.rglob("*")) if path.is_dir() else [path]
             total += sum(file.stat().st_size for file in files if file.is_file())
@@ -173,7 +216,7 @@ def _executor_failure(task: RecordingTask, error: Exception) -> RecordingOutcome
 
 
 def _with_progress(task: RecordingTask, sink: Any) -> RecordingTask:
-    return RecordingTask(task.recording, task.out, task.force, task.opener, sink)
+    return replace(task, progress=sink)
 
 
 @contextmanager

@@ -7,16 +7,27 @@ The cache is keyed by everything the model depends on (the reference's
 files (path, size and times), its frame selection, the source options, the range filter and the
 pre-label parameters), so a hit gives the very model a fresh build would.
 It is an object the task runner owns and hands to each task; pickled into
-another process it arrives empty (a worker builds what it needs itself).
+another process it arrives empty. Worker processes share a model through a
+folder instead (:func:`shared_model`): the first to need it builds it and
+stores it there, holding the folder's lock for that key meanwhile, and the
+others load it. The build gives that folder to the recordings whose reference
+another recording of the same run uses, and removes it when done.
 """
 
 from __future__ import annotations
 
+import fcntl
+import hashlib
+import pickle
 from collections import OrderedDict
+from contextlib import suppress
 from typing import TYPE_CHECKING, Any, TypeVar
+
+from dustdata.files import atomic_path
 
 if TYPE_CHECKING:
     from collections.abc import Callable
+    from pathlib import Path
 
 Model = TypeVar("Model")
 
@@ -45,14 +56,20 @@ class ReferenceCache:
         while len(self._models) > _KEPT:
             self._models.popitem(last=False)
 
-    def get_or_build(self, key: str | None, build: Callable[[], Model], kind: type[Model]) -> Model:
-        """The ``kind`` model kept for ``key``, else ``build()`` kept for it (``key`` None: built, not kept)."""
+    def get_or_build(
+        self, key: str | None, build: Callable[[], Model], kind: type[Model], folder: Path | None = None
+    ) -> Model:
+        """The ``kind`` model kept for ``key``, else one built (or loaded from ``folder``) and kept for it.
+
+        ``key`` None: built, not kept. ``folder``: shared with other processes (:func:`shared_model`).
+        """
         model = None if key is None else self.get(key)
         if isinstance(model, kind):
             return model
-        built = build()
-        if key is not None:
-            self.put(key, built)
+        if key is None:
+            return build()
+        built = build() if folder is None else shared_model(folder, key, build, kind)
+        self.put(key, built)
         return built
 
     def __len__(self) -> int:
@@ -67,3 +84,39 @@ class ReferenceCache:
         """Arrives empty in the other process."""
         del state
         self._models = OrderedDict()
+
+
+def shared_model(folder: Path, key: str, build: Callable[[], Model], kind: type[Model]) -> Model:
+    """The ``kind`` model another process stored in ``folder`` for ``key``, else ``build()``, stored there.
+
+    One process at a time per key (an exclusive lock on the key's lock file), so a
+    model is built once however many workers need it; the file is written under a
+    temporary name and renamed. The folder is the build's own, written in this run
+    only, so what it holds is what ``build()`` would give. A folder that cannot be
+    used (gone, read-only) just means building here.
+    """
+    name = hashlib.sha256(key.encode()).hexdigest()
+    path = folder / f"{name}.pickle"
+    try:
+        lock = (folder / f"{name}.lock").open("a")
+    except OSError:
+        return build()
+    with lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
+        stored = _stored(path, kind)
+        if stored is not None:
+            return stored
+        built = build()
+        with suppress(OSError), atomic_path(path) as temporary:
+            temporary.write_bytes(pickle.dumps(built, protocol=pickle.HIGHEST_PROTOCOL))
+        return built
+
+
+def _stored(path: Path, kind: type[Model]) -> Model | None:
+    """The ``kind`` model stored at ``path``, or None (not there yet)."""
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        return None
+    model = pickle.loads(data)  # noqa: S301 - written by this build's own workers, this run
+    return model if isinstance(model, kind) else None

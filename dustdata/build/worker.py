@@ -64,6 +64,8 @@ class RecordingTask:
     force: bool = False
     opener: SourceOpener = open_source
     progress: Any = None
+    #: where workers share the reference model other recordings of this build use too (None: not shared)
+    reference_folder: Path | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -140,14 +142,14 @@ def build_recording(task: RecordingTask, references: ReferenceCache | None = Non
             # Nothing to compare the hashes with: hash beside the build, on a second thread
             # (hashing releases the GIL), rather than before it.
             with ThreadPoolExecutor(max_workers=1, thread_name_prefix="dustdata-hash") as hashing:
-                hashed = hashing.submit(hash_inputs, files, cached_stats)
+                hashed = hashing.submit(hash_inputs, files, cached_stats, task.reference_folder)
                 summary = _summary(recording, fingerprint="", inputs=[])
                 rows, part = _build(task, summary, sources, references)
                 with _dropped_on_error(part):
                     inputs, stats = hashed.result()
             summary.fingerprint, summary.inputs = recording_fingerprint(recording, inputs), inputs
             return _built(recording, summary, rows, _state(summary, part, stats), started)
-        inputs, stats = hash_inputs(files, cached_stats)
+        inputs, stats = hash_inputs(files, cached_stats, task.reference_folder)
         fingerprint = recording_fingerprint(recording, inputs)
         if previous.get("fingerprint") == fingerprint and verify_partition(task.out, recording.name, previous):
             # same content (e.g. a file touched): refresh the recorded stats, keep the partition
@@ -278,7 +280,8 @@ def _reference_labeler(
     """Build the reference model from its ``selected`` frames and return the frame labeler that uses it.
 
     A moving reference map is taken from ``references`` when built there before for
-    ``key`` (``selected`` is then not read), and kept there otherwise.
+    ``key``, or from the task's ``reference_folder`` when another worker built it
+    (``selected`` is then not read), and kept there otherwise.
     """
     recording = task.recording
     params = recording.params
@@ -294,7 +297,9 @@ def _reference_labeler(
                 'an unorganized cloud needs prelabel.method = "map"'
             )
         return StaticLabeler(static, params.prelabel)  # stateful: one per recording, frames in order
-    moving = references.get_or_build(key, lambda: MovingReference.build(frames, params.prelabel), MovingReference)
+    moving = references.get_or_build(
+        key, lambda: MovingReference.build(frames, params.prelabel), MovingReference, task.reference_folder
+    )
     if len(moving.map_points) == 0:
         raise BuildError(f"recording {recording.name}: the reference map is empty (no reference frames or points)")
     solid = SolidObjects(params.prelabel)  # remembers the recording's previous sweeps: frames in order
