@@ -1,4 +1,4 @@
-"""The static cues' image helpers against brute force: neighbour pairs, dilation, the shared ridge image."""
+"""The static cues' image helpers and shortcuts against brute force: pairs, dilation, the ridge image, own surface."""
 
 from __future__ import annotations
 
@@ -7,9 +7,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from dustdata.frame import Frame, make_points
-from dustdata.steps.prelabel import PrelabelParams
+from dustdata.frame import LABEL_DUST, LABEL_NONDUST, Frame, make_points
+from dustdata.steps.prelabel import PrelabelParams, StaticReference
 from dustdata.steps.prelabel.pixel_images import dilated
+from dustdata.steps.prelabel.static import _range_test, _unexplained
 from dustdata.steps.prelabel.static_cues import _pairs, _Returns, _ridge_members
 
 
@@ -87,3 +88,54 @@ def test_the_ridge_search_finds_the_same_runs_in_the_pair_search_image_as_in_its
     assert np.array_equal(
         _ridge_members(returns, wide, (rings, columns), indexed), _ridge_members(returns, wide, (rings, columns))
     )
+
+
+def own_surface_brute_force(
+    reference: StaticReference, params: PrelabelParams, range_m: np.ndarray, pixel: np.ndarray, candidates: np.ndarray
+) -> np.ndarray:
+    """The own-surface test point by point: in front of its own surface, explained by no neighbour's own surface."""
+    rings, columns = reference.shape
+    own = reference.pixel_surface_m.astype(np.float64)
+    found = []
+    for point in np.flatnonzero(candidates):
+        ring, column = divmod(int(pixel[point]), columns)
+        surface = own[ring, column]
+        if not (
+            reference.hiding[ring, column]
+            and surface - range_m[point] > max(params.margin_abs_m, params.margin_rel * surface)
+        ):
+            continue
+        near = own[
+            np.clip(np.arange(ring - 1, ring + 2), 0, rings - 1)[:, None],
+            np.arange(column - 1, column + 2)[None, :] % columns,
+        ]
+        margin = np.maximum(params.margin_abs_m, params.margin_rel * near)
+        if not (np.abs(near - range_m[point]) <= margin).any():
+            found.append(point)
+    return np.array(found, dtype=np.intp)
+
+
+def test_the_own_surface_bound_keeps_every_return_the_exact_test_finds() -> None:
+    rng = np.random.default_rng(11)
+    rings, columns = 8, 40
+    ring, column = np.meshgrid(np.arange(rings), np.arange(columns), indexing="ij")
+    depth = np.where(column % 10 < 5, 3.0, 9.0) + 0.4 * ring  # depth edges and a sloping floor: hiding pixels
+    wall = make_points(
+        rings * columns, ring=ring.ravel(), column=column.ravel(), range_mm=np.rint(depth.ravel() * 1000)
+    )
+    params = PrelabelParams()
+    reference = StaticReference.build([Frame("r", 0, 0, 0, 1, wall)] * 3, params)
+    assert reference.hiding.any()
+    n_points = 4000
+    at = rng.integers(0, rings * columns, n_points)
+    surface = reference.pixel_surface_m.ravel()[at]
+    boundary = surface - np.maximum(params.margin_abs_m, params.margin_rel * surface)  # in front beyond it
+    range_mm = np.rint(boundary * 1000) + rng.integers(-6, 7, n_points)  # a few millimetres either side
+    points = make_points(n_points, ring=at // columns, column=at % columns, range_mm=range_mm)
+    frame = Frame("r", 0, 0, 0, 1, points)
+    range_m, pixel, seen, *_ = _range_test(frame, reference, replace(params, surface_match=False))
+    label = np.where(rng.uniform(size=n_points) < 0.8, LABEL_NONDUST, LABEL_DUST).astype(np.uint8)
+    found = _unexplained(reference, params, range_m, pixel, (points["range_mm"], label, seen))
+    expected = own_surface_brute_force(reference, params, range_m, pixel, seen & (label == LABEL_NONDUST))
+    assert np.array_equal(found, expected)
+    assert len(expected) > 20

@@ -51,7 +51,9 @@ class StaticReference:
     returned often enough); ``return_fraction`` the fraction of reference
     frames in which the pixel returned; ``hiding`` marks the pixels whose own
     surface is far enough behind the neighbourhood surface that the minimum
-    can hide dust there (``surface_match``).
+    can hide dust there (``surface_match``); ``own_front_below_mm`` bounds the
+    ranges (mm) that can be in front of a hiding pixel's own surface by more
+    than its margin (0 elsewhere), with slack: it only preselects.
     """
 
     surface_m: npt.NDArray[np.float32]
@@ -59,6 +61,7 @@ class StaticReference:
     return_fraction: npt.NDArray[np.float32]
     n_frames: int
     hiding: npt.NDArray[np.bool_]
+    own_front_below_mm: npt.NDArray[np.uint32]
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -116,12 +119,14 @@ class _RangeStack:
             size=(2 * rings_half + 1, 2 * columns_half + 1),
             mode=("nearest", "wrap"),
         ).astype(np.float32)
+        hiding = _hiding(pixel_surface, surface, params)
         return StaticReference(
             surface_m=surface,
             pixel_surface_m=pixel_surface,
             return_fraction=return_fraction,
             n_frames=len(self.images),
-            hiding=_hiding(pixel_surface, surface, params),
+            hiding=hiding,
+            own_front_below_mm=_own_front_below_mm(pixel_surface, hiding, params),
         )
 
 
@@ -143,6 +148,23 @@ def _hiding(
         )
         hiding: npt.NDArray[np.bool_] = own - least > margins - 1e-3
     return hiding
+
+
+def _own_front_below_mm(
+    pixel_surface: npt.NDArray[np.float32], hiding: npt.NDArray[np.bool_], params: PrelabelParams
+) -> npt.NDArray[np.uint32]:
+    """Per pixel: whole millimetres above every range in front of its own surface by more than its margin (0: none).
+
+    Ten millimetres of slack over the rounding (``range_m`` is ``range_mm /
+    1000`` in float64): a return at or beyond the bound is never in front, so
+    the own-surface test compares the integer ranges of every point first and
+    computes the exact test only for the few below it.
+    """
+    own = pixel_surface.astype(np.float64)
+    with np.errstate(invalid="ignore"):
+        front_mm = np.floor(1000.0 * (own - np.maximum(params.margin_abs_m, params.margin_rel * own))) + 10.0
+        usable = hiding & (front_mm > 0)  # NaN (no own surface): never in front
+    return np.where(usable, np.minimum(front_mm, float(np.iinfo(np.uint32).max)), 0.0).astype(np.uint32)
 
 
 def _order_statistic(samples: npt.NDArray[np.uint16], pick: npt.NDArray[np.intp]) -> npt.NDArray[np.uint16]:
@@ -326,7 +348,7 @@ def _range_test(
         label = np.where(seen, np.where(deficit > margin, LABEL_DUST, LABEL_NONDUST), LABEL_UNLABELED).astype(np.uint8)
     cue = np.where(seen, np.uint8(Cue.SURFACE), np.where(unseen, np.uint8(Cue.UNSEEN), np.uint8(Cue.NONE)))
     if params.surface_match:
-        unexplained = np.flatnonzero(_unexplained(reference, params, range_m, pixel, seen & (label == LABEL_NONDUST)))
+        unexplained = _unexplained(reference, params, range_m, pixel, (points["range_mm"], label, seen))
         _mark((label, score, cue), unexplained, LABEL_DUST, Cue.OWN_SURFACE)
     score[unseen] = params.unseen_score
     label[unseen] = low_confidence_label(params.unseen_score)
@@ -338,25 +360,28 @@ def _unexplained(
     params: PrelabelParams,
     range_m: npt.NDArray[np.float64],
     pixel: npt.NDArray[np.intp],
-    candidates: npt.NDArray[np.bool_],
-) -> npt.NDArray[np.bool_]:
-    """Of ``candidates`` (not in front of the neighbourhood surface), returns no reference surface explains.
+    tested: tuple[npt.NDArray[np.uint32], npt.NDArray[np.uint8], npt.NDArray[np.bool_]],
+) -> npt.NDArray[np.intp]:
+    """Of the seen returns the range test left not dust, those no reference surface explains (indices).
 
     The neighbourhood minimum hides dust at depth edges and over floors seen at
     grazing angles (the ring below is nearer): a return in front of its own
     pixel's surface by more than the margin that is not within the margin of
-    any neighbour's own surface either is dust.
+    any neighbour's own surface either is dust. ``tested`` holds every point's
+    ``range_mm``, label and whether its pixel was seen; the integer bound of
+    ``own_front_below_mm`` preselects the few returns the exact test looks at.
     """
+    range_mm, label, seen = tested
     rings, columns = reference.shape
     own = reference.pixel_surface_m.ravel()
-    with np.errstate(invalid="ignore"):  # over every point: most are candidates, and hiding is most pixels
-        own_surface = own.take(pixel).astype(np.float64)
+    index: npt.NDArray[np.intp] = np.flatnonzero(range_mm < reference.own_front_below_mm.ravel().take(pixel))
+    index = index.take(np.flatnonzero(seen.take(index) & (label.take(index) == LABEL_NONDUST)))  # the bound: hiding
+    with np.errstate(invalid="ignore"):
+        own_surface = own.take(pixel.take(index)).astype(np.float64)
         margin = np.maximum(params.margin_abs_m, params.margin_rel * own_surface)
-        in_front = own_surface - range_m > margin  # NaN (no own surface): explained
-        index = np.flatnonzero(in_front & candidates & reference.hiding.ravel().take(pixel))
-    result = np.zeros(len(range_m), dtype=bool)
+        index = index.take(np.flatnonzero(own_surface - range_m.take(index) > margin))  # the exact test
     if len(index) == 0:
-        return result
+        return index
     ring, column = np.divmod(pixel.take(index), columns)
     rings_half, columns_half = params.neighbourhood
     neighbour_ring = np.minimum(np.maximum(ring[:, np.newaxis] + np.arange(-rings_half, rings_half + 1), 0), rings - 1)
@@ -368,8 +393,8 @@ def _unexplained(
     margin = np.maximum(params.margin_abs_m, params.margin_rel * surface)
     with np.errstate(invalid="ignore"):
         explained = (np.abs(surface - range_m.take(index)[:, np.newaxis, np.newaxis]) <= margin).any(axis=(1, 2))
-    result[index[~explained]] = True
-    return result
+    unexplained: npt.NDArray[np.intp] = index[~explained]
+    return unexplained
 
 
 class StaticLabeler:

@@ -414,15 +414,10 @@ class SolidImage:
         ring_pad, column_pad = self.pad
         width = self.shape[1] + 2 * column_pad
         plane = (self.shape[0] + 2 * ring_pad) * width
-        return np.array(
-            [
-                echo * plane + d_ring * width + d_column
-                for echo in range(2)
-                for d_ring in range(-ring_pad, ring_pad + 1)
-                for d_column in range(-column_pad, column_pad + 1)
-            ],
-            dtype=np.intp,
-        )
+        echo = np.arange(2, dtype=np.intp)[:, np.newaxis, np.newaxis] * plane  # (echo, ring, column) order
+        d_ring = np.arange(-ring_pad, ring_pad + 1, dtype=np.intp)[:, np.newaxis] * width
+        offsets: npt.NDArray[np.intp] = (echo + d_ring + np.arange(-column_pad, column_pad + 1, dtype=np.intp)).ravel()
+        return offsets
 
     def plane_size(self) -> int:
         """Pixels of one echo's padded image."""

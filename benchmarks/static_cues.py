@@ -1,0 +1,207 @@
+"""CPU of the static-sensor pre-label, function by function, warm and in-process: run as a script.
+
+Builds CONFIG once (``--jobs 1``, into a temporary folder) and keeps what the
+worker hands to each static recording's labeler: its reference, parameters
+and frames. Then, ``--repeats`` times, labels the frames again (a fresh
+``StaticLabeler`` per recording, frames in order), timing each function below
+in thread CPU (a function's time includes the functions it calls). With
+``--against CHECKOUT`` the other checkout's ``static.py``, ``static_cues.py``,
+``static_attached.py`` and ``pixel_images.py`` (the rest of dustdata is this
+one's, the references too) are run as well, alternating with this checkout's
+repeat by repeat, so both meet the same load. ``--cues-off`` labels with every
+static cue off as a third run (this checkout: the range test alone), the
+floor the cues add to. Prints per function the best and median over the
+repeats and a SHA-256 of every labeled frame's label, score and cue columns:
+equal digests, the same bytes. Warm and without the build around it; the
+whole command's figures are ``step_profile.py``'s.
+
+Usage: python benchmarks/static_cues.py CONFIG [--repeats N] [--against CHECKOUT] [--cues-off]
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import hashlib
+import statistics
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from types import ModuleType
+from typing import Any
+
+import numpy as np
+
+#: The functions timed: (module, attribute path, label).
+TIMED = (
+    ("static", "StaticLabeler.__call__", "StaticLabeler (all of it)"),
+    ("static", "_labeled", "  _labeled"),
+    ("static", "_range_test", "    _range_test (also cues off)"),
+    ("static", "_unexplained", "      _unexplained"),
+    ("static_cues", "veiling_returns", "    veiling_returns"),
+    ("static_cues", "coherent_components", "    coherent_components"),
+    ("static_cues", "_NeighbourPairs.__init__", "      _NeighbourPairs"),
+    ("static_cues", "_ridge_members", "      _ridge_members"),
+    ("static_cues", "persisting_solid", "    persisting_solid"),
+    ("static_cues", "SolidImage.of", "    SolidImage.of"),
+    ("static_cues", "steady_foreground", "    steady_foreground"),
+    ("static_cues", "_steady_counts", "      _steady_counts"),
+    ("static", "_attach", "    _attach"),
+    ("static_attached", "attached_returns", "      attached_returns"),
+    ("static_attached", "Window.anchors", "      Window.anchors"),
+    ("static", "with_labels", "    with_labels"),
+)
+
+#: The modules run from the other checkout, in import order (each imports only earlier ones).
+MODULES = ("pixel_images", "static_cues", "static_attached", "static")
+
+#: Every static cue, off for ``--cues-off``.
+CUES = ("surface_match", "second_return", "coherence", "persistence", "persistent_components")
+CUES_REST = ("steady_foreground", "attached")
+
+
+@dataclass
+class Recorded:
+    """One static recording as the worker labeled it."""
+
+    reference: Any
+    params: Any
+    frames: list[Any] = field(default_factory=list)
+
+
+def record(config: Path) -> list[Recorded]:
+    """Build ``config`` and keep the static labelers' inputs, per recording."""
+    from dustdata.build import worker  # noqa: PLC0415
+    from dustdata.build.pipeline import build_dataset  # noqa: PLC0415
+
+    recordings: list[Recorded] = []
+    labeler_class = worker.StaticLabeler
+
+    class Keeping(labeler_class):  # type: ignore[misc, valid-type]
+        def __init__(self, reference: Any, params: Any) -> None:
+            super().__init__(reference, params)
+            self.recorded = Recorded(reference, params)
+            recordings.append(self.recorded)
+
+        def __call__(self, frame: Any) -> Any:
+            self.recorded.frames.append(frame)
+            return super().__call__(frame)
+
+    worker.StaticLabeler = Keeping
+    try:
+        with tempfile.TemporaryDirectory() as out:
+            build_dataset(config, Path(out) / "build", jobs=1, force=True)
+    finally:
+        worker.StaticLabeler = labeler_class
+    return [recording for recording in recordings if recording.frames]
+
+
+def foreign(checkout: Path) -> dict[str, ModuleType]:
+    """``checkout``'s static pre-label modules, loaded under other names beside this checkout's."""
+    modules: dict[str, ModuleType] = {}
+    for name in MODULES:
+        path = checkout / "dustdata" / "steps" / "prelabel" / f"{name}.py"
+        source = path.read_text(encoding="utf-8")
+        for other in MODULES:
+            source = source.replace(f"from dustdata.steps.prelabel.{other} import", f"from against_{other} import")
+        module = ModuleType(f"against_{name}")
+        sys.modules[module.__name__] = module  # dataclasses look their module up
+        exec(compile(source, str(path), "exec"), module.__dict__)
+        modules[name] = module
+    return modules
+
+
+def install(modules: dict[str, ModuleType], seconds: dict[str, float]) -> None:
+    """Wrap the timed functions of ``modules`` where their callers look them up."""
+    for module_name, path, label in TIMED:
+        *owner_path, name = path.split(".")
+        owner: Any = modules[module_name]
+        for part in owner_path:
+            owner = getattr(owner, part)
+        held = owner.__dict__.get(name) if owner_path else getattr(owner, name, None)
+        if held is None:  # a function the other checkout does not have: printed as 0
+            continue
+        original = held.__func__ if isinstance(held, classmethod) else held
+
+        def timed(*args: Any, _original: Any = original, _label: str = label, **kwargs: Any) -> Any:
+            started = time.thread_time()
+            try:
+                return _original(*args, **kwargs)
+            finally:
+                seconds[_label] = seconds.get(_label, 0.0) + time.thread_time() - started
+
+        wrapped = functools.wraps(original)(timed)
+        setattr(owner, name, classmethod(wrapped) if isinstance(held, classmethod) else wrapped)
+        for other in modules.values():  # a module function the other module imported under its name
+            if not owner_path and getattr(other, name, None) is original:
+                setattr(other, name, wrapped)
+
+
+def replay(static: ModuleType, recordings: list[Recorded], cues_off: bool = False) -> str:
+    """Label every recorded frame again, in order, with ``static``'s labeler; the digest of the results."""
+    digest = hashlib.sha256()
+    for recording in recordings:
+        params = recording.params
+        if cues_off:
+            params = replace(params, **dict.fromkeys(CUES + CUES_REST, False))
+        labeler = static.StaticLabeler(recording.reference, params)
+        for frame in recording.frames:
+            labeled = labeler(frame)
+            for column in ("label", "prelabel_score", "prelabel_cue"):
+                digest.update(np.ascontiguousarray(labeled.points[column]).tobytes())
+    return digest.hexdigest()
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("config", type=Path)
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--against", type=Path, help="another checkout, alternated with this one")
+    parser.add_argument("--cues-off", action="store_true", help="also this checkout with every static cue off")
+    args = parser.parse_args()
+    if args.against is not None and not (args.against / "dustdata" / "steps" / "prelabel" / "static.py").is_file():
+        parser.error(f"{args.against}: not a dustdata checkout (no dustdata/steps/prelabel/static.py)")
+    from dustdata.errors import DustdataError  # noqa: PLC0415
+
+    try:
+        recordings = record(args.config)
+    except DustdataError as error:
+        raise SystemExit(str(error)) from None
+    if not recordings:
+        raise SystemExit(f"{args.config}: no static recording was pre-labeled")
+    from dustdata.steps.prelabel import pixel_images, static, static_attached, static_cues  # noqa: PLC0415
+
+    this = {"pixel_images": pixel_images, "static_cues": static_cues, "static_attached": static_attached}
+    checkouts = {"this": this | {"static": static}}
+    if args.against is not None:
+        checkouts["against"] = foreign(args.against)
+    runs = dict(checkouts)
+    if args.cues_off:
+        runs["cues off"] = checkouts["this"]
+    seconds = {name: dict[str, float]() for name in runs}
+    for name, modules in checkouts.items():
+        install(modules, seconds[name])
+    if args.cues_off:  # the same wrapped functions: their seconds go to whichever run is on
+        seconds["cues off"] = seconds["this"]
+    timings = {name: {label: list[float]() for _, _, label in TIMED} for name in runs}
+    digests = {name: set[str]() for name in runs}
+    for repeat in range(args.repeats):
+        for name in runs if repeat % 2 == 0 else reversed(runs):
+            seconds[name].clear()
+            digests[name].add(replay(runs[name]["static"], recordings, cues_off=name == "cues off"))
+            for label, values in timings[name].items():
+                values.append(seconds[name].get(label, 0.0))
+    frames = sum(len(recording.frames) for recording in recordings)
+    print(f"{len(recordings)} static recording(s), {frames} frames; thread CPU s, best / median of {args.repeats}")
+    print(f"{'function':36s}" + "".join(f" {name + ' best':>13s} {'median':>7s}" for name in runs))
+    for _, _, label in TIMED:
+        cells = "".join(f" {min(timings[n][label]):13.3f} {statistics.median(timings[n][label]):7.3f}" for n in runs)
+        print(f"{label:36s}{cells}")
+    for name, found in digests.items():
+        print(f"{name}: sha256 {' / '.join(sorted(found))}{' (differs between repeats!)' if len(found) > 1 else ''}")
+
+
+if __name__ == "__main__":
+    main()
