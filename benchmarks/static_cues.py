@@ -6,8 +6,8 @@ and frames. Then, ``--repeats`` times, labels the frames again (a fresh
 ``StaticLabeler`` per recording, frames in order), timing each function below
 in thread CPU (a function's time includes the functions it calls). With
 ``--against CHECKOUT`` the other checkout's ``static.py``, ``static_cues.py``,
-``static_attached.py`` and ``pixel_images.py`` (the rest of dustdata is this
-one's, the references too) are run as well, alternating with this checkout's
+``static_sweeps.py``, ``static_attached.py`` and ``pixel_images.py`` (the
+rest of dustdata is this one's, the references too) are run as well, alternating with this checkout's
 repeat by repeat, so both meet the same load. ``--cues-off`` labels with every
 static cue off as a third run (this checkout: the range test alone), the
 floor the cues add to. Prints per function the best and median over the
@@ -44,18 +44,22 @@ TIMED = (
     ("static_cues", "coherent_components", "    coherent_components"),
     ("static_cues", "_NeighbourPairs.__init__", "      _NeighbourPairs"),
     ("static_cues", "_ridge_members", "      _ridge_members"),
-    ("static_cues", "persisting_solid", "    persisting_solid"),
-    ("static_cues", "SolidImage.of", "    SolidImage.of"),
-    ("static_cues", "steady_foreground", "    steady_foreground"),
-    ("static_cues", "_steady_counts", "      _steady_counts"),
+    ("static_sweeps", "persisting_solid", "    persisting_solid"),
+    ("static_sweeps", "SolidImage._of_columns", "    SolidImage (built)"),
+    ("static_sweeps", "SolidImage.of", "      SolidImage.of"),
+    ("static_sweeps", "SolidImage.of_returns", "      SolidImage.of_returns"),
+    ("static_sweeps", "steady_foreground", "    steady_foreground"),
+    ("static_sweeps", "_steady_counts", "      _steady_counts"),
     ("static", "_attach", "    _attach"),
     ("static_attached", "attached_returns", "      attached_returns"),
     ("static_attached", "Window.anchors", "      Window.anchors"),
     ("static", "with_labels", "    with_labels"),
 )
 
-#: The modules run from the other checkout, in import order (each imports only earlier ones).
-MODULES = ("pixel_images", "static_cues", "static_attached", "static")
+#: The modules run from the other checkout, in import order (each imports only earlier ones); a module
+#: it does not have is skipped, and its functions are looked up in the others (static_cues held those
+#: of static_sweeps before).
+MODULES = ("pixel_images", "static_cues", "static_sweeps", "static_attached", "static")
 
 #: Every static cue, off for ``--cues-off``.
 CUES = ("surface_match", "second_return", "coherence", "persistence", "persistent_components")
@@ -103,6 +107,8 @@ def foreign(checkout: Path) -> dict[str, ModuleType]:
     modules: dict[str, ModuleType] = {}
     for name in MODULES:
         path = checkout / "dustdata" / "steps" / "prelabel" / f"{name}.py"
+        if not path.is_file():
+            continue
         source = path.read_text(encoding="utf-8")
         for other in MODULES:
             source = source.replace(f"from dustdata.steps.prelabel.{other} import", f"from against_{other} import")
@@ -117,10 +123,15 @@ def install(modules: dict[str, ModuleType], seconds: dict[str, float]) -> None:
     """Wrap the timed functions of ``modules`` where their callers look them up."""
     for module_name, path, label in TIMED:
         *owner_path, name = path.split(".")
-        owner: Any = modules[module_name]
+        owner: Any = next(  # the module that defines it, else (an older checkout) any module that has it
+            (module for module in modules.values() if _defines(module, owner_path[0] if owner_path else name)),
+            modules.get(module_name),
+        )
+        if owner is None:
+            continue
         for part in owner_path:
             owner = getattr(owner, part)
-        held = owner.__dict__.get(name) if owner_path else getattr(owner, name, None)
+        held = owner.__dict__.get(name)
         if held is None:  # a function the other checkout does not have: printed as 0
             continue
         original = held.__func__ if isinstance(held, classmethod) else held
@@ -137,6 +148,11 @@ def install(modules: dict[str, ModuleType], seconds: dict[str, float]) -> None:
         for other in modules.values():  # a module function the other module imported under its name
             if not owner_path and getattr(other, name, None) is original:
                 setattr(other, name, wrapped)
+
+
+def _defines(module: ModuleType, name: str) -> bool:
+    """Whether ``module`` defines ``name`` (not merely imports it)."""
+    return getattr(getattr(module, name, None), "__module__", None) == module.__name__
 
 
 def replay(static: ModuleType, recordings: list[Recorded], cues_off: bool = False) -> str:
@@ -171,10 +187,16 @@ def main() -> None:
         raise SystemExit(str(error)) from None
     if not recordings:
         raise SystemExit(f"{args.config}: no static recording was pre-labeled")
-    from dustdata.steps.prelabel import pixel_images, static, static_attached, static_cues  # noqa: PLC0415
+    from dustdata.steps.prelabel import (  # noqa: PLC0415
+        pixel_images,
+        static,
+        static_attached,
+        static_cues,
+        static_sweeps,
+    )
 
-    this = {"pixel_images": pixel_images, "static_cues": static_cues, "static_attached": static_attached}
-    checkouts = {"this": this | {"static": static}}
+    this = {"pixel_images": pixel_images, "static_cues": static_cues, "static_sweeps": static_sweeps}
+    checkouts = {"this": this | {"static_attached": static_attached, "static": static}}
     if args.against is not None:
         checkouts["against"] = foreign(args.against)
     runs = dict(checkouts)

@@ -1,4 +1,4 @@
-"""The static cues' image helpers and shortcuts against brute force: pairs, dilation, the ridge image, own surface."""
+"""The static cues' image helpers and shortcuts against brute force: pairs, dilation, the shared images, own surface."""
 
 from __future__ import annotations
 
@@ -11,7 +11,8 @@ from dustdata.frame import LABEL_DUST, LABEL_NONDUST, Frame, make_points
 from dustdata.steps.prelabel import PrelabelParams, StaticReference
 from dustdata.steps.prelabel.pixel_images import dilated
 from dustdata.steps.prelabel.static import _range_test, _unexplained
-from dustdata.steps.prelabel.static_cues import _pairs, _Returns, _ridge_members
+from dustdata.steps.prelabel.static_cues import Returns, _pairs, _ridge_members, coherent_components
+from dustdata.steps.prelabel.static_sweeps import SolidImage
 
 
 def scatter(rng: np.random.Generator, shape: tuple[int, int], fill: float, second_share: float) -> np.ndarray:
@@ -78,7 +79,7 @@ def test_the_ridge_search_finds_the_same_runs_in_the_pair_search_image_as_in_its
     )
     frame = Frame("r", 0, 0, 0, 1, points)
     params = PrelabelParams()
-    returns = _Returns.of(frame, np.arange(frame.n_points), points["range_mm"] / 1000.0, params.reflectivity)
+    returns = Returns.of(frame, np.arange(frame.n_points), points["range_mm"] / 1000.0, params.reflectivity)
     _, _, indexed = _pairs(returns.ring, returns.column, returns.echo, params.coherence_window, (rings, columns))
     shared = _ridge_members(returns, params, (rings, columns), indexed)
     own = _ridge_members(returns, params, (rings, columns))
@@ -139,3 +140,48 @@ def test_the_own_surface_bound_keeps_every_return_the_exact_test_finds() -> None
     expected = own_surface_brute_force(reference, params, range_m, pixel, seen & (label == LABEL_NONDUST))
     assert np.array_equal(found, expected)
     assert len(expected) > 20
+
+
+def assert_same_image(found: SolidImage, expected: SolidImage) -> None:
+    for name in ("range_m", "log_reflectivity", "near"):
+        assert np.array_equal(getattr(found, name), getattr(expected, name), equal_nan=True), name
+        assert getattr(found, name).dtype == getattr(expected, name).dtype
+    assert (found.pad, found.shape) == (expected.pad, expected.shape)
+
+
+@pytest.mark.parametrize("reflectivity", [True, False])
+def test_the_persistence_images_from_the_coherence_returns_are_those_from_the_frame(reflectivity: bool) -> None:
+    rng = np.random.default_rng(13)
+    rings, columns = 10, 60
+    ring, column = np.meshgrid(np.arange(rings), np.arange(columns), indexing="ij")
+    patch = (column < 12) | ((column > 30) & (column < 34) & (ring < 3))  # a large and a small smooth surface
+    range_m = np.where(patch, 4.0 + 0.01 * column, rng.uniform(2.0, 12.0, ring.shape))  # speckle elsewhere
+    keep = patch | (rng.uniform(size=ring.shape) < 0.5)
+    second = keep & (rng.uniform(size=ring.shape) < 0.2)
+    n_first, n_second = int(keep.sum()), int(second.sum())
+    points = make_points(
+        n_first + n_second + 2,
+        ring=np.concatenate([ring[keep], ring[second], [rings + 1, 2]]),  # one ring beyond the sensor's
+        column=np.concatenate([column[keep], column[second], [3, 5]]),
+        echo=np.concatenate([np.zeros(n_first), np.ones(n_second), [0, 2]]),  # and a third echo
+        range_mm=np.rint(np.concatenate([range_m[keep], range_m[second] + 1.0, [4.0, 4.0]]) * 1000),
+        reflectivity=rng.integers(30, 40, n_first + n_second + 2),
+    )
+    frame = Frame("r", 0, 0, 0, 1, points)
+    params = PrelabelParams(reflectivity=reflectivity, small_component_points=2)
+    foreground = np.ones(frame.n_points, dtype=bool)
+    components = coherent_components(frame, points["range_mm"] / 1000.0, foreground, params, (rings, columns))
+    assert components.returns is not None
+    assert components.solid.sum() > 50
+    assert components.small.sum() > 0
+    shape = (rings, columns)
+    kinds = [
+        (components.solid_at, components.solid, True),
+        (components.member_at, components.solid | components.small, True),
+        (None, foreground, False),
+    ]
+    for chosen, mask, with_near in kinds:
+        assert_same_image(
+            SolidImage.of_returns(components.returns, chosen, shape, params, with_near),
+            SolidImage.of(frame, mask, shape, params, with_near),
+        )

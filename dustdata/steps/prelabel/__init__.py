@@ -2,7 +2,8 @@
 
 - :mod:`~dustdata.steps.prelabel.params`: parameters, cue codes, the label encoding;
 - :mod:`~dustdata.steps.prelabel.static`: the static sensor's reference range image;
-- :mod:`~dustdata.steps.prelabel.static_cues`: second return, spatial coherence, persistence;
+- :mod:`~dustdata.steps.prelabel.static_cues`: second return, spatial coherence;
+- :mod:`~dustdata.steps.prelabel.static_sweeps`: persistence and steadiness across sweeps;
 - :mod:`~dustdata.steps.prelabel.static_attached`: lone returns attached to a solid object;
 - :mod:`~dustdata.steps.prelabel.moving`: the moving sensor's reference map in the world frame;
 - :mod:`~dustdata.steps.prelabel.moving_cues`: local surface model, second return, solid and continued objects.
@@ -14,7 +15,8 @@ from dustdata.steps.prelabel.moving import MovingReference, prelabel_moving, to_
 from dustdata.steps.prelabel.moving_cues import LocalSurfaces, SolidObjects
 from dustdata.steps.prelabel.params import Cue, PrelabelMethod, PrelabelParams, SubsetKind
 from dustdata.steps.prelabel.static import StaticLabeler, StaticReference, prelabel_static
-from dustdata.steps.prelabel.static_cues import SolidImage, persisting_solid, solid_foreground, veiling_returns
+from dustdata.steps.prelabel.static_cues import solid_foreground, veiling_returns
+from dustdata.steps.prelabel.static_sweeps import SolidImage, persisting_solid
 from dustdata.steps.prelabel.voxels import voxel_keys
 
 __all__ = [

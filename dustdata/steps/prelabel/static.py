@@ -6,7 +6,9 @@ the minimum over a small ring/column neighbourhood, so a depth edge that moves
 by a pixel does not look like a return in front of the wall. A return more than
 ``max(margin_abs_m, margin_rel * surface)`` in front of it is dust; so is a
 return where the reference (and its neighbourhood) saw nothing. The cues in
-:mod:`dustdata.steps.prelabel.static_cues` then revise that range test.
+:mod:`dustdata.steps.prelabel.static_cues` (within a sweep),
+:mod:`dustdata.steps.prelabel.static_sweeps` (across sweeps) and
+:mod:`dustdata.steps.prelabel.static_attached` then revise that range test.
 """
 
 from __future__ import annotations
@@ -20,14 +22,8 @@ from scipy import ndimage
 from dustdata.frame import LABEL_DUST, LABEL_NONDUST, LABEL_UNLABELED, UNKNOWN_INDEX
 from dustdata.steps.prelabel.params import Cue, low_confidence_label, with_labels
 from dustdata.steps.prelabel.static_attached import AttachedMemory, Window, attached_returns
-from dustdata.steps.prelabel.static_cues import (
-    Components,
-    SolidImage,
-    coherent_components,
-    persisting_solid,
-    steady_foreground,
-    veiling_returns,
-)
+from dustdata.steps.prelabel.static_cues import Components, coherent_components, veiling_returns
+from dustdata.steps.prelabel.static_sweeps import SolidImage, persisting_solid, steady_foreground
 
 if TYPE_CHECKING:
     from collections.abc import Iterable, Sequence
@@ -259,7 +255,10 @@ def _labeled(
         _mark((label, score, cue), np.flatnonzero(solid), LABEL_NONDUST, solid_cue, params.solid_score)
     image = None
     if params.steady_foreground:
-        image = SolidImage.of(frame, foreground, reference.shape, params, with_near=False)
+        if components.returns is None:
+            image = SolidImage.of(frame, foreground, reference.shape, params, with_near=False)
+        else:  # the foreground's columns, gathered by the coherence cue
+            image = SolidImage.of_returns(components.returns, None, reference.shape, params, with_near=False)
         candidates = label == LABEL_DUST
         if veiled is not None:
             candidates &= ~veiled
@@ -418,13 +417,17 @@ class StaticLabeler:
         shape, params = self.reference.shape, self.params
         if foreground is not None:
             self.previous_foreground = [foreground, *self.previous_foreground][: params.steady_sweeps]
-        if params.persistence:
-            coherent = labeled.points["prelabel_cue"] == Cue.COHERENCE
-            self.previous = SolidImage.of(labeled, coherent, shape, params)
-        if params.persistent_components:
-            members = components.solid | components.small
-            if params.persistence and np.array_equal(members, coherent):  # no small ones: the same image
-                self.previous_components = self.previous
+        returns = components.returns  # the coherence cue's: None when it found nothing
+        if params.persistence:  # the returns the coherence cue decided (no later cue revises them)
+            if returns is None:
+                self.previous = SolidImage.of(labeled, components.solid, shape, params)
             else:
-                self.previous_components = SolidImage.of(labeled, members, shape, params)
+                self.previous = SolidImage.of_returns(returns, components.solid_at, shape, params)
+        if params.persistent_components:
+            if params.persistence and len(components.member_at) == len(components.solid_at):  # no small ones
+                self.previous_components = self.previous
+            elif returns is None:
+                self.previous_components = SolidImage.of(labeled, components.solid | components.small, shape, params)
+            else:
+                self.previous_components = SolidImage.of_returns(returns, components.member_at, shape, params)
         return labeled

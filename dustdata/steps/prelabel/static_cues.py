@@ -1,4 +1,4 @@
-"""Static-sensor cues that revise the range test: the second return, spatial coherence, persistence, steadiness.
+"""Static-sensor cues that revise the range test within a sweep: the second return, spatial coherence.
 
 "Differs from the reference" is not "dust": people and carts that come in after
 the reference are foreground too. These cues look at the foreground itself.
@@ -6,14 +6,14 @@ the reference are foreground too. These cues look at the foreground itself.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
-from typing import TYPE_CHECKING, Any
+from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy import ndimage
 
 from dustdata.frame import UNKNOWN_INDEX
-from dustdata.steps.prelabel.pixel_images import IndexImage, dilated, padded_image, padded_pixel, take_where
+from dustdata.steps.prelabel.pixel_images import IndexImage, dilated, take_where
 
 if TYPE_CHECKING:
     import numpy.typing as npt
@@ -104,12 +104,15 @@ class Components:
     solid: npt.NDArray[np.bool_]  # members of components of at least ``min_component_points``
     small: npt.NDArray[np.bool_]  # members of smaller ones, of at least ``small_component_points``
     component: npt.NDArray[np.intp]  # the component of each member (0: none)
+    returns: Returns | None = None  # the returns looked at (None: too few to look at)
+    solid_at: npt.NDArray[np.intp] = field(default_factory=lambda: np.zeros(0, dtype=np.intp))  # in returns
+    member_at: npt.NDArray[np.intp] = field(default_factory=lambda: np.zeros(0, dtype=np.intp))  # solid or small
 
     @classmethod
-    def none(cls, n_points: int) -> Components:
-        """No components."""
+    def none(cls, n_points: int, returns: Returns | None = None) -> Components:
+        """No components (of the ``returns`` looked at, if any)."""
         empty = np.zeros(n_points, dtype=bool)
-        return cls(empty, empty, np.zeros(n_points, dtype=np.intp))
+        return cls(empty, empty, np.zeros(n_points, dtype=np.intp), returns)
 
 
 def coherent_components(
@@ -127,7 +130,7 @@ def coherent_components(
     smallest = min(params.min_component_points, params.small_component_points)
     if len(chosen) < smallest:
         return Components.none(frame.n_points)
-    returns = _Returns.of(frame, chosen, range_m, params.reflectivity)
+    returns = Returns.of(frame, chosen, range_m, params.reflectivity)
     ring, column = returns.ring, returns.column
     rings, columns = max(shape[0], int(ring.max()) + 1), max(shape[1], int(column.max()) + 1)
     pairs = _NeighbourPairs(returns, params, (rings, columns))
@@ -145,7 +148,7 @@ def coherent_components(
     ring_half, column_half = params.coherence_window
     member_ring, member_column = ring[member], column[member]
     if len(member_ring) == 0:
-        return Components.none(frame.n_points)
+        return Components.none(frame.n_points, returns)
     link = ((ring_half + 1) // 2, (column_half + 1) // 2)  # half of the window links members
     lowest = max(int(member_ring.min()) - link[0], 0)  # rows beyond the members' stay empty
     highest = min(int(member_ring.max()) + link[0] + 1, rings)
@@ -157,18 +160,22 @@ def coherent_components(
     member_component = components[member_ring - lowest, member_column - left]
     sizes = np.bincount(member_component, minlength=count + 1)
     sizes[0] = 0
-    member_index = returns.index[member]
+    member_at = np.flatnonzero(member)
+    member_index = returns.index.take(member_at)
+    member_size = sizes[member_component]
     solid = np.zeros(frame.n_points, dtype=bool)
-    solid[member_index] = sizes[member_component] >= params.min_component_points
+    solid[member_index] = member_size >= params.min_component_points
     small = np.zeros(frame.n_points, dtype=bool)
-    small[member_index] = ~solid[member_index] & (sizes[member_component] >= params.small_component_points)
+    small[member_index] = ~solid[member_index] & (member_size >= params.small_component_points)
     component = np.zeros(frame.n_points, dtype=np.intp)
     component[member_index] = member_component
-    return Components(solid, small, component)
+    solid_at = member_at.take(np.flatnonzero(member_size >= params.min_component_points))
+    kept = member_at.take(np.flatnonzero(member_size >= smallest))  # solid or small
+    return Components(solid, small, component, returns, solid_at, kept)
 
 
 @dataclass(frozen=True, slots=True)
-class _Returns:
+class Returns:
     """The returns the coherence cue looks at, their columns gathered once for its pair and ridge searches."""
 
     index: npt.NDArray[np.intp]  # in the frame
@@ -181,7 +188,7 @@ class _Returns:
     @classmethod
     def of(
         cls, frame: Frame, index: npt.NDArray[np.intp], range_m: npt.NDArray[np.float64], reflectivity: bool
-    ) -> _Returns:
+    ) -> Returns:
         """The returns at ``index`` of ``frame`` (``reflectivity``: with their log-reflectivity)."""
         points = frame.points
         ring, column, echo = (points[name].take(index).astype(np.intp) for name in ("ring", "column", "echo"))
@@ -192,7 +199,7 @@ class _Returns:
 
 
 def _ridge_members(
-    returns: _Returns, params: PrelabelParams, shape: tuple[int, int], indexed: IndexImage | None = None
+    returns: Returns, params: PrelabelParams, shape: tuple[int, int], indexed: IndexImage | None = None
 ) -> npt.NDArray[np.bool_]:
     """Of the ``returns``, those on a straight run along their ring (with their nearest neighbours there).
 
@@ -301,7 +308,7 @@ class _NeighbourPairs:
     agree).
     """
 
-    def __init__(self, returns: _Returns, params: PrelabelParams, shape: tuple[int, int]) -> None:
+    def __init__(self, returns: Returns, params: PrelabelParams, shape: tuple[int, int]) -> None:
         self.n_points = len(returns.echo)
         self.first, self.second, self.indexed = _pairs(
             returns.ring, returns.column, returns.echo, params.coherence_window, shape
@@ -354,221 +361,3 @@ class _NeighbourPairs:
         for point, neighbour in self.agreeing:
             result[take_where(point, chosen.take(neighbour))] = True
         return result
-
-
-@dataclass(frozen=True, slots=True)
-class SolidImage:
-    """The solid-object returns of the previous sweep as range and log-reflectivity images (both echoes).
-
-    The images are flat (echo, ring, column), padded by the persistence window:
-    rings by empty pixels, columns by the columns they wrap around to, so each
-    window offset is one gather.
-    """
-
-    range_m: npt.NDArray[np.float32]  # NaN where no solid return
-    log_reflectivity: npt.NDArray[np.float32]
-    pad: tuple[int, int]  # (rings, columns) added on each side
-    shape: tuple[int, int]  # (rings, columns) of the sensor
-    near: npt.NDArray[np.bool_]  # (rings, columns): a solid return within the persistence window (or empty)
-
-    @classmethod
-    def of(
-        cls,
-        frame: Frame,
-        solid: npt.NDArray[np.bool_],
-        shape: tuple[int, int],
-        params: PrelabelParams,
-        with_near: bool = True,
-    ) -> SolidImage:
-        """The ``solid`` points of a labeled ``frame`` (``shape``: the reference's rings and columns).
-
-        ``with_near=False`` leaves ``near`` empty: the steady cue's images never
-        seed :func:`persisting_solid`, so their dilation would be wasted.
-        """
-        points = frame.points
-        ring_pad, column_pad = params.persistence_window
-        chosen = np.flatnonzero(solid)
-        ring, column, echo = (points[name].take(chosen) for name in ("ring", "column", "echo"))
-        inside = (echo < 2) & (ring < shape[0]) & (column < shape[1])
-        if not inside.all():  # usually all are: nothing to filter
-            chosen, ring, column, echo = chosen[inside], ring[inside], column[inside], echo[inside]
-        ring, column, echo = ring.astype(np.intp), column.astype(np.intp), echo.astype(np.intp)
-        pad = (ring_pad, column_pad)
-        near = np.zeros((0, 0), dtype=bool)
-        if with_near:
-            near = dilated(ring, column, pad, shape) if len(ring) else np.zeros(shape, dtype=bool)
-        if len(ring) == 0:  # nothing persists: no image needed
-            return cls(np.zeros(0, dtype=np.float32), np.zeros(0, dtype=np.float32), pad, shape, near)
-        at = (echo, ring, column, pad, shape)
-        pixel = padded_pixel(*at)  # scattered to by both images
-        range_mm = points["range_mm"].take(chosen)
-        range_image = padded_image((range_mm / np.float32(1000.0)).astype(np.float32), *at, np.nan, pixel=pixel)
-        reflectivity = np.zeros(0, dtype=np.float32)
-        if params.reflectivity:
-            log_reflectivity = np.log(np.maximum(points["reflectivity"].take(chosen), 1).astype(np.float32))
-            reflectivity = padded_image(log_reflectivity, *at, 0.0, pixel=pixel)
-        return cls(range_image, reflectivity, pad, shape, near)
-
-    def offsets(self) -> npt.NDArray[np.intp]:
-        """Flat offsets of the window's pixels, both echoes, from a pixel of the first echo."""
-        ring_pad, column_pad = self.pad
-        width = self.shape[1] + 2 * column_pad
-        plane = (self.shape[0] + 2 * ring_pad) * width
-        echo = np.arange(2, dtype=np.intp)[:, np.newaxis, np.newaxis] * plane  # (echo, ring, column) order
-        d_ring = np.arange(-ring_pad, ring_pad + 1, dtype=np.intp)[:, np.newaxis] * width
-        offsets: npt.NDArray[np.intp] = (echo + d_ring + np.arange(-column_pad, column_pad + 1, dtype=np.intp)).ravel()
-        return offsets
-
-    def plane_size(self) -> int:
-        """Pixels of one echo's padded image."""
-        ring_pad, column_pad = self.pad
-        return (self.shape[0] + 2 * ring_pad) * (self.shape[1] + 2 * column_pad)
-
-    def pixel(self, ring: npt.NDArray[np.intp], column: npt.NDArray[np.intp]) -> npt.NDArray[np.intp]:
-        """Flat index of (ring, column) pixels in the first echo's padded image."""
-        ring_pad, column_pad = self.pad
-        index: npt.NDArray[np.intp] = (ring + ring_pad) * (self.shape[1] + 2 * column_pad) + column + column_pad
-        return index
-
-
-def persisting_solid(
-    frame: Frame,
-    range_m: npt.NDArray[np.float64],
-    candidates: npt.NDArray[np.bool_],
-    previous: SolidImage,
-    params: PrelabelParams,
-) -> npt.NDArray[np.bool_]:
-    """Of ``candidates``, the points next to a solid return of the previous sweep at about their range.
-
-    A person or a cart moves as one piece, at walking speed: a fragment too
-    small for a component this sweep (its pixels dropped out) continues what
-    the coherence cue called solid a sweep ago, within ``persistence_window``
-    pixels and ``persistence_tol_m`` in range (and the reflectivity tolerance
-    when the reflectivity cue is on). Only the previous sweep's coherent
-    components seed it, never its own finds, so it cannot creep into a plume.
-    """
-    points = frame.points
-    result = np.zeros(frame.n_points, dtype=bool)
-    rings, columns = previous.shape
-    index = np.flatnonzero(candidates)
-    ring, column = points["ring"].take(index).astype(np.intp), points["column"].take(index).astype(np.intp)
-    inside = (ring < rings) & (column < columns)
-    if not inside.all():  # usually all are: nothing to filter
-        index, ring, column = index[inside], ring[inside], column[inside]
-    near = np.flatnonzero(previous.near.ravel().take(ring * columns + column))  # only next to last sweep's solids
-    if len(near) == 0:
-        return result
-    index = index.take(near)
-    window = previous.pixel(ring.take(near), column.take(near))[:, np.newaxis] + previous.offsets()
-    point_range = range_m.take(index).astype(np.float32)[:, np.newaxis]
-    agrees = np.abs(previous.range_m.take(window) - point_range) < params.persistence_tol_m
-    if params.reflectivity:
-        log_reflectivity = np.log(np.maximum(points["reflectivity"].take(index), 1).astype(np.float32))[:, np.newaxis]
-        agrees &= np.abs(previous.log_reflectivity.take(window) - log_reflectivity) < params.reflectivity_tol
-    result[index] = agrees.any(axis=1)
-    return result
-
-
-def steady_foreground(
-    frame: Frame,
-    range_m: npt.NDArray[np.float64],
-    candidates: npt.NDArray[np.bool_],
-    history: list[SolidImage],
-    params: PrelabelParams,
-) -> npt.NDArray[np.bool_]:
-    """Of ``candidates``, the sparse points whose foreground neighbours over the last sweeps mostly agree with them.
-
-    A far or dark object (a standing person at 10 m, a dark cart) returns one
-    to three pixels a sweep, too few for a component and too few neighbours
-    for a core point; but it stays at about the same pixels and range from
-    sweep to sweep, so over a few sweeps its neighbours add up and agree. Dust
-    fills the same window with returns at any depth of the plume: its share
-    of agreeing ones stays low. ``history`` holds the foreground of this sweep
-    (first; the point itself is left out) and of the ``steady_sweeps``
-    previous ones. Only points with at most ``steady_max_neighbours``
-    foreground returns in their ``persistence_window`` this sweep are looked
-    at (a handful of pixels: what the coherence cue cannot see). Such a point
-    is steady when, of the foreground returns in that window over the sweeps
-    (both echoes), at least ``steady_min_agreeing`` and at least
-    ``steady_share`` agree within the coherence tolerance (and the
-    reflectivity tolerance), one of them at least in a previous sweep. With
-    the occlusion rule, returns in front of a second return do not count for
-    it (the plume it is seen through).
-    """
-    points = frame.points
-    result = np.zeros(frame.n_points, dtype=bool)
-    if len(history) < 2 or len(history[0].range_m) == 0:  # a single sweep is the coherence cue's
-        return result
-    rings, columns = history[0].shape
-    index = np.flatnonzero(candidates)
-    ring, column = points["ring"].take(index), points["column"].take(index)
-    inside = (ring < rings) & (column < columns)
-    if not inside.all():  # usually all are: nothing to filter
-        index, ring, column = index[inside], ring[inside], column[inside]
-    ring, column = ring.astype(np.intp), column.astype(np.intp)
-    sparse = _window_counts(history[0]).ravel().take(ring * columns + column) <= params.steady_max_neighbours
-    index = index[sparse | (points["echo"].take(index) == 1)]  # second returns: the returns in front may not count
-    if len(index) == 0:
-        return result
-    agreeing_now, present_now, agreeing_before, present_before = _steady_counts(frame, range_m, index, history, params)
-    agreeing, present = agreeing_now + agreeing_before, present_now + present_before
-    steady = (agreeing >= params.steady_min_agreeing) & (agreeing >= params.steady_share * present)
-    result[index] = steady & (agreeing_before > 0) & (present_now <= params.steady_max_neighbours)
-    return result
-
-
-def _window_counts(image: SolidImage) -> npt.NDArray[np.unsignedinteger[Any]]:
-    """Per (ring, column): the returns of ``image`` in the pixel's window, both echoes, the pixel's own left out."""
-    ring_pad, column_pad = image.pad
-    rings, columns = image.shape
-    most = np.min_scalar_type(2 * (2 * ring_pad + 1) * (2 * column_pad + 1))  # the window's count fits (uint8)
-    occupied = (~np.isnan(image.range_m)).reshape(2, rings + 2 * ring_pad, -1).sum(axis=0, dtype=most)
-    across = occupied[:, :columns].copy()  # the window's sum, separably: columns, then rings (integers: exact)
-    for d_column in range(1, 2 * column_pad + 1):
-        across += occupied[:, d_column : d_column + columns]
-    counts: npt.NDArray[np.unsignedinteger[Any]] = across[:rings].copy()
-    for d_ring in range(1, 2 * ring_pad + 1):
-        counts += across[d_ring : d_ring + rings]
-    counts -= occupied[ring_pad : ring_pad + rings, column_pad : column_pad + columns]  # within the count: no wrap
-    return counts
-
-
-def _steady_counts(
-    frame: Frame,
-    range_m: npt.NDArray[np.float64],
-    index: npt.NDArray[np.intp],
-    history: list[SolidImage],
-    params: PrelabelParams,
-) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.intp], npt.NDArray[np.intp], npt.NDArray[np.intp]]:
-    """Per point of ``index``: agreeing and present returns in its window this sweep and in the earlier sweeps.
-
-    The sweeps' windows are gathered into one block (sweep, point, offset), so
-    each test runs once for all of them.
-    """
-    points = frame.points
-    ring, column = points["ring"].take(index).astype(np.intp), points["column"].take(index).astype(np.intp)
-    offsets = history[0].offsets()
-    window = history[0].pixel(ring, column)[:, np.newaxis] + offsets
-    point_range = range_m.take(index).astype(np.float32)[:, np.newaxis]
-    tolerance = np.maximum(params.coherence_tol_abs_m, params.coherence_tol_rel * point_range)
-    sweeps = [sweep for sweep, image in enumerate(history) if len(image.range_m)]
-    if not sweeps:
-        nothing = np.zeros(len(index), dtype=np.intp)
-        return nothing, nothing, nothing, nothing
-    neighbour_range = np.stack([history[sweep].range_m.take(window) for sweep in sweeps])
-    found = ~np.isnan(neighbour_range)
-    if params.occlusion:  # dust in front of a second return hides it, it does not contradict it
-        hidden = (points["echo"].take(index) == 1)[:, np.newaxis]
-        found &= ~(hidden & (neighbour_range < point_range - tolerance))
-    agrees = np.abs(neighbour_range - point_range) < tolerance  # NaN never agrees
-    if params.reflectivity:
-        log_reflectivity = np.log(np.maximum(points["reflectivity"].take(index), 1).astype(np.float32))[:, np.newaxis]
-        neighbour_reflectivity = np.stack([history[sweep].log_reflectivity.take(window) for sweep in sweeps])
-        agrees &= np.abs(neighbour_reflectivity - log_reflectivity) < params.reflectivity_tol
-    now = int(sweeps[0] == 0)  # blocks of this sweep (the first, when there) and of the earlier ones
-    if now:  # this sweep: the point's own pixel (both echoes) is left out
-        own = [len(offsets) // 4, len(offsets) // 2 + len(offsets) // 4]
-        found[0][:, own] = False
-        agrees[0][:, own] = False
-    agreeing, present = agrees.sum(axis=2), found.sum(axis=2)  # (sweep, point)
-    return agreeing[:now].sum(axis=0), present[:now].sum(axis=0), agreeing[now:].sum(axis=0), present[now:].sum(axis=0)
