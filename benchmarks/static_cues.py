@@ -34,17 +34,17 @@ from typing import Any
 
 import numpy as np
 
-#: The functions timed: (module, attribute path, label).
+#: The functions timed: (module, attribute path or paths, the first found timed, label).
 TIMED = (
     ("static", "StaticLabeler.__call__", "StaticLabeler (all of it)"),
     ("static", "_labeled", "  _labeled"),
     ("static", "_range_test", "    _range_test (also cues off)"),
     ("static", "_unexplained", "      _unexplained"),
     ("static_cues", "veiling_returns", "    veiling_returns"),
-    ("static_cues", "coherent_components", "    coherent_components"),
+    ("static_cues", "components_at|coherent_components", "    coherent_components"),
     ("static_cues", "_NeighbourPairs.__init__", "      _NeighbourPairs"),
     ("static_cues", "_ridge_members", "      _ridge_members"),
-    ("static_sweeps", "persisting_solid", "    persisting_solid"),
+    ("static_sweeps", "persisting_at|persisting_solid", "    persisting_solid"),
     ("static_sweeps", "SolidImage._of_columns", "    SolidImage (built)"),
     ("static_sweeps", "SolidImage.of", "      SolidImage.of"),
     ("static_sweeps", "SolidImage.of_returns", "      SolidImage.of_returns"),
@@ -121,7 +121,8 @@ def foreign(checkout: Path) -> dict[str, ModuleType]:
 
 def install(modules: dict[str, ModuleType], seconds: dict[str, float]) -> None:
     """Wrap the timed functions of ``modules`` where their callers look them up."""
-    for module_name, path, label in TIMED:
+    for module_name, paths, label in TIMED:
+        path = next((path for path in paths.split("|") if _has(modules, path)), paths.split("|")[-1])
         *owner_path, name = path.split(".")
         owner: Any = next(  # the module that defines it, else (an older checkout) any module that has it
             (module for module in modules.values() if _defines(module, owner_path[0] if owner_path else name)),
@@ -148,6 +149,11 @@ def install(modules: dict[str, ModuleType], seconds: dict[str, float]) -> None:
         for other in modules.values():  # a module function the other module imported under its name
             if not owner_path and getattr(other, name, None) is original:
                 setattr(other, name, wrapped)
+
+
+def _has(modules: dict[str, ModuleType], path: str) -> bool:
+    """Whether one of ``modules`` defines the first part of ``path``."""
+    return any(_defines(module, path.split(".", maxsplit=1)[0]) for module in modules.values())
 
 
 def _defines(module: ModuleType, name: str) -> bool:

@@ -21,9 +21,10 @@ from scipy import ndimage
 
 from dustdata.frame import LABEL_DUST, LABEL_NONDUST, LABEL_UNLABELED, UNKNOWN_INDEX
 from dustdata.steps.prelabel.params import Cue, low_confidence_label, with_labels
+from dustdata.steps.prelabel.pixel_images import take_where
 from dustdata.steps.prelabel.static_attached import AttachedMemory, Window, attached_returns
-from dustdata.steps.prelabel.static_cues import Components, coherent_components, veiling_returns
-from dustdata.steps.prelabel.static_sweeps import SolidImage, persisting_solid, steady_foreground
+from dustdata.steps.prelabel.static_cues import Components, components_at, veiling_returns
+from dustdata.steps.prelabel.static_sweeps import SolidImage, persisting_at, steady_foreground
 
 if TYPE_CHECKING:
     from collections.abc import Iterable, Sequence
@@ -227,79 +228,113 @@ def _labeled(
     previous_foreground: Sequence[SolidImage],
     attached_memory: AttachedMemory | None = None,
 ) -> tuple[Frame, Components, SolidImage | None]:
-    """The labeled frame, its coherent components and its foreground image (if the steady cue is on)."""
+    """The labeled frame, its coherent components and its foreground image (if the steady cue is on).
+
+    The foreground is listed once (indices): the cues after the second return
+    only take returns out of it, so each one's candidates are a gather over
+    that list, not a scan of the frame.
+    """
     previous, previous_components = previous_solids
     range_m, pixel, seen, label, score, cue = _range_test(frame, reference, params)
+    decided = (label, score, cue)
     veiled = None
     if params.second_return:
         veiled = veiling_returns(frame, range_m, reference.pixel_surface_m, params, seen, pixel)
-        _mark((label, score, cue), np.flatnonzero(veiled & (label == LABEL_NONDUST)), LABEL_DUST, Cue.SECOND_RETURN)
+        _mark(decided, np.flatnonzero(veiled & (label == LABEL_NONDUST)), LABEL_DUST, Cue.SECOND_RETURN)
+    foreground = np.flatnonzero(label == LABEL_DUST)
+    components = Components.none(frame.n_points)
     if params.coherence:
-        components = coherent_components(frame, range_m, label == LABEL_DUST, params, reference.shape, veiled)
-    else:
-        components = Components.none(frame.n_points)
+        components = components_at(frame, range_m, foreground, params, reference.shape, veiled)
+    candidates = foreground if veiled is None else take_where(foreground, ~veiled.take(foreground))  # never solid
     solid_cues = []  # later ones decide where two do
     if params.persistence and previous is not None:
-        candidates = label == LABEL_DUST
-        if veiled is not None:
-            candidates &= ~veiled
-        solid_cues.append((persisting_solid(frame, range_m, candidates, previous, params), Cue.TEMPORAL))
-    if params.persistent_components and previous_components is not None and components.small.any():
-        continuing = persisting_solid(frame, range_m, components.small, previous_components, params)
-        grown = np.zeros(int(components.component.max()) + 1, dtype=bool)
-        grown[components.component[continuing]] = True
-        solid_cues.append((components.small & grown[components.component], Cue.PERSISTENT_COMPONENT))
-    solid_cues.append((components.solid, Cue.COHERENCE))
-    foreground = label == LABEL_DUST
+        solid_cues.append((persisting_at(frame, range_m, candidates, previous, params), Cue.TEMPORAL))
+    if params.persistent_components and previous_components is not None and len(components.small_at):
+        continuing = _continuing(frame, range_m, components, previous_components, params)
+        solid_cues.append((continuing, Cue.PERSISTENT_COMPONENT))
+    solid_cues.append((components.frame_index(components.solid_at), Cue.COHERENCE))
     for solid, solid_cue in solid_cues:
-        _mark((label, score, cue), np.flatnonzero(solid), LABEL_NONDUST, solid_cue, params.solid_score)
+        _mark(decided, solid, LABEL_NONDUST, solid_cue, params.solid_score)
+    found = [solid for solid, _ in solid_cues]  # the other cues' solid finds: the attached cue's anchors
     image = None
     if params.steady_foreground:
-        if components.returns is None:
-            image = SolidImage.of(frame, foreground, reference.shape, params, with_near=False)
-        else:  # the foreground's columns, gathered by the coherence cue
-            image = SolidImage.of_returns(components.returns, None, reference.shape, params, with_near=False)
-        candidates = label == LABEL_DUST
-        if veiled is not None:
-            candidates &= ~veiled
+        image = _solid_image(frame, components, None, foreground, (reference.shape, params), with_near=False)
+        candidates = take_where(candidates, label.take(candidates) == LABEL_DUST)
         history = [image, *previous_foreground[: params.steady_sweeps]]
-        steady = np.flatnonzero(steady_foreground(frame, range_m, candidates, history, params))
-        _mark((label, score, cue), steady, LABEL_NONDUST, Cue.STEADY_FOREGROUND, params.solid_score)
+        steady = steady_foreground(frame, range_m, candidates, history, params)
+        _mark(decided, steady, LABEL_NONDUST, Cue.STEADY_FOREGROUND, params.solid_score)
+        found.append(steady)
     if params.attached:
-        _attach(frame, range_m, pixel, (label, score, cue), veiled, attached_memory, params, reference.shape)
+        dust = take_where(foreground, label.take(foreground) == LABEL_DUST)
+        anchors = np.unique(np.concatenate(found))  # ascending, as the frame's (label, cue) would list them
+        _attach(frame, (range_m, pixel), decided, (dust, veiled), anchors, attached_memory, params, reference.shape)
     return with_labels(frame, label, score.astype(np.float32), cue), components, image
+
+
+def _continuing(
+    frame: Frame, range_m: npt.NDArray[np.float64], components: Components, previous: SolidImage, params: PrelabelParams
+) -> npt.NDArray[np.intp]:
+    """The members of small components with a member next to the previous sweep's components (indices)."""
+    small = components.frame_index(components.small_at)  # ascending
+    component = take_where(components.member_component, ~components.member_solid)
+    continuing = np.searchsorted(small, persisting_at(frame, range_m, small, previous, params))
+    grown = np.zeros(int(component.max()) + 1, dtype=bool)
+    grown[component.take(continuing)] = True
+    return take_where(small, grown.take(component))
+
+
+def _solid_image(
+    frame: Frame,
+    components: Components,
+    chosen: npt.NDArray[np.intp] | None,
+    fallback: npt.NDArray[np.intp],
+    setting: tuple[tuple[int, int], PrelabelParams],
+    with_near: bool = True,
+) -> SolidImage:
+    """The image of the coherence cue's returns at positions ``chosen`` (None: all), or of the frame's ``fallback``.
+
+    The returns' columns are gathered already; ``fallback`` (indices, the same
+    returns) serves when the cue looked at none.
+    """
+    shape, params = setting
+    if components.returns is None:
+        return SolidImage.at(frame, fallback, shape, params, with_near)
+    return SolidImage.of_returns(components.returns, chosen, shape, params, with_near)
 
 
 def _attach(
     frame: Frame,
-    range_m: npt.NDArray[np.float64],
-    pixel: npt.NDArray[np.intp],
+    at: tuple[npt.NDArray[np.float64], npt.NDArray[np.intp]],
     decided: tuple[npt.NDArray[np.uint8], npt.NDArray[np.float64], npt.NDArray[np.uint8]],
-    veiled: npt.NDArray[np.bool_] | None,
+    dust: tuple[npt.NDArray[np.intp], npt.NDArray[np.bool_] | None],
+    found: npt.NDArray[np.intp],
     memory: AttachedMemory | None,
     params: PrelabelParams,
     shape: tuple[int, int],
 ) -> None:
     """Revise ``decided`` (label, score, cue) in place: lone dust returns attached to a solid object are solid.
 
-    The other cues' solid finds (not dust, by a cue other than the range test)
-    anchor it, with the previous sweep's that ``memory`` keeps (None: a
-    single frame); ``memory`` then keeps this sweep's, its own finds too.
+    ``at`` holds every point's range and reference pixel, ``dust`` the returns
+    still labeled dust (indices) and the veiled ones (mask, or None). The
+    other cues' solid finds (``found``: indices, ascending) anchor it, with
+    the previous sweep's that ``memory`` keeps (None: a single frame);
+    ``memory`` then keeps this sweep's, its own finds too.
     """
+    range_m, pixel = at
     label, score, cue = decided
     window = (
         Window(params.coherence_window, shape) if memory is None else memory.window_for(params.coherence_window, shape)
     )
-    found = window.anchors(frame, np.flatnonzero((label == LABEL_NONDUST) & (cue > Cue.UNSEEN)), pixel, range_m)
-    anchors = found if memory is None or memory.previous is None else found.joined(memory.previous)
+    solid = window.anchors(frame, found, pixel, range_m)
+    anchors = solid if memory is None or memory.previous is None else solid.joined(memory.previous)
     attached = np.zeros(0, dtype=np.intp)
     if len(anchors):
-        attached = attached_returns(frame, range_m, pixel, (label == LABEL_DUST, veiled), anchors, params, window)
+        attached = attached_returns(frame, range_m, pixel, dust, anchors, params, window)
         label[attached] = LABEL_NONDUST
         score[attached] = params.solid_score
         cue[attached] = Cue.ATTACHED
     if memory is not None:
-        memory.previous = found.joined(window.anchors(frame, attached, pixel, range_m))
+        memory.previous = solid.joined(window.anchors(frame, attached, pixel, range_m))
 
 
 def _mark(
@@ -417,17 +452,16 @@ class StaticLabeler:
         shape, params = self.reference.shape, self.params
         if foreground is not None:
             self.previous_foreground = [foreground, *self.previous_foreground][: params.steady_sweeps]
-        returns = components.returns  # the coherence cue's: None when it found nothing
+        setting = (shape, params)
         if params.persistence:  # the returns the coherence cue decided (no later cue revises them)
-            if returns is None:
-                self.previous = SolidImage.of(labeled, components.solid, shape, params)
-            else:
-                self.previous = SolidImage.of_returns(returns, components.solid_at, shape, params)
+            solid = components.solid_at
+            self.previous = _solid_image(labeled, components, solid, components.frame_index(solid), setting)
         if params.persistent_components:
             if params.persistence and len(components.member_at) == len(components.solid_at):  # no small ones
                 self.previous_components = self.previous
-            elif returns is None:
-                self.previous_components = SolidImage.of(labeled, components.solid | components.small, shape, params)
             else:
-                self.previous_components = SolidImage.of_returns(returns, components.member_at, shape, params)
+                members = components.member_at
+                self.previous_components = _solid_image(
+                    labeled, components, members, components.frame_index(members), setting
+                )
         return labeled

@@ -108,7 +108,7 @@ def attached_returns(
     frame: Frame,
     range_m: npt.NDArray[np.float64],
     pixel: npt.NDArray[np.intp],
-    dust: tuple[npt.NDArray[np.bool_], npt.NDArray[np.bool_] | None],
+    dust: tuple[npt.NDArray[np.intp], npt.NDArray[np.bool_] | None],
     anchors: Anchors,
     params: PrelabelParams,
     window: Window,
@@ -116,8 +116,8 @@ def attached_returns(
     """Of the returns still labeled dust, the lone ones attached to an anchor (indices).
 
     ``pixel`` is each point's flat (ring, column) index in the sensor's
-    image, ``dust`` the returns still labeled dust and those of them that
-    never turn solid (seen through: a second return at the surface behind, or
+    image, ``dust`` the returns still labeled dust (indices, ascending) and
+    the mask of those that never turn solid (seen through: a second return at the surface behind, or
     None), ``anchors`` the returns the other cues called solid in this sweep
     and every solid find of the previous sweep. Lone: at most
     ``attached_max_dust`` of the other dust returns in its
@@ -134,8 +134,7 @@ def attached_returns(
     the dust in front of it does not count against it. A dense plume's
     deeper echoes land at random depths and rarely match so closely.
     """
-    dust_mask, dust_proof = dust
-    dust_index = np.flatnonzero(dust_mask)
+    dust_index, dust_proof = dust
     echo = frame.points["echo"][dust_index].astype(np.intp)
     if not (echo < 2).all():
         dust_index, echo = dust_index[echo < 2], echo[echo < 2]

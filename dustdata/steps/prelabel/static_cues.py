@@ -97,22 +97,57 @@ def solid_foreground(
     return coherent_components(frame, range_m, foreground, plain, shape, dust_proof).solid
 
 
+def _no_positions() -> npt.NDArray[np.intp]:
+    return np.zeros(0, dtype=np.intp)
+
+
 @dataclass(frozen=True, slots=True)
 class Components:
-    """The spatial-coherence cue's components, per point of the frame."""
+    """The spatial-coherence cue's components: their members among the returns it looked at.
 
-    solid: npt.NDArray[np.bool_]  # members of components of at least ``min_component_points``
-    small: npt.NDArray[np.bool_]  # members of smaller ones, of at least ``small_component_points``
-    component: npt.NDArray[np.intp]  # the component of each member (0: none)
+    Members are positions in ``returns`` (ascending, as the frame's indices
+    there are): the later cues read them as index lists, the masks over the
+    frame are built only when asked for.
+    """
+
+    n_points: int  # of the frame
     returns: Returns | None = None  # the returns looked at (None: too few to look at)
-    solid_at: npt.NDArray[np.intp] = field(default_factory=lambda: np.zeros(0, dtype=np.intp))  # in returns
-    member_at: npt.NDArray[np.intp] = field(default_factory=lambda: np.zeros(0, dtype=np.intp))  # solid or small
+    member_at: npt.NDArray[np.intp] = field(default_factory=_no_positions)  # of components of a solid or small size
+    member_solid: npt.NDArray[np.bool_] = field(default_factory=lambda: np.zeros(0, dtype=bool))  # per member
+    member_component: npt.NDArray[np.intp] = field(default_factory=_no_positions)  # per member, from 1
 
     @classmethod
     def none(cls, n_points: int, returns: Returns | None = None) -> Components:
         """No components (of the ``returns`` looked at, if any)."""
-        empty = np.zeros(n_points, dtype=bool)
-        return cls(empty, empty, np.zeros(n_points, dtype=np.intp), returns)
+        return cls(n_points, returns)
+
+    @property
+    def solid_at(self) -> npt.NDArray[np.intp]:
+        """Positions of the members of components of at least ``min_component_points``."""
+        return take_where(self.member_at, self.member_solid)
+
+    @property
+    def small_at(self) -> npt.NDArray[np.intp]:
+        """Positions of the members of smaller ones, of at least ``small_component_points``."""
+        return take_where(self.member_at, ~self.member_solid)
+
+    def frame_index(self, at: npt.NDArray[np.intp]) -> npt.NDArray[np.intp]:
+        """The frame's indices of the returns at positions ``at`` (ascending)."""
+        return _no_positions() if self.returns is None else self.returns.index.take(at)
+
+    @property
+    def solid(self) -> npt.NDArray[np.bool_]:
+        """Per point of the frame: a member of a solid component."""
+        solid = np.zeros(self.n_points, dtype=bool)
+        solid[self.frame_index(self.solid_at)] = True
+        return solid
+
+    @property
+    def small(self) -> npt.NDArray[np.bool_]:
+        """Per point of the frame: a member of a small component."""
+        small = np.zeros(self.n_points, dtype=bool)
+        small[self.frame_index(self.small_at)] = True
+        return small
 
 
 def coherent_components(
@@ -124,9 +159,22 @@ def coherent_components(
     dust_proof: npt.NDArray[np.bool_] | None = None,
 ) -> Components:
     """The components of :func:`solid_foreground`, the small ones too (the persistent-component cue)."""
+    return components_at(frame, range_m, np.flatnonzero(foreground), params, shape, dust_proof)
+
+
+def components_at(
+    frame: Frame,
+    range_m: npt.NDArray[np.float64],
+    foreground: npt.NDArray[np.intp],
+    params: PrelabelParams,
+    shape: tuple[int, int] = (0, 0),
+    dust_proof: npt.NDArray[np.bool_] | None = None,
+) -> Components:
+    """:func:`coherent_components` of the ``foreground`` returns given by their indices (ascending)."""
     points = frame.points
-    chosen = np.flatnonzero(foreground)  # usually a small share: listed first, then filtered
-    chosen = chosen[(points["echo"].take(chosen) < 2) & (points["ring"].take(chosen) != UNKNOWN_INDEX)]
+    chosen = foreground.take(  # usually a small share of the frame
+        np.flatnonzero((points["echo"].take(foreground) < 2) & (points["ring"].take(foreground) != UNKNOWN_INDEX))
+    )
     smallest = min(params.min_component_points, params.small_component_points)
     if len(chosen) < smallest:
         return Components.none(frame.n_points)
@@ -160,18 +208,11 @@ def coherent_components(
     member_component = components[member_ring - lowest, member_column - left]
     sizes = np.bincount(member_component, minlength=count + 1)
     sizes[0] = 0
-    member_at = np.flatnonzero(member)
-    member_index = returns.index.take(member_at)
     member_size = sizes[member_component]
-    solid = np.zeros(frame.n_points, dtype=bool)
-    solid[member_index] = member_size >= params.min_component_points
-    small = np.zeros(frame.n_points, dtype=bool)
-    small[member_index] = ~solid[member_index] & (member_size >= params.small_component_points)
-    component = np.zeros(frame.n_points, dtype=np.intp)
-    component[member_index] = member_component
-    solid_at = member_at.take(np.flatnonzero(member_size >= params.min_component_points))
-    kept = member_at.take(np.flatnonzero(member_size >= smallest))  # solid or small
-    return Components(solid, small, component, returns, solid_at, kept)
+    kept = np.flatnonzero(member_size >= smallest)  # of a solid or small component
+    member_at = np.flatnonzero(member).take(kept)
+    solid = member_size.take(kept) >= params.min_component_points
+    return Components(frame.n_points, returns, member_at, solid, member_component.take(kept))
 
 
 @dataclass(frozen=True, slots=True)

@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from dustdata.steps.prelabel.pixel_images import dilated, padded_image, padded_pixel
+from dustdata.steps.prelabel.pixel_images import dilated, padded_image, padded_pixel, take_where
 
 if TYPE_CHECKING:
     import numpy.typing as npt
@@ -52,8 +52,19 @@ class SolidImage:
         ``with_near=False`` leaves ``near`` empty: the steady cue's images never
         seed :func:`persisting_solid`, so their dilation would be wasted.
         """
+        return cls.at(frame, np.flatnonzero(solid), shape, params, with_near)
+
+    @classmethod
+    def at(
+        cls,
+        frame: Frame,
+        chosen: npt.NDArray[np.intp],
+        shape: tuple[int, int],
+        params: PrelabelParams,
+        with_near: bool = True,
+    ) -> SolidImage:
+        """:meth:`of` the points at indices ``chosen`` (ascending) of ``frame``."""
         points = frame.points
-        chosen = np.flatnonzero(solid)
         ring, column, echo = (points[name].take(chosen) for name in ("ring", "column", "echo"))
         inside = (echo < 2) & (ring < shape[0]) & (column < shape[1])
         if not inside.all():  # usually all are: nothing to filter
@@ -156,17 +167,28 @@ def persisting_solid(
     when the reflectivity cue is on). Only the previous sweep's coherent
     components seed it, never its own finds, so it cannot creep into a plume.
     """
-    points = frame.points
     result = np.zeros(frame.n_points, dtype=bool)
+    result[persisting_at(frame, range_m, np.flatnonzero(candidates), previous, params)] = True
+    return result
+
+
+def persisting_at(
+    frame: Frame,
+    range_m: npt.NDArray[np.float64],
+    index: npt.NDArray[np.intp],
+    previous: SolidImage,
+    params: PrelabelParams,
+) -> npt.NDArray[np.intp]:
+    """:func:`persisting_solid` of the candidates at indices ``index`` (ascending): those persisting, indices."""
+    points = frame.points
     rings, columns = previous.shape
-    index = np.flatnonzero(candidates)
     ring, column = points["ring"].take(index).astype(np.intp), points["column"].take(index).astype(np.intp)
     inside = (ring < rings) & (column < columns)
     if not inside.all():  # usually all are: nothing to filter
         index, ring, column = index[inside], ring[inside], column[inside]
     near = np.flatnonzero(previous.near.ravel().take(ring * columns + column))  # only next to last sweep's solids
     if len(near) == 0:
-        return result
+        return near
     index = index.take(near)
     window = previous.pixel(ring.take(near), column.take(near))[:, np.newaxis] + previous.offsets()
     point_range = range_m.take(index).astype(np.float32)[:, np.newaxis]
@@ -174,18 +196,18 @@ def persisting_solid(
     if params.reflectivity:
         log_reflectivity = np.log(np.maximum(points["reflectivity"].take(index), 1).astype(np.float32))[:, np.newaxis]
         agrees &= np.abs(previous.log_reflectivity.take(window) - log_reflectivity) < params.reflectivity_tol
-    result[index] = agrees.any(axis=1)
-    return result
+    persisting: npt.NDArray[np.intp] = index.take(np.flatnonzero(agrees.any(axis=1)))
+    return persisting
 
 
 def steady_foreground(
     frame: Frame,
     range_m: npt.NDArray[np.float64],
-    candidates: npt.NDArray[np.bool_],
+    candidates: npt.NDArray[np.intp],
     history: list[SolidImage],
     params: PrelabelParams,
-) -> npt.NDArray[np.bool_]:
-    """Of ``candidates``, the sparse points whose foreground neighbours over the last sweeps mostly agree with them.
+) -> npt.NDArray[np.intp]:
+    """Of ``candidates`` (indices, ascending), the sparse ones whose neighbours over the last sweeps mostly agree.
 
     A far or dark object (a standing person at 10 m, a dark cart) returns one
     to three pixels a sweep, too few for a component and too few neighbours
@@ -205,25 +227,23 @@ def steady_foreground(
     it (the plume it is seen through).
     """
     points = frame.points
-    result = np.zeros(frame.n_points, dtype=bool)
     if len(history) < 2 or len(history[0].range_m) == 0:  # a single sweep is the coherence cue's
-        return result
+        return np.zeros(0, dtype=np.intp)
     rings, columns = history[0].shape
-    index = np.flatnonzero(candidates)
+    index = candidates
     ring, column = points["ring"].take(index), points["column"].take(index)
     inside = (ring < rings) & (column < columns)
     if not inside.all():  # usually all are: nothing to filter
         index, ring, column = index[inside], ring[inside], column[inside]
     ring, column = ring.astype(np.intp), column.astype(np.intp)
     sparse = _window_counts(history[0]).ravel().take(ring * columns + column) <= params.steady_max_neighbours
-    index = index[sparse | (points["echo"].take(index) == 1)]  # second returns: the returns in front may not count
+    index = take_where(index, sparse | (points["echo"].take(index) == 1))  # second returns: the front may not count
     if len(index) == 0:
-        return result
+        return index
     agreeing_now, present_now, agreeing_before, present_before = _steady_counts(frame, range_m, index, history, params)
     agreeing, present = agreeing_now + agreeing_before, present_now + present_before
     steady = (agreeing >= params.steady_min_agreeing) & (agreeing >= params.steady_share * present)
-    result[index] = steady & (agreeing_before > 0) & (present_now <= params.steady_max_neighbours)
-    return result
+    return take_where(index, steady & (agreeing_before > 0) & (present_now <= params.steady_max_neighbours))
 
 
 def _window_counts(image: SolidImage) -> npt.NDArray[np.unsignedinteger[Any]]:
