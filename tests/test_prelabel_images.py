@@ -10,7 +10,7 @@ import pytest
 from dustdata.frame import LABEL_DUST, LABEL_NONDUST, Frame, make_points
 from dustdata.steps.prelabel import PrelabelParams, StaticReference
 from dustdata.steps.prelabel.pixel_images import dilated
-from dustdata.steps.prelabel.static import _range_test, _unexplained
+from dustdata.steps.prelabel.static import _range_test, _unexplained, _union
 from dustdata.steps.prelabel.static_cues import Returns, _pairs, _ridge_members, coherent_components
 from dustdata.steps.prelabel.static_sweeps import SolidImage
 
@@ -185,3 +185,12 @@ def test_the_persistence_images_from_the_coherence_returns_are_those_from_the_fr
             SolidImage.of_returns(components.returns, chosen, shape, params, with_near),
             SolidImage.of(frame, mask, shape, params, with_near),
         )
+
+
+def test_the_union_of_index_lists_is_numpys_unique() -> None:
+    rng = np.random.default_rng(19)
+    for sizes in [(0, 0), (1, 0), (5, 7, 3), (300, 300, 40)]:
+        lists = [np.sort(rng.choice(1000, size, replace=False)).astype(np.intp) for size in sizes]
+        union = _union(lists)
+        assert np.array_equal(union, np.unique(np.concatenate(lists)))
+        assert union.dtype == np.intp

@@ -266,9 +266,20 @@ def _labeled(
         found.append(steady)
     if params.attached:
         dust = take_where(foreground, label.take(foreground) == LABEL_DUST)
-        anchors = np.unique(np.concatenate(found))  # ascending, as the frame's (label, cue) would list them
+        anchors = _union(found)  # ascending, as the frame's (label, cue) would list them
         _attach(frame, (range_m, pixel), decided, (dust, veiled), anchors, attached_memory, params, reference.shape)
     return with_labels(frame, label, score.astype(np.float32), cue), components, image
+
+
+def _union(lists: list[npt.NDArray[np.intp]]) -> npt.NDArray[np.intp]:
+    """The indices in any of ``lists``, ascending, each once (a sort: several times faster than ``np.unique``)."""
+    joined = np.sort(np.concatenate(lists))
+    if len(joined) < 2:
+        return joined
+    first = np.empty(len(joined), dtype=bool)
+    first[0] = True
+    np.not_equal(joined[1:], joined[:-1], out=first[1:])
+    return take_where(joined, first)
 
 
 def _continuing(
