@@ -11,7 +11,7 @@ from dustdata.frame import LABEL_DUST, LABEL_NONDUST, Frame, make_points
 from dustdata.steps.prelabel import PrelabelParams, StaticReference
 from dustdata.steps.prelabel.pixel_images import dilated
 from dustdata.steps.prelabel.static import _range_test, _unexplained, _union
-from dustdata.steps.prelabel.static_cues import Returns, _pairs, _ridge_members, coherent_components
+from dustdata.steps.prelabel.static_cues import Returns, _NeighbourPairs, _pairs, _ridge_members, coherent_components
 from dustdata.steps.prelabel.static_sweeps import SolidImage
 
 
@@ -194,3 +194,29 @@ def test_the_union_of_index_lists_is_numpys_unique() -> None:
         union = _union(lists)
         assert np.array_equal(union, np.unique(np.concatenate(lists)))
         assert union.dtype == np.intp
+
+
+def test_the_in_front_counts_from_the_close_pairs_are_those_over_every_pair() -> None:
+    rng = np.random.default_rng(23)
+    rings, columns = 12, 64
+    ring, column, echo = scatter(rng, (rings, columns), 0.6, 0.3).T
+    n_points = len(ring)
+    range_mm = np.rint(rng.choice([4.0, 4.05, 6.0], n_points) * 1000 + rng.integers(-90, 90, n_points))
+    points = make_points(n_points, ring=ring, column=column, echo=echo, range_mm=range_mm)
+    frame = Frame("r", 0, 0, 0, 1, points)
+    params = PrelabelParams()
+    returns = Returns.of(frame, np.arange(n_points), points["range_mm"] / 1000.0, params.reflectivity)
+    pairs = _NeighbourPairs(returns, params, (rings, columns))
+    first_range, second_range = returns.range_m[pairs.first], returns.range_m[pairs.second]
+    difference = np.abs(first_range - second_range)
+    expected = np.zeros(n_points, dtype=np.intp)
+    for first, second, gap, first_m, second_m in zip(
+        pairs.first, pairs.second, difference, first_range, second_range, strict=True
+    ):
+        if second_m < first_m and not gap < pairs.tolerance[first]:
+            expected[first] += 1
+        if not second_m < first_m and not gap < pairs.tolerance[second]:
+            expected[second] += 1
+    assert np.array_equal(pairs.in_front(), expected)
+    assert 0 < len(pairs.close) < len(pairs.first)
+    assert expected.sum() > 100

@@ -125,7 +125,13 @@ def dilated(
     return result
 
 
+def indices(mask: npt.NDArray[np.bool_]) -> npt.NDArray[np.intp]:
+    """Where the 1-D ``mask`` is set: ``np.flatnonzero`` without its ravel (half its time on short masks)."""
+    found: npt.NDArray[np.intp] = mask.nonzero()[0]
+    return found
+
+
 def take_where(values: npt.NDArray[np.intp], mask: npt.NDArray[np.bool_]) -> npt.NDArray[np.intp]:
     """``values[mask]``, through the mask's indices: several times faster on long, mixed masks."""
-    selected: npt.NDArray[np.intp] = values.take(np.flatnonzero(mask))
+    selected: npt.NDArray[np.intp] = values.take(indices(mask))
     return selected

@@ -21,7 +21,7 @@ from scipy import ndimage
 
 from dustdata.frame import LABEL_DUST, LABEL_NONDUST, LABEL_UNLABELED, UNKNOWN_INDEX
 from dustdata.steps.prelabel.params import Cue, low_confidence_label, with_labels
-from dustdata.steps.prelabel.pixel_images import take_where
+from dustdata.steps.prelabel.pixel_images import indices, take_where
 from dustdata.steps.prelabel.static_attached import AttachedMemory, Window, attached_returns
 from dustdata.steps.prelabel.static_cues import Components, components_at, veiling_returns
 from dustdata.steps.prelabel.static_sweeps import SolidImage, persisting_at, steady_foreground
@@ -240,8 +240,8 @@ def _labeled(
     veiled = None
     if params.second_return:
         veiled = veiling_returns(frame, range_m, reference.pixel_surface_m, params, seen, pixel)
-        _mark(decided, np.flatnonzero(veiled & (label == LABEL_NONDUST)), LABEL_DUST, Cue.SECOND_RETURN)
-    foreground = np.flatnonzero(label == LABEL_DUST)
+        _mark(decided, indices(veiled & (label == LABEL_NONDUST)), LABEL_DUST, Cue.SECOND_RETURN)
+    foreground = indices(label == LABEL_DUST)
     components = Components.none(frame.n_points)
     if params.coherence:
         components = components_at(frame, range_m, foreground, params, reference.shape, veiled)
@@ -419,12 +419,12 @@ def _unexplained(
     range_mm, label, seen = tested
     rings, columns = reference.shape
     own = reference.pixel_surface_m.ravel()
-    index: npt.NDArray[np.intp] = np.flatnonzero(range_mm < reference.own_front_below_mm.ravel().take(pixel))
-    index = index.take(np.flatnonzero(seen.take(index) & (label.take(index) == LABEL_NONDUST)))  # the bound: hiding
+    index: npt.NDArray[np.intp] = indices(range_mm < reference.own_front_below_mm.ravel().take(pixel))
+    index = index.take(indices(seen.take(index) & (label.take(index) == LABEL_NONDUST)))  # the bound: hiding
     with np.errstate(invalid="ignore"):
         own_surface = own.take(pixel.take(index)).astype(np.float64)
         margin = np.maximum(params.margin_abs_m, params.margin_rel * own_surface)
-        index = index.take(np.flatnonzero(own_surface - range_m.take(index) > margin))  # the exact test
+        index = index.take(indices(own_surface - range_m.take(index) > margin))  # the exact test
     if len(index) == 0:
         return index
     ring, column = np.divmod(pixel.take(index), columns)

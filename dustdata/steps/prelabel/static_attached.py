@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from dustdata.steps.prelabel.pixel_images import dilated, padded_pixel, scattered
+from dustdata.steps.prelabel.pixel_images import dilated, indices, padded_pixel, scattered
 
 if TYPE_CHECKING:
     import numpy.typing as npt
@@ -85,7 +85,8 @@ class Window:
 
     def image(self, at: npt.NDArray[np.intp], range_m: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
         """Ranges at flat padded indices as an image of both echoes (NaN: none), the padding columns wrapped."""
-        image = np.full((2, self.plane // self.width, self.width), np.nan, dtype=np.float32)
+        image = np.empty((2, self.plane // self.width, self.width), dtype=np.float32)
+        image.fill(np.nan)  # faster than np.full
         return scattered(range_m, at, image, self.half)
 
 
@@ -140,7 +141,7 @@ def attached_returns(
         dust_index, echo = dust_index[echo < 2], echo[echo < 2]
     dust_pixel = window.padded.take(pixel[dust_index])
     near = window.near(anchors).take(pixel[dust_index])
-    chosen = np.flatnonzero(near if dust_proof is None else near & ~dust_proof[dust_index])
+    chosen = indices(near if dust_proof is None else near & ~dust_proof[dust_index])
     if len(chosen) == 0:  # nothing next to a solid object
         return chosen
     dust_range = range_m[dust_index].astype(np.float32)
@@ -174,7 +175,7 @@ def _behind_plume(
     window: Window,
 ) -> npt.NDArray[np.bool_] | None:
     """Per candidate: a second return close in depth to an anchor (``anchor_image``) in its window (None: none is)."""
-    second = np.flatnonzero(echo == 1)
+    second = indices(echo == 1)
     if params.attached_behind_tol_m <= 0 or len(second) == 0:
         return None
     with np.errstate(invalid="ignore"):  # NaN: no anchor there

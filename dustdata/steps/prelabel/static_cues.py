@@ -13,7 +13,7 @@ import numpy as np
 from scipy import ndimage
 
 from dustdata.frame import UNKNOWN_INDEX
-from dustdata.steps.prelabel.pixel_images import IndexImage, dilated, take_where
+from dustdata.steps.prelabel.pixel_images import IndexImage, dilated, indices, take_where
 
 if TYPE_CHECKING:
     import numpy.typing as npt
@@ -40,7 +40,7 @@ def veiling_returns(
     points = frame.points
     result = np.zeros(frame.n_points, dtype=bool)
     echo = points["echo"]
-    is_second = np.flatnonzero(echo == 1)  # few: listed first, then filtered
+    is_second = indices(echo == 1)  # few: listed first, then filtered
     is_second = is_second[candidates.take(is_second)]
     if len(is_second) == 0:
         return result
@@ -52,7 +52,7 @@ def veiling_returns(
     second[second_pixel] = range_m.take(is_second)
     has_second = np.zeros(pixel_surface_m.size, dtype=bool)  # the few first returns paired: found by a byte image
     has_second[second_pixel] = True
-    first = np.flatnonzero(has_second.take(pixel) & candidates & (echo == 0))
+    first = indices(has_second.take(pixel) & candidates & (echo == 0))
     first_pixel = pixel.take(first)
     behind64 = second.take(first_pixel).astype(np.float64)
     pixel_surface = pixel_surface_m.ravel().take(first_pixel).astype(np.float64)
@@ -159,7 +159,7 @@ def coherent_components(
     dust_proof: npt.NDArray[np.bool_] | None = None,
 ) -> Components:
     """The components of :func:`solid_foreground`, the small ones too (the persistent-component cue)."""
-    return components_at(frame, range_m, np.flatnonzero(foreground), params, shape, dust_proof)
+    return components_at(frame, range_m, indices(foreground), params, shape, dust_proof)
 
 
 def components_at(
@@ -173,7 +173,7 @@ def components_at(
     """:func:`coherent_components` of the ``foreground`` returns given by their indices (ascending)."""
     points = frame.points
     chosen = foreground.take(  # usually a small share of the frame
-        np.flatnonzero((points["echo"].take(foreground) < 2) & (points["ring"].take(foreground) != UNKNOWN_INDEX))
+        indices((points["echo"].take(foreground) < 2) & (points["ring"].take(foreground) != UNKNOWN_INDEX))
     )
     smallest = min(params.min_component_points, params.small_component_points)
     if len(chosen) < smallest:
@@ -209,8 +209,8 @@ def components_at(
     sizes = np.bincount(member_component, minlength=count + 1)
     sizes[0] = 0
     member_size = sizes[member_component]
-    kept = np.flatnonzero(member_size >= smallest)  # of a solid or small component
-    member_at = np.flatnonzero(member).take(kept)
+    kept = indices(member_size >= smallest)  # of a solid or small component
+    member_at = indices(member).take(kept)
     solid = member_size.take(kept) >= params.min_component_points
     return Components(frame.n_points, returns, member_at, solid, member_component.take(kept))
 
@@ -269,7 +269,7 @@ def _ridge_members(
             distance = np.where(hit, step, distance)
         sides.append((nearest, distance))
     (left, left_distance), (right, right_distance) = sides
-    on_ridge = np.flatnonzero((left >= 0) & (right >= 0))
+    on_ridge = indices((left >= 0) & (right >= 0))
     left, right = left.take(on_ridge), right.take(on_ridge)
     point_range = returns.range_m
     left_distance, right_distance = left_distance.take(on_ridge), right_distance.take(on_ridge)
@@ -323,7 +323,7 @@ def _pairs(
     own_echo = wrapped.take(indexed.pixel[:, np.newaxis] + half)
     present = np.flatnonzero(own_echo >= 0)  # row by row: the pairs in the order of their first
     firsts, seconds = [present // len(half)], [own_echo.ravel().take(present)]
-    which = np.flatnonzero(echo == 1)
+    which = indices(echo == 1)
     if len(which):  # their first-echo neighbours, in the first echo's plane
         first_echo = wrapped.take((indexed.pixel.take(which) - plane)[:, np.newaxis] + whole)
         present = np.flatnonzero(first_echo >= 0)
@@ -361,17 +361,17 @@ class _NeighbourPairs:
         self.difference = np.abs(self.first_range - self.second_range)
         # the tolerance grows with range: a pair outside its farther end's agrees for neither end (most pairs)
         farther = np.maximum(self.first_range, self.second_range)
-        close = np.flatnonzero(self.difference < np.maximum(tolerance_abs, tolerance_rel * farther))
+        close = indices(self.difference < np.maximum(tolerance_abs, tolerance_rel * farther))
         first, second, difference = self.first.take(close), self.second.take(close), self.difference.take(close)
-        first_agrees = difference < self.tolerance.take(first)
-        second_agrees = difference < self.tolerance.take(second)
+        in_range = difference < self.tolerance.take(first), difference < self.tolerance.take(second)
+        self.close, self.close_in_range = close, in_range  # no pair outside them is within either end's tolerance
+        first_agrees, second_agrees = in_range
         if params.reflectivity:
             log_reflectivity = returns.log_reflectivity
             alike = np.abs(log_reflectivity.take(first) - log_reflectivity.take(second)) < params.reflectivity_tol
-            first_agrees &= alike
-            second_agrees &= alike
+            first_agrees, second_agrees = first_agrees & alike, second_agrees & alike
         # (point, neighbour) of each pair that agrees for that end, listed once for counts and agree_with
-        agreeing = np.flatnonzero(first_agrees), np.flatnonzero(second_agrees)
+        agreeing = indices(first_agrees), indices(second_agrees)
         self.agreeing = (
             (first.take(agreeing[0]), second.take(agreeing[0])),
             (second.take(agreeing[1]), first.take(agreeing[1])),
@@ -386,14 +386,20 @@ class _NeighbourPairs:
         return agreeing, present
 
     def in_front(self) -> npt.NDArray[np.intp]:
-        """Per point: neighbours nearer than it by more than its tolerance (dust in front of a surface hides it)."""
+        """Per point: neighbours nearer than it by more than its tolerance (dust in front of a surface hides it).
+
+        Every nearer neighbour, less those within the tolerance (in range,
+        whatever the reflectivity): only the close pairs can be.
+        """
         size = self.n_points
-        first_in_range = self.difference < self.tolerance.take(self.first)  # in range, whatever the reflectivity
-        second_in_range = self.difference < self.tolerance.take(self.second)
         second_nearer = self.second_range < self.first_range
-        behind_first = second_nearer & ~first_in_range
-        front: npt.NDArray[np.intp] = np.bincount(take_where(self.first, behind_first), minlength=size)
-        front += np.bincount(take_where(self.second, ~second_nearer & ~second_in_range), minlength=size)
+        front: npt.NDArray[np.intp] = np.bincount(take_where(self.first, second_nearer), minlength=size)
+        front += np.bincount(take_where(self.second, ~second_nearer), minlength=size)
+        close_nearer = second_nearer.take(self.close)
+        first_in_range, second_in_range = self.close_in_range
+        close_first, close_second = self.first.take(self.close), self.second.take(self.close)
+        front -= np.bincount(take_where(close_first, close_nearer & first_in_range), minlength=size)
+        front -= np.bincount(take_where(close_second, ~close_nearer & second_in_range), minlength=size)
         return front
 
     def agree_with(self, chosen: npt.NDArray[np.bool_]) -> npt.NDArray[np.bool_]:

@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from dustdata.steps.prelabel.pixel_images import dilated, padded_image, padded_pixel, take_where
+from dustdata.steps.prelabel.pixel_images import dilated, indices, padded_image, padded_pixel, take_where
 
 if TYPE_CHECKING:
     import numpy.typing as npt
@@ -52,7 +52,7 @@ class SolidImage:
         ``with_near=False`` leaves ``near`` empty: the steady cue's images never
         seed :func:`persisting_solid`, so their dilation would be wasted.
         """
-        return cls.at(frame, np.flatnonzero(solid), shape, params, with_near)
+        return cls.at(frame, indices(solid), shape, params, with_near)
 
     @classmethod
     def at(
@@ -168,7 +168,7 @@ def persisting_solid(
     components seed it, never its own finds, so it cannot creep into a plume.
     """
     result = np.zeros(frame.n_points, dtype=bool)
-    result[persisting_at(frame, range_m, np.flatnonzero(candidates), previous, params)] = True
+    result[persisting_at(frame, range_m, indices(candidates), previous, params)] = True
     return result
 
 
@@ -186,7 +186,7 @@ def persisting_at(
     inside = (ring < rings) & (column < columns)
     if not inside.all():  # usually all are: nothing to filter
         index, ring, column = index[inside], ring[inside], column[inside]
-    near = np.flatnonzero(previous.near.ravel().take(ring * columns + column))  # only next to last sweep's solids
+    near = indices(previous.near.ravel().take(ring * columns + column))  # only next to last sweep's solids
     if len(near) == 0:
         return near
     index = index.take(near)
@@ -196,7 +196,7 @@ def persisting_at(
     if params.reflectivity:
         log_reflectivity = np.log(np.maximum(points["reflectivity"].take(index), 1).astype(np.float32))[:, np.newaxis]
         agrees &= np.abs(previous.log_reflectivity.take(window) - log_reflectivity) < params.reflectivity_tol
-    persisting: npt.NDArray[np.intp] = index.take(np.flatnonzero(agrees.any(axis=1)))
+    persisting: npt.NDArray[np.intp] = index.take(indices(agrees.any(axis=1)))
     return persisting
 
 
