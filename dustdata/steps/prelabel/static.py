@@ -381,17 +381,28 @@ def _range_test(
     ring = points["ring"].astype(np.intp)
     column = points["column"].astype(np.intp)
     known = (ring < rings) & (column < columns)
-    pixel = np.where(known, ring * columns + column, 0)
-    surface = np.where(known, reference.surface_m.ravel().take(pixel), np.float32(np.nan)).astype(np.float64)
-    range_m = points["range_mm"].astype(np.float64) / 1000.0
+    pixel = ring * columns + column
+    surface_m = reference.surface_m.ravel()
+    if known.all():  # the usual case: no pixel to mask
+        surface = surface_m.take(pixel).astype(np.float64)
+    else:
+        pixel = np.where(known, pixel, 0)
+        surface = np.where(known, surface_m.take(pixel), np.float32(np.nan)).astype(np.float64)
+    range_m = points["range_mm"] / 1000.0  # float64
     seen = np.isfinite(surface)  # NaN where not known
-    unseen = known & ~seen
+    not_seen = indices(~seen)  # few: their label, score and cue are set by index
+    unseen = not_seen.take(indices(known.take(not_seen)))
     margin = np.maximum(params.margin_abs_m, params.margin_rel * surface)
     with np.errstate(invalid="ignore"):  # inf and NaN surfaces: not seen, decided below
         deficit = surface - range_m
-        score = np.where(seen, np.clip(deficit / (2.0 * margin), 0.0, 1.0), 0.5)
-        label = np.where(seen, np.where(deficit > margin, LABEL_DUST, LABEL_NONDUST), LABEL_UNLABELED).astype(np.uint8)
-    cue = np.where(seen, np.uint8(Cue.SURFACE), np.where(unseen, np.uint8(Cue.UNSEEN), np.uint8(Cue.NONE)))
+        score = np.clip(deficit / (2.0 * margin), 0.0, 1.0)
+        label = np.where(deficit > margin, np.uint8(LABEL_DUST), np.uint8(LABEL_NONDUST))
+    score[not_seen] = 0.5
+    label[not_seen] = LABEL_UNLABELED
+    cue = np.empty(len(label), dtype=np.uint8)
+    cue.fill(Cue.SURFACE)
+    cue[not_seen] = Cue.NONE
+    cue[unseen] = Cue.UNSEEN
     if params.surface_match:
         unexplained = _unexplained(reference, params, range_m, pixel, (points["range_mm"], label, seen))
         _mark((label, score, cue), unexplained, LABEL_DUST, Cue.OWN_SURFACE)
