@@ -6,11 +6,11 @@ and frames. Then, ``--repeats`` times, labels the frames again (a fresh
 ``StaticLabeler`` per recording, frames in order), timing each function below
 in thread CPU (a function's time includes the functions it calls). With
 ``--against CHECKOUT`` the other checkout's ``static.py``, ``static_cues.py``,
-``static_sweeps.py``, ``static_attached.py`` and ``pixel_images.py`` (the
-rest of dustdata is this one's, the references too) are run as well, alternating with this checkout's
-repeat by repeat, so both meet the same load. ``--cues-off`` labels with every
-static cue off as a third run (this checkout: the range test alone), the
-floor the cues add to. Prints per function the best and median over the
+``static_sweeps.py``, ``static_attached.py`` and ``pixel_images.py`` (the rest
+of dustdata is this one's, the references too) run as well, alternating with
+this checkout's repeat by repeat, so both meet the same load. ``--cues-off``
+also labels with every static cue off, each checkout (the range test alone):
+the floor the cues add to. Prints per function the best and median over the
 repeats and a SHA-256 of every labeled frame's label, score and cue columns:
 equal digests, the same bytes. Warm and without the build around it; the
 whole command's figures are ``step_profile.py``'s.
@@ -205,20 +205,20 @@ def main() -> None:
     checkouts = {"this": this | {"static_attached": static_attached, "static": static}}
     if args.against is not None:
         checkouts["against"] = foreign(args.against)
-    runs = dict(checkouts)
-    if args.cues_off:
-        runs["cues off"] = checkouts["this"]
-    seconds = {name: dict[str, float]() for name in runs}
+    seconds = {name: dict[str, float]() for name in checkouts}
     for name, modules in checkouts.items():
         install(modules, seconds[name])
+    runs = dict(checkouts)
     if args.cues_off:  # the same wrapped functions: their seconds go to whichever run is on
-        seconds["cues off"] = seconds["this"]
+        for name, modules in checkouts.items():
+            runs[f"{name} off"] = modules
+            seconds[f"{name} off"] = seconds[name]
     timings = {name: {label: list[float]() for _, _, label in TIMED} for name in runs}
     digests = {name: set[str]() for name in runs}
     for repeat in range(args.repeats):
         for name in runs if repeat % 2 == 0 else reversed(runs):
             seconds[name].clear()
-            digests[name].add(replay(runs[name]["static"], recordings, cues_off=name == "cues off"))
+            digests[name].add(replay(runs[name]["static"], recordings, cues_off=name.endswith(" off")))
             for label, values in timings[name].items():
                 values.append(seconds[name].get(label, 0.0))
     frames = sum(len(recording.frames) for recording in recordings)
