@@ -116,13 +116,18 @@ def dilated(
         wrapped[ring + ring_half, column + column_half] = True
         wrapped[:, :column_half] = wrapped[:, columns : columns + column_half]
         wrapped[:, column_half + columns :] = wrapped[:, column_half : 2 * column_half]
-    across = wrapped[:, :columns].copy()
+    width = wrapped.shape[1]
+    flat = wrapped.ravel()  # shifted along the flat image: contiguous passes (a row's first columns stay in it)
+    reach = len(flat) - 2 * column_half
+    across = flat.copy()  # its last 2 * column_half entries are never read
     for shift in range(1, 2 * column_half + 1):
-        across |= wrapped[:, shift : shift + columns]
-    result = across[:rings].copy()
+        across[:reach] |= flat[shift : shift + reach]
+    block = rings * width
+    result = across[:block].copy()
     for shift in range(1, 2 * ring_half + 1):
-        result |= across[shift : shift + rings]
-    return result
+        result |= across[shift * width : shift * width + block]
+    dilation: npt.NDArray[np.bool_] = result.reshape(rings, width)[:, :columns]
+    return dilation
 
 
 def indices(mask: npt.NDArray[np.bool_]) -> npt.NDArray[np.intp]:
