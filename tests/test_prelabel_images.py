@@ -1,4 +1,4 @@
-"""The static cues' image helpers against brute force: neighbour pairs, dilation, the shared ridge image."""
+"""The static cues' image helpers and shortcuts against brute force: pairs, dilation, the shared images, own surface."""
 
 from __future__ import annotations
 
@@ -7,10 +7,12 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from dustdata.frame import Frame, make_points
-from dustdata.steps.prelabel import PrelabelParams
+from dustdata.frame import LABEL_DUST, LABEL_NONDUST, Frame, make_points
+from dustdata.steps.prelabel import PrelabelParams, StaticReference
 from dustdata.steps.prelabel.pixel_images import dilated
-from dustdata.steps.prelabel.static_cues import _pairs, _Returns, _ridge_members
+from dustdata.steps.prelabel.static import _range_test, _unexplained, _union
+from dustdata.steps.prelabel.static_cues import Returns, _NeighbourPairs, _pairs, _ridge_members, coherent_components
+from dustdata.steps.prelabel.static_sweeps import SolidImage
 
 
 def scatter(rng: np.random.Generator, shape: tuple[int, int], fill: float, second_share: float) -> np.ndarray:
@@ -77,7 +79,7 @@ def test_the_ridge_search_finds_the_same_runs_in_the_pair_search_image_as_in_its
     )
     frame = Frame("r", 0, 0, 0, 1, points)
     params = PrelabelParams()
-    returns = _Returns.of(frame, np.arange(frame.n_points), points["range_mm"] / 1000.0, params.reflectivity)
+    returns = Returns.of(frame, np.arange(frame.n_points), points["range_mm"] / 1000.0, params.reflectivity)
     _, _, indexed = _pairs(returns.ring, returns.column, returns.echo, params.coherence_window, (rings, columns))
     shared = _ridge_members(returns, params, (rings, columns), indexed)
     own = _ridge_members(returns, params, (rings, columns))
@@ -87,3 +89,134 @@ def test_the_ridge_search_finds_the_same_runs_in_the_pair_search_image_as_in_its
     assert np.array_equal(
         _ridge_members(returns, wide, (rings, columns), indexed), _ridge_members(returns, wide, (rings, columns))
     )
+
+
+def own_surface_brute_force(
+    reference: StaticReference, params: PrelabelParams, range_m: np.ndarray, pixel: np.ndarray, candidates: np.ndarray
+) -> np.ndarray:
+    """The own-surface test point by point: in front of its own surface, explained by no neighbour's own surface."""
+    rings, columns = reference.shape
+    own = reference.pixel_surface_m.astype(np.float64)
+    found = []
+    for point in np.flatnonzero(candidates):
+        ring, column = divmod(int(pixel[point]), columns)
+        surface = own[ring, column]
+        if not (
+            reference.hiding[ring, column]
+            and surface - range_m[point] > max(params.margin_abs_m, params.margin_rel * surface)
+        ):
+            continue
+        near = own[
+            np.clip(np.arange(ring - 1, ring + 2), 0, rings - 1)[:, None],
+            np.arange(column - 1, column + 2)[None, :] % columns,
+        ]
+        margin = np.maximum(params.margin_abs_m, params.margin_rel * near)
+        if not (np.abs(near - range_m[point]) <= margin).any():
+            found.append(point)
+    return np.array(found, dtype=np.intp)
+
+
+def test_the_own_surface_bound_keeps_every_return_the_exact_test_finds() -> None:
+    rng = np.random.default_rng(11)
+    rings, columns = 8, 40
+    ring, column = np.meshgrid(np.arange(rings), np.arange(columns), indexing="ij")
+    depth = np.where(column % 10 < 5, 3.0, 9.0) + 0.4 * ring  # depth edges and a sloping floor: hiding pixels
+    wall = make_points(
+        rings * columns, ring=ring.ravel(), column=column.ravel(), range_mm=np.rint(depth.ravel() * 1000)
+    )
+    params = PrelabelParams()
+    reference = StaticReference.build([Frame("r", 0, 0, 0, 1, wall)] * 3, params)
+    assert reference.hiding.any()
+    n_points = 4000
+    at = rng.integers(0, rings * columns, n_points)
+    surface = reference.pixel_surface_m.ravel()[at]
+    boundary = surface - np.maximum(params.margin_abs_m, params.margin_rel * surface)  # in front beyond it
+    range_mm = np.rint(boundary * 1000) + rng.integers(-6, 7, n_points)  # a few millimetres either side
+    points = make_points(n_points, ring=at // columns, column=at % columns, range_mm=range_mm)
+    frame = Frame("r", 0, 0, 0, 1, points)
+    range_m, pixel, seen, *_ = _range_test(frame, reference, replace(params, surface_match=False))
+    label = np.where(rng.uniform(size=n_points) < 0.8, LABEL_NONDUST, LABEL_DUST).astype(np.uint8)
+    found = _unexplained(reference, params, range_m, pixel, (points["range_mm"], label, seen))
+    expected = own_surface_brute_force(reference, params, range_m, pixel, seen & (label == LABEL_NONDUST))
+    assert np.array_equal(found, expected)
+    assert len(expected) > 20
+
+
+def assert_same_image(found: SolidImage, expected: SolidImage) -> None:
+    for name in ("range_m", "log_reflectivity", "near"):
+        assert np.array_equal(getattr(found, name), getattr(expected, name), equal_nan=True), name
+        assert getattr(found, name).dtype == getattr(expected, name).dtype
+    assert (found.pad, found.shape) == (expected.pad, expected.shape)
+
+
+@pytest.mark.parametrize("reflectivity", [True, False])
+def test_the_persistence_images_from_the_coherence_returns_are_those_from_the_frame(reflectivity: bool) -> None:
+    rng = np.random.default_rng(13)
+    rings, columns = 10, 60
+    ring, column = np.meshgrid(np.arange(rings), np.arange(columns), indexing="ij")
+    patch = (column < 12) | ((column > 30) & (column < 34) & (ring < 3))  # a large and a small smooth surface
+    range_m = np.where(patch, 4.0 + 0.01 * column, rng.uniform(2.0, 12.0, ring.shape))  # speckle elsewhere
+    keep = patch | (rng.uniform(size=ring.shape) < 0.5)
+    second = keep & (rng.uniform(size=ring.shape) < 0.2)
+    n_first, n_second = int(keep.sum()), int(second.sum())
+    points = make_points(
+        n_first + n_second + 2,
+        ring=np.concatenate([ring[keep], ring[second], [rings + 1, 2]]),  # one ring beyond the sensor's
+        column=np.concatenate([column[keep], column[second], [3, 5]]),
+        echo=np.concatenate([np.zeros(n_first), np.ones(n_second), [0, 2]]),  # and a third echo
+        range_mm=np.rint(np.concatenate([range_m[keep], range_m[second] + 1.0, [4.0, 4.0]]) * 1000),
+        reflectivity=rng.integers(30, 40, n_first + n_second + 2),
+    )
+    frame = Frame("r", 0, 0, 0, 1, points)
+    params = PrelabelParams(reflectivity=reflectivity, small_component_points=2)
+    foreground = np.ones(frame.n_points, dtype=bool)
+    components = coherent_components(frame, points["range_mm"] / 1000.0, foreground, params, (rings, columns))
+    assert components.returns is not None
+    assert components.solid.sum() > 50
+    assert components.small.sum() > 0
+    shape = (rings, columns)
+    kinds = [
+        (components.solid_at, components.solid, True),
+        (components.member_at, components.solid | components.small, True),
+        (None, foreground, False),
+    ]
+    for chosen, mask, with_near in kinds:
+        assert_same_image(
+            SolidImage.of_returns(components.returns, chosen, shape, params, with_near),
+            SolidImage.of(frame, mask, shape, params, with_near),
+        )
+
+
+def test_the_union_of_index_lists_is_numpys_unique() -> None:
+    rng = np.random.default_rng(19)
+    for sizes in [(0, 0), (1, 0), (5, 7, 3), (300, 300, 40)]:
+        lists = [np.sort(rng.choice(1000, size, replace=False)).astype(np.intp) for size in sizes]
+        union = _union(lists)
+        assert np.array_equal(union, np.unique(np.concatenate(lists)))
+        assert union.dtype == np.intp
+
+
+def test_the_in_front_counts_from_the_close_pairs_are_those_over_every_pair() -> None:
+    rng = np.random.default_rng(23)
+    rings, columns = 12, 64
+    ring, column, echo = scatter(rng, (rings, columns), 0.6, 0.3).T
+    n_points = len(ring)
+    range_mm = np.rint(rng.choice([4.0, 4.05, 6.0], n_points) * 1000 + rng.integers(-90, 90, n_points))
+    points = make_points(n_points, ring=ring, column=column, echo=echo, range_mm=range_mm)
+    frame = Frame("r", 0, 0, 0, 1, points)
+    params = PrelabelParams()
+    returns = Returns.of(frame, np.arange(n_points), points["range_mm"] / 1000.0, params.reflectivity)
+    pairs = _NeighbourPairs(returns, params, (rings, columns))
+    first_range, second_range = returns.range_m[pairs.first], returns.range_m[pairs.second]
+    difference = np.abs(first_range - second_range)
+    expected = np.zeros(n_points, dtype=np.intp)
+    for first, second, gap, first_m, second_m in zip(
+        pairs.first, pairs.second, difference, first_range, second_range, strict=True
+    ):
+        if second_m < first_m and not gap < pairs.tolerance[first]:
+            expected[first] += 1
+        if not second_m < first_m and not gap < pairs.tolerance[second]:
+            expected[second] += 1
+    assert np.array_equal(pairs.in_front(), expected)
+    assert 0 < len(pairs.close) < len(pairs.first)
+    assert expected.sum() > 100

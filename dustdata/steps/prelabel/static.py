@@ -6,7 +6,9 @@ the minimum over a small ring/column neighbourhood, so a depth edge that moves
 by a pixel does not look like a return in front of the wall. A return more than
 ``max(margin_abs_m, margin_rel * surface)`` in front of it is dust; so is a
 return where the reference (and its neighbourhood) saw nothing. The cues in
-:mod:`dustdata.steps.prelabel.static_cues` then revise that range test.
+:mod:`dustdata.steps.prelabel.static_cues` (within a sweep),
+:mod:`dustdata.steps.prelabel.static_sweeps` (across sweeps) and
+:mod:`dustdata.steps.prelabel.static_attached` then revise that range test.
 """
 
 from __future__ import annotations
@@ -19,15 +21,10 @@ from scipy import ndimage
 
 from dustdata.frame import LABEL_DUST, LABEL_NONDUST, LABEL_UNLABELED, UNKNOWN_INDEX
 from dustdata.steps.prelabel.params import Cue, low_confidence_label, with_labels
+from dustdata.steps.prelabel.pixel_images import indices, take_where
 from dustdata.steps.prelabel.static_attached import AttachedMemory, Window, attached_returns
-from dustdata.steps.prelabel.static_cues import (
-    Components,
-    SolidImage,
-    coherent_components,
-    persisting_solid,
-    steady_foreground,
-    veiling_returns,
-)
+from dustdata.steps.prelabel.static_cues import Components, components_at, veiling_returns
+from dustdata.steps.prelabel.static_sweeps import SolidImage, persisting_at, steady_foreground
 
 if TYPE_CHECKING:
     from collections.abc import Iterable, Sequence
@@ -51,7 +48,9 @@ class StaticReference:
     returned often enough); ``return_fraction`` the fraction of reference
     frames in which the pixel returned; ``hiding`` marks the pixels whose own
     surface is far enough behind the neighbourhood surface that the minimum
-    can hide dust there (``surface_match``).
+    can hide dust there (``surface_match``); ``own_front_below_mm`` bounds the
+    ranges (mm) that can be in front of a hiding pixel's own surface by more
+    than its margin (0 elsewhere), with slack: it only preselects.
     """
 
     surface_m: npt.NDArray[np.float32]
@@ -59,6 +58,7 @@ class StaticReference:
     return_fraction: npt.NDArray[np.float32]
     n_frames: int
     hiding: npt.NDArray[np.bool_]
+    own_front_below_mm: npt.NDArray[np.uint32]
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -116,12 +116,14 @@ class _RangeStack:
             size=(2 * rings_half + 1, 2 * columns_half + 1),
             mode=("nearest", "wrap"),
         ).astype(np.float32)
+        hiding = _hiding(pixel_surface, surface, params)
         return StaticReference(
             surface_m=surface,
             pixel_surface_m=pixel_surface,
             return_fraction=return_fraction,
             n_frames=len(self.images),
-            hiding=_hiding(pixel_surface, surface, params),
+            hiding=hiding,
+            own_front_below_mm=_own_front_below_mm(pixel_surface, hiding, params),
         )
 
 
@@ -143,6 +145,23 @@ def _hiding(
         )
         hiding: npt.NDArray[np.bool_] = own - least > margins - 1e-3
     return hiding
+
+
+def _own_front_below_mm(
+    pixel_surface: npt.NDArray[np.float32], hiding: npt.NDArray[np.bool_], params: PrelabelParams
+) -> npt.NDArray[np.uint32]:
+    """Per pixel: whole millimetres above every range in front of its own surface by more than its margin (0: none).
+
+    Ten millimetres of slack over the rounding (``range_m`` is ``range_mm /
+    1000`` in float64): a return at or beyond the bound is never in front, so
+    the own-surface test compares the integer ranges of every point first and
+    computes the exact test only for the few below it.
+    """
+    own = pixel_surface.astype(np.float64)
+    with np.errstate(invalid="ignore"):
+        front_mm = np.floor(1000.0 * (own - np.maximum(params.margin_abs_m, params.margin_rel * own))) + 10.0
+        usable = hiding & (front_mm > 0)  # NaN (no own surface): never in front
+    return np.where(usable, np.minimum(front_mm, float(np.iinfo(np.uint32).max)), 0.0).astype(np.uint32)
 
 
 def _order_statistic(samples: npt.NDArray[np.uint16], pick: npt.NDArray[np.intp]) -> npt.NDArray[np.uint16]:
@@ -209,76 +228,124 @@ def _labeled(
     previous_foreground: Sequence[SolidImage],
     attached_memory: AttachedMemory | None = None,
 ) -> tuple[Frame, Components, SolidImage | None]:
-    """The labeled frame, its coherent components and its foreground image (if the steady cue is on)."""
+    """The labeled frame, its coherent components and its foreground image (if the steady cue is on).
+
+    The foreground is listed once (indices): the cues after the second return
+    only take returns out of it, so each one's candidates are a gather over
+    that list, not a scan of the frame.
+    """
     previous, previous_components = previous_solids
     range_m, pixel, seen, label, score, cue = _range_test(frame, reference, params)
+    decided = (label, score, cue)
     veiled = None
     if params.second_return:
         veiled = veiling_returns(frame, range_m, reference.pixel_surface_m, params, seen, pixel)
-        _mark((label, score, cue), np.flatnonzero(veiled & (label == LABEL_NONDUST)), LABEL_DUST, Cue.SECOND_RETURN)
+        _mark(decided, indices(veiled & (label == LABEL_NONDUST)), LABEL_DUST, Cue.SECOND_RETURN)
+    foreground = indices(label == LABEL_DUST)
+    components = Components.none(frame.n_points)
     if params.coherence:
-        components = coherent_components(frame, range_m, label == LABEL_DUST, params, reference.shape, veiled)
-    else:
-        components = Components.none(frame.n_points)
+        components = components_at(frame, range_m, foreground, params, reference.shape, veiled)
+    candidates = foreground if veiled is None else take_where(foreground, ~veiled.take(foreground))  # never solid
     solid_cues = []  # later ones decide where two do
     if params.persistence and previous is not None:
-        candidates = label == LABEL_DUST
-        if veiled is not None:
-            candidates &= ~veiled
-        solid_cues.append((persisting_solid(frame, range_m, candidates, previous, params), Cue.TEMPORAL))
-    if params.persistent_components and previous_components is not None and components.small.any():
-        continuing = persisting_solid(frame, range_m, components.small, previous_components, params)
-        grown = np.zeros(int(components.component.max()) + 1, dtype=bool)
-        grown[components.component[continuing]] = True
-        solid_cues.append((components.small & grown[components.component], Cue.PERSISTENT_COMPONENT))
-    solid_cues.append((components.solid, Cue.COHERENCE))
-    foreground = label == LABEL_DUST
+        solid_cues.append((persisting_at(frame, range_m, candidates, previous, params), Cue.TEMPORAL))
+    if params.persistent_components and previous_components is not None and len(components.small_at):
+        continuing = _continuing(frame, range_m, components, previous_components, params)
+        solid_cues.append((continuing, Cue.PERSISTENT_COMPONENT))
+    solid_cues.append((components.frame_index(components.solid_at), Cue.COHERENCE))
     for solid, solid_cue in solid_cues:
-        _mark((label, score, cue), np.flatnonzero(solid), LABEL_NONDUST, solid_cue, params.solid_score)
+        _mark(decided, solid, LABEL_NONDUST, solid_cue, params.solid_score)
+    found = [solid for solid, _ in solid_cues]  # the other cues' solid finds: the attached cue's anchors
     image = None
     if params.steady_foreground:
-        image = SolidImage.of(frame, foreground, reference.shape, params, with_near=False)
-        candidates = label == LABEL_DUST
-        if veiled is not None:
-            candidates &= ~veiled
+        image = _solid_image(frame, components, None, foreground, (reference.shape, params), with_near=False)
+        candidates = take_where(candidates, label.take(candidates) == LABEL_DUST)
         history = [image, *previous_foreground[: params.steady_sweeps]]
-        steady = np.flatnonzero(steady_foreground(frame, range_m, candidates, history, params))
-        _mark((label, score, cue), steady, LABEL_NONDUST, Cue.STEADY_FOREGROUND, params.solid_score)
+        steady = steady_foreground(frame, range_m, candidates, history, params)
+        _mark(decided, steady, LABEL_NONDUST, Cue.STEADY_FOREGROUND, params.solid_score)
+        found.append(steady)
     if params.attached:
-        _attach(frame, range_m, pixel, (label, score, cue), veiled, attached_memory, params, reference.shape)
+        dust = take_where(foreground, label.take(foreground) == LABEL_DUST)
+        anchors = _union(found)  # ascending, as the frame's (label, cue) would list them
+        _attach(frame, (range_m, pixel), decided, (dust, veiled), anchors, attached_memory, params, reference.shape)
     return with_labels(frame, label, score.astype(np.float32), cue), components, image
+
+
+def _union(lists: list[npt.NDArray[np.intp]]) -> npt.NDArray[np.intp]:
+    """The indices in any of ``lists``, ascending, each once (a sort: several times faster than ``np.unique``)."""
+    joined = np.sort(np.concatenate(lists))
+    if len(joined) < 2:
+        return joined
+    first = np.empty(len(joined), dtype=bool)
+    first[0] = True
+    np.not_equal(joined[1:], joined[:-1], out=first[1:])
+    return take_where(joined, first)
+
+
+def _continuing(
+    frame: Frame, range_m: npt.NDArray[np.float64], components: Components, previous: SolidImage, params: PrelabelParams
+) -> npt.NDArray[np.intp]:
+    """The members of small components with a member next to the previous sweep's components (indices)."""
+    small = components.frame_index(components.small_at)  # ascending
+    component = take_where(components.member_component, ~components.member_solid)
+    continuing = np.searchsorted(small, persisting_at(frame, range_m, small, previous, params))
+    grown = np.zeros(int(component.max()) + 1, dtype=bool)
+    grown[component.take(continuing)] = True
+    return take_where(small, grown.take(component))
+
+
+def _solid_image(
+    frame: Frame,
+    components: Components,
+    chosen: npt.NDArray[np.intp] | None,
+    fallback: npt.NDArray[np.intp],
+    setting: tuple[tuple[int, int], PrelabelParams],
+    with_near: bool = True,
+) -> SolidImage:
+    """The image of the coherence cue's returns at positions ``chosen`` (None: all), or of the frame's ``fallback``.
+
+    The returns' columns are gathered already; ``fallback`` (indices, the same
+    returns) serves when the cue looked at none.
+    """
+    shape, params = setting
+    if components.returns is None:
+        return SolidImage.at(frame, fallback, shape, params, with_near)
+    return SolidImage.of_returns(components.returns, chosen, shape, params, with_near)
 
 
 def _attach(
     frame: Frame,
-    range_m: npt.NDArray[np.float64],
-    pixel: npt.NDArray[np.intp],
+    at: tuple[npt.NDArray[np.float64], npt.NDArray[np.intp]],
     decided: tuple[npt.NDArray[np.uint8], npt.NDArray[np.float64], npt.NDArray[np.uint8]],
-    veiled: npt.NDArray[np.bool_] | None,
+    dust: tuple[npt.NDArray[np.intp], npt.NDArray[np.bool_] | None],
+    found: npt.NDArray[np.intp],
     memory: AttachedMemory | None,
     params: PrelabelParams,
     shape: tuple[int, int],
 ) -> None:
     """Revise ``decided`` (label, score, cue) in place: lone dust returns attached to a solid object are solid.
 
-    The other cues' solid finds (not dust, by a cue other than the range test)
-    anchor it, with the previous sweep's that ``memory`` keeps (None: a
-    single frame); ``memory`` then keeps this sweep's, its own finds too.
+    ``at`` holds every point's range and reference pixel, ``dust`` the returns
+    still labeled dust (indices) and the veiled ones (mask, or None). The
+    other cues' solid finds (``found``: indices, ascending) anchor it, with
+    the previous sweep's that ``memory`` keeps (None: a single frame);
+    ``memory`` then keeps this sweep's, its own finds too.
     """
+    range_m, pixel = at
     label, score, cue = decided
     window = (
         Window(params.coherence_window, shape) if memory is None else memory.window_for(params.coherence_window, shape)
     )
-    found = window.anchors(frame, np.flatnonzero((label == LABEL_NONDUST) & (cue > Cue.UNSEEN)), pixel, range_m)
-    anchors = found if memory is None or memory.previous is None else found.joined(memory.previous)
+    solid = window.anchors(frame, found, pixel, range_m)
+    anchors = solid if memory is None or memory.previous is None else solid.joined(memory.previous)
     attached = np.zeros(0, dtype=np.intp)
     if len(anchors):
-        attached = attached_returns(frame, range_m, pixel, (label == LABEL_DUST, veiled), anchors, params, window)
+        attached = attached_returns(frame, range_m, pixel, dust, anchors, params, window)
         label[attached] = LABEL_NONDUST
         score[attached] = params.solid_score
         cue[attached] = Cue.ATTACHED
     if memory is not None:
-        memory.previous = found.joined(window.anchors(frame, attached, pixel, range_m))
+        memory.previous = solid.joined(window.anchors(frame, attached, pixel, range_m))
 
 
 def _mark(
@@ -314,19 +381,30 @@ def _range_test(
     ring = points["ring"].astype(np.intp)
     column = points["column"].astype(np.intp)
     known = (ring < rings) & (column < columns)
-    pixel = np.where(known, ring * columns + column, 0)
-    surface = np.where(known, reference.surface_m.ravel().take(pixel), np.float32(np.nan)).astype(np.float64)
-    range_m = points["range_mm"].astype(np.float64) / 1000.0
+    pixel = ring * columns + column
+    surface_m = reference.surface_m.ravel()
+    if known.all():  # the usual case: no pixel to mask
+        surface = surface_m.take(pixel).astype(np.float64)
+    else:
+        pixel = np.where(known, pixel, 0)
+        surface = np.where(known, surface_m.take(pixel), np.float32(np.nan)).astype(np.float64)
+    range_m = points["range_mm"] / 1000.0  # float64
     seen = np.isfinite(surface)  # NaN where not known
-    unseen = known & ~seen
+    not_seen = indices(~seen)  # few: their label, score and cue are set by index
+    unseen = not_seen.take(indices(known.take(not_seen)))
     margin = np.maximum(params.margin_abs_m, params.margin_rel * surface)
     with np.errstate(invalid="ignore"):  # inf and NaN surfaces: not seen, decided below
         deficit = surface - range_m
-        score = np.where(seen, np.clip(deficit / (2.0 * margin), 0.0, 1.0), 0.5)
-        label = np.where(seen, np.where(deficit > margin, LABEL_DUST, LABEL_NONDUST), LABEL_UNLABELED).astype(np.uint8)
-    cue = np.where(seen, np.uint8(Cue.SURFACE), np.where(unseen, np.uint8(Cue.UNSEEN), np.uint8(Cue.NONE)))
+        score = np.clip(deficit / (2.0 * margin), 0.0, 1.0)
+        label = np.where(deficit > margin, np.uint8(LABEL_DUST), np.uint8(LABEL_NONDUST))
+    score[not_seen] = 0.5
+    label[not_seen] = LABEL_UNLABELED
+    cue = np.empty(len(label), dtype=np.uint8)
+    cue.fill(Cue.SURFACE)
+    cue[not_seen] = Cue.NONE
+    cue[unseen] = Cue.UNSEEN
     if params.surface_match:
-        unexplained = np.flatnonzero(_unexplained(reference, params, range_m, pixel, seen & (label == LABEL_NONDUST)))
+        unexplained = _unexplained(reference, params, range_m, pixel, (points["range_mm"], label, seen))
         _mark((label, score, cue), unexplained, LABEL_DUST, Cue.OWN_SURFACE)
     score[unseen] = params.unseen_score
     label[unseen] = low_confidence_label(params.unseen_score)
@@ -338,25 +416,28 @@ def _unexplained(
     params: PrelabelParams,
     range_m: npt.NDArray[np.float64],
     pixel: npt.NDArray[np.intp],
-    candidates: npt.NDArray[np.bool_],
-) -> npt.NDArray[np.bool_]:
-    """Of ``candidates`` (not in front of the neighbourhood surface), returns no reference surface explains.
+    tested: tuple[npt.NDArray[np.uint32], npt.NDArray[np.uint8], npt.NDArray[np.bool_]],
+) -> npt.NDArray[np.intp]:
+    """Of the seen returns the range test left not dust, those no reference surface explains (indices).
 
     The neighbourhood minimum hides dust at depth edges and over floors seen at
     grazing angles (the ring below is nearer): a return in front of its own
     pixel's surface by more than the margin that is not within the margin of
-    any neighbour's own surface either is dust.
+    any neighbour's own surface either is dust. ``tested`` holds every point's
+    ``range_mm``, label and whether its pixel was seen; the integer bound of
+    ``own_front_below_mm`` preselects the few returns the exact test looks at.
     """
+    range_mm, label, seen = tested
     rings, columns = reference.shape
     own = reference.pixel_surface_m.ravel()
-    with np.errstate(invalid="ignore"):  # over every point: most are candidates, and hiding is most pixels
-        own_surface = own.take(pixel).astype(np.float64)
+    index: npt.NDArray[np.intp] = indices(range_mm < reference.own_front_below_mm.ravel().take(pixel))
+    index = index.take(indices(seen.take(index) & (label.take(index) == LABEL_NONDUST)))  # the bound: hiding
+    with np.errstate(invalid="ignore"):
+        own_surface = own.take(pixel.take(index)).astype(np.float64)
         margin = np.maximum(params.margin_abs_m, params.margin_rel * own_surface)
-        in_front = own_surface - range_m > margin  # NaN (no own surface): explained
-        index = np.flatnonzero(in_front & candidates & reference.hiding.ravel().take(pixel))
-    result = np.zeros(len(range_m), dtype=bool)
+        index = index.take(indices(own_surface - range_m.take(index) > margin))  # the exact test
     if len(index) == 0:
-        return result
+        return index
     ring, column = np.divmod(pixel.take(index), columns)
     rings_half, columns_half = params.neighbourhood
     neighbour_ring = np.minimum(np.maximum(ring[:, np.newaxis] + np.arange(-rings_half, rings_half + 1), 0), rings - 1)
@@ -368,8 +449,8 @@ def _unexplained(
     margin = np.maximum(params.margin_abs_m, params.margin_rel * surface)
     with np.errstate(invalid="ignore"):
         explained = (np.abs(surface - range_m.take(index)[:, np.newaxis, np.newaxis]) <= margin).any(axis=(1, 2))
-    result[index[~explained]] = True
-    return result
+    unexplained: npt.NDArray[np.intp] = index[~explained]
+    return unexplained
 
 
 class StaticLabeler:
@@ -393,13 +474,16 @@ class StaticLabeler:
         shape, params = self.reference.shape, self.params
         if foreground is not None:
             self.previous_foreground = [foreground, *self.previous_foreground][: params.steady_sweeps]
-        if params.persistence:
-            coherent = labeled.points["prelabel_cue"] == Cue.COHERENCE
-            self.previous = SolidImage.of(labeled, coherent, shape, params)
+        setting = (shape, params)
+        if params.persistence:  # the returns the coherence cue decided (no later cue revises them)
+            solid = components.solid_at
+            self.previous = _solid_image(labeled, components, solid, components.frame_index(solid), setting)
         if params.persistent_components:
-            members = components.solid | components.small
-            if params.persistence and np.array_equal(members, coherent):  # no small ones: the same image
+            if params.persistence and len(components.member_at) == len(components.solid_at):  # no small ones
                 self.previous_components = self.previous
             else:
-                self.previous_components = SolidImage.of(labeled, members, shape, params)
+                members = components.member_at
+                self.previous_components = _solid_image(
+                    labeled, components, members, components.frame_index(members), setting
+                )
         return labeled

@@ -1,4 +1,4 @@
-"""Static-sensor cues that revise the range test: the second return, spatial coherence, persistence, steadiness.
+"""Static-sensor cues that revise the range test within a sweep: the second return, spatial coherence.
 
 "Differs from the reference" is not "dust": people and carts that come in after
 the reference are foreground too. These cues look at the foreground itself.
@@ -6,14 +6,14 @@ the reference are foreground too. These cues look at the foreground itself.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
-from typing import TYPE_CHECKING, Any
+from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy import ndimage
 
 from dustdata.frame import UNKNOWN_INDEX
-from dustdata.steps.prelabel.pixel_images import IndexImage, dilated, padded_image, padded_pixel, take_where
+from dustdata.steps.prelabel.pixel_images import IndexImage, dilated, indices, take_where
 
 if TYPE_CHECKING:
     import numpy.typing as npt
@@ -40,7 +40,7 @@ def veiling_returns(
     points = frame.points
     result = np.zeros(frame.n_points, dtype=bool)
     echo = points["echo"]
-    is_second = np.flatnonzero(echo == 1)  # few: listed first, then filtered
+    is_second = indices(echo == 1)  # few: listed first, then filtered
     is_second = is_second[candidates.take(is_second)]
     if len(is_second) == 0:
         return result
@@ -52,7 +52,7 @@ def veiling_returns(
     second[second_pixel] = range_m.take(is_second)
     has_second = np.zeros(pixel_surface_m.size, dtype=bool)  # the few first returns paired: found by a byte image
     has_second[second_pixel] = True
-    first = np.flatnonzero(has_second.take(pixel) & candidates & (echo == 0))
+    first = indices(has_second.take(pixel) & candidates & (echo == 0))
     first_pixel = pixel.take(first)
     behind64 = second.take(first_pixel).astype(np.float64)
     pixel_surface = pixel_surface_m.ravel().take(first_pixel).astype(np.float64)
@@ -97,19 +97,57 @@ def solid_foreground(
     return coherent_components(frame, range_m, foreground, plain, shape, dust_proof).solid
 
 
+def _no_positions() -> npt.NDArray[np.intp]:
+    return np.zeros(0, dtype=np.intp)
+
+
 @dataclass(frozen=True, slots=True)
 class Components:
-    """The spatial-coherence cue's components, per point of the frame."""
+    """The spatial-coherence cue's components: their members among the returns it looked at.
 
-    solid: npt.NDArray[np.bool_]  # members of components of at least ``min_component_points``
-    small: npt.NDArray[np.bool_]  # members of smaller ones, of at least ``small_component_points``
-    component: npt.NDArray[np.intp]  # the component of each member (0: none)
+    Members are positions in ``returns`` (ascending, as the frame's indices
+    there are): the later cues read them as index lists, the masks over the
+    frame are built only when asked for.
+    """
+
+    n_points: int  # of the frame
+    returns: Returns | None = None  # the returns looked at (None: too few to look at)
+    member_at: npt.NDArray[np.intp] = field(default_factory=_no_positions)  # of components of a solid or small size
+    member_solid: npt.NDArray[np.bool_] = field(default_factory=lambda: np.zeros(0, dtype=bool))  # per member
+    member_component: npt.NDArray[np.intp] = field(default_factory=_no_positions)  # per member, from 1
 
     @classmethod
-    def none(cls, n_points: int) -> Components:
-        """No components."""
-        empty = np.zeros(n_points, dtype=bool)
-        return cls(empty, empty, np.zeros(n_points, dtype=np.intp))
+    def none(cls, n_points: int, returns: Returns | None = None) -> Components:
+        """No components (of the ``returns`` looked at, if any)."""
+        return cls(n_points, returns)
+
+    @property
+    def solid_at(self) -> npt.NDArray[np.intp]:
+        """Positions of the members of components of at least ``min_component_points``."""
+        return take_where(self.member_at, self.member_solid)
+
+    @property
+    def small_at(self) -> npt.NDArray[np.intp]:
+        """Positions of the members of smaller ones, of at least ``small_component_points``."""
+        return take_where(self.member_at, ~self.member_solid)
+
+    def frame_index(self, at: npt.NDArray[np.intp]) -> npt.NDArray[np.intp]:
+        """The frame's indices of the returns at positions ``at`` (ascending)."""
+        return _no_positions() if self.returns is None else self.returns.index.take(at)
+
+    @property
+    def solid(self) -> npt.NDArray[np.bool_]:
+        """Per point of the frame: a member of a solid component."""
+        solid = np.zeros(self.n_points, dtype=bool)
+        solid[self.frame_index(self.solid_at)] = True
+        return solid
+
+    @property
+    def small(self) -> npt.NDArray[np.bool_]:
+        """Per point of the frame: a member of a small component."""
+        small = np.zeros(self.n_points, dtype=bool)
+        small[self.frame_index(self.small_at)] = True
+        return small
 
 
 def coherent_components(
@@ -121,13 +159,26 @@ def coherent_components(
     dust_proof: npt.NDArray[np.bool_] | None = None,
 ) -> Components:
     """The components of :func:`solid_foreground`, the small ones too (the persistent-component cue)."""
+    return components_at(frame, range_m, indices(foreground), params, shape, dust_proof)
+
+
+def components_at(
+    frame: Frame,
+    range_m: npt.NDArray[np.float64],
+    foreground: npt.NDArray[np.intp],
+    params: PrelabelParams,
+    shape: tuple[int, int] = (0, 0),
+    dust_proof: npt.NDArray[np.bool_] | None = None,
+) -> Components:
+    """:func:`coherent_components` of the ``foreground`` returns given by their indices (ascending)."""
     points = frame.points
-    chosen = np.flatnonzero(foreground)  # usually a small share: listed first, then filtered
-    chosen = chosen[(points["echo"].take(chosen) < 2) & (points["ring"].take(chosen) != UNKNOWN_INDEX)]
+    chosen = foreground.take(  # usually a small share of the frame
+        indices((points["echo"].take(foreground) < 2) & (points["ring"].take(foreground) != UNKNOWN_INDEX))
+    )
     smallest = min(params.min_component_points, params.small_component_points)
     if len(chosen) < smallest:
         return Components.none(frame.n_points)
-    returns = _Returns.of(frame, chosen, range_m, params.reflectivity)
+    returns = Returns.of(frame, chosen, range_m, params.reflectivity)
     ring, column = returns.ring, returns.column
     rings, columns = max(shape[0], int(ring.max()) + 1), max(shape[1], int(column.max()) + 1)
     pairs = _NeighbourPairs(returns, params, (rings, columns))
@@ -145,7 +196,7 @@ def coherent_components(
     ring_half, column_half = params.coherence_window
     member_ring, member_column = ring[member], column[member]
     if len(member_ring) == 0:
-        return Components.none(frame.n_points)
+        return Components.none(frame.n_points, returns)
     link = ((ring_half + 1) // 2, (column_half + 1) // 2)  # half of the window links members
     lowest = max(int(member_ring.min()) - link[0], 0)  # rows beyond the members' stay empty
     highest = min(int(member_ring.max()) + link[0] + 1, rings)
@@ -157,18 +208,15 @@ def coherent_components(
     member_component = components[member_ring - lowest, member_column - left]
     sizes = np.bincount(member_component, minlength=count + 1)
     sizes[0] = 0
-    member_index = returns.index[member]
-    solid = np.zeros(frame.n_points, dtype=bool)
-    solid[member_index] = sizes[member_component] >= params.min_component_points
-    small = np.zeros(frame.n_points, dtype=bool)
-    small[member_index] = ~solid[member_index] & (sizes[member_component] >= params.small_component_points)
-    component = np.zeros(frame.n_points, dtype=np.intp)
-    component[member_index] = member_component
-    return Components(solid, small, component)
+    member_size = sizes[member_component]
+    kept = indices(member_size >= smallest)  # of a solid or small component
+    member_at = indices(member).take(kept)
+    solid = member_size.take(kept) >= params.min_component_points
+    return Components(frame.n_points, returns, member_at, solid, member_component.take(kept))
 
 
 @dataclass(frozen=True, slots=True)
-class _Returns:
+class Returns:
     """The returns the coherence cue looks at, their columns gathered once for its pair and ridge searches."""
 
     index: npt.NDArray[np.intp]  # in the frame
@@ -181,7 +229,7 @@ class _Returns:
     @classmethod
     def of(
         cls, frame: Frame, index: npt.NDArray[np.intp], range_m: npt.NDArray[np.float64], reflectivity: bool
-    ) -> _Returns:
+    ) -> Returns:
         """The returns at ``index`` of ``frame`` (``reflectivity``: with their log-reflectivity)."""
         points = frame.points
         ring, column, echo = (points[name].take(index).astype(np.intp) for name in ("ring", "column", "echo"))
@@ -192,7 +240,7 @@ class _Returns:
 
 
 def _ridge_members(
-    returns: _Returns, params: PrelabelParams, shape: tuple[int, int], indexed: IndexImage | None = None
+    returns: Returns, params: PrelabelParams, shape: tuple[int, int], indexed: IndexImage | None = None
 ) -> npt.NDArray[np.bool_]:
     """Of the ``returns``, those on a straight run along their ring (with their nearest neighbours there).
 
@@ -221,7 +269,7 @@ def _ridge_members(
             distance = np.where(hit, step, distance)
         sides.append((nearest, distance))
     (left, left_distance), (right, right_distance) = sides
-    on_ridge = np.flatnonzero((left >= 0) & (right >= 0))
+    on_ridge = indices((left >= 0) & (right >= 0))
     left, right = left.take(on_ridge), right.take(on_ridge)
     point_range = returns.range_m
     left_distance, right_distance = left_distance.take(on_ridge), right_distance.take(on_ridge)
@@ -275,7 +323,7 @@ def _pairs(
     own_echo = wrapped.take(indexed.pixel[:, np.newaxis] + half)
     present = np.flatnonzero(own_echo >= 0)  # row by row: the pairs in the order of their first
     firsts, seconds = [present // len(half)], [own_echo.ravel().take(present)]
-    which = np.flatnonzero(echo == 1)
+    which = indices(echo == 1)
     if len(which):  # their first-echo neighbours, in the first echo's plane
         first_echo = wrapped.take((indexed.pixel.take(which) - plane)[:, np.newaxis] + whole)
         present = np.flatnonzero(first_echo >= 0)
@@ -301,7 +349,7 @@ class _NeighbourPairs:
     agree).
     """
 
-    def __init__(self, returns: _Returns, params: PrelabelParams, shape: tuple[int, int]) -> None:
+    def __init__(self, returns: Returns, params: PrelabelParams, shape: tuple[int, int]) -> None:
         self.n_points = len(returns.echo)
         self.first, self.second, self.indexed = _pairs(
             returns.ring, returns.column, returns.echo, params.coherence_window, shape
@@ -313,17 +361,17 @@ class _NeighbourPairs:
         self.difference = np.abs(self.first_range - self.second_range)
         # the tolerance grows with range: a pair outside its farther end's agrees for neither end (most pairs)
         farther = np.maximum(self.first_range, self.second_range)
-        close = np.flatnonzero(self.difference < np.maximum(tolerance_abs, tolerance_rel * farther))
+        close = indices(self.difference < np.maximum(tolerance_abs, tolerance_rel * farther))
         first, second, difference = self.first.take(close), self.second.take(close), self.difference.take(close)
-        first_agrees = difference < self.tolerance.take(first)
-        second_agrees = difference < self.tolerance.take(second)
+        in_range = difference < self.tolerance.take(first), difference < self.tolerance.take(second)
+        self.close, self.close_in_range = close, in_range  # no pair outside them is within either end's tolerance
+        first_agrees, second_agrees = in_range
         if params.reflectivity:
             log_reflectivity = returns.log_reflectivity
             alike = np.abs(log_reflectivity.take(first) - log_reflectivity.take(second)) < params.reflectivity_tol
-            first_agrees &= alike
-            second_agrees &= alike
+            first_agrees, second_agrees = first_agrees & alike, second_agrees & alike
         # (point, neighbour) of each pair that agrees for that end, listed once for counts and agree_with
-        agreeing = np.flatnonzero(first_agrees), np.flatnonzero(second_agrees)
+        agreeing = indices(first_agrees), indices(second_agrees)
         self.agreeing = (
             (first.take(agreeing[0]), second.take(agreeing[0])),
             (second.take(agreeing[1]), first.take(agreeing[1])),
@@ -338,14 +386,20 @@ class _NeighbourPairs:
         return agreeing, present
 
     def in_front(self) -> npt.NDArray[np.intp]:
-        """Per point: neighbours nearer than it by more than its tolerance (dust in front of a surface hides it)."""
+        """Per point: neighbours nearer than it by more than its tolerance (dust in front of a surface hides it).
+
+        Every nearer neighbour, less those within the tolerance (in range,
+        whatever the reflectivity): only the close pairs can be.
+        """
         size = self.n_points
-        first_in_range = self.difference < self.tolerance.take(self.first)  # in range, whatever the reflectivity
-        second_in_range = self.difference < self.tolerance.take(self.second)
         second_nearer = self.second_range < self.first_range
-        behind_first = second_nearer & ~first_in_range
-        front: npt.NDArray[np.intp] = np.bincount(take_where(self.first, behind_first), minlength=size)
-        front += np.bincount(take_where(self.second, ~second_nearer & ~second_in_range), minlength=size)
+        front: npt.NDArray[np.intp] = np.bincount(take_where(self.first, second_nearer), minlength=size)
+        front += np.bincount(take_where(self.second, ~second_nearer), minlength=size)
+        close_nearer = second_nearer.take(self.close)
+        first_in_range, second_in_range = self.close_in_range
+        close_first, close_second = self.first.take(self.close), self.second.take(self.close)
+        front -= np.bincount(take_where(close_first, close_nearer & first_in_range), minlength=size)
+        front -= np.bincount(take_where(close_second, ~close_nearer & second_in_range), minlength=size)
         return front
 
     def agree_with(self, chosen: npt.NDArray[np.bool_]) -> npt.NDArray[np.bool_]:
@@ -354,226 +408,3 @@ class _NeighbourPairs:
         for point, neighbour in self.agreeing:
             result[take_where(point, chosen.take(neighbour))] = True
         return result
-
-
-@dataclass(frozen=True, slots=True)
-class SolidImage:
-    """The solid-object returns of the previous sweep as range and log-reflectivity images (both echoes).
-
-    The images are flat (echo, ring, column), padded by the persistence window:
-    rings by empty pixels, columns by the columns they wrap around to, so each
-    window offset is one gather.
-    """
-
-    range_m: npt.NDArray[np.float32]  # NaN where no solid return
-    log_reflectivity: npt.NDArray[np.float32]
-    pad: tuple[int, int]  # (rings, columns) added on each side
-    shape: tuple[int, int]  # (rings, columns) of the sensor
-    near: npt.NDArray[np.bool_]  # (rings, columns): a solid return within the persistence window (or empty)
-
-    @classmethod
-    def of(
-        cls,
-        frame: Frame,
-        solid: npt.NDArray[np.bool_],
-        shape: tuple[int, int],
-        params: PrelabelParams,
-        with_near: bool = True,
-    ) -> SolidImage:
-        """The ``solid`` points of a labeled ``frame`` (``shape``: the reference's rings and columns).
-
-        ``with_near=False`` leaves ``near`` empty: the steady cue's images never
-        seed :func:`persisting_solid`, so their dilation would be wasted.
-        """
-        points = frame.points
-        ring_pad, column_pad = params.persistence_window
-        chosen = np.flatnonzero(solid)
-        ring, column, echo = (points[name].take(chosen) for name in ("ring", "column", "echo"))
-        inside = (echo < 2) & (ring < shape[0]) & (column < shape[1])
-        if not inside.all():  # usually all are: nothing to filter
-            chosen, ring, column, echo = chosen[inside], ring[inside], column[inside], echo[inside]
-        ring, column, echo = ring.astype(np.intp), column.astype(np.intp), echo.astype(np.intp)
-        pad = (ring_pad, column_pad)
-        near = np.zeros((0, 0), dtype=bool)
-        if with_near:
-            near = dilated(ring, column, pad, shape) if len(ring) else np.zeros(shape, dtype=bool)
-        if len(ring) == 0:  # nothing persists: no image needed
-            return cls(np.zeros(0, dtype=np.float32), np.zeros(0, dtype=np.float32), pad, shape, near)
-        at = (echo, ring, column, pad, shape)
-        pixel = padded_pixel(*at)  # scattered to by both images
-        range_mm = points["range_mm"].take(chosen)
-        range_image = padded_image((range_mm / np.float32(1000.0)).astype(np.float32), *at, np.nan, pixel=pixel)
-        reflectivity = np.zeros(0, dtype=np.float32)
-        if params.reflectivity:
-            log_reflectivity = np.log(np.maximum(points["reflectivity"].take(chosen), 1).astype(np.float32))
-            reflectivity = padded_image(log_reflectivity, *at, 0.0, pixel=pixel)
-        return cls(range_image, reflectivity, pad, shape, near)
-
-    def offsets(self) -> npt.NDArray[np.intp]:
-        """Flat offsets of the window's pixels, both echoes, from a pixel of the first echo."""
-        ring_pad, column_pad = self.pad
-        width = self.shape[1] + 2 * column_pad
-        plane = (self.shape[0] + 2 * ring_pad) * width
-        return np.array(
-            [
-                echo * plane + d_ring * width + d_column
-                for echo in range(2)
-                for d_ring in range(-ring_pad, ring_pad + 1)
-                for d_column in range(-column_pad, column_pad + 1)
-            ],
-            dtype=np.intp,
-        )
-
-    def plane_size(self) -> int:
-        """Pixels of one echo's padded image."""
-        ring_pad, column_pad = self.pad
-        return (self.shape[0] + 2 * ring_pad) * (self.shape[1] + 2 * column_pad)
-
-    def pixel(self, ring: npt.NDArray[np.intp], column: npt.NDArray[np.intp]) -> npt.NDArray[np.intp]:
-        """Flat index of (ring, column) pixels in the first echo's padded image."""
-        ring_pad, column_pad = self.pad
-        index: npt.NDArray[np.intp] = (ring + ring_pad) * (self.shape[1] + 2 * column_pad) + column + column_pad
-        return index
-
-
-def persisting_solid(
-    frame: Frame,
-    range_m: npt.NDArray[np.float64],
-    candidates: npt.NDArray[np.bool_],
-    previous: SolidImage,
-    params: PrelabelParams,
-) -> npt.NDArray[np.bool_]:
-    """Of ``candidates``, the points next to a solid return of the previous sweep at about their range.
-
-    A person or a cart moves as one piece, at walking speed: a fragment too
-    small for a component this sweep (its pixels dropped out) continues what
-    the coherence cue called solid a sweep ago, within ``persistence_window``
-    pixels and ``persistence_tol_m`` in range (and the reflectivity tolerance
-    when the reflectivity cue is on). Only the previous sweep's coherent
-    components seed it, never its own finds, so it cannot creep into a plume.
-    """
-    points = frame.points
-    result = np.zeros(frame.n_points, dtype=bool)
-    rings, columns = previous.shape
-    index = np.flatnonzero(candidates)
-    ring, column = points["ring"].take(index).astype(np.intp), points["column"].take(index).astype(np.intp)
-    inside = (ring < rings) & (column < columns)
-    if not inside.all():  # usually all are: nothing to filter
-        index, ring, column = index[inside], ring[inside], column[inside]
-    near = np.flatnonzero(previous.near.ravel().take(ring * columns + column))  # only next to last sweep's solids
-    if len(near) == 0:
-        return result
-    index = index.take(near)
-    window = previous.pixel(ring.take(near), column.take(near))[:, np.newaxis] + previous.offsets()
-    point_range = range_m.take(index).astype(np.float32)[:, np.newaxis]
-    agrees = np.abs(previous.range_m.take(window) - point_range) < params.persistence_tol_m
-    if params.reflectivity:
-        log_reflectivity = np.log(np.maximum(points["reflectivity"].take(index), 1).astype(np.float32))[:, np.newaxis]
-        agrees &= np.abs(previous.log_reflectivity.take(window) - log_reflectivity) < params.reflectivity_tol
-    result[index] = agrees.any(axis=1)
-    return result
-
-
-def steady_foreground(
-    frame: Frame,
-    range_m: npt.NDArray[np.float64],
-    candidates: npt.NDArray[np.bool_],
-    history: list[SolidImage],
-    params: PrelabelParams,
-) -> npt.NDArray[np.bool_]:
-    """Of ``candidates``, the sparse points whose foreground neighbours over the last sweeps mostly agree with them.
-
-    A far or dark object (a standing person at 10 m, a dark cart) returns one
-    to three pixels a sweep, too few for a component and too few neighbours
-    for a core point; but it stays at about the same pixels and range from
-    sweep to sweep, so over a few sweeps its neighbours add up and agree. Dust
-    fills the same window with returns at any depth of the plume: its share
-    of agreeing ones stays low. ``history`` holds the foreground of this sweep
-    (first; the point itself is left out) and of the ``steady_sweeps``
-    previous ones. Only points with at most ``steady_max_neighbours``
-    foreground returns in their ``persistence_window`` this sweep are looked
-    at (a handful of pixels: what the coherence cue cannot see). Such a point
-    is steady when, of the foreground returns in that window over the sweeps
-    (both echoes), at least ``steady_min_agreeing`` and at least
-    ``steady_share`` agree within the coherence tolerance (and the
-    reflectivity tolerance), one of them at least in a previous sweep. With
-    the occlusion rule, returns in front of a second return do not count for
-    it (the plume it is seen through).
-    """
-    points = frame.points
-    result = np.zeros(frame.n_points, dtype=bool)
-    if len(history) < 2 or len(history[0].range_m) == 0:  # a single sweep is the coherence cue's
-        return result
-    rings, columns = history[0].shape
-    index = np.flatnonzero(candidates)
-    ring, column = points["ring"].take(index), points["column"].take(index)
-    inside = (ring < rings) & (column < columns)
-    if not inside.all():  # usually all are: nothing to filter
-        index, ring, column = index[inside], ring[inside], column[inside]
-    ring, column = ring.astype(np.intp), column.astype(np.intp)
-    sparse = _window_counts(history[0]).ravel().take(ring * columns + column) <= params.steady_max_neighbours
-    index = index[sparse | (points["echo"].take(index) == 1)]  # second returns: the returns in front may not count
-    if len(index) == 0:
-        return result
-    agreeing_now, present_now, agreeing_before, present_before = _steady_counts(frame, range_m, index, history, params)
-    agreeing, present = agreeing_now + agreeing_before, present_now + present_before
-    steady = (agreeing >= params.steady_min_agreeing) & (agreeing >= params.steady_share * present)
-    result[index] = steady & (agreeing_before > 0) & (present_now <= params.steady_max_neighbours)
-    return result
-
-
-def _window_counts(image: SolidImage) -> npt.NDArray[np.unsignedinteger[Any]]:
-    """Per (ring, column): the returns of ``image`` in the pixel's window, both echoes, the pixel's own left out."""
-    ring_pad, column_pad = image.pad
-    rings, columns = image.shape
-    most = np.min_scalar_type(2 * (2 * ring_pad + 1) * (2 * column_pad + 1))  # the window's count fits (uint8)
-    occupied = (~np.isnan(image.range_m)).reshape(2, rings + 2 * ring_pad, -1).sum(axis=0, dtype=most)
-    across = occupied[:, :columns].copy()  # the window's sum, separably: columns, then rings (integers: exact)
-    for d_column in range(1, 2 * column_pad + 1):
-        across += occupied[:, d_column : d_column + columns]
-    counts: npt.NDArray[np.unsignedinteger[Any]] = across[:rings].copy()
-    for d_ring in range(1, 2 * ring_pad + 1):
-        counts += across[d_ring : d_ring + rings]
-    counts -= occupied[ring_pad : ring_pad + rings, column_pad : column_pad + columns]  # within the count: no wrap
-    return counts
-
-
-def _steady_counts(
-    frame: Frame,
-    range_m: npt.NDArray[np.float64],
-    index: npt.NDArray[np.intp],
-    history: list[SolidImage],
-    params: PrelabelParams,
-) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.intp], npt.NDArray[np.intp], npt.NDArray[np.intp]]:
-    """Per point of ``index``: agreeing and present returns in its window this sweep and in the earlier sweeps.
-
-    The sweeps' windows are gathered into one block (sweep, point, offset), so
-    each test runs once for all of them.
-    """
-    points = frame.points
-    ring, column = points["ring"].take(index).astype(np.intp), points["column"].take(index).astype(np.intp)
-    offsets = history[0].offsets()
-    window = history[0].pixel(ring, column)[:, np.newaxis] + offsets
-    point_range = range_m.take(index).astype(np.float32)[:, np.newaxis]
-    tolerance = np.maximum(params.coherence_tol_abs_m, params.coherence_tol_rel * point_range)
-    sweeps = [sweep for sweep, image in enumerate(history) if len(image.range_m)]
-    if not sweeps:
-        nothing = np.zeros(len(index), dtype=np.intp)
-        return nothing, nothing, nothing, nothing
-    neighbour_range = np.stack([history[sweep].range_m.take(window) for sweep in sweeps])
-    found = ~np.isnan(neighbour_range)
-    if params.occlusion:  # dust in front of a second return hides it, it does not contradict it
-        hidden = (points["echo"].take(index) == 1)[:, np.newaxis]
-        found &= ~(hidden & (neighbour_range < point_range - tolerance))
-    agrees = np.abs(neighbour_range - point_range) < tolerance  # NaN never agrees
-    if params.reflectivity:
-        log_reflectivity = np.log(np.maximum(points["reflectivity"].take(index), 1).astype(np.float32))[:, np.newaxis]
-        neighbour_reflectivity = np.stack([history[sweep].log_reflectivity.take(window) for sweep in sweeps])
-        agrees &= np.abs(neighbour_reflectivity - log_reflectivity) < params.reflectivity_tol
-    now = int(sweeps[0] == 0)  # blocks of this sweep (the first, when there) and of the earlier ones
-    if now:  # this sweep: the point's own pixel (both echoes) is left out
-        own = [len(offsets) // 4, len(offsets) // 2 + len(offsets) // 4]
-        found[0][:, own] = False
-        agrees[0][:, own] = False
-    agreeing, present = agrees.sum(axis=2), found.sum(axis=2)  # (sweep, point)
-    return agreeing[:now].sum(axis=0), present[:now].sum(axis=0), agreeing[now:].sum(axis=0), present[now:].sum(axis=0)
