@@ -51,6 +51,11 @@ _NEAREST_FIRST = sorted(
     (offset for offset in itertools.product((-1, 0, 1), (-1, 0, 1), (-1, 0, 1)) if any(offset)),
     key=lambda offset: sum(abs(step) for step in offset),
 )
+#: The key steps to those cells (:func:`neighbour_keys`) by shell: the 6 faces, 12 edges and 8 corners.
+_NEAREST_FIRST_STEPS = [
+    np.concatenate([neighbour_keys(np.zeros(1, dtype=np.int64), offset) for offset in shell])
+    for _, shell in itertools.groupby(_NEAREST_FIRST, key=lambda offset: sum(abs(step) for step in offset))
+]
 
 
 def local_thickness(
@@ -157,12 +162,14 @@ class LocalSurfaces:
         keys = voxel_keys(world, self.cell_m)
         slot, hit = find_keys(self.keys, keys)
         missing = np.flatnonzero(~hit)
-        for offset in _NEAREST_FIRST:  # a point in an empty cell takes the plane of the nearest cell around
+        for steps in _NEAREST_FIRST_STEPS:  # a point in an empty cell takes the plane of the nearest cell around
             if len(missing) == 0:
                 break
-            found, now = find_keys(self.keys, neighbour_keys(keys[missing], offset))
-            slot[missing[now]] = found[now]
-            missing = missing[~now]
+            found, now = find_keys(self.keys, (keys[missing, np.newaxis] + steps).ravel())  # a shell at once
+            found, now = found.reshape(len(missing), -1), now.reshape(len(missing), -1)
+            around = now.any(axis=1)
+            slot[missing[around]] = found[around, now[around].argmax(axis=1)]  # the first hit in the shell
+            missing = missing[~around]
         normal = self.normals[slot]  # every point (most have a plane): no gathers by index
         x, y, z = (world[:, axis] for axis in range(3))
         along = x * normal[:, 0]  # the dot product in the order einsum sums it (x, z, y): bit-identical
@@ -459,36 +466,41 @@ def _thick_nearest(
     are all there is. Such a subset S of the neighbourhood N scatters about
     its own mean no more than N does about N's: ``|N| var_N >= |S| var_S`` in
     every direction, so ``|N| lambda_min(N) >= |S| lambda_min(S)``. A row is
-    thick where ``|S| lambda_min(S)`` exceeds ``|N|`` (at most ``count``)
-    times the squared limit, with a margin far above rounding; rows with ties
-    are left open.
+    thick where ``|S| lambda_min(S)`` exceeds ``|N|`` (``count``, or ``|S|``
+    where S is all there is) times the squared limit, with a margin far above
+    rounding; rows with ties are left open. Both kinds of row in one pass.
     """
-    thick = np.zeros(len(distance), dtype=bool)
     reached = np.isfinite(distance)
+    everyone = reached[:, -1]
+    rows = np.flatnonzero(~everyone | (distance[:, -2] < distance[:, -1]))
+    thick = np.zeros(len(distance), dtype=bool)
+    if len(rows) == 0:
+        return thick
+    in_reach = reached[rows, :-1]  # the last slot: never needed (out of reach, or not surely nearer)
+    size = np.where(everyone[rows], count, in_reach.sum(axis=1))
     limit = params.persistence_thickness_m**2 * (1.0 + 1e-6)
-    rows = np.flatnonzero(reached[:, -1] & (distance[:, -2] < distance[:, -1]))
-    if len(rows):  # all in reach: the nearer ones, every slot in use
-        tested = neighbours[rows, :-1]
-        thick[rows] = _scatter_floor(pool, tested) > count * limit + 1e-12
-    rows = np.flatnonzero(~reached[:, -1])
-    if len(rows):  # not all in reach: the neighbourhood itself
-        in_reach = reached[rows]
-        thickness = local_thickness(pool, np.where(in_reach, neighbours[rows], 0), in_reach)
-        thick[rows] = thickness**2 > limit + 1e-12
+    floor = _scatter_floor(pool, np.where(in_reach, neighbours[rows, :-1], 0), in_reach)
+    thick[rows] = floor > size * limit + 1e-12
     return thick
 
 
-def _scatter_floor(pool: npt.NDArray[np.float64], neighbours: npt.NDArray[np.intp]) -> npt.NDArray[np.float64]:
-    """Per row, the smallest eigenvalue of its neighbours' scatter matrix (sum, not mean, of the products).
+def _scatter_floor(
+    pool: npt.NDArray[np.float64], neighbours: npt.NDArray[np.intp], in_use: npt.NDArray[np.bool_]
+) -> npt.NDArray[np.float64]:
+    """Per row, the smallest eigenvalue of the scatter matrix (sum, not mean, of the products) of its slots in use.
 
     A bound for :func:`_thick_nearest`, not a thickness that is stored: each
     axis is gathered on its own (contiguous rows), faster than the (n, k, 3)
     gather of :func:`local_thickness`, whose bits it need not match.
     """
+    weight = in_use.astype(np.float64)
+    size = np.maximum(weight.sum(axis=1, keepdims=True), 1.0)
     axes = []
     for axis in range(3):
         gathered = np.ascontiguousarray(pool[:, axis])[neighbours]
-        gathered -= gathered.mean(axis=1, keepdims=True)
+        gathered *= weight
+        gathered -= gathered.sum(axis=1, keepdims=True) / size
+        gathered *= weight
         axes.append(gathered)
     x, y, z = axes
     moments = np.stack([(a * b).sum(axis=1) for a, b in ((x, x), (y, y), (z, z), (x, y), (x, z), (y, z))], axis=1)
