@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import itertools
 from collections import deque
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -63,24 +63,16 @@ def local_thickness(
 ) -> npt.NDArray[np.float64]:
     """Thickness (smallest standard deviation, PCA) of each row's neighbours; ``valid`` marks the slots in use.
 
-    Rows with every slot in use (most of them) skip the masks: multiplying by
-    one changes no bit, so both paths sum the same values in the same order.
+    One masked pass for every row: the rows it is called for are few (those
+    the persistence screen leaves open), and multiplying by one changes no bit.
     """
-    thickness = np.empty(len(neighbours))
-    full = valid.all(axis=1)
-    rows = np.flatnonzero(full)
-    if len(rows):
-        gathered = points[neighbours[rows]]
-        gathered -= (gathered.sum(axis=1) / neighbours.shape[1])[:, np.newaxis, :]
-        thickness[rows] = _thickness(gathered, np.full((len(rows), 1), neighbours.shape[1]))
-    rest = np.flatnonzero(~full)
-    if len(rest):
-        valid = valid[rest]
-        count = np.maximum(valid.sum(axis=1), 1)[:, np.newaxis]
-        gathered = points[np.where(valid, neighbours[rest], 0)] * valid[..., np.newaxis]
-        mean = gathered.sum(axis=1) / count
-        thickness[rest] = _thickness((gathered - mean[:, np.newaxis, :]) * valid[..., np.newaxis], count)
-    return thickness
+    count = np.maximum(valid.sum(axis=1), 1)[:, np.newaxis]
+    weight = valid[..., np.newaxis]
+    gathered = points[np.where(valid, neighbours, 0)] * weight
+    mean = gathered.sum(axis=1) / count
+    gathered -= mean[:, np.newaxis, :]
+    gathered *= weight
+    return _thickness(gathered, count)
 
 
 def _thickness(centred: npt.NDArray[np.float64], count: npt.NDArray[np.int64]) -> npt.NDArray[np.float64]:
@@ -94,20 +86,43 @@ def smallest_eigenvalue(moments: npt.NDArray[np.float64]) -> npt.NDArray[np.floa
     """Smallest eigenvalue of symmetric 3 x 3 matrices given as (xx, yy, zz, xy, xz, yz) rows, in closed form.
 
     The trigonometric solution of the characteristic cubic: much faster than a
-    batched ``eigh`` for the few thousand small matrices of a sweep.
+    batched ``eigh`` for the few thousand small matrices of a sweep. Each
+    intermediate is computed once, in place where it can be: the few
+    thousand rows make the calls, not the arithmetic, the cost.
     """
-    xx, yy, zz, xy, xz, yz = moments.T
-    mean = (xx + yy + zz) / 3.0
-    off = xy**2 + xz**2 + yz**2
-    spread = np.sqrt(((xx - mean) ** 2 + (yy - mean) ** 2 + (zz - mean) ** 2 + 2.0 * off) / 6.0)
-    scale = np.where(spread > 0, spread, 1.0)
-    a, b, c = (xx - mean) / scale, (yy - mean) / scale, (zz - mean) / scale
+    xx, yy, zz, xy, xz, yz = np.ascontiguousarray(moments.T)
+    mean = xx + yy
+    mean += zz
+    mean /= 3.0
+    a, b, c = xx - mean, yy - mean, zz - mean
+    spread = a * a
+    spread += b * b
+    spread += c * c
+    off = xy * xy
+    off += xz * xz
+    off += yz * yz
+    off *= 2.0
+    spread += off
+    spread /= 6.0
+    np.sqrt(spread, out=spread)
+    positive = spread > 0
+    scale = np.where(positive, spread, 1.0)
+    a /= scale
+    b /= scale
+    c /= scale
     d, e, f = xy / scale, xz / scale, yz / scale
-    half_det = (a * (b * c - f * f) - d * (d * c - f * e) + e * (d * f - b * e)) / 2.0
-    angle = np.arccos(np.clip(half_det, -1.0, 1.0)) / 3.0
-    smallest: npt.NDArray[np.float64] = np.where(
-        spread > 0, mean + 2.0 * spread * np.cos(angle + 2.0 * np.pi / 3.0), mean
-    )
+    half_det = a * (b * c - f * f)
+    half_det -= d * (d * c - f * e)
+    half_det += e * (d * f - b * e)
+    half_det /= 2.0
+    np.clip(half_det, -1.0, 1.0, out=half_det)
+    angle = np.arccos(half_det, out=half_det)
+    angle /= 3.0
+    angle += 2.0 * np.pi / 3.0
+    np.cos(angle, out=angle)
+    angle *= 2.0 * spread
+    angle += mean
+    smallest: npt.NDArray[np.float64] = np.where(positive, angle, mean)
     return smallest
 
 
@@ -125,6 +140,11 @@ class LocalSurfaces:
     offsets: npt.NDArray[np.float64]
     thickness_m: npt.NDArray[np.float32]
     cell_m: float
+    #: ``normals`` axis by axis (3, cells): a point's normal is three gathers from contiguous rows.
+    normal_axes: npt.NDArray[np.float32] = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "normal_axes", np.ascontiguousarray(self.normals.T))
 
     @classmethod
     def build(cls, map_points: npt.NDArray[np.float64], cell_m: float) -> LocalSurfaces:
@@ -170,14 +190,14 @@ class LocalSurfaces:
             around = now.any(axis=1)
             slot[missing[around]] = found[around, now[around].argmax(axis=1)]  # the first hit in the shell
             missing = missing[~around]
-        normal = self.normals[slot]  # every point (most have a plane): no gathers by index
         x, y, z = (world[:, axis] for axis in range(3))
-        along = x * normal[:, 0]  # the dot product in the order einsum sums it (x, z, y): bit-identical
-        along += z * normal[:, 2]
-        along += y * normal[:, 1]
-        along -= self.offsets[slot]
+        normal_x, normal_y, normal_z = self.normal_axes  # every point (most have a plane): no masks
+        along = x * normal_x.take(slot)  # the dot product in the order einsum sums it (x, z, y): bit-identical
+        along += z * normal_z.take(slot)
+        along += y * normal_y.take(slot)
+        along -= self.offsets.take(slot)
         np.abs(along, out=along)
-        thickness = self.thickness_m[slot].astype(np.float64)
+        thickness = self.thickness_m.take(slot).astype(np.float64)
         along[missing] = np.nan
         thickness[missing] = np.nan
         return along, thickness
@@ -371,6 +391,7 @@ class SolidObjects:
     def __init__(self, params: PrelabelParams) -> None:
         """Start a recording: no previous sweeps."""
         self.params = params
+        self.coherence_params = map_coherence_params(params)  # once, not a dataclass copy per sweep
         self.history: deque[npt.NDArray[np.float64]] = deque(maxlen=max(params.persistence_frames, 0))
         self.continued = ContinuedObjects(params)
 
@@ -393,7 +414,7 @@ class SolidObjects:
             return decided
         coherent = np.zeros(len(index), dtype=bool)
         if params.map_coherence:
-            smooth = solid_foreground(frame, range_m, candidates, map_coherence_params(params))
+            smooth = solid_foreground(frame, range_m, candidates, self.coherence_params)
             coherent = (smooth | vertical_surfaces(frame, candidates, params))[index]
         tree = cKDTree(points)  # one tree for the components and the seed shares
         component = _components(tree, params.component_link_m)
