@@ -242,3 +242,70 @@ def test_the_persistence_screen_keeps_every_thin_neighbourhood() -> None:
     clear = np.abs(thickness - thin_m) > 1e-9  # rounding may decide exact ties either way
     assert np.array_equal(persistent[clear], (thickness <= thin_m)[clear])
     assert 0 < persistent.sum() < len(persistent)
+
+
+def test_the_persistence_screen_keeps_every_thin_sparse_neighbourhood() -> None:
+    """Where fewer than 13 neighbours are in reach, persistence equals the thickness of those in reach."""
+    rng = np.random.default_rng(5)
+    thin_m = 0.02
+    params = replace(PrelabelParams(), persistence_thickness_m=thin_m, persistence_radius_m=0.3)
+    # sparse patches of 6-12 points 1 m apart: flat (thin), near the limit, or scattered (thick)
+    patches = []
+    for patch in range(240):
+        size, spread = rng.integers(6, 13), (0.004, 0.021, 0.05)[patch % 3]
+        offsets = np.column_stack([rng.uniform(-0.1, 0.1, (size, 2)), rng.normal(0, spread, size)])
+        patches.append(offsets + np.array([patch % 16, patch // 16, 0.0]))
+    cloud_points = np.concatenate(patches)
+    sweeps = [cloud_points[part::3] for part in range(3)]
+    solid = SolidObjects(params)
+    solid.history.extend(sweeps[:2])
+    persistent = solid._persistent(sweeps[2])
+    pool = np.concatenate(sweeps)
+    distance, neighbours = cKDTree(pool).query(sweeps[2], k=24, distance_upper_bound=params.persistence_radius_m)
+    reached = np.isfinite(distance)
+    assert (reached.sum(axis=1) < 13).all()  # the screen sees every neighbour of every row
+    expected = np.zeros(len(sweeps[2]), dtype=bool)
+    thickness = np.full(len(sweeps[2]), np.nan)
+    for row in np.flatnonzero(reached.sum(axis=1) >= params.persistence_min_neighbours):  # brute force, row by row
+        found = pool[neighbours[row, reached[row]]]
+        centred = found - found.mean(axis=0)
+        thickness[row] = np.sqrt(max(np.linalg.eigvalsh(centred.T @ centred / len(found))[0], 0.0))
+        expected[row] = thickness[row] <= thin_m
+    clear = ~(np.abs(thickness - thin_m) <= 1e-9)  # rounding may decide exact ties either way
+    assert np.array_equal(persistent[clear], expected[clear])
+    assert 0 < persistent.sum() < (reached.sum(axis=1) >= params.persistence_min_neighbours).sum()
+
+
+def test_a_point_in_an_empty_cell_takes_the_plane_of_the_nearest_cell_around() -> None:
+    """Brute force: the first of the 26 cells around, nearest first (faces, edges, corners), that has a plane."""
+    rng = np.random.default_rng(7)
+    cell_m = 0.1
+    blobs = rng.uniform(0, 2, (40, 3))
+    map_points = np.concatenate([blob + rng.normal(0, 0.02, (30, 3)) for blob in blobs])
+    surfaces = LocalSurfaces.build(map_points, cell_m)
+    queries = rng.uniform(-0.2, 2.2, (3000, 3))
+    along, _ = surfaces.distance(queries)
+    order = sorted(
+        (offset for offset in np.ndindex(3, 3, 3) if offset != (1, 1, 1)),
+        key=lambda offset: sum(abs(step - 1) for step in offset),
+    )
+    cells = {tuple(key): slot for slot, key in enumerate(np.floor(surfaces_centres(surfaces) / cell_m).astype(int))}
+    missing = 0
+    for row, point in enumerate(queries):
+        own = tuple(np.floor(point / cell_m).astype(int))
+        around = [tuple(np.add(own, offset) - 1) for offset in order]
+        slot = cells.get(own, next((cells[key] for key in around if key in cells), None))
+        if slot is None:
+            missing += 1
+            assert np.isnan(along[row])
+            continue
+        expected = abs(float(surfaces.normals[slot].astype(np.float64) @ point) - surfaces.offsets[slot])
+        assert along[row] == pytest.approx(expected, abs=1e-9) or np.isnan(surfaces.normals[slot]).any()
+    assert 0 < missing < len(queries)
+
+
+def surfaces_centres(surfaces: LocalSurfaces) -> np.ndarray:
+    """The centre of each of the surfaces' cells, from its packed key."""
+    mask = (1 << 21) - 1
+    cells = np.stack([(surfaces.keys >> shift) & mask for shift in (42, 21, 0)], axis=1) - (1 << 20)
+    return (cells + 0.5) * surfaces.cell_m
