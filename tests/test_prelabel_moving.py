@@ -233,7 +233,7 @@ def test_the_persistence_screen_keeps_every_thin_neighbourhood() -> None:
     sweeps = [np.concatenate([floor, slab, plume])[part::3] for part in range(3)]
     solid = SolidObjects(params)
     solid.history.extend(sweeps[:2])
-    persistent = solid._persistent(sweeps[2])
+    persistent, _ = solid._persistent(sweeps[2])
     pool = np.concatenate(sweeps)
     distance, neighbours = cKDTree(pool).query(sweeps[2], k=24, distance_upper_bound=params.persistence_radius_m)
     assert np.isfinite(distance).all()
@@ -259,7 +259,7 @@ def test_the_persistence_screen_keeps_every_thin_sparse_neighbourhood() -> None:
     sweeps = [cloud_points[part::3] for part in range(3)]
     solid = SolidObjects(params)
     solid.history.extend(sweeps[:2])
-    persistent = solid._persistent(sweeps[2])
+    persistent, _ = solid._persistent(sweeps[2])
     pool = np.concatenate(sweeps)
     distance, neighbours = cKDTree(pool).query(sweeps[2], k=24, distance_upper_bound=params.persistence_radius_m)
     reached = np.isfinite(distance)
@@ -309,3 +309,28 @@ def surfaces_centres(surfaces: LocalSurfaces) -> np.ndarray:
     mask = (1 << 21) - 1
     cells = np.stack([(surfaces.keys >> shift) & mask for shift in (42, 21, 0)], axis=1) - (1 << 20)
     return (cells + 0.5) * surfaces.cell_m
+
+
+def test_the_pool_keeps_the_candidates_of_earlier_sweeps_not_screened_thick() -> None:
+    """A plume's candidates, told thick by the screen (surely: brute force agrees), leave the pool; a floor's stay."""
+    rng = np.random.default_rng(3)
+    params = replace(PrelabelParams(), map_coherence=False, map_behind_veil=False, opaque_min_points=0)
+    floor = np.column_stack([rng.uniform(0, 2, 3000), rng.uniform(0, 2, 3000), rng.normal(0, 0.005, 3000)])
+    plume = rng.uniform((6, 0, 0), (8, 2, 2), (3000, 3))
+    sweeps = [np.concatenate([floor, plume])[part::3] for part in range(3)]
+    solid = SolidObjects(params)
+    for sweep in sweeps:
+        solid(cloud(sweep), sweep, np.linalg.norm(sweep, axis=1), np.ones(len(sweep), dtype=bool))
+    assert np.array_equal(solid.history[0], sweeps[0])  # no earlier sweep: nothing screened
+    replayed = SolidObjects(params)
+    replayed.history.extend(list(solid.history)[:2])
+    _, thick = replayed._persistent(sweeps[2])
+    assert np.array_equal(solid.history[2], sweeps[2][~thick])
+    on_floor = sweeps[2][:, 0] < 3
+    assert not thick[on_floor].any()
+    assert thick[~on_floor].mean() > 0.9
+    pool = np.concatenate([*list(solid.history)[:2], sweeps[2]])
+    _, neighbours = cKDTree(pool).query(sweeps[2][thick], k=24, distance_upper_bound=params.persistence_radius_m)
+    centred = pool[neighbours] - pool[neighbours].mean(axis=1, keepdims=True)
+    thickness = np.sqrt(np.linalg.eigvalsh(np.einsum("nki,nkj->nij", centred, centred) / 24)[:, 0])
+    assert (thickness > params.persistence_thickness_m).all()

@@ -371,12 +371,13 @@ class SolidObjects:
     """Tells solid objects among one recording's dust candidates, frame by frame (frames in order).
 
     It keeps the dust candidates of the last ``persistence_frames`` sweeps in
-    the world frame. A candidate whose neighbourhood over those sweeps and
-    this one (up to 24 neighbours within ``persistence_radius_m``, at least
-    ``persistence_min_neighbours``) is a thin surface (at most
-    ``persistence_thickness_m`` thick) **persists**: a parked vehicle is
-    sampled at the same place sweep after sweep, dust returns scatter through
-    the plume. Candidates smooth in the range image (``solid_foreground``) or
+    the world frame, less those its screen told thick there (they are not on a
+    surface, and they are most of a plume). A candidate whose neighbourhood
+    over those sweeps and this one (up to 24 neighbours within
+    ``persistence_radius_m``, at least ``persistence_min_neighbours``) is a
+    thin surface (at most ``persistence_thickness_m`` thick) **persists**: a
+    parked vehicle is sampled at the same place sweep after sweep, dust
+    returns scatter through the plume. Candidates smooth in the range image (``solid_foreground``) or
     on an upright surface (:func:`vertical_surfaces`) are seeds too, and so
     are **opaque** components (links up to ``component_link_m``): at least
     ``opaque_min_points`` first returns and not one with a second return
@@ -407,8 +408,8 @@ class SolidObjects:
         index = np.flatnonzero(candidates)
         decided = np.full(frame.n_points, Cue.NONE, dtype=np.uint8)
         points = world[index]
-        persistent = self._persistent(points)
-        self.history.append(points)
+        persistent, thick = self._persistent(points)
+        self.history.append(points[~thick])
         if len(index) == 0:
             self.continued(frame, index, points, decided, np.zeros(0, dtype=np.int32))
             return decided
@@ -441,16 +442,18 @@ class SolidObjects:
         self.continued(frame, index, points, decided, component, see_through)
         return decided
 
-    def _persistent(self, points: npt.NDArray[np.float64]) -> npt.NDArray[np.bool_]:
-        """Candidates on a thin surface made of this sweep's and the previous sweeps' candidates.
+    def _persistent(self, points: npt.NDArray[np.float64]) -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.bool_]]:
+        """Candidates on a thin surface made of this sweep's and the previous sweeps' candidates, and the screened.
 
         Most candidates are told thick by their nearest ``_SCREEN_NEIGHBOURS``
-        alone (:func:`_thick_nearest`, exact); only the rest are searched for
-        all 24 neighbours, with the same search and thickness as before.
+        alone (:func:`_thick_nearest`, exact: the second array); only the
+        rest are searched for all 24 neighbours.
         """
         params = self.params
+        thin = np.zeros(len(points), dtype=bool)
+        thick = np.zeros(len(points), dtype=bool)
         if not self.history or len(points) == 0:
-            return np.zeros(len(points), dtype=bool)
+            return thin, thick
         pool = np.concatenate([*self.history, points])
         tree = cKDTree(pool, balanced_tree=False, compact_nodes=False)
         count = min(_PERSISTENCE_NEIGHBOURS, len(pool))
@@ -460,16 +463,16 @@ class SolidObjects:
                 points, k=_SCREEN_NEIGHBOURS + 1, distance_upper_bound=params.persistence_radius_m
             )
             crowded = np.isfinite(distance).sum(axis=1) >= params.persistence_min_neighbours
-            open_rows = np.flatnonzero(crowded & ~_thick_nearest(pool, distance, neighbours, count, params))
-        thin = np.zeros(len(points), dtype=bool)
+            thick = crowded & _thick_nearest(pool, distance, neighbours, count, params)
+            open_rows = np.flatnonzero(crowded & ~thick)
         if len(open_rows) == 0:
-            return thin
+            return thin, thick
         distance, neighbours = tree.query(points[open_rows], k=count, distance_upper_bound=params.persistence_radius_m)
         valid = np.isfinite(np.asarray(distance).reshape(len(open_rows), -1))
         crowded = np.flatnonzero(valid.sum(axis=1) >= params.persistence_min_neighbours)
         neighbours = np.asarray(neighbours).reshape(len(open_rows), -1)[crowded]  # the others cannot persist
         thin[open_rows[crowded]] = local_thickness(pool, neighbours, valid[crowded]) <= params.persistence_thickness_m
-        return thin
+        return thin, thick
 
 
 def _thick_nearest(
