@@ -222,7 +222,7 @@ def test_an_empty_sweep_between_sweeps_is_labeled_and_kept_in_order() -> None:
 
 
 def test_the_persistence_screen_keeps_every_thin_neighbourhood() -> None:
-    """Screened by 12 neighbours, persistence equals the thickness of all 24 nearest, computed directly."""
+    """Screened by its nearest neighbours, persistence equals the thickness of all 24 nearest, computed directly."""
     rng = np.random.default_rng(3)
     thin_m = 0.02
     params = replace(PrelabelParams(), persistence_thickness_m=thin_m)
@@ -245,7 +245,7 @@ def test_the_persistence_screen_keeps_every_thin_neighbourhood() -> None:
 
 
 def test_the_persistence_screen_keeps_every_thin_sparse_neighbourhood() -> None:
-    """Where fewer than 13 neighbours are in reach, persistence equals the thickness of those in reach."""
+    """Where 6-12 neighbours are in reach, persistence equals the thickness of those in reach."""
     rng = np.random.default_rng(5)
     thin_m = 0.02
     params = replace(PrelabelParams(), persistence_thickness_m=thin_m, persistence_radius_m=0.3)
@@ -263,7 +263,7 @@ def test_the_persistence_screen_keeps_every_thin_sparse_neighbourhood() -> None:
     pool = np.concatenate(sweeps)
     distance, neighbours = cKDTree(pool).query(sweeps[2], k=24, distance_upper_bound=params.persistence_radius_m)
     reached = np.isfinite(distance)
-    assert (reached.sum(axis=1) < 13).all()  # the screen sees every neighbour of every row
+    assert (reached.sum(axis=1) < 13).all()  # the screen sees all of them, or its 8 nearest of at most 12
     expected = np.zeros(len(sweeps[2]), dtype=bool)
     thickness = np.full(len(sweeps[2]), np.nan)
     for row in np.flatnonzero(reached.sum(axis=1) >= params.persistence_min_neighbours):  # brute force, row by row
@@ -328,7 +328,7 @@ def test_the_pool_keeps_the_candidates_of_earlier_sweeps_not_screened_thick() ->
     assert np.array_equal(solid.history[2], sweeps[2][~thick])
     on_floor = sweeps[2][:, 0] < 3
     assert not thick[on_floor].any()
-    assert thick[~on_floor].mean() > 0.9
+    assert thick[~on_floor].mean() > 0.6  # most of the plume
     pool = np.concatenate([*list(solid.history)[:2], sweeps[2]])
     _, neighbours = cKDTree(pool).query(sweeps[2][thick], k=24, distance_upper_bound=params.persistence_radius_m)
     centred = pool[neighbours] - pool[neighbours].mean(axis=1, keepdims=True)

@@ -42,8 +42,9 @@ if TYPE_CHECKING:
 
 #: Neighbours (current and previous sweeps) whose spread tells a persistent surface.
 _PERSISTENCE_NEIGHBOURS = 24
-#: Nearest neighbours that tell most thick neighbourhoods before the search for all 24 (:func:`_thick_nearest`).
-_SCREEN_NEIGHBOURS = 12
+#: Nearest neighbours that tell most thick neighbourhoods before the search for all 24 (:func:`_thick_nearest`);
+#: the candidates they tell thick leave the pool (12 tell more thick, and more solid returns stay dust).
+_SCREEN_NEIGHBOURS = 8
 #: Fewest neighbours a local plane is fitted to.
 _MIN_PLANE_POINTS = 3
 #: The 26 cells around a cell, nearest first.
