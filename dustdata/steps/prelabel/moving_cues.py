@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import itertools
 from collections import deque
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -42,8 +42,9 @@ if TYPE_CHECKING:
 
 #: Neighbours (current and previous sweeps) whose spread tells a persistent surface.
 _PERSISTENCE_NEIGHBOURS = 24
-#: Nearest neighbours that tell most thick neighbourhoods before the search for all 24 (:func:`_thick_nearest`).
-_SCREEN_NEIGHBOURS = 12
+#: Nearest neighbours that tell most thick neighbourhoods before the search for all 24 (:func:`_thick_nearest`);
+#: the candidates they tell thick leave the pool (12 tell more thick, and more solid returns stay dust).
+_SCREEN_NEIGHBOURS = 8
 #: Fewest neighbours a local plane is fitted to.
 _MIN_PLANE_POINTS = 3
 #: The 26 cells around a cell, nearest first.
@@ -51,6 +52,11 @@ _NEAREST_FIRST = sorted(
     (offset for offset in itertools.product((-1, 0, 1), (-1, 0, 1), (-1, 0, 1)) if any(offset)),
     key=lambda offset: sum(abs(step) for step in offset),
 )
+#: The key steps to those cells (:func:`neighbour_keys`) by shell: the 6 faces, 12 edges and 8 corners.
+_NEAREST_FIRST_STEPS = [
+    np.concatenate([neighbour_keys(np.zeros(1, dtype=np.int64), offset) for offset in shell])
+    for _, shell in itertools.groupby(_NEAREST_FIRST, key=lambda offset: sum(abs(step) for step in offset))
+]
 
 
 def local_thickness(
@@ -58,24 +64,16 @@ def local_thickness(
 ) -> npt.NDArray[np.float64]:
     """Thickness (smallest standard deviation, PCA) of each row's neighbours; ``valid`` marks the slots in use.
 
-    Rows with every slot in use (most of them) skip the masks: multiplying by
-    one changes no bit, so both paths sum the same values in the same order.
+    One masked pass for every row: the rows it is called for are few (those
+    the persistence screen leaves open), and multiplying by one changes no bit.
     """
-    thickness = np.empty(len(neighbours))
-    full = valid.all(axis=1)
-    rows = np.flatnonzero(full)
-    if len(rows):
-        gathered = points[neighbours[rows]]
-        gathered -= (gathered.sum(axis=1) / neighbours.shape[1])[:, np.newaxis, :]
-        thickness[rows] = _thickness(gathered, np.full((len(rows), 1), neighbours.shape[1]))
-    rest = np.flatnonzero(~full)
-    if len(rest):
-        valid = valid[rest]
-        count = np.maximum(valid.sum(axis=1), 1)[:, np.newaxis]
-        gathered = points[np.where(valid, neighbours[rest], 0)] * valid[..., np.newaxis]
-        mean = gathered.sum(axis=1) / count
-        thickness[rest] = _thickness((gathered - mean[:, np.newaxis, :]) * valid[..., np.newaxis], count)
-    return thickness
+    count = np.maximum(valid.sum(axis=1), 1)[:, np.newaxis]
+    weight = valid[..., np.newaxis]
+    gathered = points[np.where(valid, neighbours, 0)] * weight
+    mean = gathered.sum(axis=1) / count
+    gathered -= mean[:, np.newaxis, :]
+    gathered *= weight
+    return _thickness(gathered, count)
 
 
 def _thickness(centred: npt.NDArray[np.float64], count: npt.NDArray[np.int64]) -> npt.NDArray[np.float64]:
@@ -89,20 +87,43 @@ def smallest_eigenvalue(moments: npt.NDArray[np.float64]) -> npt.NDArray[np.floa
     """Smallest eigenvalue of symmetric 3 x 3 matrices given as (xx, yy, zz, xy, xz, yz) rows, in closed form.
 
     The trigonometric solution of the characteristic cubic: much faster than a
-    batched ``eigh`` for the few thousand small matrices of a sweep.
+    batched ``eigh`` for the few thousand small matrices of a sweep. Each
+    intermediate is computed once, in place where it can be: the few
+    thousand rows make the calls, not the arithmetic, the cost.
     """
-    xx, yy, zz, xy, xz, yz = moments.T
-    mean = (xx + yy + zz) / 3.0
-    off = xy**2 + xz**2 + yz**2
-    spread = np.sqrt(((xx - mean) ** 2 + (yy - mean) ** 2 + (zz - mean) ** 2 + 2.0 * off) / 6.0)
-    scale = np.where(spread > 0, spread, 1.0)
-    a, b, c = (xx - mean) / scale, (yy - mean) / scale, (zz - mean) / scale
+    xx, yy, zz, xy, xz, yz = np.ascontiguousarray(moments.T)
+    mean = xx + yy
+    mean += zz
+    mean /= 3.0
+    a, b, c = xx - mean, yy - mean, zz - mean
+    spread = a * a
+    spread += b * b
+    spread += c * c
+    off = xy * xy
+    off += xz * xz
+    off += yz * yz
+    off *= 2.0
+    spread += off
+    spread /= 6.0
+    np.sqrt(spread, out=spread)
+    positive = spread > 0
+    scale = np.where(positive, spread, 1.0)
+    a /= scale
+    b /= scale
+    c /= scale
     d, e, f = xy / scale, xz / scale, yz / scale
-    half_det = (a * (b * c - f * f) - d * (d * c - f * e) + e * (d * f - b * e)) / 2.0
-    angle = np.arccos(np.clip(half_det, -1.0, 1.0)) / 3.0
-    smallest: npt.NDArray[np.float64] = np.where(
-        spread > 0, mean + 2.0 * spread * np.cos(angle + 2.0 * np.pi / 3.0), mean
-    )
+    half_det = a * (b * c - f * f)
+    half_det -= d * (d * c - f * e)
+    half_det += e * (d * f - b * e)
+    half_det /= 2.0
+    np.clip(half_det, -1.0, 1.0, out=half_det)
+    angle = np.arccos(half_det, out=half_det)
+    angle /= 3.0
+    angle += 2.0 * np.pi / 3.0
+    np.cos(angle, out=angle)
+    angle *= 2.0 * spread
+    angle += mean
+    smallest: npt.NDArray[np.float64] = np.where(positive, angle, mean)
     return smallest
 
 
@@ -120,6 +141,11 @@ class LocalSurfaces:
     offsets: npt.NDArray[np.float64]
     thickness_m: npt.NDArray[np.float32]
     cell_m: float
+    #: ``normals`` axis by axis (3, cells): a point's normal is three gathers from contiguous rows.
+    normal_axes: npt.NDArray[np.float32] = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "normal_axes", np.ascontiguousarray(self.normals.T))
 
     @classmethod
     def build(cls, map_points: npt.NDArray[np.float64], cell_m: float) -> LocalSurfaces:
@@ -157,20 +183,22 @@ class LocalSurfaces:
         keys = voxel_keys(world, self.cell_m)
         slot, hit = find_keys(self.keys, keys)
         missing = np.flatnonzero(~hit)
-        for offset in _NEAREST_FIRST:  # a point in an empty cell takes the plane of the nearest cell around
+        for steps in _NEAREST_FIRST_STEPS:  # a point in an empty cell takes the plane of the nearest cell around
             if len(missing) == 0:
                 break
-            found, now = find_keys(self.keys, neighbour_keys(keys[missing], offset))
-            slot[missing[now]] = found[now]
-            missing = missing[~now]
-        normal = self.normals[slot]  # every point (most have a plane): no gathers by index
+            found, now = find_keys(self.keys, (keys[missing, np.newaxis] + steps).ravel())  # a shell at once
+            found, now = found.reshape(len(missing), -1), now.reshape(len(missing), -1)
+            around = now.any(axis=1)
+            slot[missing[around]] = found[around, now[around].argmax(axis=1)]  # the first hit in the shell
+            missing = missing[~around]
         x, y, z = (world[:, axis] for axis in range(3))
-        along = x * normal[:, 0]  # the dot product in the order einsum sums it (x, z, y): bit-identical
-        along += z * normal[:, 2]
-        along += y * normal[:, 1]
-        along -= self.offsets[slot]
+        normal_x, normal_y, normal_z = self.normal_axes  # every point (most have a plane): no masks
+        along = x * normal_x.take(slot)  # the dot product in the order einsum sums it (x, z, y): bit-identical
+        along += z * normal_z.take(slot)
+        along += y * normal_y.take(slot)
+        along -= self.offsets.take(slot)
         np.abs(along, out=along)
-        thickness = self.thickness_m[slot].astype(np.float64)
+        thickness = self.thickness_m.take(slot).astype(np.float64)
         along[missing] = np.nan
         thickness[missing] = np.nan
         return along, thickness
@@ -344,12 +372,13 @@ class SolidObjects:
     """Tells solid objects among one recording's dust candidates, frame by frame (frames in order).
 
     It keeps the dust candidates of the last ``persistence_frames`` sweeps in
-    the world frame. A candidate whose neighbourhood over those sweeps and
-    this one (up to 24 neighbours within ``persistence_radius_m``, at least
-    ``persistence_min_neighbours``) is a thin surface (at most
-    ``persistence_thickness_m`` thick) **persists**: a parked vehicle is
-    sampled at the same place sweep after sweep, dust returns scatter through
-    the plume. Candidates smooth in the range image (``solid_foreground``) or
+    the world frame, less those its screen told thick there (they are not on a
+    surface, and they are most of a plume). A candidate whose neighbourhood
+    over those sweeps and this one (up to 24 neighbours within
+    ``persistence_radius_m``, at least ``persistence_min_neighbours``) is a
+    thin surface (at most ``persistence_thickness_m`` thick) **persists**: a
+    parked vehicle is sampled at the same place sweep after sweep, dust
+    returns scatter through the plume. Candidates smooth in the range image (``solid_foreground``) or
     on an upright surface (:func:`vertical_surfaces`) are seeds too, and so
     are **opaque** components (links up to ``component_link_m``): at least
     ``opaque_min_points`` first returns and not one with a second return
@@ -364,6 +393,7 @@ class SolidObjects:
     def __init__(self, params: PrelabelParams) -> None:
         """Start a recording: no previous sweeps."""
         self.params = params
+        self.coherence_params = map_coherence_params(params)  # once, not a dataclass copy per sweep
         self.history: deque[npt.NDArray[np.float64]] = deque(maxlen=max(params.persistence_frames, 0))
         self.continued = ContinuedObjects(params)
 
@@ -379,14 +409,14 @@ class SolidObjects:
         index = np.flatnonzero(candidates)
         decided = np.full(frame.n_points, Cue.NONE, dtype=np.uint8)
         points = world[index]
-        persistent = self._persistent(points)
-        self.history.append(points)
+        persistent, thick = self._persistent(points)
+        self.history.append(points[~thick])
         if len(index) == 0:
             self.continued(frame, index, points, decided, np.zeros(0, dtype=np.int32))
             return decided
         coherent = np.zeros(len(index), dtype=bool)
         if params.map_coherence:
-            smooth = solid_foreground(frame, range_m, candidates, map_coherence_params(params))
+            smooth = solid_foreground(frame, range_m, candidates, self.coherence_params)
             coherent = (smooth | vertical_surfaces(frame, candidates, params))[index]
         tree = cKDTree(points)  # one tree for the components and the seed shares
         component = _components(tree, params.component_link_m)
@@ -413,16 +443,18 @@ class SolidObjects:
         self.continued(frame, index, points, decided, component, see_through)
         return decided
 
-    def _persistent(self, points: npt.NDArray[np.float64]) -> npt.NDArray[np.bool_]:
-        """Candidates on a thin surface made of this sweep's and the previous sweeps' candidates.
+    def _persistent(self, points: npt.NDArray[np.float64]) -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.bool_]]:
+        """Candidates on a thin surface made of this sweep's and the previous sweeps' candidates, and the screened.
 
         Most candidates are told thick by their nearest ``_SCREEN_NEIGHBOURS``
-        alone (:func:`_thick_nearest`, exact); only the rest are searched for
-        all 24 neighbours, with the same search and thickness as before.
+        alone (:func:`_thick_nearest`, exact: the second array); only the
+        rest are searched for all 24 neighbours.
         """
         params = self.params
+        thin = np.zeros(len(points), dtype=bool)
+        thick = np.zeros(len(points), dtype=bool)
         if not self.history or len(points) == 0:
-            return np.zeros(len(points), dtype=bool)
+            return thin, thick
         pool = np.concatenate([*self.history, points])
         tree = cKDTree(pool, balanced_tree=False, compact_nodes=False)
         count = min(_PERSISTENCE_NEIGHBOURS, len(pool))
@@ -432,16 +464,16 @@ class SolidObjects:
                 points, k=_SCREEN_NEIGHBOURS + 1, distance_upper_bound=params.persistence_radius_m
             )
             crowded = np.isfinite(distance).sum(axis=1) >= params.persistence_min_neighbours
-            open_rows = np.flatnonzero(crowded & ~_thick_nearest(pool, distance, neighbours, count, params))
-        thin = np.zeros(len(points), dtype=bool)
+            thick = crowded & _thick_nearest(pool, distance, neighbours, count, params)
+            open_rows = np.flatnonzero(crowded & ~thick)
         if len(open_rows) == 0:
-            return thin
+            return thin, thick
         distance, neighbours = tree.query(points[open_rows], k=count, distance_upper_bound=params.persistence_radius_m)
         valid = np.isfinite(np.asarray(distance).reshape(len(open_rows), -1))
         crowded = np.flatnonzero(valid.sum(axis=1) >= params.persistence_min_neighbours)
         neighbours = np.asarray(neighbours).reshape(len(open_rows), -1)[crowded]  # the others cannot persist
         thin[open_rows[crowded]] = local_thickness(pool, neighbours, valid[crowded]) <= params.persistence_thickness_m
-        return thin
+        return thin, thick
 
 
 def _thick_nearest(
@@ -459,36 +491,41 @@ def _thick_nearest(
     are all there is. Such a subset S of the neighbourhood N scatters about
     its own mean no more than N does about N's: ``|N| var_N >= |S| var_S`` in
     every direction, so ``|N| lambda_min(N) >= |S| lambda_min(S)``. A row is
-    thick where ``|S| lambda_min(S)`` exceeds ``|N|`` (at most ``count``)
-    times the squared limit, with a margin far above rounding; rows with ties
-    are left open.
+    thick where ``|S| lambda_min(S)`` exceeds ``|N|`` (``count``, or ``|S|``
+    where S is all there is) times the squared limit, with a margin far above
+    rounding; rows with ties are left open. Both kinds of row in one pass.
     """
-    thick = np.zeros(len(distance), dtype=bool)
     reached = np.isfinite(distance)
+    everyone = reached[:, -1]
+    rows = np.flatnonzero(~everyone | (distance[:, -2] < distance[:, -1]))
+    thick = np.zeros(len(distance), dtype=bool)
+    if len(rows) == 0:
+        return thick
+    in_reach = reached[rows, :-1]  # the last slot: never needed (out of reach, or not surely nearer)
+    size = np.where(everyone[rows], count, in_reach.sum(axis=1))
     limit = params.persistence_thickness_m**2 * (1.0 + 1e-6)
-    rows = np.flatnonzero(reached[:, -1] & (distance[:, -2] < distance[:, -1]))
-    if len(rows):  # all in reach: the nearer ones, every slot in use
-        tested = neighbours[rows, :-1]
-        thick[rows] = _scatter_floor(pool, tested) > count * limit + 1e-12
-    rows = np.flatnonzero(~reached[:, -1])
-    if len(rows):  # not all in reach: the neighbourhood itself
-        in_reach = reached[rows]
-        thickness = local_thickness(pool, np.where(in_reach, neighbours[rows], 0), in_reach)
-        thick[rows] = thickness**2 > limit + 1e-12
+    floor = _scatter_floor(pool, np.where(in_reach, neighbours[rows, :-1], 0), in_reach)
+    thick[rows] = floor > size * limit + 1e-12
     return thick
 
 
-def _scatter_floor(pool: npt.NDArray[np.float64], neighbours: npt.NDArray[np.intp]) -> npt.NDArray[np.float64]:
-    """Per row, the smallest eigenvalue of its neighbours' scatter matrix (sum, not mean, of the products).
+def _scatter_floor(
+    pool: npt.NDArray[np.float64], neighbours: npt.NDArray[np.intp], in_use: npt.NDArray[np.bool_]
+) -> npt.NDArray[np.float64]:
+    """Per row, the smallest eigenvalue of the scatter matrix (sum, not mean, of the products) of its slots in use.
 
     A bound for :func:`_thick_nearest`, not a thickness that is stored: each
     axis is gathered on its own (contiguous rows), faster than the (n, k, 3)
     gather of :func:`local_thickness`, whose bits it need not match.
     """
+    weight = in_use.astype(np.float64)
+    size = np.maximum(weight.sum(axis=1, keepdims=True), 1.0)
     axes = []
     for axis in range(3):
         gathered = np.ascontiguousarray(pool[:, axis])[neighbours]
-        gathered -= gathered.mean(axis=1, keepdims=True)
+        gathered *= weight
+        gathered -= gathered.sum(axis=1, keepdims=True) / size
+        gathered *= weight
         axes.append(gathered)
     x, y, z = axes
     moments = np.stack([(a * b).sum(axis=1) for a, b in ((x, x), (y, y), (z, z), (x, y), (x, z), (y, z))], axis=1)
