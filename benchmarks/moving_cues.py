@@ -6,7 +6,7 @@ frames, data frames and parameters. Then, ``--repeats`` times, builds each
 reference map again and labels the frames again (a fresh ``SolidObjects`` per
 recording, frames in order), timing each function below in thread CPU (a
 function's time includes the functions it calls). With ``--against CHECKOUT``
-the other checkout's ``moving.py`` and ``moving_cues.py`` (the rest of
+the other checkout's ``moving.py``, ``moving_cues.py`` and ``moving_continuity.py`` (the rest of
 dustdata is this one's) are run too, alternating with this checkout's repeat
 by repeat, so both meet the same load. Prints per function the best and
 median over the repeats and a SHA-256 of every labeled frame's label, score
@@ -20,18 +20,17 @@ Usage: python benchmarks/moving_cues.py CONFIG [--repeats N] [--against CHECKOUT
 from __future__ import annotations
 
 import argparse
-import functools
 import hashlib
-import statistics
-import sys
 import tempfile
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from types import ModuleType
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from replay_timing import alternate, foreign, install, print_table
+
+if TYPE_CHECKING:
+    from types import ModuleType
 
 #: The functions timed: (module, attribute path, label).
 TIMED = (
@@ -93,45 +92,6 @@ def record(config: Path) -> list[Recorded]:
     return list(recordings.values())
 
 
-def foreign(checkout: Path) -> dict[str, ModuleType]:
-    """``checkout``'s moving.py and moving_cues.py, loaded under other names beside this checkout's."""
-    modules: dict[str, ModuleType] = {}
-    for name in ("moving_cues", "moving"):
-        path = checkout / "dustdata" / "steps" / "prelabel" / f"{name}.py"
-        source = path.read_text(encoding="utf-8").replace(
-            "from dustdata.steps.prelabel.moving_cues import", "from against_moving_cues import"
-        )
-        module = ModuleType(f"against_{name}")
-        sys.modules[module.__name__] = module  # dataclasses look their module up
-        exec(compile(source, str(path), "exec"), module.__dict__)
-        modules[name] = module
-    return modules
-
-
-def install(modules: dict[str, ModuleType], seconds: dict[str, float]) -> None:
-    """Wrap the timed functions of ``modules`` where their callers look them up."""
-    for module_name, path, label in TIMED:
-        *owner_path, name = path.split(".")
-        owner: Any = modules[module_name]
-        for part in owner_path:
-            owner = getattr(owner, part)
-        original = getattr(owner, name, None)
-        if original is None:  # a function the other checkout does not have: printed as 0
-            continue
-
-        def timed(*args: Any, _original: Any = original, _label: str = label, **kwargs: Any) -> Any:
-            started = time.thread_time()
-            try:
-                return _original(*args, **kwargs)
-            finally:
-                seconds[_label] = seconds.get(_label, 0.0) + time.thread_time() - started
-
-        setattr(owner, name, functools.wraps(original)(timed))
-        for other in modules.values():  # a module function the other module imported under its name
-            if not owner_path and getattr(other, name, None) is original:
-                setattr(other, name, getattr(owner, name))
-
-
 def replay(modules: dict[str, ModuleType], recordings: list[Recorded]) -> str:
     """Build the references and label every recorded frame again, in order; the digest of the results."""
     moving, moving_cues = modules["moving"], modules["moving_cues"]
@@ -173,26 +133,15 @@ def main() -> None:
 
     checkouts = {"this": {"moving": moving, "moving_cues": moving_cues}}
     if args.against is not None:
-        checkouts["against"] = foreign(args.against)
+        checkouts["against"] = foreign(args.against, ("moving_continuity", "moving_cues", "moving"))
     seconds = {name: dict[str, float]() for name in checkouts}
     for name, modules in checkouts.items():
-        install(modules, seconds[name])
-    runs = {name: {label: list[float]() for _, _, label in TIMED} for name in checkouts}
-    digests = {name: set[str]() for name in checkouts}
-    for repeat in range(args.repeats):
-        for name in checkouts if repeat % 2 == 0 else reversed(checkouts):
-            seconds[name].clear()
-            digests[name].add(replay(checkouts[name], recordings))
-            for label, values in runs[name].items():
-                values.append(seconds[name].get(label, 0.0))
+        install(modules, seconds[name], TIMED)
+    timings, digests = alternate(
+        list(checkouts), lambda name: replay(checkouts[name], recordings), seconds, TIMED, args.repeats
+    )
     frames = sum(len(recording.frames) for recording in recordings)
-    print(f"{len(recordings)} moving recording(s), {frames} frames; thread CPU s, best / median of {args.repeats}")
-    print(f"{'function':36s}" + "".join(f" {name + ' best':>13s} {'median':>7s}" for name in checkouts))
-    for _, _, label in TIMED:
-        cells = "".join(f" {min(runs[n][label]):13.3f} {statistics.median(runs[n][label]):7.3f}" for n in checkouts)
-        print(f"{label:36s}{cells}")
-    for name, found in digests.items():
-        print(f"{name}: sha256 {' / '.join(sorted(found))}{' (differs between repeats!)' if len(found) > 1 else ''}")
+    print_table(f"{len(recordings)} moving recording(s), {frames} frames", timings, digests, TIMED, args.repeats)
 
 
 if __name__ == "__main__":

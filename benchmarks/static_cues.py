@@ -21,18 +21,17 @@ Usage: python benchmarks/static_cues.py CONFIG [--repeats N] [--against CHECKOUT
 from __future__ import annotations
 
 import argparse
-import functools
 import hashlib
-import statistics
-import sys
 import tempfile
-import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from types import ModuleType
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from replay_timing import alternate, foreign, install, print_table
+
+if TYPE_CHECKING:
+    from types import ModuleType
 
 #: The functions timed: (module, attribute path or paths, the first found timed, label).
 TIMED = (
@@ -102,65 +101,6 @@ def record(config: Path) -> list[Recorded]:
     return [recording for recording in recordings if recording.frames]
 
 
-def foreign(checkout: Path) -> dict[str, ModuleType]:
-    """``checkout``'s static pre-label modules, loaded under other names beside this checkout's."""
-    modules: dict[str, ModuleType] = {}
-    for name in MODULES:
-        path = checkout / "dustdata" / "steps" / "prelabel" / f"{name}.py"
-        if not path.is_file():
-            continue
-        source = path.read_text(encoding="utf-8")
-        for other in MODULES:
-            source = source.replace(f"from dustdata.steps.prelabel.{other} import", f"from against_{other} import")
-        module = ModuleType(f"against_{name}")
-        sys.modules[module.__name__] = module  # dataclasses look their module up
-        exec(compile(source, str(path), "exec"), module.__dict__)
-        modules[name] = module
-    return modules
-
-
-def install(modules: dict[str, ModuleType], seconds: dict[str, float]) -> None:
-    """Wrap the timed functions of ``modules`` where their callers look them up."""
-    for module_name, paths, label in TIMED:
-        path = next((path for path in paths.split("|") if _has(modules, path)), paths.split("|")[-1])
-        *owner_path, name = path.split(".")
-        owner: Any = next(  # the module that defines it, else (an older checkout) any module that has it
-            (module for module in modules.values() if _defines(module, owner_path[0] if owner_path else name)),
-            modules.get(module_name),
-        )
-        if owner is None:
-            continue
-        for part in owner_path:
-            owner = getattr(owner, part)
-        held = owner.__dict__.get(name)
-        if held is None:  # a function the other checkout does not have: printed as 0
-            continue
-        original = held.__func__ if isinstance(held, classmethod) else held
-
-        def timed(*args: Any, _original: Any = original, _label: str = label, **kwargs: Any) -> Any:
-            started = time.thread_time()
-            try:
-                return _original(*args, **kwargs)
-            finally:
-                seconds[_label] = seconds.get(_label, 0.0) + time.thread_time() - started
-
-        wrapped = functools.wraps(original)(timed)
-        setattr(owner, name, classmethod(wrapped) if isinstance(held, classmethod) else wrapped)
-        for other in modules.values():  # a module function the other module imported under its name
-            if not owner_path and getattr(other, name, None) is original:
-                setattr(other, name, wrapped)
-
-
-def _has(modules: dict[str, ModuleType], path: str) -> bool:
-    """Whether one of ``modules`` defines the first part of ``path``."""
-    return any(_defines(module, path.split(".", maxsplit=1)[0]) for module in modules.values())
-
-
-def _defines(module: ModuleType, name: str) -> bool:
-    """Whether ``module`` defines ``name`` (not merely imports it)."""
-    return getattr(getattr(module, name, None), "__module__", None) == module.__name__
-
-
 def replay(static: ModuleType, recordings: list[Recorded], cues_off: bool = False) -> str:
     """Label every recorded frame again, in order, with ``static``'s labeler; the digest of the results."""
     digest = hashlib.sha256()
@@ -204,31 +144,24 @@ def main() -> None:
     this = {"pixel_images": pixel_images, "static_cues": static_cues, "static_sweeps": static_sweeps}
     checkouts = {"this": this | {"static_attached": static_attached, "static": static}}
     if args.against is not None:
-        checkouts["against"] = foreign(args.against)
+        checkouts["against"] = foreign(args.against, MODULES)
     seconds = {name: dict[str, float]() for name in checkouts}
     for name, modules in checkouts.items():
-        install(modules, seconds[name])
+        install(modules, seconds[name], TIMED)
     runs = dict(checkouts)
     if args.cues_off:  # the same wrapped functions: their seconds go to whichever run is on
         for name, modules in checkouts.items():
             runs[f"{name} off"] = modules
             seconds[f"{name} off"] = seconds[name]
-    timings = {name: {label: list[float]() for _, _, label in TIMED} for name in runs}
-    digests = {name: set[str]() for name in runs}
-    for repeat in range(args.repeats):
-        for name in runs if repeat % 2 == 0 else reversed(runs):
-            seconds[name].clear()
-            digests[name].add(replay(runs[name]["static"], recordings, cues_off=name.endswith(" off")))
-            for label, values in timings[name].items():
-                values.append(seconds[name].get(label, 0.0))
+    timings, digests = alternate(
+        list(runs),
+        lambda name: replay(runs[name]["static"], recordings, cues_off=name.endswith(" off")),
+        seconds,
+        TIMED,
+        args.repeats,
+    )
     frames = sum(len(recording.frames) for recording in recordings)
-    print(f"{len(recordings)} static recording(s), {frames} frames; thread CPU s, best / median of {args.repeats}")
-    print(f"{'function':36s}" + "".join(f" {name + ' best':>13s} {'median':>7s}" for name in runs))
-    for _, _, label in TIMED:
-        cells = "".join(f" {min(timings[n][label]):13.3f} {statistics.median(timings[n][label]):7.3f}" for n in runs)
-        print(f"{label:36s}{cells}")
-    for name, found in digests.items():
-        print(f"{name}: sha256 {' / '.join(sorted(found))}{' (differs between repeats!)' if len(found) > 1 else ''}")
+    print_table(f"{len(recordings)} static recording(s), {frames} frames", timings, digests, TIMED, args.repeats)
 
 
 if __name__ == "__main__":
