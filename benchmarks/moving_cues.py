@@ -19,7 +19,6 @@ Usage: python benchmarks/moving_cues.py CONFIG [--repeats N] [--against CHECKOUT
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import tempfile
 from dataclasses import dataclass, field
@@ -27,7 +26,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from replay_timing import alternate, foreign, install, print_table
+from replay_timing import alternate, arguments, foreign, install, print_table, recorded
 
 if TYPE_CHECKING:
     from types import ModuleType
@@ -114,21 +113,8 @@ def replay(modules: dict[str, ModuleType], recordings: list[Recorded]) -> str:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("config", type=Path)
-    parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--against", type=Path, help="another checkout, alternated with this one")
-    args = parser.parse_args()
-    if args.against is not None and not (args.against / "dustdata" / "steps" / "prelabel" / "moving.py").is_file():
-        parser.error(f"{args.against}: not a dustdata checkout (no dustdata/steps/prelabel/moving.py)")
-    from dustdata.errors import DustdataError  # noqa: PLC0415
-
-    try:
-        recordings = record(args.config)
-    except DustdataError as error:
-        raise SystemExit(str(error)) from None
-    if not recordings:
-        raise SystemExit(f"{args.config}: no moving recording was pre-labeled against a map")
+    args = arguments(__doc__.splitlines()[0], "moving.py")
+    recordings = recorded(record, args.config, "no moving recording was pre-labeled against a map")
     from dustdata.steps.prelabel import moving, moving_cues  # noqa: PLC0415
 
     checkouts = {"this": {"moving": moving, "moving_cues": moving_cues}}

@@ -8,19 +8,49 @@ repeat so that both meet the same load.
 
 from __future__ import annotations
 
+import argparse
 import functools
 import statistics
 import sys
 import time
+from pathlib import Path
 from types import ModuleType
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, TypeVar
 
 if TYPE_CHECKING:
     from collections.abc import Callable, Sequence
-    from pathlib import Path
+
+Kept = TypeVar("Kept")
 
 #: A timed function: (module, attribute path or paths separated by "|", the first found timed; label).
 Timed = tuple[str, str, str]
+
+
+def arguments(description: str, needed: str, *, cues_off: bool = False) -> argparse.Namespace:
+    """CONFIG, ``--repeats``, ``--against`` (a checkout with ``dustdata/steps/prelabel/<needed>``), ``--cues-off``."""
+    parser = argparse.ArgumentParser(description=description)
+    parser.add_argument("config", type=Path)
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--against", type=Path, help="another checkout, alternated with this one")
+    if cues_off:
+        parser.add_argument("--cues-off", action="store_true", help="also each checkout with every cue off")
+    args = parser.parse_args()
+    if args.against is not None and not (args.against / "dustdata" / "steps" / "prelabel" / needed).is_file():
+        parser.error(f"{args.against}: not a dustdata checkout (no dustdata/steps/prelabel/{needed})")
+    return args
+
+
+def recorded(record: Callable[[Path], list[Kept]], config: Path, none: str) -> list[Kept]:
+    """``record(config)``, exiting with a one-line message on a bad config or when it records ``none``."""
+    from dustdata.errors import DustdataError  # noqa: PLC0415
+
+    try:
+        recordings = record(config)
+    except DustdataError as error:
+        raise SystemExit(str(error)) from None
+    if not recordings:
+        raise SystemExit(f"{config}: {none}")
+    return recordings
 
 
 def foreign(checkout: Path, names: Sequence[str]) -> dict[str, ModuleType]:

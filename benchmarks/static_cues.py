@@ -20,7 +20,6 @@ Usage: python benchmarks/static_cues.py CONFIG [--repeats N] [--against CHECKOUT
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import tempfile
 from dataclasses import dataclass, field, replace
@@ -28,7 +27,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from replay_timing import alternate, foreign, install, print_table
+from replay_timing import alternate, arguments, foreign, install, print_table, recorded
 
 if TYPE_CHECKING:
     from types import ModuleType
@@ -117,22 +116,8 @@ def replay(static: ModuleType, recordings: list[Recorded], cues_off: bool = Fals
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("config", type=Path)
-    parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--against", type=Path, help="another checkout, alternated with this one")
-    parser.add_argument("--cues-off", action="store_true", help="also this checkout with every static cue off")
-    args = parser.parse_args()
-    if args.against is not None and not (args.against / "dustdata" / "steps" / "prelabel" / "static.py").is_file():
-        parser.error(f"{args.against}: not a dustdata checkout (no dustdata/steps/prelabel/static.py)")
-    from dustdata.errors import DustdataError  # noqa: PLC0415
-
-    try:
-        recordings = record(args.config)
-    except DustdataError as error:
-        raise SystemExit(str(error)) from None
-    if not recordings:
-        raise SystemExit(f"{args.config}: no static recording was pre-labeled")
+    args = arguments(__doc__.splitlines()[0], "static.py", cues_off=True)
+    recordings = recorded(record, args.config, "no static recording was pre-labeled")
     from dustdata.steps.prelabel import (  # noqa: PLC0415
         pixel_images,
         static,
