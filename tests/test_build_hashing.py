@@ -7,7 +7,8 @@ from typing import TYPE_CHECKING, Any
 
 from test_build import build, make_dataset
 
-from dustdata.build import STATE_DIR, state, worker
+from dustdata.build import STATE_DIR, references, state, worker
+from dustdata.build.references import shared_sha256
 from dustdata.dataset.config import load_config
 
 import build_scene
@@ -64,21 +65,24 @@ def test_a_failed_hash_fails_the_recording_and_leaves_no_point_file(
 def test_workers_sharing_a_folder_read_a_file_once(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     reference = tmp_path / "clean.bin"
     reference.write_bytes(bytes(range(256)) * 4096)
-    files = [("config", "clean.bin", reference)]
+    own = tmp_path / "data.bin"
+    own.write_bytes(b"the recording's own input")
+    files = [("config", "clean.bin", reference), ("config", "data.bin", own)]
     alone = state.hash_inputs(files, {})
     read: list[Path] = []
-    original = state.file_sha256
+    original = references.file_sha256
 
     def counting(path: Path) -> str:
         read.append(path)
         return original(path)
 
-    monkeypatch.setattr(state, "file_sha256", counting)
+    monkeypatch.setattr(references, "file_sha256", counting)
     shared = tmp_path / "shared"
     shared.mkdir()
-    assert state.hash_inputs(files, {}, shared) == alone  # the first worker hashes it
-    assert state.hash_inputs(files, {}, shared) == alone  # the next loads what it stored
-    assert read == [reference]
+    assert state.hash_inputs(files, {}, shared_sha256(shared, [reference])) == alone  # the first worker hashes both
+    assert state.hash_inputs(files, {}, shared_sha256(shared, [reference])) == alone  # the next loads the reference
+    assert read == [reference, own, own]
+    assert len(list(shared.glob("*.pickle"))) == 1  # only the shared file's hash is stored
     reference.write_bytes(b"changed")  # another size and time: hashed again, not taken from the folder
-    assert state.hash_inputs(files, {}, shared)[0][0]["sha256"] == original(reference)
-    assert read == [reference, reference]
+    assert state.hash_inputs(files, {}, shared_sha256(shared, [reference]))[0][0]["sha256"] == original(reference)
+    assert read == [reference, own, own, reference, own]

@@ -105,10 +105,10 @@ def carried_on(frame: Frame, found: np.ndarray, params: PrelabelParams) -> bool:
     objects = ContinuedObjects(params)
     decided = np.full(frame.n_points, Cue.NONE, dtype=np.uint8)
     decided[:10] = Cue.MAP_COHERENCE
-    objects(frame, np.arange(10), found, decided, np.zeros(10, dtype=np.int32))
+    objects(frame, np.arange(10), found, decided, np.zeros(10, dtype=np.int32), seen_through(frame, np.arange(10)))
     step = cloud(found[:2] + STEP, ring=np.arange(2), column=np.arange(2))
     after = np.full(2, Cue.NONE, dtype=np.uint8)
-    objects(step, np.arange(2), found[:2] + STEP, after, np.zeros(2, np.int32))
+    objects(step, np.arange(2), found[:2] + STEP, after, np.zeros(2, np.int32), seen_through(step, np.arange(2)))
     return bool((after == Cue.CONTINUED_OBJECT).all())
 
 

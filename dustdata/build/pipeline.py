@@ -199,7 +199,7 @@ def _removed_after(folder: Path | None) -> Iterator[None]:
 def _input_bytes(recording: RecordingConfig, *, with_reference: bool = True) -> int:
     """Size of the recording's raw input (its reference too): how long its task will take, roughly."""
     total = 0
-    for path in {recording.source.path, recording.reference.path if with_reference else recording.source.path}:
+    for path in {recording.source.path, recording.reference.path} if with_reference else {recording.source.path}:
         with suppress(OSError):
             files = sorted(path.rglob("*")) if path.is_dir() else [path]
             total += sum(file.stat().st_size for file in files if file.is_file())

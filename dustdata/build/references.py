@@ -10,8 +10,9 @@ It is an object the task runner owns and hands to each task; pickled into
 another process it arrives empty. Worker processes share a model through a
 folder instead (:func:`shared_model`): the first to need it builds it and
 stores it there, holding the folder's lock for that key meanwhile, and the
-others load it. The build gives that folder to the recordings whose reference
-another recording of the same run uses, and removes it when done.
+others load it; the reference's input hashes likewise (:func:`shared_sha256`).
+The build gives that folder to the recordings whose reference another
+recording of the same run uses, and removes it when done.
 """
 
 from __future__ import annotations
@@ -21,13 +22,15 @@ import hashlib
 import pickle
 from collections import OrderedDict
 from contextlib import suppress
+from functools import partial
+from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeVar
 
+from dustdata.dataset.integrity import file_sha256
 from dustdata.files import atomic_path
 
 if TYPE_CHECKING:
-    from collections.abc import Callable
-    from pathlib import Path
+    from collections.abc import Callable, Iterable
 
 Model = TypeVar("Model")
 
@@ -120,3 +123,21 @@ def _stored(path: Path, kind: type[Model]) -> Model | None:
         return None
     model = pickle.loads(data)  # noqa: S301 - written by this build's own workers, this run
     return model if isinstance(model, kind) else None
+
+
+def shared_sha256(folder: Path, shared: Iterable[str | Path]) -> Callable[[Path], str]:
+    """``file_sha256``, through ``folder`` for the ``shared`` files (a reference's): each read once per build.
+
+    Keyed by the file's resolved path, size and times, so a file changed meanwhile is read again.
+    """
+    resolved = {Path(path).resolve() for path in shared}
+
+    def sha256(path: Path) -> str:
+        real = path.resolve()
+        if real not in resolved:
+            return file_sha256(path)
+        status = real.stat()
+        identity = f"sha256 {real} {status.st_size} {status.st_mtime_ns} {status.st_ctime_ns}"
+        return shared_model(folder, identity, partial(file_sha256, path), str)
+
+    return sha256

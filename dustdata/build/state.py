@@ -21,12 +21,10 @@ from __future__ import annotations
 import hashlib
 import json
 import time
-from functools import partial
 from typing import TYPE_CHECKING, Any
 
 from dustdata import __version__
 from dustdata.build import STATE_DIR
-from dustdata.build.references import shared_model
 from dustdata.build.result import RecordingOutcome, Staged
 from dustdata.dataset.config import RecordingConfig, canonical_json
 from dustdata.dataset.integrity import FileRecord, changed_since, file_sha256, verify
@@ -88,14 +86,9 @@ def recording_fingerprint(recording: RecordingConfig, inputs: list[dict[str, Any
 
 
 def hash_inputs(
-    files: Sequence[tuple[str, str, Path]], cached: dict[str, Any], shared: Path | None = None
+    files: Sequence[tuple[str, str, Path]], cached: dict[str, Any], sha256: Callable[[Path], str] = file_sha256
 ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
-    """Hash inputs, reusing hashes of files whose size and mtime did not change.
-
-    ``shared``: a folder where the workers of this build share what they hashed
-    (:func:`~dustdata.build.references.shared_model`), so that a reference several
-    recordings use is read once, whichever worker gets to it first.
-    """
+    """Hash inputs with ``sha256``, reusing hashes of files whose size and mtime did not change."""
     inputs: list[dict[str, Any]] = []
     stats: dict[str, Any] = {}
     for root, relative, path in files:
@@ -104,11 +97,8 @@ def hash_inputs(
         known = cached.get(key)
         if known and known["bytes"] == status.st_size and known["mtime_ns"] == status.st_mtime_ns:
             digest = known["sha256"]
-        elif shared is None:
-            digest = file_sha256(path)
         else:
-            identity = f"sha256 {path.resolve()} {status.st_size} {status.st_mtime_ns} {status.st_ctime_ns}"
-            digest = shared_model(shared, identity, partial(file_sha256, path), str)
+            digest = sha256(path)
         stats[key] = {"bytes": status.st_size, "mtime_ns": status.st_mtime_ns, "sha256": digest}
         inputs.append({"root": root, "path": relative, "bytes": status.st_size, "sha256": digest})
     return inputs, stats

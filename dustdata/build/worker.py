@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from dustdata import __version__
-from dustdata.build.references import ReferenceCache
+from dustdata.build.references import ReferenceCache, shared_sha256
 from dustdata.build.result import RecordingOutcome, Staged
 from dustdata.build.state import (
     cached_outcome,
@@ -26,6 +26,7 @@ from dustdata.build.state import (
     verify_partition,
     worker_fields,
 )
+from dustdata.dataset.integrity import file_sha256
 from dustdata.dataset.labels import ManualLabels, label_files
 from dustdata.dataset.manifest import RecordingSummary, TruthCounts
 from dustdata.dataset.store import RecordingWriter
@@ -102,6 +103,13 @@ def _input_files(recording: RecordingConfig, out: Path, sources: _Sources) -> li
     return [(root, relative, unique[(root, relative)]) for root, relative in sorted(unique)]
 
 
+def _sha256(task: RecordingTask, sources: _Sources) -> Callable[[Path], str]:
+    """How to hash the recording's inputs: a shared reference's files through the task's folder (read once)."""
+    if task.reference_folder is None or sources.reference is sources.data:
+        return file_sha256
+    return shared_sha256(task.reference_folder, sources.reference.input_files())
+
+
 def source_options(recording: RecordingConfig, spec: SourceSpec) -> dict[str, Any]:
     """Options for the source of ``spec``: the sensor serial when given; topics and odometry settings, bags only."""
     path = spec.path
@@ -142,14 +150,14 @@ def build_recording(task: RecordingTask, references: ReferenceCache | None = Non
             # Nothing to compare the hashes with: hash beside the build, on a second thread
             # (hashing releases the GIL), rather than before it.
             with ThreadPoolExecutor(max_workers=1, thread_name_prefix="dustdata-hash") as hashing:
-                hashed = hashing.submit(hash_inputs, files, cached_stats, task.reference_folder)
+                hashed = hashing.submit(hash_inputs, files, cached_stats, _sha256(task, sources))
                 summary = _summary(recording, fingerprint="", inputs=[])
                 rows, part = _build(task, summary, sources, references)
                 with _dropped_on_error(part):
                     inputs, stats = hashed.result()
             summary.fingerprint, summary.inputs = recording_fingerprint(recording, inputs), inputs
             return _built(recording, summary, rows, _state(summary, part, stats), started)
-        inputs, stats = hash_inputs(files, cached_stats, task.reference_folder)
+        inputs, stats = hash_inputs(files, cached_stats, _sha256(task, sources))
         fingerprint = recording_fingerprint(recording, inputs)
         if previous.get("fingerprint") == fingerprint and verify_partition(task.out, recording.name, previous):
             # same content (e.g. a file touched): refresh the recorded stats, keep the partition

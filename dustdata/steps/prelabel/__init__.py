@@ -16,7 +16,7 @@ from dustdata.steps.prelabel.moving_cues import LocalSurfaces, SolidObjects
 from dustdata.steps.prelabel.params import Cue, PrelabelMethod, PrelabelParams, SubsetKind
 from dustdata.steps.prelabel.static import StaticLabeler, StaticReference, prelabel_static
 from dustdata.steps.prelabel.static_cues import solid_foreground, veiling_returns
-from dustdata.steps.prelabel.static_sweeps import SolidImage, persisting_solid
+from dustdata.steps.prelabel.static_sweeps import SolidImage, persisting_at
 from dustdata.steps.prelabel.voxels import voxel_keys
 
 __all__ = [
@@ -30,7 +30,7 @@ __all__ = [
     "StaticLabeler",
     "StaticReference",
     "SubsetKind",
-    "persisting_solid",
+    "persisting_at",
     "prelabel_moving",
     "prelabel_static",
     "solid_foreground",

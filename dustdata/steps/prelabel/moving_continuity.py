@@ -75,20 +75,18 @@ class ContinuedObjects:
         points: npt.NDArray[np.float64],
         decided: npt.NDArray[np.uint8],
         component: npt.NDArray[np.int32],
-        see_through: npt.NDArray[np.bool_] | None = None,
+        see_through: npt.NDArray[np.bool_],
     ) -> None:
         """Mark the candidates (``index``, world ``points``, ``component``) continuing last sweep's finds, in place.
 
         Then keep for the next sweep this sweep's finds (``decided`` before this cue) that may be carried on.
-        ``see_through`` is :func:`seen_through` of ``index`` when the caller has it.
+        ``see_through`` is :func:`seen_through` of ``index`` (the caller's opaque test needs it too).
         """
         params = self.params
         if not params.map_continuity or len(index) == 0:
             self.previous = np.zeros((0, 3))
             return
         found = decided[index] != Cue.NONE
-        if see_through is None:
-            see_through = seen_through(frame, index)
         open_index = np.flatnonzero(~found & ~see_through)
         if len(self.previous) and len(open_index):
             distance, _ = cKDTree(self.previous, balanced_tree=False, compact_nodes=False).query(

@@ -412,7 +412,7 @@ class SolidObjects:
         persistent, thick = self._persistent(points)
         self.history.append(points[~thick])
         if len(index) == 0:
-            self.continued(frame, index, points, decided, np.zeros(0, dtype=np.int32))
+            self.continued(frame, index, points, decided, np.zeros(0, dtype=np.int32), np.zeros(0, dtype=bool))
             return decided
         coherent = np.zeros(len(index), dtype=bool)
         if params.map_coherence:

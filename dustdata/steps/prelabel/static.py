@@ -332,7 +332,6 @@ def _attach(
     ``memory`` then keeps this sweep's, its own finds too.
     """
     range_m, pixel = at
-    label, score, cue = decided
     window = (
         Window(params.coherence_window, shape) if memory is None else memory.window_for(params.coherence_window, shape)
     )
@@ -341,9 +340,7 @@ def _attach(
     attached = np.zeros(0, dtype=np.intp)
     if len(anchors):
         attached = attached_returns(frame, range_m, pixel, dust, anchors, params, window)
-        label[attached] = LABEL_NONDUST
-        score[attached] = params.solid_score
-        cue[attached] = Cue.ATTACHED
+        _mark(decided, attached, LABEL_NONDUST, Cue.ATTACHED, params.solid_score)
     if memory is not None:
         memory.previous = solid.joined(window.anchors(frame, attached, pixel, range_m))
 

@@ -50,7 +50,7 @@ class SolidImage:
         """The ``solid`` points of a labeled ``frame`` (``shape``: the reference's rings and columns).
 
         ``with_near=False`` leaves ``near`` empty: the steady cue's images never
-        seed :func:`persisting_solid`, so their dilation would be wasted.
+        seed :func:`persisting_at`, so their dilation would be wasted.
         """
         return cls.at(frame, indices(solid), shape, params, with_near)
 
@@ -151,14 +151,14 @@ class SolidImage:
         return index
 
 
-def persisting_solid(
+def persisting_at(
     frame: Frame,
     range_m: npt.NDArray[np.float64],
-    candidates: npt.NDArray[np.bool_],
+    index: npt.NDArray[np.intp],
     previous: SolidImage,
     params: PrelabelParams,
-) -> npt.NDArray[np.bool_]:
-    """Of ``candidates``, the points next to a solid return of the previous sweep at about their range.
+) -> npt.NDArray[np.intp]:
+    """Of the candidates at ``index`` (ascending), those next to a previous sweep's solid return at about their range.
 
     A person or a cart moves as one piece, at walking speed: a fragment too
     small for a component this sweep (its pixels dropped out) continues what
@@ -167,19 +167,6 @@ def persisting_solid(
     when the reflectivity cue is on). Only the previous sweep's coherent
     components seed it, never its own finds, so it cannot creep into a plume.
     """
-    result = np.zeros(frame.n_points, dtype=bool)
-    result[persisting_at(frame, range_m, indices(candidates), previous, params)] = True
-    return result
-
-
-def persisting_at(
-    frame: Frame,
-    range_m: npt.NDArray[np.float64],
-    index: npt.NDArray[np.intp],
-    previous: SolidImage,
-    params: PrelabelParams,
-) -> npt.NDArray[np.intp]:
-    """:func:`persisting_solid` of the candidates at indices ``index`` (ascending): those persisting, indices."""
     points = frame.points
     rings, columns = previous.shape
     ring, column = points["ring"].take(index).astype(np.intp), points["column"].take(index).astype(np.intp)
