@@ -10,6 +10,7 @@ $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[dev,ray]'
+	$(PY) -m compileall -q dustdata  # the bytecode a wheel install writes: no command compiles it each run
 	touch $@
 
 venv: $(VENV)/.installed

@@ -60,7 +60,7 @@ ROOT = Path(__file__).resolve().parents[1]
 TESTS = ROOT / "tests"
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from processes import ProcessRun, alternate, best, least_cpu, middle, run_process  # noqa: E402
+from processes import ProcessRun, alternate, best, compile_bytecode, least_cpu, middle, run_process  # noqa: E402
 
 #: ``prctl`` option: orphaned descendants are re-parented to this process (Linux).
 PR_SET_CHILD_SUBREAPER = 36
@@ -408,6 +408,8 @@ def main() -> None:
         parser.error("--against-set needs --config (the settings are added to that config)")
     adopt_orphans()
     checkouts = {"this": ROOT} | ({"against": args.against.resolve()} if args.against else {})
+    for checkout in checkouts.values():
+        compile_bytecode(checkout)
     with tempfile.TemporaryDirectory(prefix="dustdata-bench-") as tmp_text:
         tmp = Path(tmp_text)
         config = None if args.skip_simulator else (args.config or simulate_mini(tmp))

@@ -37,7 +37,7 @@ sys.path.insert(0, str(ROOT / "tests"))
 
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from processes import ProcessRun, alternate, best, least_cpu, middle, run_process  # noqa: E402
+from processes import ProcessRun, alternate, best, compile_bytecode, least_cpu, middle, run_process  # noqa: E402
 
 from dustdata.formats.pcap.records import Datagram  # noqa: E402
 from dustdata.formats.pcap.write import write_capture  # noqa: E402
@@ -203,6 +203,8 @@ def main() -> None:
     )
     parser.add_argument("--no-rss", action="store_true", help="skip the 10 s / 60 s peak-RSS comparison")
     args = parser.parse_args()
+    for checkout in (ROOT, *([args.baseline] if args.baseline else [])):
+        compile_bytecode(checkout)
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
         for sweeps in args.sweeps:

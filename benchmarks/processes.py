@@ -7,6 +7,7 @@ from the kernel (``wait4``), not from sampling.
 
 from __future__ import annotations
 
+import compileall
 import os
 import subprocess
 import tempfile
@@ -17,6 +18,7 @@ from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
     from collections.abc import Callable, Sequence
+    from pathlib import Path
 
 
 @dataclass(frozen=True)
@@ -49,6 +51,18 @@ def run_process(argv: Sequence[str], *, env: dict[str, str] | None = None) -> Pr
             message = f"{' '.join(argv[:4])} ... failed ({child.returncode}):\n{errors.read()[-2000:]}"
             raise SystemExit(message)
     return ProcessRun(wall, usage.ru_maxrss / 1024, stdout, usage.ru_utime + usage.ru_stime)
+
+
+def compile_bytecode(checkout: Path) -> None:
+    """Write ``checkout``'s bytecode, as ``pip install`` does, so no timed command compiles dustdata.
+
+    A command run with ``PYTHONDONTWRITEBYTECODE`` (set on some machines, this one included)
+    otherwise compiles every module it imports from source, each run; the installed
+    packages it is compared with have theirs.
+    """
+    if not compileall.compile_dir(checkout / "dustdata", quiet=1):
+        raise SystemExit(f"{checkout}: dustdata does not compile")
+    print(f"bytecode of {checkout}/dustdata written (as pip install does)")
 
 
 def alternate(commands: dict[str, Callable[[], ProcessRun]], runs: int) -> dict[str, list[ProcessRun]]:

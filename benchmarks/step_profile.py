@@ -112,6 +112,8 @@ def install(watch: Stopwatch) -> None:
     from dustdata.sources.ouster_pcap import PcapSource  # noqa: PLC0415
     from dustdata.sources.rosbag import source as bag_source  # noqa: PLC0415
     from dustdata.steps.prelabel import MovingReference, StaticReference  # noqa: PLC0415
+    from dustdata.steps.prelabel import moving as moving_labels  # noqa: PLC0415
+    from dustdata.steps.prelabel import static as static_labels  # noqa: PLC0415
 
     pq.ParquetWriter.write_table = watch.off_thread("write", pq.ParquetWriter.write_table)  # type: ignore[method-assign]
     worker._Sources.open = classmethod(watch.call("open sources", worker._Sources.open.__func__))  # type: ignore[method-assign]  # noqa: SLF001
@@ -124,9 +126,12 @@ def install(watch: Stopwatch) -> None:
     worker.filter_distance = watch.call("filter", worker.filter_distance)
     if hasattr(worker, "prelabel_static"):  # before the stateful static labeler
         worker.prelabel_static = watch.call("pre-label", worker.prelabel_static)
-    if hasattr(worker, "StaticLabeler"):
-        worker.StaticLabeler.__call__ = watch.call("pre-label", worker.StaticLabeler.__call__)  # type: ignore[method-assign]
-    worker.prelabel_moving = watch.call("pre-label", worker.prelabel_moving)
+    if hasattr(static_labels, "StaticLabeler"):
+        static_labels.StaticLabeler.__call__ = watch.call("pre-label", static_labels.StaticLabeler.__call__)  # type: ignore[method-assign]
+    # the worker named the labelers at its import before; now it takes them from their modules when it labels
+    for home in (worker, moving_labels):
+        if hasattr(home, "prelabel_moving"):
+            home.prelabel_moving = watch.call("pre-label", home.prelabel_moving)
     for reference in (StaticReference, MovingReference):
         reference.build = classmethod(watch.call("pre-label", reference.build.__func__))  # type: ignore[method-assign]
     TruthLookup.load = classmethod(watch.call("truth", TruthLookup.load.__func__))  # type: ignore[method-assign]

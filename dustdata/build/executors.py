@@ -39,6 +39,8 @@ _PRELOAD = (
     "scipy.spatial",
     "dustdata.build.lifetime",
     "dustdata.build.worker",
+    "dustdata.steps.prelabel.moving",
+    "dustdata.steps.prelabel.static",
     "dustdata.sources.ouster_pcap",
     "dustdata.sources.rosbag.source",
 )

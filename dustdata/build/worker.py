@@ -37,13 +37,6 @@ from dustdata.sources import BAG_SUFFIXES, open_source
 from dustdata.steps.distance import filter_distance
 from dustdata.steps.echoes import echo_mask
 from dustdata.steps.extract import continues_after
-from dustdata.steps.prelabel import (
-    MovingReference,
-    SolidObjects,
-    StaticLabeler,
-    StaticReference,
-    prelabel_moving,
-)
 from dustdata.steps.temporal import TemporalFeatures
 
 if TYPE_CHECKING:
@@ -291,6 +284,12 @@ def _reference_labeler(
     ``key``, or from the task's ``reference_folder`` when another worker built it
     (``selected`` is then not read), and kept there otherwise.
     """
+    # the labelers import scipy: loaded where a recording is labeled (the pool's fork server
+    # preloads them), not in a build process that only hands out tasks
+    from dustdata.steps.prelabel.moving import MovingReference, prelabel_moving  # noqa: PLC0415
+    from dustdata.steps.prelabel.moving_cues import SolidObjects  # noqa: PLC0415
+    from dustdata.steps.prelabel.static import StaticLabeler, StaticReference  # noqa: PLC0415
+
     recording = task.recording
     params = recording.params
     frames = (filter_distance(frame, params.min_range_m, params.max_range_m, params.crop_box) for frame in selected)

@@ -23,7 +23,6 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from dustdata.frame import TEMPORAL_K_MAX, TEMPORAL_KNN_FIELDS
 from dustdata.poses import frame_xyz
@@ -84,6 +83,8 @@ def temporal_columns(frame: Frame, previous: Frame | None, params: TemporalParam
     moved = previous if np.array_equal(previous.pose, frame.pose) else transform_into(previous, frame)
     previous_xyz = frame_xyz(moved)
     xyz = frame_xyz(frame)
+    from scipy.spatial import cKDTree  # noqa: PLC0415 - only where temporal features are on
+
     distance, index = cKDTree(previous_xyz, balanced_tree=False).query(xyz, k=params.k)
     distance = np.asarray(distance, dtype=np.float64).reshape(count, params.k)
     index = np.asarray(index).reshape(count, params.k)
