@@ -62,12 +62,12 @@ class Recorded:
 
 def record(config: Path) -> list[Recorded]:
     """Build ``config`` and keep the moving pre-labeler's inputs, per recording."""
-    from dustdata.build import worker  # noqa: PLC0415
     from dustdata.build.pipeline import build_dataset  # noqa: PLC0415
+    from dustdata.steps.prelabel import moving  # noqa: PLC0415 - where the worker takes its labeler from
 
     recordings: dict[int, Recorded] = {}
     reference_frames: dict[int, list[Any]] = {}
-    build, labeler = worker.MovingReference.build, worker.prelabel_moving
+    build, labeler = moving.MovingReference.build, moving.prelabel_moving
 
     def keep_reference(frames: Any, params: Any) -> Any:
         kept = list(frames)
@@ -80,14 +80,14 @@ def record(config: Path) -> list[Recorded]:
         recorded.frames.append(frame)
         return labeler(frame, reference, params, solid)
 
-    worker.MovingReference.build = keep_reference  # type: ignore[method-assign]
-    worker.prelabel_moving = keep
+    moving.MovingReference.build = keep_reference  # type: ignore[method-assign]
+    moving.prelabel_moving = keep
     try:
         with tempfile.TemporaryDirectory() as out:
             build_dataset(config, Path(out) / "build", jobs=1, force=True)
     finally:
-        worker.MovingReference.build = build  # type: ignore[method-assign]
-        worker.prelabel_moving = labeler
+        moving.MovingReference.build = build  # type: ignore[method-assign]
+        moving.prelabel_moving = labeler
     return list(recordings.values())
 
 

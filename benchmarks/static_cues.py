@@ -75,11 +75,11 @@ class Recorded:
 
 def record(config: Path) -> list[Recorded]:
     """Build ``config`` and keep the static labelers' inputs, per recording."""
-    from dustdata.build import worker  # noqa: PLC0415
     from dustdata.build.pipeline import build_dataset  # noqa: PLC0415
+    from dustdata.steps.prelabel import static  # noqa: PLC0415 - where the worker takes its labeler from
 
     recordings: list[Recorded] = []
-    labeler_class = worker.StaticLabeler
+    labeler_class = static.StaticLabeler
 
     class Keeping(labeler_class):  # type: ignore[misc, valid-type]
         def __init__(self, reference: Any, params: Any) -> None:
@@ -91,12 +91,12 @@ def record(config: Path) -> list[Recorded]:
             self.recorded.frames.append(frame)
             return super().__call__(frame)
 
-    worker.StaticLabeler = Keeping
+    static.StaticLabeler = Keeping
     try:
         with tempfile.TemporaryDirectory() as out:
             build_dataset(config, Path(out) / "build", jobs=1, force=True)
     finally:
-        worker.StaticLabeler = labeler_class
+        static.StaticLabeler = labeler_class
     return [recording for recording in recordings if recording.frames]
 
 

@@ -11,6 +11,7 @@ from test_build import build, tree_bytes
 from dustdata.build import STATE_DIR, pipeline, worker
 from dustdata.build.references import ReferenceCache, shared_model
 from dustdata.dataset.config import load_config
+from dustdata.steps.prelabel import moving as moving_labels
 
 import build_scene
 
@@ -70,13 +71,13 @@ def test_shared_reference_is_built_once_per_key_and_gives_the_same_bytes(
 ) -> None:
     config = _dataset(tmp_path / "data")
     built: list[float] = []
-    original = worker.MovingReference.build.__func__  # type: ignore[attr-defined]
+    original = moving_labels.MovingReference.build.__func__  # type: ignore[attr-defined]
 
     def counting(cls: Any, frames: Any, params: Any) -> Any:
         built.append(params.zeta_m)
         return original(cls, frames, params)
 
-    monkeypatch.setattr(worker.MovingReference, "build", classmethod(counting))
+    monkeypatch.setattr(moving_labels.MovingReference, "build", classmethod(counting))
     build(config, tmp_path / "one", jobs=1)
     assert built == [0.2, 0.3]  # m2 reuses m1's map; m3's parameters differ
     monkeypatch.undo()
@@ -128,16 +129,26 @@ def test_get_or_build_keeps_by_key_and_builds_unkeyed_each_time() -> None:
     assert len(builds) == 4
 
 
-def test_pool_tasks_share_a_reference_and_the_first_user_starts_first(tmp_path: Path) -> None:
+def test_pool_tasks_share_a_reference_and_no_worker_starts_by_waiting_for_it(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     config = _dataset(tmp_path / "data")
+    # m2 is the biggest recording, but it loads the map m1 builds; m3's parameters differ: its map is its own
+    sizes = {"m1": 10, "m2": 50, "m3": 10}
+
+    def input_bytes(recording: Any, *, with_reference: bool = True) -> int:
+        return sizes[recording.name] + (20 if with_reference else 0)
+
+    monkeypatch.setattr(pipeline, "_input_bytes", input_bytes)
     tasks = [worker.RecordingTask(recording, tmp_path / "out") for recording in load_config(config).recordings]
     folder = tmp_path / "shared"
-    scheduled = pipeline._scheduled(tasks, folder)
-    names = [task.recording.name for task in scheduled]
-    assert names[0] == "m1"  # the reference counts towards its first recording only
-    assert all(task.reference_folder == folder for task in scheduled)
+    scheduled = pipeline._scheduled(tasks, folder, 2)
+    assert [task.recording.name for task in scheduled] == ["m1", "m3", "m2"]
+    assert [task.reference_folder for task in scheduled] == [folder, None, folder]
     assert folder.is_dir()
-    single = pipeline._scheduled(tasks[1:2], tmp_path / "unused")
+    one_worker = pipeline._scheduled(tasks, tmp_path / "one", 1)
+    assert [task.recording.name for task in one_worker] == ["m1", "m2", "m3"]  # then biggest first
+    single = pipeline._scheduled(tasks[1:2], tmp_path / "unused", 2)
     assert single[0].reference_folder is None  # nobody else uses its reference
     assert not (tmp_path / "unused").exists()
 

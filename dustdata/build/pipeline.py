@@ -41,7 +41,7 @@ from dustdata.build.publish import keep_last_good, publish
 from dustdata.build.references import ReferenceCache
 from dustdata.build.result import BuildResult, RecordingOutcome
 from dustdata.build.state import STORE_RECORD, cached_outcome, read_state, unchanged, write_store_record
-from dustdata.build.worker import RecordingTask, build_recording, describe_error
+from dustdata.build.worker import RecordingTask, build_recording, describe_error, source_options
 from dustdata.dataset.config import RecordingConfig, load_config
 from dustdata.dataset.label_keys import migrate_label_files
 from dustdata.dataset.manifest import manifest_document, write_manifest
@@ -99,7 +99,7 @@ def build_dataset(
         shared = None
         if executor != "local" or (workers or 1) > 1:
             shared = temporary_sibling(out / STATE_DIR / "references")  # removed with the other temporaries
-            tasks = _scheduled(tasks, shared)
+            tasks = _scheduled(tasks, shared, workers or default_jobs())
         with (
             progress_sink(
                 enabled=bool(tasks) and interactive() and executor == "local", pool=(workers or 1) > 1
@@ -158,18 +158,19 @@ def _outcome(item: RecordingTask | RecordingOutcome, by_name: dict[str, Recordin
     return by_name[name] or RecordingOutcome(name, None, error="not built: the build stopped at the first failure")
 
 
-def _scheduled(tasks: list[RecordingTask], shared: Path) -> list[RecordingTask]:
+def _scheduled(tasks: list[RecordingTask], shared: Path, workers: int) -> list[RecordingTask]:
     """The tasks for a pool, biggest first, those whose moving reference others use too sharing it in ``shared``.
 
     Biggest first: a long recording started last would leave the other workers idle.
     A shared reference counts towards the first of its recordings only (the others
-    load it), so those others start later, when it is likely built.
+    load it), and none of those others is among the ``workers`` tasks that start the
+    pool: a worker that started with one would wait, idle, while the first builds the map.
     """
-    users: dict[Path, list[int]] = {}
+    users: dict[tuple[object, ...], list[int]] = {}
     for index, task in enumerate(tasks):
         recording = task.recording
         if recording.reference.path != recording.source.path and _maps(recording):
-            users.setdefault(recording.reference.path.resolve(), []).append(index)
+            users.setdefault(_map_settings(recording), []).append(index)
     later = {index for indices in users.values() if len(indices) > 1 for index in indices[1:]}
     sharing = {index for indices in users.values() if len(indices) > 1 for index in indices}
     if sharing:
@@ -178,7 +179,18 @@ def _scheduled(tasks: list[RecordingTask], shared: Path) -> list[RecordingTask]:
         (-_input_bytes(task.recording, with_reference=index not in later), index, task)
         for index, task in enumerate(tasks)
     ]
-    return [replace(task, reference_folder=shared) if index in sharing else task for _, index, task in sorted(sized)]
+    order = [index for _, index, _ in sorted(sized)]
+    starting = [index for index in order if index not in later][:workers]
+    order = starting + [index for index in order if index not in starting]
+    return [replace(tasks[index], reference_folder=shared) if index in sharing else tasks[index] for index in order]
+
+
+def _map_settings(recording: RecordingConfig) -> tuple[object, ...]:
+    """What makes two recordings' reference maps one: the worker's key without the files' sizes and times."""
+    params, spec = recording.params, recording.reference
+    options = sorted((key, repr(value)) for key, value in source_options(recording, spec).items())
+    ranges = (params.min_range_m, params.max_range_m, repr(params.crop_box))
+    return (spec.path.resolve(), spec.frames, tuple(options), *ranges, repr(params.prelabel))
 
 
 def _maps(recording: RecordingConfig) -> bool:
