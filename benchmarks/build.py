@@ -67,7 +67,9 @@ PR_SET_CHILD_SUBREAPER = 36
 
 #: Seconds of recording per sweep (the simulated sensors run at 10 Hz).
 SWEEP_S = 0.1
-BUILD_COMMAND = (sys.executable, "-m", "dustdata", "build")
+#: ``-P``: dustdata from ``PYTHONPATH`` (the checkout being timed), never from the working
+#: directory, which ``-m`` and ``-c`` otherwise put first on ``sys.path``.
+BUILD_COMMAND = (sys.executable, "-P", "-m", "dustdata", "build")
 #: Synthetic robot speed; the box room is 20 m long, so 60 s stays inside it.
 SPEED_M_S = 0.2
 
@@ -143,7 +145,8 @@ def run_build(
 ) -> dict[str, object]:
     """Build in a child process (``env``: another checkout's); return its report plus the child's peak RSS."""
     script = BUILD_SCRIPT.format(tests=str(TESTS), synthetic=synthetic, config=str(config), out=str(out), jobs=jobs)
-    completed = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=False, env=env)
+    command = [sys.executable, "-P", "-c", script]  # -P: see BUILD_COMMAND
+    completed = subprocess.run(command, capture_output=True, text=True, check=False, env=env or checkout_env(ROOT))
     if completed.returncode != 0:
         raise SystemExit(f"build failed:\n{completed.stderr}")
     report: dict[str, object] = json.loads(completed.stdout.strip().splitlines()[-1])
