@@ -11,7 +11,7 @@ gets ``unobserved_score``.
 from __future__ import annotations
 
 import itertools
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -20,7 +20,7 @@ from scipy.spatial import cKDTree
 from dustdata.frame import LABEL_DUST, LABEL_NONDUST
 from dustdata.steps.prelabel.moving_cues import LocalSurfaces, SolidObjects, off_surface, second_return_gap
 from dustdata.steps.prelabel.params import Cue, low_confidence_label, with_labels
-from dustdata.steps.prelabel.voxels import find_keys, neighbour_keys, reduce_voxels, voxel_keys
+from dustdata.steps.prelabel.voxels import CellIndex, neighbour_keys, reduce_voxels, voxel_cells, voxel_keys
 
 if TYPE_CHECKING:
     from collections.abc import Iterable
@@ -58,6 +58,11 @@ class MovingReference:
     cells: _SupportCells
     surfaces: LocalSurfaces | None = None
     near: _NearCells | None = None
+    #: ``observed_keys`` indexed for look-ups.
+    observed_index: CellIndex = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "observed_index", CellIndex.build(self.observed_keys))
 
     @classmethod
     def build(cls, frames: Iterable[Frame], params: PrelabelParams) -> MovingReference:
@@ -85,7 +90,7 @@ class MovingReference:
 
     def observed(self, world: npt.NDArray[np.float64]) -> npt.NDArray[np.bool_]:
         """True where a reference ray passed through or ended in the point's coarse voxel."""
-        _, hit = find_keys(self.observed_keys, voxel_keys(world, self.observed_voxel_m))
+        _, hit = self.observed_index.find(voxel_cells(world, self.observed_voxel_m))
         return hit
 
     def support_distance(self, world: npt.NDArray[np.float64], delta: int, bound: float) -> npt.NDArray[np.float64]:
@@ -95,13 +100,11 @@ class MovingReference:
         ``delta`` map points skip the k-d tree (their distance is to the
         cell's centroid, never above ``zeta``).
         """
-        distance = np.full(len(world), np.inf)
         if self.tree is None or len(world) == 0:
-            return distance
-        in_cell = self.cells.lookup(world, delta)
-        resolved = ~np.isnan(in_cell)
-        distance[resolved] = in_cell[resolved]
+            return np.full(len(world), np.inf)
+        distance, resolved = self.cells.lookup(world, delta)
         rest = np.flatnonzero(~resolved)
+        distance[rest] = np.inf
         if self.near is not None and bound <= self.near.side_m:
             rest = rest[self.near.contains(world[rest])]  # the others have no map point within ``bound``
         if len(rest):
@@ -119,6 +122,13 @@ class _SupportCells:
     counts: npt.NDArray[np.int64]
     centroids: npt.NDArray[np.float64]
     side_m: float
+    index: CellIndex = field(init=False, repr=False, compare=False)
+    #: ``centroids`` axis by axis (3, cells): a point's centroid is three gathers from contiguous rows.
+    centroid_axes: npt.NDArray[np.float64] = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "index", CellIndex.build(self.keys))
+        object.__setattr__(self, "centroid_axes", np.ascontiguousarray(self.centroids.T))
 
     @classmethod
     def build(cls, map_points: npt.NDArray[np.float64], zeta_m: float) -> _SupportCells:
@@ -126,17 +136,23 @@ class _SupportCells:
         keys, sums, counts = reduce_voxels(voxel_keys(map_points, side), map_points, np.ones(len(map_points), np.int64))
         return cls(keys, counts, sums / np.maximum(counts, 1)[:, np.newaxis], side)
 
-    def lookup(self, world: npt.NDArray[np.float64], delta: int) -> npt.NDArray[np.float64]:
-        """Distance to the cell centroid where the cell holds ``delta`` map points, else ``nan``."""
+    def lookup(
+        self, world: npt.NDArray[np.float64], delta: int
+    ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.bool_]]:
+        """Distance to the cell centroid, and whether the cell holds ``delta`` map points (the distance is valid)."""
         if len(self.keys) == 0:
-            return np.full(len(world), np.nan)
-        slot, found = find_keys(self.keys, voxel_keys(world, self.side_m))
-        found &= self.counts[slot] >= delta
-        centroid = self.centroids[slot]  # every point (most are found): no gathers by index
-        x, y, z = (world[:, axis] - centroid[:, axis] for axis in range(3))
-        result: npt.NDArray[np.float64] = np.sqrt((x * x + y * y) + z * z)  # ``np.linalg.norm``'s order
-        result[~found] = np.nan
-        return result
+            return np.full(len(world), np.nan), np.zeros(len(world), dtype=bool)
+        slot, found = self.index.find(voxel_cells(world, self.side_m))
+        if delta > 1:  # every cell holds one
+            found &= self.counts.take(slot) >= delta
+        x, y, z = (world[:, axis] - self.centroid_axes[axis].take(slot) for axis in range(3))  # every point
+        x *= x
+        y *= y
+        z *= z
+        x += y
+        x += z  # ``np.linalg.norm``'s order: (x * x + y * y) + z * z
+        result: npt.NDArray[np.float64] = np.sqrt(x, out=x)
+        return result, found
 
 
 @dataclass(frozen=True, slots=True)
@@ -149,6 +165,10 @@ class _NearCells:
 
     keys: npt.NDArray[np.int64]
     side_m: float
+    index: CellIndex = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "index", CellIndex.build(self.keys))
 
     @classmethod
     def build(cls, map_points: npt.NDArray[np.float64], side_m: float) -> _NearCells:
@@ -159,7 +179,7 @@ class _NearCells:
 
     def contains(self, world: npt.NDArray[np.float64]) -> npt.NDArray[np.bool_]:
         """True where the point's cube is near the map."""
-        _, hit = find_keys(self.keys, voxel_keys(world, self.side_m))
+        _, hit = self.index.find(voxel_cells(world, self.side_m))
         return hit
 
 

@@ -29,7 +29,15 @@ from dustdata.frame import UNKNOWN_INDEX
 from dustdata.steps.prelabel.moving_continuity import ContinuedObjects, seen_through
 from dustdata.steps.prelabel.params import Cue
 from dustdata.steps.prelabel.static_cues import solid_foreground
-from dustdata.steps.prelabel.voxels import find_keys, neighbour_keys, voxel_keys
+from dustdata.steps.prelabel.voxels import (
+    CellIndex,
+    find_keys,
+    key_cells,
+    neighbour_keys,
+    pack_cells,
+    voxel_cells,
+    voxel_keys,
+)
 
 if TYPE_CHECKING:
     from collections.abc import Mapping
@@ -143,9 +151,12 @@ class LocalSurfaces:
     cell_m: float
     #: ``normals`` axis by axis (3, cells): a point's normal is three gathers from contiguous rows.
     normal_axes: npt.NDArray[np.float32] = field(init=False, repr=False, compare=False)
+    #: ``keys`` indexed for look-ups.
+    index: CellIndex = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "normal_axes", np.ascontiguousarray(self.normals.T))
+        object.__setattr__(self, "index", CellIndex.build(self.keys))
 
     @classmethod
     def build(cls, map_points: npt.NDArray[np.float64], cell_m: float) -> LocalSurfaces:
@@ -180,17 +191,18 @@ class LocalSurfaces:
         """Each point's distance along its cell's normal and the cell's thickness (NaN: no plane in that cell)."""
         if len(self.keys) == 0:
             return np.full(len(world), np.nan), np.full(len(world), np.nan)
-        keys = voxel_keys(world, self.cell_m)
-        slot, hit = find_keys(self.keys, keys)
+        cells = voxel_cells(world, self.cell_m)
+        slot, hit = self.index.find(cells)
         missing = np.flatnonzero(~hit)
+        keys = pack_cells(cells[missing])  # the shells' keys wrap at the key range's edge, as keys do
         for steps in _NEAREST_FIRST_STEPS:  # a point in an empty cell takes the plane of the nearest cell around
             if len(missing) == 0:
                 break
-            found, now = find_keys(self.keys, (keys[missing, np.newaxis] + steps).ravel())  # a shell at once
+            found, now = self.index.find(key_cells((keys[:, np.newaxis] + steps).ravel()))  # a shell at once
             found, now = found.reshape(len(missing), -1), now.reshape(len(missing), -1)
             around = now.any(axis=1)
             slot[missing[around]] = found[around, now[around].argmax(axis=1)]  # the first hit in the shell
-            missing = missing[~around]
+            missing, keys = missing[~around], keys[~around]
         x, y, z = (world[:, axis] for axis in range(3))
         normal_x, normal_y, normal_z = self.normal_axes  # every point (most have a plane): no masks
         along = x * normal_x.take(slot)  # the dot product in the order einsum sums it (x, z, y): bit-identical

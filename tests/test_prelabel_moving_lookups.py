@@ -1,0 +1,133 @@
+"""The moving pre-label's table look-ups against the binary search they replace, on random input."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from test_prelabel_moving import cloud
+
+from dustdata.steps.prelabel import LocalSurfaces, MovingReference, PrelabelParams
+from dustdata.steps.prelabel.moving_cues import _NEAREST_FIRST_STEPS
+from dustdata.steps.prelabel.voxels import (
+    KEY_BITS,
+    CellIndex,
+    find_keys,
+    key_cells,
+    pack_cells,
+    voxel_cells,
+    voxel_keys,
+)
+
+FIELD = (1 << KEY_BITS) - 1
+
+
+def random_keys(rng: np.random.Generator, count: int, *, spread: int = 6) -> np.ndarray:
+    """Sorted unique keys of a random blob of cells ``spread`` cells across, somewhere in the key range."""
+    cells = rng.integers(-spread, spread + 1, size=(count, 3)) + rng.integers(0, FIELD, size=3)
+    return np.unique(pack_cells(np.clip(cells, 0, FIELD)))
+
+
+def assert_finds_as_searched(keys: np.ndarray, index: CellIndex, cells: np.ndarray) -> np.ndarray:
+    """``index.find(cells)`` is the search's; where found."""
+    slot, found = index.find(cells)
+    expected_slot, expected = find_keys(keys, pack_cells(cells))
+    assert np.array_equal(found, expected)
+    assert np.array_equal(slot[found], expected_slot[found])
+    assert (slot[~found] == 0).all()
+    return found
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_cell_index_finds_what_the_search_finds(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    keys = random_keys(rng, int(rng.integers(1, 400)), spread=int(rng.integers(1, 12)))
+    if seed % 3 == 0:  # a few keys at the key range's edges: too scattered for the grid, searched
+        edges = rng.choice([0, 1, FIELD - 1, FIELD], size=(8, 3))
+        keys = np.union1d(keys, pack_cells(edges))
+    index = CellIndex.build(keys)
+    assert (index.columns is None) == (seed % 3 == 0)
+    near = key_cells(keys[rng.integers(0, len(keys), 3000)]) + rng.integers(-2, 3, size=(3000, 3))
+    found = assert_finds_as_searched(keys, index, np.clip(near, 0, FIELD))
+    assert found.any()
+    assert not found.all()
+    anywhere = np.concatenate([pack_cells(near), rng.integers(-(1 << 62), 1 << 62, size=500)])
+    assert_finds_as_searched(keys, index, key_cells(anywhere))  # x outside the field as well
+
+
+def test_cell_index_of_no_keys_finds_nothing() -> None:
+    index = CellIndex.build(np.zeros(0, dtype=np.int64))
+    slot, found = index.find(np.array([[0, 0, 0], [5, 5, 5]]))
+    assert not found.any()
+    assert (slot == 0).all()
+
+
+def test_wrapped_neighbour_keys_unpack_to_cells_their_search_finds() -> None:
+    rng = np.random.default_rng(7)
+    corner = np.unique(pack_cells(rng.integers(FIELD - 6, FIELD + 1, size=(300, 3))))  # at the key range's corner
+    spread = np.union1d(random_keys(rng, 300), pack_cells(np.array([[5, FIELD, FIELD], [5, 0, 0], [6, 0, 0]])))
+    for keys, dense in ((corner, True), (spread, False)):
+        index = CellIndex.build(keys)
+        assert (index.columns is not None) == dense
+        shifted = (keys[:, np.newaxis] + np.concatenate(_NEAREST_FIRST_STEPS)).ravel()  # they wrap at the edges
+        assert np.array_equal(pack_cells(key_cells(shifted)), shifted)
+        assert assert_finds_as_searched(keys, index, key_cells(shifted)).any()
+
+
+def test_voxel_keys_pack_voxel_cells() -> None:
+    xyz = np.random.default_rng(2).normal(scale=1e5, size=(1000, 3))
+    cells = voxel_cells(xyz, 0.15)
+    assert np.array_equal(cells, np.clip(np.floor(xyz / 0.15).astype(np.int64) + (1 << (KEY_BITS - 1)), 0, FIELD))
+    assert np.array_equal(key_cells(voxel_keys(xyz, 0.15)), cells)
+
+
+def searched_distance(surfaces: LocalSurfaces, world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:meth:`LocalSurfaces.distance` the straightforward way: a search per point and per cell around."""
+    keys = voxel_keys(world, surfaces.cell_m)
+    slot, hit = find_keys(surfaces.keys, keys)
+    for row in np.flatnonzero(~hit):
+        for step in np.concatenate(_NEAREST_FIRST_STEPS):
+            around, there = find_keys(surfaces.keys, keys[row : row + 1] + step)
+            if there[0]:
+                slot[row], hit[row] = around[0], True
+                break
+    normals = surfaces.normals[slot].astype(np.float64)
+    along = np.abs(np.einsum("ij,ij->i", world, normals) - surfaces.offsets[slot])
+    thickness = surfaces.thickness_m[slot].astype(np.float64)
+    along[~hit] = np.nan
+    thickness[~hit] = np.nan
+    return along, thickness
+
+
+def test_local_surfaces_distance_matches_a_search_per_point() -> None:
+    rng = np.random.default_rng(5)
+    map_points = rng.uniform(-2.0, 2.0, (3000, 3)) * [1.0, 1.0, 0.1]
+    surfaces = LocalSurfaces.build(map_points, 0.15)
+    world = rng.uniform(-2.6, 2.6, (4000, 3)) * [1.0, 1.0, 0.3]
+    along, thickness = surfaces.distance(world)
+    expected_along, expected_thickness = searched_distance(surfaces, world)
+    assert np.array_equal(along, expected_along, equal_nan=True)
+    assert np.array_equal(thickness, expected_thickness, equal_nan=True)
+    assert np.isnan(along).any()
+    assert np.isfinite(along).any()
+
+
+@pytest.mark.parametrize("delta", [1, 3])
+def test_support_and_observed_match_a_search(delta: int) -> None:
+    rng = np.random.default_rng(delta)
+    params = PrelabelParams(delta=delta)
+    reference = MovingReference.build([cloud(rng.uniform(-3.0, 3.0, (5000, 3)) * [1.0, 1.0, 0.2])], params)
+    world = rng.uniform(-4.0, 4.0, (6000, 3)) * [1.0, 1.0, 0.3]
+    distance = reference.support_distance(world, delta, 1.5 * params.zeta_m)
+    expected, _ = reference.tree.query(world, k=delta, distance_upper_bound=1.5 * params.zeta_m)
+    expected = expected if delta == 1 else expected[:, -1]
+    cells = reference.cells
+    slot, in_cell = find_keys(cells.keys, voxel_keys(world, cells.side_m))
+    in_cell &= cells.counts[slot] >= delta
+    expected[in_cell] = np.linalg.norm(world[in_cell] - cells.centroids[slot[in_cell]], axis=1)
+    assert np.array_equal(distance, expected)
+    assert in_cell.any()
+    assert (~in_cell & np.isfinite(expected)).any()
+    _, observed = find_keys(reference.observed_keys, voxel_keys(world, reference.observed_voxel_m))
+    assert np.array_equal(reference.observed(world), observed)
+    assert observed.any()
+    assert not observed.all()
