@@ -14,6 +14,7 @@ from dustdata.steps.prelabel.voxels import (
     find_keys,
     key_cells,
     pack_cells,
+    sorted_unique,
     voxel_cells,
     voxel_keys,
 )
@@ -33,7 +34,7 @@ def assert_finds_as_searched(keys: np.ndarray, index: CellIndex, cells: np.ndarr
     expected_slot, expected = find_keys(keys, pack_cells(cells))
     assert np.array_equal(found, expected)
     assert np.array_equal(slot[found], expected_slot[found])
-    assert (slot[~found] == 0).all()
+    assert ((slot >= 0) & (slot < max(len(keys), 1))).all()
     return found
 
 
@@ -45,7 +46,7 @@ def test_cell_index_finds_what_the_search_finds(seed: int) -> None:
         edges = rng.choice([0, 1, FIELD - 1, FIELD], size=(8, 3))
         keys = np.union1d(keys, pack_cells(edges))
     index = CellIndex.build(keys)
-    assert (index.columns is None) == (seed % 3 == 0)
+    assert (index.bases is None) == (seed % 3 == 0)
     near = key_cells(keys[rng.integers(0, len(keys), 3000)]) + rng.integers(-2, 3, size=(3000, 3))
     found = assert_finds_as_searched(keys, index, np.clip(near, 0, FIELD))
     assert found.any()
@@ -67,8 +68,8 @@ def test_wrapped_neighbour_keys_unpack_to_cells_their_search_finds() -> None:
     spread = np.union1d(random_keys(rng, 300), pack_cells(np.array([[5, FIELD, FIELD], [5, 0, 0], [6, 0, 0]])))
     for keys, dense in ((corner, True), (spread, False)):
         index = CellIndex.build(keys)
-        assert (index.columns is not None) == dense
-        shifted = (keys[:, np.newaxis] + np.concatenate(_NEAREST_FIRST_STEPS)).ravel()  # they wrap at the edges
+        assert (index.bases is not None) == dense
+        shifted = (keys[:, np.newaxis] + _NEAREST_FIRST_STEPS).ravel()  # they wrap at the edges
         assert np.array_equal(pack_cells(key_cells(shifted)), shifted)
         assert assert_finds_as_searched(keys, index, key_cells(shifted)).any()
 
@@ -85,7 +86,7 @@ def searched_distance(surfaces: LocalSurfaces, world: np.ndarray) -> tuple[np.nd
     keys = voxel_keys(world, surfaces.cell_m)
     slot, hit = find_keys(surfaces.keys, keys)
     for row in np.flatnonzero(~hit):
-        for step in np.concatenate(_NEAREST_FIRST_STEPS):
+        for step in _NEAREST_FIRST_STEPS:
             around, there = find_keys(surfaces.keys, keys[row : row + 1] + step)
             if there[0]:
                 slot[row], hit[row] = around[0], True
@@ -131,3 +132,10 @@ def test_support_and_observed_match_a_search(delta: int) -> None:
     assert np.array_equal(reference.observed(world), observed)
     assert observed.any()
     assert not observed.all()
+
+
+@pytest.mark.parametrize("count", [0, 1, 2, 5000])
+def test_sorted_unique_is_numpys_unique(count: int) -> None:
+    keys = np.random.default_rng(count).integers(-50, 50, count) << 40
+    assert np.array_equal(sorted_unique(keys), np.unique(keys))
+    assert sorted_unique(keys).dtype == keys.dtype

@@ -20,7 +20,14 @@ from scipy.spatial import cKDTree
 from dustdata.frame import LABEL_DUST, LABEL_NONDUST
 from dustdata.steps.prelabel.moving_cues import LocalSurfaces, SolidObjects, off_surface, second_return_gap
 from dustdata.steps.prelabel.params import Cue, low_confidence_label, with_labels
-from dustdata.steps.prelabel.voxels import CellIndex, neighbour_keys, reduce_voxels, voxel_cells, voxel_keys
+from dustdata.steps.prelabel.voxels import (
+    CellIndex,
+    neighbour_keys,
+    reduce_voxels,
+    sorted_unique,
+    voxel_cells,
+    voxel_keys,
+)
 
 if TYPE_CHECKING:
     from collections.abc import Iterable
@@ -172,10 +179,10 @@ class _NearCells:
 
     @classmethod
     def build(cls, map_points: npt.NDArray[np.float64], side_m: float) -> _NearCells:
-        occupied = np.unique(voxel_keys(map_points, side_m))
+        occupied = sorted_unique(voxel_keys(map_points, side_m))
         steps = (-1, 0, 1)
         around = [neighbour_keys(occupied, offset) for offset in itertools.product(steps, steps, steps)]
-        return cls(np.unique(np.concatenate(around)), side_m)
+        return cls(sorted_unique(np.concatenate(around)), side_m)
 
     def contains(self, world: npt.NDArray[np.float64]) -> npt.NDArray[np.bool_]:
         """True where the point's cube is near the map."""
@@ -228,7 +235,7 @@ class _KeySet:
     def keys(self) -> npt.NDArray[np.int64]:
         if not self.parts:
             return np.zeros(0, dtype=np.int64)
-        return np.unique(np.concatenate(self.parts))
+        return sorted_unique(np.concatenate(self.parts))
 
 
 def _ray_voxels(

@@ -60,11 +60,10 @@ _NEAREST_FIRST = sorted(
     (offset for offset in itertools.product((-1, 0, 1), (-1, 0, 1), (-1, 0, 1)) if any(offset)),
     key=lambda offset: sum(abs(step) for step in offset),
 )
-#: The key steps to those cells (:func:`neighbour_keys`) by shell: the 6 faces, 12 edges and 8 corners.
-_NEAREST_FIRST_STEPS = [
-    np.concatenate([neighbour_keys(np.zeros(1, dtype=np.int64), offset) for offset in shell])
-    for _, shell in itertools.groupby(_NEAREST_FIRST, key=lambda offset: sum(abs(step) for step in offset))
-]
+#: The key steps to those cells (:func:`neighbour_keys`): the 6 faces, 12 edges and 8 corners.
+_NEAREST_FIRST_STEPS = np.concatenate(
+    [neighbour_keys(np.zeros(1, dtype=np.int64), offset) for offset in _NEAREST_FIRST]
+)
 
 
 def local_thickness(
@@ -194,15 +193,13 @@ class LocalSurfaces:
         cells = voxel_cells(world, self.cell_m)
         slot, hit = self.index.find(cells)
         missing = np.flatnonzero(~hit)
-        keys = pack_cells(cells[missing])  # the shells' keys wrap at the key range's edge, as keys do
-        for steps in _NEAREST_FIRST_STEPS:  # a point in an empty cell takes the plane of the nearest cell around
-            if len(missing) == 0:
-                break
-            found, now = self.index.find(key_cells((keys[:, np.newaxis] + steps).ravel()))  # a shell at once
+        if len(missing):  # a point in an empty cell takes the plane of the nearest cell around (the first hit)
+            around_keys = pack_cells(cells[missing])[:, np.newaxis] + _NEAREST_FIRST_STEPS  # they wrap, as keys do
+            found, now = self.index.find(key_cells(around_keys.ravel()))  # all 26 at once: few points are missing
             found, now = found.reshape(len(missing), -1), now.reshape(len(missing), -1)
             around = now.any(axis=1)
-            slot[missing[around]] = found[around, now[around].argmax(axis=1)]  # the first hit in the shell
-            missing, keys = missing[~around], keys[~around]
+            slot[missing[around]] = found[around, now[around].argmax(axis=1)]
+            missing = missing[~around]
         x, y, z = (world[:, axis] for axis in range(3))
         normal_x, normal_y, normal_z = self.normal_axes  # every point (most have a plane): no masks
         along = x * normal_x.take(slot)  # the dot product in the order einsum sums it (x, z, y): bit-identical

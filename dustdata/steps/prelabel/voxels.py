@@ -27,7 +27,8 @@ def voxel_cells(xyz: npt.NDArray[np.float64], voxel_m: float) -> npt.NDArray[np.
     scaled = np.divide(xyz, voxel_m)
     cells = np.floor(scaled, out=scaled).astype(np.int64)  # in place: one temporary, not four
     cells += KEY_OFFSET
-    np.clip(cells, 0, _FIELD, out=cells)
+    np.maximum(cells, 0, out=cells)  # not ``np.clip``: its checks cost more than the two passes
+    np.minimum(cells, _FIELD, out=cells)
     return cells
 
 
@@ -54,6 +55,15 @@ def neighbour_keys(keys: npt.NDArray[np.int64], offset: tuple[int, int, int]) ->
     step = (offset[0] << (2 * KEY_BITS)) + (offset[1] << KEY_BITS) + offset[2]
     shifted: npt.NDArray[np.int64] = keys + np.int64(step)
     return shifted
+
+
+def sorted_unique(keys: npt.NDArray[np.int64]) -> npt.NDArray[np.int64]:
+    """``np.unique(keys)`` by a sort: several times faster than its hash table on a map's millions of keys."""
+    ordered = np.sort(keys)
+    if len(ordered) == 0:
+        return ordered
+    distinct: npt.NDArray[np.int64] = ordered[np.concatenate([[True], ordered[1:] != ordered[:-1]])]
+    return distinct
 
 
 def reduce_voxels(
@@ -83,22 +93,21 @@ def find_keys(
 class CellIndex:
     """Where each of a set of sorted keys is, by table look-up: :func:`find_keys` without the binary search.
 
-    A dense grid over the keys' (x, y) columns, with a border of empty columns,
-    numbers the occupied columns; each occupied column has a dense run of
-    slots from its lowest z to its highest (-1 where no key is). A look-up is
-    a handful of gathers from arrays that fit in cache, not the ~17 probes
-    into the keys a search makes per point. Keys too scattered for a compact
-    grid (more than ``_DENSE_PER_KEY`` columns or slots a key) are searched.
+    A dense grid over the keys' (x, y) columns gives each column the start of
+    a dense run of slots, one per z from the column's lowest key to its
+    highest; the slot's key tells whether the look-up found it (a miss lands
+    on some other key). Three gathers from arrays that fit in cache, not the
+    ~17 probes into the keys a search makes per point. Keys too scattered for
+    a compact grid (more than ``_DENSE_PER_KEY`` columns or slots a key) are
+    searched.
     """
 
     sorted_keys: npt.NDArray[np.int64]
     origin: tuple[int, int] = (0, 0)
-    width: int = 1
-    columns: npt.NDArray[np.int32] | None = None
-    lowest: npt.NDArray[np.int64] = field(default_factory=lambda: np.zeros(1, dtype=np.int64))
-    heights: npt.NDArray[np.int64] = field(default_factory=lambda: np.zeros(1, dtype=np.int64))
-    starts: npt.NDArray[np.int64] = field(default_factory=lambda: np.zeros(1, dtype=np.int64))
-    slots: npt.NDArray[np.intp] = field(default_factory=lambda: np.full(1, -1, dtype=np.intp))
+    shape: tuple[int, int] = (1, 1)
+    #: Per (x, y) column, the index into ``slots`` of z = 0 (its run's start less its lowest z).
+    bases: npt.NDArray[np.int32] | None = None
+    slots: npt.NDArray[np.intp] = field(default_factory=lambda: np.zeros(1, dtype=np.intp))
 
     @classmethod
     def build(cls, sorted_keys: npt.NDArray[np.int64]) -> CellIndex:
@@ -106,46 +115,42 @@ class CellIndex:
         cells = key_cells(sorted_keys)
         if len(cells) == 0:
             return cls(sorted_keys)
-        low = cells[:, :2].min(axis=0) - 1  # a border of empty columns on every side
-        size = cells[:, :2].max(axis=0) - low + 2
+        low = cells[:, :2].min(axis=0)
+        size = cells[:, :2].max(axis=0) - low + 1
         limit = _DENSE_PER_KEY * len(cells) + _DENSE_BASE
         if size[0] * size[1] > limit:
             return cls(sorted_keys)
         column = (cells[:, 0] - low[0]) * size[1] + (cells[:, 1] - low[1])
         first = np.flatnonzero(np.diff(column, prepend=-1) != 0)
         last = np.append(first[1:], len(column)) - 1
-        heights = np.concatenate([[0], cells[last, 2] - cells[first, 2] + 1]).astype(np.int64)
+        heights = cells[last, 2] - cells[first, 2] + 1
         if heights.sum() > limit:
             return cls(sorted_keys)
-        columns = np.zeros(int(size[0] * size[1]), dtype=np.int32)  # 0: the empty column
-        columns[column[first]] = np.arange(1, len(first) + 1, dtype=np.int32)
-        lowest = np.concatenate([[0], cells[first, 2]]).astype(np.int64)
-        starts = np.concatenate([[0], np.cumsum(heights)[:-1]]).astype(np.int64)
-        slots = np.full(int(heights.sum()) + 1, -1, dtype=np.intp)  # the last: where misses look
-        run = np.repeat(np.arange(1, len(first) + 1), last - first + 1)
-        slots[starts[run] + cells[:, 2] - lowest[run]] = np.arange(len(cells), dtype=np.intp)
-        return cls(sorted_keys, (int(low[0]), int(low[1])), int(size[1]), columns, lowest, heights, starts, slots)
+        starts = np.cumsum(heights) - heights
+        bases = np.zeros(int(size[0] * size[1]), dtype=np.int32)
+        bases[column[first]] = starts - cells[first, 2]
+        slots = np.zeros(int(heights.sum()), dtype=np.intp)  # gaps: any key (not the one looked for)
+        run = np.repeat(np.arange(len(first)), last - first + 1)
+        slots[bases[column[first]][run] + cells[:, 2]] = np.arange(len(cells), dtype=np.intp)
+        return cls(sorted_keys, (int(low[0]), int(low[1])), (int(size[0]), int(size[1])), bases, slots)
 
     def find(self, cells: npt.NDArray[np.int64]) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.bool_]]:
-        """:func:`find_keys` of ``pack_cells(cells)``: rows of :func:`voxel_cells` or :func:`key_cells` (y, z in range).
-
-        A slot is 0 where not found.
-        """
-        if self.columns is None:
-            searched, hit = find_keys(self.sorted_keys, pack_cells(cells))
-            searched[~hit] = 0
-            return searched, hit
-        rows = self.columns.size // self.width
-        x = np.clip(cells[:, 0] - self.origin[0], 0, rows - 1)  # outside: the border, empty columns
-        y = np.clip(cells[:, 1] - self.origin[1], 0, self.width - 1)
-        x *= self.width
+        """:func:`find_keys` of ``pack_cells(cells)``: rows of :func:`voxel_cells` or :func:`key_cells`."""
+        keys = pack_cells(cells)
+        if self.bases is None:
+            return find_keys(self.sorted_keys, keys)
+        x = cells[:, 0] - self.origin[0]
+        np.maximum(x, 0, out=x)  # outside the grid: a column on its edge (whose keys are not the one looked for)
+        np.minimum(x, self.shape[0] - 1, out=x)
+        y = cells[:, 1] - self.origin[1]
+        np.maximum(y, 0, out=y)
+        np.minimum(y, self.shape[1] - 1, out=y)
+        x *= self.shape[1]
         x += y
-        column = self.columns.take(x)
-        z = cells[:, 2] - self.lowest.take(column)
-        inside = z.view(np.uint64) < self.heights.take(column).view(np.uint64)  # 0 <= z < height
-        z += self.starts.take(column)
-        z[~inside] = len(self.slots) - 1
-        slot: npt.NDArray[np.intp] = self.slots.take(z)
-        found: npt.NDArray[np.bool_] = slot >= 0
-        np.maximum(slot, 0, out=slot)
+        at = self.bases.take(x)
+        at = at + cells[:, 2]
+        np.maximum(at, 0, out=at)
+        np.minimum(at, len(self.slots) - 1, out=at)
+        slot: npt.NDArray[np.intp] = self.slots.take(at)
+        found: npt.NDArray[np.bool_] = self.sorted_keys.take(slot) == keys
         return slot, found
