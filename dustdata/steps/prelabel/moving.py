@@ -267,25 +267,17 @@ def prelabel_moving(
     distance = reference.support_distance(world, params.delta, _SCORE_SPAN * params.zeta_m)
     supported = distance <= params.zeta_m
     unsupported = np.flatnonzero(~supported)  # only these are told observed or not (most returns are supported)
-    observed = np.zeros(frame.n_points, dtype=bool)
-    observed[unsupported] = reference.observed(world[unsupported])
-    score = np.where(
-        supported,
-        0.5 * distance / params.zeta_m,
-        np.where(
-            observed,
-            0.5
-            + 0.5
-            * np.clip(np.nan_to_num((distance / params.zeta_m - 1.0) / (_SCORE_SPAN - 1.0), posinf=1.0), 0.0, 1.0),
-            params.unobserved_score,
-        ),
+    observed = reference.observed(world[unsupported])
+    score = 0.5 * distance
+    score /= params.zeta_m
+    beyond = np.clip(
+        np.nan_to_num((distance[unsupported] / params.zeta_m - 1.0) / (_SCORE_SPAN - 1.0), posinf=1.0), 0.0, 1.0
     )
-    label = np.where(
-        supported,
-        LABEL_NONDUST,
-        np.where(observed, LABEL_DUST, low_confidence_label(params.unobserved_score)),
-    ).astype(np.uint8)
-    cue = np.where(supported | observed, Cue.MAP_SUPPORT, Cue.UNOBSERVED).astype(np.uint8)
+    score[unsupported] = np.where(observed, 0.5 + 0.5 * beyond, params.unobserved_score)
+    label = np.full(frame.n_points, LABEL_NONDUST, dtype=np.uint8)
+    label[unsupported] = np.where(observed, LABEL_DUST, low_confidence_label(params.unobserved_score))
+    cue = np.full(frame.n_points, Cue.MAP_SUPPORT, dtype=np.uint8)
+    cue[unsupported[~observed]] = Cue.UNOBSERVED
     range_m = frame.points["range_mm"].astype(np.float64) / 1000.0
     _near_surface_dust(frame, world, range_m, supported, reference, params, (label, score, cue))
     if solid is not None and params.map_solid:
