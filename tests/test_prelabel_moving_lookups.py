@@ -4,10 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
 from test_prelabel_moving import cloud
 
 from dustdata.steps.prelabel import LocalSurfaces, MovingReference, PrelabelParams
-from dustdata.steps.prelabel.moving_cues import _NEAREST_FIRST_STEPS
+from dustdata.steps.prelabel.moving_cues import _NEAREST_FIRST_STEPS, _components
 from dustdata.steps.prelabel.voxels import (
     KEY_BITS,
     CellIndex,
@@ -139,3 +142,16 @@ def test_sorted_unique_is_numpys_unique(count: int) -> None:
     keys = np.random.default_rng(count).integers(-50, 50, count) << 40
     assert np.array_equal(sorted_unique(keys), np.unique(keys))
     assert sorted_unique(keys).dtype == keys.dtype
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_components_number_as_a_graph_of_every_link_does(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    points = rng.uniform(0.0, 3.0, (int(rng.integers(300, 1500)), 3))
+    tree = cKDTree(points)
+    pairs = np.array(sorted(tree.query_pairs(0.2)), dtype=np.intp).reshape(-1, 2)
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(points), len(points)))
+    expected = connected_components(graph, directed=False)[1]
+    component = _components(tree, 0.2)
+    assert np.array_equal(component, expected)
+    assert 1 < component.max() + 1 < len(points)  # merged, not all one

@@ -548,7 +548,8 @@ def _components(tree: cKDTree, link_m: float) -> npt.NDArray[np.int32]:
     # the graph as the float64 CSR matrix csgraph works on: built here, it needs no conversion there
     links = np.zeros(count + 1, dtype=np.int32)
     np.cumsum(np.bincount(pairs[:, 0], minlength=count), out=links[1:])
-    linked = pairs[np.argsort(pairs[:, 0], kind="stable"), 1].astype(np.int32)
+    # any order within a row: the components are numbered by their lowest point, whatever the edges' order
+    linked = pairs[np.argsort(pairs[:, 0]), 1].astype(np.int32)
     graph = csr_matrix((np.ones(len(pairs)), linked, links), shape=(count, count))
     _, component = connected_components(graph, directed=False)
     labels: npt.NDArray[np.int32] = component.astype(np.int32)
