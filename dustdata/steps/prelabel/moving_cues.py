@@ -31,6 +31,7 @@ from dustdata.steps.prelabel.params import Cue
 from dustdata.steps.prelabel.static_cues import solid_foreground
 from dustdata.steps.prelabel.voxels import (
     CellIndex,
+    find_keys,
     key_cells,
     neighbour_keys,
     pack_cells,
@@ -166,12 +167,11 @@ class LocalSurfaces:
         weights = [None, *(local[:, axis] for axis in range(3)), *(local[:, i] * local[:, j] for i, j in pairs)]
         moments = np.stack([np.bincount(inverse, weights=w, minlength=len(keys)) for w in weights], axis=1)
         summed = np.zeros_like(moments)
-        index = CellIndex.build(keys)
         for offset in itertools.product((-1, 0, 1), (-1, 0, 1), (-1, 0, 1)):  # each row summed in this order
             if offset == (0, 0, 0):
                 summed += moments  # every cell is its own neighbour: no search
                 continue
-            slot, hit = index.find(key_cells(neighbour_keys(keys, offset)))
+            slot, hit = find_keys(keys, neighbour_keys(keys, offset))
             rows = np.flatnonzero(hit)  # rows by index: cheaper than a mask on (n, 10)
             summed[rows] += moments[slot[rows]]
         count = np.maximum(summed[:, 0], 1.0)
