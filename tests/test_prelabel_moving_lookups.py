@@ -127,7 +127,7 @@ def test_support_and_observed_match_a_search(delta: int) -> None:
     cells = reference.cells
     slot, in_cell = find_keys(cells.keys, voxel_keys(world, cells.side_m))
     in_cell &= cells.counts[slot] >= delta
-    expected[in_cell] = np.linalg.norm(world[in_cell] - cells.centroids[slot[in_cell]], axis=1)
+    expected[in_cell] = np.linalg.norm(world[in_cell] - cells.centroids[:, slot[in_cell]].T, axis=1)
     assert np.array_equal(distance, expected)
     assert in_cell.any()
     assert (~in_cell & np.isfinite(expected)).any()

@@ -127,21 +127,19 @@ class _SupportCells:
 
     keys: npt.NDArray[np.int64]
     counts: npt.NDArray[np.int64]
+    #: Axis by axis (3, cells): a point's centroid is three gathers from contiguous rows.
     centroids: npt.NDArray[np.float64]
     side_m: float
     index: CellIndex = field(init=False, repr=False, compare=False)
-    #: ``centroids`` axis by axis (3, cells): a point's centroid is three gathers from contiguous rows.
-    centroid_axes: npt.NDArray[np.float64] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "index", CellIndex.build(self.keys))
-        object.__setattr__(self, "centroid_axes", np.ascontiguousarray(self.centroids.T))
 
     @classmethod
     def build(cls, map_points: npt.NDArray[np.float64], zeta_m: float) -> _SupportCells:
         side = zeta_m / np.sqrt(3.0) * (1.0 - 1e-9)
         keys, sums, counts = reduce_voxels(voxel_keys(map_points, side), map_points, np.ones(len(map_points), np.int64))
-        return cls(keys, counts, sums / np.maximum(counts, 1)[:, np.newaxis], side)
+        return cls(keys, counts, np.ascontiguousarray((sums / np.maximum(counts, 1)[:, np.newaxis]).T), side)
 
     def lookup(
         self, world: npt.NDArray[np.float64], delta: int
@@ -152,7 +150,7 @@ class _SupportCells:
         slot, found = self.index.find(voxel_cells(world, self.side_m))
         if delta > 1:  # every cell holds one
             found &= self.counts.take(slot) >= delta
-        x, y, z = (world[:, axis] - self.centroid_axes[axis].take(slot) for axis in range(3))  # every point
+        x, y, z = (world[:, axis] - self.centroids[axis].take(slot) for axis in range(3))  # every point
         x *= x
         y *= y
         z *= z
