@@ -92,14 +92,14 @@ def test_the_ridge_search_finds_the_same_runs_in_the_pair_search_image_as_in_its
 
 
 def own_surface_brute_force(
-    reference: StaticReference, params: PrelabelParams, range_m: np.ndarray, pixel: np.ndarray, candidates: np.ndarray
+    reference: StaticReference, params: PrelabelParams, range_m: np.ndarray, cell: np.ndarray, candidates: np.ndarray
 ) -> np.ndarray:
     """The own-surface test point by point: in front of its own surface, explained by no neighbour's own surface."""
     rings, columns = reference.shape
     own = reference.pixel_surface_m.astype(np.float64)
     found = []
     for point in np.flatnonzero(candidates):
-        ring, column = divmod(int(pixel[point]), columns)
+        column, ring = divmod(int(cell[point]), rings)  # cells are column-major
         surface = own[ring, column]
         if not (
             reference.hiding[ring, column]
@@ -134,10 +134,10 @@ def test_the_own_surface_bound_keeps_every_return_the_exact_test_finds() -> None
     range_mm = np.rint(boundary * 1000) + rng.integers(-6, 7, n_points)  # a few millimetres either side
     points = make_points(n_points, ring=at // columns, column=at % columns, range_mm=range_mm)
     frame = Frame("r", 0, 0, 0, 1, points)
-    range_m, pixel, seen, *_ = _range_test(frame, reference, replace(params, surface_match=False))
+    range_m, cell, seen, *_ = _range_test(frame, reference, replace(params, surface_match=False))
     label = np.where(rng.uniform(size=n_points) < 0.8, LABEL_NONDUST, LABEL_DUST).astype(np.uint8)
-    found = _unexplained(reference, params, range_m, pixel, (points["range_mm"], label, seen))
-    expected = own_surface_brute_force(reference, params, range_m, pixel, seen & (label == LABEL_NONDUST))
+    found = _unexplained(reference, params, range_m, cell, (points["range_mm"], label, seen))
+    expected = own_surface_brute_force(reference, params, range_m, cell, seen & (label == LABEL_NONDUST))
     assert np.array_equal(found, expected)
     assert len(expected) > 20
 

@@ -13,8 +13,8 @@ return where the reference (and its neighbourhood) saw nothing. The cues in
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from scipy import ndimage
@@ -51,6 +51,11 @@ class StaticReference:
     can hide dust there (``surface_match``); ``own_front_below_mm`` bounds the
     ranges (mm) that can be in front of a hiding pixel's own surface by more
     than its margin (0 elsewhere), with slack: it only preselects.
+
+    The ``cell_`` tables hold the same values flat in column-major order
+    (``column * rings + ring``: a point's *cell*), the order a sweep's points
+    come in (down each column), so the labeler's per-point gathers read them
+    nearly in sequence (about three times faster than row-major tables).
     """
 
     surface_m: npt.NDArray[np.float32]
@@ -59,6 +64,15 @@ class StaticReference:
     n_frames: int
     hiding: npt.NDArray[np.bool_]
     own_front_below_mm: npt.NDArray[np.uint32]
+    cell_surface_m: npt.NDArray[np.float64] = field(init=False, repr=False)  # float64: as the range test reads it
+    cell_pixel_surface_m: npt.NDArray[np.float32] = field(init=False, repr=False)
+    cell_own_front_below_mm: npt.NDArray[np.uint32] = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        """The column-major tables."""
+        object.__setattr__(self, "cell_surface_m", _by_cell(self.surface_m).astype(np.float64))
+        object.__setattr__(self, "cell_pixel_surface_m", _by_cell(self.pixel_surface_m))
+        object.__setattr__(self, "cell_own_front_below_mm", _by_cell(self.own_front_below_mm))
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -72,6 +86,12 @@ class StaticReference:
         for frame in frames:
             stack.add(frame)
         return stack.reference(params)
+
+
+def _by_cell(image: npt.NDArray[Any]) -> npt.NDArray[Any]:
+    """A (rings, columns) image flat in column-major order: index ``column * rings + ring``."""
+    flat: npt.NDArray[Any] = np.ascontiguousarray(image.T).ravel()
+    return flat
 
 
 class _RangeStack:
@@ -235,11 +255,11 @@ def _labeled(
     that list, not a scan of the frame.
     """
     previous, previous_components = previous_solids
-    range_m, pixel, seen, label, score, cue = _range_test(frame, reference, params)
+    range_m, cell, seen, label, score, cue = _range_test(frame, reference, params)
     decided = (label, score, cue)
     veiled = None
     if params.second_return:
-        veiled = veiling_returns(frame, range_m, reference.pixel_surface_m, params, seen, pixel)
+        veiled = veiling_returns(frame, range_m, reference.cell_pixel_surface_m, params, seen, cell)
         _mark(decided, indices(veiled & (label == LABEL_NONDUST)), LABEL_DUST, Cue.SECOND_RETURN)
     foreground = indices(label == LABEL_DUST)
     components = Components.none(frame.n_points)
@@ -267,7 +287,7 @@ def _labeled(
     if params.attached:
         dust = take_where(foreground, label.take(foreground) == LABEL_DUST)
         anchors = _union(found)  # ascending, as the frame's (label, cue) would list them
-        _attach(frame, (range_m, pixel), decided, (dust, veiled), anchors, attached_memory, params, reference.shape)
+        _attach(frame, (range_m, cell), decided, (dust, veiled), anchors, attached_memory, params, reference.shape)
     return with_labels(frame, label, score.astype(np.float32), cue), components, image
 
 
@@ -325,24 +345,24 @@ def _attach(
 ) -> None:
     """Revise ``decided`` (label, score, cue) in place: lone dust returns attached to a solid object are solid.
 
-    ``at`` holds every point's range and reference pixel, ``dust`` the returns
+    ``at`` holds every point's range and reference cell, ``dust`` the returns
     still labeled dust (indices) and the veiled ones (mask, or None). The
     other cues' solid finds (``found``: indices, ascending) anchor it, with
     the previous sweep's that ``memory`` keeps (None: a single frame);
     ``memory`` then keeps this sweep's, its own finds too.
     """
-    range_m, pixel = at
+    range_m, cell = at
     window = (
         Window(params.coherence_window, shape) if memory is None else memory.window_for(params.coherence_window, shape)
     )
-    solid = window.anchors(frame, found, pixel, range_m)
+    solid = window.anchors(frame, found, cell, range_m)
     anchors = solid if memory is None or memory.previous is None else solid.joined(memory.previous)
     attached = np.zeros(0, dtype=np.intp)
     if len(anchors):
-        attached = attached_returns(frame, range_m, pixel, dust, anchors, params, window)
+        attached = attached_returns(frame, range_m, cell, dust, anchors, params, window)
         _mark(decided, attached, LABEL_NONDUST, Cue.ATTACHED, params.solid_score)
     if memory is not None:
-        memory.previous = solid.joined(window.anchors(frame, attached, pixel, range_m))
+        memory.previous = solid.joined(window.anchors(frame, attached, cell, range_m))
 
 
 def _mark(
@@ -372,28 +392,37 @@ def _range_test(
     npt.NDArray[np.float64],
     npt.NDArray[np.uint8],
 ]:
-    """Range (m), reference pixel, whether the reference saw it, and label, score and cue of the range test."""
+    """Range (m), reference cell (``column * rings + ring``; 0 outside the image), whether the reference saw it,
+    and label, score and cue of the range test.
+
+    Whole-frame passes: the cell tables are read in about the frame's order,
+    and the score is clipped in place (no array allocated per pass).
+    """
     points = frame.points
     rings, columns = reference.shape
-    ring = points["ring"].astype(np.intp)
-    column = points["column"].astype(np.intp)
-    known = (ring < rings) & (column < columns)
-    pixel = ring * columns + column
-    surface_m = reference.surface_m.ravel()
-    if known.all():  # the usual case: no pixel to mask
-        surface = surface_m.take(pixel).astype(np.float64)
+    ring, column = points["ring"], points["column"]
+    cell = column.astype(np.intp)
+    cell *= rings
+    cell += ring
+    inside = len(cell) == 0 or (int(ring.max()) < rings and int(column.max()) < columns)
+    known = None if inside else (ring < rings) & (column < columns)
+    if known is None:  # the usual case: no cell to mask
+        surface = reference.cell_surface_m.take(cell)
     else:
-        pixel = np.where(known, pixel, 0)
-        surface = np.where(known, surface_m.take(pixel), np.float32(np.nan)).astype(np.float64)
+        cell[~known] = 0
+        surface = reference.cell_surface_m.take(cell)
+        surface[~known] = np.nan
     range_m = points["range_mm"] / 1000.0  # float64
     seen = np.isfinite(surface)  # NaN where not known
     not_seen = indices(~seen)  # few: their label, score and cue are set by index
-    unseen = not_seen.take(indices(known.take(not_seen)))
+    unseen = not_seen if known is None else not_seen.take(indices(known.take(not_seen)))
     margin = np.maximum(params.margin_abs_m, params.margin_rel * surface)
     with np.errstate(invalid="ignore"):  # inf and NaN surfaces: not seen, decided below
-        deficit = surface - range_m
-        score = np.clip(deficit / (2.0 * margin), 0.0, 1.0)
-        label = np.where(deficit > margin, np.uint8(LABEL_DUST), np.uint8(LABEL_NONDUST))
+        deficit = np.subtract(surface, range_m, out=surface)  # the surface is not read again
+        score = np.multiply(margin, 2.0)
+        np.divide(deficit, score, out=score)
+        np.clip(score, 0.0, 1.0, out=score)
+        label = np.greater(deficit, margin).view(np.uint8)  # LABEL_DUST is 1, LABEL_NONDUST 0
     score[not_seen] = 0.5
     label[not_seen] = LABEL_UNLABELED
     cue = np.empty(len(label), dtype=np.uint8)
@@ -401,18 +430,18 @@ def _range_test(
     cue[not_seen] = Cue.NONE
     cue[unseen] = Cue.UNSEEN
     if params.surface_match:
-        unexplained = _unexplained(reference, params, range_m, pixel, (points["range_mm"], label, seen))
+        unexplained = _unexplained(reference, params, range_m, cell, (points["range_mm"], label, seen))
         _mark((label, score, cue), unexplained, LABEL_DUST, Cue.OWN_SURFACE)
     score[unseen] = params.unseen_score
     label[unseen] = low_confidence_label(params.unseen_score)
-    return range_m, pixel, seen, label, score, cue
+    return range_m, cell, seen, label, score, cue
 
 
 def _unexplained(
     reference: StaticReference,
     params: PrelabelParams,
     range_m: npt.NDArray[np.float64],
-    pixel: npt.NDArray[np.intp],
+    cell: npt.NDArray[np.intp],
     tested: tuple[npt.NDArray[np.uint32], npt.NDArray[np.uint8], npt.NDArray[np.bool_]],
 ) -> npt.NDArray[np.intp]:
     """Of the seen returns the range test left not dust, those no reference surface explains (indices).
@@ -420,29 +449,29 @@ def _unexplained(
     The neighbourhood minimum hides dust at depth edges and over floors seen at
     grazing angles (the ring below is nearer): a return in front of its own
     pixel's surface by more than the margin that is not within the margin of
-    any neighbour's own surface either is dust. ``tested`` holds every point's
-    ``range_mm``, label and whether its pixel was seen; the integer bound of
-    ``own_front_below_mm`` preselects the few returns the exact test looks at.
+    any neighbour's own surface either is dust. ``cell`` holds every point's
+    reference cell, ``tested`` its ``range_mm``, label and whether its pixel
+    was seen; the integer bound of ``own_front_below_mm`` preselects the few
+    returns the exact test looks at.
     """
     range_mm, label, seen = tested
     rings, columns = reference.shape
-    own = reference.pixel_surface_m.ravel()
-    index: npt.NDArray[np.intp] = indices(range_mm < reference.own_front_below_mm.ravel().take(pixel))
+    index: npt.NDArray[np.intp] = indices(range_mm < reference.cell_own_front_below_mm.take(cell))
     index = index.take(indices(seen.take(index) & (label.take(index) == LABEL_NONDUST)))  # the bound: hiding
     with np.errstate(invalid="ignore"):
-        own_surface = own.take(pixel.take(index)).astype(np.float64)
+        own_surface = reference.cell_pixel_surface_m.take(cell.take(index)).astype(np.float64)
         margin = np.maximum(params.margin_abs_m, params.margin_rel * own_surface)
         index = index.take(indices(own_surface - range_m.take(index) > margin))  # the exact test
     if len(index) == 0:
         return index
-    ring, column = np.divmod(pixel.take(index), columns)
+    column, ring = np.divmod(cell.take(index), rings)
     rings_half, columns_half = params.neighbourhood
     neighbour_ring = np.minimum(np.maximum(ring[:, np.newaxis] + np.arange(-rings_half, rings_half + 1), 0), rings - 1)
     neighbour_column = (column[:, np.newaxis] + np.arange(-columns_half, columns_half + 1)) % columns
     neighbour = (neighbour_ring * columns)[:, :, np.newaxis] + neighbour_column[
         :, np.newaxis, :
-    ]  # (point, ring, column)
-    surface = own.take(neighbour).astype(np.float64)
+    ]  # (point, ring, column), row-major
+    surface = reference.pixel_surface_m.ravel().take(neighbour).astype(np.float64)
     margin = np.maximum(params.margin_abs_m, params.margin_rel * surface)
     with np.errstate(invalid="ignore"):
         explained = (np.abs(surface - range_m.take(index)[:, np.newaxis, np.newaxis]) <= margin).any(axis=(1, 2))

@@ -64,19 +64,20 @@ class Window:
         others = (self.whole != 0) & (self.whole != self.plane)  # the pixel itself left out
         inner = np.concatenate([(np.abs(d_ring) <= 1) & (np.abs(d_column) <= 1)] * 2)
         self.staged = (self.whole[others & inner], self.whole[others])  # the 3 x 3 pixels, then the whole window
-        ring, column = np.divmod(np.arange(rings * columns), columns)
-        self.padded = padded_pixel(np.zeros_like(ring), ring, column, half, shape)  # of each flat (ring, column) pixel
+        column, ring = np.divmod(np.arange(rings * columns), rings)  # per cell: column * rings + ring
+        self.padded = padded_pixel(np.zeros_like(ring), ring, column, half, shape)  # of each cell
+        self.row_major = ring * columns + column  # of each cell: its flat (ring, column) pixel
 
     def anchors(
-        self, frame: Frame, index: npt.NDArray[np.intp], pixel: npt.NDArray[np.intp], range_m: npt.NDArray[np.float64]
+        self, frame: Frame, index: npt.NDArray[np.intp], cell: npt.NDArray[np.intp], range_m: npt.NDArray[np.float64]
     ) -> Anchors:
         """The returns ``index`` of ``frame`` as anchors (first and second returns only).
 
-        ``pixel`` is each point's flat (ring, column) index, ``range_m`` its range.
+        ``cell`` is each point's cell (``column * rings + ring``), ``range_m`` its range.
         """
         echo = frame.points["echo"][index].astype(np.intp)
         index, echo = index[echo < 2], echo[echo < 2]
-        return Anchors(echo * self.plane + self.padded.take(pixel[index]), range_m[index].astype(np.float32))
+        return Anchors(echo * self.plane + self.padded.take(cell[index]), range_m[index].astype(np.float32))
 
     def near(self, anchors: Anchors) -> npt.NDArray[np.bool_]:
         """Per flat (ring, column) pixel: whether an anchor (either echo) is in its window."""
@@ -108,7 +109,7 @@ class AttachedMemory:
 def attached_returns(
     frame: Frame,
     range_m: npt.NDArray[np.float64],
-    pixel: npt.NDArray[np.intp],
+    cell: npt.NDArray[np.intp],
     dust: tuple[npt.NDArray[np.intp], npt.NDArray[np.bool_] | None],
     anchors: Anchors,
     params: PrelabelParams,
@@ -116,8 +117,8 @@ def attached_returns(
 ) -> npt.NDArray[np.intp]:
     """Of the returns still labeled dust, the lone ones attached to an anchor (indices).
 
-    ``pixel`` is each point's flat (ring, column) index in the sensor's
-    image, ``dust`` the returns still labeled dust (indices, ascending) and
+    ``cell`` is each point's cell in the sensor's image (``column * rings +
+    ring``), ``dust`` the returns still labeled dust (indices, ascending) and
     the mask of those that never turn solid (seen through: a second return at the surface behind, or
     None), ``anchors`` the returns the other cues called solid in this sweep
     and every solid find of the previous sweep. Lone: at most
@@ -139,8 +140,9 @@ def attached_returns(
     echo = frame.points["echo"][dust_index].astype(np.intp)
     if not (echo < 2).all():
         dust_index, echo = dust_index[echo < 2], echo[echo < 2]
-    dust_pixel = window.padded.take(pixel[dust_index])
-    near = window.near(anchors).take(pixel[dust_index])
+    dust_cell = cell[dust_index]
+    dust_pixel = window.padded.take(dust_cell)
+    near = window.near(anchors).take(window.row_major.take(dust_cell))
     chosen = indices(near if dust_proof is None else near & ~dust_proof[dust_index])
     if len(chosen) == 0:  # nothing next to a solid object
         return chosen

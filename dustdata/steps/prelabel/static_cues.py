@@ -35,7 +35,9 @@ def veiling_returns(
     Dust is semi-transparent: the beam goes on and the surface behind returns
     too. That tells dust a few centimetres off a wall or the floor, inside the
     range margin, from the wall itself (a single return at the surface).
-    ``pixel`` is each point's flat index in the reference image, if known.
+    ``pixel`` is each point's flat index into ``pixel_surface_m`` if known
+    (any order: the static labeler's column-major cells into the flat cell
+    table); None: row-major into the (rings, columns) image.
     """
     points = frame.points
     result = np.zeros(frame.n_points, dtype=bool)
