@@ -121,11 +121,12 @@ class _RangeStack:
         stack = np.zeros((len(self.images), 2, rings, columns), dtype=np.uint16)
         for index, image in enumerate(self.images):
             stack[index, :, : image.shape[1], : image.shape[2]] = image
-        returned = (stack != _NO_RETURN_CM).any(axis=1)
-        return_fraction = (returned.sum(axis=0) / len(self.images)).astype(np.float32)
+        count_type = np.min_scalar_type(2 * len(self.images))  # counts fit in a byte or two
+        returned = (stack[:, 0] != _NO_RETURN_CM) | (stack[:, 1] != _NO_RETURN_CM)
+        return_fraction = (returned.sum(axis=0, dtype=count_type) / len(self.images)).astype(np.float32)
         samples = stack.reshape(-1, rings, columns)
         del stack
-        n_valid = (samples != _NO_RETURN_CM).sum(axis=0)
+        n_valid = (samples != _NO_RETURN_CM).sum(axis=0, dtype=count_type).astype(np.intp)
         pick = np.floor(params.surface_quantile * np.maximum(n_valid - 1, 0)).astype(np.intp)
         surface_cm = _order_statistic(samples, pick)
         valid = (n_valid > 0) & (return_fraction >= params.min_return_fraction)
@@ -190,35 +191,51 @@ def _order_statistic(samples: npt.NDArray[np.uint16], pick: npt.NDArray[np.intp]
     The ranks asked for are low (a low quantile), so instead of sorting every
     pixel's samples this steps through each pixel's distinct values from the
     smallest, a few passes over all pixels at once: the answer is the first
-    value with more than ``pick`` samples at or below it.
+    value with more than ``pick`` samples at or below it. The values are the
+    ranges less one, so that no return (0) wraps around to the largest; then
+    the smallest value above ``value`` is ``value + 1`` plus the smallest of
+    ``values - (value + 1)`` (those at or below it wrap above every larger
+    one), which exists for every pixel still open, and counts fit in a byte
+    or two.
     """
-    values = np.where(samples == _NO_RETURN_CM, np.uint16(0xFFFF), samples)
+    values = samples - np.uint16(1)
+    count_type = np.min_scalar_type(len(samples))
     result = np.full(pick.shape, 0xFFFF, dtype=np.uint16)
     open_pixels = np.ones(pick.shape, dtype=bool)
     value = values.min(axis=0)
     for _ in range(int(pick.max(initial=0)) + 1):
-        reached = open_pixels & ((values <= value).sum(axis=0, dtype=np.intp) > pick)
-        result[reached] = value[reached]
+        reached = open_pixels & ((values <= value).sum(axis=0, dtype=count_type) > pick)
+        result[reached] = value[reached] + np.uint16(1)
         open_pixels &= ~reached
         if not open_pixels.any():
             break
-        value = np.where(values > value, values, np.uint16(0xFFFF)).min(axis=0)
+        above = value + np.uint16(1)  # an open pixel's value is below its largest: no wrap
+        value = (values - above).min(axis=0)
+        value += above
     return result
 
 
 def _range_image(frame: Frame) -> npt.NDArray[np.uint16]:
+    """The frame's ranges (cm, 0: no return) as a (echo, ring, column) image of its first two echoes."""
     points = frame.points
-    known = (points["ring"] != UNKNOWN_INDEX) & (points["column"] != UNKNOWN_INDEX) & (points["echo"] < 2)
-    known &= points["range_mm"] > 0
-    ring = points["ring"][known].astype(np.intp)
-    column = points["column"][known].astype(np.intp)
-    echo = points["echo"][known].astype(np.intp)
+    ring, column, echo, range_mm = points["ring"], points["column"], points["echo"], points["range_mm"]
+    known = (ring != UNKNOWN_INDEX) & (column != UNKNOWN_INDEX) & (echo < 2) & (range_mm > 0)
+    if not known.all():  # usually all are: nothing to filter
+        at = indices(known)
+        ring, column, echo, range_mm = ring.take(at), column.take(at), echo.take(at), range_mm.take(at)
     rings = int(ring.max()) + 1 if len(ring) else 1
     columns = int(column.max()) + 1 if len(column) else 1
-    image = np.zeros((2, rings, columns), dtype=np.uint16)
-    range_cm = np.clip(np.rint(points["range_mm"][known] / 10.0), 1, _MAX_CM).astype(np.uint16)
-    image[echo, ring, column] = range_cm
-    return image
+    pixel = echo.astype(np.intp)  # flat (echo, ring, column), built in place
+    pixel *= rings
+    pixel += ring
+    pixel *= columns
+    pixel += column
+    range_cm = np.divide(range_mm, 10.0)
+    np.rint(range_cm, out=range_cm)
+    np.clip(range_cm, 1, _MAX_CM, out=range_cm)
+    image = np.zeros(2 * rings * columns, dtype=np.uint16)
+    image[pixel] = range_cm  # whole centimetres in [1, _MAX_CM]: exact in uint16
+    return image.reshape(2, rings, columns)
 
 
 def prelabel_static(
