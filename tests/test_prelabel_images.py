@@ -1,4 +1,4 @@
-"""The static cues' image helpers and shortcuts against brute force: pairs, dilation, the shared images, own surface."""
+"""The static cues' image helpers and shortcuts against brute force: pairs, dilation, images, own surface, reference."""
 
 from __future__ import annotations
 
@@ -7,10 +7,12 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from dustdata.frame import LABEL_DUST, LABEL_NONDUST, Frame, make_points
-from dustdata.steps.prelabel import PrelabelParams, StaticReference
-from dustdata.steps.prelabel.pixel_images import dilated
-from dustdata.steps.prelabel.static import _range_test, _unexplained, _union
+from dustdata.frame import LABEL_DUST, LABEL_NONDUST, LABEL_UNLABELED, UNKNOWN_INDEX, Frame, make_points
+from dustdata.steps.prelabel import Cue, PrelabelParams, StaticReference
+from dustdata.steps.prelabel.params import low_confidence_label
+from dustdata.steps.prelabel.pixel_images import dilated, padded_pixel
+from dustdata.steps.prelabel.static import _order_statistic, _range_image, _range_test, _unexplained, _union
+from dustdata.steps.prelabel.static_attached import Window
 from dustdata.steps.prelabel.static_cues import Returns, _NeighbourPairs, _pairs, _ridge_members, coherent_components
 from dustdata.steps.prelabel.static_sweeps import SolidImage
 
@@ -220,3 +222,87 @@ def test_the_in_front_counts_from_the_close_pairs_are_those_over_every_pair() ->
     assert np.array_equal(pairs.in_front(), expected)
     assert 0 < len(pairs.close) < len(pairs.first)
     assert expected.sum() > 100
+
+
+def test_the_order_statistic_is_the_picked_rank_of_each_pixels_sorted_returns() -> None:
+    rng = np.random.default_rng(29)
+    for n_samples, rings, columns in [(1, 3, 4), (7, 5, 9), (40, 6, 50)]:
+        samples = rng.integers(1, 0x10000, (n_samples, rings, columns)).astype(np.uint16)
+        samples[rng.uniform(size=samples.shape) < 0.4] = 0  # no return
+        samples[0, 0, :2] = (0xFFFF, 1)  # the extremes
+        samples[:, 1, 0] = 0  # a pixel that never returned
+        pick = rng.integers(0, n_samples, (rings, columns)).astype(np.intp)
+        ordered = np.sort(np.where(samples == 0, 0x10000, samples.astype(np.int64)), axis=0)  # no return last
+        expected = np.take_along_axis(ordered, pick[np.newaxis], axis=0)[0] % 0x10000
+        found = _order_statistic(samples, pick)
+        assert np.array_equal(found, expected)
+        assert found.dtype == np.uint16
+
+
+def test_the_range_image_holds_the_first_two_echoes_in_centimetres() -> None:
+    rng = np.random.default_rng(31)
+    rings, columns = 6, 20
+    pixels = rng.choice(3 * rings * columns, 200, replace=False)  # (echo, ring, column) once each
+    echo, ring, column = np.unravel_index(pixels, (3, rings, columns))
+    ring[:5], column[5:10] = UNKNOWN_INDEX, UNKNOWN_INDEX  # returns without a pixel
+    range_mm = rng.integers(0, 800_000, len(pixels))  # none, and beyond the largest centimetre value
+    range_mm[10:20] = 0
+    points = make_points(len(pixels), ring=ring, column=column, echo=echo, range_mm=range_mm)
+    image = _range_image(Frame("r", 0, 0, 0, 1, points))
+    kept = (ring != UNKNOWN_INDEX) & (column != UNKNOWN_INDEX) & (echo < 2) & (range_mm > 0)
+    expected = np.zeros((2, int(ring[kept].max()) + 1, int(column[kept].max()) + 1), dtype=np.uint16)
+    for point in np.flatnonzero(kept):
+        expected[echo[point], ring[point], column[point]] = min(max(round(range_mm[point] / 10.0), 1), 65534)
+    assert np.array_equal(image, expected)
+    assert image.dtype == np.uint16
+    assert (image == 65534).any()
+
+
+def test_the_range_test_reads_each_point_by_its_cell_as_the_row_major_image() -> None:
+    rng = np.random.default_rng(37)
+    rings, columns = 8, 30
+    ring, column = np.meshgrid(np.arange(rings), np.arange(columns), indexing="ij")
+    returned = rng.uniform(size=ring.shape) < 0.7  # pixels that never return: unseen
+    wall = make_points(
+        int(returned.sum()), ring=ring[returned], column=column[returned], range_mm=5000 + 10 * column[returned]
+    )
+    params = replace(PrelabelParams(), neighbourhood=(0, 0), surface_match=False)
+    reference = StaticReference.build([Frame("r", 0, 0, 0, 1, wall)] * 3, params)
+    assert not np.isfinite(reference.surface_m).all()
+    n_points = 3000
+    point_ring = rng.integers(0, rings + 2, n_points)  # some beyond the reference's rings
+    point_column = rng.integers(0, columns, n_points)
+    point_ring[:20] = UNKNOWN_INDEX
+    range_mm = rng.integers(4000, 6000, n_points)
+    points = make_points(n_points, ring=point_ring, column=point_column, range_mm=range_mm)
+    range_m, cell, seen, label, score, cue = _range_test(Frame("r", 0, 0, 0, 1, points), reference, params)
+    known = point_ring < rings
+    assert np.array_equal(cell, np.where(known, point_column * rings + point_ring, 0))
+    for point in range(n_points):  # the test point by point, on the row-major image
+        surface = float(reference.surface_m[point_ring[point], point_column[point]]) if known[point] else np.nan
+        margin = max(params.margin_abs_m, params.margin_rel * surface)
+        expected_label, expected_score, expected_cue = LABEL_UNLABELED, 0.5, Cue.NONE
+        if not known[point]:
+            pass
+        elif not np.isfinite(surface):
+            expected_label, expected_score, expected_cue = low_confidence_label(params.unseen_score), params.unseen_score, Cue.UNSEEN
+        else:
+            deficit = surface - range_m[point]
+            expected_score = min(max(deficit / (2.0 * margin), 0.0), 1.0)
+            expected_label = LABEL_DUST if deficit > margin else LABEL_NONDUST
+            expected_cue = Cue.SURFACE
+        assert (label[point], score[point], cue[point]) == (expected_label, expected_score, expected_cue), point
+        assert seen[point] == np.isfinite(surface)
+    assert label.dtype == np.uint8
+    assert (label == LABEL_DUST).sum() > 100
+    assert (label == LABEL_NONDUST).sum() > 100
+    assert (cue == Cue.UNSEEN).sum() > 100
+    assert (cue == Cue.NONE).sum() > 100
+
+
+def test_the_attached_windows_cell_tables_are_each_cells_padded_and_row_major_pixel() -> None:
+    rings, columns, half = 5, 12, (2, 3)
+    window = Window(half, (rings, columns))
+    column, ring = np.divmod(np.arange(rings * columns), rings)
+    assert np.array_equal(window.padded, padded_pixel(np.zeros_like(ring), ring, column, half, (rings, columns)))
+    assert np.array_equal(window.row_major, ring * columns + column)

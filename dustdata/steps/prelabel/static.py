@@ -186,7 +186,7 @@ def _own_front_below_mm(
 
 
 def _order_statistic(samples: npt.NDArray[np.uint16], pick: npt.NDArray[np.intp]) -> npt.NDArray[np.uint16]:
-    """Per pixel of ``samples`` (sample, ring, column), the ``pick``-th smallest return (no return counts as last).
+    """Per pixel of ``samples`` (sample, ring, column), the ``pick``-th smallest return (0: no return, counted last).
 
     The ranks asked for are low (a low quantile), so instead of sorting every
     pixel's samples this steps through each pixel's distinct values from the
