@@ -263,6 +263,7 @@ def test_the_range_test_reads_each_point_by_its_cell_as_the_row_major_image() ->
     rings, columns = 8, 30
     ring, column = np.meshgrid(np.arange(rings), np.arange(columns), indexing="ij")
     returned = rng.uniform(size=ring.shape) < 0.7  # pixels that never return: unseen
+    returned[0, 0] = True  # the cell points without one read
     wall = make_points(
         int(returned.sum()), ring=ring[returned], column=column[returned], range_mm=5000 + 10 * column[returned]
     )
