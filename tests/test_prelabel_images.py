@@ -286,7 +286,11 @@ def test_the_range_test_reads_each_point_by_its_cell_as_the_row_major_image() ->
         if not known[point]:
             pass
         elif not np.isfinite(surface):
-            expected_label, expected_score, expected_cue = low_confidence_label(params.unseen_score), params.unseen_score, Cue.UNSEEN
+            expected_label, expected_score, expected_cue = (
+                low_confidence_label(params.unseen_score),
+                params.unseen_score,
+                Cue.UNSEEN,
+            )
         else:
             deficit = surface - range_m[point]
             expected_score = min(max(deficit / (2.0 * margin), 0.0), 1.0)

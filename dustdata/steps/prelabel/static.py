@@ -409,11 +409,11 @@ def _range_test(
     npt.NDArray[np.float64],
     npt.NDArray[np.uint8],
 ]:
-    """Range (m), reference cell (``column * rings + ring``; 0 outside the image), whether the reference saw it,
-    and label, score and cue of the range test.
+    """Range (m), reference cell, whether the reference saw it, and label, score and cue of the range test.
 
-    Whole-frame passes: the cell tables are read in about the frame's order,
-    and the score is clipped in place (no array allocated per pass).
+    A point's cell is ``column * rings + ring`` (0 outside the image). These
+    are whole-frame passes: the cell tables are read in about the frame's
+    order, and the score is clipped in place.
     """
     points = frame.points
     rings, columns = reference.shape
