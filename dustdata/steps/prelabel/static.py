@@ -14,6 +14,7 @@ return where the reference (and its neighbourhood) saw nothing. The cues in
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import partial
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -27,7 +28,7 @@ from dustdata.steps.prelabel.static_cues import Components, components_at, veili
 from dustdata.steps.prelabel.static_sweeps import SolidImage, persisting_at, steady_foreground
 
 if TYPE_CHECKING:
-    from collections.abc import Iterable, Sequence
+    from collections.abc import Callable, Iterable, Sequence
 
     import numpy.typing as npt
 
@@ -261,7 +262,7 @@ def _labeled(
     frame: Frame,
     reference: StaticReference,
     params: PrelabelParams,
-    previous_solids: tuple[SolidImage | None, SolidImage | None],
+    previous_solids: tuple[SolidImage | None, SolidImage | Callable[[], SolidImage] | None],
     previous_foreground: Sequence[SolidImage],
     attached_memory: AttachedMemory | None = None,
 ) -> tuple[Frame, Components, SolidImage | None]:
@@ -269,7 +270,9 @@ def _labeled(
 
     The foreground is listed once (indices): the cues after the second return
     only take returns out of it, so each one's candidates are a gather over
-    that list, not a scan of the frame.
+    that list, not a scan of the frame. The previous sweep's components may
+    come as the function that builds their image: only a sweep with small
+    components of its own reads it.
     """
     previous, previous_components = previous_solids
     range_m, cell, seen, label, score, cue = _range_test(frame, reference, params)
@@ -287,6 +290,8 @@ def _labeled(
     if params.persistence and previous is not None:
         solid_cues.append((persisting_at(frame, range_m, candidates, previous, params), Cue.TEMPORAL))
     if params.persistent_components and previous_components is not None and len(components.small_at):
+        if not isinstance(previous_components, SolidImage):
+            previous_components = previous_components()
         continuing = _continuing(frame, range_m, components, previous_components, params)
         solid_cues.append((continuing, Cue.PERSISTENT_COMPONENT))
     solid_cues.append((components.frame_index(components.solid_at), Cue.COHERENCE))
@@ -504,7 +509,7 @@ class StaticLabeler:
         self.reference = reference
         self.params = params
         self.previous: SolidImage | None = None
-        self.previous_components: SolidImage | None = None
+        self.previous_components: SolidImage | Callable[[], SolidImage] | None = None  # built when read
         self.previous_foreground: list[SolidImage] = []  # latest first
         self.attached_memory = AttachedMemory()  # every solid find of the last sweep
 
@@ -526,7 +531,7 @@ class StaticLabeler:
                 self.previous_components = self.previous
             else:
                 members = components.member_at
-                self.previous_components = _solid_image(
-                    labeled, components, members, components.frame_index(members), setting
+                self.previous_components = partial(
+                    _solid_image, labeled, components, members, components.frame_index(members), setting
                 )
         return labeled
