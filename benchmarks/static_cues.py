@@ -38,7 +38,7 @@ TIMED = (
     ("static", "_labeled", "  _labeled"),
     ("static", "_range_test", "    _range_test (also cues off)"),
     ("static", "_unexplained", "      _unexplained"),
-    ("static_cues", "veiling_returns", "    veiling_returns"),
+    ("static_cues", "veiling_at|veiling_returns", "    veiling_returns"),
     ("static_cues", "components_at|coherent_components", "    coherent_components"),
     ("static_cues", "_NeighbourPairs.__init__", "      _NeighbourPairs"),
     ("static_cues", "_ridge_members", "      _ridge_members"),

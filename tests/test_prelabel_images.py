@@ -13,7 +13,15 @@ from dustdata.steps.prelabel.params import low_confidence_label
 from dustdata.steps.prelabel.pixel_images import dilated, padded_pixel
 from dustdata.steps.prelabel.static import _order_statistic, _range_image, _range_test, _unexplained, _union
 from dustdata.steps.prelabel.static_attached import Window
-from dustdata.steps.prelabel.static_cues import Returns, _NeighbourPairs, _pairs, _ridge_members, coherent_components
+from dustdata.steps.prelabel.static_cues import (
+    Returns,
+    _NeighbourPairs,
+    _pairs,
+    _ridge_members,
+    coherent_components,
+    veiling_at,
+    veiling_returns,
+)
 from dustdata.steps.prelabel.static_sweeps import SolidImage
 
 
@@ -311,3 +319,44 @@ def test_the_attached_windows_cell_tables_are_each_cells_padded_and_row_major_pi
     column, ring = np.divmod(np.arange(rings * columns), rings)
     assert np.array_equal(window.padded, padded_pixel(np.zeros_like(ring), ring, column, half, (rings, columns)))
     assert np.array_equal(window.row_major, ring * columns + column)
+
+
+def test_the_veiling_returns_are_the_first_returns_before_a_second_at_their_pixels_surface() -> None:
+    rng = np.random.default_rng(41)
+    rings, columns = 6, 40
+    surface = rng.uniform(3.0, 8.0, (rings, columns)).astype(np.float32)
+    surface[rng.uniform(size=surface.shape) < 0.1] = np.nan  # pixels without a surface of their own
+    ring, column = np.meshgrid(np.arange(rings), np.arange(columns), indexing="ij")
+    ring, column = ring.ravel(), column.ravel()
+    second = rng.uniform(size=len(ring)) < 0.5
+    third = second & (rng.uniform(size=len(ring)) < 0.2)
+    at = np.concatenate([np.arange(len(ring)), np.flatnonzero(second), np.flatnonzero(third)])
+    echo = np.concatenate([np.zeros(len(ring)), np.ones(int(second.sum())), np.full(int(third.sum()), 2)])
+    order = rng.permutation(len(at))  # any order of the frame's points
+    at, echo = at[order], echo[order]
+    pixel_surface = surface.ravel()[at].astype(np.float64)
+    in_front = np.where(echo == 0, rng.choice([0.02, 0.3, 1.0], len(at)), rng.choice([0.0, 0.03, 0.5], len(at)))
+    range_mm = np.rint(np.nan_to_num(pixel_surface - in_front, nan=5.0) * 1000)
+    points = make_points(len(at), ring=ring[at], column=column[at], echo=echo, range_mm=range_mm)
+    frame = Frame("r", 0, 0, 0, 1, points)
+    range_m = points["range_mm"] / 1000.0
+    candidates = rng.uniform(size=len(at)) < 0.9
+    params = PrelabelParams()
+    cell = column[at] * rings + ring[at]  # the static labeler's order
+    found = veiling_at(frame, range_m, np.ascontiguousarray(surface.T).ravel(), params, candidates, cell)
+    expected = []
+    for point in np.flatnonzero(candidates & (echo == 0)):
+        behind = np.flatnonzero(candidates & (echo == 1) & (at == at[point]))
+        if len(behind) == 0:
+            continue
+        own = pixel_surface[point]
+        margin = max(params.margin_abs_m, params.margin_rel * own)
+        if (
+            own - range_m[point] > params.second_return_margin_m
+            and abs(float(np.float32(range_m[behind[-1]])) - own) < margin
+        ):
+            expected.append(point)
+    assert np.array_equal(found, expected)
+    assert len(expected) > 20
+    mask = veiling_returns(frame, range_m, surface, params, candidates)  # row-major, pixels from the frame
+    assert np.array_equal(np.flatnonzero(mask), expected)

@@ -24,7 +24,7 @@ from dustdata.frame import LABEL_DUST, LABEL_NONDUST, LABEL_UNLABELED, UNKNOWN_I
 from dustdata.steps.prelabel.params import Cue, low_confidence_label, with_labels
 from dustdata.steps.prelabel.pixel_images import indices, take_where
 from dustdata.steps.prelabel.static_attached import AttachedMemory, Window, attached_returns
-from dustdata.steps.prelabel.static_cues import Components, components_at, veiling_returns
+from dustdata.steps.prelabel.static_cues import Components, components_at, veiling_at
 from dustdata.steps.prelabel.static_sweeps import SolidImage, persisting_at, steady_foreground
 
 if TYPE_CHECKING:
@@ -279,8 +279,10 @@ def _labeled(
     decided = (label, score, cue)
     veiled = None
     if params.second_return:
-        veiled = veiling_returns(frame, range_m, reference.cell_pixel_surface_m, params, seen, cell)
-        _mark(decided, indices(veiled & (label == LABEL_NONDUST)), LABEL_DUST, Cue.SECOND_RETURN)
+        veiled_at = veiling_at(frame, range_m, reference.cell_pixel_surface_m, params, seen, cell)
+        _mark(decided, veiled_at.take(indices(label.take(veiled_at) == LABEL_NONDUST)), LABEL_DUST, Cue.SECOND_RETURN)
+        veiled = np.zeros(frame.n_points, dtype=bool)
+        veiled[veiled_at] = True
     foreground = indices(label == LABEL_DUST)
     components = Components.none(frame.n_points)
     if params.coherence:

@@ -39,32 +39,49 @@ def veiling_returns(
     (any order: the static labeler's column-major cells into the flat cell
     table); None: row-major into the (rings, columns) image.
     """
-    points = frame.points
     result = np.zeros(frame.n_points, dtype=bool)
-    echo = points["echo"]
+    if pixel is None:
+        pixel = frame.points["ring"].astype(np.intp) * pixel_surface_m.shape[1] + frame.points["column"]
+    result[veiling_at(frame, range_m, pixel_surface_m.ravel(), params, candidates, pixel)] = True
+    return result
+
+
+def veiling_at(
+    frame: Frame,
+    range_m: npt.NDArray[np.float64],
+    pixel_surface_m: npt.NDArray[np.float32],
+    params: PrelabelParams,
+    candidates: npt.NDArray[np.bool_],
+    pixel: npt.NDArray[np.intp],
+) -> npt.NDArray[np.intp]:
+    """:func:`veiling_returns` as indices (ascending), ``pixel_surface_m`` flat in the order of ``pixel``.
+
+    Two passes over the frame: the second returns, then the returns in their
+    pixels; the rest looks at those few only.
+    """
+    echo = frame.points["echo"]
     is_second = indices(echo == 1)  # few: listed first, then filtered
     is_second = is_second[candidates.take(is_second)]
     if len(is_second) == 0:
-        return result
-    if pixel is None:
-        pixel = points["ring"].astype(np.intp) * pixel_surface_m.shape[1] + points["column"]
+        return is_second
     second_pixel = pixel.take(is_second)
     second = np.empty(pixel_surface_m.size, dtype=np.float32)
     second.fill(np.nan)
     second[second_pixel] = range_m.take(is_second)
     has_second = np.zeros(pixel_surface_m.size, dtype=bool)  # the few first returns paired: found by a byte image
     has_second[second_pixel] = True
-    first = indices(has_second.take(pixel) & candidates & (echo == 0))
+    first = indices(has_second.take(pixel))  # every return in those pixels
+    first = first.take(indices(candidates.take(first) & (echo.take(first) == 0)))
     first_pixel = pixel.take(first)
     behind64 = second.take(first_pixel).astype(np.float64)
-    pixel_surface = pixel_surface_m.ravel().take(first_pixel).astype(np.float64)
+    pixel_surface = pixel_surface_m.take(first_pixel).astype(np.float64)
     margin = np.maximum(params.margin_abs_m, params.margin_rel * pixel_surface)
     with np.errstate(invalid="ignore"):
-        veiling = (pixel_surface - range_m[first] > params.second_return_margin_m) & (
+        veiling = (pixel_surface - range_m.take(first) > params.second_return_margin_m) & (
             np.abs(behind64 - pixel_surface) < margin
         )
-    result[first] = veiling
-    return result
+    veiled: npt.NDArray[np.intp] = first.take(indices(veiling))
+    return veiled
 
 
 def solid_foreground(
