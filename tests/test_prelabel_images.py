@@ -340,7 +340,7 @@ def test_the_veiling_returns_are_the_first_returns_before_a_second_at_their_pixe
     points = make_points(len(at), ring=ring[at], column=column[at], echo=echo, range_mm=range_mm)
     frame = Frame("r", 0, 0, 0, 1, points)
     range_m = points["range_mm"] / 1000.0
-    candidates = rng.uniform(size=len(at)) < 0.9
+    candidates = rng.uniform(size=len(at)) < 0.7
     params = PrelabelParams()
     cell = column[at] * rings + ring[at]  # the static labeler's order
     found = veiling_at(frame, range_m, np.ascontiguousarray(surface.T).ravel(), params, candidates, cell)
