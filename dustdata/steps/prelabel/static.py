@@ -54,9 +54,10 @@ class StaticReference:
     than its margin (0 elsewhere), with slack: it only preselects.
 
     The ``cell_`` tables hold the same values flat in column-major order
-    (``column * rings + ring``: a point's *cell*), the order a sweep's points
-    come in (down each column), so the labeler's per-point gathers read them
-    nearly in sequence (about three times faster than row-major tables).
+    (``column * rings + ring``: a point's *cell*), the order a capture's sweep
+    comes in (column by column, each echo), so the labeler's per-point
+    gathers read them nearly in sequence (about three times faster than
+    row-major tables).
     """
 
     surface_m: npt.NDArray[np.float32]
