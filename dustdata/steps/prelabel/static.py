@@ -13,8 +13,9 @@ return where the reference (and its neighbourhood) saw nothing. The cues in
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from dataclasses import dataclass, field
+from functools import partial
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from scipy import ndimage
@@ -23,11 +24,11 @@ from dustdata.frame import LABEL_DUST, LABEL_NONDUST, LABEL_UNLABELED, UNKNOWN_I
 from dustdata.steps.prelabel.params import Cue, low_confidence_label, with_labels
 from dustdata.steps.prelabel.pixel_images import indices, take_where
 from dustdata.steps.prelabel.static_attached import AttachedMemory, Window, attached_returns
-from dustdata.steps.prelabel.static_cues import Components, components_at, veiling_returns
+from dustdata.steps.prelabel.static_cues import Components, components_at, veiling_at
 from dustdata.steps.prelabel.static_sweeps import SolidImage, persisting_at, steady_foreground
 
 if TYPE_CHECKING:
-    from collections.abc import Iterable, Sequence
+    from collections.abc import Callable, Iterable, Sequence
 
     import numpy.typing as npt
 
@@ -51,6 +52,12 @@ class StaticReference:
     can hide dust there (``surface_match``); ``own_front_below_mm`` bounds the
     ranges (mm) that can be in front of a hiding pixel's own surface by more
     than its margin (0 elsewhere), with slack: it only preselects.
+
+    The ``cell_`` tables hold the same values flat in column-major order
+    (``column * rings + ring``: a point's *cell*), the order a capture's sweep
+    comes in (column by column, each echo), so the labeler's per-point
+    gathers read them nearly in sequence (about three times faster than
+    row-major tables).
     """
 
     surface_m: npt.NDArray[np.float32]
@@ -59,6 +66,15 @@ class StaticReference:
     n_frames: int
     hiding: npt.NDArray[np.bool_]
     own_front_below_mm: npt.NDArray[np.uint32]
+    cell_surface_m: npt.NDArray[np.float64] = field(init=False, repr=False)  # float64: as the range test reads it
+    cell_pixel_surface_m: npt.NDArray[np.float32] = field(init=False, repr=False)
+    cell_own_front_below_mm: npt.NDArray[np.uint32] = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        """The column-major tables."""
+        object.__setattr__(self, "cell_surface_m", _by_cell(self.surface_m).astype(np.float64))
+        object.__setattr__(self, "cell_pixel_surface_m", _by_cell(self.pixel_surface_m))
+        object.__setattr__(self, "cell_own_front_below_mm", _by_cell(self.own_front_below_mm))
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -72,6 +88,12 @@ class StaticReference:
         for frame in frames:
             stack.add(frame)
         return stack.reference(params)
+
+
+def _by_cell(image: npt.NDArray[Any]) -> npt.NDArray[Any]:
+    """A (rings, columns) image flat in column-major order: index ``column * rings + ring``."""
+    flat: npt.NDArray[Any] = np.ascontiguousarray(image.T).ravel()
+    return flat
 
 
 class _RangeStack:
@@ -101,11 +123,12 @@ class _RangeStack:
         stack = np.zeros((len(self.images), 2, rings, columns), dtype=np.uint16)
         for index, image in enumerate(self.images):
             stack[index, :, : image.shape[1], : image.shape[2]] = image
-        returned = (stack != _NO_RETURN_CM).any(axis=1)
-        return_fraction = (returned.sum(axis=0) / len(self.images)).astype(np.float32)
+        count_type = np.min_scalar_type(2 * len(self.images))  # counts fit in a byte or two
+        returned = (stack[:, 0] != _NO_RETURN_CM) | (stack[:, 1] != _NO_RETURN_CM)
+        return_fraction = (returned.sum(axis=0, dtype=count_type) / len(self.images)).astype(np.float32)
         samples = stack.reshape(-1, rings, columns)
         del stack
-        n_valid = (samples != _NO_RETURN_CM).sum(axis=0)
+        n_valid = (samples != _NO_RETURN_CM).sum(axis=0, dtype=count_type).astype(np.intp)
         pick = np.floor(params.surface_quantile * np.maximum(n_valid - 1, 0)).astype(np.intp)
         surface_cm = _order_statistic(samples, pick)
         valid = (n_valid > 0) & (return_fraction >= params.min_return_fraction)
@@ -165,40 +188,56 @@ def _own_front_below_mm(
 
 
 def _order_statistic(samples: npt.NDArray[np.uint16], pick: npt.NDArray[np.intp]) -> npt.NDArray[np.uint16]:
-    """Per pixel of ``samples`` (sample, ring, column), the ``pick``-th smallest return (no return counts as last).
+    """Per pixel of ``samples`` (sample, ring, column), the ``pick``-th smallest return (0: no return, counted last).
 
     The ranks asked for are low (a low quantile), so instead of sorting every
     pixel's samples this steps through each pixel's distinct values from the
     smallest, a few passes over all pixels at once: the answer is the first
-    value with more than ``pick`` samples at or below it.
+    value with more than ``pick`` samples at or below it. The values are the
+    ranges less one, so that no return (0) wraps around to the largest; then
+    the smallest value above ``value`` is ``value + 1`` plus the smallest of
+    ``values - (value + 1)`` (those at or below it wrap above every larger
+    one), which exists for every pixel still open, and counts fit in a byte
+    or two.
     """
-    values = np.where(samples == _NO_RETURN_CM, np.uint16(0xFFFF), samples)
+    values = samples - np.uint16(1)
+    count_type = np.min_scalar_type(len(samples))
     result = np.full(pick.shape, 0xFFFF, dtype=np.uint16)
     open_pixels = np.ones(pick.shape, dtype=bool)
     value = values.min(axis=0)
     for _ in range(int(pick.max(initial=0)) + 1):
-        reached = open_pixels & ((values <= value).sum(axis=0, dtype=np.intp) > pick)
-        result[reached] = value[reached]
+        reached = open_pixels & ((values <= value).sum(axis=0, dtype=count_type) > pick)
+        result[reached] = value[reached] + np.uint16(1)
         open_pixels &= ~reached
         if not open_pixels.any():
             break
-        value = np.where(values > value, values, np.uint16(0xFFFF)).min(axis=0)
+        above = value + np.uint16(1)  # an open pixel's value is below its largest: no wrap
+        value = (values - above).min(axis=0)
+        value += above
     return result
 
 
 def _range_image(frame: Frame) -> npt.NDArray[np.uint16]:
+    """The frame's ranges (cm, 0: no return) as a (echo, ring, column) image of its first two echoes."""
     points = frame.points
-    known = (points["ring"] != UNKNOWN_INDEX) & (points["column"] != UNKNOWN_INDEX) & (points["echo"] < 2)
-    known &= points["range_mm"] > 0
-    ring = points["ring"][known].astype(np.intp)
-    column = points["column"][known].astype(np.intp)
-    echo = points["echo"][known].astype(np.intp)
+    ring, column, echo, range_mm = points["ring"], points["column"], points["echo"], points["range_mm"]
+    known = (ring != UNKNOWN_INDEX) & (column != UNKNOWN_INDEX) & (echo < 2) & (range_mm > 0)
+    if not known.all():  # usually all are: nothing to filter
+        at = indices(known)
+        ring, column, echo, range_mm = ring.take(at), column.take(at), echo.take(at), range_mm.take(at)
     rings = int(ring.max()) + 1 if len(ring) else 1
     columns = int(column.max()) + 1 if len(column) else 1
-    image = np.zeros((2, rings, columns), dtype=np.uint16)
-    range_cm = np.clip(np.rint(points["range_mm"][known] / 10.0), 1, _MAX_CM).astype(np.uint16)
-    image[echo, ring, column] = range_cm
-    return image
+    pixel = echo.astype(np.intp)  # flat (echo, ring, column), built in place
+    pixel *= rings
+    pixel += ring
+    pixel *= columns
+    pixel += column
+    range_cm = np.divide(range_mm, 10.0)
+    np.rint(range_cm, out=range_cm)
+    np.clip(range_cm, 1, _MAX_CM, out=range_cm)
+    image = np.zeros(2 * rings * columns, dtype=np.uint16)
+    image[pixel] = range_cm  # whole centimetres in [1, _MAX_CM]: exact in uint16
+    return image.reshape(2, rings, columns)
 
 
 def prelabel_static(
@@ -224,7 +263,7 @@ def _labeled(
     frame: Frame,
     reference: StaticReference,
     params: PrelabelParams,
-    previous_solids: tuple[SolidImage | None, SolidImage | None],
+    previous_solids: tuple[SolidImage | None, SolidImage | Callable[[], SolidImage] | None],
     previous_foreground: Sequence[SolidImage],
     attached_memory: AttachedMemory | None = None,
 ) -> tuple[Frame, Components, SolidImage | None]:
@@ -232,15 +271,19 @@ def _labeled(
 
     The foreground is listed once (indices): the cues after the second return
     only take returns out of it, so each one's candidates are a gather over
-    that list, not a scan of the frame.
+    that list, not a scan of the frame. The previous sweep's components may
+    come as the function that builds their image: only a sweep with small
+    components of its own reads it.
     """
     previous, previous_components = previous_solids
-    range_m, pixel, seen, label, score, cue = _range_test(frame, reference, params)
+    range_m, cell, seen, label, score, cue = _range_test(frame, reference, params)
     decided = (label, score, cue)
     veiled = None
     if params.second_return:
-        veiled = veiling_returns(frame, range_m, reference.pixel_surface_m, params, seen, pixel)
-        _mark(decided, indices(veiled & (label == LABEL_NONDUST)), LABEL_DUST, Cue.SECOND_RETURN)
+        veiled_at = veiling_at(frame, range_m, reference.cell_pixel_surface_m, params, seen, cell)
+        _mark(decided, veiled_at.take(indices(label.take(veiled_at) == LABEL_NONDUST)), LABEL_DUST, Cue.SECOND_RETURN)
+        veiled = np.zeros(frame.n_points, dtype=bool)
+        veiled[veiled_at] = True
     foreground = indices(label == LABEL_DUST)
     components = Components.none(frame.n_points)
     if params.coherence:
@@ -250,6 +293,8 @@ def _labeled(
     if params.persistence and previous is not None:
         solid_cues.append((persisting_at(frame, range_m, candidates, previous, params), Cue.TEMPORAL))
     if params.persistent_components and previous_components is not None and len(components.small_at):
+        if not isinstance(previous_components, SolidImage):
+            previous_components = previous_components()
         continuing = _continuing(frame, range_m, components, previous_components, params)
         solid_cues.append((continuing, Cue.PERSISTENT_COMPONENT))
     solid_cues.append((components.frame_index(components.solid_at), Cue.COHERENCE))
@@ -267,7 +312,7 @@ def _labeled(
     if params.attached:
         dust = take_where(foreground, label.take(foreground) == LABEL_DUST)
         anchors = _union(found)  # ascending, as the frame's (label, cue) would list them
-        _attach(frame, (range_m, pixel), decided, (dust, veiled), anchors, attached_memory, params, reference.shape)
+        _attach(frame, (range_m, cell), decided, (dust, veiled), anchors, attached_memory, params, reference.shape)
     return with_labels(frame, label, score.astype(np.float32), cue), components, image
 
 
@@ -325,24 +370,24 @@ def _attach(
 ) -> None:
     """Revise ``decided`` (label, score, cue) in place: lone dust returns attached to a solid object are solid.
 
-    ``at`` holds every point's range and reference pixel, ``dust`` the returns
+    ``at`` holds every point's range and reference cell, ``dust`` the returns
     still labeled dust (indices) and the veiled ones (mask, or None). The
     other cues' solid finds (``found``: indices, ascending) anchor it, with
     the previous sweep's that ``memory`` keeps (None: a single frame);
     ``memory`` then keeps this sweep's, its own finds too.
     """
-    range_m, pixel = at
+    range_m, cell = at
     window = (
         Window(params.coherence_window, shape) if memory is None else memory.window_for(params.coherence_window, shape)
     )
-    solid = window.anchors(frame, found, pixel, range_m)
+    solid = window.anchors(frame, found, cell, range_m)
     anchors = solid if memory is None or memory.previous is None else solid.joined(memory.previous)
     attached = np.zeros(0, dtype=np.intp)
     if len(anchors):
-        attached = attached_returns(frame, range_m, pixel, dust, anchors, params, window)
+        attached = attached_returns(frame, range_m, cell, dust, anchors, params, window)
         _mark(decided, attached, LABEL_NONDUST, Cue.ATTACHED, params.solid_score)
     if memory is not None:
-        memory.previous = solid.joined(window.anchors(frame, attached, pixel, range_m))
+        memory.previous = solid.joined(window.anchors(frame, attached, cell, range_m))
 
 
 def _mark(
@@ -372,28 +417,37 @@ def _range_test(
     npt.NDArray[np.float64],
     npt.NDArray[np.uint8],
 ]:
-    """Range (m), reference pixel, whether the reference saw it, and label, score and cue of the range test."""
+    """Range (m), reference cell, whether the reference saw it, and label, score and cue of the range test.
+
+    A point's cell is ``column * rings + ring`` (0 outside the image). These
+    are whole-frame passes: the cell tables are read in about the frame's
+    order, and the score is clipped in place.
+    """
     points = frame.points
     rings, columns = reference.shape
-    ring = points["ring"].astype(np.intp)
-    column = points["column"].astype(np.intp)
-    known = (ring < rings) & (column < columns)
-    pixel = ring * columns + column
-    surface_m = reference.surface_m.ravel()
-    if known.all():  # the usual case: no pixel to mask
-        surface = surface_m.take(pixel).astype(np.float64)
+    ring, column = points["ring"], points["column"]
+    cell = column.astype(np.intp)
+    cell *= rings
+    cell += ring
+    inside = len(cell) == 0 or (int(ring.max()) < rings and int(column.max()) < columns)
+    known = None if inside else (ring < rings) & (column < columns)
+    if known is None:  # the usual case: no cell to mask
+        surface = reference.cell_surface_m.take(cell)
     else:
-        pixel = np.where(known, pixel, 0)
-        surface = np.where(known, surface_m.take(pixel), np.float32(np.nan)).astype(np.float64)
+        cell[~known] = 0
+        surface = reference.cell_surface_m.take(cell)
+        surface[~known] = np.nan
     range_m = points["range_mm"] / 1000.0  # float64
     seen = np.isfinite(surface)  # NaN where not known
     not_seen = indices(~seen)  # few: their label, score and cue are set by index
-    unseen = not_seen.take(indices(known.take(not_seen)))
+    unseen = not_seen if known is None else not_seen.take(indices(known.take(not_seen)))
     margin = np.maximum(params.margin_abs_m, params.margin_rel * surface)
     with np.errstate(invalid="ignore"):  # inf and NaN surfaces: not seen, decided below
-        deficit = surface - range_m
-        score = np.clip(deficit / (2.0 * margin), 0.0, 1.0)
-        label = np.where(deficit > margin, np.uint8(LABEL_DUST), np.uint8(LABEL_NONDUST))
+        deficit = np.subtract(surface, range_m, out=surface)  # the surface is not read again
+        score = np.multiply(margin, 2.0)
+        np.divide(deficit, score, out=score)
+        np.clip(score, 0.0, 1.0, out=score)
+        label = np.greater(deficit, margin).view(np.uint8)  # LABEL_DUST is 1, LABEL_NONDUST 0
     score[not_seen] = 0.5
     label[not_seen] = LABEL_UNLABELED
     cue = np.empty(len(label), dtype=np.uint8)
@@ -401,18 +455,18 @@ def _range_test(
     cue[not_seen] = Cue.NONE
     cue[unseen] = Cue.UNSEEN
     if params.surface_match:
-        unexplained = _unexplained(reference, params, range_m, pixel, (points["range_mm"], label, seen))
+        unexplained = _unexplained(reference, params, range_m, cell, (points["range_mm"], label, seen))
         _mark((label, score, cue), unexplained, LABEL_DUST, Cue.OWN_SURFACE)
     score[unseen] = params.unseen_score
     label[unseen] = low_confidence_label(params.unseen_score)
-    return range_m, pixel, seen, label, score, cue
+    return range_m, cell, seen, label, score, cue
 
 
 def _unexplained(
     reference: StaticReference,
     params: PrelabelParams,
     range_m: npt.NDArray[np.float64],
-    pixel: npt.NDArray[np.intp],
+    cell: npt.NDArray[np.intp],
     tested: tuple[npt.NDArray[np.uint32], npt.NDArray[np.uint8], npt.NDArray[np.bool_]],
 ) -> npt.NDArray[np.intp]:
     """Of the seen returns the range test left not dust, those no reference surface explains (indices).
@@ -420,29 +474,29 @@ def _unexplained(
     The neighbourhood minimum hides dust at depth edges and over floors seen at
     grazing angles (the ring below is nearer): a return in front of its own
     pixel's surface by more than the margin that is not within the margin of
-    any neighbour's own surface either is dust. ``tested`` holds every point's
-    ``range_mm``, label and whether its pixel was seen; the integer bound of
-    ``own_front_below_mm`` preselects the few returns the exact test looks at.
+    any neighbour's own surface either is dust. ``cell`` holds every point's
+    reference cell, ``tested`` its ``range_mm``, label and whether its pixel
+    was seen; the integer bound of ``own_front_below_mm`` preselects the few
+    returns the exact test looks at.
     """
     range_mm, label, seen = tested
     rings, columns = reference.shape
-    own = reference.pixel_surface_m.ravel()
-    index: npt.NDArray[np.intp] = indices(range_mm < reference.own_front_below_mm.ravel().take(pixel))
+    index: npt.NDArray[np.intp] = indices(range_mm < reference.cell_own_front_below_mm.take(cell))
     index = index.take(indices(seen.take(index) & (label.take(index) == LABEL_NONDUST)))  # the bound: hiding
     with np.errstate(invalid="ignore"):
-        own_surface = own.take(pixel.take(index)).astype(np.float64)
+        own_surface = reference.cell_pixel_surface_m.take(cell.take(index)).astype(np.float64)
         margin = np.maximum(params.margin_abs_m, params.margin_rel * own_surface)
         index = index.take(indices(own_surface - range_m.take(index) > margin))  # the exact test
     if len(index) == 0:
         return index
-    ring, column = np.divmod(pixel.take(index), columns)
+    column, ring = np.divmod(cell.take(index), rings)
     rings_half, columns_half = params.neighbourhood
     neighbour_ring = np.minimum(np.maximum(ring[:, np.newaxis] + np.arange(-rings_half, rings_half + 1), 0), rings - 1)
     neighbour_column = (column[:, np.newaxis] + np.arange(-columns_half, columns_half + 1)) % columns
     neighbour = (neighbour_ring * columns)[:, :, np.newaxis] + neighbour_column[
         :, np.newaxis, :
-    ]  # (point, ring, column)
-    surface = own.take(neighbour).astype(np.float64)
+    ]  # (point, ring, column), row-major
+    surface = reference.pixel_surface_m.ravel().take(neighbour).astype(np.float64)
     margin = np.maximum(params.margin_abs_m, params.margin_rel * surface)
     with np.errstate(invalid="ignore"):
         explained = (np.abs(surface - range_m.take(index)[:, np.newaxis, np.newaxis]) <= margin).any(axis=(1, 2))
@@ -458,7 +512,7 @@ class StaticLabeler:
         self.reference = reference
         self.params = params
         self.previous: SolidImage | None = None
-        self.previous_components: SolidImage | None = None
+        self.previous_components: SolidImage | Callable[[], SolidImage] | None = None  # built when read
         self.previous_foreground: list[SolidImage] = []  # latest first
         self.attached_memory = AttachedMemory()  # every solid find of the last sweep
 
@@ -480,7 +534,7 @@ class StaticLabeler:
                 self.previous_components = self.previous
             else:
                 members = components.member_at
-                self.previous_components = _solid_image(
-                    labeled, components, members, components.frame_index(members), setting
+                self.previous_components = partial(
+                    _solid_image, labeled, components, members, components.frame_index(members), setting
                 )
         return labeled
