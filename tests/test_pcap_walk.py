@@ -5,6 +5,7 @@ from __future__ import annotations
 import struct
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -39,7 +40,7 @@ def _chain(
     return offsets, position
 
 
-def _walk_all(data: np.ndarray, max_bytes: int, capacity: int, *, little_endian: bool) -> None:
+def _walk_all(data: np.ndarray, max_bytes: int, capacity: int, *, little_endian: bool) -> RecordWalk:
     """Walk window after window (resuming, as the reader does, sometimes before the last window's end)."""
     walk = RecordWalk(data, little_endian=little_endian, limit=LIMIT, head_bytes=64)
     position = 24
@@ -54,7 +55,7 @@ def _walk_all(data: np.ndarray, max_bytes: int, capacity: int, *, little_endian:
             assert head[: len(chunk)].tolist() == chunk.tolist()
             assert not head[len(chunk) :].any()
         if not len(offsets) or end >= len(data) or (expected and expected_end - expected[-1] - 16 > LIMIT):
-            return
+            return walk
         # Every third window resumes at its last record, as a window cut before a fragment train does.
         position = int(offsets[-1]) if turn % 3 == 2 and len(offsets) > 1 else end
     msg = "walk did not end"
@@ -111,3 +112,49 @@ def test_pattern_that_keeps_breaking_is_learnt_anew() -> None:
     """A pattern learnt from the first records, then broken every few records by a longer one."""
     lengths = [1480, 600] * 60 + [1480, 600, 1480, 90] * 300
     _walk_all(_capture(lengths), 4 << 20, 2048, little_endian=True)
+
+
+def test_pattern_resumes_in_another_phase(monkeypatch: pytest.MonkeyPatch) -> None:
+    """An IMU record after every third train, sometimes the fourth; a fragment left out now and then.
+
+    A train more, or one fragment fewer, resumes the pattern in another phase
+    (every phase is tried after a break): records are walked one by one only
+    to learn it, once.
+    """
+    train = [1480, 1480, 1480, 1480, 1480, 1080]
+    lengths: list[int] = []
+    for index in range(300):
+        lengths += train * (4 if index % 5 == 2 else 3) + [90]
+        if index % 11 == 7:
+            del lengths[-3]  # a fragment lost
+    data = _capture(lengths)
+    learnt: list[list[int]] = []
+    learn = RecordWalk._learn
+
+    def counted(walk: RecordWalk, recent: list[int]) -> None:
+        learn(walk, recent)
+        learnt.append(walk._pattern)
+
+    monkeypatch.setattr(RecordWalk, "_learn", counted)
+    _walk_all(data, 4 << 20, 2048, little_endian=True)
+    assert len(learnt) == 1
+    assert learnt[0]
+    _walk_all(data, 9000, 100, little_endian=True)
+    _walk_all(data, 4 << 20, 7, little_endian=True)
+
+
+def test_records_inserted_back_to_back() -> None:
+    """Two and three IMU records in a row break every phase at once: the pattern is learnt anew, records found."""
+    train = [1480, 1480, 1480, 1080]
+    lengths: list[int] = []
+    for index in range(200):
+        lengths += train * 2 + [90] * (1 + index % 3)
+    _walk_all(_capture(lengths), 4 << 20, 2048, little_endian=True)
+    _walk_all(_capture(lengths), 20_000, 64, little_endian=True)
+
+
+def test_guesses_reach_past_a_window_of_breaks() -> None:
+    """A guess that held for a long stretch reaches that far again, and an odd record right at a window's end."""
+    lengths = ([1200, 300] * 700 + [77]) * 6 + [1200, 300] * 20 + [LIMIT + 1]
+    _walk_all(_capture(lengths), 4 << 20, 2048, little_endian=True)
+    _walk_all(_capture(lengths), 3 * 1532 + 16 + 77, 2048, little_endian=True)

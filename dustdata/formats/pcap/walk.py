@@ -9,8 +9,11 @@ from it at once, and every guess is checked against the length field really
 there; the guesses up to the first wrong one are records (each was reached
 from a checked record by its true length). A record that breaks the pattern
 (an IMU packet between two lidar packets) ends one guess, and the pattern
-goes on after it; records that follow no pattern are walked one by one. The
-headers found are parsed a window at a time (:mod:`dustdata.formats.pcap.windows`).
+goes on after it, in whichever phase then holds longest; records that follow
+no pattern are walked one by one. A guess reaches about twice as far as the
+pattern last held, so breaks every few dozen records cost a few dozen checks
+each, not a window's. The headers found are parsed a window at a time
+(:mod:`dustdata.formats.pcap.windows`).
 """
 
 from __future__ import annotations
@@ -27,9 +30,10 @@ if TYPE_CHECKING:
 MAX_PERIOD = 48
 #: Records walked one by one before the pattern is looked for again.
 LEARN_RECORDS = 2 * MAX_PERIOD
-#: A guess that breaks before this many records cost more than walking them; twice in a row, the
-#: pattern is learnt anew.
+#: A guess in every phase that breaks before this many records, twice in a row: the pattern is learnt anew.
 MIN_GUESSED = 8
+#: Records a guess checks in every phase of the pattern, and one phase at least.
+MIN_REACH = 32
 
 
 class RecordWalk:
@@ -45,9 +49,13 @@ class RecordWalk:
         self._unpack = struct.Struct("<I" if little_endian else ">I").unpack_from
         self._pattern: list[int] = []  # record steps (16 + length) of one period
         self._phase = 0  # where in the pattern the next record is
-        self._misses = 0  # guesses in a row broken before MIN_GUESSED records
-        self._tiled = np.empty(0, dtype=np.int64)  # the pattern repeated, as long as a window
-        self._last: npt.NDArray[np.int64] = np.empty(0, dtype=np.int64)  # the last window's offsets
+        self._search = True  # the phase is not known: the next guess tries every one
+        self._misses = 0  # guesses in a row that tried every phase and broke before MIN_GUESSED records
+        self._held = 0  # records the pattern held since it last broke
+        self._reach = MIN_REACH  # records the next guess checks, at most
+        # The pattern repeated: each record's length field, and where it starts from the first (one more).
+        self._tiled_lengths = np.empty(0, dtype=np.uint32)
+        self._tiled_starts = np.zeros(1, dtype=np.int64)
 
     def window(self, start: int, max_bytes: int, capacity: int) -> tuple[npt.NDArray[np.int64], int]:
         """Record offsets from ``start``, and where the record after the last would start.
@@ -59,10 +67,7 @@ class RecordWalk:
         """
         size = len(self.data)
         stop = start + max_bytes
-        if self._pattern and len(self._last) and start <= self._last[-1]:
-            # Resumed inside the last window (before a fragment train it cut): step the phase back.
-            back = len(self._last) - int(np.searchsorted(self._last, start))
-            self._phase = (self._phase - back) % len(self._pattern)
+        self._search = True  # a window may resume inside the last one (before a fragment train it cut)
         found: list[npt.NDArray[np.int64]] = []
         walked: list[int] = []
         count, position = 0, start
@@ -76,39 +81,68 @@ class RecordWalk:
             if corrupt:
                 break
         offsets = np.concatenate(found) if found else np.empty(0, dtype=np.int64)
-        self._last = offsets
         return offsets, position
 
-    def _lengths(self, offsets: npt.NDArray[np.int64]) -> npt.NDArray[np.int64]:
-        """The length fields of the records at ``offsets`` (each with its 16-byte header in the file)."""
-        return self._words[offsets + 8].astype(np.int64)
-
     def _guess(self, position: int, most: int, stop: int) -> tuple[npt.NDArray[np.int64], int, bool]:
-        """Records guessed from the pattern and checked, up to the first that breaks it (included)."""
-        pattern = self._pattern
-        period = len(pattern)
-        if len(self._tiled) < most + period:
-            self._tiled = np.tile(np.array(pattern, dtype=np.int64), -(-(most + period) // period))
-        steps = self._tiled[self._phase : self._phase + most]
-        guess = np.empty(len(steps), dtype=np.int64)
-        guess[0] = position
-        np.cumsum(steps[:-1], out=guess[1:])
-        guess[1:] += position
-        inside = min(int(np.searchsorted(guess, len(self.data) - 16, side="right")), int(np.searchsorted(guess, stop)))
-        guess, steps = guess[:inside], steps[:inside]
-        actual = self._lengths(guess) + 16
-        wrong = np.flatnonzero(actual != steps)
+        """Records guessed from the pattern and checked, up to the first that breaks it (included).
+
+        Once the phase is known, one row is guessed, for twice the records the
+        pattern last held (doubling while it holds): what a guess checks past
+        its first wrong record is wasted. After a break, and in a new window,
+        every phase is tried (:meth:`_phase_held_longest`).
+        """
+        period, search = len(self._pattern), self._search
+        reach = min(most, MIN_REACH if search else self._reach)
+        if len(self._tiled_lengths) < period + reach:
+            self._tile(period + reach)
+        bound = min(len(self.data) - 15, stop)  # a record starts before both (16 bytes of header left)
+        phase = self._phase_held_longest(position, reach, bound) if search else self._phase
+        starts = self._tiled_starts[phase : phase + reach]
+        guess = starts + (position - int(starts[0]))
+        inside = reach if int(guess[-1]) < bound else int(np.searchsorted(guess, bound))
+        if inside < reach:
+            guess = guess[:inside]
+        actual = self._words[guess + 8]
+        wrong = np.flatnonzero(actual != self._tiled_lengths[phase : phase + inside])
         taken = int(wrong[0]) + 1 if len(wrong) else inside
-        last_step = int(actual[taken - 1])
-        self._misses = self._misses + 1 if len(wrong) and taken < MIN_GUESSED else 0
+        last_length = int(actual[taken - 1])
+        self._held += taken
+        self._misses = self._misses + 1 if len(wrong) and search and taken < MIN_GUESSED else 0
         if not len(wrong):
-            self._phase = (self._phase + taken) % period
+            self._phase, self._search = (phase + taken) % period, False
+            if not search and taken == self._reach:
+                self._reach *= 2
         elif self._misses > 1:
-            self._pattern = []  # broken early twice in a row: a new pattern, learnt record by record
+            self._pattern = []  # no phase held for long, twice: a new pattern, learnt record by record
         else:
-            # The breaking record was inserted: the pattern goes on after it with the record it expected.
-            self._phase = (self._phase + taken - 1) % period
-        return guess[:taken], int(guess[taken - 1]) + last_step, last_step - 16 > self.limit
+            # The breaking record is taken as inserted: the next guess tries the phase it expected first.
+            self._phase, self._search = (phase + taken - 1) % period, True
+            self._reach, self._held = max(MIN_REACH, 2 * self._held), 0
+        return guess[:taken], int(guess[taken - 1]) + 16 + last_length, last_length > self.limit
+
+    def _phase_held_longest(self, position: int, reach: int, bound: int) -> int:
+        """The phase of the pattern whose guesses from ``position`` hold longest; of equal ones, the expected.
+
+        Every phase is guessed at once, a row each, so a record inserted or
+        left out, or a train more or less between two inserted ones, resumes
+        the pattern without learning it anew.
+        """
+        period = len(self._pattern)
+        phases = (self._phase + np.arange(period)) % period
+        index = phases[:, None] + np.arange(reach)
+        starts = self._tiled_starts[index]
+        guess = starts + (position - starts[:, :1])
+        inside = guess < bound
+        holds = (self._words[np.where(inside, guess, position) + 8] == self._tiled_lengths[index]) & inside
+        held = np.where(holds.all(axis=1), reach, holds.argmin(axis=1))
+        return int(phases[int(held.argmax())])
+
+    def _tile(self, records: int) -> None:
+        """Repeat the pattern for at least ``records`` records."""
+        steps = np.array(self._pattern, dtype=np.int64)
+        tiled = np.tile(steps, -(-records // len(steps)))
+        self._tiled_lengths = (tiled - 16).astype(np.uint32)
+        self._tiled_starts = np.concatenate([np.zeros(1, dtype=np.int64), np.cumsum(tiled)])
 
     def _step(self, position: int, walked: list[int], most: int, stop: int) -> tuple[npt.NDArray[np.int64], int, bool]:
         """Records followed one by one (at most :data:`LEARN_RECORDS`), then a pattern looked for in them."""
@@ -125,18 +159,36 @@ class RecordWalk:
                 corrupt = True
                 break
         if not corrupt:
-            self._learn(walked)
+            self._learn(walked[-LEARN_RECORDS:])
         return np.array(offsets, dtype=np.int64), position, corrupt
 
-    def _learn(self, walked: list[int]) -> None:
-        """Take the shortest period the last records repeat (twice at least) as the pattern."""
-        recent = walked[-LEARN_RECORDS:]
-        for period in range(1, min(MAX_PERIOD, len(recent) // 2) + 1):
-            if recent[-period:] == recent[-2 * period : -period]:
-                self._pattern = recent[-period:]
-                self._tiled = np.empty(0, dtype=np.int64)
-                self._phase = self._misses = 0
-                return
+    def _learn(self, recent: list[int]) -> None:
+        """Take the period repeated longest in the last records (two periods at least) as the pattern.
+
+        The longest stretch anywhere, not only at the end: records walked
+        just after an inserted one repeat little, and a short period (two
+        equal fragments in a row) would win there. Its phase is searched by
+        the next guess.
+        """
+        count = len(recent)
+        periods = np.arange(1, min(MAX_PERIOD, count // 2) + 1)
+        if not len(periods):
+            return
+        steps = np.array(recent, dtype=np.int64)
+        earlier = np.arange(count) - periods[:, None]
+        # repeats[p - 1, i]: record i repeats the one p before it.
+        repeats = (earlier >= 0) & (steps == steps[np.maximum(earlier, 0)])
+        # Each record's run of repeats ending there: its index less that of the last record that did not repeat.
+        runs = np.arange(count) - np.maximum.accumulate(np.where(repeats, -1, np.arange(count)), axis=1)
+        longest = runs.max(axis=1)
+        eligible = np.where(longest >= periods, longest, -1)  # two periods at least
+        row = int(np.argmax(eligible))  # the longest run; of equal ones, the shortest period
+        if eligible[row] < 0:
+            return
+        end = int(np.argmax(runs[row])) + 1  # the stretch ends before record ``end``
+        self._pattern = recent[end - int(periods[row]) : end]
+        self._tiled_lengths = np.empty(0, dtype=np.uint32)
+        self._phase, self._search, self._misses, self._held, self._reach = 0, True, 0, 0, MIN_REACH
 
     def heads(self, offsets: npt.NDArray[np.int64]) -> npt.NDArray[np.uint8]:
         """The first ``head_bytes`` of each record, (records, head_bytes), zero-padded at the end of the file.

@@ -1,0 +1,153 @@
+"""CPU of decoding a config's static PCAP recordings, warm and in-process, against another checkout: run as a script.
+
+Reads every PCAP of CONFIG's recordings (and of their references) with this
+checkout's dustdata and, with ``--against CHECKOUT``, with that checkout's,
+loaded under another name in the same process (its modules' ``dustdata``
+imports rewritten), the two alternating repeat by repeat so that both meet the
+same load. Per checkout and repeat, in thread CPU: reading the lidar packets
+(record walk, headers, fragments joined, packets selected: ``lidar_runs``)
+and the whole decode into Frames (that, sweeps assembled, points decoded).
+Prints the best and median of ``--repeats`` and a SHA-256 of every frame's
+point columns: equal digests, the same points. Warm (one untimed pass first)
+and without the build around it; the whole command's figures are
+``build.py``'s and ``ingest.py``'s.
+
+Usage: python benchmarks/decode_timing.py CONFIG [--repeats N] [--against CHECKOUT]
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import importlib.machinery
+import importlib.util
+import re
+import statistics
+import sys
+import time
+import tomllib
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from collections.abc import Sequence
+    from types import ModuleType
+
+#: The name another checkout's package is loaded under.
+AGAINST = "against_dustdata"
+
+
+class _RenamedLoader(importlib.machinery.SourceFileLoader):
+    """Loads a module of another checkout with its ``dustdata`` imports pointing at :data:`AGAINST`.
+
+    Compiled from the source every time: the checkout's cached bytecode
+    imports ``dustdata``, and the renamed code is never cached beside it.
+    """
+
+    def get_code(self, fullname: str) -> Any:
+        """The module's code, its imports of ``dustdata`` renamed."""
+        del fullname
+        source = Path(self.path).read_text(encoding="utf-8")
+        source = re.sub(r"\b(from|import) dustdata\b", rf"\1 {AGAINST}", source)
+        return compile(source, self.path, "exec", dont_inherit=True)
+
+
+class _AgainstFinder:
+    """Finds ``against_dustdata.*`` in another checkout's ``dustdata`` folder."""
+
+    def __init__(self, checkout: Path) -> None:
+        self.root = checkout / "dustdata"
+
+    def find_spec(self, name: str, path: object = None, target: object = None) -> importlib.machinery.ModuleSpec | None:
+        """The spec of one of the other checkout's modules, else None."""
+        del path, target
+        if name != AGAINST and not name.startswith(AGAINST + "."):
+            return None
+        parts = name.split(".")[1:]
+        folder = self.root.joinpath(*parts)
+        if (folder / "__init__.py").is_file():
+            file = folder / "__init__.py"
+            return importlib.util.spec_from_file_location(
+                name, file, loader=_RenamedLoader(name, str(file)), submodule_search_locations=[str(folder)]
+            )
+        file = folder.with_suffix(".py")
+        if file.is_file():
+            return importlib.util.spec_from_file_location(name, file, loader=_RenamedLoader(name, str(file)))
+        return None
+
+
+def captures(config: Path) -> list[tuple[Path, Path]]:
+    """Every PCAP (and its metadata) a config's recordings and references read, each once."""
+    document = tomllib.loads(config.read_text(encoding="utf-8"))
+    found: dict[Path, Path] = {}
+    for recording in document.get("recordings", []):
+        for entry in (recording, recording.get("reference") or {}):
+            path, meta = entry.get("path"), entry.get("meta")
+            if isinstance(path, str) and path.endswith(".pcap"):
+                capture = config.parent / path
+                found[capture] = config.parent / meta if meta else capture.with_suffix(".json")
+    return list(found.items())
+
+
+def decode(package: ModuleType, files: Sequence[tuple[Path, Path]]) -> tuple[float, float, str]:
+    """Thread CPU of reading the lidar packets, then of decoding into Frames; a digest of the points."""
+    source_type = package.sources.ouster_pcap.PcapSource
+    digest = hashlib.sha256()
+    started = time.thread_time()
+    for capture, meta in files:
+        for _ in source_type(capture, meta=meta).lidar_runs():
+            pass
+    reading = time.thread_time() - started
+    started = time.thread_time()
+    for capture, meta in files:
+        for frame in source_type(capture, meta=meta).frames(capture.stem):
+            for name in sorted(frame.points):
+                digest.update(frame.points[name].tobytes())
+    return reading, time.thread_time() - started, digest.hexdigest()[:16]
+
+
+def main() -> None:
+    """Time the checkouts alternately and print the table."""
+    parser = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
+    parser.add_argument("config", type=Path)
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--against", type=Path, help="another checkout, alternated with this one")
+    args = parser.parse_args()
+    if not args.config.is_file():
+        parser.error(f"{args.config}: no such config")
+    if args.against is not None and not (args.against / "dustdata" / "sources" / "ouster_pcap.py").is_file():
+        parser.error(f"{args.against}: not a dustdata checkout (no dustdata/sources/ouster_pcap.py)")
+    files = captures(args.config.resolve())
+    if not files:
+        raise SystemExit(f"{args.config}: no PCAP recordings")
+    packages = {"this": importlib.import_module("dustdata")}
+    importlib.import_module("dustdata.sources.ouster_pcap")
+    if args.against is not None:
+        sys.meta_path.insert(0, _AgainstFinder(args.against.resolve()))
+        importlib.import_module(f"{AGAINST}.sources.ouster_pcap")
+        packages["against"] = sys.modules[AGAINST]
+    for package in packages.values():
+        decode(package, files)  # warm: first-use costs left out
+    timings: dict[str, list[tuple[float, float]]] = {name: [] for name in packages}
+    digests: dict[str, set[str]] = {name: set() for name in packages}
+    for repeat in range(args.repeats):
+        names = list(packages) if repeat % 2 == 0 else list(reversed(packages))
+        for name in names:
+            reading, frames, digest = decode(packages[name], files)
+            timings[name].append((reading, frames))
+            digests[name].add(digest)
+    print(f"{len(files)} captures of {args.config}; thread CPU s, best / median of {args.repeats}, warm")
+    print(f"{'':28s}" + "".join(f" {name + ' best':>13s} {'median':>7s}" for name in packages))
+    for column, label in enumerate(("reading lidar packets", "decoding into Frames (all)")):
+        cells = "".join(
+            f" {min(t[column] for t in timings[n]):13.3f} {statistics.median(t[column] for t in timings[n]):7.3f}"
+            for n in packages
+        )
+        print(f"{label:28s}{cells}")
+    for name, found in digests.items():
+        differs = " (differs between repeats!)" if len(found) > 1 else ""
+        print(f"{name}: points sha256 {' / '.join(sorted(found))}{differs}")
+
+
+if __name__ == "__main__":
+    main()
