@@ -56,6 +56,9 @@ class RecordWalk:
         # The pattern repeated: each record's length field, and where it starts from the first (one more).
         self._tiled_lengths = np.empty(0, dtype=np.uint32)
         self._tiled_starts = np.zeros(1, dtype=np.int64)
+        # Every phase's first MIN_REACH records as a row: where each starts from the first, its length field.
+        self._phase_starts = np.zeros((0, MIN_REACH), dtype=np.int64)
+        self._phase_lengths = np.zeros((0, MIN_REACH), dtype=np.uint32)
 
     def window(self, start: int, max_bytes: int, capacity: int) -> tuple[npt.NDArray[np.int64], int]:
         """Record offsets from ``start``, and where the record after the last would start.
@@ -86,17 +89,17 @@ class RecordWalk:
     def _guess(self, position: int, most: int, stop: int) -> tuple[npt.NDArray[np.int64], int, bool]:
         """Records guessed from the pattern and checked, up to the first that breaks it (included).
 
-        Once the phase is known, one row is guessed, for twice the records the
-        pattern last held (doubling while it holds): what a guess checks past
-        its first wrong record is wasted. After a break, and in a new window,
-        every phase is tried (:meth:`_phase_held_longest`).
+        The guess reaches twice as far as the pattern last held (doubling
+        while it holds): what it checks past its first wrong record is wasted.
+        After a break, and in a new window, the phase is first chosen by trying
+        every one (:meth:`_phase_held_longest`).
         """
         period, search = len(self._pattern), self._search
-        reach = min(most, MIN_REACH if search else self._reach)
+        reach = min(most, self._reach)
         if len(self._tiled_lengths) < period + reach:
             self._tile(period + reach)
         bound = min(len(self.data) - 15, stop)  # a record starts before both (16 bytes of header left)
-        phase = self._phase_held_longest(position, reach, bound) if search else self._phase
+        phase = self._phase_held_longest(position, min(reach, MIN_REACH), bound) if search else self._phase
         starts = self._tiled_starts[phase : phase + reach]
         guess = starts + (position - int(starts[0]))
         inside = reach if int(guess[-1]) < bound else int(np.searchsorted(guess, bound))
@@ -110,7 +113,7 @@ class RecordWalk:
         self._misses = self._misses + 1 if len(wrong) and search and taken < MIN_GUESSED else 0
         if not len(wrong):
             self._phase, self._search = (phase + taken) % period, False
-            if not search and taken == self._reach:
+            if taken == self._reach:
                 self._reach *= 2
         elif self._misses > 1:
             self._pattern = []  # no phase held for long, twice: a new pattern, learnt record by record
@@ -127,22 +130,27 @@ class RecordWalk:
         left out, or a train more or less between two inserted ones, resumes
         the pattern without learning it anew.
         """
-        period = len(self._pattern)
-        phases = (self._phase + np.arange(period)) % period
-        index = phases[:, None] + np.arange(reach)
-        starts = self._tiled_starts[index]
-        guess = starts + (position - starts[:, :1])
-        inside = guess < bound
-        holds = (self._words[np.where(inside, guess, position) + 8] == self._tiled_lengths[index]) & inside
+        guess = self._phase_starts[:, :reach] + position
+        lengths = self._phase_lengths[:, :reach]
+        if int(guess[:, -1].max()) < bound:
+            holds = self._words[guess + 8] == lengths
+        else:  # near the end: guesses past it hold not, and are not read
+            inside = guess < bound
+            holds = (self._words[np.where(inside, guess, position) + 8] == lengths) & inside
         held = np.where(holds.all(axis=1), reach, holds.argmin(axis=1))
-        return int(phases[int(held.argmax())])
+        expected = self._phase
+        return expected if held[expected] == held.max() else int(held.argmax())
 
     def _tile(self, records: int) -> None:
-        """Repeat the pattern for at least ``records`` records."""
+        """Repeat the pattern for at least ``records`` records; each phase's first :data:`MIN_REACH` as a row."""
         steps = np.array(self._pattern, dtype=np.int64)
-        tiled = np.tile(steps, -(-records // len(steps)))
+        period = len(steps)
+        tiled = np.tile(steps, -(-max(records, period + MIN_REACH) // period))
         self._tiled_lengths = (tiled - 16).astype(np.uint32)
         self._tiled_starts = np.concatenate([np.zeros(1, dtype=np.int64), np.cumsum(tiled)])
+        index = np.arange(period)[:, None] + np.arange(MIN_REACH)
+        self._phase_starts = self._tiled_starts[index] - self._tiled_starts[:period, None]
+        self._phase_lengths = self._tiled_lengths[index]
 
     def _step(self, position: int, walked: list[int], most: int, stop: int) -> tuple[npt.NDArray[np.int64], int, bool]:
         """Records followed one by one (at most :data:`LEARN_RECORDS`), then a pattern looked for in them."""
