@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from dustdata.errors import MetadataError
+from dustdata.formats.ouster import returns
 from dustdata.formats.ouster.metadata import parse_metadata, parse_metadata_text
 from dustdata.formats.ouster.packets import PacketFormat
 from dustdata.formats.ouster.profiles import LIDAR_MODES, PROFILES
@@ -307,3 +308,42 @@ def test_wrong_size_packets_are_skipped_and_counted() -> None:
     sweeps, stats = _sweeps(info, data)
     assert len(sweeps) == 2
     assert stats.wrong_size == 1
+
+
+@pytest.mark.parametrize("profile", sorted(PROFILES))
+def test_whole_byte_fields_read_as_views_like_shifted(profile: str) -> None:
+    """Every field of every profile reads alike through a byte view (contiguous rows) and shifted and masked."""
+    pixel_bytes = PROFILES[profile].pixel_bytes
+    words = np.random.default_rng(7).integers(0, 2**32, size=(300, pixel_bytes // 4), dtype=np.uint32)
+    spread = np.asfortranarray(words)  # rows not contiguous: read by shifts and masks
+    viewed = 0
+    for pixel_field in PROFILES[profile].fields:
+        spec = np.array(returns.field_spec(pixel_field), dtype=np.int64)
+        fast, shifted = returns._read(words, spec), returns._read(spread, spec)
+        viewed += fast.base is not None and fast.dtype != np.uint32
+        np.testing.assert_array_equal(fast.astype(np.uint32), shifted, err_msg=pixel_field.name)
+    assert viewed or profile.startswith("LEGACY"), "no whole-byte field read through a view"
+
+
+@pytest.mark.parametrize("stem", OUSTER_STEMS)
+def test_dense_and_sparse_echoes_decode_alike(stem: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Echoes picked by mask (computed for every pixel) and by index (gathered) give the same bytes.
+
+    Both with every column and with a packet dropped (its columns invalid).
+    """
+    info, packets = real_packets(stem)
+    data = stream(info, packets, [1, 2, 3])
+    del data[len(packets) + 10]
+
+    def decoded(share: float) -> list[dict[str, np.ndarray]]:
+        monkeypatch.setattr(returns, "DENSE_SHARE", share)
+        return [frame.points for frame in frames_from_packets(info, data, "r", keep_partial=True)]
+
+    default, dense, sparse = decoded(returns.DENSE_SHARE), decoded(0.0), decoded(2.0)
+    assert len(default) == 3
+    for frames in (dense, sparse):
+        for expected, points in zip(default, frames, strict=True):
+            assert points.keys() == expected.keys()
+            for name, values in expected.items():
+                assert points[name].dtype == values.dtype, name
+                assert points[name].tobytes() == values.tobytes(), name

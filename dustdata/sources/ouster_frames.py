@@ -58,7 +58,8 @@ class FrameBuilder:
     info: SensorInfo
     spec: npt.NDArray[np.int64]  # (echo, range/reflectivity/intensity/near-IR, word/bit/mask/shift)
     column: npt.NDArray[np.uint16]  # pixel -> destaggered image column
-    geometry: npt.NDArray[np.float32]  # (W * H, 8): unit direction x, y, z (per mm), offset x, y, z (metres), 0, 0
+    beam: npt.NDArray[np.uint16]  # pixel -> ring
+    geometry: npt.NDArray[np.float32]  # (6, W * H): unit direction x, y, z (per mm), offset x, y, z (metres)
 
     @classmethod
     def from_info(cls, info: SensorInfo) -> FrameBuilder:
@@ -95,7 +96,8 @@ class FrameBuilder:
             info=info,
             spec=np.array(spec, dtype=np.int64),
             column=column.astype(np.uint16),
-            geometry=np.concatenate([direction, offset, np.zeros((len(direction), 2))], axis=1, dtype=np.float32),
+            beam=ring.astype(np.uint16),
+            geometry=np.ascontiguousarray(np.concatenate([direction, offset], axis=1, dtype=np.float32).T),
         )
 
     def build(self, sweep: RawSweep, recording: str, frame: int) -> Frame:
@@ -112,6 +114,7 @@ class FrameBuilder:
             height=self.info.pixels_per_column,
             geometry=self.geometry,
             image_column=self.column,
+            beam=self.beam,
         )
         points = returns.decode_points(words, self.spec, POINT_COLUMNS)
         count = len(points["x"])
