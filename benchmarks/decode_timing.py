@@ -4,9 +4,11 @@ Reads every PCAP of CONFIG's recordings (and of their references) with this
 checkout's dustdata and, with ``--against CHECKOUT``, with that checkout's,
 loaded under another name in the same process (its modules' ``dustdata``
 imports rewritten), the two alternating repeat by repeat so that both meet the
-same load. Per checkout and repeat, in thread CPU: reading the lidar packets
-(record walk, headers, fragments joined, packets selected: ``lidar_runs``)
-and the whole decode into Frames (that, sweeps assembled, points decoded).
+same load. Per checkout and repeat, in thread CPU: the record walk alone
+(every record of the captures found, window by window, from arrays in
+memory), reading the lidar packets (record walk, headers, fragments joined,
+packets selected: ``lidar_runs``) and the whole decode into Frames (that,
+sweeps assembled, points decoded).
 Prints the best and median of ``--repeats`` and a SHA-256 of every frame's
 point columns: equal digests, the same points. Warm (one untimed pass first)
 and without the build around it; the whole command's figures are
@@ -28,6 +30,8 @@ import time
 import tomllib
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
+
+import numpy as np
 
 if TYPE_CHECKING:
     from collections.abc import Sequence
@@ -89,6 +93,20 @@ def captures(config: Path) -> list[tuple[Path, Path]]:
     return list(found.items())
 
 
+def walk(package: ModuleType, captures: Sequence[Any]) -> tuple[float, int]:
+    """Thread CPU of finding every record of the captures (given as arrays), window by window; how many."""
+    walk_type = package.formats.pcap.walk.RecordWalk
+    records = 0
+    started = time.thread_time()
+    for data in captures:
+        record_walk = walk_type(data, little_endian=True, limit=1 << 18, head_bytes=64)
+        position = 24
+        while position + 16 <= len(data):
+            offsets, position = record_walk.window(position, 4 << 20, 2048)
+            records += len(offsets)
+    return time.thread_time() - started, records
+
+
 def decode(package: ModuleType, files: Sequence[tuple[Path, Path]]) -> tuple[float, float, str]:
     """Thread CPU of reading the lidar packets, then of decoding into Frames; a digest of the points."""
     source_type = package.sources.ouster_pcap.PcapSource
@@ -126,19 +144,24 @@ def main() -> None:
         sys.meta_path.insert(0, _AgainstFinder(args.against.resolve()))
         importlib.import_module(f"{AGAINST}.sources.ouster_pcap")
         packages["against"] = sys.modules[AGAINST]
+    importlib.import_module("dustdata.formats.pcap.walk")
+    arrays = [np.fromfile(capture, dtype=np.uint8) for capture, _ in files]
+    little_endian = all(data[:4].tobytes() in (b"\xd4\xc3\xb2\xa1", b"\x4d\x3c\xb2\xa1") for data in arrays)
     for package in packages.values():
         decode(package, files)  # warm: first-use costs left out
-    timings: dict[str, list[tuple[float, float]]] = {name: [] for name in packages}
+    timings: dict[str, list[tuple[float, ...]]] = {name: [] for name in packages}
     digests: dict[str, set[str]] = {name: set() for name in packages}
     for repeat in range(args.repeats):
         names = list(packages) if repeat % 2 == 0 else list(reversed(packages))
         for name in names:
+            walked, records = walk(packages[name], arrays) if little_endian else (0.0, 0)
             reading, frames, digest = decode(packages[name], files)
-            timings[name].append((reading, frames))
-            digests[name].add(digest)
+            timings[name].append((walked, reading, frames))
+            digests[name].add(f"{digest}, {records} records")
     print(f"{len(files)} captures of {args.config}; thread CPU s, best / median of {args.repeats}, warm")
     print(f"{'':28s}" + "".join(f" {name + ' best':>13s} {'median':>7s}" for name in packages))
-    for column, label in enumerate(("reading lidar packets", "decoding into Frames (all)")):
+    labels = ("record walk alone", "reading lidar packets", "decoding into Frames (all)")
+    for column, label in enumerate(labels):
         cells = "".join(
             f" {min(t[column] for t in timings[n]):13.3f} {statistics.median(t[column] for t in timings[n]):7.3f}"
             for n in packages

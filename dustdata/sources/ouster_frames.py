@@ -59,7 +59,8 @@ class FrameBuilder:
     spec: npt.NDArray[np.int64]  # (echo, range/reflectivity/intensity/near-IR, word/bit/mask/shift)
     column: npt.NDArray[np.uint16]  # pixel -> destaggered image column
     beam: npt.NDArray[np.uint16]  # pixel -> ring
-    geometry: npt.NDArray[np.float32]  # (6, W * H): unit direction x, y, z (per mm), offset x, y, z (metres)
+    geometry: npt.NDArray[np.float32]  # (W * H, 8): unit direction x, y, z (per mm), offset x, y, z (metres), 0, 0
+    geometry_columns: npt.NDArray[np.float32]  # (6, W * H): the same, a column each
 
     @classmethod
     def from_info(cls, info: SensorInfo) -> FrameBuilder:
@@ -92,12 +93,14 @@ class FrameBuilder:
             ]
             for fields in echo_fields
         ]
+        geometry = np.concatenate([direction, offset, np.zeros((len(direction), 2))], axis=1, dtype=np.float32)
         return cls(
             info=info,
             spec=np.array(spec, dtype=np.int64),
             column=column.astype(np.uint16),
             beam=ring.astype(np.uint16),
-            geometry=np.ascontiguousarray(np.concatenate([direction, offset], axis=1, dtype=np.float32).T),
+            geometry=geometry,
+            geometry_columns=np.ascontiguousarray(geometry[:, :6].T),
         )
 
     def build(self, sweep: RawSweep, recording: str, frame: int) -> Frame:
@@ -113,6 +116,7 @@ class FrameBuilder:
             timestamp=sweep.timestamp.astype(np.int64),
             height=self.info.pixels_per_column,
             geometry=self.geometry,
+            geometry_columns=self.geometry_columns,
             image_column=self.column,
             beam=self.beam,
         )

@@ -41,8 +41,9 @@ def field_spec(pixel_field: PixelField) -> tuple[int, int, int, int]:
     return pixel_field.offset // 32, pixel_field.offset % 32, pixel_field.mask, pixel_field.shift
 
 
-#: An echo is decoded pixel by pixel, then masked, when at least this share of its pixels has a range.
-DENSE_SHARE = 0.25
+#: An echo is picked by mask when at least this share of its pixels has a range, else by index: a mask
+#: nearly all true picks faster than an index gathers, one between (a dusty sweep's third) far slower.
+DENSE_SHARE = 0.9
 
 
 @dataclass(frozen=True)
@@ -52,15 +53,17 @@ class SweepWords:
     ``pixels`` holds one row of 32-bit words per pixel, in arrival order
     (measurement id * height + beam); ``geometry`` holds per
     pixel the unit direction (per mm) and the offset (metres), xyz = range *
-    direction + offset in float32, a row each; ``image_column`` the
-    destaggered column and ``beam`` the ring of each pixel.
+    direction + offset in float32, a row each (``geometry_columns``: a column
+    each); ``image_column`` the destaggered column and ``beam`` the ring of
+    each pixel.
     """
 
     pixels: npt.NDArray[np.uint32]  # (W * H, words per pixel)
     valid: npt.NDArray[np.bool_]  # (W,) columns that arrived valid
     timestamp: npt.NDArray[np.int64]  # (W,)
     height: int
-    geometry: npt.NDArray[np.float32]  # (6, W * H): direction x, y, z, offset x, y, z
+    geometry: npt.NDArray[np.float32]  # (W * H, 8): direction x, y, z, offset x, y, z, 0, 0
+    geometry_columns: npt.NDArray[np.float32]  # (6, W * H): the same, a column each
     image_column: npt.NDArray[np.uint16]  # (W * H,)
     beam: npt.NDArray[np.uint16]  # (W * H,)
 
@@ -112,57 +115,67 @@ def decode_points(sweep: SweepWords, spec: npt.NDArray[np.int64], dtypes: dict[s
     count = sum(kept_count for _, _, kept_count in found)
     names = ("ring", "column", "echo", "t_ns", "x", "y", "z", "range_mm", "intensity", "reflectivity", "ambient")
     points = {name: np.empty(count, dtype=dtypes[name]) for name in names}
-    pixels = np.ascontiguousarray(sweep.pixels)
-    words_per_pixel = pixels.shape[1]
-    # A pixel's words as one item, so that the kept pixels' rows are picked in one pass.
-    pixel_rows = pixels.view(np.dtype((np.void, 4 * words_per_pixel))).reshape(-1)
-    column_starts = np.arange(0, len(pixel_rows), sweep.height)
     start = 0
     for echo, (kept, ranges, kept_count) in enumerate(found):
         part = {name: column[start : start + kept_count] for name, column in points.items()}
         start += kept_count
-        # Most pixels kept: picked with the mask (one pass each, no index); few: by their indices.
-        dense = kept_count >= DENSE_SHARE * len(kept)
-        pick = kept if dense else np.flatnonzero(kept)
-        words = pixel_rows[pick].view(np.uint32).reshape(kept_count, words_per_pixel)
-        kept_ranges = _read(words, spec[echo, RANGE])
-        part["range_mm"][:] = kept_ranges
-        _coordinates(sweep.geometry, pick, ranges if dense else None, kept_ranges, part)
-        for name, row in _FIELD_COLUMNS:
-            part[name][:] = _read(words, spec[echo, row])
-        part["ring"][:] = sweep.beam[pick]
-        part["column"][:] = sweep.image_column[pick]
-        if dense:  # points are in pixel order: each measurement's time, once per point of it
-            part["t_ns"][:] = np.repeat(sweep.timestamp, np.add.reduceat(kept, column_starts, dtype=np.intp))
+        if kept_count >= DENSE_SHARE * len(kept):
+            _masked_echo(sweep, spec[echo], kept, ranges, part)
         else:
-            part["t_ns"][:] = sweep.timestamp[pick // sweep.height]
+            _indexed_echo(sweep, spec[echo], np.flatnonzero(kept), ranges, part)
         part["echo"][:] = echo
     return points
 
 
-def _coordinates(
-    geometry: npt.NDArray[np.float32],
-    pick: npt.NDArray[np.bool_] | npt.NDArray[np.intp],
-    ranges: Any,
-    kept_ranges: Any,
-    part: dict[str, Any],
+def _indexed_echo(
+    sweep: SweepWords, spec: npt.NDArray[np.int64], pixels: npt.NDArray[np.intp], ranges: Any, part: dict[str, Any]
 ) -> None:
-    """x, y, z of an echo's kept returns: range * direction + offset, in float32.
-
-    With every pixel's ``ranges`` (most kept), computed for every pixel in
-    contiguous passes and the kept ones then picked; without, for the kept
-    pixels' rays alone. The same float32 operations either way.
-    """
-    if ranges is not None:
-        range_f = ranges.astype(np.float32)
-        coordinate = np.empty(len(range_f), dtype=np.float32)
-        for axis, name in enumerate("xyz"):
-            np.multiply(range_f, geometry[axis], out=coordinate)
-            np.add(coordinate, geometry[axis + 3], out=coordinate)
-            part[name][:] = coordinate[pick]
-        return
+    """Fill an echo's points from its kept pixels' indices: their rays and words gathered, then read."""
+    kept_ranges = ranges.take(pixels)
+    part["range_mm"][:] = kept_ranges
     range_f = kept_ranges.astype(np.float32)
+    ray = sweep.geometry.take(pixels, axis=0)
     for axis, name in enumerate("xyz"):
         coordinate = part[name]
-        np.multiply(range_f, geometry[axis][pick], out=coordinate)
-        np.add(coordinate, geometry[axis + 3][pick], out=coordinate)
+        np.multiply(range_f, ray[:, axis], out=coordinate)
+        np.add(coordinate, ray[:, axis + 3], out=coordinate)
+    words = sweep.pixels.take(pixels, axis=0)
+    for name, row in _FIELD_COLUMNS:
+        part[name][:] = _read(words, spec[row])
+    height = sweep.height
+    if height & (height - 1) == 0:  # always for Ouster sensors: shifts instead of divisions
+        measurement, beam = pixels >> (height.bit_length() - 1), pixels & (height - 1)
+    else:
+        measurement, beam = np.divmod(pixels, height)
+    part["ring"][:] = beam
+    part["column"][:] = sweep.image_column.take(pixels)
+    part["t_ns"][:] = sweep.timestamp.take(measurement)
+
+
+def _masked_echo(
+    sweep: SweepWords, spec: npt.NDArray[np.int64], kept: npt.NDArray[np.bool_], ranges: Any, part: dict[str, Any]
+) -> None:
+    """Fill an echo's points with the mask of its kept pixels, nearly all of them (:data:`DENSE_SHARE`).
+
+    A mask nearly all true picks quickly, and needs no index: the kept
+    pixels' words are picked in one pass (a pixel's words as one item), x, y
+    and z computed for every pixel in contiguous passes and then picked.
+    """
+    pixels = np.ascontiguousarray(sweep.pixels)
+    words_per_pixel = pixels.shape[1]
+    rows = pixels.view(np.dtype((np.void, 4 * words_per_pixel))).reshape(-1)
+    words = rows[kept].view(np.uint32).reshape(len(part["x"]), words_per_pixel)
+    part["range_mm"][:] = _read(words, spec[RANGE])
+    range_f = ranges.astype(np.float32)
+    coordinate = np.empty(len(range_f), dtype=np.float32)
+    for axis, name in enumerate("xyz"):
+        np.multiply(range_f, sweep.geometry_columns[axis], out=coordinate)
+        np.add(coordinate, sweep.geometry_columns[axis + 3], out=coordinate)
+        part[name][:] = coordinate[kept]
+    for name, row in _FIELD_COLUMNS:
+        part[name][:] = _read(words, spec[row])
+    part["ring"][:] = sweep.beam[kept]
+    part["column"][:] = sweep.image_column[kept]
+    # Points are in pixel order, so measurement by measurement: each one's time, once per point of it.
+    per_measurement = np.add.reduceat(kept, np.arange(0, len(kept), sweep.height), dtype=np.intp)
+    part["t_ns"][:] = np.repeat(sweep.timestamp, per_measurement)
