@@ -318,7 +318,7 @@ def test_whole_byte_fields_read_as_views_like_shifted(profile: str) -> None:
     spread = np.asfortranarray(words)  # rows not contiguous: read by shifts and masks
     viewed = 0
     for pixel_field in PROFILES[profile].fields:
-        spec = np.array(returns.field_spec(pixel_field), dtype=np.int64)
+        spec = returns.field_spec(pixel_field)
         fast, shifted = returns._read(words, spec), returns._read(spread, spec)
         viewed += fast.base is not None and fast.dtype != np.uint32
         np.testing.assert_array_equal(fast.astype(np.uint32), shifted, err_msg=pixel_field.name)

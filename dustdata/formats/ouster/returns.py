@@ -23,6 +23,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 if TYPE_CHECKING:
+    from collections.abc import Sequence
+
     import numpy.typing as npt
 
     from dustdata.formats.ouster.profiles import PixelField
@@ -68,9 +70,9 @@ class SweepWords:
     beam: npt.NDArray[np.uint16]  # (W * H,)
 
 
-def _read(words: npt.NDArray[np.uint32], spec_row: npt.NDArray[np.int64]) -> Any:
+def _read(words: npt.NDArray[np.uint32], spec_row: Sequence[int]) -> Any:
     """One field of pixels given as rows of words: a view when it is a whole byte or two, else shifted and masked."""
-    word, bit, mask, shift = (int(value) for value in spec_row)
+    word, bit, mask, shift = spec_row
     if _whole_bytes(words, bit, mask, shift):
         # Little-endian words: the field's bytes start bit // 8 into its word.
         field_bytes = words.view(np.uint8)[:, 4 * word + bit // 8 :]
@@ -90,13 +92,15 @@ def _whole_bytes(words: npt.NDArray[np.uint32], bit: int, mask: int, shift: int)
     return aligned and words.dtype == np.dtype("<u4") and words.strides[-1] == words.itemsize
 
 
-def _returns(sweep: SweepWords, spec: npt.NDArray[np.int64]) -> list[tuple[npt.NDArray[np.bool_], Any, int]]:
+def _returns(
+    sweep: SweepWords, spec: Sequence[Sequence[Sequence[int]]]
+) -> list[tuple[npt.NDArray[np.bool_], Any, int]]:
     """Per echo: which pixels have a return with a range > 0 (in valid columns), every pixel's range, how many."""
     every_column = bool(sweep.valid.all())
     valid_pixel = None if every_column else np.repeat(sweep.valid, sweep.height)
     found = []
-    for echo in range(spec.shape[0]):
-        ranges = _read(sweep.pixels, spec[echo, RANGE])
+    for echo in range(len(spec)):
+        ranges = _read(sweep.pixels, spec[echo][RANGE])
         kept = ranges != 0
         if valid_pixel is not None:
             kept &= valid_pixel
@@ -111,7 +115,8 @@ def decode_points(sweep: SweepWords, spec: npt.NDArray[np.int64], dtypes: dict[s
     ``dtypes`` the point columns' dtypes. Returns ring, column, echo, t_ns,
     x, y, z, range_mm, intensity, reflectivity and ambient.
     """
-    found = _returns(sweep, spec)
+    specs: list[list[list[int]]] = spec.tolist()  # Python ints: read per field, per echo
+    found = _returns(sweep, specs)
     count = sum(kept_count for _, _, kept_count in found)
     names = ("ring", "column", "echo", "t_ns", "x", "y", "z", "range_mm", "intensity", "reflectivity", "ambient")
     points = {name: np.empty(count, dtype=dtypes[name]) for name in names}
@@ -120,15 +125,15 @@ def decode_points(sweep: SweepWords, spec: npt.NDArray[np.int64], dtypes: dict[s
         part = {name: column[start : start + kept_count] for name, column in points.items()}
         start += kept_count
         if kept_count >= DENSE_SHARE * len(kept):
-            _masked_echo(sweep, spec[echo], kept, ranges, part)
+            _masked_echo(sweep, specs[echo], kept, ranges, part)
         else:
-            _indexed_echo(sweep, spec[echo], np.flatnonzero(kept), ranges, part)
+            _indexed_echo(sweep, specs[echo], np.flatnonzero(kept), ranges, part)
         part["echo"][:] = echo
     return points
 
 
 def _indexed_echo(
-    sweep: SweepWords, spec: npt.NDArray[np.int64], pixels: npt.NDArray[np.intp], ranges: Any, part: dict[str, Any]
+    sweep: SweepWords, spec: Sequence[Sequence[int]], pixels: npt.NDArray[np.intp], ranges: Any, part: dict[str, Any]
 ) -> None:
     """Fill an echo's points from its kept pixels' indices: their rays and words gathered, then read."""
     kept_ranges = ranges.take(pixels)
@@ -153,7 +158,7 @@ def _indexed_echo(
 
 
 def _masked_echo(
-    sweep: SweepWords, spec: npt.NDArray[np.int64], kept: npt.NDArray[np.bool_], ranges: Any, part: dict[str, Any]
+    sweep: SweepWords, spec: Sequence[Sequence[int]], kept: npt.NDArray[np.bool_], ranges: Any, part: dict[str, Any]
 ) -> None:
     """Fill an echo's points with the mask of its kept pixels, nearly all of them (:data:`DENSE_SHARE`).
 
