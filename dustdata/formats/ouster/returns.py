@@ -3,11 +3,12 @@
 Every pixel's range is read from one copy of the sweep's pixel words (a row
 per pixel), echo by echo, and the returns with a range (a third of a dusty
 dual-return sweep's) are kept in measurement order. Each point column is then
-read or computed for those alone, written into its slice of the output: for
-an echo where most pixels have a range, a column is computed for every pixel
-in one contiguous pass and the kept ones picked with the mask (cheaper than
-gathering their rows); for a sparse echo the kept pixels' rows are gathered
-first. Fields that are whole bytes are read through a view, without shifts.
+read or computed for those alone, written into its slice of the output: the
+kept pixels' rows are gathered by index, except in an echo where nearly every
+pixel has a range, whose columns are picked with the mask (x, y, z computed
+for every pixel in contiguous passes first): a mask nearly all true picks
+faster than an index gathers, one partly true far slower. Fields that are
+whole bytes are read through a view, without shifts.
 numpy is not a compiled loop, but it needs no compiler loaded when a command
 starts: the numba kernels this replaced decoded a sweep about 1.4x faster once
 loaded, and took 0.5 s of CPU to import and load, more than they saved on a
