@@ -1,4 +1,4 @@
-"""Classic pcap files read a window of records at a time: the walk compiled, the headers in numpy.
+"""Classic pcap files read a window of records at a time: the walk guessed ahead, the headers in numpy.
 
 A sensor capture is hundreds of thousands of near-identical records: UDP
 datagrams, or the IPv4 fragments of one datagram back to back. Per record,
