@@ -227,36 +227,76 @@ class TruthLookup:
         return self.classify(frame)[1]
 
     def classify(self, frame: Frame) -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.bool_] | None]:
-        """:meth:`dust` and :meth:`confounder` of a frame, its points' keys computed once for both."""
+        """:meth:`dust` and :meth:`confounder` of a frame, looked up together (one table, one pass over the points)."""
         keys = _FrameKeys(frame)
-        return keys.member(self.dust_keys), None if self.confounder_keys is None else keys.member(self.confounder_keys)
+        runs = [keys.run(self.dust_keys)]
+        if self.confounder_keys is not None:
+            runs.append(keys.run(self.confounder_keys))
+        found = keys.members(runs)
+        return found[0], found[1] if len(found) > 1 else None
+
+
+#: Most cells a frame's membership table may have (ring x column x echo, each up to the frame's
+#: largest): a larger pixel space (an unorganized cloud's sentinel ring and column) is searched.
+TABLE_CELLS_MAX = 1 << 22
 
 
 class _FrameKeys:
-    """A frame's point keys below the frame bits, computed when first needed.
+    """A frame's points looked up in runs of sorted keys, through a table over its pixel space or a search.
 
     A key's top bits are its frame, so the frame's keys are one run of a sorted key array,
-    found by two scalar searches; only that run is searched.
+    found by two scalar searches. Below the frame bits a key is exactly a (ring, column, echo)
+    triple, so a table over the frame's own (ring, column, echo) space, with the run's keys
+    inside it set, answers for every point with one look-up; a key outside it matches no point.
     """
 
     def __init__(self, frame: Frame) -> None:
         self.frame = frame
-        self.index = source_frame(frame)
-        self._local: npt.NDArray[np.int64] | None = None
+        self.base = source_frame(frame) << FRAME_SHIFT
 
-    def member(self, sorted_keys: npt.NDArray[np.int64]) -> npt.NDArray[np.bool_]:
-        """True for the frame's points whose key is in ``sorted_keys``."""
-        base = self.index << FRAME_SHIFT
-        first, end = np.searchsorted(sorted_keys, [base, base + (1 << FRAME_SHIFT)])
-        if first == end:
-            return np.zeros(self.frame.n_points, dtype=bool)
-        run = sorted_keys[first:end] - base
-        if self._local is None:
-            points = self.frame.points
-            self._local = point_keys(np.zeros(1, dtype=np.int64), points["ring"], points["column"], points["echo"])
-        slot = np.minimum(np.searchsorted(run, self._local), len(run) - 1)
-        hit: npt.NDArray[np.bool_] = run[slot] == self._local
-        return hit
+    def run(self, sorted_keys: npt.NDArray[np.int64]) -> npt.NDArray[np.int64]:
+        """The keys of this frame in ``sorted_keys``, below the frame bits (sorted)."""
+        first, end = np.searchsorted(sorted_keys, [self.base, self.base + (1 << FRAME_SHIFT)])
+        run: npt.NDArray[np.int64] = sorted_keys[first:end] - self.base
+        return run
+
+    def members(self, runs: list[npt.NDArray[np.int64]]) -> list[npt.NDArray[np.bool_]]:
+        """Per run, True for the frame's points whose key is in it."""
+        count = self.frame.n_points
+        if count == 0 or not any(len(run) for run in runs):
+            return [np.zeros(count, dtype=bool) for _ in runs]
+        points = self.frame.points
+        shape = (int(points["ring"].max()) + 1, int(points["column"].max()) + 1, int(points["echo"].max()) + 1)
+        if shape[0] * shape[1] * shape[2] > TABLE_CELLS_MAX:
+            local = point_keys(np.zeros(1, dtype=np.int64), points["ring"], points["column"], points["echo"])
+            return [_searched(run, local) for run in runs]
+        return self._tabled(runs, shape)
+
+    def _tabled(self, runs: list[npt.NDArray[np.int64]], shape: tuple[int, int, int]) -> list[npt.NDArray[np.bool_]]:
+        """:meth:`members` by a table over ``shape`` (rings, columns, echoes), bit ``i`` for run ``i``."""
+        rings, columns, echoes = shape
+        table = np.zeros(rings * columns * echoes, dtype=np.uint8)
+        for bit, run in enumerate(runs):
+            ring, column, echo = run >> 24, (run >> 8) & 0xFFFF, run & 0xFF
+            inside = np.flatnonzero((ring < rings) & (column < columns) & (echo < echoes))
+            table[(ring[inside] * columns + column[inside]) * echoes + echo[inside]] |= 1 << bit
+        points = self.frame.points
+        cells = points["ring"].astype(np.int32)  # below TABLE_CELLS_MAX: int32 holds every cell
+        cells *= columns
+        cells += points["column"]
+        cells *= echoes
+        cells += points["echo"]
+        looked = table[cells]
+        return [((looked >> bit if bit else looked) & 1).view(np.bool_) for bit in range(len(runs))]
+
+
+def _searched(run: npt.NDArray[np.int64], local: npt.NDArray[np.int64]) -> npt.NDArray[np.bool_]:
+    """True where ``local`` (point keys below the frame bits) is in the sorted ``run``: a binary search each."""
+    if len(run) == 0:
+        return np.zeros(len(local), dtype=bool)
+    slot = np.minimum(np.searchsorted(run, local), len(run) - 1)
+    hit: npt.NDArray[np.bool_] = run[slot] == local
+    return hit
 
 
 def _read_keys(
