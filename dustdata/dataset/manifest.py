@@ -144,16 +144,17 @@ class RecordingSummary:
     truth: TruthCounts | None = None
 
     def add(self, frame: Frame) -> None:
-        """Count one written frame."""
-        labels = np.bincount(frame.points["label"], minlength=max(LABEL_DUST, LABEL_NONDUST, LABEL_UNLABELED) + 1)
+        """Count one written frame (a comparison per label counted: cheaper than a histogram of every value)."""
+        points = frame.points
+        label = points["label"]
         self.frames += 1
         self.points += frame.n_points
-        self.dust += int(labels[LABEL_DUST])
-        self.nondust += int(labels[LABEL_NONDUST])
-        self.unlabeled += int(labels[LABEL_UNLABELED])
-        self.manual += int(np.count_nonzero(frame.points["label_source"] == SOURCE_MANUAL))
-        first = int(np.count_nonzero(frame.points["echo"] == 0))
-        self.echoes = [self.echoes[0] + first, self.echoes[1] + frame.n_points - first]
+        self.dust += int(np.count_nonzero(label == LABEL_DUST))
+        self.nondust += int(np.count_nonzero(label == LABEL_NONDUST))
+        self.unlabeled += int(np.count_nonzero(label == LABEL_UNLABELED))
+        self.manual += int(np.count_nonzero(points["label_source"] == SOURCE_MANUAL))
+        later = int(np.count_nonzero(points["echo"]))  # any echo but the first
+        self.echoes = [self.echoes[0] + frame.n_points - later, self.echoes[1] + later]
 
     def to_json(self) -> dict[str, Any]:
         """JSON form (also what the per-recording state file stores)."""
