@@ -229,3 +229,33 @@ def test_counts_match_a_brute_force_count(seed: int) -> None:
     assert (summary.dust, summary.nondust, summary.unlabeled) == (label_counts[1], label_counts[0], label_counts[255])
     found = (counts.true_positive, counts.false_positive, counts.false_negative, counts.true_negative)
     assert (*found, counts.confounder_points, counts.confounder_as_dust) == tuple(expected)
+
+
+LAYOUTS = {
+    "mixed": [["a"] * 500, ["a", "b"] * 250, ["b"] * 500],
+    "nulls": [["a"] * 500, ["a", None] * 250, ["b"] * 500],
+}
+
+
+@pytest.mark.parametrize("statistics", [True, False])
+@pytest.mark.parametrize("layout", LAYOUTS)
+def test_load_picks_one_recording_out_of_several(tmp_path: Path, statistics: bool, layout: str) -> None:
+    """Row groups of one recording, of two, with a null name: each recording gets its own rows only."""
+    rng = np.random.default_rng(700)
+    names = LAYOUTS[layout]
+    columns: dict[str, Any] = {"recording": [name for group in names for name in group]}
+    count = len(columns["recording"])
+    for name, high in (("frame", 4), ("ring", 32), ("column", 512), ("echo", 2), ("label", 2), ("object", 3)):
+        columns[name] = rng.integers(0, high, count)
+    table = pa.table(columns).replace_schema_metadata(
+        {OBJECTS_METADATA: json.dumps([{"name": "cart", "confounder": True}] * 2).encode()}
+    )
+    path = tmp_path / "several.parquet"
+    pq.write_table(table, path, row_group_size=500, write_statistics=statistics)
+    keys = point_keys(columns["frame"], columns["ring"], columns["column"], columns["echo"])
+    for recording in ("a", "b", "c"):
+        mine = np.array([name == recording for name in columns["recording"]])
+        lookup = TruthLookup.load(path, recording)
+        np.testing.assert_array_equal(lookup.dust_keys, np.sort(keys[mine & (columns["label"] == 1)]))
+        assert lookup.confounder_keys is not None
+        np.testing.assert_array_equal(lookup.confounder_keys, np.sort(keys[mine & (columns["object"] > 0)]))

@@ -305,20 +305,22 @@ def _read_keys(
     """Sorted point keys of ``recording``'s dust rows and of its rows on ``confounder_objects``.
 
     ``recording`` None takes every row; ``confounder_objects`` None: the file has no ``object``
-    column (no confounder keys). Row groups whose statistics show only other recordings are skipped.
+    column (no confounder keys). Row groups whose statistics show only other recordings are skipped;
+    the ``recording`` column is read only when some kept group may hold another recording, and the
+    ``object`` column only when some object is a confounder.
     """
+    groups, mixed = _row_groups_of(file, recording)
     needed = ["frame", "ring", "column", "echo", "label"]
-    if recording is not None:
+    if mixed:
         needed.append("recording")
-    if confounder_objects is not None:
+    if confounder_objects:
         needed.append("object")
     dust_parts: list[npt.NDArray[np.int64]] = []
     confounder_parts: list[npt.NDArray[np.int64]] = []
-    groups = _row_groups_of(file, recording)
     batches = file.iter_batches(batch_size=1 << 18, row_groups=groups, columns=needed, use_threads=False)
     for batch in batches if groups else ():
         columns = {name: _numpy(batch.column(name)) for name in needed if name != "recording"}
-        mine = None if recording is None else _is_recording(batch.column("recording"), recording)
+        mine = _is_recording(batch.column("recording"), recording) if mixed and recording is not None else None
         dust = columns["label"] == LABEL_DUST
         dust_parts.append(_masked_keys(columns, dust if mine is None else dust & mine))
         if confounder_objects:
@@ -328,22 +330,29 @@ def _read_keys(
     return _sorted(dust_parts), confounders
 
 
-def _row_groups_of(file: pq.ParquetFile, recording: str | None) -> list[int]:
-    """Row groups that may hold ``recording`` (by their ``recording`` column's min and max)."""
+def _row_groups_of(file: pq.ParquetFile, recording: str | None) -> tuple[list[int], bool]:
+    """Row groups that may hold ``recording`` (by their ``recording`` min and max), and whether some hold others.
+
+    A group holds only ``recording`` when its statistics say so: min and max the name, no nulls.
+    """
     metadata = file.metadata
     groups = list(range(metadata.num_row_groups))
     if recording is None:
-        return groups
+        return groups, False
     index = file.schema_arrow.get_field_index("recording")
-    kept = []
+    kept, mixed = [], False
     for group in groups:
         statistics = metadata.row_group(group).column(index).statistics
         if statistics is not None and statistics.has_min_max:
             low, high = statistics.min, statistics.max
             if isinstance(low, str) and isinstance(high, str) and not low <= recording <= high:
                 continue
+            alone = low == high == recording and statistics.has_null_count and statistics.null_count == 0
+        else:
+            alone = False
         kept.append(group)
-    return kept
+        mixed = mixed or not alone
+    return kept, mixed
 
 
 def _numpy(column: pa.Array[Any]) -> npt.NDArray[Any]:
@@ -375,5 +384,6 @@ def _masked_keys(columns: dict[str, npt.NDArray[Any]], mask: npt.NDArray[np.bool
 
 
 def _sorted(parts: list[npt.NDArray[np.int64]]) -> npt.NDArray[np.int64]:
+    """The keys of ``parts`` in order (a merge sort: the sorted runs a simulator writes make it cheap)."""
     keys = np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)
-    return np.sort(keys)
+    return np.sort(keys, kind="stable")
