@@ -347,7 +347,7 @@ def _row_groups_of(file: pq.ParquetFile, recording: str | None) -> tuple[list[in
             low, high = statistics.min, statistics.max
             if isinstance(low, str) and isinstance(high, str) and not low <= recording <= high:
                 continue
-            alone = low == high == recording and statistics.has_null_count and statistics.null_count == 0
+            alone = low == high == recording and statistics.null_count == 0  # None when not counted
         else:
             alone = False
         kept.append(group)
