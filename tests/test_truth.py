@@ -259,3 +259,14 @@ def test_load_picks_one_recording_out_of_several(tmp_path: Path, statistics: boo
         np.testing.assert_array_equal(lookup.dust_keys, np.sort(keys[mine & (columns["label"] == 1)]))
         assert lookup.confounder_keys is not None
         np.testing.assert_array_equal(lookup.confounder_keys, np.sort(keys[mine & (columns["object"] > 0)]))
+
+
+def test_dust_and_confounder_alone_are_classifys_halves() -> None:
+    rng = np.random.default_rng(800)
+    frame = random_frame(rng, 3000, 32, 512)
+    lookup = TruthLookup(random_keys(rng, frame, 300), random_keys(rng, frame, 30))
+    dust, confounder = lookup.classify(frame)
+    assert confounder is not None
+    np.testing.assert_array_equal(lookup.dust(frame), dust)
+    np.testing.assert_array_equal(lookup.confounder(frame), confounder)
+    assert TruthLookup(lookup.dust_keys).confounder(frame) is None

@@ -219,8 +219,9 @@ class TruthLookup:
         return cls(dust, confounders)
 
     def dust(self, frame: Frame) -> npt.NDArray[np.bool_]:
-        """True for the frame's points that are dust in the ground truth."""
-        return self.classify(frame)[0]
+        """True for the frame's points that are dust in the ground truth (the confounders not looked up)."""
+        keys = _FrameKeys(frame)
+        return keys.members([keys.run(self.dust_keys)])[0]
 
     def confounder(self, frame: Frame) -> npt.NDArray[np.bool_] | None:
         """True for the frame's points on a confounder (None when the truth does not know objects)."""
