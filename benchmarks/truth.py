@@ -9,7 +9,7 @@ in thread CPU (a function's time includes the functions it calls). With
 ``--against CHECKOUT`` the other checkout's ``dataset/truth.py`` and
 ``dataset/manifest.py`` (the rest of dustdata is this one's) run as well,
 alternating with this checkout's repeat by repeat, so both meet the same load.
-Prints per function the best and median over the repeats and a SHA-256 of
+Prints per function the best and median over the repeats, the same of their sum, and a SHA-256 of
 every frame's dust and confounder booleans and of the counts: equal digests,
 the same results. Warm and without the build around it; the whole command's
 figures are ``step_profile.py``'s.
@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import statistics
 import sys
 import tempfile
 from dataclasses import dataclass, field, replace
@@ -140,6 +141,11 @@ def main() -> None:
     points = sum(frame.n_points for recording in recordings for frame in recording.frames)
     heading = f"{len(recordings)} recording(s) with ground truth, {frames} frames, {points} points"
     print_table(heading, timings, digests, TIMED, args.repeats)
+    top = [label for _, _, label in TIMED if not label.startswith(" ")]
+    for name, found in timings.items():  # each repeat's sum of the outermost functions: the whole truth path
+        totals = [sum(found[label][repeat] for label in top) for repeat in range(args.repeats)]
+        best, median = min(totals), statistics.median(totals)
+        print(f"{name}: the truth path (the unindented rows summed) {best:.3f} s best, {median:.3f} median")
 
 
 if __name__ == "__main__":
