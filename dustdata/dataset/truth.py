@@ -12,7 +12,9 @@ pre-labeler must not call dust. Files written before ``object`` existed lack
 it and still load. A truth trajectory
 file holds the true ``world <- base_link`` poses of a moving recording. Files
 are written through a temporary name and renamed when complete; the lookup
-holds only the dust keys of the wanted recording, read batch by batch.
+holds only the dust and confounder keys of the wanted recording, read batch by
+batch, and answers for a frame's points through a table over the frame's pixel
+space (a binary search where that space is too large).
 """
 
 from __future__ import annotations
