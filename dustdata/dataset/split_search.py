@@ -16,14 +16,15 @@ An assignment is scored, lower first, by
    train < val < test: among equal scores the one that puts earlier units into earlier splits.
 
 Free units go only to splits with a target above 0; pinned units stay where they are pinned.
-The search is exact (every assignment is scored, vectorized, in chunks) while there are at
-most :data:`EXACT_ASSIGNMENTS` of them, else a deterministic local search: the better of two
+The search is exact (every assignment is scored, vectorized, in chunks, but for those a lower
+bound rules out) while there are at most :data:`EXACT_ASSIGNMENTS` of them, else a deterministic local search: the better of two
 starts (largest units first into the split furthest below target; the units in order cut at
 the targets) improved by the best single move or swap until none improves.
 """
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -40,6 +41,8 @@ if TYPE_CHECKING:
 EXACT_ASSIGNMENTS = 3**14
 #: Cells (assignments x units) scored at once: bounds the memory of a chunk to some 100 MB.
 CHUNK_CELLS = 1 << 21
+#: Cells scored first, the rows with the lowest lower bounds: their best bounds the rest.
+PROBE_CELLS = 1 << 14
 #: Free units of a window the local search re-solves exactly (3**8 assignments at 3 splits).
 WINDOW_UNITS = 10
 #: Units up to which the local search also tries swaps (their number grows with the square).
@@ -66,6 +69,12 @@ class Units:
     loss: IntArray
     follows: npt.NDArray[np.bool_]
     pinned: npt.NDArray[np.int64]
+
+    def __post_init__(self) -> None:
+        """Counts the exact search can rely on: none negative, no unit losing more than it has."""
+        if np.any(self.frames < 0) or np.any(self.loss < 0) or np.any(self.loss > self.frames):
+            msg = f"units need 0 <= loss <= frames, got frames {self.frames.tolist()}, loss {self.loss.tolist()}"
+            raise ValueError(msg)
 
     @classmethod
     def whole(cls, frames: Sequence[int], pinned: Sequence[int] | None = None) -> Units:
@@ -173,43 +182,161 @@ def _enumerate(units: Units, allowed: IntArray, splits: int, start: int, stop: i
 
 
 def _exhaustive(units: Units, targets: IntArray, allowed: IntArray, free: IntArray) -> Assignment:
-    """Score every assignment, in order, and keep the first with the lowest score.
+    """Score every assignment that can be the best, in order, and keep the first with the lowest score.
 
-    Meet in the middle: the sums of every assignment of each half of the units are added
-    pairwise (a guard between the halves corrected for), so that an assignment costs a few
-    operations per split rather than per unit.
+    Meet in the middle: an assignment is a row of the first half's assignments and a column
+    of the second's, and its cost is a sum of per-row and per-column terms (:class:`_Terms`),
+    so a cell costs a few operations per split. A cut at the boundary between the halves
+    gives the column other terms (:func:`_cut_terms`). The rows with the lowest lower bounds
+    are scored first; their best score then rules out every row and column whose lower bound
+    is above it (:func:`_lower_bounds`), and the rest is scored: the same first best.
     """
     middle = int(free[len(free) // 2]) if len(free) else len(units)
-    splits = len(targets)
-    first = _enumerate(units, allowed, splits, 0, middle)
-    second = _enumerate(units, allowed, splits, middle, len(units))
+    first = _enumerate(units, allowed, len(targets), 0, middle)
+    second = _enumerate(units, allowed, len(targets), middle, len(units))
     boundary = middle < len(units) and middle > 0 and bool(units.follows[middle])
-    best: tuple[int, int, int, int] | None = None
-    chunk = max(1, CHUNK_CELLS // max(len(second.rows) * splits, 1))
-    for start in range(0, len(first.rows), chunk):
-        stop = start + chunk
-        dropped = first.dropped[start:stop, np.newaxis] + second.dropped[np.newaxis, :]
-        kept = [
-            first.kept[start:stop, split, np.newaxis] + second.kept[np.newaxis, :, split] for split in range(splits)
-        ]
-        if boundary:
-            loss = np.where(
-                first.rows[start:stop, -1, np.newaxis] != second.rows[np.newaxis, :, 0], units.loss[middle], 0
-            )
-            dropped += loss
-            for split in range(splits):
-                kept[split] -= loss * (second.rows[np.newaxis, :, 0] == split)
-        empty, cost = _rank(kept, dropped, targets)
-        flat_empty, flat_cost = empty.ravel(), cost.ravel()
-        low = int(flat_empty.min())
-        candidates = np.flatnonzero(flat_empty == low)
-        pick = int(candidates[np.argmin(flat_cost[candidates])])
-        found = (low, int(flat_cost[pick]), start + pick // len(second.rows), pick % len(second.rows))
-        if best is None or found[:2] < best[:2]:
-            best = found
-    assert best is not None
-    rows = np.concatenate([first.rows[best[2]], second.rows[best[3]]])
-    return Assignment(rows, best[0], best[1], exact=True)
+    row_terms = _terms(first.kept, first.dropped, targets)
+    versions = [_terms(second.kept, second.dropped, targets)]
+    if boundary:
+        versions.append(_cut_terms(second, int(units.loss[middle]), targets))
+    grid = _Grid(
+        row_terms,
+        versions,
+        first.rows[:, -1] if boundary else None,
+        second.rows[:, 0] if boundary else None,
+    )
+    row_bound, column_bound = _lower_bounds(row_terms, versions)
+    every_row = np.arange(len(first.rows))
+    every_column = np.arange(len(second.rows))
+    probe = np.sort(np.argsort(row_bound, kind="stable")[: max(1, PROBE_CELLS // len(every_column))])
+    best = grid.best(probe, every_column)
+    if len(probe) < len(every_row):
+        rows, columns = every_row, every_column
+        if best[0] == 0:  # no cell scores below (0, cost of the best) where a bound is above it
+            rows, columns = np.flatnonzero(row_bound <= best[1]), np.flatnonzero(column_bound <= best[1])
+        best = min(best, grid.best(rows, columns))
+    splits = np.concatenate([first.rows[best[2]], second.rows[best[3]]])
+    return Assignment(splits, best[0], best[1], exact=True)
+
+
+@dataclass(frozen=True, slots=True)
+class _Terms:
+    """Per row of one half, its share of the score of any assignment it is part of.
+
+    With ``kept_s = a_s + b_s`` and ``kept = A + B`` (the halves' parts), a split's term
+    ``|kept_s * 100 % - target_s * kept|`` is ``|deviation_s(a) + deviation_s(b)|``, and the
+    guards' ``2 * 100 % * dropped`` is ``base(a) + base(b)``: exact integers, added per cell.
+    """
+
+    base: IntArray
+    deviation: IntArray
+    zero: npt.NDArray[np.bool_]
+
+    def __len__(self) -> int:
+        return len(self.base)
+
+
+def _terms(kept: IntArray, dropped: IntArray, targets: IntArray) -> _Terms:
+    """A half's terms from its rows' kept point clouds (rows x splits) and dropped ones.
+
+    ``zero`` marks, for each split with a target above 0, the rows that keep none in it:
+    an assignment leaves that split empty where both its halves do (counts are not negative).
+    """
+    total = kept.sum(axis=1)
+    deviation = kept * _PERCENT - total[:, np.newaxis] * targets
+    return _Terms(2 * _PERCENT * dropped, deviation, kept[:, targets > 0] == 0)
+
+
+def _cut_terms(second: _Half, loss: int, targets: IntArray) -> _Terms:
+    """The second half's terms where its first unit goes to another split than the unit before it."""
+    kept = second.kept.copy()
+    kept[np.arange(len(kept)), second.rows[:, 0]] -= loss
+    return _terms(kept, second.dropped + loss, targets)
+
+
+def _lower_bounds(rows: _Terms, versions: Sequence[_Terms]) -> tuple[IntArray, IntArray]:
+    """Per row and per column, a cost no cell of it goes below (each term at its own minimum)."""
+    row_bound = rows.base + min(int(terms.base.min()) for terms in versions)
+    column_bounds = [terms.base + int(rows.base.min()) for terms in versions]
+    for split in range(rows.deviation.shape[1]):
+        mine = rows.deviation[:, split]
+        theirs = np.concatenate([terms.deviation[:, split] for terms in versions])
+        row_bound += _nearest(mine, np.sort(theirs))
+        ordered = np.sort(mine)
+        for version, terms in enumerate(versions):
+            column_bounds[version] += _nearest(terms.deviation[:, split], ordered)
+    column_bound: IntArray = np.minimum.reduce(column_bounds)
+    return row_bound, column_bound
+
+
+def _nearest(values: IntArray, ordered: IntArray) -> IntArray:
+    """``min |value + other|`` over ``ordered`` (sorted), for each of ``values``."""
+    above = np.searchsorted(ordered, -values)
+    below = np.maximum(above - 1, 0)
+    above = np.minimum(above, len(ordered) - 1)
+    nearest: IntArray = np.minimum(np.abs(values + ordered[below]), np.abs(values + ordered[above]))
+    return nearest
+
+
+@dataclass(frozen=True, slots=True)
+class _Grid:
+    """Every pair (row of the first half, column of the second), scored a block at a time.
+
+    ``versions`` are the columns' terms, joined then cut at the boundary; ``last`` and
+    ``next_split`` (the split of the unit on each side of the boundary, None without one)
+    tell which a cell takes.
+    """
+
+    rows: _Terms
+    versions: list[_Terms]
+    last: IntArray | None
+    next_split: IntArray | None
+
+    def best(self, rows: IntArray, columns: IntArray) -> tuple[int, int, int, int]:
+        """The lowest ``(empty, cost, row, column)`` among ``rows x columns`` (indices, increasing)."""
+        found = [(sys.maxsize, sys.maxsize, 0, 0)]
+        if self.last is None or self.next_split is None:
+            found.append(_best_cell(self.rows, self.versions[0], rows, columns))
+            return min(found)
+        for split in np.unique(self.last[rows]).tolist():
+            held = rows[self.last[rows] == split]
+            joined = self.next_split[columns] == split
+            found.append(_best_cell(self.rows, self.versions[0], held, columns[joined]))
+            found.append(_best_cell(self.rows, self.versions[1], held, columns[~joined]))
+        return min(found)
+
+
+def _best_cell(first: _Terms, second: _Terms, rows: IntArray, columns: IntArray) -> tuple[int, int, int, int]:
+    """The lowest ``(empty, cost, row, column)`` of a block, the first of equals; rows in chunks."""
+    best = (sys.maxsize, sys.maxsize, 0, 0)
+    if not len(rows) or not len(columns):
+        return best
+    base, deviation, zero = second.base[columns], second.deviation[columns], second.zero[columns]
+    step = max(1, CHUNK_CELLS // len(columns))
+    for start in range(0, len(rows), step):
+        chunk = rows[start : start + step]
+        cost = first.base[chunk, np.newaxis] + base
+        term = np.empty_like(cost)
+        for split in range(deviation.shape[1]):
+            np.add(first.deviation[chunk, split, np.newaxis], deviation[:, split], out=term)
+            cost += np.abs(term, out=term)
+        empty = None
+        for split in range(zero.shape[1]):
+            both = np.ix_(np.flatnonzero(first.zero[chunk, split]), np.flatnonzero(zero[:, split]))
+            if both[0].size and both[1].size:
+                empty = np.zeros(cost.shape, dtype=np.int64) if empty is None else empty
+                empty[both] += 1
+        flat_cost = cost.ravel()
+        if empty is None:
+            low, pick = 0, int(np.argmin(flat_cost))
+        else:
+            flat_empty = empty.ravel()
+            low = int(flat_empty.min())
+            candidates = np.flatnonzero(flat_empty == low)
+            pick = int(candidates[np.argmin(flat_cost[candidates])])
+        found = (low, int(flat_cost[pick]), int(chunk[pick // len(columns)]), int(columns[pick % len(columns)]))
+        best = min(best, found)
+    return best
 
 
 def _local_search(units: Units, targets: IntArray, allowed: IntArray, free: IntArray) -> Assignment:
