@@ -16,10 +16,11 @@ An assignment is scored, lower first, by
    train < val < test: among equal scores the one that puts earlier units into earlier splits.
 
 Free units go only to splits with a target above 0; pinned units stay where they are pinned.
-The search is exact (every assignment is scored, vectorized, in chunks, but for those a lower
-bound rules out) while there are at most :data:`EXACT_ASSIGNMENTS` of them, else a deterministic local search: the better of two
-starts (largest units first into the split furthest below target; the units in order cut at
-the targets) improved by the best single move or swap until none improves.
+The search is exact (every assignment is scored, vectorized, in chunks, but those a lower
+bound rules out) while there are at most :data:`EXACT_ASSIGNMENTS` of them, else a
+deterministic local search: the better of two starts (largest units first into the split
+furthest below target; the units in order cut at the targets) improved by the best single
+move or swap until none improves.
 """
 
 from __future__ import annotations
