@@ -61,13 +61,16 @@ def frame_index(build: Path, *, dust_cache: Path | None = None) -> tuple[FrameIn
     subset_of = {entry["name"]: entry["subset"] for entry in manifest.get("recordings", [])}
     fingerprints = {entry["name"]: entry["fingerprint"] for entry in manifest.get("recordings", [])}
     table = read_frames(build).select(["recording", "frame", "t_start_ns", "n_points", "attrs"])
-    table = table.sort_by([("recording", "ascending"), ("frame", "ascending")])
     recording = np.asarray(table.column("recording").to_pylist(), dtype=np.str_)
     frame = table.column("frame").to_numpy().astype(np.int64)
+    # sorted in numpy, stable as Arrow's sort_by, which would import pyarrow.compute (0.1 s)
+    order = np.lexsort((frame, recording))
+    recording, frame = recording[order], frame[order]
     unknown = sorted(set(recording.tolist()) - set(subset_of))
     if unknown:
         raise StoreError(f"{build}: frames.parquet holds recording {unknown[0]!r}, which {MANIFEST_FILE} does not list")
-    attrs = [json.loads(str(text)) for text in table.column("attrs").to_pylist()]
+    texts = table.column("attrs").to_pylist()
+    attrs = [json.loads(str(texts[row])) for row in order.tolist()]
     source = np.asarray(
         [int(values.get("source_frame", index)) for values, index in zip(attrs, frame.tolist(), strict=True)],
         dtype=np.int64,
@@ -81,8 +84,8 @@ def frame_index(build: Path, *, dust_cache: Path | None = None) -> tuple[FrameIn
         recording=recording,
         frame=frame,
         source_frame=source,
-        t_start_ns=table.column("t_start_ns").to_numpy().astype(np.int64),
-        points=table.column("n_points").to_numpy().astype(np.int64),
+        t_start_ns=table.column("t_start_ns").to_numpy().astype(np.int64)[order],
+        points=table.column("n_points").to_numpy().astype(np.int64)[order],
         dust=dust,
         dust_cache=cache,
     )
