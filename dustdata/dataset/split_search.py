@@ -43,7 +43,7 @@ EXACT_ASSIGNMENTS = 3**14
 #: Cells (assignments x units) scored at once: bounds the memory of a chunk to some 100 MB.
 CHUNK_CELLS = 1 << 21
 #: Cells scored first, the rows with the lowest lower bounds: their best bounds the rest.
-PROBE_CELLS = 1 << 14
+PROBE_CELLS = 1 << 10
 #: Free units of a window the local search re-solves exactly (3**8 assignments at 3 splits).
 WINDOW_UNITS = 10
 #: Units up to which the local search also tries swaps (their number grows with the square).
