@@ -73,7 +73,7 @@ class Units:
 
     def __post_init__(self) -> None:
         """Counts the exact search can rely on: none negative, no unit losing more than it has."""
-        if np.any(self.frames < 0) or np.any(self.loss < 0) or np.any(self.loss > self.frames):
+        if not np.all((self.loss >= 0) & (self.loss <= self.frames)):
             msg = f"units need 0 <= loss <= frames, got frames {self.frames.tolist()}, loss {self.loss.tolist()}"
             raise ValueError(msg)
 
@@ -187,35 +187,27 @@ def _exhaustive(units: Units, targets: IntArray, allowed: IntArray, free: IntArr
 
     Meet in the middle: an assignment is a row of the first half's assignments and a column
     of the second's, and its cost is a sum of per-row and per-column terms (:class:`_Terms`),
-    so a cell costs a few operations per split. A cut at the boundary between the halves
-    gives the column other terms (:func:`_cut_terms`). The rows with the lowest lower bounds
-    are scored first; their best score then rules out every row and column whose lower bound
-    is above it (:func:`_lower_bounds`), and the rest is scored: the same first best.
+    so a cell costs a few operations per split. Past :data:`PROBE_CELLS` cells, the rows with
+    the lowest lower bounds are scored first; their best score then rules out every row and
+    column whose lower bound is above it (:func:`_lower_bounds`), and the rest is scored:
+    the same first best, as no cell of a row or column ruled out can equal it.
     """
     middle = int(free[len(free) // 2]) if len(free) else len(units)
     first = _enumerate(units, allowed, len(targets), 0, middle)
     second = _enumerate(units, allowed, len(targets), middle, len(units))
-    boundary = middle < len(units) and middle > 0 and bool(units.follows[middle])
-    row_terms = _terms(first.kept, first.dropped, targets)
-    versions = [_terms(second.kept, second.dropped, targets)]
-    if boundary:
-        versions.append(_cut_terms(second, int(units.loss[middle]), targets))
-    grid = _Grid(
-        row_terms,
-        versions,
-        first.rows[:, -1] if boundary else None,
-        second.rows[:, 0] if boundary else None,
-    )
-    row_bound, column_bound = _lower_bounds(row_terms, versions)
-    every_row = np.arange(len(first.rows))
-    every_column = np.arange(len(second.rows))
-    probe = np.sort(np.argsort(row_bound, kind="stable")[: max(1, PROBE_CELLS // len(every_column))])
-    best = grid.best(probe, every_column)
-    if len(probe) < len(every_row):
-        rows, columns = every_row, every_column
+    rows = _terms(first.kept, first.dropped, targets)
+    groups = _groups(units, targets, middle, first, second)
+    every_row, every_column = np.ones(len(first.rows), dtype=np.bool_), np.ones(len(second.rows), dtype=np.bool_)
+    if len(first.rows) * len(second.rows) <= PROBE_CELLS:
+        best = _best_in(rows, groups, every_row, every_column)
+    else:
+        row_bound, column_bound = _lower_bounds(rows, groups)
+        probe = np.zeros(len(first.rows), dtype=np.bool_)
+        probe[np.argsort(row_bound, kind="stable")[: max(1, PROBE_CELLS // len(second.rows))]] = True
+        best = _best_in(rows, groups, probe, every_column)
         if best[0] == 0:  # no cell scores below (0, cost of the best) where a bound is above it
-            rows, columns = np.flatnonzero(row_bound <= best[1]), np.flatnonzero(column_bound <= best[1])
-        best = min(best, grid.best(rows, columns))
+            every_row, every_column = row_bound <= best[1], column_bound <= best[1]
+        best = min(best, _best_in(rows, groups, every_row, every_column))
     splits = np.concatenate([first.rows[best[2]], second.rows[best[3]]])
     return Assignment(splits, best[0], best[1], exact=True)
 
@@ -227,46 +219,63 @@ class _Terms:
     With ``kept_s = a_s + b_s`` and ``kept = A + B`` (the halves' parts), a split's term
     ``|kept_s * 100 % - target_s * kept|`` is ``|deviation_s(a) + deviation_s(b)|``, and the
     guards' ``2 * 100 % * dropped`` is ``base(a) + base(b)``: exact integers, added per cell.
+    ``zero`` marks, for each split with a target above 0, the rows that keep none in it: an
+    assignment leaves that split empty where both its halves do (counts are not negative).
     """
 
     base: IntArray
     deviation: IntArray
     zero: npt.NDArray[np.bool_]
 
-    def __len__(self) -> int:
-        return len(self.base)
-
 
 def _terms(kept: IntArray, dropped: IntArray, targets: IntArray) -> _Terms:
-    """A half's terms from its rows' kept point clouds (rows x splits) and dropped ones.
-
-    ``zero`` marks, for each split with a target above 0, the rows that keep none in it:
-    an assignment leaves that split empty where both its halves do (counts are not negative).
-    """
+    """A half's terms from its rows' kept point clouds (rows x splits) and dropped ones."""
     total = kept.sum(axis=1)
     deviation = kept * _PERCENT - total[:, np.newaxis] * targets
     return _Terms(2 * _PERCENT * dropped, deviation, kept[:, targets > 0] == 0)
 
 
-def _cut_terms(second: _Half, loss: int, targets: IntArray) -> _Terms:
-    """The second half's terms where its first unit goes to another split than the unit before it."""
+#: Rows of the first half (indices, increasing) and the second half's terms as those rows see them.
+_Group = tuple["IntArray", _Terms]
+
+
+def _groups(units: Units, targets: IntArray, middle: int, first: _Half, second: _Half) -> list[_Group]:
+    """The first half's rows by the split of their last unit, when a guard joins the halves.
+
+    A column whose first unit goes to another split than the row's last loses the guard's
+    point clouds in that split, so its terms depend on that split of the row.
+    """
+    joined = _terms(second.kept, second.dropped, targets)
+    if not (0 < middle < len(units) and bool(units.follows[middle])):
+        return [(np.arange(len(first.rows)), joined)]
+    loss = int(units.loss[middle])
     kept = second.kept.copy()
     kept[np.arange(len(kept)), second.rows[:, 0]] -= loss
-    return _terms(kept, second.dropped + loss, targets)
+    cut = _terms(kept, second.dropped + loss, targets)
+    groups = []
+    for split in np.unique(first.rows[:, -1]).tolist():
+        same = second.rows[:, 0] == split
+        terms = _Terms(
+            np.where(same, joined.base, cut.base),
+            np.where(same[:, np.newaxis], joined.deviation, cut.deviation),
+            np.where(same[:, np.newaxis], joined.zero, cut.zero),
+        )
+        groups.append((np.flatnonzero(first.rows[:, -1] == split), terms))
+    return groups
 
 
-def _lower_bounds(rows: _Terms, versions: Sequence[_Terms]) -> tuple[IntArray, IntArray]:
+def _lower_bounds(rows: _Terms, groups: Sequence[_Group]) -> tuple[IntArray, IntArray]:
     """Per row and per column, a cost no cell of it goes below (each term at its own minimum)."""
-    row_bound = rows.base + min(int(terms.base.min()) for terms in versions)
-    column_bounds = [terms.base + int(rows.base.min()) for terms in versions]
-    for split in range(rows.deviation.shape[1]):
-        mine = rows.deviation[:, split]
-        theirs = np.concatenate([terms.deviation[:, split] for terms in versions])
-        row_bound += _nearest(mine, np.sort(theirs))
-        ordered = np.sort(mine)
-        for version, terms in enumerate(versions):
-            column_bounds[version] += _nearest(terms.deviation[:, split], ordered)
-    column_bound: IntArray = np.minimum.reduce(column_bounds)
+    row_bound = rows.base.copy()
+    column_bound = np.full(len(groups[0][1].base), np.iinfo(np.int64).max, dtype=np.int64)
+    for members, columns in groups:
+        row_bound[members] += int(columns.base.min())
+        bound = columns.base + int(rows.base[members].min())
+        for split in range(rows.deviation.shape[1]):
+            mine = rows.deviation[members, split]
+            row_bound[members] += _nearest(mine, np.sort(columns.deviation[:, split]))
+            bound += _nearest(columns.deviation[:, split], np.sort(mine))
+        np.minimum(column_bound, bound, out=column_bound)
     return row_bound, column_bound
 
 
@@ -279,40 +288,22 @@ def _nearest(values: IntArray, ordered: IntArray) -> IntArray:
     return nearest
 
 
-@dataclass(frozen=True, slots=True)
-class _Grid:
-    """Every pair (row of the first half, column of the second), scored a block at a time.
-
-    ``versions`` are the columns' terms, joined then cut at the boundary; ``last`` and
-    ``next_split`` (the split of the unit on each side of the boundary, None without one)
-    tell which a cell takes.
-    """
-
-    rows: _Terms
-    versions: list[_Terms]
-    last: IntArray | None
-    next_split: IntArray | None
-
-    def best(self, rows: IntArray, columns: IntArray) -> tuple[int, int, int, int]:
-        """The lowest ``(empty, cost, row, column)`` among ``rows x columns`` (indices, increasing)."""
-        found = [(sys.maxsize, sys.maxsize, 0, 0)]
-        if self.last is None or self.next_split is None:
-            found.append(_best_cell(self.rows, self.versions[0], rows, columns))
-            return min(found)
-        for split in np.unique(self.last[rows]).tolist():
-            held = rows[self.last[rows] == split]
-            joined = self.next_split[columns] == split
-            found.append(_best_cell(self.rows, self.versions[0], held, columns[joined]))
-            found.append(_best_cell(self.rows, self.versions[1], held, columns[~joined]))
-        return min(found)
+def _best_in(
+    rows: _Terms, groups: Sequence[_Group], keep_rows: npt.NDArray[np.bool_], keep_columns: npt.NDArray[np.bool_]
+) -> tuple[int, int, int, int]:
+    """The lowest ``(empty, cost, row, column)`` among the rows and columns kept, the first of equals."""
+    columns = np.flatnonzero(keep_columns)
+    return min(_best_cell(rows, terms, members[keep_rows[members]], columns) for members, terms in groups)
 
 
 def _best_cell(first: _Terms, second: _Terms, rows: IntArray, columns: IntArray) -> tuple[int, int, int, int]:
-    """The lowest ``(empty, cost, row, column)`` of a block, the first of equals; rows in chunks."""
+    """The lowest ``(empty, cost, row, column)`` of ``rows x columns`` (increasing), rows in chunks."""
     best = (sys.maxsize, sys.maxsize, 0, 0)
     if not len(rows) or not len(columns):
         return best
-    base, deviation, zero = second.base[columns], second.deviation[columns], second.zero[columns]
+    base, deviation = second.base[columns], second.deviation[columns]
+    zero = [(split, second.zero[columns, split].nonzero()[0]) for split in range(second.zero.shape[1])]
+    zero = [(split, members) for split, members in zero if len(members)]
     step = max(1, CHUNK_CELLS // len(columns))
     for start in range(0, len(rows), step):
         chunk = rows[start : start + step]
@@ -322,11 +313,11 @@ def _best_cell(first: _Terms, second: _Terms, rows: IntArray, columns: IntArray)
             np.add(first.deviation[chunk, split, np.newaxis], deviation[:, split], out=term)
             cost += np.abs(term, out=term)
         empty = None
-        for split in range(zero.shape[1]):
-            both = np.ix_(np.flatnonzero(first.zero[chunk, split]), np.flatnonzero(zero[:, split]))
-            if both[0].size and both[1].size:
+        for split, members in zero:
+            held = first.zero[chunk, split].nonzero()[0]
+            if len(held):
                 empty = np.zeros(cost.shape, dtype=np.int64) if empty is None else empty
-                empty[both] += 1
+                empty[held[:, np.newaxis], members] += 1
         flat_cost = cost.ravel()
         if empty is None:
             low, pick = 0, int(np.argmin(flat_cost))
