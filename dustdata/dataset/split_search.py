@@ -40,7 +40,7 @@ if TYPE_CHECKING:
 
 #: Most assignments scored one by one; beyond, the local search (3**14: 14 recordings, 3 splits).
 EXACT_ASSIGNMENTS = 3**14
-#: Cells (assignments x units) scored at once: bounds the memory of a chunk to some 100 MB.
+#: Cells scored at once (assignments x units; pairs of half-assignments): a chunk's memory stays near 100 MB.
 CHUNK_CELLS = 1 << 21
 #: Cells scored first, the rows with the lowest lower bounds: their best bounds the rest.
 PROBE_CELLS = 1 << 10
@@ -54,6 +54,8 @@ MAX_ROUNDS = 10_000
 _TARGET_SCALE = 1_000_000
 _PERCENT = 100 * _TARGET_SCALE
 _NO_PIN = -1
+#: ``(empty, cost, row, column)`` of no cell: above every cell's.
+_NOTHING = (sys.maxsize, sys.maxsize, 0, 0)
 
 
 @dataclass(frozen=True, slots=True)
@@ -298,7 +300,7 @@ def _best_in(
 
 def _best_cell(first: _Terms, second: _Terms, rows: IntArray, columns: IntArray) -> tuple[int, int, int, int]:
     """The lowest ``(empty, cost, row, column)`` of ``rows x columns`` (increasing), rows in chunks."""
-    best = (sys.maxsize, sys.maxsize, 0, 0)
+    best = _NOTHING
     if not len(rows) or not len(columns):
         return best
     base, deviation = second.base[columns], second.deviation[columns]
@@ -316,7 +318,7 @@ def _best_cell(first: _Terms, second: _Terms, rows: IntArray, columns: IntArray)
         for split, members in zero:
             held = first.zero[chunk, split].nonzero()[0]
             if len(held):
-                empty = np.zeros(cost.shape, dtype=np.int64) if empty is None else empty
+                empty = np.zeros(cost.shape, dtype=np.int8) if empty is None else empty
                 empty[held[:, np.newaxis], members] += 1
         flat_cost = cost.ravel()
         if empty is None:
