@@ -255,7 +255,7 @@ def _groups(units: Units, targets: IntArray, middle: int, first: _Half, second: 
     kept[np.arange(len(kept)), second.rows[:, 0]] -= loss
     cut = _terms(kept, second.dropped + loss, targets)
     groups = []
-    for split in np.unique(first.rows[:, -1]).tolist():
+    for split in np.flatnonzero(np.bincount(first.rows[:, -1])).tolist():  # np.unique imports numpy.ma
         same = second.rows[:, 0] == split
         terms = _Terms(
             np.where(same, joined.base, cut.base),
@@ -346,7 +346,7 @@ def _local_search(units: Units, targets: IntArray, allowed: IntArray, free: IntA
         improved = False
         for window in _windows(units, free):
             held = units.pinned.copy()
-            rest = np.setdiff1d(free, window)
+            rest = free[~np.isin(free, window)]  # np.setdiff1d would import numpy.ma (20 ms)
             held[rest] = current[rest]
             candidate = _exhaustive(
                 Units(units.frames, units.loss, units.follows, held), targets, allowed, window

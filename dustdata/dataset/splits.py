@@ -301,7 +301,7 @@ def check_leakage(splits: Splits) -> None:
         rows = index.rows(recording)
         rows = rows[splits.split[rows] >= 0]
         chosen = splits.split[rows]
-        if len(np.unique(chosen)) <= 1:
+        if not len(chosen) or bool((chosen == chosen[0]).all()):  # np.unique would import numpy.ma (20 ms)
             continue
         if splits.settings.granularity == "recording" or recording in dict(splits.settings.pins):
             names = ", ".join(SPLIT_NAMES[value] for value in np.unique(chosen).tolist())
