@@ -8,7 +8,11 @@
    recording) and taken from the cache (a split again). Thread CPU, process CPU (pyarrow
    decodes the point files on threads of its own) and wall, best / median; and the digest of
    what each would write (``splits.json`` and the lists).
-3. The whole command, cold, a fresh process each: ``python -P -m dustdata split SCRATCH``
+3. The end of a build, cold: ``split_build`` (what ``dustdata build`` runs after the last
+   recording) in a fresh process per run that has imported ``dustdata.build.pipeline`` (as the
+   build process has), into a scratch copy without ``splits/`` (so the dust is counted), each
+   checkout on ``PYTHONPATH``, alternated: thread CPU, process CPU and wall, best / median.
+4. The whole command, cold, a fresh process each: ``python -P -m dustdata split SCRATCH``
    (``--config CONFIG`` when given) with each checkout on ``PYTHONPATH``, alternated, each into
    its own scratch copy: wall and CPU (user + sys), best / median, and the digest of each
    copy's ``splits/``.
@@ -40,6 +44,20 @@ ROOT = Path(__file__).resolve().parents[1]
 SPLIT_MODULES = ("split_search", "split_frames", "splits")
 #: What a scratch copy copies of a build (``points/`` is linked, ``splits/`` left out).
 BUILD_FILES = (".dustdata", "frames.parquet", "manifest.json")
+#: The end of a build in a fresh process: argv BUILD CONFIG-or-"" PLAN-BUILD; prints its times as JSON.
+END_OF_BUILD = r"""
+import json, sys, time
+from pathlib import Path
+import dustdata.build.pipeline  # what the build process has imported when it splits
+from dustdata.dataset.config import load_config
+from dustdata.dataset.splits import SplitPlan, split_build
+build, config, planned = Path(sys.argv[1]), sys.argv[2], Path(sys.argv[3])
+plan = SplitPlan.from_config(load_config(Path(config))) if config else SplitPlan.from_splits_file(planned)
+thread, process, wall = time.thread_time(), time.process_time(), time.perf_counter()
+split_build(build, plan)
+times = {"thread": time.thread_time() - thread, "process": time.process_time() - process}
+print(json.dumps({**times, "wall": time.perf_counter() - wall}))
+"""
 
 
 def arguments() -> argparse.Namespace:
@@ -119,6 +137,33 @@ def in_process(runs: dict[str, ModuleType], builds: dict[str, Path], args: argpa
         print_rows(times, digests)
 
 
+def end_of_build(checkouts: dict[str, Path], args: argparse.Namespace, scratch: Path) -> None:
+    """``split_build`` in a fresh process per run, as the build process runs it, dust counted."""
+    times: dict[str, dict[str, list[float]]] = {name: {"thread": [], "process": [], "wall": []} for name in checkouts}
+    digests: dict[str, set[str]] = {name: set() for name in checkouts}
+    folders = {name: scratch_copy(args.build, scratch / f"end-{name}") for name in checkouts}
+    for repeat in range(args.repeats):
+        for name in list(checkouts) if repeat % 2 == 0 else list(reversed(checkouts)):
+            shutil.rmtree(folders[name] / "splits", ignore_errors=True)
+            for measure, value in fresh_split_build(checkouts[name], folders[name], args).items():
+                times[name][measure].append(value)
+            digests[name].add(folder_digest(folders[name] / "splits"))
+    heading = "split_build at the end of a build, cold (a fresh process each, dust counted)"
+    print(f"\n{heading}; s, best / median of {args.repeats}")
+    print_rows(times, digests)
+
+
+def fresh_split_build(checkout: Path, folder: Path, args: argparse.Namespace) -> dict[str, float]:
+    """The times :data:`END_OF_BUILD` prints for ``folder`` with ``checkout`` imported; fails loudly."""
+    argv = [sys.executable, "-P", "-c", END_OF_BUILD, str(folder), str(args.config or ""), str(args.build)]
+    environment = {**os.environ, "PYTHONPATH": str(checkout)}
+    completed = subprocess.run(argv, capture_output=True, text=True, check=False, env=environment)
+    if completed.returncode != 0:
+        raise SystemExit(f"split_build of {checkout} failed ({completed.returncode}):\n{completed.stderr}")
+    times: dict[str, float] = json.loads(completed.stdout.splitlines()[-1])
+    return times
+
+
 def whole_command(checkouts: dict[str, Path], args: argparse.Namespace, scratch: Path) -> None:
     """``dustdata split`` in a fresh process per run, each checkout into its own copy, alternated."""
     folders = {name: scratch_copy(args.build, scratch / f"command-{name}") for name in checkouts}
@@ -172,6 +217,16 @@ def print_rows(times: dict[str, dict[str, list[float]]], digests: dict[str, set[
 
 def main() -> None:
     args = arguments()
+    from dustdata.errors import DustdataError  # noqa: PLC0415
+
+    try:
+        run(args)
+    except DustdataError as error:  # a bad config or build: one line, not a traceback
+        raise SystemExit(str(error)) from None
+
+
+def run(args: argparse.Namespace) -> None:
+    """Every measurement, on scratch copies of ``args.build`` removed afterwards."""
     import dustdata.dataset.splits as ours  # noqa: PLC0415
 
     runs = {"this": ours}
@@ -185,6 +240,7 @@ def main() -> None:
         ours.write_splits(cached, ours.compute_splits(cached, plan_of(ours, args.build, args.config)))
         builds = {"dust counted (no cache)": scratch_copy(args.build, scratch / "counted"), "dust cached": cached}
         in_process(runs, builds, args)
+        end_of_build(checkouts, args, scratch)
         whole_command(checkouts, args, scratch)
 
 
