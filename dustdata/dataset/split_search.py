@@ -16,14 +16,16 @@ An assignment is scored, lower first, by
    train < val < test: among equal scores the one that puts earlier units into earlier splits.
 
 Free units go only to splits with a target above 0; pinned units stay where they are pinned.
-The search is exact (every assignment is scored, vectorized, in chunks) while there are at
-most :data:`EXACT_ASSIGNMENTS` of them, else a deterministic local search: the better of two
-starts (largest units first into the split furthest below target; the units in order cut at
-the targets) improved by the best single move or swap until none improves.
+The search is exact (every assignment is scored, vectorized, in chunks, but those a lower
+bound rules out) while there are at most :data:`EXACT_ASSIGNMENTS` of them, else a
+deterministic local search: the better of two starts (largest units first into the split
+furthest below target; the units in order cut at the targets) improved by the best single
+move or swap until none improves.
 """
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -38,8 +40,10 @@ if TYPE_CHECKING:
 
 #: Most assignments scored one by one; beyond, the local search (3**14: 14 recordings, 3 splits).
 EXACT_ASSIGNMENTS = 3**14
-#: Cells (assignments x units) scored at once: bounds the memory of a chunk to some 100 MB.
+#: Cells scored at once (assignments x units; pairs of half-assignments): a chunk's memory stays near 100 MB.
 CHUNK_CELLS = 1 << 21
+#: Cells scored first, the rows with the lowest lower bounds: their best bounds the rest.
+PROBE_CELLS = 1 << 10
 #: Free units of a window the local search re-solves exactly (3**8 assignments at 3 splits).
 WINDOW_UNITS = 10
 #: Units up to which the local search also tries swaps (their number grows with the square).
@@ -50,6 +54,8 @@ MAX_ROUNDS = 10_000
 _TARGET_SCALE = 1_000_000
 _PERCENT = 100 * _TARGET_SCALE
 _NO_PIN = -1
+#: ``(empty, cost, row, column)`` of no cell: above every cell's.
+_NOTHING = (sys.maxsize, sys.maxsize, 0, 0)
 
 
 @dataclass(frozen=True, slots=True)
@@ -66,6 +72,12 @@ class Units:
     loss: IntArray
     follows: npt.NDArray[np.bool_]
     pinned: npt.NDArray[np.int64]
+
+    def __post_init__(self) -> None:
+        """Counts the exact search can rely on: none negative, no unit losing more than it has."""
+        if not np.all((self.loss >= 0) & (self.loss <= self.frames)):
+            msg = f"units need 0 <= loss <= frames, got frames {self.frames.tolist()}, loss {self.loss.tolist()}"
+            raise ValueError(msg)
 
     @classmethod
     def whole(cls, frames: Sequence[int], pinned: Sequence[int] | None = None) -> Units:
@@ -173,43 +185,152 @@ def _enumerate(units: Units, allowed: IntArray, splits: int, start: int, stop: i
 
 
 def _exhaustive(units: Units, targets: IntArray, allowed: IntArray, free: IntArray) -> Assignment:
-    """Score every assignment, in order, and keep the first with the lowest score.
+    """Score every assignment that can be the best, in order, and keep the first with the lowest score.
 
-    Meet in the middle: the sums of every assignment of each half of the units are added
-    pairwise (a guard between the halves corrected for), so that an assignment costs a few
-    operations per split rather than per unit.
+    Meet in the middle: an assignment is a row of the first half's assignments and a column
+    of the second's, and its cost is a sum of per-row and per-column terms (:class:`_Terms`),
+    so a cell costs a few operations per split. Past :data:`PROBE_CELLS` cells, the rows with
+    the lowest lower bounds are scored first; their best score then rules out every row and
+    column whose lower bound is above it (:func:`_lower_bounds`), and the rest is scored:
+    the same first best, as no cell of a row or column ruled out can equal it.
     """
     middle = int(free[len(free) // 2]) if len(free) else len(units)
-    splits = len(targets)
-    first = _enumerate(units, allowed, splits, 0, middle)
-    second = _enumerate(units, allowed, splits, middle, len(units))
-    boundary = middle < len(units) and middle > 0 and bool(units.follows[middle])
-    best: tuple[int, int, int, int] | None = None
-    chunk = max(1, CHUNK_CELLS // max(len(second.rows) * splits, 1))
-    for start in range(0, len(first.rows), chunk):
-        stop = start + chunk
-        dropped = first.dropped[start:stop, np.newaxis] + second.dropped[np.newaxis, :]
-        kept = [
-            first.kept[start:stop, split, np.newaxis] + second.kept[np.newaxis, :, split] for split in range(splits)
-        ]
-        if boundary:
-            loss = np.where(
-                first.rows[start:stop, -1, np.newaxis] != second.rows[np.newaxis, :, 0], units.loss[middle], 0
-            )
-            dropped += loss
-            for split in range(splits):
-                kept[split] -= loss * (second.rows[np.newaxis, :, 0] == split)
-        empty, cost = _rank(kept, dropped, targets)
-        flat_empty, flat_cost = empty.ravel(), cost.ravel()
-        low = int(flat_empty.min())
-        candidates = np.flatnonzero(flat_empty == low)
-        pick = int(candidates[np.argmin(flat_cost[candidates])])
-        found = (low, int(flat_cost[pick]), start + pick // len(second.rows), pick % len(second.rows))
-        if best is None or found[:2] < best[:2]:
-            best = found
-    assert best is not None
-    rows = np.concatenate([first.rows[best[2]], second.rows[best[3]]])
-    return Assignment(rows, best[0], best[1], exact=True)
+    first = _enumerate(units, allowed, len(targets), 0, middle)
+    second = _enumerate(units, allowed, len(targets), middle, len(units))
+    rows = _terms(first.kept, first.dropped, targets)
+    groups = _groups(units, targets, middle, first, second)
+    every_row, every_column = np.ones(len(first.rows), dtype=np.bool_), np.ones(len(second.rows), dtype=np.bool_)
+    if len(first.rows) * len(second.rows) <= PROBE_CELLS:
+        best = _best_in(rows, groups, every_row, every_column)
+    else:
+        row_bound, column_bound = _lower_bounds(rows, groups)
+        probe = np.zeros(len(first.rows), dtype=np.bool_)
+        probe[np.argsort(row_bound, kind="stable")[: max(1, PROBE_CELLS // len(second.rows))]] = True
+        best = _best_in(rows, groups, probe, every_column)
+        if best[0] == 0:  # no cell scores below (0, cost of the best) where a bound is above it
+            every_row, every_column = row_bound <= best[1], column_bound <= best[1]
+        best = min(best, _best_in(rows, groups, every_row, every_column))
+    splits = np.concatenate([first.rows[best[2]], second.rows[best[3]]])
+    return Assignment(splits, best[0], best[1], exact=True)
+
+
+@dataclass(frozen=True, slots=True)
+class _Terms:
+    """Per row of one half, its share of the score of any assignment it is part of.
+
+    With ``kept_s = a_s + b_s`` and ``kept = A + B`` (the halves' parts), a split's term
+    ``|kept_s * 100 % - target_s * kept|`` is ``|deviation_s(a) + deviation_s(b)|``, and the
+    guards' ``2 * 100 % * dropped`` is ``base(a) + base(b)``: exact integers, added per cell.
+    ``zero`` marks, for each split with a target above 0, the rows that keep none in it: an
+    assignment leaves that split empty where both its halves do (counts are not negative).
+    """
+
+    base: IntArray
+    deviation: IntArray
+    zero: npt.NDArray[np.bool_]
+
+
+def _terms(kept: IntArray, dropped: IntArray, targets: IntArray) -> _Terms:
+    """A half's terms from its rows' kept point clouds (rows x splits) and dropped ones."""
+    total = kept.sum(axis=1)
+    deviation = kept * _PERCENT - total[:, np.newaxis] * targets
+    return _Terms(2 * _PERCENT * dropped, deviation, kept[:, targets > 0] == 0)
+
+
+#: Rows of the first half (indices, increasing) and the second half's terms as those rows see them.
+_Group = tuple["IntArray", _Terms]
+
+
+def _groups(units: Units, targets: IntArray, middle: int, first: _Half, second: _Half) -> list[_Group]:
+    """The first half's rows by the split of their last unit, when a guard joins the halves.
+
+    A column whose first unit goes to another split than the row's last loses the guard's
+    point clouds in that split, so its terms depend on that split of the row.
+    """
+    joined = _terms(second.kept, second.dropped, targets)
+    if not (0 < middle < len(units) and bool(units.follows[middle])):
+        return [(np.arange(len(first.rows)), joined)]
+    loss = int(units.loss[middle])
+    kept = second.kept.copy()
+    kept[np.arange(len(kept)), second.rows[:, 0]] -= loss
+    cut = _terms(kept, second.dropped + loss, targets)
+    groups = []
+    for split in np.flatnonzero(np.bincount(first.rows[:, -1])).tolist():  # np.unique imports numpy.ma
+        same = second.rows[:, 0] == split
+        terms = _Terms(
+            np.where(same, joined.base, cut.base),
+            np.where(same[:, np.newaxis], joined.deviation, cut.deviation),
+            np.where(same[:, np.newaxis], joined.zero, cut.zero),
+        )
+        groups.append((np.flatnonzero(first.rows[:, -1] == split), terms))
+    return groups
+
+
+def _lower_bounds(rows: _Terms, groups: Sequence[_Group]) -> tuple[IntArray, IntArray]:
+    """Per row and per column, a cost no cell of it goes below (each term at its own minimum)."""
+    row_bound = rows.base.copy()
+    column_bound = np.full(len(groups[0][1].base), np.iinfo(np.int64).max, dtype=np.int64)
+    for members, columns in groups:
+        row_bound[members] += int(columns.base.min())
+        bound = columns.base + int(rows.base[members].min())
+        for split in range(rows.deviation.shape[1]):
+            mine = rows.deviation[members, split]
+            row_bound[members] += _nearest(mine, np.sort(columns.deviation[:, split]))
+            bound += _nearest(columns.deviation[:, split], np.sort(mine))
+        np.minimum(column_bound, bound, out=column_bound)
+    return row_bound, column_bound
+
+
+def _nearest(values: IntArray, ordered: IntArray) -> IntArray:
+    """``min |value + other|`` over ``ordered`` (sorted), for each of ``values``."""
+    above = np.searchsorted(ordered, -values)
+    below = np.maximum(above - 1, 0)
+    above = np.minimum(above, len(ordered) - 1)
+    nearest: IntArray = np.minimum(np.abs(values + ordered[below]), np.abs(values + ordered[above]))
+    return nearest
+
+
+def _best_in(
+    rows: _Terms, groups: Sequence[_Group], keep_rows: npt.NDArray[np.bool_], keep_columns: npt.NDArray[np.bool_]
+) -> tuple[int, int, int, int]:
+    """The lowest ``(empty, cost, row, column)`` among the rows and columns kept, the first of equals."""
+    columns = np.flatnonzero(keep_columns)
+    return min(_best_cell(rows, terms, members[keep_rows[members]], columns) for members, terms in groups)
+
+
+def _best_cell(first: _Terms, second: _Terms, rows: IntArray, columns: IntArray) -> tuple[int, int, int, int]:
+    """The lowest ``(empty, cost, row, column)`` of ``rows x columns`` (increasing), rows in chunks."""
+    best = _NOTHING
+    if not len(rows) or not len(columns):
+        return best
+    base, deviation = second.base[columns], second.deviation[columns]
+    zero = [(split, second.zero[columns, split].nonzero()[0]) for split in range(second.zero.shape[1])]
+    zero = [(split, members) for split, members in zero if len(members)]
+    step = max(1, CHUNK_CELLS // len(columns))
+    for start in range(0, len(rows), step):
+        chunk = rows[start : start + step]
+        cost = first.base[chunk, np.newaxis] + base
+        term = np.empty_like(cost)
+        for split in range(deviation.shape[1]):
+            np.add(first.deviation[chunk, split, np.newaxis], deviation[:, split], out=term)
+            cost += np.abs(term, out=term)
+        empty = None
+        for split, members in zero:
+            held = first.zero[chunk, split].nonzero()[0]
+            if len(held):
+                empty = np.zeros(cost.shape, dtype=np.int8) if empty is None else empty
+                empty[held[:, np.newaxis], members] += 1
+        flat_cost = cost.ravel()
+        if empty is None:
+            low, pick = 0, int(np.argmin(flat_cost))
+        else:
+            flat_empty = empty.ravel()
+            low = int(flat_empty.min())
+            candidates = np.flatnonzero(flat_empty == low)
+            pick = int(candidates[np.argmin(flat_cost[candidates])])
+        found = (low, int(flat_cost[pick]), int(chunk[pick // len(columns)]), int(columns[pick % len(columns)]))
+        best = min(best, found)
+    return best
 
 
 def _local_search(units: Units, targets: IntArray, allowed: IntArray, free: IntArray) -> Assignment:
@@ -225,7 +346,7 @@ def _local_search(units: Units, targets: IntArray, allowed: IntArray, free: IntA
         improved = False
         for window in _windows(units, free):
             held = units.pinned.copy()
-            rest = np.setdiff1d(free, window)
+            rest = free[~np.isin(free, window)]  # np.setdiff1d would import numpy.ma (20 ms)
             held[rest] = current[rest]
             candidate = _exhaustive(
                 Units(units.frames, units.loss, units.follows, held), targets, allowed, window
