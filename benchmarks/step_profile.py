@@ -18,6 +18,7 @@ Usage: python benchmarks/step_profile.py CONFIG OUT
 from __future__ import annotations
 
 import functools
+import importlib
 import json
 import sys
 import threading
@@ -27,6 +28,7 @@ from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from collections.abc import Callable, Iterator
+    from types import ModuleType
 
 
 class Stopwatch:
@@ -101,6 +103,14 @@ class Stopwatch:
         return timed
 
 
+def _module(name: str) -> ModuleType | None:
+    """The module ``name``, or None in a checkout that does not have it."""
+    try:
+        return importlib.import_module(name)
+    except ModuleNotFoundError:
+        return None
+
+
 def install(watch: Stopwatch) -> None:
     """Wrap the steps where the build worker and the sources look them up."""
     import pyarrow.parquet as pq  # noqa: PLC0415
@@ -112,8 +122,9 @@ def install(watch: Stopwatch) -> None:
     from dustdata.sources.ouster_pcap import PcapSource  # noqa: PLC0415
     from dustdata.sources.rosbag import source as bag_source  # noqa: PLC0415
     from dustdata.steps.prelabel import MovingReference, StaticReference  # noqa: PLC0415
-    from dustdata.steps.prelabel import moving as moving_labels  # noqa: PLC0415
-    from dustdata.steps.prelabel import static as static_labels  # noqa: PLC0415
+
+    moving_labels = _module("dustdata.steps.prelabel.moving")  # None where prelabel was one module
+    static_labels = _module("dustdata.steps.prelabel.static")
 
     pq.ParquetWriter.write_table = watch.off_thread("write", pq.ParquetWriter.write_table)  # type: ignore[method-assign]
     worker._Sources.open = classmethod(watch.call("open sources", worker._Sources.open.__func__))  # type: ignore[method-assign]  # noqa: SLF001
@@ -130,7 +141,7 @@ def install(watch: Stopwatch) -> None:
         static_labels.StaticLabeler.__call__ = watch.call("pre-label", static_labels.StaticLabeler.__call__)  # type: ignore[method-assign]
     # the worker named the labelers at its import before; now it takes them from their modules when it labels
     for home in (worker, moving_labels):
-        if hasattr(home, "prelabel_moving"):
+        if home is not None and hasattr(home, "prelabel_moving"):
             home.prelabel_moving = watch.call("pre-label", home.prelabel_moving)
     for reference in (StaticReference, MovingReference):
         reference.build = classmethod(watch.call("pre-label", reference.build.__func__))  # type: ignore[method-assign]
