@@ -53,16 +53,19 @@ def recorded(record: Callable[[Path], list[Kept]], config: Path, none: str) -> l
     return recordings
 
 
-def foreign(checkout: Path, names: Sequence[str]) -> dict[str, ModuleType]:
-    """``checkout``'s pre-label modules ``names`` (in import order), loaded as ``against_<name>``."""
+def foreign(checkout: Path, names: Sequence[str], package: str = "dustdata.steps.prelabel") -> dict[str, ModuleType]:
+    """``checkout``'s modules ``names`` of ``package`` (in import order), loaded as ``against_<name>``.
+
+    Their imports of each other go to these copies; everything else is this checkout's.
+    """
     modules: dict[str, ModuleType] = {}
     for name in names:
-        path = checkout / "dustdata" / "steps" / "prelabel" / f"{name}.py"
+        path = checkout.joinpath(*package.split("."), f"{name}.py")
         if not path.is_file():
             continue
         source = path.read_text(encoding="utf-8")
         for other in names:
-            source = source.replace(f"from dustdata.steps.prelabel.{other} import", f"from against_{other} import")
+            source = source.replace(f"from {package}.{other} import", f"from against_{other} import")
         module = ModuleType(f"against_{name}")
         sys.modules[module.__name__] = module  # dataclasses look their module up
         exec(compile(source, str(path), "exec"), module.__dict__)

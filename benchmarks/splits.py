@@ -36,8 +36,12 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from types import ModuleType
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+from replay_timing import foreign
+
+if TYPE_CHECKING:
+    from types import ModuleType
 
 ROOT = Path(__file__).resolve().parents[1]
 #: The modules loaded from ``--against``, in import order (each imports only earlier ones of them).
@@ -84,21 +88,6 @@ def scratch_copy(build: Path, folder: Path) -> Path:
     shutil.copytree(build / ".state", folder / ".state")
     (folder / "points").symlink_to((build / "points").resolve())
     return folder
-
-
-def against_splits(checkout: Path) -> ModuleType:
-    """``checkout``'s ``dustdata.dataset.splits``, with its own split search and frame index."""
-    modules: dict[str, ModuleType] = {}
-    for name in SPLIT_MODULES:
-        path = checkout / "dustdata" / "dataset" / f"{name}.py"
-        source = path.read_text(encoding="utf-8")
-        for other in SPLIT_MODULES:
-            source = source.replace(f"from dustdata.dataset.{other} import", f"from against_{other} import")
-        module = ModuleType(f"against_{name}")
-        sys.modules[module.__name__] = module  # dataclasses look their module up
-        exec(compile(source, str(path), "exec"), module.__dict__)
-        modules[name] = module
-    return modules["splits"]
 
 
 def plan_of(splits: ModuleType, build: Path, config: Path | None) -> Any:
@@ -232,7 +221,7 @@ def run(args: argparse.Namespace) -> None:
     runs = {"this": ours}
     checkouts = {"this": ROOT}
     if args.against is not None:
-        runs["against"] = against_splits(args.against)
+        runs["against"] = foreign(args.against, SPLIT_MODULES, package="dustdata.dataset")["splits"]
         checkouts["against"] = args.against.resolve()
     with tempfile.TemporaryDirectory(prefix="dustdata-splits-bench-") as folder:
         scratch = Path(folder)

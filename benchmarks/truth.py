@@ -23,15 +23,16 @@ import argparse
 import hashlib
 import json
 import statistics
-import sys
 import tempfile
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from types import ModuleType
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from replay_timing import alternate, install, print_table, recorded
+from replay_timing import alternate, foreign, install, print_table, recorded
+
+if TYPE_CHECKING:
+    from types import ModuleType
 
 #: The functions timed: (module, attribute path or paths, the first found timed, label).
 TIMED = (
@@ -105,18 +106,6 @@ def replay(modules: dict[str, ModuleType], recordings: list[Recorded]) -> str:
     return digest.hexdigest()
 
 
-def foreign(checkout: Path) -> dict[str, ModuleType]:
-    """``checkout``'s ``dataset/truth.py`` and ``dataset/manifest.py``, loaded as ``against_<name>``."""
-    modules: dict[str, ModuleType] = {}
-    for name in ("truth", "manifest"):
-        path = checkout / "dustdata" / "dataset" / f"{name}.py"
-        module = ModuleType(f"against_{name}")
-        sys.modules[module.__name__] = module  # dataclasses look their module up
-        exec(compile(path.read_text(encoding="utf-8"), str(path), "exec"), module.__dict__)
-        modules[name] = module
-    return modules
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("config", type=Path)
@@ -130,7 +119,7 @@ def main() -> None:
 
     checkouts = {"this": {"truth": truth, "manifest": manifest}}
     if args.against is not None:
-        checkouts["against"] = foreign(args.against)
+        checkouts["against"] = foreign(args.against, ("truth", "manifest"), package="dustdata.dataset")
     seconds = {name: dict[str, float]() for name in checkouts}
     for name, modules in checkouts.items():
         install(modules, seconds[name], TIMED)
