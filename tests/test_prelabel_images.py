@@ -20,7 +20,6 @@ from dustdata.steps.prelabel.static_cues import (
     _ridge_members,
     coherent_components,
     veiling_at,
-    veiling_returns,
 )
 from dustdata.steps.prelabel.static_sweeps import SolidImage
 
@@ -193,7 +192,7 @@ def test_the_persistence_images_from_the_coherence_returns_are_those_from_the_fr
     for chosen, mask, with_near in kinds:
         assert_same_image(
             SolidImage.of_returns(components.returns, chosen, shape, params, with_near),
-            SolidImage.of(frame, mask, shape, params, with_near),
+            SolidImage.at(frame, np.flatnonzero(mask), shape, params, with_near),
         )
 
 
@@ -358,5 +357,5 @@ def test_the_veiling_returns_are_the_first_returns_before_a_second_at_their_pixe
             expected.append(point)
     assert np.array_equal(found, expected)
     assert len(expected) > 20
-    mask = veiling_returns(frame, range_m, surface, params, candidates)  # row-major, pixels from the frame
-    assert np.array_equal(np.flatnonzero(mask), expected)
+    row_major = veiling_at(frame, range_m, surface.ravel(), params, candidates, ring[at] * columns + column[at])
+    assert np.array_equal(row_major, expected)  # any pixel order, the table in the same order

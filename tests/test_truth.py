@@ -18,7 +18,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from dustdata.dataset import truth
-from dustdata.dataset.labels import frame_point_keys, point_keys
+from dustdata.dataset.labels import FRAME_SHIFT, frame_point_keys, key_pixels, point_keys
 from dustdata.dataset.manifest import RecordingSummary, TruthCounts
 from dustdata.dataset.truth import OBJECTS_METADATA, TruthLookup, TruthWriter
 from dustdata.errors import BuildError
@@ -270,3 +270,11 @@ def test_dust_and_confounder_alone_are_classifys_halves() -> None:
     np.testing.assert_array_equal(lookup.dust(frame), dust)
     np.testing.assert_array_equal(lookup.confounder(frame), confounder)
     assert TruthLookup(lookup.dust_keys).confounder(frame) is None
+
+
+def test_key_pixels_undo_point_keys_below_the_frame_bits() -> None:
+    rng = np.random.default_rng(5)
+    ring, column, echo = rng.integers(0, 1 << 16, 500), rng.integers(0, 1 << 16, 500), rng.integers(0, 256, 500)
+    keys = point_keys(np.full(500, 7), ring, column, echo) - (7 << FRAME_SHIFT)
+    back = key_pixels(keys)
+    assert all(np.array_equal(got, want) for got, want in zip(back, (ring, column, echo), strict=True))

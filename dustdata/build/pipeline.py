@@ -24,6 +24,7 @@ Output layout::
 from __future__ import annotations
 
 import fcntl
+import json
 import shutil
 import time
 from concurrent.futures.process import BrokenProcessPool
@@ -41,7 +42,7 @@ from dustdata.build.publish import keep_last_good, publish
 from dustdata.build.references import ReferenceCache
 from dustdata.build.result import BuildResult, RecordingOutcome
 from dustdata.build.state import STORE_RECORD, cached_outcome, read_state, unchanged, write_store_record
-from dustdata.build.worker import RecordingTask, build_recording, describe_error, source_options
+from dustdata.build.worker import RecordingTask, build_recording, describe_error, reference_settings
 from dustdata.dataset.config import RecordingConfig, load_config
 from dustdata.dataset.label_keys import migrate_label_files
 from dustdata.dataset.manifest import manifest_document, write_manifest
@@ -166,7 +167,7 @@ def _scheduled(tasks: list[RecordingTask], shared: Path, workers: int) -> list[R
     load it), and none of those others is among the ``workers`` tasks that start the
     pool: a worker that started with one would wait, idle, while the first builds the map.
     """
-    users: dict[tuple[object, ...], list[int]] = {}
+    users: dict[str, list[int]] = {}
     for index, task in enumerate(tasks):
         recording = task.recording
         if recording.reference.path != recording.source.path and _maps(recording):
@@ -185,12 +186,9 @@ def _scheduled(tasks: list[RecordingTask], shared: Path, workers: int) -> list[R
     return [replace(tasks[index], reference_folder=shared) if index in sharing else tasks[index] for index in order]
 
 
-def _map_settings(recording: RecordingConfig) -> tuple[object, ...]:
-    """What makes two recordings' reference maps one: the worker's key without the files' sizes and times."""
-    params, spec = recording.params, recording.reference
-    options = sorted((key, repr(value)) for key, value in source_options(recording, spec).items())
-    ranges = (params.min_range_m, params.max_range_m, repr(params.crop_box))
-    return (spec.path.resolve(), spec.frames, tuple(options), *ranges, repr(params.prelabel))
+def _map_settings(recording: RecordingConfig) -> str:
+    """What makes two recordings' reference maps one: the worker's key with the path for the files."""
+    return json.dumps([str(recording.reference.path.resolve()), reference_settings(recording)], sort_keys=True)
 
 
 def _maps(recording: RecordingConfig) -> bool:

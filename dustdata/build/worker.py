@@ -329,14 +329,11 @@ def _reference_key(recording: RecordingConfig, sources: _Sources) -> str | None:
         resolved = Path(path).resolve()
         status = resolved.stat()
         files.append((str(resolved), status.st_size, status.st_mtime_ns, status.st_ctime_ns))
+    return json.dumps([__version__, files, reference_settings(recording)], sort_keys=True)
+
+
+def reference_settings(recording: RecordingConfig) -> list[Any]:
+    """What the reference model depends on besides its files: frame selection, source options, ranges, pre-label."""
     params, spec = recording.params, recording.reference
     options = {key: repr(value) for key, value in source_options(recording, spec).items()}
-    settings = [
-        spec.frames,
-        options,
-        params.min_range_m,
-        params.max_range_m,
-        repr(params.crop_box),
-        repr(params.prelabel),
-    ]
-    return json.dumps([__version__, files, settings], sort_keys=True)
+    return [spec.frames, options, params.min_range_m, params.max_range_m, repr(params.crop_box), repr(params.prelabel)]

@@ -114,6 +114,13 @@ def point_keys(
     return keys
 
 
+def key_pixels(
+    keys: npt.NDArray[np.int64],
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.int64]]:
+    """(ring, column, echo) of point keys below the frame bits: :func:`point_keys` undone."""
+    return keys >> 24, (keys >> 8) & 0xFFFF, keys & 0xFF
+
+
 def frame_point_keys(frame: Frame) -> npt.NDArray[np.int64]:
     """The label keys of a frame's points (its source frame index, ring, column, echo)."""
     points = frame.points

@@ -27,7 +27,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from dustdata.dataset.labels import FRAME_SHIFT, point_keys
+from dustdata.dataset.labels import FRAME_SHIFT, key_pixels, point_keys
 from dustdata.errors import BuildError
 from dustdata.files import atomic_path
 from dustdata.frame import LABEL_DUST
@@ -280,7 +280,7 @@ class _FrameKeys:
         rings, columns, echoes = shape
         table = np.zeros(rings * columns * echoes, dtype=np.uint8)
         for bit, run in enumerate(runs):
-            ring, column, echo = run >> 24, (run >> 8) & 0xFFFF, run & 0xFF
+            ring, column, echo = key_pixels(run)
             inside = np.flatnonzero((ring < rings) & (column < columns) & (echo < echoes))
             table[(ring[inside] * columns + column[inside]) * echoes + echo[inside]] |= 1 << bit
         points = self.frame.points

@@ -24,7 +24,7 @@ if TYPE_CHECKING:
     from dustdata.steps.prelabel.moving import MovingReference, prelabel_moving, to_world
     from dustdata.steps.prelabel.moving_cues import LocalSurfaces, SolidObjects
     from dustdata.steps.prelabel.static import StaticLabeler, StaticReference, prelabel_static
-    from dustdata.steps.prelabel.static_cues import solid_foreground, veiling_returns
+    from dustdata.steps.prelabel.static_cues import solid_foreground, veiling_at
     from dustdata.steps.prelabel.static_sweeps import SolidImage, persisting_at
     from dustdata.steps.prelabel.voxels import voxel_keys
 
@@ -39,7 +39,7 @@ _LAZY = {
     "StaticReference": "static",
     "prelabel_static": "static",
     "solid_foreground": "static_cues",
-    "veiling_returns": "static_cues",
+    "veiling_at": "static_cues",
     "SolidImage": "static_sweeps",
     "persisting_at": "static_sweeps",
     "voxel_keys": "voxels",
@@ -70,6 +70,6 @@ __all__ = [
     "prelabel_static",
     "solid_foreground",
     "to_world",
-    "veiling_returns",
+    "veiling_at",
     "voxel_keys",
 ]

@@ -22,30 +22,6 @@ if TYPE_CHECKING:
     from dustdata.steps.prelabel.params import PrelabelParams
 
 
-def veiling_returns(
-    frame: Frame,
-    range_m: npt.NDArray[np.float64],
-    pixel_surface_m: npt.NDArray[np.float32],
-    params: PrelabelParams,
-    candidates: npt.NDArray[np.bool_],
-    pixel: npt.NDArray[np.intp] | None = None,
-) -> npt.NDArray[np.bool_]:
-    """Of ``candidates`` (pixels in the reference), first returns in front of their pixel's surface with a second there.
-
-    Dust is semi-transparent: the beam goes on and the surface behind returns
-    too. That tells dust a few centimetres off a wall or the floor, inside the
-    range margin, from the wall itself (a single return at the surface).
-    ``pixel`` is each point's flat index into ``pixel_surface_m`` if known
-    (any order: the static labeler's column-major cells into the flat cell
-    table); None: row-major into the (rings, columns) image.
-    """
-    result = np.zeros(frame.n_points, dtype=bool)
-    if pixel is None:
-        pixel = frame.points["ring"].astype(np.intp) * pixel_surface_m.shape[1] + frame.points["column"]
-    result[veiling_at(frame, range_m, pixel_surface_m.ravel(), params, candidates, pixel)] = True
-    return result
-
-
 def veiling_at(
     frame: Frame,
     range_m: npt.NDArray[np.float64],
@@ -54,10 +30,15 @@ def veiling_at(
     candidates: npt.NDArray[np.bool_],
     pixel: npt.NDArray[np.intp],
 ) -> npt.NDArray[np.intp]:
-    """:func:`veiling_returns` as indices (ascending), ``pixel_surface_m`` flat in the order of ``pixel``.
+    """Of ``candidates`` (pixels in the reference), first returns in front of their pixel's surface with a second there.
 
-    Two passes over the frame: the second returns, then the returns in their
-    pixels; the rest looks at those few only.
+    Dust is semi-transparent: the beam goes on and the surface behind returns
+    too. That tells dust a few centimetres off a wall or the floor, inside the
+    range margin, from the wall itself (a single return at the surface).
+    ``pixel`` is each point's flat index into ``pixel_surface_m`` (any order:
+    the static labeler's column-major cells into the flat cell table). Returns
+    indices, ascending. Two passes over the frame: the second returns, then
+    the returns in their pixels; the rest looks at those few only.
     """
     echo = frame.points["echo"]
     is_second = indices(echo == 1)  # few: listed first, then filtered

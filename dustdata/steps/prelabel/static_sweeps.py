@@ -39,22 +39,6 @@ class SolidImage:
     near: npt.NDArray[np.bool_]  # (rings, columns): a solid return within the persistence window (or empty)
 
     @classmethod
-    def of(
-        cls,
-        frame: Frame,
-        solid: npt.NDArray[np.bool_],
-        shape: tuple[int, int],
-        params: PrelabelParams,
-        with_near: bool = True,
-    ) -> SolidImage:
-        """The ``solid`` points of a labeled ``frame`` (``shape``: the reference's rings and columns).
-
-        ``with_near=False`` leaves ``near`` empty: the steady cue's images never
-        seed :func:`persisting_at`, so their dilation would be wasted.
-        """
-        return cls.at(frame, indices(solid), shape, params, with_near)
-
-    @classmethod
     def at(
         cls,
         frame: Frame,
@@ -63,7 +47,11 @@ class SolidImage:
         params: PrelabelParams,
         with_near: bool = True,
     ) -> SolidImage:
-        """:meth:`of` the points at indices ``chosen`` (ascending) of ``frame``."""
+        """The solid points at indices ``chosen`` (ascending) of a labeled ``frame`` (``shape``: rings, columns).
+
+        ``with_near=False`` leaves ``near`` empty: the steady cue's images never
+        seed :func:`persisting_at`, so their dilation would be wasted.
+        """
         points = frame.points
         ring, column, echo = (points[name].take(chosen) for name in ("ring", "column", "echo"))
         inside = (echo < 2) & (ring < shape[0]) & (column < shape[1])
@@ -85,7 +73,7 @@ class SolidImage:
         params: PrelabelParams,
         with_near: bool = True,
     ) -> SolidImage:
-        """The returns at positions ``chosen`` of the coherence cue's ``returns`` (None: all), as :meth:`of` would.
+        """The returns at positions ``chosen`` of the coherence cue's ``returns`` (None: all), as :meth:`at` would.
 
         Their columns are gathered already (the same values: the returns of
         the first two echoes with a ring, ``range_m`` in float32, the
