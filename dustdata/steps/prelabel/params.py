@@ -181,11 +181,17 @@ def with_labels(
     score: npt.NDArray[np.float32],
     cue: npt.NDArray[np.uint8],
 ) -> Frame:
-    """The frame with its pre-labels, scores and deciding cues (``label_source`` set where labeled)."""
-    source = np.where(label == LABEL_UNLABELED, SOURCE_NONE, SOURCE_PRELABEL).astype(np.uint8)
+    """The frame with its pre-labels, scores and deciding cues (``label_source`` set where labeled).
+
+    Columns already of their dtype are taken as they are, not copied.
+    """
+    labeled = np.not_equal(label, LABEL_UNLABELED)
+    source = labeled.view(np.uint8)  # the mask's bytes are the sources: SOURCE_PRELABEL is 1, SOURCE_NONE 0
+    if SOURCE_PRELABEL != 1 or SOURCE_NONE != 0:
+        source = np.where(labeled, SOURCE_PRELABEL, SOURCE_NONE).astype(np.uint8)
     return frame.with_points(
         label=label,
         label_source=source,
-        prelabel_score=score.astype(np.float32),
-        prelabel_cue=cue.astype(np.uint8),
+        prelabel_score=score.astype(np.float32, copy=False),
+        prelabel_cue=cue.astype(np.uint8, copy=False),
     )

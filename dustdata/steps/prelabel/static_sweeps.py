@@ -247,7 +247,9 @@ def _steady_counts(
     """Per point of ``index``: agreeing and present returns in its window this sweep and in the earlier sweeps.
 
     The sweeps' windows are gathered into one block (sweep, point, offset), so
-    each test runs once for all of them.
+    each range test runs once for all of them; the reflectivity is looked up
+    only where the range agrees (a few of the block: dust disagrees), and the
+    occlusion rule looks only at the second returns' rows.
     """
     points = frame.points
     ring, column = points["ring"].take(index).astype(np.intp), points["column"].take(index).astype(np.intp)
@@ -259,20 +261,44 @@ def _steady_counts(
     if not sweeps:
         nothing = np.zeros(len(index), dtype=np.intp)
         return nothing, nothing, nothing, nothing
-    neighbour_range = np.stack([history[sweep].range_m.take(window) for sweep in sweeps])
-    found = ~np.isnan(neighbour_range)
+    neighbour_range = np.empty((len(sweeps), *window.shape), dtype=np.float32)
+    for block, sweep in zip(neighbour_range, sweeps, strict=True):
+        history[sweep].range_m.take(window, out=block)
+    found = neighbour_range == neighbour_range  # NaN: no return there
+    with np.errstate(invalid="ignore"):
+        agrees = np.abs(neighbour_range - point_range) < tolerance  # NaN never agrees
     if params.occlusion:  # dust in front of a second return hides it, it does not contradict it
-        hidden = (points["echo"].take(index) == 1)[:, np.newaxis]
-        found &= ~(hidden & (neighbour_range < point_range - tolerance))
-    agrees = np.abs(neighbour_range - point_range) < tolerance  # NaN never agrees
+        hidden = indices(points["echo"].take(index) == 1)
+        if len(hidden):
+            in_front = neighbour_range[:, hidden] < (point_range - tolerance)[hidden]
+            found[:, hidden] &= ~in_front
     if params.reflectivity:
-        log_reflectivity = np.log(np.maximum(points["reflectivity"].take(index), 1).astype(np.float32))[:, np.newaxis]
-        neighbour_reflectivity = np.stack([history[sweep].log_reflectivity.take(window) for sweep in sweeps])
-        agrees &= np.abs(neighbour_reflectivity - log_reflectivity) < params.reflectivity_tol
+        log_reflectivity = np.log(np.maximum(points["reflectivity"].take(index), 1).astype(np.float32))
+        _agreeing_reflectivity(agrees, window, log_reflectivity, [history[sweep] for sweep in sweeps], params)
     now = int(sweeps[0] == 0)  # blocks of this sweep (the first, when there) and of the earlier ones
     if now:  # this sweep: the point's own pixel (both echoes) is left out
         own = [len(offsets) // 4, len(offsets) // 2 + len(offsets) // 4]
         found[0][:, own] = False
         agrees[0][:, own] = False
-    agreeing, present = agrees.sum(axis=2), found.sum(axis=2)  # (sweep, point)
+    agreeing, present = np.count_nonzero(agrees, axis=2), np.count_nonzero(found, axis=2)  # (sweep, point)
     return agreeing[:now].sum(axis=0), present[:now].sum(axis=0), agreeing[now:].sum(axis=0), present[now:].sum(axis=0)
+
+
+def _agreeing_reflectivity(
+    agrees: npt.NDArray[np.bool_],
+    window: npt.NDArray[np.intp],
+    log_reflectivity: npt.NDArray[np.float32],
+    images: list[SolidImage],
+    params: PrelabelParams,
+) -> None:
+    """Clear in ``agrees`` (sweep, point, offset) the neighbours that differ in log-reflectivity from their point.
+
+    Only the neighbours agreeing in range are looked up, sweep by sweep.
+    """
+    offsets = window.shape[1]
+    for block, image in zip(agrees, images, strict=True):
+        flat = block.reshape(-1)
+        at = indices(flat)
+        neighbour = image.log_reflectivity.take(window.reshape(-1).take(at))
+        differs = np.abs(neighbour - log_reflectivity.take(at // offsets)) >= params.reflectivity_tol
+        flat[at.take(indices(differs))] = False
