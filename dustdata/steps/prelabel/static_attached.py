@@ -148,22 +148,24 @@ def attached_returns(
         return chosen
     dust_range = range_m[dust_index].astype(np.float32)
     image = window.image(echo * window.plane + dust_pixel, dust_range)
-    centre = dust_pixel[chosen][:, np.newaxis]
-    point_range = dust_range[chosen][:, np.newaxis]
+    centre = dust_pixel[chosen]  # blocks are (offset, candidate): whole rows added and or-ed
+    point_range = dust_range[chosen]
     tolerance = np.maximum(params.coherence_tol_abs_m, params.coherence_tol_rel * point_range)
     lone = np.ones(len(chosen), dtype=bool)
     anchor_image = window.image(anchors.at, anchors.range_m)
     behind = _behind_plume(echo[chosen], centre, point_range, anchor_image, params, window)
     with np.errstate(invalid="ignore"):  # NaN: no return, never counted
         for offsets in window.staged:  # the nearest neighbours first: most plume returns fail there
-            neighbour = image.take(centre[lone] + offsets)
+            neighbour = image.take(offsets[:, np.newaxis] + centre[lone])
             contradicting = np.abs(neighbour - point_range[lone]) >= tolerance[lone]
             if behind is not None:  # the plume in front of a walker seen through it
-                in_front = (offsets < window.plane // 2) & (neighbour < point_range[lone] - tolerance[lone])
-                contradicting &= ~(in_front & behind[lone][:, np.newaxis])
-            lone[lone] = np.count_nonzero(contradicting, axis=1) <= params.attached_max_dust
-        step = point_range[lone] - anchor_image.take(centre[lone] + window.whole)
-        attached = ((step <= params.attached_step_m) & (step >= -params.attached_front_m)).any(axis=1)
+                in_front = (offsets < window.plane // 2)[:, np.newaxis] & (
+                    neighbour < point_range[lone] - tolerance[lone]
+                )
+                contradicting &= ~(in_front & behind[lone])
+            lone[lone] = contradicting.view(np.uint8).sum(axis=0, dtype=np.uint8) <= params.attached_max_dust
+        step = point_range[lone] - anchor_image.take(window.whole[:, np.newaxis] + centre[lone])
+        attached = ((step <= params.attached_step_m) & (step >= -params.attached_front_m)).any(axis=0)
     found: npt.NDArray[np.intp] = dust_index[chosen[lone][attached]]
     return found
 
@@ -181,8 +183,8 @@ def _behind_plume(
     if params.attached_behind_tol_m <= 0 or len(second) == 0:
         return None
     with np.errstate(invalid="ignore"):  # NaN: no anchor there
-        step = np.abs(anchor_image.take(centre[second] + window.whole) - point_range[second])
-        close = (step <= params.attached_behind_tol_m).any(axis=1)
+        step = np.abs(anchor_image.take(window.whole[:, np.newaxis] + centre[second]) - point_range[second])
+        close = (step <= params.attached_behind_tol_m).any(axis=0)
     if not close.any():
         return None
     behind = np.zeros(len(echo), dtype=bool)

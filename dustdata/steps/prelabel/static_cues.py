@@ -257,11 +257,22 @@ def _ridge_members(
     gap = params.ridge_gap
     if indexed is None or indexed.pad[1] < gap:
         indexed = IndexImage.of(ring, column, echo, (0, gap), shape)
-    steps = np.arange(1, gap + 1)
-    found = [indexed.image.take(indexed.pixel[:, np.newaxis] + direction * steps) for direction in (-1, 1)]
-    on_ridge = indices((found[0].max(axis=1) >= 0) & (found[1].max(axis=1) >= 0))  # a neighbour on both sides
-    (left, left_distance), (right, right_distance) = (_nearest(side.take(on_ridge, axis=0)) for side in found)
+    index, pixel = indexed.image, indexed.pixel
+    sides = []
+    for direction in (-1, 1):
+        nearest = index.take(pixel + direction * gap)  # -1: none
+        distance = np.where(nearest >= 0, gap, 0)
+        for step in range(gap - 1, 0, -1):  # the nearest wins: it is written last
+            found = index.take(pixel + direction * step)
+            hit = found >= 0
+            nearest = np.where(hit, found, nearest)
+            distance = np.where(hit, step, distance)
+        sides.append((nearest, distance))
+    (left, left_distance), (right, right_distance) = sides
+    on_ridge = indices((left >= 0) & (right >= 0))
+    left, right = left.take(on_ridge), right.take(on_ridge)
     point_range = returns.range_m
+    left_distance, right_distance = left_distance.take(on_ridge), right_distance.take(on_ridge)
     weight = left_distance / (left_distance + right_distance)
     left_range, right_range, own_range = point_range.take(left), point_range.take(right), point_range.take(on_ridge)
     predicted = left_range + (right_range - left_range) * weight.astype(np.float32)
@@ -281,13 +292,6 @@ def _ridge_members(
     member[left[run]] = True
     member[right[run]] = True
     return member
-
-
-def _nearest(found: npt.NDArray[np.int32]) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.intp]]:
-    """Per row of ``found`` (point, step: -1 none), the first return found and its step (from 1; one in every row)."""
-    first = np.argmax(found >= 0, axis=1)
-    nearest: npt.NDArray[np.intp] = np.take_along_axis(found, first[:, np.newaxis], axis=1)[:, 0].astype(np.intp)
-    return nearest, first + 1
 
 
 def _pairs(

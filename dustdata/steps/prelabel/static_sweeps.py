@@ -165,13 +165,13 @@ def persisting_at(
     if len(near) == 0:
         return near
     index = index.take(near)
-    window = previous.pixel(ring.take(near), column.take(near))[:, np.newaxis] + previous.offsets()
-    point_range = range_m.take(index).astype(np.float32)[:, np.newaxis]
+    window = previous.offsets()[:, np.newaxis] + previous.pixel(ring.take(near), column.take(near))  # (offset, point)
+    point_range = range_m.take(index).astype(np.float32)
     agrees = np.abs(previous.range_m.take(window) - point_range) < params.persistence_tol_m
     if params.reflectivity:
-        log_reflectivity = np.log(np.maximum(points["reflectivity"].take(index), 1).astype(np.float32))[:, np.newaxis]
+        log_reflectivity = np.log(np.maximum(points["reflectivity"].take(index), 1).astype(np.float32))
         agrees &= np.abs(previous.log_reflectivity.take(window) - log_reflectivity) < params.reflectivity_tol
-    persisting: npt.NDArray[np.intp] = index.take(indices(agrees.any(axis=1)))
+    persisting: npt.NDArray[np.intp] = index.take(indices(agrees.any(axis=0)))  # whole rows or-ed
     return persisting
 
 
@@ -246,16 +246,17 @@ def _steady_counts(
 ) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.intp], npt.NDArray[np.intp], npt.NDArray[np.intp]]:
     """Per point of ``index``: agreeing and present returns in its window this sweep and in the earlier sweeps.
 
-    The sweeps' windows are gathered into one block (sweep, point, offset), so
-    each range test runs once for all of them; the reflectivity is looked up
-    only where the range agrees (a few of the block: dust disagrees), and the
-    occlusion rule looks only at the second returns' rows.
+    The sweeps' windows are gathered into one block (sweep, offset, point), so
+    each range test runs once for all of them and the counts add whole rows;
+    the reflectivity is looked up only where the range agrees (a few of the
+    block: dust disagrees), and the occlusion rule looks only at the second
+    returns' columns.
     """
     points = frame.points
     ring, column = points["ring"].take(index).astype(np.intp), points["column"].take(index).astype(np.intp)
     offsets = history[0].offsets()
-    window = history[0].pixel(ring, column)[:, np.newaxis] + offsets
-    point_range = range_m.take(index).astype(np.float32)[:, np.newaxis]
+    window = offsets[:, np.newaxis] + history[0].pixel(ring, column)
+    point_range = range_m.take(index).astype(np.float32)
     tolerance = np.maximum(params.coherence_tol_abs_m, params.coherence_tol_rel * point_range)
     sweeps = [sweep for sweep, image in enumerate(history) if len(image.range_m)]
     if not sweeps:
@@ -265,23 +266,26 @@ def _steady_counts(
     for block, sweep in zip(neighbour_range, sweeps, strict=True):
         history[sweep].range_m.take(window, out=block)
     found = neighbour_range == neighbour_range  # NaN: no return there
-    with np.errstate(invalid="ignore"):
-        agrees = np.abs(neighbour_range - point_range) < tolerance  # NaN never agrees
+    agrees = np.abs(neighbour_range - point_range) < tolerance  # NaN never agrees
     if params.occlusion:  # dust in front of a second return hides it, it does not contradict it
         hidden = indices(points["echo"].take(index) == 1)
         if len(hidden):
-            in_front = neighbour_range[:, hidden] < (point_range - tolerance)[hidden]
-            found[:, hidden] &= ~in_front
+            in_front = neighbour_range[:, :, hidden] < (point_range - tolerance)[hidden]
+            found[:, :, hidden] &= ~in_front
     if params.reflectivity:
         log_reflectivity = np.log(np.maximum(points["reflectivity"].take(index), 1).astype(np.float32))
         _agreeing_reflectivity(agrees, window, log_reflectivity, [history[sweep] for sweep in sweeps], params)
     now = int(sweeps[0] == 0)  # blocks of this sweep (the first, when there) and of the earlier ones
     if now:  # this sweep: the point's own pixel (both echoes) is left out
         own = [len(offsets) // 4, len(offsets) // 2 + len(offsets) // 4]
-        found[0][:, own] = False
-        agrees[0][:, own] = False
-    agreeing, present = np.count_nonzero(agrees, axis=2), np.count_nonzero(found, axis=2)  # (sweep, point)
-    return agreeing[:now].sum(axis=0), present[:now].sum(axis=0), agreeing[now:].sum(axis=0), present[now:].sum(axis=0)
+        found[0, own] = False
+        agrees[0, own] = False
+    counts = []
+    for flags in (agrees, found):  # whole rows added: bytes (a window's count fits), then as indices
+        per_sweep = flags.view(np.uint8).sum(axis=1, dtype=np.uint8)
+        counts += [per_sweep[:now].sum(axis=0, dtype=np.intp), per_sweep[now:].sum(axis=0, dtype=np.intp)]
+    (agreeing_now, agreeing_before), (present_now, present_before) = counts[:2], counts[2:]
+    return agreeing_now, present_now, agreeing_before, present_before
 
 
 def _agreeing_reflectivity(
@@ -291,14 +295,15 @@ def _agreeing_reflectivity(
     images: list[SolidImage],
     params: PrelabelParams,
 ) -> None:
-    """Clear in ``agrees`` (sweep, point, offset) the neighbours that differ in log-reflectivity from their point.
+    """Clear in ``agrees`` (sweep, offset, point) the neighbours that differ in log-reflectivity from their point.
 
     Only the neighbours agreeing in range are looked up, sweep by sweep.
     """
-    offsets = window.shape[1]
+    points = window.shape[1]
+    flat_window = window.reshape(-1)
     for block, image in zip(agrees, images, strict=True):
         flat = block.reshape(-1)
         at = indices(flat)
-        neighbour = image.log_reflectivity.take(window.reshape(-1).take(at))
-        differs = np.abs(neighbour - log_reflectivity.take(at // offsets)) >= params.reflectivity_tol
+        neighbour = image.log_reflectivity.take(flat_window.take(at))
+        differs = np.abs(neighbour - log_reflectivity.take(at % points)) >= params.reflectivity_tol
         flat[at.take(indices(differs))] = False
