@@ -7,9 +7,18 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from dustdata.frame import LABEL_DUST, LABEL_NONDUST, LABEL_UNLABELED, UNKNOWN_INDEX, Frame, make_points
+from dustdata.frame import (
+    LABEL_DUST,
+    LABEL_NONDUST,
+    LABEL_UNLABELED,
+    SOURCE_NONE,
+    SOURCE_PRELABEL,
+    UNKNOWN_INDEX,
+    Frame,
+    make_points,
+)
 from dustdata.steps.prelabel import Cue, PrelabelParams, StaticReference
-from dustdata.steps.prelabel.params import low_confidence_label
+from dustdata.steps.prelabel.params import low_confidence_label, with_labels
 from dustdata.steps.prelabel.pixel_images import dilated, padded_pixel
 from dustdata.steps.prelabel.static import _order_statistic, _range_image, _range_test, _unexplained, _union
 from dustdata.steps.prelabel.static_attached import Window
@@ -21,7 +30,7 @@ from dustdata.steps.prelabel.static_cues import (
     coherent_components,
     veiling_at,
 )
-from dustdata.steps.prelabel.static_sweeps import SolidImage
+from dustdata.steps.prelabel.static_sweeps import SolidImage, _steady_counts
 
 
 def scatter(rng: np.random.Generator, shape: tuple[int, int], fill: float, second_share: float) -> np.ndarray:
@@ -359,3 +368,82 @@ def test_the_veiling_returns_are_the_first_returns_before_a_second_at_their_pixe
     assert len(expected) > 20
     row_major = veiling_at(frame, range_m, surface.ravel(), params, candidates, ring[at] * columns + column[at])
     assert np.array_equal(row_major, expected)  # any pixel order, the table in the same order
+
+
+def brute_steady_counts(
+    points: dict[str, np.ndarray], index: np.ndarray, history: list[SolidImage], params: PrelabelParams
+) -> np.ndarray:
+    """(agreeing now, present now, agreeing before, present before) per point of ``index``, pixel by pixel."""
+    rings, columns = history[0].shape
+    ring_pad, column_pad = history[0].pad
+    width, plane = columns + 2 * column_pad, (rings + 2 * ring_pad) * (columns + 2 * column_pad)
+    counts = np.zeros((len(index), 4), dtype=np.intp)
+    for row, point in enumerate(index):
+        ring, column, echo = (int(points[name][point]) for name in ("ring", "column", "echo"))
+        point_range = np.float32(points["range_mm"][point] / 1000.0)
+        tolerance = max(np.float32(params.coherence_tol_abs_m), np.float32(params.coherence_tol_rel) * point_range)
+        log_reflectivity = np.log(np.float32(max(int(points["reflectivity"][point]), 1)))
+        for sweep, image in enumerate(history):
+            if len(image.range_m) == 0:
+                continue
+            for other_echo, d_ring, d_column in np.ndindex(2, 2 * ring_pad + 1, 2 * column_pad + 1):
+                at_ring, at_column = ring + d_ring - ring_pad, (column + d_column - column_pad) % columns
+                if (sweep == 0 and (at_ring, at_column) == (ring, column)) or not 0 <= at_ring < rings:
+                    continue  # the point's own pixel this sweep; beyond the rings
+                at = other_echo * plane + (at_ring + ring_pad) * width + at_column + column_pad
+                neighbour = image.range_m[at]
+                if np.isnan(neighbour) or (echo == 1 and neighbour < point_range - tolerance):
+                    continue  # none; in front of a second return (the occlusion rule)
+                alike = abs(image.log_reflectivity[at] - log_reflectivity) < params.reflectivity_tol
+                counts[row, 2 * (sweep > 0)] += bool(abs(neighbour - point_range) < tolerance and alike)
+                counts[row, 2 * (sweep > 0) + 1] += 1
+    return counts
+
+
+def test_the_steady_counts_are_those_of_each_window_pixel_by_pixel() -> None:
+    rng = np.random.default_rng(29)
+    rings, columns = 8, 40
+    params = PrelabelParams()
+    shape = (rings, columns)
+    frames = []
+    for _ in range(4):  # a box at about 5 m over the sweeps, speckle elsewhere
+        ring, column, echo = scatter(rng, shape, 0.5, 0.3).T
+        box = (ring < 4) & (column > 10) & (column < 20)
+        range_m = np.where(box, 5.0 + rng.normal(0.0, 0.03, len(ring)), rng.uniform(2.0, 9.0, len(ring)))
+        points = make_points(
+            len(ring),
+            ring=ring,
+            column=column,
+            echo=echo,
+            range_mm=np.rint(range_m * 1000),
+            reflectivity=rng.choice([20, 22, 60], len(ring)),
+        )
+        frames.append(points)
+    images = [
+        SolidImage.at(Frame("r", 0, 0, 0, 1, points), np.arange(len(points["ring"])), shape, params, False)
+        for points in frames
+    ]
+    empty = SolidImage.at(Frame("r", 0, 0, 0, 1, frames[0]), np.zeros(0, np.intp), shape, params, False)
+    history = [images[0], images[1], empty, *images[2:]]  # this sweep first; a sweep without foreground
+    points = frames[0]
+    frame = Frame("r", 0, 0, 0, 1, points)
+    index = np.arange(len(points["ring"]), dtype=np.intp)
+    found = np.stack(_steady_counts(frame, points["range_mm"] / 1000.0, index, history, params), axis=1)
+    assert np.array_equal(found, brute_steady_counts(points, index, history, params))
+    assert found[:, 0].sum() > 50
+    assert found[:, 2].sum() > 100
+    assert (found[:, 1] > found[:, 0]).any()
+    assert (points["echo"] == 1).sum() > 20
+
+
+def test_with_labels_marks_the_labeled_points_as_pre_labeled_and_keeps_the_columns() -> None:
+    label = np.array([LABEL_DUST, LABEL_UNLABELED, LABEL_NONDUST, LABEL_UNLABELED], dtype=np.uint8)
+    score = np.array([0.9, 0.5, 0.1, 0.5], dtype=np.float32)
+    cue = np.array([Cue.SURFACE, Cue.NONE, Cue.COHERENCE, Cue.NONE], dtype=np.uint8)
+    frame = with_labels(Frame("r", 0, 0, 0, 1, make_points(4)), label, score, cue)
+    assert frame.points["label_source"].tolist() == [SOURCE_PRELABEL, SOURCE_NONE, SOURCE_PRELABEL, SOURCE_NONE]
+    assert frame.points["label_source"].dtype == np.uint8
+    wide = with_labels(Frame("r", 0, 0, 0, 1, make_points(4)), label, score.astype(np.float64), cue.astype(np.intp))
+    for name in ("prelabel_score", "prelabel_cue", "label_source"):
+        assert np.array_equal(wide.points[name], frame.points[name])
+        assert wide.points[name].dtype == frame.points[name].dtype

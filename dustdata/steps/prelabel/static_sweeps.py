@@ -265,7 +265,7 @@ def _steady_counts(
     neighbour_range = np.empty((len(sweeps), *window.shape), dtype=np.float32)
     for block, sweep in zip(neighbour_range, sweeps, strict=True):
         history[sweep].range_m.take(window, out=block)
-    found = neighbour_range == neighbour_range  # NaN: no return there
+    found = ~np.isnan(neighbour_range)  # NaN: no return there
     agrees = np.abs(neighbour_range - point_range) < tolerance  # NaN never agrees
     if params.occlusion:  # dust in front of a second return hides it, it does not contradict it
         hidden = indices(points["echo"].take(index) == 1)
