@@ -28,6 +28,7 @@ from dustdata.steps.prelabel.static_cues import (
     _pairs,
     _ridge_members,
     coherent_components,
+    solid_foreground,
     veiling_at,
 )
 from dustdata.steps.prelabel.static_sweeps import SolidImage, _steady_counts
@@ -447,3 +448,32 @@ def test_with_labels_marks_the_labeled_points_as_pre_labeled_and_keeps_the_colum
     for name in ("prelabel_score", "prelabel_cue", "label_source"):
         assert np.array_equal(wide.points[name], frame.points[name])
         assert wide.points[name].dtype == frame.points[name].dtype
+
+
+def test_solid_foreground_is_the_coherence_cue_without_its_occlusion_and_ridge_rules() -> None:
+    rng = np.random.default_rng(31)
+    rings, columns = 8, 48
+    ring = np.repeat(np.arange(rings), columns)
+    column = np.tile(np.arange(columns), rings)
+    keep = rng.uniform(size=len(ring)) < 0.7
+    boom = ring < 2  # one steady run per ring (the ridge rule's), speckle below
+    range_m = np.where(boom, 4.0 + 0.25 * column + 3.0 * ring, rng.uniform(2.0, 9.0, len(ring)))[keep]
+    second = keep & (ring >= 2) & (rng.uniform(size=len(ring)) < 0.4)  # a surface seen through the speckle
+    n_first, n_second = int(keep.sum()), int(second.sum())
+    points = make_points(
+        n_first + n_second,
+        ring=np.concatenate([ring[keep], ring[second]]),
+        column=np.concatenate([column[keep], column[second]]),
+        echo=np.concatenate([np.zeros(n_first), np.ones(n_second)]),
+        range_mm=np.rint(np.concatenate([range_m, np.full(n_second, 9.5)]) * 1000),
+        reflectivity=np.full(n_first + n_second, 40),
+    )
+    frame = Frame("r", 0, 0, 0, 1, points)
+    params = PrelabelParams(small_component_points=2)
+    range_mm, foreground = points["range_mm"] / 1000.0, np.ones(frame.n_points, dtype=bool)
+    plain = coherent_components(
+        frame, range_mm, foreground, replace(params, occlusion=False, ridge=False), (rings, columns)
+    )
+    found = solid_foreground(frame, range_mm, foreground, params, (rings, columns))
+    assert np.array_equal(found, plain.solid)
+    assert not np.array_equal(found, coherent_components(frame, range_mm, foreground, params, (rings, columns)).solid)

@@ -6,7 +6,7 @@ the reference are foreground too. These cues look at the foreground itself.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -93,8 +93,7 @@ def solid_foreground(
     here (the moving sensor's range image uses this): they are the static
     sensor's, tuned where each pixel looks at the same surface.
     """
-    plain = replace(params, occlusion=False, ridge=False)
-    return coherent_components(frame, range_m, foreground, plain, shape, dust_proof).solid
+    return components_at(frame, range_m, indices(foreground), params, shape, dust_proof, static_rules=False).solid
 
 
 def _no_positions() -> npt.NDArray[np.intp]:
@@ -169,8 +168,14 @@ def components_at(
     params: PrelabelParams,
     shape: tuple[int, int] = (0, 0),
     dust_proof: npt.NDArray[np.bool_] | None = None,
+    *,
+    static_rules: bool = True,
 ) -> Components:
-    """:func:`coherent_components` of the ``foreground`` returns given by their indices (ascending)."""
+    """:func:`coherent_components` of the ``foreground`` returns given by their indices (ascending).
+
+    ``static_rules=False`` leaves the occlusion and ridge rules out whatever
+    ``params`` say (:func:`solid_foreground`; no copy of the parameters per sweep).
+    """
     points = frame.points
     chosen = foreground.take(  # usually a small share of the frame
         indices((points["echo"].take(foreground) < 2) & (points["ring"].take(foreground) != UNKNOWN_INDEX))
@@ -187,11 +192,11 @@ def components_at(
     core = eligible & (agreeing >= params.coherence_min_neighbours)
     smooth = agreeing >= params.coherence_min_share * present
     behind = returns.echo == 1  # seen through whatever returned first in its pixel
-    if params.occlusion and not smooth[core & behind].all():
+    if static_rules and params.occlusion and not smooth[core & behind].all():
         smooth |= behind & (agreeing >= params.occlusion_share * (present - pairs.in_front()))
     core &= smooth
     member = core | (eligible & pairs.agree_with(core))
-    if params.ridge:
+    if static_rules and params.ridge:
         member |= _ridge_members(returns, params, (rings, columns), pairs.indexed) & eligible
     ring_half, column_half = params.coherence_window
     member_ring, member_column = ring[member], column[member]
