@@ -401,15 +401,21 @@ def brute_steady_counts(
     return counts
 
 
-def test_the_steady_counts_are_those_of_each_window_pixel_by_pixel() -> None:
+@pytest.mark.parametrize(
+    ("window", "fill", "sample"),
+    [((1, 2), 0.5, None), ((6, 12), 1.0, 12)],  # the default; a window of more returns than a byte counts
+)
+def test_the_steady_counts_are_those_of_each_window_pixel_by_pixel(
+    window: tuple[int, int], fill: float, sample: int | None
+) -> None:
     rng = np.random.default_rng(29)
-    rings, columns = 8, 40
-    params = PrelabelParams()
+    rings, columns = 16, 40
+    params = PrelabelParams(persistence_window=window)
     shape = (rings, columns)
     frames = []
     for _ in range(4):  # a box at about 5 m over the sweeps, speckle elsewhere
-        ring, column, echo = scatter(rng, shape, 0.5, 0.3).T
-        box = (ring < 4) & (column > 10) & (column < 20)
+        ring, column, echo = scatter(rng, shape, fill, 0.3 if sample is None else 1.0).T
+        box = (ring < 8) & (column > 10) & (column < 20)
         range_m = np.where(box, 5.0 + rng.normal(0.0, 0.03, len(ring)), rng.uniform(2.0, 9.0, len(ring)))
         points = make_points(
             len(ring),
@@ -429,12 +435,16 @@ def test_the_steady_counts_are_those_of_each_window_pixel_by_pixel() -> None:
     points = frames[0]
     frame = Frame("r", 0, 0, 0, 1, points)
     index = np.arange(len(points["ring"]), dtype=np.intp)
+    if sample is not None:
+        index = np.sort(rng.choice(index, sample, replace=False))
     found = np.stack(_steady_counts(frame, points["range_mm"] / 1000.0, index, history, params), axis=1)
     assert np.array_equal(found, brute_steady_counts(points, index, history, params))
-    assert found[:, 0].sum() > 50
-    assert found[:, 2].sum() > 100
+    assert found[:, 0].sum() > 10
+    assert found[:, 2].sum() > 20
     assert (found[:, 1] > found[:, 0]).any()
-    assert (points["echo"] == 1).sum() > 20
+    assert (points["echo"].take(index) == 1).any()
+    if sample is not None:
+        assert found[:, 3].max() > 255
 
 
 def test_with_labels_marks_the_labeled_points_as_pre_labeled_and_keeps_the_columns() -> None:

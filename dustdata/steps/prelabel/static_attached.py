@@ -152,6 +152,7 @@ def attached_returns(
     point_range = dust_range[chosen]
     tolerance = np.maximum(params.coherence_tol_abs_m, params.coherence_tol_rel * point_range)
     lone = np.ones(len(chosen), dtype=bool)
+    most = np.min_scalar_type(len(window.whole))  # a window's count fits (a byte by default)
     anchor_image = window.image(anchors.at, anchors.range_m)
     behind = _behind_plume(echo[chosen], centre, point_range, anchor_image, params, window)
     with np.errstate(invalid="ignore"):  # NaN: no return, never counted
@@ -163,7 +164,7 @@ def attached_returns(
                     neighbour < point_range[lone] - tolerance[lone]
                 )
                 contradicting &= ~(in_front & behind[lone])
-            lone[lone] = contradicting.view(np.uint8).sum(axis=0, dtype=np.uint8) <= params.attached_max_dust
+            lone[lone] = contradicting.view(np.uint8).sum(axis=0, dtype=most) <= params.attached_max_dust
         step = point_range[lone] - anchor_image.take(window.whole[:, np.newaxis] + centre[lone])
         attached = ((step <= params.attached_step_m) & (step >= -params.attached_front_m)).any(axis=0)
     found: npt.NDArray[np.intp] = dust_index[chosen[lone][attached]]

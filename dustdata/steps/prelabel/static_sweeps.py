@@ -246,11 +246,10 @@ def _steady_counts(
 ) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.intp], npt.NDArray[np.intp], npt.NDArray[np.intp]]:
     """Per point of ``index``: agreeing and present returns in its window this sweep and in the earlier sweeps.
 
-    The sweeps' windows are gathered into one block (sweep, offset, point), so
-    each range test runs once for all of them and the counts add whole rows;
-    the reflectivity is looked up only where the range agrees (a few of the
-    block: dust disagrees), and the occlusion rule looks only at the second
-    returns' columns.
+    The sweeps' windows are gathered in place into one block (sweep, offset,
+    point), so each test runs once for all of them and the counts add whole
+    rows (a reduction along a short last axis is several times slower); the
+    occlusion rule looks only at the second returns' columns.
     """
     points = frame.points
     ring, column = points["ring"].take(index).astype(np.intp), points["column"].take(index).astype(np.intp)
@@ -274,36 +273,18 @@ def _steady_counts(
             found[:, :, hidden] &= ~in_front
     if params.reflectivity:
         log_reflectivity = np.log(np.maximum(points["reflectivity"].take(index), 1).astype(np.float32))
-        _agreeing_reflectivity(agrees, window, log_reflectivity, [history[sweep] for sweep in sweeps], params)
+        neighbour_reflectivity = np.empty_like(neighbour_range)
+        for block, sweep in zip(neighbour_reflectivity, sweeps, strict=True):
+            history[sweep].log_reflectivity.take(window, out=block)
+        agrees &= np.abs(neighbour_reflectivity - log_reflectivity) < params.reflectivity_tol
     now = int(sweeps[0] == 0)  # blocks of this sweep (the first, when there) and of the earlier ones
     if now:  # this sweep: the point's own pixel (both echoes) is left out
         own = [len(offsets) // 4, len(offsets) // 2 + len(offsets) // 4]
         found[0, own] = False
         agrees[0, own] = False
-    counts = []
-    for flags in (agrees, found):  # whole rows added: bytes (a window's count fits), then as indices
-        per_sweep = flags.view(np.uint8).sum(axis=1, dtype=np.uint8)
+    counts, most = [], np.min_scalar_type(len(offsets))  # a window's count fits (a byte by default)
+    for flags in (agrees, found):  # whole rows added, then as indices
+        per_sweep = flags.view(np.uint8).sum(axis=1, dtype=most)
         counts += [per_sweep[:now].sum(axis=0, dtype=np.intp), per_sweep[now:].sum(axis=0, dtype=np.intp)]
     (agreeing_now, agreeing_before), (present_now, present_before) = counts[:2], counts[2:]
     return agreeing_now, present_now, agreeing_before, present_before
-
-
-def _agreeing_reflectivity(
-    agrees: npt.NDArray[np.bool_],
-    window: npt.NDArray[np.intp],
-    log_reflectivity: npt.NDArray[np.float32],
-    images: list[SolidImage],
-    params: PrelabelParams,
-) -> None:
-    """Clear in ``agrees`` (sweep, offset, point) the neighbours that differ in log-reflectivity from their point.
-
-    Only the neighbours agreeing in range are looked up, sweep by sweep.
-    """
-    points = window.shape[1]
-    flat_window = window.reshape(-1)
-    for block, image in zip(agrees, images, strict=True):
-        flat = block.reshape(-1)
-        at = indices(flat)
-        neighbour = image.log_reflectivity.take(flat_window.take(at))
-        differs = np.abs(neighbour - log_reflectivity.take(at % points)) >= params.reflectivity_tol
-        flat[at.take(indices(differs))] = False
