@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 from scipy.sparse import coo_matrix
@@ -9,13 +11,20 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 from test_prelabel_moving import cloud
 
+from dustdata.frame import UNKNOWN_INDEX, Frame
 from dustdata.steps.prelabel import LocalSurfaces, MovingReference, PrelabelParams
-from dustdata.steps.prelabel.moving_cues import _NEAREST_FIRST_STEPS, _components
+from dustdata.steps.prelabel.moving_cues import (
+    _NEAREST_FIRST_STEPS,
+    _components,
+    _neighbourhood_sums,
+    vertical_surfaces,
+)
 from dustdata.steps.prelabel.voxels import (
     KEY_BITS,
     CellIndex,
     find_keys,
     key_cells,
+    neighbour_keys,
     pack_cells,
     sorted_unique,
     voxel_cells,
@@ -155,3 +164,64 @@ def test_components_number_as_a_graph_of_every_link_does(seed: int) -> None:
     component = _components(tree, 0.2)
     assert np.array_equal(component, expected)
     assert 1 < component.max() + 1 < len(points)  # merged, not all one
+
+
+@pytest.mark.parametrize("edge", [False, True])
+def test_neighbourhood_sums_add_what_a_search_per_offset_finds(edge: bool) -> None:
+    rng = np.random.default_rng(11 + edge)
+    keys = random_keys(rng, 400, spread=5)
+    if edge:  # cells at the key range's corner: their neighbour keys wrap, and the index is searched
+        corner = np.unique(pack_cells(rng.integers(FIELD - 3, FIELD + 1, size=(60, 3))))
+        keys = np.union1d(keys, np.union1d(corner, pack_cells(np.zeros((1, 3), dtype=np.int64))))
+    moments = rng.normal(size=(len(keys), 10))
+    expected = np.zeros_like(moments)
+    for offset in itertools.product((-1, 0, 1), (-1, 0, 1), (-1, 0, 1)):  # the order the rows are summed in
+        slot, hit = find_keys(keys, neighbour_keys(keys, offset))
+        expected[hit] += moments[slot[hit]]
+    summed = _neighbourhood_sums(keys, moments)
+    assert np.array_equal(summed, expected)  # bit for bit
+    assert (summed != moments).any()
+    assert (CellIndex.build(keys).bases is None) == edge
+
+
+def counted_vertical(frame: Frame, candidates: np.ndarray, reach: int, tol_m: float, least: int) -> np.ndarray:
+    """:func:`vertical_surfaces` the straightforward way: a count over the candidates per candidate."""
+    points = frame.points
+    known = candidates & (points["ring"] != UNKNOWN_INDEX) & (points["column"] != UNKNOWN_INDEX)
+    chosen = np.flatnonzero(known)
+    horizontal = np.hypot(points["x"], points["y"]).astype(np.float32)
+    pixel = {}  # the last candidate of a pixel holds it, as in an image
+    for row in chosen:
+        pixel[(min(int(points["echo"][row]), 1), int(points["ring"][row]), int(points["column"][row]))] = row
+    result = np.zeros(len(candidates), dtype=bool)
+    for row in chosen:
+        ring, column = int(points["ring"][row]), int(points["column"][row])
+        agreeing = 0
+        for echo, d_ring, d_column in itertools.product((0, 1), range(-reach, reach + 1), (-1, 0, 1)):
+            other = pixel.get((echo, ring + d_ring, column + d_column))  # no wrap: column 0 has no left
+            if d_ring and other is not None and abs(horizontal[other] - horizontal[row]) < np.float32(tol_m):
+                agreeing += 1
+        result[row] = agreeing >= least
+    return result
+
+
+@pytest.mark.parametrize("reach", [0, 1, 2, 30])
+def test_vertical_surfaces_count_what_a_look_at_each_pixel_counts(reach: int) -> None:
+    rng = np.random.default_rng(reach)
+    count = 3000
+    ring = rng.integers(0, 24, count)
+    column = rng.integers(0, 40, count)
+    ring[:40] = UNKNOWN_INDEX  # no pixel: never on a surface
+    column[40:80] = UNKNOWN_INDEX
+    upright = rng.uniform(2.0, 2.2, count)  # a wall 2 m away (radius), the rest scattered
+    radius = np.where(rng.random(count) < 0.5, upright, rng.uniform(1.0, 8.0, count))
+    angle = rng.uniform(0.0, 2.0 * np.pi, count)
+    xyz = np.stack([radius * np.cos(angle), radius * np.sin(angle), rng.uniform(-1.0, 1.0, count)], axis=1)
+    frame = cloud(xyz, ring=ring, column=column, echo=rng.integers(0, 3, count))
+    candidates = rng.random(count) < 0.7
+    params = PrelabelParams(vertical_rings=reach)
+    found = vertical_surfaces(frame, candidates, params)
+    expected = counted_vertical(frame, candidates, reach, params.vertical_tol_m, params.vertical_min_agreeing)
+    assert np.array_equal(found, expected)
+    assert found.any() == (reach > 0)
+    assert not found[~candidates].any()

@@ -31,7 +31,6 @@ from dustdata.steps.prelabel.params import Cue
 from dustdata.steps.prelabel.static_cues import solid_foreground
 from dustdata.steps.prelabel.voxels import (
     CellIndex,
-    find_keys,
     key_cells,
     neighbour_keys,
     pack_cells,
@@ -165,15 +164,10 @@ class LocalSurfaces:
         keys, inverse = np.unique(voxel_keys(map_points, cell_m), return_inverse=True)
         pairs = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]
         weights = [None, *(local[:, axis] for axis in range(3)), *(local[:, i] * local[:, j] for i, j in pairs)]
-        moments = np.stack([np.bincount(inverse, weights=w, minlength=len(keys)) for w in weights], axis=1)
-        summed = np.zeros_like(moments)
-        for offset in itertools.product((-1, 0, 1), (-1, 0, 1), (-1, 0, 1)):  # each row summed in this order
-            if offset == (0, 0, 0):
-                summed += moments  # every cell is its own neighbour: no search
-                continue
-            slot, hit = find_keys(keys, neighbour_keys(keys, offset))
-            rows = np.flatnonzero(hit)  # rows by index: cheaper than a mask on (n, 10)
-            summed[rows] += moments[slot[rows]]
+        moments: npt.NDArray[np.float64] = np.stack(
+            [np.bincount(inverse, weights=w, minlength=len(keys)) for w in weights], axis=1
+        )
+        summed = _neighbourhood_sums(keys, moments)
         count = np.maximum(summed[:, 0], 1.0)
         mean = summed[:, 1:4] / count[:, np.newaxis]
         covariance = np.empty((len(keys), 3, 3))
@@ -211,6 +205,28 @@ class LocalSurfaces:
         along[missing] = np.nan
         thickness[missing] = np.nan
         return along, thickness
+
+
+def _neighbourhood_sums(keys: npt.NDArray[np.int64], moments: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    """Per cell (sorted unique ``keys``), the sum of the ``moments`` rows of the 3 x 3 x 3 cells around it.
+
+    Each row is summed offset by offset in ``itertools.product`` order. An
+    absent neighbour adds a row of zeros (a spare last row): ``x + 0.0`` is
+    ``x`` (no sum of moments is ``-0.0``), and one gather and one add a
+    neighbour beat a scatter into the rows found. The cells around are found
+    in the keys' :class:`CellIndex` (wrapped keys as :func:`find_keys` would).
+    """
+    index = CellIndex.build(keys)
+    padded = np.concatenate([moments, np.zeros((1, moments.shape[1]))])
+    absent = len(moments)
+    summed = np.zeros_like(moments)
+    for offset in itertools.product((-1, 0, 1), (-1, 0, 1), (-1, 0, 1)):
+        if offset == (0, 0, 0):
+            summed += moments  # every cell is its own neighbour: no search
+            continue
+        slot, hit = index.find(key_cells(neighbour_keys(keys, offset)))
+        summed += padded.take(np.where(hit, slot, absent), axis=0)
+    return summed
 
 
 def off_surface(
@@ -346,14 +362,22 @@ def vertical_surfaces(frame: Frame, candidates: npt.NDArray[np.bool_], params: P
     ring = points["ring"][chosen].astype(np.intp)
     ring += reach - ring.min()  # the image holds the candidates' rings only, ``reach`` rings of margin
     column = points["column"][chosen].astype(np.intp)
-    columns = int(column.max()) + 2
+    columns = int(column.max()) + 2  # a column more, always empty: the wrap of column 0 finds nothing
+    plane = (int(ring.max()) + reach + 1) * columns
     horizontal = np.hypot(points["x"][chosen], points["y"][chosen]).astype(np.float32)
-    image = np.full((2, int(ring.max()) + reach + 1, columns), np.nan, dtype=np.float32)
-    image[points["echo"][chosen].astype(np.intp).clip(0, 1), ring, column] = horizontal
-    d_ring = np.repeat(np.array([*range(-reach, 0), *range(1, reach + 1)], dtype=np.intp), 3)[:, np.newaxis]
-    d_column = np.tile(np.array([-1, 0, 1], dtype=np.intp), len(d_ring) // 3)[:, np.newaxis]
-    neighbour = image[:, ring + d_ring, (column + d_column) % columns]  # every offset at once: (2, offsets, n)
-    agreeing = (np.abs(neighbour - horizontal) < params.vertical_tol_m).sum(axis=(0, 1))
+    pixel = ring * columns
+    pixel += column
+    image = np.full(2 * plane, np.nan, dtype=np.float32)  # flat (echo, ring, column): one gather below
+    image[points["echo"][chosen].astype(np.intp).clip(0, 1) * plane + pixel] = horizontal
+    d_ring = np.array([*range(-reach, 0), *range(1, reach + 1)], dtype=np.intp)[:, np.newaxis, np.newaxis]
+    d_column = np.stack([(column - 1) % columns - column, np.zeros_like(column), np.ones_like(column)])
+    at = pixel + d_column + d_ring * columns  # (rings, 3 columns, n)
+    neighbour = image.take(np.concatenate([at, at + plane]).reshape(-1, len(chosen)))  # (offsets, n)
+    neighbour -= horizontal
+    np.abs(neighbour, out=neighbour)
+    close = neighbour < params.vertical_tol_m
+    counter = np.uint8 if len(close) < np.iinfo(np.uint8).max else np.intp  # bytes count fastest where they can
+    agreeing = close.view(np.uint8).sum(axis=0, dtype=counter)
     result[chosen] = agreeing >= params.vertical_min_agreeing
     return result
 
