@@ -17,6 +17,7 @@ from dustdata.steps.prelabel.moving_cues import (
     _NEAREST_FIRST_STEPS,
     _components,
     _neighbourhood_sums,
+    lowest_linked,
     vertical_surfaces,
 )
 from dustdata.steps.prelabel.voxels import (
@@ -225,3 +226,17 @@ def test_vertical_surfaces_count_what_a_look_at_each_pixel_counts(reach: int) ->
     assert np.array_equal(found, expected)
     assert found.any() == (reach > 0)
     assert not found[~candidates].any()
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_lowest_linked_joins_shuffled_chains_and_leaves_loners(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    order = rng.permutation(600)
+    chains = [order[:250], order[250:500]]  # two long paths through shuffled points, then 100 alone
+    pairs = np.concatenate([np.stack([chain[:-1], chain[1:]], axis=1) for chain in chains])
+    pairs = np.sort(pairs[rng.permutation(len(pairs))], axis=1)  # query_pairs' rows: lower point first
+    root = lowest_linked(600, pairs)
+    for chain in chains:
+        assert (root[chain] == chain.min()).all()
+    assert np.array_equal(root[order[500:]], order[500:])
+    assert np.array_equal(lowest_linked(5, np.zeros((0, 2), dtype=np.intp)), np.arange(5))

@@ -21,8 +21,6 @@ from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from dustdata.frame import UNKNOWN_INDEX
@@ -566,18 +564,40 @@ def _scatter_floor(
 
 
 def _components(tree: cKDTree, link_m: float) -> npt.NDArray[np.int32]:
-    """Connected-component id of each of the tree's points, points linked when closer than ``link_m``."""
-    count = tree.n
+    """Connected-component id of each of the tree's points, points linked when closer than ``link_m``.
+
+    Numbered by their lowest point, as ``scipy.sparse.csgraph`` numbers them.
+    """
     pairs = tree.query_pairs(link_m, output_type="ndarray")
-    # the graph as the float64 CSR matrix csgraph works on: built here, it needs no conversion there
-    links = np.zeros(count + 1, dtype=np.int32)
-    np.cumsum(np.bincount(pairs[:, 0], minlength=count), out=links[1:])
-    # any order within a row: the components are numbered by their lowest point, whatever the edges' order
-    linked = pairs[np.argsort(pairs[:, 0]), 1].astype(np.int32)
-    graph = csr_matrix((np.ones(len(pairs)), linked, links), shape=(count, count))
-    _, component = connected_components(graph, directed=False)
-    labels: npt.NDArray[np.int32] = component.astype(np.int32)
+    root = lowest_linked(tree.n, pairs)
+    number = np.cumsum(root == np.arange(tree.n)) - 1  # the roots in order
+    labels: npt.NDArray[np.int32] = number.astype(np.int32).take(root)
     return labels
+
+
+def lowest_linked(count: int, pairs: npt.NDArray[np.intp]) -> npt.NDArray[np.intp]:
+    """Per point, the lowest point it is linked to through ``pairs`` (rows of two points).
+
+    Union-find in whole-array passes: each root with a link to a lower root
+    hooks onto the lowest of them, then every pointer jumps to its root, until
+    no link joins two roots. A point's pointer only falls, so no cycle forms.
+    A sweep's few hundred candidates take a handful of rounds: cheaper than
+    building the sparse graph ``csgraph`` wants.
+    """
+    parent = np.arange(count, dtype=np.intp)
+    first, second = pairs[:, 0], pairs[:, 1]
+    while True:
+        left, right = parent.take(first), parent.take(second)
+        apart = np.flatnonzero(left != right)
+        if len(apart) == 0:
+            return parent
+        left, right = left.take(apart), right.take(apart)
+        np.minimum.at(parent, np.maximum(left, right), np.minimum(left, right))
+        while True:
+            jumped = parent.take(parent)
+            if np.array_equal(jumped, parent):
+                break
+            parent = jumped
 
 
 def _neighbourhood_share(tree: cKDTree, seeds: npt.NDArray[np.bool_], radius_m: float) -> npt.NDArray[np.float64]:
