@@ -13,6 +13,7 @@ from test_prelabel_moving import cloud
 
 from dustdata.frame import UNKNOWN_INDEX, Frame
 from dustdata.steps.prelabel import LocalSurfaces, MovingReference, PrelabelParams
+from dustdata.steps.prelabel.moving import _ray_voxels
 from dustdata.steps.prelabel.moving_cues import (
     _NEAREST_FIRST_STEPS,
     _components,
@@ -23,6 +24,7 @@ from dustdata.steps.prelabel.moving_cues import (
 from dustdata.steps.prelabel.voxels import (
     KEY_BITS,
     CellIndex,
+    axis_cells,
     find_keys,
     key_cells,
     neighbour_keys,
@@ -240,3 +242,32 @@ def test_lowest_linked_joins_shuffled_chains_and_leaves_loners(seed: int) -> Non
         assert (root[chain] == chain.min()).all()
     assert np.array_equal(root[order[500:]], order[500:])
     assert np.array_equal(lowest_linked(5, np.zeros((0, 2), dtype=np.intp)), np.arange(5))
+
+
+def test_axis_cells_are_a_column_of_voxel_cells() -> None:
+    xyz = np.random.default_rng(3).normal(scale=1e5, size=(1000, 3))  # some beyond the key range: clipped
+    cells = voxel_cells(xyz, 0.5)
+    for axis in range(3):
+        assert np.array_equal(axis_cells(xyz[:, axis].copy(), 0.5), cells[:, axis])
+
+
+def test_ray_voxels_are_the_voxels_of_the_samples_along_each_ray() -> None:
+    rng = np.random.default_rng(4)
+    origin = np.array([1.3, -2.2, 0.7])
+    ends = origin + rng.normal(scale=8.0, size=(300, 3))
+    ends[:3] = origin  # rays of no length: the origin's voxel
+    voxel_m = 0.5
+    offsets = ends - origin
+    lengths = np.linalg.norm(offsets, axis=1)
+    samples = [
+        origin
+        + offsets[row]
+        * np.minimum(np.arange(int(lengths[row] // voxel_m) + 1) * voxel_m / max(lengths[row], 1e-9), 1.0)[
+            :, np.newaxis
+        ]
+        for row in range(len(ends))
+    ]
+    expected = voxel_keys(np.concatenate(samples), voxel_m)
+    assert np.array_equal(_ray_voxels(ends, origin, voxel_m), expected)
+    assert len(np.unique(expected)) > len(ends)
+    assert len(_ray_voxels(ends[:0], origin, voxel_m)) == 0

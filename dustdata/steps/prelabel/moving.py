@@ -21,7 +21,9 @@ from dustdata.frame import LABEL_DUST, LABEL_NONDUST
 from dustdata.steps.prelabel.moving_cues import LocalSurfaces, SolidObjects, off_surface, second_return_gap
 from dustdata.steps.prelabel.params import Cue, low_confidence_label, with_labels
 from dustdata.steps.prelabel.voxels import (
+    KEY_BITS,
     CellIndex,
+    axis_cells,
     neighbour_keys,
     reduce_voxels,
     sorted_unique,
@@ -241,7 +243,11 @@ class _KeySet:
 def _ray_voxels(
     ends: npt.NDArray[np.float64], origin: npt.NDArray[np.float64], voxel_m: float
 ) -> npt.NDArray[np.int64]:
-    """Coarse voxels crossed by the rays from ``origin`` to ``ends`` (sampled once per voxel length)."""
+    """Coarse voxels crossed by the rays from ``origin`` to ``ends`` (sampled once per voxel length).
+
+    Axis by axis (gathers from contiguous columns): the arithmetic of
+    ``voxel_keys(origin + offsets[ray] * fraction)``, element for element.
+    """
     if len(ends) == 0:
         return np.zeros(0, dtype=np.int64)
     offsets = ends - origin
@@ -251,8 +257,16 @@ def _ray_voxels(
     ray = np.repeat(np.arange(len(ends)), samples)
     first = np.repeat(np.cumsum(samples) - samples, samples)
     fraction = (np.arange(len(ray)) - first) * step / np.maximum(lengths[ray], 1e-9)
-    along = origin + offsets[ray] * np.minimum(fraction, 1.0)[:, np.newaxis]
-    return voxel_keys(along, voxel_m)
+    np.minimum(fraction, 1.0, out=fraction)
+    keys = np.zeros(len(ray), dtype=np.int64)
+    for axis in range(3):
+        along = np.ascontiguousarray(offsets[:, axis]).take(ray)
+        along *= fraction
+        along += origin[axis]
+        cells = axis_cells(along, voxel_m)
+        cells <<= (2 - axis) * KEY_BITS  # as pack_cells packs them
+        keys |= cells
+    return keys
 
 
 def prelabel_moving(

@@ -32,6 +32,16 @@ def voxel_cells(xyz: npt.NDArray[np.float64], voxel_m: float) -> npt.NDArray[np.
     return cells
 
 
+def axis_cells(values: npt.NDArray[np.float64], voxel_m: float) -> npt.NDArray[np.int64]:
+    """One column of :func:`voxel_cells` (the same bits), computed in ``values`` (overwritten: a scratch array)."""
+    values /= voxel_m
+    cells = np.floor(values, out=values).astype(np.int64)
+    cells += KEY_OFFSET
+    np.maximum(cells, 0, out=cells)
+    np.minimum(cells, _FIELD, out=cells)
+    return cells
+
+
 def voxel_keys(xyz: npt.NDArray[np.float64], voxel_m: float) -> npt.NDArray[np.int64]:
     """Pack integer voxel coordinates into one int64 per point."""
     return pack_cells(voxel_cells(xyz, voxel_m))
