@@ -117,9 +117,9 @@ class MovingReference:
         rest = np.flatnonzero(~resolved)
         distance[rest] = np.inf
         if self.near is not None and bound <= self.near.side_m:
-            rest = rest[self.near.contains(world[rest])]  # the others have no map point within ``bound``
+            rest = rest[self.near.contains(world.take(rest, axis=0))]  # the others have no map point within ``bound``
         if len(rest):
-            found, _ = self.tree.query(world[rest], k=delta, distance_upper_bound=bound)
+            found, _ = self.tree.query(world.take(rest, axis=0), k=delta, distance_upper_bound=bound)
             found = np.asarray(found, dtype=np.float64)
             distance[rest] = found if delta == 1 else found[:, -1]
         return distance
@@ -281,7 +281,7 @@ def prelabel_moving(
     distance = reference.support_distance(world, params.delta, _SCORE_SPAN * params.zeta_m)
     supported = distance <= params.zeta_m
     unsupported = np.flatnonzero(~supported)  # only these are told observed or not (most returns are supported)
-    observed = reference.observed(world[unsupported])
+    observed = reference.observed(world.take(unsupported, axis=0))  # rows by take: 4x an index
     score = 0.5 * distance
     score /= params.zeta_m
     beyond = np.clip(
@@ -321,7 +321,7 @@ def _near_surface_dust(
     if surfaces is None or reference.tree is None or not (params.surface_model or params.map_second_return):
         return
     first = np.flatnonzero(supported & (frame.points["echo"] == 0))
-    off, along = off_surface(world[first], range_m[first], surfaces, params)
+    off, along = off_surface(world.take(first, axis=0), range_m.take(first), surfaces, params)
     if params.map_second_return:
         with np.errstate(invalid="ignore"):
             behind = second_return_gap(frame, range_m, supported)[first] > params.map_second_return_margin_m

@@ -90,7 +90,7 @@ class ContinuedObjects:
         open_index = np.flatnonzero(~found & ~see_through)
         if len(self.previous) and len(open_index):
             distance, _ = cKDTree(self.previous, balanced_tree=False, compact_nodes=False).query(
-                points[open_index], distance_upper_bound=params.continuity_radius_m
+                points.take(open_index, axis=0), distance_upper_bound=params.continuity_radius_m
             )
             decided[index[open_index[np.isfinite(distance)]]] = Cue.CONTINUED_OBJECT
         self.previous = points[found & self._carried(component, found, see_through, frame.points["echo"][index] == 1)]

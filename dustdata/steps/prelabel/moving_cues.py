@@ -73,7 +73,7 @@ def local_thickness(
     """
     count = np.maximum(valid.sum(axis=1), 1)[:, np.newaxis]
     weight = valid[..., np.newaxis]
-    gathered = points[np.where(valid, neighbours, 0)] * weight
+    gathered = points.take(np.where(valid, neighbours, 0), axis=0) * weight
     mean = gathered.sum(axis=1) / count
     gathered -= mean[:, np.newaxis, :]
     gathered *= weight
@@ -439,7 +439,7 @@ class SolidObjects:
         params = self.params
         index = np.flatnonzero(candidates)
         decided = np.full(frame.n_points, Cue.NONE, dtype=np.uint8)
-        points = world[index]
+        points = world.take(index, axis=0)  # rows by take: several times faster than by an index
         persistent, thick = self._persistent(points)
         self.history.append(points[~thick])
         if len(index) == 0:
@@ -499,7 +499,8 @@ class SolidObjects:
             open_rows = np.flatnonzero(crowded & ~thick)
         if len(open_rows) == 0:
             return thin, thick
-        distance, neighbours = tree.query(points[open_rows], k=count, distance_upper_bound=params.persistence_radius_m)
+        reach = params.persistence_radius_m
+        distance, neighbours = tree.query(points.take(open_rows, axis=0), k=count, distance_upper_bound=reach)
         valid = np.isfinite(np.asarray(distance).reshape(len(open_rows), -1))
         crowded = np.flatnonzero(valid.sum(axis=1) >= params.persistence_min_neighbours)
         neighbours = np.asarray(neighbours).reshape(len(open_rows), -1)[crowded]  # the others cannot persist
@@ -553,7 +554,7 @@ def _scatter_floor(
     size = np.maximum(weight.sum(axis=1, keepdims=True), 1.0)
     axes = []
     for axis in range(3):
-        gathered = np.ascontiguousarray(pool[:, axis])[neighbours]
+        gathered = np.ascontiguousarray(pool[:, axis]).take(neighbours)
         gathered *= weight
         gathered -= gathered.sum(axis=1, keepdims=True) / size
         gathered *= weight
