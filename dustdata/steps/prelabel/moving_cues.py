@@ -533,10 +533,12 @@ def _thick_nearest(
     thick = np.zeros(len(distance), dtype=bool)
     if len(rows) == 0:
         return thick
-    in_reach = reached[rows, :-1]  # the last slot: never needed (out of reach, or not surely nearer)
-    size = np.where(everyone[rows], count, in_reach.sum(axis=1))
+    # slot by slot (k, rows): the sums over a row's slots add contiguous rows, not 8 items a row
+    in_reach = np.ascontiguousarray(reached[:, :-1].T).take(rows, axis=1)  # the last slot: never needed
+    slots = np.ascontiguousarray(neighbours[:, :-1].T).take(rows, axis=1)
+    size = np.where(everyone.take(rows), count, in_reach.sum(axis=0))
     limit = params.persistence_thickness_m**2 * (1.0 + 1e-6)
-    floor = _scatter_floor(pool, np.where(in_reach, neighbours[rows, :-1], 0), in_reach)
+    floor = _scatter_floor(pool, np.where(in_reach, slots, 0), in_reach)
     thick[rows] = floor > size * limit + 1e-12
     return thick
 
@@ -544,24 +546,26 @@ def _thick_nearest(
 def _scatter_floor(
     pool: npt.NDArray[np.float64], neighbours: npt.NDArray[np.intp], in_use: npt.NDArray[np.bool_]
 ) -> npt.NDArray[np.float64]:
-    """Per row, the smallest eigenvalue of the scatter matrix (sum, not mean, of the products) of its slots in use.
+    """Per column, the smallest eigenvalue of the scatter matrix (sum, not mean, of the products) of its slots in use.
 
-    A bound for :func:`_thick_nearest`, not a thickness that is stored: each
-    axis is gathered on its own (contiguous rows), faster than the (n, k, 3)
-    gather of :func:`local_thickness`, whose bits it need not match.
+    ``neighbours`` and ``in_use`` are (slots, rows). A bound for
+    :func:`_thick_nearest`, not a thickness that is stored: each axis is
+    gathered on its own and summed slot by slot, faster than the (n, k, 3)
+    gather of :func:`local_thickness`, whose bits it need not match (its
+    margin is far above the rounding of any order of the sums).
     """
     weight = in_use.astype(np.float64)
-    size = np.maximum(weight.sum(axis=1, keepdims=True), 1.0)
+    size = np.maximum(weight.sum(axis=0), 1.0)
     axes = []
     for axis in range(3):
         gathered = np.ascontiguousarray(pool[:, axis]).take(neighbours)
         gathered *= weight
-        gathered -= gathered.sum(axis=1, keepdims=True) / size
+        gathered -= gathered.sum(axis=0) / size
         gathered *= weight
         axes.append(gathered)
     x, y, z = axes
-    moments = np.stack([(a * b).sum(axis=1) for a, b in ((x, x), (y, y), (z, z), (x, y), (x, z), (y, z))], axis=1)
-    return smallest_eigenvalue(moments)
+    moments = np.stack([(a * b).sum(axis=0) for a, b in ((x, x), (y, y), (z, z), (x, y), (x, z), (y, z))])
+    return smallest_eigenvalue(moments.T)
 
 
 def _components(tree: cKDTree, link_m: float) -> npt.NDArray[np.int32]:
