@@ -87,6 +87,10 @@ def test_wrapped_neighbour_keys_unpack_to_cells_their_search_finds() -> None:
         shifted = (keys[:, np.newaxis] + _NEAREST_FIRST_STEPS).ravel()  # they wrap at the edges
         assert np.array_equal(pack_cells(key_cells(shifted)), shifted)
         assert assert_finds_as_searched(keys, index, key_cells(shifted)).any()
+        slot, found = index.find_packed(shifted)  # the keys as they are, unpacked once
+        expected_slot, expected = find_keys(keys, shifted)
+        assert np.array_equal(found, expected)
+        assert np.array_equal(slot[found], expected_slot[found])
 
 
 def test_voxel_keys_pack_voxel_cells() -> None:

@@ -29,7 +29,6 @@ from dustdata.steps.prelabel.params import Cue
 from dustdata.steps.prelabel.static_cues import solid_foreground
 from dustdata.steps.prelabel.voxels import (
     CellIndex,
-    key_cells,
     neighbour_keys,
     pack_cells,
     voxel_cells,
@@ -186,8 +185,8 @@ class LocalSurfaces:
         slot, hit = self.index.find(cells)
         missing = np.flatnonzero(~hit)
         if len(missing):  # a point in an empty cell takes the plane of the nearest cell around (the first hit)
-            around_keys = pack_cells(cells[missing])[:, np.newaxis] + _NEAREST_FIRST_STEPS  # they wrap, as keys do
-            found, now = self.index.find(key_cells(around_keys.ravel()))  # all 26 at once: few points are missing
+            around_keys = pack_cells(cells.take(missing, axis=0))[:, np.newaxis] + _NEAREST_FIRST_STEPS  # they wrap
+            found, now = self.index.find_packed(around_keys.ravel())  # all 26 at once: few points are missing
             found, now = found.reshape(len(missing), -1), now.reshape(len(missing), -1)
             around = now.any(axis=1)
             slot[missing[around]] = found[around, now[around].argmax(axis=1)]
@@ -212,7 +211,7 @@ def _neighbourhood_sums(keys: npt.NDArray[np.int64], moments: npt.NDArray[np.flo
     absent neighbour adds a row of zeros (a spare last row): ``x + 0.0`` is
     ``x`` (no sum of moments is ``-0.0``), and one gather and one add a
     neighbour beat a scatter into the rows found. The cells around are found
-    in the keys' :class:`CellIndex` (wrapped keys as :func:`find_keys` would).
+    in the keys' :class:`CellIndex` (wrapped keys as :func:`find_keys` finds them).
     """
     index = CellIndex.build(keys)
     padded = np.concatenate([moments, np.zeros((1, moments.shape[1]))])
@@ -222,7 +221,7 @@ def _neighbourhood_sums(keys: npt.NDArray[np.int64], moments: npt.NDArray[np.flo
         if offset == (0, 0, 0):
             summed += moments  # every cell is its own neighbour: no search
             continue
-        slot, hit = index.find(key_cells(neighbour_keys(keys, offset)))
+        slot, hit = index.find_packed(neighbour_keys(keys, offset))
         summed += padded.take(np.where(hit, slot, absent), axis=0)
     return summed
 

@@ -17,6 +17,9 @@ KEY_OFFSET = 1 << (KEY_BITS - 1)
 
 #: One field of a packed key.
 _FIELD = (1 << KEY_BITS) - 1
+#: Per column of :func:`key_cells`, the shift and the mask that unpack it.
+_FIELD_SHIFTS = np.array([2 * KEY_BITS, KEY_BITS, 0], dtype=np.int64)
+_FIELD_MASKS = np.array([-1, _FIELD, _FIELD], dtype=np.int64)
 #: A :class:`CellIndex` is dense while its grid has at most this many columns (and slots) a key, plus ``_DENSE_BASE``.
 _DENSE_PER_KEY = 16
 _DENSE_BASE = 1 << 16
@@ -57,7 +60,9 @@ def pack_cells(cells: npt.NDArray[np.int64]) -> npt.NDArray[np.int64]:
 
 def key_cells(keys: npt.NDArray[np.int64]) -> npt.NDArray[np.int64]:
     """The rows of :func:`voxel_cells` a key packs; any int64 (a wrapped neighbour key too) has one."""
-    return np.stack([keys >> (2 * KEY_BITS), (keys >> KEY_BITS) & _FIELD, keys & _FIELD], axis=1)
+    cells: npt.NDArray[np.int64] = keys[:, np.newaxis] >> _FIELD_SHIFTS  # x keeps the bits above (no mask)
+    cells &= _FIELD_MASKS
+    return cells
 
 
 def neighbour_keys(keys: npt.NDArray[np.int64], offset: tuple[int, int, int]) -> npt.NDArray[np.int64]:
@@ -144,9 +149,18 @@ class CellIndex:
         slots[bases[column[first]][run] + cells[:, 2]] = np.arange(len(cells), dtype=np.intp)
         return cls(sorted_keys, (int(low[0]), int(low[1])), (int(size[0]), int(size[1])), bases, slots)
 
-    def find(self, cells: npt.NDArray[np.int64]) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.bool_]]:
-        """:func:`find_keys` of ``pack_cells(cells)``: rows of :func:`voxel_cells` or :func:`key_cells`."""
-        keys = pack_cells(cells)
+    def find_packed(self, keys: npt.NDArray[np.int64]) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.bool_]]:
+        """:func:`find_keys` of ``keys`` (any int64, wrapped neighbour keys too)."""
+        return self.find(key_cells(keys), keys)
+
+    def find(
+        self, cells: npt.NDArray[np.int64], keys: npt.NDArray[np.int64] | None = None
+    ) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.bool_]]:
+        """:func:`find_keys` of ``pack_cells(cells)``: rows of :func:`voxel_cells` or :func:`key_cells`.
+
+        ``keys``, where the caller has them, are ``pack_cells(cells)``.
+        """
+        keys = pack_cells(cells) if keys is None else keys
         if self.bases is None:
             return find_keys(self.sorted_keys, keys)
         x = cells[:, 0] - self.origin[0]
