@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 from scipy.sparse import coo_matrix
@@ -9,13 +11,23 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 from test_prelabel_moving import cloud
 
+from dustdata.frame import UNKNOWN_INDEX, Frame
 from dustdata.steps.prelabel import LocalSurfaces, MovingReference, PrelabelParams
-from dustdata.steps.prelabel.moving_cues import _NEAREST_FIRST_STEPS, _components
+from dustdata.steps.prelabel.moving import _ray_voxels
+from dustdata.steps.prelabel.moving_cues import (
+    _NEAREST_FIRST_STEPS,
+    _components,
+    _neighbourhood_sums,
+    lowest_linked,
+    vertical_surfaces,
+)
 from dustdata.steps.prelabel.voxels import (
     KEY_BITS,
     CellIndex,
+    axis_cells,
     find_keys,
     key_cells,
+    neighbour_keys,
     pack_cells,
     sorted_unique,
     voxel_cells,
@@ -75,6 +87,10 @@ def test_wrapped_neighbour_keys_unpack_to_cells_their_search_finds() -> None:
         shifted = (keys[:, np.newaxis] + _NEAREST_FIRST_STEPS).ravel()  # they wrap at the edges
         assert np.array_equal(pack_cells(key_cells(shifted)), shifted)
         assert assert_finds_as_searched(keys, index, key_cells(shifted)).any()
+        slot, found = index.find_packed(shifted)  # the keys as they are, unpacked once
+        expected_slot, expected = find_keys(keys, shifted)
+        assert np.array_equal(found, expected)
+        assert np.array_equal(slot[found], expected_slot[found])
 
 
 def test_voxel_keys_pack_voxel_cells() -> None:
@@ -155,3 +171,107 @@ def test_components_number_as_a_graph_of_every_link_does(seed: int) -> None:
     component = _components(tree, 0.2)
     assert np.array_equal(component, expected)
     assert 1 < component.max() + 1 < len(points)  # merged, not all one
+
+
+@pytest.mark.parametrize("edge", [False, True])
+def test_neighbourhood_sums_add_what_a_search_per_offset_finds(edge: bool) -> None:
+    rng = np.random.default_rng(11 + edge)
+    keys = random_keys(rng, 400, spread=5)
+    if edge:  # cells at the key range's corner: their neighbour keys wrap, and the index is searched
+        corner = np.unique(pack_cells(rng.integers(FIELD - 3, FIELD + 1, size=(60, 3))))
+        keys = np.union1d(keys, np.union1d(corner, pack_cells(np.zeros((1, 3), dtype=np.int64))))
+    moments = rng.normal(size=(len(keys), 10))
+    expected = np.zeros_like(moments)
+    for offset in itertools.product((-1, 0, 1), (-1, 0, 1), (-1, 0, 1)):  # the order the rows are summed in
+        slot, hit = find_keys(keys, neighbour_keys(keys, offset))
+        expected[hit] += moments[slot[hit]]
+    summed = _neighbourhood_sums(keys, moments)
+    assert np.array_equal(summed, expected)  # bit for bit
+    assert (summed != moments).any()
+    assert (CellIndex.build(keys).bases is None) == edge
+
+
+def counted_vertical(frame: Frame, candidates: np.ndarray, reach: int, tol_m: float, least: int) -> np.ndarray:
+    """:func:`vertical_surfaces` the straightforward way: a count over the candidates per candidate."""
+    points = frame.points
+    known = candidates & (points["ring"] != UNKNOWN_INDEX) & (points["column"] != UNKNOWN_INDEX)
+    chosen = np.flatnonzero(known)
+    horizontal = np.hypot(points["x"], points["y"]).astype(np.float32)
+    pixel = {}  # the last candidate of a pixel holds it, as in an image
+    for row in chosen:
+        pixel[(min(int(points["echo"][row]), 1), int(points["ring"][row]), int(points["column"][row]))] = row
+    result = np.zeros(len(candidates), dtype=bool)
+    for row in chosen:
+        ring, column = int(points["ring"][row]), int(points["column"][row])
+        agreeing = 0
+        for echo, d_ring, d_column in itertools.product((0, 1), range(-reach, reach + 1), (-1, 0, 1)):
+            other = pixel.get((echo, ring + d_ring, column + d_column))  # no wrap: column 0 has no left
+            if d_ring and other is not None and abs(horizontal[other] - horizontal[row]) < np.float32(tol_m):
+                agreeing += 1
+        result[row] = agreeing >= least
+    return result
+
+
+@pytest.mark.parametrize("reach", [0, 1, 2, 30])
+def test_vertical_surfaces_count_what_a_look_at_each_pixel_counts(reach: int) -> None:
+    rng = np.random.default_rng(reach)
+    count = 3000
+    ring = rng.integers(0, 24, count)
+    column = rng.integers(0, 40, count)
+    ring[:40] = UNKNOWN_INDEX  # no pixel: never on a surface
+    column[40:80] = UNKNOWN_INDEX
+    upright = rng.uniform(2.0, 2.2, count)  # a wall 2 m away (radius), the rest scattered
+    radius = np.where(rng.random(count) < 0.5, upright, rng.uniform(1.0, 8.0, count))
+    angle = rng.uniform(0.0, 2.0 * np.pi, count)
+    xyz = np.stack([radius * np.cos(angle), radius * np.sin(angle), rng.uniform(-1.0, 1.0, count)], axis=1)
+    frame = cloud(xyz, ring=ring, column=column, echo=rng.integers(0, 3, count))
+    candidates = rng.random(count) < 0.7
+    params = PrelabelParams(vertical_rings=reach)
+    found = vertical_surfaces(frame, candidates, params)
+    expected = counted_vertical(frame, candidates, reach, params.vertical_tol_m, params.vertical_min_agreeing)
+    assert np.array_equal(found, expected)
+    assert found.any() == (reach > 0)
+    assert not found[~candidates].any()
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_lowest_linked_joins_shuffled_chains_and_leaves_loners(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    order = rng.permutation(600)
+    chains = [order[:250], order[250:500]]  # two long paths through shuffled points, then 100 alone
+    pairs = np.concatenate([np.stack([chain[:-1], chain[1:]], axis=1) for chain in chains])
+    pairs = np.sort(pairs[rng.permutation(len(pairs))], axis=1)  # query_pairs' rows: lower point first
+    root = lowest_linked(600, pairs)
+    for chain in chains:
+        assert (root[chain] == chain.min()).all()
+    assert np.array_equal(root[order[500:]], order[500:])
+    assert np.array_equal(lowest_linked(5, np.zeros((0, 2), dtype=np.intp)), np.arange(5))
+
+
+def test_axis_cells_are_a_column_of_voxel_cells() -> None:
+    xyz = np.random.default_rng(3).normal(scale=1e5, size=(1000, 3))  # some beyond the key range: clipped
+    cells = voxel_cells(xyz, 0.5)
+    for axis in range(3):
+        assert np.array_equal(axis_cells(xyz[:, axis].copy(), 0.5), cells[:, axis])
+
+
+def test_ray_voxels_are_the_voxels_of_the_samples_along_each_ray() -> None:
+    rng = np.random.default_rng(4)
+    origin = np.array([1.3, -2.2, 0.7])
+    ends = origin + rng.normal(scale=8.0, size=(300, 3))
+    ends[:3] = origin  # rays of no length: the origin's voxel
+    voxel_m = 0.5
+    offsets = ends - origin
+    lengths = np.linalg.norm(offsets, axis=1)
+    samples = [
+        origin
+        + offsets[row]
+        * np.minimum(np.arange(int(lengths[row] // voxel_m) + 1) * voxel_m / max(lengths[row], 1e-9), 1.0)[
+            :, np.newaxis
+        ]
+        for row in range(len(ends))
+    ]
+    expected = voxel_keys(np.concatenate(samples), voxel_m)
+    assert np.array_equal(_ray_voxels(ends, origin, voxel_m), expected)
+    assert len(np.unique(expected)) > len(ends)
+    assert len(_ray_voxels(ends[:0], origin, voxel_m)) == 0

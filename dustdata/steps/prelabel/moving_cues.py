@@ -21,8 +21,6 @@ from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from dustdata.frame import UNKNOWN_INDEX
@@ -31,8 +29,6 @@ from dustdata.steps.prelabel.params import Cue
 from dustdata.steps.prelabel.static_cues import solid_foreground
 from dustdata.steps.prelabel.voxels import (
     CellIndex,
-    find_keys,
-    key_cells,
     neighbour_keys,
     pack_cells,
     voxel_cells,
@@ -76,7 +72,7 @@ def local_thickness(
     """
     count = np.maximum(valid.sum(axis=1), 1)[:, np.newaxis]
     weight = valid[..., np.newaxis]
-    gathered = points[np.where(valid, neighbours, 0)] * weight
+    gathered = points.take(np.where(valid, neighbours, 0), axis=0) * weight
     mean = gathered.sum(axis=1) / count
     gathered -= mean[:, np.newaxis, :]
     gathered *= weight
@@ -165,15 +161,10 @@ class LocalSurfaces:
         keys, inverse = np.unique(voxel_keys(map_points, cell_m), return_inverse=True)
         pairs = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]
         weights = [None, *(local[:, axis] for axis in range(3)), *(local[:, i] * local[:, j] for i, j in pairs)]
-        moments = np.stack([np.bincount(inverse, weights=w, minlength=len(keys)) for w in weights], axis=1)
-        summed = np.zeros_like(moments)
-        for offset in itertools.product((-1, 0, 1), (-1, 0, 1), (-1, 0, 1)):  # each row summed in this order
-            if offset == (0, 0, 0):
-                summed += moments  # every cell is its own neighbour: no search
-                continue
-            slot, hit = find_keys(keys, neighbour_keys(keys, offset))
-            rows = np.flatnonzero(hit)  # rows by index: cheaper than a mask on (n, 10)
-            summed[rows] += moments[slot[rows]]
+        moments: npt.NDArray[np.float64] = np.stack(
+            [np.bincount(inverse, weights=w, minlength=len(keys)) for w in weights], axis=1
+        )
+        summed = _neighbourhood_sums(keys, moments)
         count = np.maximum(summed[:, 0], 1.0)
         mean = summed[:, 1:4] / count[:, np.newaxis]
         covariance = np.empty((len(keys), 3, 3))
@@ -194,8 +185,8 @@ class LocalSurfaces:
         slot, hit = self.index.find(cells)
         missing = np.flatnonzero(~hit)
         if len(missing):  # a point in an empty cell takes the plane of the nearest cell around (the first hit)
-            around_keys = pack_cells(cells[missing])[:, np.newaxis] + _NEAREST_FIRST_STEPS  # they wrap, as keys do
-            found, now = self.index.find(key_cells(around_keys.ravel()))  # all 26 at once: few points are missing
+            around_keys = pack_cells(cells.take(missing, axis=0))[:, np.newaxis] + _NEAREST_FIRST_STEPS  # they wrap
+            found, now = self.index.find_packed(around_keys.ravel())  # all 26 at once: few points are missing
             found, now = found.reshape(len(missing), -1), now.reshape(len(missing), -1)
             around = now.any(axis=1)
             slot[missing[around]] = found[around, now[around].argmax(axis=1)]
@@ -211,6 +202,28 @@ class LocalSurfaces:
         along[missing] = np.nan
         thickness[missing] = np.nan
         return along, thickness
+
+
+def _neighbourhood_sums(keys: npt.NDArray[np.int64], moments: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    """Per cell (sorted unique ``keys``), the sum of the ``moments`` rows of the 3 x 3 x 3 cells around it.
+
+    Each row is summed offset by offset in ``itertools.product`` order. An
+    absent neighbour adds a row of zeros (a spare last row): ``x + 0.0`` is
+    ``x`` (no sum of moments is ``-0.0``), and one gather and one add a
+    neighbour beat a scatter into the rows found. The cells around are found
+    in the keys' :class:`CellIndex` (wrapped keys as :func:`find_keys` finds them).
+    """
+    index = CellIndex.build(keys)
+    padded = np.concatenate([moments, np.zeros((1, moments.shape[1]))])
+    absent = len(moments)
+    summed = np.zeros_like(moments)
+    for offset in itertools.product((-1, 0, 1), (-1, 0, 1), (-1, 0, 1)):
+        if offset == (0, 0, 0):
+            summed += moments  # every cell is its own neighbour: no search
+            continue
+        slot, hit = index.find_packed(neighbour_keys(keys, offset))
+        summed += padded.take(np.where(hit, slot, absent), axis=0)
+    return summed
 
 
 def off_surface(
@@ -346,14 +359,22 @@ def vertical_surfaces(frame: Frame, candidates: npt.NDArray[np.bool_], params: P
     ring = points["ring"][chosen].astype(np.intp)
     ring += reach - ring.min()  # the image holds the candidates' rings only, ``reach`` rings of margin
     column = points["column"][chosen].astype(np.intp)
-    columns = int(column.max()) + 2
+    columns = int(column.max()) + 2  # a column more, always empty: the wrap of column 0 finds nothing
+    plane = (int(ring.max()) + reach + 1) * columns
     horizontal = np.hypot(points["x"][chosen], points["y"][chosen]).astype(np.float32)
-    image = np.full((2, int(ring.max()) + reach + 1, columns), np.nan, dtype=np.float32)
-    image[points["echo"][chosen].astype(np.intp).clip(0, 1), ring, column] = horizontal
-    d_ring = np.repeat(np.array([*range(-reach, 0), *range(1, reach + 1)], dtype=np.intp), 3)[:, np.newaxis]
-    d_column = np.tile(np.array([-1, 0, 1], dtype=np.intp), len(d_ring) // 3)[:, np.newaxis]
-    neighbour = image[:, ring + d_ring, (column + d_column) % columns]  # every offset at once: (2, offsets, n)
-    agreeing = (np.abs(neighbour - horizontal) < params.vertical_tol_m).sum(axis=(0, 1))
+    pixel = ring * columns
+    pixel += column
+    image = np.full(2 * plane, np.nan, dtype=np.float32)  # flat (echo, ring, column): one gather below
+    image[points["echo"][chosen].astype(np.intp).clip(0, 1) * plane + pixel] = horizontal
+    d_ring = np.array([*range(-reach, 0), *range(1, reach + 1)], dtype=np.intp)[:, np.newaxis, np.newaxis]
+    d_column = np.stack([(column - 1) % columns - column, np.zeros_like(column), np.ones_like(column)])
+    at = pixel + d_column + d_ring * columns  # (rings, 3 columns, n)
+    neighbour = image.take(np.concatenate([at, at + plane]).reshape(-1, len(chosen)))  # (offsets, n)
+    neighbour -= horizontal
+    np.abs(neighbour, out=neighbour)
+    close = neighbour < params.vertical_tol_m
+    counter = np.uint8 if len(close) < np.iinfo(np.uint8).max else np.intp  # bytes count fastest where they can
+    agreeing = close.view(np.uint8).sum(axis=0, dtype=counter)
     result[chosen] = agreeing >= params.vertical_min_agreeing
     return result
 
@@ -417,7 +438,7 @@ class SolidObjects:
         params = self.params
         index = np.flatnonzero(candidates)
         decided = np.full(frame.n_points, Cue.NONE, dtype=np.uint8)
-        points = world[index]
+        points = world.take(index, axis=0)  # rows by take: several times faster than by an index
         persistent, thick = self._persistent(points)
         self.history.append(points[~thick])
         if len(index) == 0:
@@ -477,7 +498,8 @@ class SolidObjects:
             open_rows = np.flatnonzero(crowded & ~thick)
         if len(open_rows) == 0:
             return thin, thick
-        distance, neighbours = tree.query(points[open_rows], k=count, distance_upper_bound=params.persistence_radius_m)
+        reach = params.persistence_radius_m
+        distance, neighbours = tree.query(points.take(open_rows, axis=0), k=count, distance_upper_bound=reach)
         valid = np.isfinite(np.asarray(distance).reshape(len(open_rows), -1))
         crowded = np.flatnonzero(valid.sum(axis=1) >= params.persistence_min_neighbours)
         neighbours = np.asarray(neighbours).reshape(len(open_rows), -1)[crowded]  # the others cannot persist
@@ -510,10 +532,12 @@ def _thick_nearest(
     thick = np.zeros(len(distance), dtype=bool)
     if len(rows) == 0:
         return thick
-    in_reach = reached[rows, :-1]  # the last slot: never needed (out of reach, or not surely nearer)
-    size = np.where(everyone[rows], count, in_reach.sum(axis=1))
+    # slot by slot (k, rows): the sums over a row's slots add contiguous rows, not 8 items a row
+    in_reach = np.ascontiguousarray(reached[:, :-1].T).take(rows, axis=1)  # the last slot: never needed
+    slots = np.ascontiguousarray(neighbours[:, :-1].T).take(rows, axis=1)
+    size = np.where(everyone.take(rows), count, in_reach.sum(axis=0))
     limit = params.persistence_thickness_m**2 * (1.0 + 1e-6)
-    floor = _scatter_floor(pool, np.where(in_reach, neighbours[rows, :-1], 0), in_reach)
+    floor = _scatter_floor(pool, np.where(in_reach, slots, 0), in_reach)
     thick[rows] = floor > size * limit + 1e-12
     return thick
 
@@ -521,39 +545,63 @@ def _thick_nearest(
 def _scatter_floor(
     pool: npt.NDArray[np.float64], neighbours: npt.NDArray[np.intp], in_use: npt.NDArray[np.bool_]
 ) -> npt.NDArray[np.float64]:
-    """Per row, the smallest eigenvalue of the scatter matrix (sum, not mean, of the products) of its slots in use.
+    """Per column, the smallest eigenvalue of the scatter matrix (sum, not mean, of the products) of its slots in use.
 
-    A bound for :func:`_thick_nearest`, not a thickness that is stored: each
-    axis is gathered on its own (contiguous rows), faster than the (n, k, 3)
-    gather of :func:`local_thickness`, whose bits it need not match.
+    ``neighbours`` and ``in_use`` are (slots, rows). A bound for
+    :func:`_thick_nearest`, not a thickness that is stored: each axis is
+    gathered on its own and summed slot by slot, faster than the (n, k, 3)
+    gather of :func:`local_thickness`, whose bits it need not match (its
+    margin is far above the rounding of any order of the sums).
     """
     weight = in_use.astype(np.float64)
-    size = np.maximum(weight.sum(axis=1, keepdims=True), 1.0)
+    size = np.maximum(weight.sum(axis=0), 1.0)
     axes = []
     for axis in range(3):
-        gathered = np.ascontiguousarray(pool[:, axis])[neighbours]
+        gathered = np.ascontiguousarray(pool[:, axis]).take(neighbours)
         gathered *= weight
-        gathered -= gathered.sum(axis=1, keepdims=True) / size
+        gathered -= gathered.sum(axis=0) / size
         gathered *= weight
         axes.append(gathered)
     x, y, z = axes
-    moments = np.stack([(a * b).sum(axis=1) for a, b in ((x, x), (y, y), (z, z), (x, y), (x, z), (y, z))], axis=1)
-    return smallest_eigenvalue(moments)
+    moments = np.stack([(a * b).sum(axis=0) for a, b in ((x, x), (y, y), (z, z), (x, y), (x, z), (y, z))])
+    return smallest_eigenvalue(moments.T)
 
 
 def _components(tree: cKDTree, link_m: float) -> npt.NDArray[np.int32]:
-    """Connected-component id of each of the tree's points, points linked when closer than ``link_m``."""
-    count = tree.n
+    """Connected-component id of each of the tree's points, points linked when closer than ``link_m``.
+
+    Numbered by their lowest point, as ``scipy.sparse.csgraph`` numbers them.
+    """
     pairs = tree.query_pairs(link_m, output_type="ndarray")
-    # the graph as the float64 CSR matrix csgraph works on: built here, it needs no conversion there
-    links = np.zeros(count + 1, dtype=np.int32)
-    np.cumsum(np.bincount(pairs[:, 0], minlength=count), out=links[1:])
-    # any order within a row: the components are numbered by their lowest point, whatever the edges' order
-    linked = pairs[np.argsort(pairs[:, 0]), 1].astype(np.int32)
-    graph = csr_matrix((np.ones(len(pairs)), linked, links), shape=(count, count))
-    _, component = connected_components(graph, directed=False)
-    labels: npt.NDArray[np.int32] = component.astype(np.int32)
+    root = lowest_linked(tree.n, pairs)
+    number = np.cumsum(root == np.arange(tree.n)) - 1  # the roots in order
+    labels: npt.NDArray[np.int32] = number.astype(np.int32).take(root)
     return labels
+
+
+def lowest_linked(count: int, pairs: npt.NDArray[np.intp]) -> npt.NDArray[np.intp]:
+    """Per point, the lowest point it is linked to through ``pairs`` (rows of two points).
+
+    Union-find in whole-array passes: each root with a link to a lower root
+    hooks onto the lowest of them, then every pointer jumps to its root, until
+    no link joins two roots. A point's pointer only falls, so no cycle forms.
+    A sweep's few hundred candidates take a handful of rounds: cheaper than
+    building the sparse graph ``csgraph`` wants.
+    """
+    parent = np.arange(count, dtype=np.intp)
+    first, second = pairs[:, 0], pairs[:, 1]
+    while True:
+        left, right = parent.take(first), parent.take(second)
+        apart = np.flatnonzero(left != right)
+        if len(apart) == 0:
+            return parent
+        left, right = left.take(apart), right.take(apart)
+        np.minimum.at(parent, np.maximum(left, right), np.minimum(left, right))
+        while True:
+            jumped = parent.take(parent)
+            if np.array_equal(jumped, parent):
+                break
+            parent = jumped
 
 
 def _neighbourhood_share(tree: cKDTree, seeds: npt.NDArray[np.bool_], radius_m: float) -> npt.NDArray[np.float64]:
