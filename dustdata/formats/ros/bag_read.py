@@ -12,12 +12,14 @@ from __future__ import annotations
 import re
 from contextlib import contextmanager
 from dataclasses import dataclass
+from functools import cache
 from importlib import metadata
 from typing import TYPE_CHECKING, Any
 
 from rosbags.highlevel import AnyReader
 
 from dustdata.errors import BagError, DustdataError
+from dustdata.formats.ros.bag_types import DefinitionsReader, TypestoreCache
 from dustdata.formats.ros.messages import register_missing, typestore_for
 from dustdata.formats.ros.pointcloud2 import select_points
 
@@ -35,7 +37,12 @@ TESTED_ROSBAGS = ((0, 11), (0, 12))
 
 RawMessage = tuple["Connection", int, "bytes | memoryview"]
 
+#: The typestores of the bags this process opened, reused for bags with the same definitions (a memo: a
+#: typestore depends only on the definitions it is keyed by).
+TYPESTORES = TypestoreCache()
 
+
+@cache
 def rosbags_version() -> str | None:
     """The installed rosbags release, or None when its metadata cannot be found."""
     try:
@@ -102,7 +109,12 @@ def bag_paths(path: Path) -> list[Path]:
 def open_reader(paths: Sequence[Path], origin: str) -> Iterator[AnyReader]:
     """An open AnyReader; rosbags' errors become one-line :class:`BagError`."""
     try:
-        reader = AnyReader(list(paths), default_typestore=typestore_for(ros2=True))
+        if reads_internals(rosbags_version()):
+            reader: AnyReader = DefinitionsReader(
+                paths, cache=TYPESTORES, default_typestore=lambda: typestore_for(ros2=True)
+            )
+        else:
+            reader = AnyReader(list(paths), default_typestore=typestore_for(ros2=True))
         reader.open()
     except Exception as error:  # noqa: BLE001 - rosbags raises many types on bad files
         raise BagError(f"{origin}: cannot read bag: {one_line(error)}") from None
