@@ -11,7 +11,8 @@ from dustdata.errors import BagError
 from dustdata.formats.ros.bag_read import open_reader
 from dustdata.formats.ros.bag_write import open_bag, ouster_points
 from dustdata.formats.ros.decode import STANDARD_HASHES, definition_hash
-from dustdata.formats.ros.messages import typestore_for
+from dustdata.formats.ros.messages import stamp_ns, typestore_for
+from dustdata.formats.ros.wire import parse_odometry, parse_odometry_batch
 from dustdata.sources.rosbag.source import BagSource
 
 T0 = 1_700_000_000_000_000_000
@@ -82,3 +83,77 @@ def test_a_definition_whose_hash_the_bag_contradicts_is_a_one_line_error(tmp_pat
     assert message.startswith(f"{bad}: cannot read bag:")
     assert "hash mismatch" in message
     assert "\n" not in message
+
+
+def _odometry_raws(path: Path) -> tuple[list[bytes], bool]:
+    with open_reader([path], str(path)) as reader:
+        connections = [item for item in reader.connections if item.topic == "/odom"]
+        return [bytes(raw) for _, _, raw in reader.messages(connections=connections)], reader.is2
+
+
+@pytest.mark.parametrize("storage", ["rosbag1", "mcap"])
+def test_odometry_batch_reads_what_the_per_message_parser_reads(tmp_path, storage):
+    path = write_bag(tmp_path / ("o.bag" if storage == "rosbag1" else "o"), storage, odometry=7)
+    raws, ros2 = _odometry_raws(path)
+    batch = parse_odometry_batch(raws, ros2=ros2)
+    assert batch is not None
+    singles = [parse_odometry(raw, ros2=ros2) for raw in raws]
+    assert all(single is not None for single in singles)
+    assert batch.stamps_ns.tolist() == [stamp_ns(single.header.stamp) for single in singles if single]
+    positions = [[s.pose.pose.position.x, s.pose.pose.position.y, s.pose.pose.position.z] for s in singles if s]
+    assert batch.positions.tolist() == positions
+    assert batch.orientations.tolist() == [
+        [s.pose.pose.orientation.x, s.pose.pose.orientation.y, s.pose.pose.orientation.z, s.pose.pose.orientation.w]
+        for s in singles
+        if s
+    ]
+    assert (batch.frame_id, batch.child_frame_id) == ("odom", "base_link")
+    assert parse_odometry_batch([*raws, raws[0][:-8]], ros2=ros2) is None  # another length
+    assert parse_odometry_batch([b"\0\1\0\0"], ros2=True) is None  # does not parse
+
+
+def test_odometry_of_several_layouts_reads_message_by_message_to_the_same_trajectory(tmp_path):
+    paths = {}
+    for name, children in (("one", ["base_link"] * 20), ("mixed", ["base_link", "base_link"] * 10)):
+        path = tmp_path / name
+        with open_bag(path, "mcap") as bag:
+            bag.write_tf(T0, "base_link", "os_sensor", [0, 0, 0.5], [0, 0, 0, 1], static=True, receive_ns=T0)
+            for index, child in enumerate(children):
+                when = T0 + index * 20_000_000
+                frame = "odom" if name == "one" or index % 2 else "/odom"  # a second layout: another frame id
+                bag.write_odometry(
+                    "/odom",
+                    when,
+                    [0.1 * index, 0, 0],
+                    [0, 0, 0, 1],
+                    frame_id=frame,
+                    child_frame_id=child,
+                    receive_ns=when + 1000,
+                )
+            bag.write_cloud(
+                "/ouster/points",
+                T0 + 50_000_000,
+                ouster_points(
+                    np.full((2, 4), 5.0, np.float32),
+                    np.zeros((2, 4), np.float32),
+                    np.zeros((2, 4), np.float32),
+                    t=np.zeros((2, 4), np.uint32),
+                ),
+                frame_id="os_sensor",
+                receive_ns=T0 + 50_000_000,
+            )
+        paths[name] = path
+    raws, ros2 = _odometry_raws(paths["mixed"])
+    assert parse_odometry_batch(raws, ros2=ros2) is None
+    one, mixed = (BagSource(paths[name], odometry_topic="/odom").trajectory for name in ("one", "mixed"))
+    assert one is not None
+    assert mixed is not None
+    np.testing.assert_array_equal(one.trajectory.times_ns, mixed.trajectory.times_ns)
+    np.testing.assert_array_equal(
+        one.trajectory.pose_at(one.trajectory.times_ns), mixed.trajectory.pose_at(one.trajectory.times_ns)
+    )
+    assert (
+        (one.clock_offset_ns, one.base_to_sensor)
+        == (mixed.clock_offset_ns, mixed.base_to_sensor)
+        == (-1000, "tf_static")
+    )

@@ -10,7 +10,7 @@ comes through ``AnyReader.messages``, the same messages in the same order, only 
 from __future__ import annotations
 
 import re
-from contextlib import contextmanager
+from contextlib import closing, contextmanager
 from dataclasses import dataclass
 from functools import cache
 from importlib import metadata
@@ -178,6 +178,7 @@ def read_messages(
     origin: str,
     sparse: bool = False,
     select: bool = False,
+    undecoded: str | None = None,
 ) -> Generator[tuple[Connection, int, Any], None, None]:
     """Deserialized messages in receive-time order; read errors name the bag (``origin``).
 
@@ -186,28 +187,40 @@ def read_messages(
     each message is a PointCloud2 and comes as ``(message, its valid points)``:
     finding them touches every byte of the cloud, which is cheapest right where the
     bytes were just read. (A background reading thread was measured slower here.)
+    The messages of topic ``undecoded`` come as their bytes (a view that may be reused
+    once the next message is read).
     """
     raw_items = raw_messages(reader, connections, indexed=sparse)
 
     def decoded() -> Generator[tuple[Connection, int, Any], None, None]:
         for connection, receive_ns, raw in raw_items:
+            if connection.topic == undecoded:
+                yield connection, int(receive_ns), raw
+                continue
             message = decoder.read(reader, raw, connection.msgtype)
             if select:
                 message = (message, select_points(message, origin=f"{origin}:{connection.topic}"))
             yield connection, int(receive_ns), message
 
-    iterator = decoded()
-    try:
+    with closing(decoded()) as iterator:
         while True:
-            try:
+            try:  # not read_errors: a context manager per message costs more than the read of an odometry message
                 item = next(iterator, None)
-                if item is None:
-                    return
-                connection, receive_ns, message = item
             except DustdataError:
                 raise
             except Exception as error:  # noqa: BLE001 - corrupt chunks fail in struct, zlib, lz4, ...
                 raise BagError(f"{origin}: corrupt or unreadable bag: {one_line(error)}") from None
-            yield connection, receive_ns, message
-    finally:
-        iterator.close()
+            if item is None:
+                return
+            yield item
+
+
+@contextmanager
+def read_errors(origin: str) -> Iterator[None]:
+    """Errors reading or decoding a bag's messages as one-line :class:`BagError` naming the bag (``origin``)."""
+    try:
+        yield
+    except DustdataError:
+        raise
+    except Exception as error:  # noqa: BLE001 - corrupt chunks fail in struct, zlib, lz4, ...
+        raise BagError(f"{origin}: corrupt or unreadable bag: {one_line(error)}") from None

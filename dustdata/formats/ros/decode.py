@@ -13,9 +13,11 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Any
 
 from dustdata.formats.ros.messages import CLOUD_TYPE, ODOMETRY_TYPE, TF_TYPE
-from dustdata.formats.ros.wire import WIRE_PARSERS, same_message
+from dustdata.formats.ros.wire import WIRE_PARSERS, OdometryBatch, parse_odometry_batch, same_message
 
 if TYPE_CHECKING:
+    from collections.abc import Sequence
+
     from rosbags.highlevel import AnyReader
     from rosbags.typesys.store import Typestore
 
@@ -67,3 +69,10 @@ class MessageDecoder:
             self.trusted[msgtype] = wire is not None and same_message(wire, message)
             return message
         return wire if wire is not None else reader.deserialize(bytes(raw), msgtype)
+
+    def odometry_batch(self, reader: AnyReader, raws: Sequence[bytes | memoryview]) -> OdometryBatch | None:
+        """``nav_msgs/Odometry`` messages ``raws`` read at once, when the wire parser is trusted; else None."""
+        if not raws:
+            return None
+        self.read(reader, raws[0], ODOMETRY_TYPE)  # the verdict on the type, from the first message
+        return parse_odometry_batch(raws, ros2=self.ros2) if self.trusted.get(ODOMETRY_TYPE) else None

@@ -18,10 +18,14 @@ import struct
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, TypeVar
 
-from dustdata.formats.ros.messages import CLOUD_TYPE, ODOMETRY_TYPE, TF_TYPE, PointFieldSpec
+import numpy as np
+
+from dustdata.formats.ros.messages import CLOUD_TYPE, NS_PER_S, ODOMETRY_TYPE, TF_TYPE, PointFieldSpec
 
 if TYPE_CHECKING:
-    from collections.abc import Callable
+    from collections.abc import Callable, Sequence
+
+    import numpy.typing as npt
 
 _Parsed = TypeVar("_Parsed")
 
@@ -138,30 +142,31 @@ class _Cursor:
         self.offset = self.base = 4 if ros2 else 0
         self.u32, self.i32, self.f64s = _STRUCTS["<" if not ros2 or buffer[1] == 1 else ">"]
 
-    def _aligned(self, size: int) -> None:
+    def align(self, size: int) -> None:
+        """Move to the next multiple of ``size`` (CDR only)."""
         if self.ros2:
             self.offset += -(self.offset - self.base) % size
 
     def uint32(self) -> int:
-        self._aligned(4)
+        self.align(4)
         (value,) = self.u32.unpack_from(self.buffer, self.offset)
         self.offset += 4
         return int(value)
 
     def int32(self) -> int:
-        self._aligned(4)
+        self.align(4)
         (value,) = self.i32.unpack_from(self.buffer, self.offset)
         self.offset += 4
         return int(value)
 
     def float64s(self, count: int) -> tuple[float, ...]:
-        self._aligned(8)
+        self.align(8)
         values = self.f64s[count].unpack_from(self.buffer, self.offset)
         self.offset += 8 * count
         return tuple(float(value) for value in values)
 
     def skip_float64s(self, count: int) -> None:
-        self._aligned(8)
+        self.align(8)
         if self.offset + 8 * count > len(self.buffer):
             raise ValueError("truncated")
         self.offset += 8 * count
@@ -266,6 +271,56 @@ def parse_odometry(raw: bytes | memoryview, *, ros2: bool) -> WireOdometry | Non
 def parse_tf(raw: bytes | memoryview, *, ros2: bool) -> WireTF | None:
     """The TFMessage in ``raw`` (ROS 1 serialization, or CDR with ``ros2``), or None if it does not parse."""
     return _parse(raw, _tf, ros2=ros2)
+
+
+@dataclass(frozen=True)
+class OdometryBatch:
+    """Many ``nav_msgs/Odometry`` of one layout read at once: stamps, positions, orientations (x, y, z, w)."""
+
+    stamps_ns: npt.NDArray[np.int64]
+    positions: npt.NDArray[np.float64]
+    orientations: npt.NDArray[np.float64]
+    frame_id: str
+    child_frame_id: str
+
+
+#: Where a header's stamp lies in both serializations (after ROS 1's ``seq`` or the CDR encapsulation).
+_STAMP_AT, _STAMP_END = 4, 12
+
+
+def parse_odometry_batch(raws: Sequence[bytes | memoryview], *, ros2: bool) -> OdometryBatch | None:
+    """The Odometry messages ``raws`` read as arrays when all share the first one's layout; else None.
+
+    One layout: the same length and the same bytes outside the stamp, the pose and what
+    follows it (encapsulation, frame ids, padding), so every stamp and pose sits at the
+    first message's offsets, and the first message parses in full.
+    """
+    if not raws or parse_odometry(raws[0], ros2=ros2) is None:
+        return None
+    first = memoryview(raws[0]).cast("B")
+    cursor = _Cursor(first, ros2=ros2)
+    header, child_frame_id = cursor.header(), cursor.string()
+    cursor.align(8)  # the position starts here, as float64s reads it
+    pose_at, size = cursor.offset, len(first)
+    if any(len(raw) != size for raw in raws):
+        return None
+    table = np.frombuffer(b"".join(raws), dtype=np.uint8).reshape(len(raws), size)
+    same = table[:, _STAMP_END:pose_at] == table[0, _STAMP_END:pose_at]
+    if not same.all() or (ros2 and not (table[:, :_STAMP_AT] == table[0, :_STAMP_AT]).all()):
+        return None
+    order = cursor.u32.format[0]
+    layout = np.dtype(
+        {
+            "names": ["sec", "nanosec", "pose"],
+            "formats": [order + ("i4" if ros2 else "u4"), order + "u4", (np.dtype(order + "f8"), (7,))],
+            "offsets": [_STAMP_AT, _STAMP_AT + 4, pose_at],
+            "itemsize": size,
+        }
+    )
+    records = table.reshape(-1).view(layout)
+    stamps = records["sec"].astype(np.int64) * NS_PER_S + records["nanosec"].astype(np.int64)
+    pose = records["pose"].astype(np.float64)
+    return OdometryBatch(stamps, pose[:, :3], pose[:, 3:], header.frame_id, child_frame_id)
 
 
 #: Message type -> the parser of its standard definition.

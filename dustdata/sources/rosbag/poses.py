@@ -28,6 +28,7 @@ if TYPE_CHECKING:
     import numpy.typing as npt
     from rosbags.interfaces import Connection
 
+    from dustdata.formats.ros.wire import OdometryBatch
     from dustdata.frame import Frame
 
 #: Preferred (parent, child) of the moving transform in ``/tf`` (REP 105).
@@ -126,6 +127,38 @@ def build_trajectory(
         source = "tf"
     tail, how = _static_tail(static, motion.child_frame, sensor_frame, base_to_sensor, strict=strict, origin=origin)
     return BagTrajectory(motion.with_tail(tail), topic, source, int(np.median(offsets)), how)
+
+
+def odometry_trajectory(
+    batch: OdometryBatch,
+    receive_ns: npt.NDArray[np.int64],
+    static: Iterable[Any],
+    *,
+    topic: str,
+    sensor_frame: str,
+    use_receive_time: bool,
+    base_to_sensor: npt.NDArray[np.float64] | None,
+    strict: bool,
+    origin: str,
+) -> BagTrajectory:
+    """The ``world <- sensor`` trajectory of Odometry messages read as arrays, as :func:`build_trajectory` makes it.
+
+    ``static`` holds the ``/tf_static`` transforms for the ``base_link <- sensor`` transform.
+    """
+    where = f"{origin}:{topic}"
+    motion = Trajectory.from_arrays(
+        receive_ns if use_receive_time else batch.stamps_ns,
+        batch.positions,
+        batch.orientations,
+        origin=where,
+        parent_frame=batch.frame_id or "odom",
+        child_frame=batch.child_frame_id or "base_link",
+    )
+    tail, how = _static_tail(
+        list(static), motion.child_frame, sensor_frame, base_to_sensor, strict=strict, origin=origin
+    )
+    offset_ns = int(np.median(batch.stamps_ns - receive_ns))
+    return BagTrajectory(motion.with_tail(tail), topic, "odometry", offset_ns, how)
 
 
 def _check_clock(lidar_offset_ns: int, trajectory: BagTrajectory, *, lidar_topic: str | None, origin: str) -> None:

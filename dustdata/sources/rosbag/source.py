@@ -30,17 +30,18 @@ from dustdata.formats.ros.bag_read import (
     bag_paths,
     map_sqlite,
     open_reader,
+    read_errors,
     read_messages,
     require_definitions,
     topic_connections,
 )
 from dustdata.formats.ros.decode import MessageDecoder
-from dustdata.formats.ros.messages import stamp_ns
+from dustdata.formats.ros.messages import ODOMETRY_TYPE, stamp_ns
 from dustdata.formats.ros.pointcloud2 import BeamTable
 from dustdata.sources.rosbag.clouds import CloudTopics, cloud_frames
 from dustdata.sources.rosbag.describe import plan_lines, topic_lines
 from dustdata.sources.rosbag.packets import packet_frames, sensor_info
-from dustdata.sources.rosbag.poses import BagTrajectory, build_trajectory, posed_frames
+from dustdata.sources.rosbag.poses import BagTrajectory, build_trajectory, odometry_trajectory, posed_frames
 from dustdata.sources.rosbag.topics import NO_ODOMETRY, TF_STATIC_TOPIC, plan_topics
 
 if TYPE_CHECKING:
@@ -150,11 +151,18 @@ class BagSource:
             yield reader
 
     def _messages(
-        self, reader: AnyReader, *topics: str | None, sparse: bool = False, select: bool = False
+        self,
+        reader: AnyReader,
+        *topics: str | None,
+        sparse: bool = False,
+        select: bool = False,
+        undecoded: str | None = None,
     ) -> Generator[tuple[Connection, int, Any], None, None]:
         """The decoded messages of ``topics`` (see :func:`~dustdata.formats.ros.bag_read.read_messages`)."""
         connections = topic_connections(reader, topics)
-        return read_messages(reader, connections, self._decoder, origin=self.origin, sparse=sparse, select=select)
+        return read_messages(
+            reader, connections, self._decoder, origin=self.origin, sparse=sparse, select=select, undecoded=undecoded
+        )
 
     # ------------------------------------------------------------------ opening
 
@@ -185,16 +193,42 @@ class BagSource:
             return None
         # One pass for both topics: MCAP and split bags read every chunk whatever the topic.
         static_topic = TF_STATIC_TOPIC if self.base_to_sensor is None and plan.odometry != TF_STATIC_TOPIC else None
-        return build_trajectory(
-            self._messages(reader, plan.odometry, static_topic, sparse=True),
-            topic=plan.odometry,
-            msgtype=plan.odometry_type,
-            sensor_frame=self.sensor_frame,
-            use_receive_time=self.time_source == "receive",
-            base_to_sensor=self.base_to_sensor,
-            strict=self.strict,
-            origin=self.origin,
-        )
+        options: dict[str, Any] = {
+            "topic": plan.odometry,
+            "sensor_frame": self.sensor_frame,
+            "use_receive_time": self.time_source == "receive",
+            "base_to_sensor": self.base_to_sensor,
+            "strict": self.strict,
+            "origin": self.origin,
+        }
+        if plan.odometry_type != ODOMETRY_TYPE:
+            messages = self._messages(reader, plan.odometry, static_topic, sparse=True)
+            return build_trajectory(messages, msgtype=plan.odometry_type, **options)
+        raws, static = self._odometry_bytes(reader, plan.odometry, static_topic)
+        with read_errors(self.origin):
+            batch = self._decoder.odometry_batch(reader, [raw for _, _, raw in raws])
+            if batch is None:  # an unusual layout: every message decoded on its own
+                decoded = [(item, when, self._decoder.read(reader, raw, ODOMETRY_TYPE)) for item, when, raw in raws]
+        if batch is None:
+            return build_trajectory([*static, *decoded], msgtype=ODOMETRY_TYPE, **options)
+        receive_ns = np.array([when for _, when, _ in raws], dtype=np.int64)
+        transforms = [transform for _, _, message in static for transform in message.transforms]
+        return odometry_trajectory(batch, receive_ns, transforms, **options)
+
+    def _odometry_bytes(
+        self, reader: AnyReader, odometry: str, static_topic: str | None
+    ) -> tuple[list[tuple[Connection, int, bytes]], list[tuple[Connection, int, Any]]]:
+        """The odometry messages (their bytes) and the decoded ``/tf_static`` messages, in one pass."""
+        raws: list[tuple[Connection, int, bytes]] = []
+        static: list[tuple[Connection, int, Any]] = []
+        messages = self._messages(reader, odometry, static_topic, sparse=True, undecoded=odometry)
+        with closing(messages):
+            for connection, receive_ns, message in messages:
+                if connection.topic == odometry:
+                    raws.append((connection, receive_ns, bytes(message)))
+                else:
+                    static.append((connection, receive_ns, message))
+        return raws, static
 
     # ------------------------------------------------------------------ Source protocol
 
