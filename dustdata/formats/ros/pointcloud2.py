@@ -168,8 +168,8 @@ class ValidPoints:
 
     ``flat`` views the message bytes (a copy only when rows carry padding); the point
     columns are built from it later, for one cloud or for a pair of returns.
-    Unless ``checked``, the index was screened on x and range only (two passes over the
-    message bytes instead of four) and y and z are tested on the gathered records.
+    Unless ``checked``, the index was screened on the range only (one pass over the
+    message bytes instead of four) and x, y and z are tested on the gathered records.
     """
 
     flat: npt.NDArray[np.void]
@@ -199,12 +199,11 @@ def select_points(message: Any, *, origin: str) -> ValidPoints:
     names = frozenset(array.dtype.names or ())
     if not {"x", "y", "z"} <= names:
         raise BagError(f"{origin}: cloud has no x, y, z fields (fields: {sorted(names)})")
-    x = field_values(array, "x")
-    valid = np.isfinite(x)
-    if "range" in names:  # a NaN point has a zero range: y and z are left to the gathered records
-        valid &= field_values(array, "range") > 0
+    if "range" in names:  # a NaN point has a zero range: x, y and z are left to the gathered records
+        valid = field_values(array, "range") > 0
     else:
-        y, z = field_values(array, "y"), field_values(array, "z")
+        x, y, z = field_values(array, "x"), field_values(array, "y"), field_values(array, "z")
+        valid = np.isfinite(x)
         valid &= np.isfinite(y)
         valid &= np.isfinite(z)
         valid &= (x != 0) | (y != 0) | (z != 0)

@@ -105,7 +105,7 @@ def _fill(
 ) -> None:
     """Write one cloud's columns into ``points[start : start + len(valid)]``, a block of records at a time.
 
-    Positions (in ``points``) of screened points whose y or z is not finite go to ``invalid``.
+    Positions (in ``points``) of screened points whose x, y or z is not finite go to ``invalid``.
     """
     names = valid.names
     sources = _sources(names)
@@ -123,7 +123,8 @@ def _fill(
         for name, values in (("x", x), ("y", y), ("z", z)):
             np.copyto(points[name][a:b], values, casting="unsafe")
         if not valid.checked:  # on the contiguous copies when they hold the same values
-            finite = np.isfinite(points["y"][a:b] if y.dtype == np.float32 else y)
+            finite = np.isfinite(points["x"][a:b] if x.dtype == np.float32 else x)
+            finite &= np.isfinite(points["y"][a:b] if y.dtype == np.float32 else y)
             finite &= np.isfinite(points["z"][a:b] if z.dtype == np.float32 else z)
             if not finite.all():
                 invalid.append(a + np.flatnonzero(~finite))
