@@ -5,6 +5,9 @@ copies, sparse topics through the index, sqlite3 memory-mapped) when it can read
 bag. That module reads rosbags' internals, so it is used only with the rosbags releases
 it was tested against (:data:`TESTED_ROSBAGS`); with any other release every message
 comes through ``AnyReader.messages``, the same messages in the same order, only slower.
+Likewise a bag is opened by :class:`~dustdata.formats.ros.bag_types.DefinitionsReader`
+(the typestore of an earlier bag with the same definitions reused, :data:`TYPESTORES`)
+only within that range, else by a plain ``AnyReader``.
 """
 
 from __future__ import annotations

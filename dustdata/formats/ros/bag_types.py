@@ -105,8 +105,12 @@ def definitions_typestore(connections: Sequence[Connection], *, ros2: bool) -> T
     """
     types: dict[str, Any] = {}
     digests: dict[str, str] = {}
+    parsed: dict[tuple[str, str, str], dict[str, Any]] = {}  # each definition parsed once (/tf and /tf_static)
     for connection in connections:
-        types.update(_parsed(connection))
+        definition = (connection.msgtype, connection.msgdef.format.name, connection.msgdef.data)
+        if definition not in parsed:
+            parsed[definition] = _parsed(connection)
+        types.update(parsed[definition])
         if connection.digest:
             digests[connection.msgtype] = connection.digest
     store = get_typestore(Stores.EMPTY)
