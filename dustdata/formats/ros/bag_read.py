@@ -5,19 +5,24 @@ copies, sparse topics through the index, sqlite3 memory-mapped) when it can read
 bag. That module reads rosbags' internals, so it is used only with the rosbags releases
 it was tested against (:data:`TESTED_ROSBAGS`); with any other release every message
 comes through ``AnyReader.messages``, the same messages in the same order, only slower.
+Likewise a bag is opened by :class:`~dustdata.formats.ros.bag_types.DefinitionsReader`
+(the typestore of an earlier bag with the same definitions reused, :data:`TYPESTORES`)
+only within that range, else by a plain ``AnyReader``.
 """
 
 from __future__ import annotations
 
 import re
-from contextlib import contextmanager
+from contextlib import closing, contextmanager
 from dataclasses import dataclass
+from functools import cache
 from importlib import metadata
 from typing import TYPE_CHECKING, Any
 
 from rosbags.highlevel import AnyReader
 
 from dustdata.errors import BagError, DustdataError
+from dustdata.formats.ros.bag_types import DefinitionsReader, TypestoreCache
 from dustdata.formats.ros.messages import register_missing, typestore_for
 from dustdata.formats.ros.pointcloud2 import select_points
 
@@ -35,7 +40,12 @@ TESTED_ROSBAGS = ((0, 11), (0, 12))
 
 RawMessage = tuple["Connection", int, "bytes | memoryview"]
 
+#: The typestores of the bags this process opened, reused for bags with the same definitions (a memo: a
+#: typestore depends only on the definitions it is keyed by).
+TYPESTORES = TypestoreCache()
 
+
+@cache
 def rosbags_version() -> str | None:
     """The installed rosbags release, or None when its metadata cannot be found."""
     try:
@@ -102,7 +112,12 @@ def bag_paths(path: Path) -> list[Path]:
 def open_reader(paths: Sequence[Path], origin: str) -> Iterator[AnyReader]:
     """An open AnyReader; rosbags' errors become one-line :class:`BagError`."""
     try:
-        reader = AnyReader(list(paths), default_typestore=typestore_for(ros2=True))
+        if reads_internals(rosbags_version()):
+            reader: AnyReader = DefinitionsReader(
+                paths, cache=TYPESTORES, default_typestore=lambda: typestore_for(ros2=True)
+            )
+        else:
+            reader = AnyReader(list(paths), default_typestore=typestore_for(ros2=True))
         reader.open()
     except Exception as error:  # noqa: BLE001 - rosbags raises many types on bad files
         raise BagError(f"{origin}: cannot read bag: {one_line(error)}") from None
@@ -166,6 +181,7 @@ def read_messages(
     origin: str,
     sparse: bool = False,
     select: bool = False,
+    undecoded: str | None = None,
 ) -> Generator[tuple[Connection, int, Any], None, None]:
     """Deserialized messages in receive-time order; read errors name the bag (``origin``).
 
@@ -174,28 +190,40 @@ def read_messages(
     each message is a PointCloud2 and comes as ``(message, its valid points)``:
     finding them touches every byte of the cloud, which is cheapest right where the
     bytes were just read. (A background reading thread was measured slower here.)
+    The messages of topic ``undecoded`` come as their bytes (a view that may be reused
+    once the next message is read).
     """
     raw_items = raw_messages(reader, connections, indexed=sparse)
 
     def decoded() -> Generator[tuple[Connection, int, Any], None, None]:
         for connection, receive_ns, raw in raw_items:
+            if connection.topic == undecoded:
+                yield connection, int(receive_ns), raw
+                continue
             message = decoder.read(reader, raw, connection.msgtype)
             if select:
                 message = (message, select_points(message, origin=f"{origin}:{connection.topic}"))
             yield connection, int(receive_ns), message
 
-    iterator = decoded()
-    try:
+    with closing(decoded()) as iterator:
         while True:
-            try:
+            try:  # not read_errors: a context manager per message costs more than the read of an odometry message
                 item = next(iterator, None)
-                if item is None:
-                    return
-                connection, receive_ns, message = item
             except DustdataError:
                 raise
             except Exception as error:  # noqa: BLE001 - corrupt chunks fail in struct, zlib, lz4, ...
                 raise BagError(f"{origin}: corrupt or unreadable bag: {one_line(error)}") from None
-            yield connection, receive_ns, message
-    finally:
-        iterator.close()
+            if item is None:
+                return
+            yield item
+
+
+@contextmanager
+def read_errors(origin: str) -> Iterator[None]:
+    """Errors reading or decoding a bag's messages as one-line :class:`BagError` naming the bag (``origin``)."""
+    try:
+        yield
+    except DustdataError:
+        raise
+    except Exception as error:  # noqa: BLE001 - corrupt chunks fail in struct, zlib, lz4, ...
+        raise BagError(f"{origin}: corrupt or unreadable bag: {one_line(error)}") from None
