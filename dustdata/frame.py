@@ -10,6 +10,7 @@ on the Frame itself.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from types import MappingProxyType
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -70,8 +71,8 @@ IDENTITY_POSE: npt.NDArray[np.float64] = np.eye(4, dtype=np.float64)
 IDENTITY_POSE.setflags(write=False)
 
 
-def _all_columns() -> dict[str, np.dtype[Any]]:
-    return {**POINT_COLUMNS, **OPTIONAL_POINT_COLUMNS}
+#: Every column a Frame may carry, canonical and optional, and its dtype (read-only).
+KNOWN_COLUMNS: Mapping[str, np.dtype[Any]] = MappingProxyType({**POINT_COLUMNS, **OPTIONAL_POINT_COLUMNS})
 
 
 @dataclass(frozen=True, slots=True)
@@ -99,14 +100,16 @@ class Frame:
     attrs: Mapping[str, str] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        lengths = {name: len(values) for name, values in self.points.items()}
-        if len(set(lengths.values())) > 1:
-            msg = f"frame {self.recording}#{self.frame}: point columns differ in length: {lengths}"
-            raise ValueError(msg)
-        known = _all_columns()
+        count = -1
         for name, values in self.points.items():
-            expected = known.get(name)
-            if expected is not None and values.dtype != expected:
+            if len(values) != count and count >= 0:
+                lengths = {name: len(values) for name, values in self.points.items()}
+                msg = f"frame {self.recording}#{self.frame}: point columns differ in length: {lengths}"
+                raise ValueError(msg)
+            count = len(values)
+            expected = KNOWN_COLUMNS.get(name)
+            # `is` first: a column of a canonical dtype holds numpy's one instance of it
+            if expected is not None and values.dtype is not expected and values.dtype != expected:
                 msg = f"frame {self.recording}#{self.frame}: column {name} is {values.dtype}, expected {expected}"
                 raise ValueError(msg)
         if self.pose.shape != (4, 4):
@@ -121,8 +124,25 @@ class Frame:
         return 0
 
     def select(self, mask: npt.NDArray[np.bool_] | npt.NDArray[np.intp]) -> Frame:
-        """Keep the points chosen by a boolean mask or index array."""
-        return replace(self, points={name: values[mask] for name, values in self.points.items()})
+        """Keep the points chosen by a boolean mask or index array.
+
+        A mask that keeps every point returns this frame (no copy); one that
+        keeps a long first block of points copies that block whole (a mask
+        drops few points, most often from the end: second returns, far ranges).
+        """
+        chosen: npt.NDArray[Any] = np.asarray(mask)
+        if chosen.dtype != np.bool_:
+            return replace(self, points={name: values[chosen] for name, values in self.points.items()})
+        kept = int(np.count_nonzero(chosen))
+        if kept == len(chosen) == self.n_points:
+            return self
+        block = int(np.argmin(chosen))  # points before the first dropped one
+        if block < len(chosen) // 2:
+            return replace(self, points={name: values[chosen] for name, values in self.points.items()})
+        rest = chosen[block:]
+        return replace(
+            self, points={name: _block_then(values, block, rest, kept) for name, values in self.points.items()}
+        )
 
     def with_points(self, **columns: npt.NDArray[Any]) -> Frame:
         """Return a copy with columns added or replaced."""
@@ -146,6 +166,14 @@ class Frame:
         )
 
 
+def _block_then(values: npt.NDArray[Any], block: int, rest: npt.NDArray[np.bool_], kept: int) -> npt.NDArray[Any]:
+    """``values[:block]`` followed by the items of ``values[block:]`` that ``rest`` keeps: ``kept`` in all."""
+    selected = np.empty(kept, dtype=values.dtype)
+    selected[:block] = values[:block]
+    selected[block:] = values[block:][rest]
+    return selected
+
+
 def empty_points(n_points: int = 0) -> dict[str, npt.NDArray[Any]]:
     """Canonical point columns of length ``n_points`` (labels set to unlabeled)."""
     columns = {name: np.zeros(n_points, dtype=dtype) for name, dtype in POINT_COLUMNS.items()}
@@ -160,9 +188,8 @@ def make_points(n_points: int, **values: npt.ArrayLike) -> dict[str, npt.NDArray
     Columns not given are zero, except ``label`` which defaults to unlabeled.
     """
     columns = empty_points(n_points)
-    known = _all_columns()
     for name, given in values.items():
-        dtype = known.get(name)
+        dtype = KNOWN_COLUMNS.get(name)
         if dtype is None:
             msg = f"unknown point column {name!r}"
             raise ValueError(msg)

@@ -8,7 +8,7 @@ from hypothesis import strategies as st
 from dustdata.dataset.config import CropBox
 from dustdata.frame import UNKNOWN_INDEX, Frame, make_points
 from dustdata.steps.distance import filter_distance
-from dustdata.steps.echoes import merge_echoes
+from dustdata.steps.echoes import echo_mask, merge_echoes
 from dustdata.steps.extract import (
     SOURCE_FRAME_ATTR,
     EmptySelectionError,
@@ -153,6 +153,41 @@ def test_merge_is_vectorized_over_large_frames() -> None:
     assert merged.n_points == pixels + int((~repeat).sum())
 
 
+def _merged_by_pixel(
+    ring: list[int], column: list[int], echo: list[int], range_mm: list[int], tolerance: int
+) -> list[bool]:
+    """What the merge keeps, one point at a time: the plain reading of its rule."""
+    earliest: dict[tuple[int, int], int] = {}
+    for index, pixel in enumerate(zip(ring, column, strict=True)):
+        if echo[index] == 0 and range_mm[index] > 0 and UNKNOWN_INDEX not in pixel:
+            earliest.setdefault(pixel, index)
+    kept = []
+    for index, pixel in enumerate(zip(ring, column, strict=True)):
+        first = earliest.get(pixel) if echo[index] != 0 and UNKNOWN_INDEX not in pixel else None
+        repeated = first is not None and abs(range_mm[index] - range_mm[first]) <= tolerance
+        kept.append(range_mm[index] > 0 and not repeated)
+    return kept
+
+
+@given(
+    st.integers(1, 300),
+    st.sampled_from([3, 40, 70_000]),  # pixel spaces: crowded, sparse, too large for an image
+    st.booleans(),
+    st.integers(0, 2**32 - 1),
+)
+def test_merge_matches_the_rule_point_by_point(points: int, extent: int, first_block: bool, seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    ring = rng.integers(0, min(extent, UNKNOWN_INDEX), points)
+    column = rng.integers(0, min(extent, UNKNOWN_INDEX), points)
+    unknown = rng.random(points) < 0.05
+    ring[unknown], column[rng.random(points) < 0.05] = UNKNOWN_INDEX, UNKNOWN_INDEX
+    echo = np.sort(rng.integers(0, 2, points)) if first_block else rng.integers(0, 2, points)
+    range_mm = np.where(rng.random(points) < 0.1, 0, rng.integers(1, 400, points))
+    frame = frame_of(ring=ring, column=column, echo=echo, range_mm=range_mm)
+    expected = _merged_by_pixel(ring.tolist(), column.tolist(), echo.tolist(), range_mm.tolist(), 60)
+    assert echo_mask(frame, "merge", 60).tolist() == expected
+
+
 def test_filter_distance_range_window_and_crop_box() -> None:
     frame = frame_of(
         x=[0.1, 1.0, 0.0, -0.5, 60.0],
@@ -197,3 +232,19 @@ def test_named_selection_raises_exactly_when_it_is_empty(
         assert str(caught.value) == (
             f"x.toml: recordings[0].frames = '?' selects no frames: the recording has {length} complete frames"
         )
+
+
+@given(st.integers(0, 400), st.integers(0, 400), st.integers(0, 2**32 - 1))
+def test_select_keeps_what_boolean_indexing_keeps(points: int, block: int, seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    frame = frame_of(range_mm=rng.integers(1, 10_000, points), x=rng.random(points), echo=rng.integers(0, 2, points))
+    mask = rng.random(points) < 0.9
+    mask[: min(block, points)] = True  # a first block kept whole (the block copy) or not
+    for chosen in (mask, np.ones(points, dtype=bool), np.zeros(points, dtype=bool), np.flatnonzero(mask)):
+        selected = frame.select(chosen)
+        assert selected.points.keys() == frame.points.keys()
+        for name, values in frame.points.items():
+            assert selected.points[name].dtype == values.dtype
+            assert selected.points[name].tobytes() == values[chosen].tobytes()
+    with pytest.raises(IndexError):
+        frame.select(np.ones(points + 1, dtype=bool))

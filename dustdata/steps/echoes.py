@@ -58,51 +58,95 @@ def _repeated_second_returns(frame: Frame, valid: npt.NDArray[np.bool_], toleran
     """Mask of valid second returns whose pixel has a valid first return at nearly the same range.
 
     A second return is compared with the first of the valid first returns at its pixel.
+    Second returns (a few per cent of a sweep's points) are found first, so a frame
+    without any costs two passes; the first returns, decoded as one block, are
+    read through a slice instead of gathered.
     """
     points = frame.points
-    echo = points["echo"]
-    known = (points["ring"] != UNKNOWN_INDEX) & (points["column"] != UNKNOWN_INDEX)
-    first = np.flatnonzero(valid & known & (echo == 0))
-    second = np.flatnonzero(valid & known & (echo != 0))
+    ring, column = points["ring"], points["column"]
+    is_second = points["echo"] != 0
     repeated = np.zeros(frame.n_points, dtype=bool)
-    if len(first) == 0 or len(second) == 0:
+    second = np.flatnonzero(valid & is_second)
+    second = second[(ring[second] != UNKNOWN_INDEX) & (column[second] != UNKNOWN_INDEX)]
+    if len(second) == 0:
         return repeated
-    paired_first = _first_return_at_pixel(points["ring"], points["column"], first, second)
+    first = _taken(valid & ~is_second & (ring != UNKNOWN_INDEX) & (column != UNKNOWN_INDEX))
+    if isinstance(first, slice) and first.start == first.stop:
+        return repeated
+    paired_first = _first_return_at_pixel(ring, column, first, second)
     paired = paired_first >= 0
-    gap = np.abs(
-        points["range_mm"][second[paired]].astype(np.int64) - points["range_mm"][paired_first[paired]].astype(np.int64)
-    )
+    range_mm = points["range_mm"]
+    gap = np.abs(range_mm[second[paired]].astype(np.int64) - range_mm[paired_first[paired]].astype(np.int64))
     repeated[second[paired][gap <= tolerance_mm]] = True
     return repeated
+
+
+def _taken(mask: npt.NDArray[np.bool_]) -> slice | npt.NDArray[np.intp]:
+    """How to take the items where ``mask`` is true: a slice when they are one block, else their indices."""
+    count = int(np.count_nonzero(mask))
+    start = int(np.argmax(mask)) if count else 0
+    if mask[start : start + count].all():
+        return slice(start, start + count)
+    return np.flatnonzero(mask)
+
+
+def _index_of(taken: slice | npt.NDArray[np.intp], positions: npt.NDArray[np.intp]) -> npt.NDArray[np.intp]:
+    """The indices of the items at ``positions`` among those ``taken``."""
+    if isinstance(taken, slice):
+        shifted: npt.NDArray[np.intp] = positions + taken.start
+        return shifted
+    return taken[positions]
 
 
 def _first_return_at_pixel(
     ring: npt.NDArray[np.uint16],
     column: npt.NDArray[np.uint16],
-    first: npt.NDArray[np.intp],
+    first: slice | npt.NDArray[np.intp],
     second: npt.NDArray[np.intp],
 ) -> npt.NDArray[np.intp]:
     """For each of the ``second`` returns, the earliest of the ``first`` returns at its pixel (-1: none).
 
-    An image of the pixels when it is small (an organized sweep: rings x columns) and
-    no pixel has two first returns; otherwise sorted pixel keys.
+    ``first``: how to take the first returns (:func:`_taken`), none missing.
+    When the image of the pixels is small (an organized sweep: rings x columns),
+    the second returns' pixels are marked in it and only the first returns on a
+    marked pixel are paired (a gather per first return, where writing every
+    first return into the image cost several times that); otherwise sorted pixel keys.
     """
-    width = int(column[first].max()) + 1
-    pixels = (int(ring[first].max()) + 1) * width
-    if pixels <= IMAGE_PIXELS_PER_POINT * len(ring) + (1 << 16):
-        first_pixel = ring[first].astype(np.intp) * width + column[first]
-        image = np.full(pixels, -1, dtype=np.intp)
-        image[first_pixel] = first
-        if np.array_equal(image[first_pixel], first):  # one first return per pixel
-            second_ring, second_column = ring[second].astype(np.intp), column[second].astype(np.intp)
-            inside = (second_ring * width + second_column < pixels) & (second_column < width)
-            found = np.full(len(second), -1, dtype=np.intp)
-            found[inside] = image[second_ring[inside] * width + second_column[inside]]
-            return found
+    ring_first, column_first = ring[first], column[first]
+    width = int(column_first.max()) + 1
+    pixels = (int(ring_first.max()) + 1) * width
+    if pixels > IMAGE_PIXELS_PER_POINT * len(ring) + (1 << 16):
+        return _first_return_by_key(ring, column, first, second)
+    second_ring, second_column = ring[second].astype(np.intp), column[second].astype(np.intp)
+    second_pixel = second_ring * width + second_column
+    inside = (second_pixel < pixels) & (second_column < width)
+    wanted = np.zeros(pixels, dtype=bool)
+    wanted[second_pixel[inside]] = True
+    first_pixel = ring_first.astype(np.intp)
+    first_pixel *= width
+    first_pixel += column_first
+    candidate = np.flatnonzero(wanted.take(first_pixel))
+    # The earliest first return of each marked pixel: np.unique gives each value's first occurrence.
+    candidate_pixel, earliest = np.unique(first_pixel[candidate], return_index=True)
+    image = np.full(pixels, -1, dtype=np.intp)
+    image[candidate_pixel] = _index_of(first, candidate[earliest])
+    found = np.full(len(second), -1, dtype=np.intp)
+    found[inside] = image[second_pixel[inside]]
+    return found
+
+
+def _first_return_by_key(
+    ring: npt.NDArray[np.uint16],
+    column: npt.NDArray[np.uint16],
+    first: slice | npt.NDArray[np.intp],
+    second: npt.NDArray[np.intp],
+) -> npt.NDArray[np.intp]:
+    """:func:`_first_return_at_pixel` by sorted pixel keys (for pixel spaces too large for an image)."""
     keys = (ring.astype(np.int64) << 16) | column.astype(np.int64)
-    order = np.argsort(keys[first], kind="stable")
-    first_keys = keys[first][order]
+    first_keys = keys[first]
+    order = np.argsort(first_keys, kind="stable")
+    first_keys = first_keys[order]
     slot = np.minimum(np.searchsorted(first_keys, keys[second]), len(first_keys) - 1)
-    matched: npt.NDArray[np.intp] = first[order][slot]
+    matched = _index_of(first, order[slot])
     matched[first_keys[slot] != keys[second]] = -1
     return matched
