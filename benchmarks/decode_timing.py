@@ -8,9 +8,12 @@ same load. Per checkout and repeat, in thread CPU: the record walk alone
 (every record of the captures found, window by window, from arrays in
 memory), reading the lidar packets (record walk, headers, fragments joined,
 packets selected: ``lidar_runs``) and the whole decode into Frames (that,
-sweeps assembled, points decoded).
+sweeps assembled, points decoded, each frame hashed); then, without hashing,
+the decode again and what the build does next with each frame, split in two:
+the echo merge and distance filter with the config's ``[defaults]``
+(``steps.echoes.echo_mask``, ``steps.distance.filter_distance``).
 Prints the best and median of ``--repeats`` and a SHA-256 of every frame's
-point columns: equal digests, the same points. Warm (one untimed pass first)
+point columns, decoded and kept: equal digests, the same points. Warm (one untimed pass first)
 and without the build around it; the whole command's figures are
 ``build.py``'s and ``ingest.py``'s.
 
@@ -124,6 +127,30 @@ def decode(package: ModuleType, files: Sequence[tuple[Path, Path]]) -> tuple[flo
     return reading, time.thread_time() - started, digest.hexdigest()[:16]
 
 
+def merged_and_filtered(
+    package: ModuleType, files: Sequence[tuple[Path, Path]], defaults: dict[str, Any]
+) -> tuple[float, float, str]:
+    """Thread CPU of decoding (no hashing), then of merging echoes and filtering; a digest of the kept points."""
+    source_type = package.sources.ouster_pcap.PcapSource
+    echo_mask, filter_distance = package.steps.echoes.echo_mask, package.steps.distance.filter_distance
+    mode, tolerance = defaults.get("echoes", "merge"), float(defaults.get("echo_tolerance_mm", 50.0))
+    low, high = float(defaults.get("min_range_m", 0.3)), float(defaults.get("max_range_m", 120.0))
+    kept = []
+    steps = 0.0
+    started = time.thread_time()
+    for capture, meta in files:
+        for frame in source_type(capture, meta=meta).frames(capture.stem):
+            step_started = time.thread_time()
+            kept.append(filter_distance(frame, low, high, None, echo_mask(frame, mode, tolerance)))
+            steps += time.thread_time() - step_started
+    total = time.thread_time() - started
+    digest = hashlib.sha256()
+    for frame in kept:
+        for name in sorted(frame.points):
+            digest.update(frame.points[name].tobytes())
+    return total - steps, steps, digest.hexdigest()[:16]
+
+
 def main() -> None:
     """Time the checkouts alternately and print the table."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
@@ -138,17 +165,22 @@ def main() -> None:
     files = captures(args.config.resolve())
     if not files:
         raise SystemExit(f"{args.config}: no PCAP recordings")
+    defaults = tomllib.loads(args.config.read_text(encoding="utf-8")).get("defaults", {})
     packages = {"this": importlib.import_module("dustdata")}
-    importlib.import_module("dustdata.sources.ouster_pcap")
+    modules = ("sources.ouster_pcap", "steps.echoes", "steps.distance")
+    for module in modules:
+        importlib.import_module(f"dustdata.{module}")
     if args.against is not None:
         sys.meta_path.insert(0, _AgainstFinder(args.against.resolve()))
-        importlib.import_module(f"{AGAINST}.sources.ouster_pcap")
+        for module in modules:
+            importlib.import_module(f"{AGAINST}.{module}")
         packages["against"] = sys.modules[AGAINST]
     importlib.import_module("dustdata.formats.pcap.walk")
     arrays = [np.fromfile(capture, dtype=np.uint8) for capture, _ in files]
     little_endian = all(data[:4].tobytes() in (b"\xd4\xc3\xb2\xa1", b"\x4d\x3c\xb2\xa1") for data in arrays)
     for package in packages.values():
         decode(package, files)  # warm: first-use costs left out
+        merged_and_filtered(package, files, defaults)
     timings: dict[str, list[tuple[float, ...]]] = {name: [] for name in packages}
     digests: dict[str, set[str]] = {name: set() for name in packages}
     for repeat in range(args.repeats):
@@ -156,11 +188,19 @@ def main() -> None:
         for name in names:
             walked, records = walk(packages[name], arrays) if little_endian else (0.0, 0)
             reading, frames, digest = decode(packages[name], files)
-            timings[name].append((walked, reading, frames))
-            digests[name].add(f"{digest}, {records} records")
+            decoded, steps, kept_digest = merged_and_filtered(packages[name], files, defaults)
+            timings[name].append((walked, reading, frames, decoded, steps, decoded + steps))
+            digests[name].add(f"{digest}, kept {kept_digest}, {records} records")
     print(f"{len(files)} captures of {args.config}; thread CPU s, best / median of {args.repeats}, warm")
     print(f"{'':28s}" + "".join(f" {name + ' best':>13s} {'median':>7s}" for name in packages))
-    labels = ("record walk alone", "reading lidar packets", "decoding into Frames (all)")
+    labels = (
+        "record walk alone",
+        "reading lidar packets",
+        "decoding into Frames (all)",
+        "decoding, not hashed",
+        "echo merge, distance filter",
+        "decode, merge, filter",
+    )
     for column, label in enumerate(labels):
         cells = "".join(
             f" {min(t[column] for t in timings[n]):13.3f} {statistics.median(t[column] for t in timings[n]):7.3f}"

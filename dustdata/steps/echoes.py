@@ -48,36 +48,36 @@ def echo_mask(frame: Frame, mode: EchoMode, tolerance_mm: float) -> npt.NDArray[
     elif mode == "second":
         keep &= echo == 1
     elif mode == "merge":
-        keep &= ~_repeated_second_returns(frame, keep, tolerance_mm)
+        keep[_repeated_second_returns(frame, keep, tolerance_mm)] = False
     else:
         raise ValueError(f"unknown echo mode {mode!r}")
     return keep
 
 
-def _repeated_second_returns(frame: Frame, valid: npt.NDArray[np.bool_], tolerance_mm: float) -> npt.NDArray[np.bool_]:
-    """Mask of valid second returns whose pixel has a valid first return at nearly the same range.
+def _repeated_second_returns(frame: Frame, valid: npt.NDArray[np.bool_], tolerance_mm: float) -> npt.NDArray[np.intp]:
+    """Indices of valid second returns whose pixel has a valid first return at nearly the same range.
 
     A second return is compared with the first of the valid first returns at its pixel.
     Second returns (a few per cent of a sweep's points) are found first, so a frame
     without any costs two passes; the first returns, decoded as one block, are
-    read through a slice instead of gathered.
+    read through a slice instead of gathered. First returns without a pixel need
+    not be left out: they share no pixel with a second return that has one.
     """
     points = frame.points
     ring, column = points["ring"], points["column"]
     is_second = points["echo"] != 0
-    repeated = np.zeros(frame.n_points, dtype=bool)
     second = np.flatnonzero(valid & is_second)
     second = second[(ring[second] != UNKNOWN_INDEX) & (column[second] != UNKNOWN_INDEX)]
     if len(second) == 0:
-        return repeated
-    first = _taken(valid & ~is_second & (ring != UNKNOWN_INDEX) & (column != UNKNOWN_INDEX))
+        return np.empty(0, dtype=np.intp)
+    first = _taken(valid & ~is_second)
     if isinstance(first, slice) and first.start == first.stop:
-        return repeated
+        return np.empty(0, dtype=np.intp)
     paired_first = _first_return_at_pixel(ring, column, first, second)
     paired = paired_first >= 0
     range_mm = points["range_mm"]
     gap = np.abs(range_mm[second[paired]].astype(np.int64) - range_mm[paired_first[paired]].astype(np.int64))
-    repeated[second[paired][gap <= tolerance_mm]] = True
+    repeated: npt.NDArray[np.intp] = second[paired][gap <= tolerance_mm]
     return repeated
 
 
@@ -126,10 +126,13 @@ def _first_return_at_pixel(
     first_pixel *= width
     first_pixel += column_first
     candidate = np.flatnonzero(wanted.take(first_pixel))
-    # The earliest first return of each marked pixel: np.unique gives each value's first occurrence.
-    candidate_pixel, earliest = np.unique(first_pixel[candidate], return_index=True)
+    candidate_pixel, candidate_index = first_pixel[candidate], _index_of(first, candidate)
     image = np.full(pixels, -1, dtype=np.intp)
-    image[candidate_pixel] = _index_of(first, candidate[earliest])
+    image[candidate_pixel] = candidate_index
+    if not np.array_equal(image[candidate_pixel], candidate_index):  # a pixel with two first returns
+        # The earliest of each pixel: np.unique gives each value's first occurrence.
+        candidate_pixel, earliest = np.unique(candidate_pixel, return_index=True)
+        image[candidate_pixel] = candidate_index[earliest]
     found = np.full(len(second), -1, dtype=np.intp)
     found[inside] = image[second_pixel[inside]]
     return found

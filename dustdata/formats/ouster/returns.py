@@ -123,6 +123,8 @@ def decode_points(sweep: SweepWords, spec: npt.NDArray[np.int64], dtypes: dict[s
     points = {name: np.empty(count, dtype=dtypes[name]) for name in names}
     start = 0
     for echo, (kept, ranges, kept_count) in enumerate(found):
+        if not kept_count:  # an echo without returns (a single-return scene in a dual profile)
+            continue
         part = {name: column[start : start + kept_count] for name, column in points.items()}
         start += kept_count
         if kept_count >= DENSE_SHARE * len(kept):
