@@ -10,7 +10,6 @@ on the Frame itself.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
-from types import MappingProxyType
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -71,8 +70,8 @@ IDENTITY_POSE: npt.NDArray[np.float64] = np.eye(4, dtype=np.float64)
 IDENTITY_POSE.setflags(write=False)
 
 
-#: Every column a Frame may carry, canonical and optional, and its dtype (read-only).
-KNOWN_COLUMNS: Mapping[str, np.dtype[Any]] = MappingProxyType({**POINT_COLUMNS, **OPTIONAL_POINT_COLUMNS})
+#: Every column a Frame may carry, canonical and optional, and its dtype.
+KNOWN_COLUMNS: dict[str, np.dtype[Any]] = {**POINT_COLUMNS, **OPTIONAL_POINT_COLUMNS}
 
 
 @dataclass(frozen=True, slots=True)
