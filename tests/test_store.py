@@ -177,11 +177,12 @@ def test_point_columns_are_encoded_as_documented_and_exact(tmp_path: Path) -> No
         chunk = group.column(index)
         encoding, codec = documented[chunk.path_in_schema].split(", ")
         assert chunk.compression == "ZSTD"
-        assert codec == "zstd level 1"
+        assert codec in {"zstd level 1", "zstd level -1"}
         if encoding != "PLAIN":
             assert encoding in chunk.encodings, chunk.path_in_schema
     assert "BYTE_STREAM_SPLIT" in documented["x"]
-    assert "DELTA_BINARY_PACKED" in documented["t_ns"]
+    assert documented["t_ns"] == "PLAIN, zstd level 1"
+    assert documented["x"] == "BYTE_STREAM_SPLIT, zstd level -1"
 
 
 def test_a_failed_background_write_names_the_file(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

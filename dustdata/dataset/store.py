@@ -123,27 +123,32 @@ _FRAME_FIELDS: list[pa.Field[Any]] = [
 FRAMES_SCHEMA = pa.schema(_FRAME_FIELDS)
 
 
-#: Integer columns that change little from one point to the next (points are in measurement
-#: order): their differences pack into a few bits (frame and column: ~0.1 B/point, t_ns ~0.3).
-DELTA_POINT_COLUMNS = frozenset({"frame", "column", "t_ns"})
-#: Level 1: nearly as small as higher levels at a fraction of their cost (about 0.04 CPU s per
-#: million points more than the former mostly plain files); see docs/formats.md.
+#: zstd level of most point columns: nearly as small as higher levels at a fraction of their cost.
 ZSTD_LEVEL = 1
+#: zstd level of the 4-byte columns (coordinates, range, scores, frame): their low byte streams are
+#: noise no level compresses, and the fast level gives up on them sooner (a third less CPU, same size).
+ZSTD_LEVEL_WIDE = -1
+_WIDE_BYTES = 4
 
 
 def _column_encoding(schema_field: pa.Field[Any]) -> str | None:
-    """Parquet encoding of a point column, ``None`` for the default (plain; labels and echo: zstd alone).
+    """Parquet encoding of a point column, ``None`` for the default (plain; 8-bit columns and ``t_ns``: zstd alone).
 
     Measured values (coordinates, range, intensity, reflectivity, near-IR, scores)
     are noise in their low bytes: split into byte streams, their high bytes compress
     well. Narrow integers are stored as 32-bit Parquet integers, whose zero high
-    bytes the split turns into streams that vanish under zstd.
+    bytes the split turns into streams that vanish under zstd. No delta encoding:
+    pyarrow's costs four times the CPU of zstd on ``frame``, ``column`` and ``t_ns``
+    for 0.2 bytes per point (docs/performance.md).
     """
-    if schema_field.name in DELTA_POINT_COLUMNS:
-        return "DELTA_BINARY_PACKED"
     if pa.types.is_floating(schema_field.type) or schema_field.type in {pa.uint16(), pa.uint32()}:
         return "BYTE_STREAM_SPLIT"
     return None
+
+
+def _zstd_level(schema_field: pa.Field[Any]) -> int:
+    """The zstd level of a point column: :data:`ZSTD_LEVEL_WIDE` for 4-byte values, else :data:`ZSTD_LEVEL`."""
+    return ZSTD_LEVEL_WIDE if schema_field.type.byte_width == _WIDE_BYTES else ZSTD_LEVEL
 
 
 def schema_to_json(schema: pa.Schema, docs: Mapping[str, str] | None = None) -> dict[str, Any]:
@@ -177,13 +182,13 @@ def points_schema_json() -> dict[str, Any]:
         "doc": POINT_FIELD_DOCS["recording"],
         "partition_key": True,
     }
-    encodings = {
-        point_field.name: _column_encoding(point_field) for point_field in [*POINTS_SCHEMA, *OPTIONAL_POINT_FIELDS]
-    }
+    fields = {point_field.name: point_field for point_field in [*POINTS_SCHEMA, *OPTIONAL_POINT_FIELDS]}
     for described_field in described["fields"]:
-        if described_field["name"] in OPTIONAL_POINT_COLUMNS:
+        point_field = fields[described_field["name"]]
+        if point_field.name in OPTIONAL_POINT_COLUMNS:
             described_field["optional"] = True
-        described_field["encoding"] = f"{encodings[described_field['name']] or 'PLAIN'}, zstd level {ZSTD_LEVEL}"
+        encoding = _column_encoding(point_field) or "PLAIN"
+        described_field["encoding"] = f"{encoding}, zstd level {_zstd_level(point_field)}"
     described["fields"].insert(0, key)
     return described
 
@@ -209,7 +214,7 @@ def _write_options(schema: pa.Schema) -> dict[str, Any]:
     encodings = {schema_field.name: _column_encoding(schema_field) for schema_field in schema}
     return {
         "compression": "zstd",
-        "compression_level": ZSTD_LEVEL,
+        "compression_level": {schema_field.name: _zstd_level(schema_field) for schema_field in schema},
         "column_encoding": {name: encoding for name, encoding in encodings.items() if encoding is not None},
         "use_dictionary": False,
         "write_statistics": ["frame", "echo", "label"],
