@@ -86,3 +86,28 @@ def test_workers_sharing_a_folder_read_a_file_once(tmp_path: Path, monkeypatch: 
     reference.write_bytes(b"changed")  # another size and time: hashed again, not taken from the folder
     assert state.hash_inputs(files, {}, shared_sha256(shared, [reference]))[0][0]["sha256"] == original(reference)
     assert read == [reference, own, own, reference, own]
+
+
+def test_one_process_reads_a_shared_reference_once(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # --jobs 1: the recordings against one clean capture are built in turn by one process
+    reference = tmp_path / "clean.bin"
+    reference.write_bytes(bytes(range(256)) * 4096)
+    own = tmp_path / "data.bin"
+    own.write_bytes(b"the recording's own input")
+    files = [("config", "clean.bin", reference), ("config", "data.bin", own)]
+    alone = state.hash_inputs(files, {})
+    read: list[Path] = []
+    original = references.file_sha256
+
+    def counting(path: Path) -> str:
+        read.append(path)
+        return original(path)
+
+    monkeypatch.setattr(references, "file_sha256", counting)
+    cache = references.ReferenceCache()
+    assert state.hash_inputs(files, {}, cache.sha256([reference])) == alone
+    assert state.hash_inputs(files, {}, cache.sha256([reference])) == alone
+    assert read == [reference, own, own]
+    reference.write_bytes(b"changed")  # another size and time: read again
+    assert state.hash_inputs(files, {}, cache.sha256([reference]))[0][0]["sha256"] == original(reference)
+    assert read == [reference, own, own, reference, own]

@@ -44,6 +44,7 @@ class ReferenceCache:
     def __init__(self) -> None:
         """An empty cache."""
         self._models: OrderedDict[str, Any] = OrderedDict()
+        self._hashes: dict[str, str] = {}
 
     def get(self, key: str) -> Any | None:
         """The model built for ``key``, or None."""
@@ -58,6 +59,20 @@ class ReferenceCache:
         self._models.move_to_end(key)
         while len(self._models) > _KEPT:
             self._models.popitem(last=False)
+
+    def sha256(self, shared: Iterable[str | Path]) -> Callable[[Path], str]:
+        """``file_sha256`` reading each of the ``shared`` files (a reference's) once in this process.
+
+        What :func:`shared_sha256` is to workers, for the recordings one process builds in turn
+        (``--jobs 1``): three recordings against one 126 MB clean capture hashed it three times.
+        """
+        return _hashed_once(shared, self._hash)
+
+    def _hash(self, identity: str, compute: Callable[[], str]) -> str:
+        digest = self._hashes.get(identity)
+        if digest is None:
+            digest = self._hashes[identity] = compute()
+        return digest
 
     def get_or_build(
         self, key: str | None, build: Callable[[], Model], kind: type[Model], folder: Path | None = None
@@ -80,13 +95,14 @@ class ReferenceCache:
         return len(self._models)
 
     def __getstate__(self) -> dict[str, Any]:
-        """Pickled (sent to a worker process) without its models: they are large and rebuilt there."""
+        """Pickled (sent to a worker process) without its models and hashes: they are large and rebuilt there."""
         return {}
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         """Arrives empty in the other process."""
         del state
         self._models = OrderedDict()
+        self._hashes = {}
 
 
 def shared_model(folder: Path, key: str, build: Callable[[], Model], kind: type[Model]) -> Model:
@@ -130,6 +146,13 @@ def shared_sha256(folder: Path, shared: Iterable[str | Path]) -> Callable[[Path]
 
     Keyed by the file's resolved path, size and times, so a file changed meanwhile is read again.
     """
+    return _hashed_once(shared, lambda identity, compute: shared_model(folder, identity, compute, str))
+
+
+def _hashed_once(
+    shared: Iterable[str | Path], through: Callable[[str, Callable[[], str]], str]
+) -> Callable[[Path], str]:
+    """``file_sha256`` of the ``shared`` files looked up ``through`` a store of hashes by the file's identity."""
     resolved = {Path(path).resolve() for path in shared}
 
     def sha256(path: Path) -> str:
@@ -138,6 +161,6 @@ def shared_sha256(folder: Path, shared: Iterable[str | Path]) -> Callable[[Path]
             return file_sha256(path)
         status = real.stat()
         identity = f"sha256 {real} {status.st_size} {status.st_mtime_ns} {status.st_ctime_ns}"
-        return shared_model(folder, identity, partial(file_sha256, path), str)
+        return through(identity, partial(file_sha256, path))
 
     return sha256

@@ -96,11 +96,16 @@ def _input_files(recording: RecordingConfig, out: Path, sources: _Sources) -> li
     return [(root, relative, unique[(root, relative)]) for root, relative in sorted(unique)]
 
 
-def _sha256(task: RecordingTask, sources: _Sources) -> Callable[[Path], str]:
-    """How to hash the recording's inputs: a shared reference's files through the task's folder (read once)."""
-    if task.reference_folder is None or sources.reference is sources.data:
+def _sha256(task: RecordingTask, sources: _Sources, references: ReferenceCache | None) -> Callable[[Path], str]:
+    """How to hash the recording's inputs: a shared reference's files through the task's folder or ``references``.
+
+    Either way read once: by the first worker that needs them, or in this process's first recording against them.
+    """
+    if sources.reference is sources.data:
         return file_sha256
-    return shared_sha256(task.reference_folder, sources.reference.input_files())
+    if task.reference_folder is not None:
+        return shared_sha256(task.reference_folder, sources.reference.input_files())
+    return file_sha256 if references is None else references.sha256(sources.reference.input_files())
 
 
 def source_options(recording: RecordingConfig, spec: SourceSpec) -> dict[str, Any]:
@@ -143,14 +148,14 @@ def build_recording(task: RecordingTask, references: ReferenceCache | None = Non
             # Nothing to compare the hashes with: hash beside the build, on a second thread
             # (hashing releases the GIL), rather than before it.
             with ThreadPoolExecutor(max_workers=1, thread_name_prefix="dustdata-hash") as hashing:
-                hashed = hashing.submit(hash_inputs, files, cached_stats, _sha256(task, sources))
+                hashed = hashing.submit(hash_inputs, files, cached_stats, _sha256(task, sources, references))
                 summary = _summary(recording, fingerprint="", inputs=[])
                 rows, part = _build(task, summary, sources, references)
                 with _dropped_on_error(part):
                     inputs, stats = hashed.result()
             summary.fingerprint, summary.inputs = recording_fingerprint(recording, inputs), inputs
             return _built(recording, summary, rows, _state(summary, part, stats), started)
-        inputs, stats = hash_inputs(files, cached_stats, _sha256(task, sources))
+        inputs, stats = hash_inputs(files, cached_stats, _sha256(task, sources, references))
         fingerprint = recording_fingerprint(recording, inputs)
         if previous.get("fingerprint") == fingerprint and verify_partition(task.out, recording.name, previous):
             # same content (e.g. a file touched): refresh the recorded stats, keep the partition
