@@ -30,19 +30,19 @@ from typing import Any
 TOPIC_KEYS = ("points_topic", "second_return_topic", "odometry_topic", "time_source", "deskew", "strict")
 
 CHILD = """
-import hashlib, json, os, sys, time
+import hashlib, json, resource, sys, time
 from pathlib import Path
 from dustdata.sources.rosbag.source import BagSource
 
 plan = json.loads(sys.argv[1])
 digest = hashlib.sha256()
 opened, to_read = [], []
-cpu0, wall0 = os.times(), time.perf_counter()
+cpu0, wall0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
 for path, options, read in plan:
     source = BagSource(Path(path), **options)
     if read:
         to_read.append(source)
-cpu1, wall1 = os.times(), time.perf_counter()
+cpu1, wall1 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
 frames = 0
 for source in to_read:
     for frame in source.frames("r"):
@@ -51,8 +51,8 @@ for source in to_read:
             digest.update(name.encode())
             digest.update(frame.points[name].tobytes())
         digest.update(frame.pose.tobytes())
-cpu2, wall2 = os.times(), time.perf_counter()
-cpu = lambda a, b: (b.user - a.user) + (b.system - a.system)
+cpu2, wall2 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
+cpu = lambda a, b: (b.ru_utime - a.ru_utime) + (b.ru_stime - a.ru_stime)
 print(json.dumps({"open_cpu": cpu(cpu0, cpu1), "decode_cpu": cpu(cpu1, cpu2), "wall": wall2 - wall0,
                   "frames": frames, "sha256": digest.hexdigest()}))
 """

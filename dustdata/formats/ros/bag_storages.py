@@ -25,6 +25,7 @@ page by page through read calls and an extra copy (same rows, same order).
 from __future__ import annotations
 
 import heapq
+import os
 import struct
 from contextlib import suppress
 from typing import TYPE_CHECKING, Any
@@ -161,8 +162,7 @@ def _ros1_messages(bag: Reader1, connections: Sequence[Connection], *, indexed: 
     for entry in heapq.merge(*[bag.indexes[connection.id] for connection in connections]):
         chunk = bag.chunks[entry.chunk_pos]
         if indexed and chunk.decompressor is plain:
-            bio.seek(chunk.datapos + entry.offset)
-            connection_id, data = _ros1_record(_FileRecords(bio))
+            connection_id, data = _ros1_record(_FileRecords(bio, chunk.datapos + entry.offset))
         else:
             if current is None or current[0] != entry.chunk_pos:
                 current = entry.chunk_pos, _ros1_chunk(bio, chunk, plain, buffers)
@@ -181,14 +181,16 @@ def _ros1_chunk(bio: BinaryIO, chunk: Any, plain: Any, buffers: _Buffers) -> mem
 
 
 class _FileRecords:
-    """Sized blocks read from the file at its position."""
+    """Sized blocks read from the file from ``offset`` on (positioned reads: the file's buffer is not refilled)."""
 
-    def __init__(self, bio: BinaryIO) -> None:
-        self.bio = bio
+    def __init__(self, bio: BinaryIO, offset: int) -> None:
+        self.bio, self.offset = bio, offset
 
     def sized(self) -> memoryview:
-        (size,) = _U32.unpack(_read(self.bio, 4))
-        return memoryview(_read(self.bio, size))
+        (size,) = _U32.unpack(_pread(self.bio, 4, self.offset))
+        data = _pread(self.bio, size, self.offset + 4)
+        self.offset += 4 + size
+        return memoryview(data)
 
 
 class _ViewRecords:
@@ -388,24 +390,32 @@ def _indexed_chunk(bio: BinaryIO, chunk: Any, channels: dict[int, Connection]) -
         offset = chunk.message_index_offsets.get(channel)
         if offset is None or not chunk.channel_count.get(channel, 0):
             continue
-        bio.seek(offset)
-        op, _ = _RECORD.unpack(_read(bio, 9))
+        head = _pread(bio, 9 + 6, offset)
+        op, _ = _RECORD.unpack_from(head)
         if op != _MESSAGE_INDEX_OP:
             raise ValueError("MCAP message index offset does not point to a message index")
-        index_channel, size = struct.unpack("<HI", _read(bio, 6))
+        index_channel, size = struct.unpack_from("<HI", head, 9)
         if index_channel != channel:
             raise ValueError("MCAP message index names another channel")
-        raw = _read(bio, size)
+        raw = _pread(bio, size, offset + 9 + 6)
         entries.extend((log_time, position, channel) for log_time, position in _INDEX_ENTRY.iter_unpack(raw))
     entries.sort()  # time, then file order: rosbags' stable sort of the chunk by time
     for log_time, position, channel in entries:
-        bio.seek(records_start + position)
-        head = _read(bio, 9 + _MESSAGE.size)
+        start = records_start + position
+        head = _pread(bio, 9 + _MESSAGE.size, start)
         op, length = _RECORD.unpack_from(head)
         record_channel, _, record_time, _ = _MESSAGE.unpack_from(head, 9)
         if op != _MESSAGE_OP or record_channel != channel or record_time != log_time or length < _MESSAGE.size:
             raise ValueError("MCAP message index does not match the chunk")
-        yield channels[channel], log_time, memoryview(_read(bio, length - _MESSAGE.size))
+        yield channels[channel], log_time, memoryview(_pread(bio, length - _MESSAGE.size, start + 9 + _MESSAGE.size))
+
+
+def _pread(bio: BinaryIO, size: int, offset: int) -> bytes:
+    """``size`` bytes at ``offset``, read without moving or refilling the file's buffer."""
+    data = os.pread(bio.fileno(), size, offset)
+    if len(data) != size:
+        raise ValueError("bag file is truncated")
+    return data
 
 
 def _read(bio: BinaryIO, size: int) -> bytes:
