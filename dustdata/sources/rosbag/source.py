@@ -12,7 +12,9 @@ which are then posed and numbered (:func:`~dustdata.sources.rosbag.poses.posed_f
 Lidar and odometry stamps on different clocks are an error that points to
 ``time_source="receive"`` (the bag's receive time for both). The reader opened for the
 bag's metadata and odometry serves the first pass over the lidar data: opening one
-costs as much as reading many frames.
+costs as much as reading many frames. ``nav_msgs/Odometry`` messages of one layout are
+read as arrays at once (:func:`~dustdata.formats.ros.wire.parse_odometry_batch`), any
+other odometry message by message.
 """
 
 from __future__ import annotations
