@@ -95,7 +95,7 @@ class ReferenceCache:
         return len(self._models)
 
     def __getstate__(self) -> dict[str, Any]:
-        """Pickled (sent to a worker process) without its models and hashes: they are large and rebuilt there."""
+        """Pickled (sent to a worker process) empty: its models are large and rebuilt there, its hashes taken again."""
         return {}
 
     def __setstate__(self, state: dict[str, Any]) -> None:
