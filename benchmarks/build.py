@@ -341,8 +341,10 @@ def cold_headline(
         for name, checkout in checkouts.items()
     }
     results = alternate(commands, runs)  # type: ignore[arg-type]
+    stores: dict[str, tuple[int, int]] = {}
     for (name, jobs), runs_of in results.items():
         frames, points, size = kept_frames(tmp / f"cold-{name}-{jobs}")
+        stores[name] = points, size
         seconds = frames * SWEEP_S
         print(
             f"HEADLINE {name}: dustdata build --jobs {jobs}, whole command: best {best(runs_of):.2f} s "
@@ -352,7 +354,9 @@ def cold_headline(
             "all processes), "
             f"peak RSS {max(run.peak_rss_mib for run in runs_of):.0f} MiB (build process)"
         )
-    print(f"  store points/: {size / 1e6:.0f} MB for {points / 1e6:.2f} M points = {size / points:.1f} B/point")
+    for name, (points, size) in stores.items():  # each checkout's own store (their encodings may differ)
+        per_point = size / points
+        print(f"  store points/ ({name}): {size / 1e6:.1f} MB, {points / 1e6:.2f} M points = {per_point:.2f} B/point")
     for other, what in (("against", "the --against checkout's build"), ("set", "the --against-set build")):
         if "this" not in checkouts or other not in checkouts:
             continue
