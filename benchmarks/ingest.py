@@ -7,8 +7,8 @@ start-up weighs most), then prints for each (asserts nothing):
   decoding, writing the store) against the whole process of ouster-sdk 1.0.1
   decoding the same file with XYZ ($OUSTER_PYTHON), the two alternated (with
   --baseline, a third: another checkout's ``dustdata ingest``, whose store
-  must be byte-identical), best and median wall and CPU seconds of --runs,
-  the ratios from this run;
+  must hold the same tables, byte-identical unless the encoding changed),
+  best and median wall and CPU seconds of --runs, the ratios from this run;
 - beside it, labeled warm: our decode loop alone after a first decode, and
   the SDK's own loop, each timed inside its process;
 - the store's size in bytes per point and against the capture's size;
@@ -28,6 +28,8 @@ import tempfile
 from pathlib import Path
 from statistics import median
 from typing import TYPE_CHECKING
+
+import pyarrow.parquet as pq
 
 if TYPE_CHECKING:
     from collections.abc import Iterator
@@ -143,8 +145,8 @@ def headline(capture: Path, tmp: Path, runs: int, baseline: Path | None) -> None
     print(_summary("dustdata ingest", ours))
     if baseline is not None:
         print(_summary(f"dustdata ingest at {baseline.name}", results["baseline"]))
-        same = _same_tree(tmp / "store", tmp / "baseline-store")
-        print(f"  stores of this checkout and {baseline.name}: {'byte-identical' if same else 'DIFFERENT'}")
+        compared = _compare_stores(tmp / "store", tmp / "baseline-store")
+        print(f"  stores of this checkout and {baseline.name}: {compared}")
     if sdk is None:
         print("  ouster-sdk: not available (set OUSTER_PYTHON)")
         return
@@ -176,6 +178,18 @@ def _same_tree(left: Path, right: Path) -> bool:
     if files != {path.relative_to(right) for path in right.rglob("*") if path.is_file()}:
         return False
     return all((left / name).read_bytes() == (right / name).read_bytes() for name in files)
+
+
+def _compare_stores(left: Path, right: Path) -> str:
+    """Byte-identical, or (another encoding) the same files holding equal tables, or different."""
+    if _same_tree(left, right):
+        return "byte-identical"
+    files = sorted(path.relative_to(left) for path in left.rglob("*.parquet"))
+    if files != sorted(path.relative_to(right) for path in right.rglob("*.parquet")):
+        return "DIFFERENT files"
+    if all(pq.read_table(left / name).equals(pq.read_table(right / name)) for name in files):
+        return "bytes differ, every Parquet table equal (values and schema)"
+    return "DIFFERENT tables"
 
 
 def _loop_seconds(run: ProcessRun) -> float:
