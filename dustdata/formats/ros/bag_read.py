@@ -13,7 +13,7 @@ only within that range, else by a plain ``AnyReader``.
 from __future__ import annotations
 
 import re
-from contextlib import closing, contextmanager
+from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import cache
 from importlib import metadata
@@ -194,8 +194,7 @@ def read_messages(
     once the next message is read).
     """
     raw_items = raw_messages(reader, connections, indexed=sparse)
-
-    def decoded() -> Generator[tuple[Connection, int, Any], None, None]:
+    with read_errors(origin):  # one for the whole pass: entering one per message costs more than an odometry read
         for connection, receive_ns, raw in raw_items:
             if connection.topic == undecoded:
                 yield connection, int(receive_ns), raw
@@ -204,18 +203,6 @@ def read_messages(
             if select:
                 message = (message, select_points(message, origin=f"{origin}:{connection.topic}"))
             yield connection, int(receive_ns), message
-
-    with closing(decoded()) as iterator:
-        while True:
-            try:  # not read_errors: a context manager per message costs more than the read of an odometry message
-                item = next(iterator, None)
-            except DustdataError:
-                raise
-            except Exception as error:  # noqa: BLE001 - corrupt chunks fail in struct, zlib, lz4, ...
-                raise BagError(f"{origin}: corrupt or unreadable bag: {one_line(error)}") from None
-            if item is None:
-                return
-            yield item
 
 
 @contextmanager
