@@ -10,6 +10,7 @@ from test_build import build, make_dataset
 from dustdata.build import STATE_DIR, references, state, worker
 from dustdata.build.references import shared_sha256
 from dustdata.dataset.config import load_config
+from dustdata.dataset.integrity import file_sha256
 
 import build_scene
 
@@ -62,7 +63,10 @@ def test_a_failed_hash_fails_the_recording_and_leaves_no_point_file(
     assert [path for path in out.rglob("*") if path.is_file()] == []
 
 
-def test_workers_sharing_a_folder_read_a_file_once(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def _counted_inputs(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> tuple[Path, Path, list[tuple[str, str, Path]], Any, list[Path]]:
+    """A reference and a recording's own input, their hashes read alone, and the list of files hashed from now on."""
     reference = tmp_path / "clean.bin"
     reference.write_bytes(bytes(range(256)) * 4096)
     own = tmp_path / "data.bin"
@@ -70,13 +74,17 @@ def test_workers_sharing_a_folder_read_a_file_once(tmp_path: Path, monkeypatch: 
     files = [("config", "clean.bin", reference), ("config", "data.bin", own)]
     alone = state.hash_inputs(files, {})
     read: list[Path] = []
-    original = references.file_sha256
 
     def counting(path: Path) -> str:
         read.append(path)
-        return original(path)
+        return file_sha256(path)
 
     monkeypatch.setattr(references, "file_sha256", counting)
+    return reference, own, files, alone, read
+
+
+def test_workers_sharing_a_folder_read_a_file_once(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    reference, own, files, alone, read = _counted_inputs(tmp_path, monkeypatch)
     shared = tmp_path / "shared"
     shared.mkdir()
     assert state.hash_inputs(files, {}, shared_sha256(shared, [reference])) == alone  # the first worker hashes both
@@ -84,30 +92,17 @@ def test_workers_sharing_a_folder_read_a_file_once(tmp_path: Path, monkeypatch: 
     assert read == [reference, own, own]
     assert len(list(shared.glob("*.pickle"))) == 1  # only the shared file's hash is stored
     reference.write_bytes(b"changed")  # another size and time: hashed again, not taken from the folder
-    assert state.hash_inputs(files, {}, shared_sha256(shared, [reference]))[0][0]["sha256"] == original(reference)
+    assert state.hash_inputs(files, {}, shared_sha256(shared, [reference]))[0][0]["sha256"] == file_sha256(reference)
     assert read == [reference, own, own, reference, own]
 
 
 def test_one_process_reads_a_shared_reference_once(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     # --jobs 1: the recordings against one clean capture are built in turn by one process
-    reference = tmp_path / "clean.bin"
-    reference.write_bytes(bytes(range(256)) * 4096)
-    own = tmp_path / "data.bin"
-    own.write_bytes(b"the recording's own input")
-    files = [("config", "clean.bin", reference), ("config", "data.bin", own)]
-    alone = state.hash_inputs(files, {})
-    read: list[Path] = []
-    original = references.file_sha256
-
-    def counting(path: Path) -> str:
-        read.append(path)
-        return original(path)
-
-    monkeypatch.setattr(references, "file_sha256", counting)
+    reference, own, files, alone, read = _counted_inputs(tmp_path, monkeypatch)
     cache = references.ReferenceCache()
     assert state.hash_inputs(files, {}, cache.sha256([reference])) == alone
     assert state.hash_inputs(files, {}, cache.sha256([reference])) == alone
     assert read == [reference, own, own]
     reference.write_bytes(b"changed")  # another size and time: read again
-    assert state.hash_inputs(files, {}, cache.sha256([reference]))[0][0]["sha256"] == original(reference)
+    assert state.hash_inputs(files, {}, cache.sha256([reference]))[0][0]["sha256"] == file_sha256(reference)
     assert read == [reference, own, own, reference, own]
