@@ -27,20 +27,20 @@ _DENSE_BASE = 1 << 16
 
 def voxel_cells(xyz: npt.NDArray[np.float64], voxel_m: float) -> npt.NDArray[np.int64]:
     """Integer voxel coordinates (n, 3) of the points, offset and clipped to a key's fields."""
-    scaled = np.divide(xyz, voxel_m)
-    cells = np.floor(scaled, out=scaled).astype(np.int64)  # in place: one temporary, not four
-    cells += KEY_OFFSET
-    np.maximum(cells, 0, out=cells)  # not ``np.clip``: its checks cost more than the two passes
-    np.minimum(cells, _FIELD, out=cells)
-    return cells
+    return _scaled_cells(np.divide(xyz, voxel_m))
 
 
 def axis_cells(values: npt.NDArray[np.float64], voxel_m: float) -> npt.NDArray[np.int64]:
     """One column of :func:`voxel_cells` (the same bits), computed in ``values`` (overwritten: a scratch array)."""
     values /= voxel_m
-    cells = np.floor(values, out=values).astype(np.int64)
+    return _scaled_cells(values)
+
+
+def _scaled_cells(scaled: npt.NDArray[np.float64]) -> npt.NDArray[np.int64]:
+    """Coordinates in voxel lengths (overwritten) as cells, offset and clipped to a key's fields."""
+    cells = np.floor(scaled, out=scaled).astype(np.int64)  # in place: one temporary, not four
     cells += KEY_OFFSET
-    np.maximum(cells, 0, out=cells)
+    np.maximum(cells, 0, out=cells)  # not ``np.clip``: its checks cost more than the two passes
     np.minimum(cells, _FIELD, out=cells)
     return cells
 
