@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
-from dustdata.frame import LABEL_DUST, LABEL_NONDUST, LABEL_UNLABELED, SOURCE_NONE, SOURCE_PRELABEL
+from dustdata.frame import LABEL_DUST, LABEL_NONDUST, LABEL_UNLABELED
 
 if TYPE_CHECKING:
     import numpy.typing as npt
@@ -185,10 +185,8 @@ def with_labels(
 
     Columns already of their dtype are taken as they are, not copied.
     """
-    labeled = np.not_equal(label, LABEL_UNLABELED)
-    source = labeled.view(np.uint8)  # the mask's bytes are the sources: SOURCE_PRELABEL is 1, SOURCE_NONE 0
-    if SOURCE_PRELABEL != 1 or SOURCE_NONE != 0:
-        source = np.where(labeled, SOURCE_PRELABEL, SOURCE_NONE).astype(np.uint8)
+    # the mask's bytes are the sources, SOURCE_PRELABEL being 1 and SOURCE_NONE 0 (tests/test_prelabel_images.py)
+    source = np.not_equal(label, LABEL_UNLABELED).view(np.uint8)
     return frame.with_points(
         label=label,
         label_source=source,
