@@ -91,23 +91,26 @@ class RecordWalk:
 
         The guess reaches twice as far as the pattern last held (doubling
         while it holds): what it checks past its first wrong record is wasted.
-        After a break, and in a new window, the phase is first chosen by trying
-        every one (:meth:`_phase_held_longest`).
+        After a break, and in a new window, the phase is chosen among every one
+        (:meth:`_phase_held_longest`), unless the expected phase holds for the
+        records that choice looks at: then it is the one chosen anyway (of
+        equal phases, the expected), and the search is saved (a record
+        inserted between two trains, an IMU packet, is the common break).
         """
         period, search = len(self._pattern), self._search
         reach = min(most, self._reach)
         if len(self._tiled_lengths) < period + reach:
             self._tile(period + reach)
         bound = min(len(self.data) - 15, stop)  # a record starts before both (16 bytes of header left)
-        phase = self._phase_held_longest(position, min(reach, MIN_REACH), bound) if search else self._phase
-        starts = self._tiled_starts[phase : phase + reach]
-        guess = starts + (position - int(starts[0]))
-        inside = reach if int(guess[-1]) < bound else int(np.searchsorted(guess, bound))
-        if inside < reach:
-            guess = guess[:inside]
-        actual = self._words[guess + 8]
-        wrong = np.flatnonzero(actual != self._tiled_lengths[phase : phase + inside])
-        taken = int(wrong[0]) + 1 if len(wrong) else inside
+        phase, searched = self._phase, min(reach, MIN_REACH)  # searched: the records the phase search compares
+        try_expected = search
+        if search and self._unpack(self.data.data, position + 8)[0] != int(self._tiled_lengths[phase]):
+            phase, try_expected = self._phase_held_longest(position, searched, bound), False  # it breaks at once
+        guess, actual, wrong = self._checked(position, phase, reach, bound)
+        if try_expected and (int(wrong[0]) if len(wrong) else len(guess)) < searched:
+            phase = self._phase_held_longest(position, searched, bound)
+            guess, actual, wrong = self._checked(position, phase, reach, bound)
+        taken = int(wrong[0]) + 1 if len(wrong) else len(guess)
         last_length = int(actual[taken - 1])
         self._held += taken
         self._misses = self._misses + 1 if len(wrong) and search and taken < MIN_GUESSED else 0
@@ -122,6 +125,20 @@ class RecordWalk:
             self._phase, self._search = (phase + taken - 1) % period, True
             self._reach, self._held = max(MIN_REACH, 2 * self._held), 0
         return guess[:taken], int(guess[taken - 1]) + 16 + last_length, last_length > self.limit
+
+    def _checked(
+        self, position: int, phase: int, reach: int, bound: int
+    ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.uint32], npt.NDArray[np.intp]]:
+        """The next ``reach`` records guessed in ``phase`` (those starting before ``bound``), their length fields,
+        and where these differ from the pattern's."""
+        starts = self._tiled_starts[phase : phase + reach]
+        guess = starts + (position - int(starts[0]))
+        inside = reach if int(guess[-1]) < bound else int(np.searchsorted(guess, bound))
+        if inside < reach:
+            guess = guess[:inside]
+        actual = self._words[guess + 8]
+        wrong = np.flatnonzero(actual != self._tiled_lengths[phase : phase + inside])
+        return guess, actual, wrong
 
     def _phase_held_longest(self, position: int, reach: int, bound: int) -> int:
         """The phase of the pattern whose guesses from ``position`` hold longest; of equal ones, the expected.
