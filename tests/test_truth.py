@@ -278,3 +278,51 @@ def test_key_pixels_undo_point_keys_below_the_frame_bits() -> None:
     keys = point_keys(np.full(500, 7), ring, column, echo) - (7 << FRAME_SHIFT)
     back = key_pixels(keys)
     assert all(np.array_equal(got, want) for got, want in zip(back, (ring, column, echo), strict=True))
+
+
+@pytest.mark.parametrize("statistics", [True, False])
+def test_load_skips_row_groups_without_dust_or_confounders(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, statistics: bool
+) -> None:
+    """Reference frames first (no dust, no confounder), then dusty ones: the same keys, the clean groups unread."""
+    rng = np.random.default_rng(900)
+    count = 3000
+    label = rng.integers(0, 2, count)
+    target = rng.integers(1, 4, count)  # object 3 is the confounder
+    label[:1000], target[:1000] = 0, rng.integers(1, 3, 1000)  # the first two row groups: clean, no confounder
+    columns = {
+        "frame": np.repeat(np.arange(6), 500),
+        "ring": rng.integers(0, 32, count),
+        "column": rng.integers(0, 512, count),
+        "echo": rng.integers(0, 2, count),
+        "label": label,
+        "object": target.astype(np.uint16),
+    }
+    objects = [{"name": "wall", "confounder": False}, {"name": "pole", "confounder": False}]
+    table = pa.table(columns).replace_schema_metadata(
+        {OBJECTS_METADATA: json.dumps([*objects, {"name": "cart", "confounder": True}]).encode()}
+    )
+    path = tmp_path / "clean_first.parquet"
+    pq.write_table(table, path, row_group_size=500, write_statistics=statistics)
+    read: list[list[int]] = []
+    iter_batches = pq.ParquetFile.iter_batches
+
+    def counted(self: pq.ParquetFile, *args: Any, **kwargs: Any) -> Any:
+        read.append(list(kwargs["row_groups"]))
+        return iter_batches(self, *args, **kwargs)
+
+    monkeypatch.setattr(pq.ParquetFile, "iter_batches", counted)
+    lookup = TruthLookup.load(path, "a")
+    keys = point_keys(columns["frame"], columns["ring"], columns["column"], columns["echo"])
+    np.testing.assert_array_equal(lookup.dust_keys, np.sort(keys[label == 1]))
+    assert lookup.confounder_keys is not None
+    np.testing.assert_array_equal(lookup.confounder_keys, np.sort(keys[target == 3]))
+    assert read == [[2, 3, 4, 5] if statistics else [0, 1, 2, 3, 4, 5]]
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16, np.uint32, np.int16, np.float64])
+def test_objects_table_is_isin(dtype: type) -> None:
+    """The confounder objects looked up in a table answer as ``np.isin``, out-of-range wanted ids included."""
+    values = np.random.default_rng(901).integers(0, 250, 5000).astype(dtype)
+    wanted = [3, 17, 249, 300, -1]
+    np.testing.assert_array_equal(truth._on_objects(values, wanted), np.isin(values, wanted))

@@ -284,13 +284,18 @@ class _FrameKeys:
             inside = np.flatnonzero((ring < rings) & (column < columns) & (echo < echoes))
             table[(ring[inside] * columns + column[inside]) * echoes + echo[inside]] |= 1 << bit
         points = self.frame.points
-        cells = points["ring"].astype(np.int32)  # below TABLE_CELLS_MAX: int32 holds every cell
-        cells *= columns
+        cells = np.multiply(points["ring"], columns, dtype=np.int32)  # below TABLE_CELLS_MAX: int32 holds every cell
         cells += points["column"]
-        cells *= echoes
-        cells += points["echo"]
-        looked = table[cells]
-        return [((looked >> bit if bit else looked) & 1).view(np.bool_) for bit in range(len(runs))]
+        if echoes > 1:  # else every point is a first return (echo 0)
+            cells *= echoes
+            cells += points["echo"]
+        looked = table.take(cells)
+        found = []
+        for bit in range(len(runs)):
+            shifted = looked >> bit if bit else looked
+            # The top bit needs no mask: no bit is set above it.
+            found.append((shifted if bit == len(runs) - 1 else shifted & 1).view(np.bool_))
+        return found
 
 
 def _searched(run: npt.NDArray[np.int64], local: npt.NDArray[np.int64]) -> npt.NDArray[np.bool_]:
@@ -308,11 +313,13 @@ def _read_keys(
     """Sorted point keys of ``recording``'s dust rows and of its rows on ``confounder_objects``.
 
     ``recording`` None takes every row; ``confounder_objects`` None: the file has no ``object``
-    column (no confounder keys). Row groups whose statistics show only other recordings are skipped;
-    the ``recording`` column is read only when some kept group may hold another recording, and the
+    column (no confounder keys). Row groups whose statistics show only other recordings, or neither
+    a dust label nor a confounder object (the reference frames before the dust), are skipped; the
+    ``recording`` column is read only when some kept group may hold another recording, and the
     ``object`` column only when some object is a confounder.
     """
     groups, mixed = _row_groups_of(file, recording)
+    groups = [group for group in groups if _may_hold_keys(file, group, confounder_objects)]
     needed = ["frame", "ring", "column", "echo", "label"]
     if mixed:
         needed.append("recording")
@@ -327,7 +334,7 @@ def _read_keys(
         dust = columns["label"] == LABEL_DUST
         dust_parts.append(_masked_keys(columns, dust if mine is None else dust & mine))
         if confounder_objects:
-            on_confounder = np.isin(columns["object"], confounder_objects)
+            on_confounder = _on_objects(columns["object"], confounder_objects)
             confounder_parts.append(_masked_keys(columns, on_confounder if mine is None else on_confounder & mine))
     confounders = None if confounder_objects is None else _sorted(confounder_parts)
     return _sorted(dust_parts), confounders
@@ -356,6 +363,43 @@ def _row_groups_of(file: pq.ParquetFile, recording: str | None) -> tuple[list[in
         kept.append(group)
         mixed = mixed or not alone
     return kept, mixed
+
+
+def _may_hold_keys(file: pq.ParquetFile, group: int, confounder_objects: list[int] | None) -> bool:
+    """Whether a row group may hold a dust row or a confounder row, by its ``label`` and ``object`` statistics.
+
+    A group without statistics may hold anything.
+    """
+    columns = file.metadata.row_group(group)
+    schema = file.schema_arrow
+
+    def span(name: str) -> tuple[Any, Any] | None:
+        statistics = columns.column(schema.get_field_index(name)).statistics
+        if statistics is None or not statistics.has_min_max:
+            return None
+        low, high = statistics.min, statistics.max
+        return (low, high) if type(low) is int and type(high) is int else None  # other types: read it
+
+    label = span("label")
+    if label is None or label[0] <= LABEL_DUST <= label[1]:
+        return True
+    if not confounder_objects:
+        return False
+    objects = span("object")
+    return objects is None or any(objects[0] <= wanted <= objects[1] for wanted in confounder_objects)
+
+
+def _on_objects(objects: npt.NDArray[Any], wanted: list[int]) -> npt.NDArray[np.bool_]:
+    """True where ``objects`` is one of ``wanted``: a look-up in a table over every value of an unsigned column.
+
+    ``np.isin`` for other dtypes (a null read as NaN).
+    """
+    if objects.dtype.kind != "u" or objects.dtype.itemsize > 2:
+        return np.isin(objects, wanted)
+    table = np.zeros(1 << (8 * objects.dtype.itemsize), dtype=bool)
+    table[[value for value in wanted if 0 <= value < len(table)]] = True
+    found: npt.NDArray[np.bool_] = table.take(objects)
+    return found
 
 
 def _numpy(column: pa.Array[Any]) -> npt.NDArray[Any]:

@@ -185,5 +185,17 @@ def _masked_echo(
     part["ring"][:] = sweep.beam[kept]
     part["column"][:] = sweep.image_column[kept]
     # Points are in pixel order, so measurement by measurement: each one's time, once per point of it.
-    per_measurement = np.add.reduceat(kept, np.arange(0, len(kept), sweep.height), dtype=np.intp)
-    part["t_ns"][:] = np.repeat(sweep.timestamp, per_measurement)
+    part["t_ns"][:] = np.repeat(sweep.timestamp, _points_per_measurement(kept, sweep.height))
+
+
+def _points_per_measurement(kept: npt.NDArray[np.bool_], height: int) -> npt.NDArray[np.intp]:
+    """How many of each measurement's ``height`` pixels are kept, counted from the few that are not.
+
+    A dense echo drops a pixel in a hundred: counting those (their measurement by a shift)
+    reads the mask once, where a sum per measurement converts every pixel.
+    """
+    measurements = len(kept) // height
+    dropped = np.flatnonzero(~kept)
+    measurement = dropped >> (height.bit_length() - 1) if height & (height - 1) == 0 else dropped // height
+    per_measurement: npt.NDArray[np.intp] = height - np.bincount(measurement, minlength=measurements)
+    return per_measurement

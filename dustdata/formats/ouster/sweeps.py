@@ -243,6 +243,7 @@ class SweepAssembler:
         self._packets_layout = PixelLayout.of(info, "packets")
         self._columns_layout = PixelLayout.of(info, "columns")
         self._in_order = np.arange(info.columns_per_frame, dtype=np.intp)
+        self._window_columns = info.window_columns  # computed by the metadata on every call
         self._arrival: dict[int, npt.NDArray[np.intp]] = {}  # column offsets by packet count (nearly always one)
 
     def sweeps(self, groups: Iterable[tuple[int, list[Packet]]]) -> Iterator[RawSweep]:
@@ -341,5 +342,5 @@ class SweepAssembler:
             profile=info.profile,
             packets=count,
             duplicates=duplicates,
-            complete=bool(received[info.window_columns].all()),
+            complete=layout is self._packets_layout or bool(received[self._window_columns].all()),
         )

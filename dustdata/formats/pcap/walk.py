@@ -129,8 +129,10 @@ class RecordWalk:
     def _checked(
         self, position: int, phase: int, reach: int, bound: int
     ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.uint32], npt.NDArray[np.intp]]:
-        """The next ``reach`` records guessed in ``phase`` (those starting before ``bound``), their length fields,
-        and where these differ from the pattern's."""
+        """The next ``reach`` records guessed in ``phase`` (those before ``bound``), as read and as they differ.
+
+        Returns the guessed offsets, the length fields there, and where these differ from the pattern's.
+        """
         starts = self._tiled_starts[phase : phase + reach]
         guess = starts + (position - int(starts[0]))
         inside = reach if int(guess[-1]) < bound else int(np.searchsorted(guess, bound))
