@@ -79,12 +79,15 @@ class FrameBuilder:
         )
         lut = XYZLut.from_info(info)
         height, width = info.pixels_per_column, info.columns_per_frame
-        measurement = np.repeat(np.arange(width, dtype=np.intp), height)
-        ring = np.tile(np.arange(height), width)
-        column = (measurement + info.pixel_shift_by_row[ring]) % width
-        # The LUT is (H, W, 3) staggered: transpose to the (W, H) arrival layout.
-        direction = lut.direction.transpose(1, 0, 2).reshape(-1, 3) / 1000.0
-        offset = lut.offset.transpose(1, 0, 2).reshape(-1, 3)
+        # (W, H): measurement id by beam, the arrival layout.
+        column = (np.arange(width)[:, None] + info.pixel_shift_by_row[None, :]) % width
+        ring = np.broadcast_to(np.arange(height, dtype=np.uint16), (width, height))
+        # The LUT is (H, W, 3) staggered: written transposed into the arrival layout, in float32 (computed in
+        # float64, then rounded, as ever).
+        geometry = np.zeros((width * height, 8), dtype=np.float32)
+        pixels = geometry.reshape(width, height, 8)
+        np.divide(lut.direction.transpose(1, 0, 2), 1000.0, out=pixels[:, :, :3])
+        pixels[:, :, 3:6] = lut.offset.transpose(1, 0, 2)
         near_ir = profile.field("NEAR_IR") or _ABSENT
         spec = [
             [
@@ -93,12 +96,11 @@ class FrameBuilder:
             ]
             for fields in echo_fields
         ]
-        geometry = np.concatenate([direction, offset, np.zeros((len(direction), 2))], axis=1, dtype=np.float32)
         return cls(
             info=info,
             spec=np.array(spec, dtype=np.int64),
-            column=column.astype(np.uint16),
-            beam=ring.astype(np.uint16),
+            column=column.astype(np.uint16).reshape(-1),
+            beam=ring.reshape(-1),
             geometry=geometry,
             geometry_columns=np.ascontiguousarray(geometry[:, :6].T),
         )
