@@ -280,9 +280,11 @@ class _FrameKeys:
         rings, columns, echoes = shape
         table = np.zeros(rings * columns * echoes, dtype=np.uint8)
         for bit, run in enumerate(runs):
+            if not len(run):
+                continue
             ring, column, echo = key_pixels(run)
-            inside = np.flatnonzero((ring < rings) & (column < columns) & (echo < echoes))
-            table[(ring[inside] * columns + column[inside]) * echoes + echo[inside]] |= 1 << bit
+            inside = (ring < rings) & (column < columns) & (echo < echoes)
+            table[((ring * columns + column) * echoes + echo)[inside]] |= 1 << bit
         points = self.frame.points
         cells = np.multiply(points["ring"], columns, dtype=np.int32)  # below TABLE_CELLS_MAX: int32 holds every cell
         cells += points["column"]
