@@ -325,6 +325,16 @@ def test_whole_byte_fields_read_as_views_like_shifted(profile: str) -> None:
     assert viewed or profile.startswith("LEGACY"), "no whole-byte field read through a view"
 
 
+@pytest.mark.parametrize("height", [32, 3])
+def test_points_per_measurement_counted_from_the_dropped_pixels(height: int) -> None:
+    """Kept pixels per measurement, counted from those dropped, equal the sum per measurement (any height)."""
+    rng = np.random.default_rng(11)
+    for share in (0.0, 0.05, 0.99, 1.0):
+        kept = rng.random(height * 40) >= share
+        expected = np.add.reduceat(kept, np.arange(0, len(kept), height), dtype=np.intp)
+        np.testing.assert_array_equal(returns._points_per_measurement(kept, height), expected)
+
+
 @pytest.mark.parametrize("stem", OUSTER_STEMS)
 def test_dense_and_sparse_echoes_decode_alike(stem: str, monkeypatch: pytest.MonkeyPatch) -> None:
     """Echoes picked by mask (computed for every pixel) and by index (gathered) give the same bytes.
