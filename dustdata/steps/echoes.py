@@ -122,8 +122,8 @@ def _first_return_at_pixel(
     inside = (second_pixel < pixels) & (second_column < width)
     wanted = np.zeros(pixels, dtype=bool)
     wanted[second_pixel[inside]] = True
-    # Within the image bound above, a pixel fits in 32 bits: half the bytes to write and read.
-    first_pixel = np.multiply(ring_first, width, dtype=np.int32 if pixels <= np.iinfo(np.int32).max else np.intp)
+    first_pixel = ring_first.astype(np.intp)
+    first_pixel *= width
     first_pixel += column_first
     candidate = np.flatnonzero(wanted.take(first_pixel))
     candidate_pixel, candidate_index = first_pixel[candidate], _index_of(first, candidate)
