@@ -262,22 +262,22 @@ def _ridge_members(
     gap = params.ridge_gap
     if indexed is None or indexed.pad[1] < gap:
         indexed = IndexImage.of(ring, column, echo, (0, gap), shape)
-    index, pixel = indexed.image, indexed.pixel
+    steps = np.arange(1, gap + 1)
+    found = indexed.image.take(np.concatenate((-steps, steps))[:, np.newaxis] + indexed.pixel)  # (offset, point)
+    hit = found >= 0  # -1: none
+    both_sides: npt.NDArray[np.bool_] = hit[:gap].any(axis=0) & hit[gap:].any(axis=0)
+    on_ridge = indices(both_sides)
+    found = found.take(on_ridge, axis=1)
     sides = []
-    for direction in (-1, 1):
-        nearest = index.take(pixel + direction * gap)  # -1: none
-        distance = np.where(nearest >= 0, gap, 0)
-        for step in range(gap - 1, 0, -1):  # the nearest wins: it is written last
-            found = index.take(pixel + direction * step)
-            hit = found >= 0
-            nearest = np.where(hit, found, nearest)
-            distance = np.where(hit, step, distance)
-        sides.append((nearest, distance))
+    for side in (found[:gap], found[gap:]):  # each side's rows ordered by step, from the nearest
+        nearest, distance = side[0], np.ones(len(on_ridge), dtype=np.intp)
+        for step in range(2, gap + 1):  # the nearest wins: a farther one only where none is nearer
+            missing = nearest < 0
+            nearest = np.where(missing, side[step - 1], nearest)
+            distance[missing] = step
+        sides.append((nearest.astype(np.intp), distance))
     (left, left_distance), (right, right_distance) = sides
-    on_ridge = indices((left >= 0) & (right >= 0))
-    left, right = left.take(on_ridge), right.take(on_ridge)
     point_range = returns.range_m
-    left_distance, right_distance = left_distance.take(on_ridge), right_distance.take(on_ridge)
     weight = left_distance / (left_distance + right_distance)
     left_range, right_range, own_range = point_range.take(left), point_range.take(right), point_range.take(on_ridge)
     predicted = left_range + (right_range - left_range) * weight.astype(np.float32)
