@@ -281,13 +281,15 @@ def _labeled(
     veiled = None
     if params.second_return:
         veiled_at = veiling_at(frame, range_m, reference.cell_pixel_surface_m, params, seen, cell)
-        _mark(decided, veiled_at.take(indices(label.take(veiled_at) == LABEL_NONDUST)), LABEL_DUST, Cue.SECOND_RETURN)
-        veiled = np.zeros(frame.n_points, dtype=bool)
-        veiled[veiled_at] = True
+        if len(veiled_at):  # none: no mask to build and read (None)
+            _mark(decided, veiled_at.take(indices(label.take(veiled_at) == LABEL_NONDUST)), LABEL_DUST, Cue.SECOND_RETURN)
+            veiled = np.zeros(frame.n_points, dtype=bool)
+            veiled[veiled_at] = True
     foreground = indices(label == LABEL_DUST)
-    components = Components.none(frame.n_points)
     if params.coherence:
         components = components_at(frame, range_m, foreground, params, reference.shape, veiled)
+    else:
+        components = Components.none(frame.n_points)
     candidates = foreground if veiled is None else take_where(foreground, ~veiled.take(foreground))  # never solid
     solid_cues = []  # later ones decide where two do
     if params.persistence and previous is not None:

@@ -177,13 +177,16 @@ def components_at(
     ``params`` say (:func:`solid_foreground`; no copy of the parameters per sweep).
     """
     points = frame.points
-    chosen = foreground.take(  # usually a small share of the frame
-        indices((points["echo"].take(foreground) < 2) & (points["ring"].take(foreground) != UNKNOWN_INDEX))
-    )
+    echo, ring = points["echo"].take(foreground), points["ring"].take(foreground)  # usually a small share of the frame
+    usable = (echo < 2) & (ring != UNKNOWN_INDEX)
+    chosen = foreground
+    if not usable.all():  # usually all are: nothing to filter
+        at = indices(usable)
+        chosen, echo, ring = foreground.take(at), echo.take(at), ring.take(at)
     smallest = min(params.min_component_points, params.small_component_points)
     if len(chosen) < smallest:
         return Components.none(frame.n_points)
-    returns = Returns.of(frame, chosen, range_m, params.reflectivity)
+    returns = Returns.of(frame, chosen, range_m, params.reflectivity, (ring, echo))
     ring, column = returns.ring, returns.column
     rings, columns = max(shape[0], int(ring.max()) + 1), max(shape[1], int(column.max()) + 1)
     pairs = _NeighbourPairs(returns, params, (rings, columns))
@@ -233,11 +236,20 @@ class Returns:
 
     @classmethod
     def of(
-        cls, frame: Frame, index: npt.NDArray[np.intp], range_m: npt.NDArray[np.float64], reflectivity: bool
+        cls,
+        frame: Frame,
+        index: npt.NDArray[np.intp],
+        range_m: npt.NDArray[np.float64],
+        reflectivity: bool,
+        gathered: tuple[npt.NDArray[np.uint16], npt.NDArray[np.uint8]] | None = None,
     ) -> Returns:
-        """The returns at ``index`` of ``frame`` (``reflectivity``: with their log-reflectivity)."""
+        """The returns at ``index`` of ``frame`` (``reflectivity``: with their log-reflectivity).
+
+        ``gathered``: their rings and echoes, if taken from the frame already.
+        """
         points = frame.points
-        ring, column, echo = (points[name].take(index).astype(np.intp) for name in ("ring", "column", "echo"))
+        ring, echo = (points["ring"].take(index), points["echo"].take(index)) if gathered is None else gathered
+        ring, column, echo = ring.astype(np.intp), points["column"].take(index).astype(np.intp), echo.astype(np.intp)
         log_reflectivity = np.zeros(0, dtype=np.float32)
         if reflectivity:
             log_reflectivity = np.log(np.maximum(points["reflectivity"].take(index), 1).astype(np.float32))
@@ -265,8 +277,7 @@ def _ridge_members(
     steps = np.arange(1, gap + 1)
     found = indexed.image.take(np.concatenate((-steps, steps))[:, np.newaxis] + indexed.pixel)  # (offset, point)
     hit = found >= 0  # -1: none
-    both_sides: npt.NDArray[np.bool_] = hit[:gap].any(axis=0) & hit[gap:].any(axis=0)
-    on_ridge = indices(both_sides)
+    on_ridge = indices(np.logical_and(hit[:gap].any(axis=0), hit[gap:].any(axis=0)))
     found = found.take(on_ridge, axis=1)
     sides = []
     for side in (found[:gap], found[gap:]):  # each side's rows ordered by step, from the nearest
