@@ -282,7 +282,8 @@ def _labeled(
     if params.second_return:
         veiled_at = veiling_at(frame, range_m, reference.cell_pixel_surface_m, params, seen, cell)
         if len(veiled_at):  # none: no mask to build and read (None)
-            _mark(decided, veiled_at.take(indices(label.take(veiled_at) == LABEL_NONDUST)), LABEL_DUST, Cue.SECOND_RETURN)
+            newly = veiled_at.take(indices(label.take(veiled_at) == LABEL_NONDUST))
+            _mark(decided, newly, LABEL_DUST, Cue.SECOND_RETURN)
             veiled = np.zeros(frame.n_points, dtype=bool)
             veiled[veiled_at] = True
     foreground = indices(label == LABEL_DUST)
