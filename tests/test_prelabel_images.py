@@ -264,6 +264,8 @@ def test_the_range_image_holds_the_first_two_echoes_in_centimetres() -> None:
     ring[:5], column[5:10] = UNKNOWN_INDEX, UNKNOWN_INDEX  # returns without a pixel
     range_mm = rng.integers(0, 800_000, len(pixels))  # none, and beyond the largest centimetre value
     range_mm[10:20] = 0
+    ties = [5, 15, 25, 12_345, 654_335, 655_335, 655_345, 2**24 - 5, 2**24 + 5, 2**32 - 1]  # half-way: to even
+    range_mm[20 : 20 + len(ties)] = ties
     points = make_points(len(pixels), ring=ring, column=column, echo=echo, range_mm=range_mm)
     image = _range_image(Frame("r", 0, 0, 0, 1, points))
     kept = (ring != UNKNOWN_INDEX) & (column != UNKNOWN_INDEX) & (echo < 2) & (range_mm > 0)

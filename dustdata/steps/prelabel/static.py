@@ -205,20 +205,27 @@ def _order_statistic(samples: npt.NDArray[np.uint16], pick: npt.NDArray[np.intp]
     result = np.full(pick.shape, 0xFFFF, dtype=np.uint16)
     open_pixels = np.ones(pick.shape, dtype=bool)
     value = values.min(axis=0)
+    at_or_below, shifted = np.empty(values.shape, dtype=bool), np.empty_like(values)  # each pass's, reused
     for _ in range(int(pick.max(initial=0)) + 1):
-        reached = open_pixels & ((values <= value).sum(axis=0, dtype=count_type) > pick)
+        np.less_equal(values, value, out=at_or_below)
+        reached = open_pixels & (at_or_below.sum(axis=0, dtype=count_type) > pick)
         result[reached] = value[reached] + np.uint16(1)
         open_pixels &= ~reached
         if not open_pixels.any():
             break
         above = value + np.uint16(1)  # an open pixel's value is below its largest: no wrap
-        value = (values - above).min(axis=0)
+        value = np.subtract(values, above, out=shifted).min(axis=0)
         value += above
     return result
 
 
 def _range_image(frame: Frame) -> npt.NDArray[np.uint16]:
-    """The frame's ranges (cm, 0: no return) as a (echo, ring, column) image of its first two echoes."""
+    """The frame's ranges (cm, 0: no return) as a (echo, ring, column) image of its first two echoes.
+
+    The centimetres are rounded in float32, which gives float64's result for
+    every ``range_mm``: below 2**24 mm the quotient is within 0.004 of the
+    exact one (a tie, x.5, is exact), farther ranges clip to ``_MAX_CM`` either way.
+    """
     points = frame.points
     ring, column, echo, range_mm = points["ring"], points["column"], points["echo"], points["range_mm"]
     known = (ring != UNKNOWN_INDEX) & (column != UNKNOWN_INDEX) & (echo < 2) & (range_mm > 0)
@@ -232,7 +239,7 @@ def _range_image(frame: Frame) -> npt.NDArray[np.uint16]:
     pixel += ring
     pixel *= columns
     pixel += column
-    range_cm = np.divide(range_mm, 10.0)
+    range_cm = np.divide(range_mm, np.float32(10.0), dtype=np.float32)  # half the bytes of float64
     np.rint(range_cm, out=range_cm)
     np.clip(range_cm, 1, _MAX_CM, out=range_cm)
     image = np.zeros(2 * rings * columns, dtype=np.uint16)
