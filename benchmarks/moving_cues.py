@@ -119,7 +119,7 @@ def main() -> None:
 
     checkouts = {"this": {"moving": moving, "moving_cues": moving_cues}}
     if args.against is not None:
-        checkouts["against"] = foreign(args.against, ("moving_continuity", "moving_cues", "moving"))
+        checkouts["against"] = foreign(args.against, ("voxels", "moving_continuity", "moving_cues", "moving"))
     seconds = {name: dict[str, float]() for name in checkouts}
     for name, modules in checkouts.items():
         install(modules, seconds[name], TIMED)

@@ -59,7 +59,7 @@ def test_local_surfaces_measure_along_the_normal_of_a_tilted_plane() -> None:
     plane = np.stack([u.ravel(), v.ravel(), 0.75 * v.ravel()], axis=1)
     surfaces = LocalSurfaces.build(plane, 0.1)
     probe = plane[[400, 900]] + np.array([[0.0], [0.07]]) * normal
-    along, thickness = surfaces.distance(probe)
+    along, thickness = surfaces.distance(probe.T)
     assert along == pytest.approx([0.0, 0.07], abs=2e-3)
     assert (thickness < 0.005).all()
 
@@ -68,8 +68,8 @@ def test_support_distance_skips_only_points_without_map_points_in_reach() -> Non
     reference = floor_reference()
     world = np.random.default_rng(4).uniform([0.0, -4.0, -1.6], [11.0, 4.0, 0.0], (4000, 3))
     bound = 1.5 * PARAMS.zeta_m
-    with_cells = reference.support_distance(world, 2, bound)
-    searched = replace(reference, near=None).support_distance(world, 2, bound)
+    with_cells = reference.support_distance(world.T, 2, bound)
+    searched = replace(reference, near=None).support_distance(world.T, 2, bound)
     assert np.array_equal(with_cells, searched)
     assert np.isfinite(with_cells).any()
     assert np.isinf(with_cells).any()
@@ -284,7 +284,7 @@ def test_a_point_in_an_empty_cell_takes_the_plane_of_the_nearest_cell_around() -
     map_points = np.concatenate([blob + rng.normal(0, 0.02, (30, 3)) for blob in blobs])
     surfaces = LocalSurfaces.build(map_points, cell_m)
     queries = rng.uniform(-0.2, 2.2, (3000, 3))
-    along, _ = surfaces.distance(queries)
+    along, _ = surfaces.distance(queries.T)
     order = sorted(
         (offset for offset in np.ndindex(3, 3, 3) if offset != (1, 1, 1)),
         key=lambda offset: sum(abs(step - 1) for step in offset),
@@ -320,7 +320,7 @@ def test_the_pool_keeps_the_candidates_of_earlier_sweeps_not_screened_thick() ->
     sweeps = [np.concatenate([floor, plume])[part::3] for part in range(3)]
     solid = SolidObjects(params)
     for sweep in sweeps:
-        solid(cloud(sweep), sweep, np.linalg.norm(sweep, axis=1), np.ones(len(sweep), dtype=bool))
+        solid(cloud(sweep), sweep.T, np.linalg.norm(sweep, axis=1), np.ones(len(sweep), dtype=bool))
     assert np.array_equal(solid.history[0], sweeps[0])  # no earlier sweep: nothing screened
     replayed = SolidObjects(params)
     replayed.history.extend(list(solid.history)[:2])

@@ -24,10 +24,12 @@ from dustdata.steps.prelabel.moving_cues import (
 from dustdata.steps.prelabel.voxels import (
     KEY_BITS,
     CellIndex,
+    axes_cells,
     axis_cells,
     find_keys,
-    key_cells,
+    key_axes,
     neighbour_keys,
+    pack_axes,
     pack_cells,
     sorted_unique,
     voxel_cells,
@@ -45,7 +47,7 @@ def random_keys(rng: np.random.Generator, count: int, *, spread: int = 6) -> np.
 
 def assert_finds_as_searched(keys: np.ndarray, index: CellIndex, cells: np.ndarray) -> np.ndarray:
     """``index.find(cells)`` is the search's; where found."""
-    slot, found = index.find(cells)
+    slot, found = index.find(cells.T)  # the look-up takes cells axis by axis
     expected_slot, expected = find_keys(keys, pack_cells(cells))
     assert np.array_equal(found, expected)
     assert np.array_equal(slot[found], expected_slot[found])
@@ -62,17 +64,17 @@ def test_cell_index_finds_what_the_search_finds(seed: int) -> None:
         keys = np.union1d(keys, pack_cells(edges))
     index = CellIndex.build(keys)
     assert (index.bases is None) == (seed % 3 == 0)
-    near = key_cells(keys[rng.integers(0, len(keys), 3000)]) + rng.integers(-2, 3, size=(3000, 3))
+    near = key_axes(keys[rng.integers(0, len(keys), 3000)]).T + rng.integers(-2, 3, size=(3000, 3))
     found = assert_finds_as_searched(keys, index, np.clip(near, 0, FIELD))
     assert found.any()
     assert not found.all()
     anywhere = np.concatenate([pack_cells(near), rng.integers(-(1 << 62), 1 << 62, size=500)])
-    assert_finds_as_searched(keys, index, key_cells(anywhere))  # x outside the field as well
+    assert_finds_as_searched(keys, index, key_axes(anywhere).T)  # x outside the field as well
 
 
 def test_cell_index_of_no_keys_finds_nothing() -> None:
     index = CellIndex.build(np.zeros(0, dtype=np.int64))
-    slot, found = index.find(np.array([[0, 0, 0], [5, 5, 5]]))
+    slot, found = index.find(np.array([[0, 0, 0], [5, 5, 5]]).T)
     assert not found.any()
     assert (slot == 0).all()
 
@@ -85,8 +87,8 @@ def test_wrapped_neighbour_keys_unpack_to_cells_their_search_finds() -> None:
         index = CellIndex.build(keys)
         assert (index.bases is not None) == dense
         shifted = (keys[:, np.newaxis] + _NEAREST_FIRST_STEPS).ravel()  # they wrap at the edges
-        assert np.array_equal(pack_cells(key_cells(shifted)), shifted)
-        assert assert_finds_as_searched(keys, index, key_cells(shifted)).any()
+        assert np.array_equal(pack_cells(key_axes(shifted).T), shifted)
+        assert assert_finds_as_searched(keys, index, key_axes(shifted).T).any()
         slot, found = index.find_packed(shifted)  # the keys as they are, unpacked once
         expected_slot, expected = find_keys(keys, shifted)
         assert np.array_equal(found, expected)
@@ -97,7 +99,9 @@ def test_voxel_keys_pack_voxel_cells() -> None:
     xyz = np.random.default_rng(2).normal(scale=1e5, size=(1000, 3))
     cells = voxel_cells(xyz, 0.15)
     assert np.array_equal(cells, np.clip(np.floor(xyz / 0.15).astype(np.int64) + (1 << (KEY_BITS - 1)), 0, FIELD))
-    assert np.array_equal(key_cells(voxel_keys(xyz, 0.15)), cells)
+    assert np.array_equal(key_axes(voxel_keys(xyz, 0.15)), cells.T)
+    assert np.array_equal(axes_cells(np.ascontiguousarray(xyz.T), 0.15), cells.T)
+    assert np.array_equal(pack_axes(cells.T), voxel_keys(xyz, 0.15))
 
 
 def searched_distance(surfaces: LocalSurfaces, world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -123,7 +127,7 @@ def test_local_surfaces_distance_matches_a_search_per_point() -> None:
     map_points = rng.uniform(-2.0, 2.0, (3000, 3)) * [1.0, 1.0, 0.1]
     surfaces = LocalSurfaces.build(map_points, 0.15)
     world = rng.uniform(-2.6, 2.6, (4000, 3)) * [1.0, 1.0, 0.3]
-    along, thickness = surfaces.distance(world)
+    along, thickness = surfaces.distance(world.T)
     expected_along, expected_thickness = searched_distance(surfaces, world)
     assert np.array_equal(along, expected_along, equal_nan=True)
     assert np.array_equal(thickness, expected_thickness, equal_nan=True)
@@ -137,7 +141,7 @@ def test_support_and_observed_match_a_search(delta: int) -> None:
     params = PrelabelParams(delta=delta)
     reference = MovingReference.build([cloud(rng.uniform(-3.0, 3.0, (5000, 3)) * [1.0, 1.0, 0.2])], params)
     world = rng.uniform(-4.0, 4.0, (6000, 3)) * [1.0, 1.0, 0.3]
-    distance = reference.support_distance(world, delta, 1.5 * params.zeta_m)
+    distance = reference.support_distance(world.T, delta, 1.5 * params.zeta_m)
     expected, _ = reference.tree.query(world, k=delta, distance_upper_bound=1.5 * params.zeta_m)
     expected = expected if delta == 1 else expected[:, -1]
     cells = reference.cells
@@ -148,7 +152,7 @@ def test_support_and_observed_match_a_search(delta: int) -> None:
     assert in_cell.any()
     assert (~in_cell & np.isfinite(expected)).any()
     _, observed = find_keys(reference.observed_keys, voxel_keys(world, reference.observed_voxel_m))
-    assert np.array_equal(reference.observed(world), observed)
+    assert np.array_equal(reference.observed(world.T), observed)
     assert observed.any()
     assert not observed.all()
 

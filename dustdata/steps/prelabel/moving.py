@@ -23,11 +23,11 @@ from dustdata.steps.prelabel.params import Cue, low_confidence_label, with_label
 from dustdata.steps.prelabel.voxels import (
     KEY_BITS,
     CellIndex,
+    axes_cells,
     axis_cells,
     neighbour_keys,
     reduce_voxels,
     sorted_unique,
-    voxel_cells,
     voxel_keys,
 )
 
@@ -46,14 +46,19 @@ _SCORE_SPAN = 1.5
 
 
 def to_world(frame: Frame) -> npt.NDArray[np.float64]:
-    """The frame's points in the world frame (``pose`` is sensor to world)."""
+    """The frame's points in the world frame (``pose`` is sensor to world), (n, 3)."""
+    return np.ascontiguousarray(world_axes(frame).T)
+
+
+def world_axes(frame: Frame) -> npt.NDArray[np.float64]:
+    """:func:`to_world` axis by axis (3, n): the look-ups read each axis as one contiguous row."""
     pose = np.asarray(frame.pose, dtype=np.float64)
     x, y, z = (frame.points[axis].astype(np.float64) for axis in "xyz")
-    world = np.empty((frame.n_points, 3), dtype=np.float64)
+    axes = np.empty((3, frame.n_points), dtype=np.float64)
     for row in range(3):
         # elementwise beats a (n, 3) x (3, 3) matmul by a wide margin here
-        world[:, row] = pose[row, 0] * x + pose[row, 1] * y + pose[row, 2] * z + pose[row, 3]
-    return world
+        axes[row] = pose[row, 0] * x + pose[row, 1] * y + pose[row, 2] * z + pose[row, 3]
+    return axes
 
 
 @dataclass(frozen=True, slots=True)
@@ -99,27 +104,30 @@ class MovingReference:
             else None,
         )
 
-    def observed(self, world: npt.NDArray[np.float64]) -> npt.NDArray[np.bool_]:
-        """True where a reference ray passed through or ended in the point's coarse voxel."""
-        _, hit = self.observed_index.find(voxel_cells(world, self.observed_voxel_m))
+    def observed(self, axes: npt.NDArray[np.float64]) -> npt.NDArray[np.bool_]:
+        """True where a reference ray passed through or ended in the point's coarse voxel (points (3, n))."""
+        _, hit = self.observed_index.find(axes_cells(axes, self.observed_voxel_m))
         return hit
 
-    def support_distance(self, world: npt.NDArray[np.float64], delta: int, bound: float) -> npt.NDArray[np.float64]:
+    def support_distance(self, axes: npt.NDArray[np.float64], delta: int, bound: float) -> npt.NDArray[np.float64]:
         """Distance to the ``delta``-th nearest map point, or an upper bound of it below ``bound / 2``.
 
+        Points given axis by axis (3, n), as :func:`world_axes` gives them.
         ``inf`` beyond ``bound``. Points whose support cell already holds
         ``delta`` map points skip the k-d tree (their distance is to the
         cell's centroid, never above ``zeta``).
         """
-        if self.tree is None or len(world) == 0:
-            return np.full(len(world), np.inf)
-        distance, resolved = self.cells.lookup(world, delta)
+        count = axes.shape[1]
+        if self.tree is None or count == 0:
+            return np.full(count, np.inf)
+        distance, resolved = self.cells.lookup(axes, delta)
         rest = np.flatnonzero(~resolved)
         distance[rest] = np.inf
         if self.near is not None and bound <= self.near.side_m:
-            rest = rest[self.near.contains(world.take(rest, axis=0))]  # the others have no map point within ``bound``
+            rest = rest[self.near.contains(axes.take(rest, axis=1))]  # the others have no map point within ``bound``
         if len(rest):
-            found, _ = self.tree.query(world.take(rest, axis=0), k=delta, distance_upper_bound=bound)
+            rows = np.ascontiguousarray(axes.take(rest, axis=1).T)
+            found, _ = self.tree.query(rows, k=delta, distance_upper_bound=bound)
             found = np.asarray(found, dtype=np.float64)
             distance[rest] = found if delta == 1 else found[:, -1]
         return distance
@@ -146,15 +154,18 @@ class _SupportCells:
         return cls(keys, counts, np.ascontiguousarray((sums / np.maximum(counts, 1)[:, np.newaxis]).T), side)
 
     def lookup(
-        self, world: npt.NDArray[np.float64], delta: int
+        self, axes: npt.NDArray[np.float64], delta: int
     ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.bool_]]:
-        """Distance to the cell centroid, and whether the cell holds ``delta`` map points (the distance is valid)."""
+        """Distance to the cell centroid, and whether the cell holds ``delta`` map points (the distance is valid).
+
+        Points (3, n), axis by axis.
+        """
         if len(self.keys) == 0:
-            return np.full(len(world), np.nan), np.zeros(len(world), dtype=bool)
-        slot, found = self.index.find(voxel_cells(world, self.side_m))
+            return np.full(axes.shape[1], np.nan), np.zeros(axes.shape[1], dtype=bool)
+        slot, found = self.index.find(axes_cells(axes, self.side_m))
         if delta > 1:  # every cell holds one
             found &= self.counts.take(slot) >= delta
-        x, y, z = (world[:, axis] - self.centroids[axis].take(slot) for axis in range(3))  # every point
+        x, y, z = (axes[axis] - self.centroids[axis].take(slot) for axis in range(3))  # every point
         x *= x
         y *= y
         z *= z
@@ -186,9 +197,9 @@ class _NearCells:
         around = [neighbour_keys(occupied, offset) for offset in itertools.product(steps, steps, steps)]
         return cls(sorted_unique(np.concatenate(around)), side_m)
 
-    def contains(self, world: npt.NDArray[np.float64]) -> npt.NDArray[np.bool_]:
-        """True where the point's cube is near the map."""
-        _, hit = self.index.find(voxel_cells(world, self.side_m))
+    def contains(self, axes: npt.NDArray[np.float64]) -> npt.NDArray[np.bool_]:
+        """True where the point's cube is near the map (points (3, n))."""
+        _, hit = self.index.find(axes_cells(axes, self.side_m))
         return hit
 
 
@@ -277,11 +288,11 @@ def prelabel_moving(
     ``solid`` carries the previous sweeps of the recording (frames in order);
     without it the solid-object cue is off for this frame.
     """
-    world = to_world(frame)
-    distance = reference.support_distance(world, params.delta, _SCORE_SPAN * params.zeta_m)
+    axes = world_axes(frame)
+    distance = reference.support_distance(axes, params.delta, _SCORE_SPAN * params.zeta_m)
     supported = distance <= params.zeta_m
     unsupported = np.flatnonzero(~supported)  # only these are told observed or not (most returns are supported)
-    observed = reference.observed(world.take(unsupported, axis=0))  # rows by take: 4x an index
+    observed = reference.observed(axes.take(unsupported, axis=1))
     score = 0.5 * distance
     score /= params.zeta_m
     beyond = np.clip(
@@ -293,9 +304,9 @@ def prelabel_moving(
     cue = np.full(frame.n_points, Cue.MAP_SUPPORT, dtype=np.uint8)
     cue[unsupported[~observed]] = Cue.UNOBSERVED
     range_m = frame.points["range_mm"].astype(np.float64) / 1000.0
-    _near_surface_dust(frame, world, range_m, supported, reference, params, (label, score, cue))
+    _near_surface_dust(frame, axes, range_m, supported, reference, params, (label, score, cue))
     if solid is not None and params.map_solid:
-        decided = solid(frame, world, range_m, label == LABEL_DUST)
+        decided = solid(frame, axes, range_m, label == LABEL_DUST)
         found = decided != Cue.NONE
         label[found] = LABEL_NONDUST
         score[found] = params.solid_score
@@ -305,7 +316,7 @@ def prelabel_moving(
 
 def _near_surface_dust(
     frame: Frame,
-    world: npt.NDArray[np.float64],
+    axes: npt.NDArray[np.float64],
     range_m: npt.NDArray[np.float64],
     supported: npt.NDArray[np.bool_],
     reference: MovingReference,
@@ -314,14 +325,14 @@ def _near_surface_dust(
 ) -> None:
     """Supported first returns off the map's local surface, or with a second return on the map behind: dust.
 
-    ``decided`` (label, score, cue) is updated in place.
+    ``axes``: the frame's world points (3, n). ``decided`` (label, score, cue) is updated in place.
     """
     label, score, cue = decided
     surfaces = reference.surfaces
     if surfaces is None or reference.tree is None or not (params.surface_model or params.map_second_return):
         return
     first = np.flatnonzero(supported & (frame.points["echo"] == 0))
-    off, along = off_surface(world.take(first, axis=0), range_m.take(first), surfaces, params)
+    off, along = off_surface(axes.take(first, axis=1), range_m.take(first), surfaces, params)
     if params.map_second_return:
         with np.errstate(invalid="ignore"):
             behind = second_return_gap(frame, range_m, supported)[first] > params.map_second_return_margin_m

@@ -29,9 +29,9 @@ from dustdata.steps.prelabel.params import Cue
 from dustdata.steps.prelabel.static_cues import solid_foreground
 from dustdata.steps.prelabel.voxels import (
     CellIndex,
+    axes_cells,
     neighbour_keys,
-    pack_cells,
-    voxel_cells,
+    pack_axes,
     voxel_keys,
 )
 
@@ -177,21 +177,24 @@ class LocalSurfaces:
         thickness = np.sqrt(np.maximum(eigenvalues[:, 0], 0.0))
         return cls(keys, normals.astype(np.float32), offsets, thickness.astype(np.float32), cell_m)
 
-    def distance(self, world: npt.NDArray[np.float64]) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
-        """Each point's distance along its cell's normal and the cell's thickness (NaN: no plane in that cell)."""
+    def distance(self, axes: npt.NDArray[np.float64]) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+        """Each point's distance along its cell's normal and the cell's thickness (NaN: no plane in that cell).
+
+        Points (3, n), axis by axis.
+        """
         if len(self.keys) == 0:
-            return np.full(len(world), np.nan), np.full(len(world), np.nan)
-        cells = voxel_cells(world, self.cell_m)
+            return np.full(axes.shape[1], np.nan), np.full(axes.shape[1], np.nan)
+        cells = axes_cells(axes, self.cell_m)
         slot, hit = self.index.find(cells)
         missing = np.flatnonzero(~hit)
         if len(missing):  # a point in an empty cell takes the plane of the nearest cell around (the first hit)
-            around_keys = pack_cells(cells.take(missing, axis=0))[:, np.newaxis] + _NEAREST_FIRST_STEPS  # they wrap
+            around_keys = pack_axes(cells.take(missing, axis=1))[:, np.newaxis] + _NEAREST_FIRST_STEPS  # they wrap
             found, now = self.index.find_packed(around_keys.ravel())  # all 26 at once: few points are missing
             found, now = found.reshape(len(missing), -1), now.reshape(len(missing), -1)
             around = now.any(axis=1)
             slot[missing[around]] = found[around, now[around].argmax(axis=1)]
             missing = missing[~around]
-        x, y, z = (world[:, axis] for axis in range(3))
+        x, y, z = axes
         normal_x, normal_y, normal_z = self.normal_axes  # every point (most have a plane): no masks
         along = x * normal_x.take(slot)  # the dot product in the order einsum sums it (x, z, y): bit-identical
         along += z * normal_z.take(slot)
@@ -227,7 +230,7 @@ def _neighbourhood_sums(keys: npt.NDArray[np.int64], moments: npt.NDArray[np.flo
 
 
 def off_surface(
-    world: npt.NDArray[np.float64],
+    axes: npt.NDArray[np.float64],
     range_m: npt.NDArray[np.float64],
     surfaces: LocalSurfaces,
     params: PrelabelParams,
@@ -238,9 +241,9 @@ def off_surface(
     surface_thickness_factor * thickness)``: range noise and the map's point
     spacing grow with range, and a rough or curved patch of the map (an edge,
     a corner) is thicker than its fitted plane says. Points in cells without
-    map points are not off the surface (no plane to tell).
+    map points are not off the surface (no plane to tell). Points (3, n), axis by axis.
     """
-    along, thickness = surfaces.distance(world)
+    along, thickness = surfaces.distance(axes)
     margin = np.maximum(
         np.maximum(params.surface_margin_abs_m, params.surface_margin_rel * range_m),
         params.surface_thickness_factor * thickness,
@@ -430,15 +433,18 @@ class SolidObjects:
     def __call__(
         self,
         frame: Frame,
-        world: npt.NDArray[np.float64],
+        axes: npt.NDArray[np.float64],
         range_m: npt.NDArray[np.float64],
         candidates: npt.NDArray[np.bool_],
     ) -> npt.NDArray[np.uint8]:
-        """Per point the cue that found it solid among ``candidates`` (``Cue.NONE`` where none did)."""
+        """Per point the cue that found it solid among ``candidates`` (``Cue.NONE`` where none did).
+
+        ``axes``: the frame's world points (3, n), axis by axis.
+        """
         params = self.params
         index = np.flatnonzero(candidates)
         decided = np.full(frame.n_points, Cue.NONE, dtype=np.uint8)
-        points = world.take(index, axis=0)  # rows by take: several times faster than by an index
+        points = np.ascontiguousarray(axes.take(index, axis=1).T)  # rows for the k-d trees
         persistent, thick = self._persistent(points)
         self.history.append(points[~thick])
         if len(index) == 0:

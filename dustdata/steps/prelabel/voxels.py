@@ -17,9 +17,6 @@ KEY_OFFSET = 1 << (KEY_BITS - 1)
 
 #: One field of a packed key.
 _FIELD = (1 << KEY_BITS) - 1
-#: Per column of :func:`key_cells`, the shift and the mask that unpack it.
-_FIELD_SHIFTS = np.array([2 * KEY_BITS, KEY_BITS, 0], dtype=np.int64)
-_FIELD_MASKS = np.array([-1, _FIELD, _FIELD], dtype=np.int64)
 #: A :class:`CellIndex` is dense while its grid has at most this many columns (and slots) a key, plus ``_DENSE_BASE``.
 _DENSE_PER_KEY = 16
 _DENSE_BASE = 1 << 16
@@ -28,6 +25,15 @@ _DENSE_BASE = 1 << 16
 def voxel_cells(xyz: npt.NDArray[np.float64], voxel_m: float) -> npt.NDArray[np.int64]:
     """Integer voxel coordinates (n, 3) of the points, offset and clipped to a key's fields."""
     return _scaled_cells(np.divide(xyz, voxel_m))
+
+
+def axes_cells(axes: npt.NDArray[np.float64], voxel_m: float) -> npt.NDArray[np.int64]:
+    """:func:`voxel_cells` of points given axis by axis (3, n), axis by axis: its transpose, the same bits.
+
+    Each axis a contiguous row: packing and looking cells up then reads
+    contiguous memory, not every third element of (n, 3) rows.
+    """
+    return _scaled_cells(np.divide(axes, voxel_m))
 
 
 def axis_cells(values: npt.NDArray[np.float64], voxel_m: float) -> npt.NDArray[np.int64]:
@@ -52,16 +58,33 @@ def voxel_keys(xyz: npt.NDArray[np.float64], voxel_m: float) -> npt.NDArray[np.i
 
 def pack_cells(cells: npt.NDArray[np.int64]) -> npt.NDArray[np.int64]:
     """One key per row of :func:`voxel_cells`."""
-    keys: npt.NDArray[np.int64] = cells[:, 0] << (2 * KEY_BITS)
-    keys |= cells[:, 1] << KEY_BITS
-    keys |= cells[:, 2]
+    return _packed(cells[:, 0], cells[:, 1], cells[:, 2])
+
+
+def pack_axes(cells: npt.NDArray[np.int64]) -> npt.NDArray[np.int64]:
+    """One key per column of :func:`axes_cells` (cells axis by axis, (3, n))."""
+    return _packed(cells[0], cells[1], cells[2])
+
+
+def _packed(x: npt.NDArray[np.int64], y: npt.NDArray[np.int64], z: npt.NDArray[np.int64]) -> npt.NDArray[np.int64]:
+    """The keys of the cells whose coordinates along x, y and z are ``x``, ``y`` and ``z``."""
+    keys: npt.NDArray[np.int64] = x << (2 * KEY_BITS)
+    keys |= y << KEY_BITS
+    keys |= z
     return keys
 
 
-def key_cells(keys: npt.NDArray[np.int64]) -> npt.NDArray[np.int64]:
-    """The rows of :func:`voxel_cells` a key packs; any int64 (a wrapped neighbour key too) has one."""
-    cells: npt.NDArray[np.int64] = keys[:, np.newaxis] >> _FIELD_SHIFTS  # x keeps the bits above (no mask)
-    cells &= _FIELD_MASKS
+def key_axes(keys: npt.NDArray[np.int64]) -> npt.NDArray[np.int64]:
+    """The cells the keys pack, axis by axis (3, n); any int64 (a wrapped neighbour key too) has one.
+
+    Row by row: a (n, 3) broadcast of the shifts and masks runs numpy's
+    inner loop three elements at a time, about 15x slower.
+    """
+    cells = np.empty((3, len(keys)), dtype=np.int64)
+    np.right_shift(keys, 2 * KEY_BITS, out=cells[0])  # x keeps the bits above (no mask)
+    np.right_shift(keys, KEY_BITS, out=cells[1])
+    cells[1] &= _FIELD
+    np.bitwise_and(keys, _FIELD, out=cells[2])
     return cells
 
 
@@ -127,52 +150,60 @@ class CellIndex:
     @classmethod
     def build(cls, sorted_keys: npt.NDArray[np.int64]) -> CellIndex:
         """Index sorted unique keys (sorted by x, then y, then z: each column is a run)."""
-        cells = key_cells(sorted_keys)
-        if len(cells) == 0:
+        if len(sorted_keys) == 0:
             return cls(sorted_keys)
-        low = cells[:, :2].min(axis=0)
-        size = cells[:, :2].max(axis=0) - low + 1
-        limit = _DENSE_PER_KEY * len(cells) + _DENSE_BASE
+        x, y, z = key_axes(sorted_keys)
+        low = (int(x.min()), int(y.min()))
+        size = (int(x.max()) - low[0] + 1, int(y.max()) - low[1] + 1)
+        limit = _DENSE_PER_KEY * len(sorted_keys) + _DENSE_BASE
         if size[0] * size[1] > limit:
             return cls(sorted_keys)
-        column = (cells[:, 0] - low[0]) * size[1] + (cells[:, 1] - low[1])
+        column = x - low[0]
+        column *= size[1]
+        column += y
+        column -= low[1]
         first = np.flatnonzero(np.diff(column, prepend=-1) != 0)
         last = np.append(first[1:], len(column)) - 1
-        heights = cells[last, 2] - cells[first, 2] + 1
+        heights = z[last] - z[first] + 1
         if heights.sum() > limit:
             return cls(sorted_keys)
         starts = np.cumsum(heights) - heights
-        bases = np.zeros(int(size[0] * size[1]), dtype=np.int32)
-        bases[column[first]] = starts - cells[first, 2]
+        bases = np.zeros(size[0] * size[1], dtype=np.int32)
+        bases[column[first]] = starts - z[first]
         slots = np.zeros(int(heights.sum()), dtype=np.intp)  # gaps: any key (not the one looked for)
         run = np.repeat(np.arange(len(first)), last - first + 1)
-        slots[bases[column[first]][run] + cells[:, 2]] = np.arange(len(cells), dtype=np.intp)
-        return cls(sorted_keys, (int(low[0]), int(low[1])), (int(size[0]), int(size[1])), bases, slots)
+        slots[bases[column[first]][run] + z] = np.arange(len(sorted_keys), dtype=np.intp)
+        return cls(sorted_keys, low, size, bases, slots)
 
     def find_packed(self, keys: npt.NDArray[np.int64]) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.bool_]]:
         """:func:`find_keys` of ``keys`` (any int64, wrapped neighbour keys too)."""
-        return self.find(key_cells(keys), keys)
+        x, y, z = key_axes(keys)
+        return self._found(x, y, z, keys)
 
-    def find(
-        self, cells: npt.NDArray[np.int64], keys: npt.NDArray[np.int64] | None = None
+    def find(self, cells: npt.NDArray[np.int64]) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.bool_]]:
+        """:func:`find_keys` of ``pack_axes(cells)``: cells axis by axis (3, n), as :func:`axes_cells` gives them."""
+        return self._found(cells[0], cells[1], cells[2], pack_axes(cells))
+
+    def _found(
+        self,
+        x_cells: npt.NDArray[np.int64],
+        y_cells: npt.NDArray[np.int64],
+        z_cells: npt.NDArray[np.int64],
+        keys: npt.NDArray[np.int64],
     ) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.bool_]]:
-        """:func:`find_keys` of ``pack_cells(cells)``: rows of :func:`voxel_cells` or :func:`key_cells`.
-
-        ``keys``, where the caller has them, are ``pack_cells(cells)``.
-        """
-        keys = pack_cells(cells) if keys is None else keys
+        """:func:`find_keys` of ``keys``, the keys of the cells ``(x_cells, y_cells, z_cells)``."""
         if self.bases is None:
             return find_keys(self.sorted_keys, keys)
-        x = cells[:, 0] - self.origin[0]
+        x = x_cells - self.origin[0]
         np.maximum(x, 0, out=x)  # outside the grid: a column on its edge (whose keys are not the one looked for)
         np.minimum(x, self.shape[0] - 1, out=x)
-        y = cells[:, 1] - self.origin[1]
+        y = y_cells - self.origin[1]
         np.maximum(y, 0, out=y)
         np.minimum(y, self.shape[1] - 1, out=y)
         x *= self.shape[1]
         x += y
         at = self.bases.take(x)
-        at = at + cells[:, 2]
+        at = at + z_cells
         np.maximum(at, 0, out=at)
         np.minimum(at, len(self.slots) - 1, out=at)
         slot: npt.NDArray[np.intp] = self.slots.take(at)
