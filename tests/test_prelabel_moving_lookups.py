@@ -276,6 +276,6 @@ def test_ray_voxels_are_the_voxels_of_the_samples_along_each_ray() -> None:
         for row in range(len(ends))
     ]
     expected = voxel_keys(np.concatenate(samples), voxel_m)
-    assert np.array_equal(_ray_voxels(ends, origin, voxel_m), expected)
+    assert np.array_equal(_ray_voxels(ends.T, origin, voxel_m), expected)  # the ends axis by axis
     assert len(np.unique(expected)) > len(ends)
-    assert len(_ray_voxels(ends[:0], origin, voxel_m)) == 0
+    assert len(_ray_voxels(ends[:0].T, origin, voxel_m)) == 0

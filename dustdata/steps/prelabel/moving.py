@@ -26,6 +26,7 @@ from dustdata.steps.prelabel.voxels import (
     axes_cells,
     axis_cells,
     neighbour_keys,
+    pack_axes,
     reduce_voxels,
     sorted_unique,
     voxel_keys,
@@ -84,10 +85,10 @@ class MovingReference:
         occupied = _VoxelSums()
         observed = _KeySet()
         for frame in frames:
-            world = to_world(frame)
-            occupied.add(voxel_keys(world, params.voxel_m), world)
-            observed.add(_ray_voxels(world[:: params.ray_stride], frame.pose[:3, 3], params.observed_voxel_m))
-            observed.add(voxel_keys(world, params.observed_voxel_m))
+            axes = world_axes(frame)
+            occupied.add(pack_axes(axes_cells(axes, params.voxel_m)), axes)
+            observed.add(_ray_voxels(axes[:, :: params.ray_stride], frame.pose[:3, 3], params.observed_voxel_m))
+            observed.add(pack_axes(axes_cells(axes, params.observed_voxel_m)))
         map_points = occupied.centroids()
         # neither balanced nor compacted: builds in half the time and answers the support search in 60 %
         # (the same distances: the k-th nearest distance does not depend on the tree's shape)
@@ -204,26 +205,29 @@ class _NearCells:
 
 
 class _VoxelSums:
-    """Per-voxel point sums; raw points are buffered and reduced in batches of ``_MERGE_POINTS``."""
+    """Per-voxel point sums; raw points (axis by axis) are buffered and reduced in batches of ``_MERGE_POINTS``."""
 
     def __init__(self) -> None:
         self.parts: list[tuple[npt.NDArray[np.int64], npt.NDArray[np.float64], npt.NDArray[np.int64]]] = []
         self.buffered = 0
 
-    def add(self, keys: npt.NDArray[np.int64], xyz: npt.NDArray[np.float64]) -> None:
-        self.parts.append((keys, xyz, np.ones(len(keys), dtype=np.int64)))
+    def add(self, keys: npt.NDArray[np.int64], axes: npt.NDArray[np.float64]) -> None:
+        """Buffer points given axis by axis (3, n) with their voxel keys."""
+        self.parts.append((keys, axes, np.ones(len(keys), dtype=np.int64)))
         self.buffered += len(keys)
         if self.buffered >= _MERGE_POINTS:
-            self.parts = [self._merged()]
+            keys, sums, counts = self._merged()
+            self.parts = [(keys, np.ascontiguousarray(sums.T), counts)]
             self.buffered = 0
 
     def _merged(self) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float64], npt.NDArray[np.int64]]:
+        """The voxels' keys, sums (rows) and counts."""
         if not self.parts:
             return np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0, np.int64)
         keys = np.concatenate([part[0] for part in self.parts])
-        sums = np.concatenate([part[1] for part in self.parts])
+        sums = np.concatenate([part[1] for part in self.parts], axis=1)  # rows of contiguous axes: bincount's weights
         counts = np.concatenate([part[2] for part in self.parts])
-        return reduce_voxels(keys, sums, counts)
+        return reduce_voxels(keys, sums.T, counts)
 
     def centroids(self) -> npt.NDArray[np.float64]:
         _, sums, counts = self._merged()
@@ -256,22 +260,26 @@ def _ray_voxels(
 ) -> npt.NDArray[np.int64]:
     """Coarse voxels crossed by the rays from ``origin`` to ``ends`` (sampled once per voxel length).
 
-    Axis by axis (gathers from contiguous columns): the arithmetic of
+    ``ends`` axis by axis (3, n), and so the arithmetic (gathers from contiguous rows): that of
     ``voxel_keys(origin + offsets[ray] * fraction)``, element for element.
     """
-    if len(ends) == 0:
+    if ends.shape[1] == 0:
         return np.zeros(0, dtype=np.int64)
-    offsets = ends - origin
-    lengths = np.linalg.norm(offsets, axis=1)
+    offsets = np.subtract(ends, np.asarray(origin, dtype=np.float64)[:, np.newaxis], out=np.empty(ends.shape))
+    x, y, z = offsets
+    lengths = x * x
+    lengths += y * y
+    lengths += z * z  # ``np.linalg.norm(rows, axis=1)``'s order: (x * x + y * y) + z * z
+    np.sqrt(lengths, out=lengths)
     step = voxel_m
     samples = np.floor(lengths / step).astype(np.int64) + 1
-    ray = np.repeat(np.arange(len(ends)), samples)
+    ray = np.repeat(np.arange(ends.shape[1]), samples)
     first = np.repeat(np.cumsum(samples) - samples, samples)
     fraction = (np.arange(len(ray)) - first) * step / np.maximum(lengths[ray], 1e-9)
     np.minimum(fraction, 1.0, out=fraction)
     keys = np.zeros(len(ray), dtype=np.int64)
     for axis in range(3):
-        along = np.ascontiguousarray(offsets[:, axis]).take(ray)
+        along = offsets[axis].take(ray)
         along *= fraction
         along += origin[axis]
         cells = axis_cells(along, voxel_m)
