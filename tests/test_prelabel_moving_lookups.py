@@ -13,7 +13,7 @@ from test_prelabel_moving import cloud
 
 from dustdata.frame import UNKNOWN_INDEX, Frame
 from dustdata.steps.prelabel import LocalSurfaces, MovingReference, PrelabelParams
-from dustdata.steps.prelabel.moving import _ray_voxels
+from dustdata.steps.prelabel.moving import _ray_voxels, to_world, world_axes
 from dustdata.steps.prelabel.moving_cues import (
     _NEAREST_FIRST_STEPS,
     _components,
@@ -279,3 +279,18 @@ def test_ray_voxels_are_the_voxels_of_the_samples_along_each_ray() -> None:
     assert np.array_equal(_ray_voxels(ends.T, origin, voxel_m), expected)  # the ends axis by axis
     assert len(np.unique(expected)) > len(ends)
     assert len(_ray_voxels(ends[:0].T, origin, voxel_m)) == 0
+
+
+def test_world_axes_are_the_pose_transform_axis_by_axis() -> None:
+    rng = np.random.default_rng(8)
+    sweep = cloud(rng.normal(scale=20.0, size=(500, 3)))
+    cos, sin = np.cos(0.7), np.sin(0.7)
+    pose = np.array([[cos, -sin, 0.0, 3.5], [sin, cos, 0.0, -1.25], [0.0, 0.0, 1.0, 0.4], [0.0, 0.0, 0.0, 1.0]])
+    frame = Frame("r", 0, 0, 0, 1, sweep.points, pose=pose)
+    axes = world_axes(frame)
+    sensor = np.stack([sweep.points[axis].astype(np.float64) for axis in "xyz"])
+    assert axes.shape == (3, 500)
+    assert axes.flags.c_contiguous  # each axis one contiguous row
+    assert np.allclose(axes, pose[:3, :3] @ sensor + pose[:3, 3:], rtol=0.0, atol=1e-9)
+    assert np.array_equal(to_world(frame), axes.T)  # the rows, the same bits
+    assert to_world(frame).flags.c_contiguous

@@ -260,8 +260,8 @@ def _ray_voxels(
 ) -> npt.NDArray[np.int64]:
     """Coarse voxels crossed by the rays from ``origin`` to ``ends`` (sampled once per voxel length).
 
-    ``ends`` axis by axis (3, n), and so the arithmetic (gathers from contiguous rows): that of
-    ``voxel_keys(origin + offsets[ray] * fraction)``, element for element.
+    ``ends`` come axis by axis (3, n) and the samples are computed so (gathers from contiguous
+    rows): the arithmetic of ``voxel_keys(origin + offsets[ray] * fraction)``, element for element.
     """
     if ends.shape[1] == 0:
         return np.zeros(0, dtype=np.int64)

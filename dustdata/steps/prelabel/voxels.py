@@ -28,7 +28,7 @@ def voxel_cells(xyz: npt.NDArray[np.float64], voxel_m: float) -> npt.NDArray[np.
 
 
 def axes_cells(axes: npt.NDArray[np.float64], voxel_m: float) -> npt.NDArray[np.int64]:
-    """:func:`voxel_cells` of points given axis by axis (3, n), axis by axis: its transpose, the same bits.
+    """:func:`voxel_cells` of points given axis by axis (3, n), likewise axis by axis: its transpose, the same bits.
 
     Each axis a contiguous row: packing and looking cells up then reads
     contiguous memory, not every third element of (n, 3) rows.
