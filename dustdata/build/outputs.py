@@ -22,6 +22,7 @@ if TYPE_CHECKING:
     from pathlib import Path
 
     from dustdata.dataset.config import DatasetConfig
+    from dustdata.dataset.split_frames import CountedDust
 
     #: ``writer(build, out, **options)``; what it returns (unless None) is shown, as ``str()``, in the summary.
     ExportWriter = Callable[..., object]
@@ -30,8 +31,16 @@ if TYPE_CHECKING:
 EXPORTS_DIR = "exports"
 
 
-def write_outputs(out: Path, config: DatasetConfig, exporters: Mapping[str, ExportWriter] | None) -> list[str]:
+def write_outputs(
+    out: Path,
+    config: DatasetConfig,
+    exporters: Mapping[str, ExportWriter] | None,
+    counted: CountedDust | None = None,
+) -> list[str]:
     """Split the build, then write its exports; one summary line each.
+
+    ``counted``: dust per frame of the recordings just built, which the split then does not
+    count again in their point files (:func:`dustdata.dataset.splits.compute_splits`).
 
     Raises:
         BuildError: the config names an export format that ``exporters`` has no writer for.
@@ -43,7 +52,7 @@ def write_outputs(out: Path, config: DatasetConfig, exporters: Mapping[str, Expo
             f"{config.path}: exports.formats: no writer for {missing[0]!r} "
             "(build_dataset needs exporters=dustdata.views.exports.EXPORTERS)"
         )
-    splits = split_build(out, SplitPlan.from_config(config))
+    splits = split_build(out, SplitPlan.from_config(config), counted)
     lines = [f"splits: {len(splits.subsets)} subset(s) split into {SPLITS_DIR}/ (see {SPLITS_DIR}/{SPLITS_FILE})"]
     for name in config.exports.formats:
         assert exporters is not None

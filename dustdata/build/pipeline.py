@@ -126,7 +126,7 @@ def build_dataset(
         )
         _assemble(out, config, outcomes)
         share_lock()  # the store is complete: exports read it under a shared lock, as any reader
-        notes = write_outputs(out, config, exporters)
+        notes = write_outputs(out, config, exporters, _counted_dust(outcomes))
     return BuildResult(
         out=out, config=config, outcomes=outcomes, seconds=time.monotonic() - started, notes=tuple(notes)
     )
@@ -293,6 +293,18 @@ def _assemble(out: Path, config: DatasetConfig, outcomes: Sequence[RecordingOutc
     stale = {outcome.name: outcome.error for outcome in outcomes if outcome.stale and outcome.error is not None}
     write_manifest(out, manifest_document(config, summaries, failed, stale))
     write_store_record(out)
+
+
+def _counted_dust(outcomes: Sequence[RecordingOutcome]) -> dict[str, tuple[str, dict[int, int]]]:
+    """Dust per frame of the recordings this build wrote, as their workers counted it: the split reads no point file."""
+    return {
+        outcome.name: (
+            outcome.summary.fingerprint,
+            {row["frame"]: dust for row, dust in zip(outcome.rows, outcome.dust, strict=True)},
+        )
+        for outcome in outcomes
+        if outcome.summary is not None and not outcome.failed and len(outcome.dust) == len(outcome.rows) > 0
+    }
 
 
 def _plan(

@@ -30,7 +30,9 @@ class Staged:
 class RecordingOutcome:
     """A recording's result: its summary and frame rows, the error that stopped it, or both.
 
-    Both when a rebuild failed and the last good build was kept (:attr:`stale`).
+    Both when a rebuild failed and the last good build was kept (:attr:`stale`). ``dust``:
+    the dust points of each row's frame, for a recording this build wrote (the split's
+    counts, so it need not read the point file back); empty otherwise.
     """
 
     name: str
@@ -40,6 +42,7 @@ class RecordingOutcome:
     cached: bool = False
     seconds: float = 0.0
     staged: Staged | None = None
+    dust: tuple[int, ...] = ()
 
     @property
     def failed(self) -> bool:

@@ -150,11 +150,11 @@ def build_recording(task: RecordingTask, references: ReferenceCache | None = Non
             with ThreadPoolExecutor(max_workers=1, thread_name_prefix="dustdata-hash") as hashing:
                 hashed = hashing.submit(hash_inputs, files, cached_stats, _sha256(task, sources, references))
                 summary = _summary(recording, fingerprint="", inputs=[])
-                rows, part = _build(task, summary, sources, references)
-                with _dropped_on_error(part):
+                written = _build(task, summary, sources, references)
+                with _dropped_on_error(written.part):
                     inputs, stats = hashed.result()
             summary.fingerprint, summary.inputs = recording_fingerprint(recording, inputs), inputs
-            return _built(recording, summary, rows, _state(summary, part, stats), started)
+            return _built(recording, summary, written, _state(summary, written.part, stats), started)
         inputs, stats = hash_inputs(files, cached_stats, _sha256(task, sources, references))
         fingerprint = recording_fingerprint(recording, inputs)
         if previous.get("fingerprint") == fingerprint and verify_partition(task.out, recording.name, previous):
@@ -162,8 +162,8 @@ def build_recording(task: RecordingTask, references: ReferenceCache | None = Non
             refreshed = worker_fields(previous) | {"stats": stats, "effective_sha256": recording.effective_sha256()}
             return cached_outcome(recording.name, previous, Staged(refreshed))
         summary = _summary(recording, fingerprint=fingerprint, inputs=inputs)
-        rows, part = _build(task, summary, sources, references)
-        return _built(recording, summary, rows, _state(summary, part, stats), started)
+        written = _build(task, summary, sources, references)
+        return _built(recording, summary, written, _state(summary, written.part, stats), started)
     except Exception as error:  # noqa: BLE001 - reported as this recording's failure
         return RecordingOutcome(recording.name, None, error=describe_error(error))
 
@@ -204,15 +204,25 @@ def _state(summary: RecordingSummary, part: Path, stats: dict[str, Any]) -> Stag
     return Staged(state, part)
 
 
+@dataclass(frozen=True, slots=True)
+class _Written:
+    """A recording streamed into its staged point file: the file, its frame rows, each row's dust points."""
+
+    part: Path
+    rows: list[dict[str, Any]]
+    dust: tuple[int, ...]
+
+
 def _built(
-    recording: RecordingConfig, summary: RecordingSummary, rows: list[dict[str, Any]], staged: Staged, started: float
+    recording: RecordingConfig, summary: RecordingSummary, written: _Written, staged: Staged, started: float
 ) -> RecordingOutcome:
-    return RecordingOutcome(recording.name, summary, rows, seconds=time.monotonic() - started, staged=staged)
+    seconds = time.monotonic() - started
+    return RecordingOutcome(recording.name, summary, written.rows, seconds=seconds, staged=staged, dust=written.dust)
 
 
 def _build(
     task: RecordingTask, summary: RecordingSummary, sources: _Sources, references: ReferenceCache | None = None
-) -> tuple[list[dict[str, Any]], Path]:
+) -> _Written:
     """Stream the recording through the steps into a staged point file; ``summary`` is filled in."""
     recording = task.recording
     params = recording.params
@@ -231,6 +241,7 @@ def _build(
         summary.truth = TruthCounts()
     source = sources.data
     temporal = TemporalFeatures(params.temporal)  # frames pass through unless the config asks for them
+    dust: list[int] = []  # per written frame, as frames.parquet's rows: the split counts these
     with RecordingWriter(task.out, recording.name) as writer:
         for frame in data_frames():
             merged = echo_mask(frame, params.echoes, params.echo_tolerance_mm)
@@ -239,7 +250,7 @@ def _build(
             if truth is not None and summary.truth is not None:
                 summary.truth.add(labeled.points["label"] == LABEL_DUST, *truth.classify(labeled))
             final = temporal(manual.apply(labeled))
-            summary.add(final)
+            dust.append(summary.add(final))
             writer.add(final)
             if task.progress is not None:
                 task.progress.put((recording.name, 1, final.n_points, source.progress_fraction(), False))
@@ -247,7 +258,7 @@ def _build(
         manual.warn_unmatched()
         if task.progress is not None:
             task.progress.put((recording.name, 0, 0, 1.0, True))
-    return writer.rows, part
+    return _Written(part, writer.rows, tuple(dust))
 
 
 class _CompleteCount:

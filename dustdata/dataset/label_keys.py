@@ -19,7 +19,6 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from dustdata.dataset.labels import (
@@ -52,6 +51,8 @@ class SourceFrames:
     @classmethod
     def from_frames(cls, frames: pa.Table, recording: str) -> SourceFrames | None:
         """The mapping of ``recording`` in a ``frames.parquet`` table, or None when it has no frames."""
+        import pyarrow.compute as pc  # noqa: PLC0415 - only to convert old label files (0.08 s at every build's start)
+
         rows = frames.filter(pc.field("recording") == recording).select(["frame", "attrs"]).to_pylist()
         if not rows:
             return None

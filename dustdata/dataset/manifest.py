@@ -143,18 +143,20 @@ class RecordingSummary:
     echoes: list[int] = field(default_factory=lambda: [0, 0])
     truth: TruthCounts | None = None
 
-    def add(self, frame: Frame) -> None:
-        """Count one written frame (a comparison per label counted: cheaper than a histogram of every value)."""
+    def add(self, frame: Frame) -> int:
+        """Count one written frame and return its dust points (a comparison per label: cheaper than a histogram)."""
         points = frame.points
         label = points["label"]
+        dust = int(np.count_nonzero(label == LABEL_DUST))
         self.frames += 1
         self.points += frame.n_points
-        self.dust += int(np.count_nonzero(label == LABEL_DUST))
+        self.dust += dust
         self.nondust += int(np.count_nonzero(label == LABEL_NONDUST))
         self.unlabeled += int(np.count_nonzero(label == LABEL_UNLABELED))
         self.manual += int(np.count_nonzero(points["label_source"] == SOURCE_MANUAL))
         later = int(np.count_nonzero(points["echo"]))  # any echo but the first
         self.echoes = [self.echoes[0] + frame.n_points - later, self.echoes[1] + later]
+        return dust
 
     def to_json(self) -> dict[str, Any]:
         """JSON form (also what the per-recording state file stores)."""

@@ -3,7 +3,9 @@
 Frames come from ``frames.parquet`` (sorted by recording and frame, with the source frame
 from ``attrs.source_frame``), each recording's subset and fingerprint from
 ``manifest.json``, and dust points per frame from the point files, through a cache that
-keeps them for recordings whose build did not change.
+keeps them for recordings whose build did not change. A build hands in the counts of the
+recordings it has just built (its workers counted them as they wrote): those point files
+are not read back either.
 """
 
 from __future__ import annotations
@@ -22,9 +24,14 @@ from dustdata.errors import StoreError
 from dustdata.frame import LABEL_DUST
 
 if TYPE_CHECKING:
+    from collections.abc import Mapping
+
     import numpy.typing as npt
 
     IntArray = npt.NDArray[np.int64]
+    #: Dust points per frame of recordings a build has just written, by recording name:
+    #: (the fingerprint of that build, frame index -> dust points of the frame).
+    CountedDust = Mapping[str, tuple[str, Mapping[int, int]]]
 
 
 @dataclass(frozen=True, slots=True)
@@ -44,11 +51,14 @@ class FrameIndex:
         return np.flatnonzero(self.recording == recording)
 
 
-def frame_index(build: Path, *, dust_cache: Path | None = None) -> tuple[FrameIndex, dict[str, str]]:
+def frame_index(
+    build: Path, *, dust_cache: Path | None = None, counted: CountedDust | None = None
+) -> tuple[FrameIndex, dict[str, str]]:
     """The frames of a build and each recording's subset (from ``manifest.json``).
 
     Without ``dust_cache`` every frame's dust count is 0 (no point file is read); with it,
-    counts are taken from that cache file where still valid, else counted.
+    counts are taken from ``counted`` (:data:`CountedDust`) or that cache file where still
+    valid (same fingerprint, every frame), else counted in the point file.
 
     Raises:
         StoreError: ``build`` has no frames.parquet or manifest, or they disagree.
@@ -78,7 +88,7 @@ def frame_index(build: Path, *, dust_cache: Path | None = None) -> tuple[FrameIn
     dust, cache = (
         (np.zeros_like(frame), {})
         if dust_cache is None
-        else _dust_per_frame(build, dust_cache, recording, frame, fingerprints)
+        else _dust_per_frame(build, dust_cache, recording, frame, fingerprints, counted or {})
     )
     index = FrameIndex(
         recording=recording,
@@ -93,9 +103,14 @@ def frame_index(build: Path, *, dust_cache: Path | None = None) -> tuple[FrameIn
 
 
 def _dust_per_frame(
-    build: Path, cache_path: Path, recording: npt.NDArray[np.str_], frame: IntArray, fingerprints: dict[str, str]
+    build: Path,
+    cache_path: Path,
+    recording: npt.NDArray[np.str_],
+    frame: IntArray,
+    fingerprints: dict[str, str],
+    counted: CountedDust,
 ) -> tuple[IntArray, dict[str, Any]]:
-    """Dust points of every frame: counted in the point files, or taken from the cache.
+    """Dust points of every frame: handed in by the build, taken from the cache, or counted in the point files.
 
     The cache keeps each recording's counts with the fingerprint of the build that wrote
     its point file (``manifest.json``), so that a build which rebuilt nothing reads no
@@ -110,7 +125,10 @@ def _dust_per_frame(
     for name in sorted(set(recording.tolist())):
         rows = np.flatnonzero(recording == name)
         entry = cached.get(name) if isinstance(cached, dict) else None
-        if (
+        handed = _handed_in(counted.get(name), fingerprints[name], frame[rows])
+        if handed is not None:
+            counts = handed
+        elif (
             isinstance(entry, dict)
             and entry.get("fingerprint") == fingerprints[name]
             and len(entry["dust"]) == len(rows)
@@ -121,6 +139,17 @@ def _dust_per_frame(
         dust[rows] = counts
         fresh[name] = {"fingerprint": fingerprints[name], "dust": counts.tolist()}
     return dust, {"recordings": fresh}
+
+
+def _handed_in(entry: tuple[str, Mapping[int, int]] | None, fingerprint: str, frames: IntArray) -> IntArray | None:
+    """A recording's counts as the build handed them in, when of this build and for every one of ``frames``."""
+    if entry is None or entry[0] != fingerprint:
+        return None
+    per_frame = entry[1]
+    try:
+        return np.asarray([per_frame[number] for number in frames.tolist()], dtype=np.int64)
+    except KeyError:
+        return None
 
 
 def _count_dust(build: Path, name: str, frames: IntArray) -> IntArray:

@@ -45,6 +45,7 @@ if TYPE_CHECKING:
     import numpy.typing as npt
 
     from dustdata.dataset.config import DatasetConfig
+    from dustdata.dataset.split_frames import CountedDust
 
     IntArray = npt.NDArray[np.int64]
 
@@ -154,14 +155,17 @@ class Splits:
         return np.flatnonzero(np.isin(self.index.recording, subset.recordings) & (self.split == split))
 
 
-def compute_splits(build: Path, plan: SplitPlan) -> Splits:
+def compute_splits(build: Path, plan: SplitPlan, counted: CountedDust | None = None) -> Splits:
     """Assign every frame of ``build`` to a split per ``plan``; checked for leakage, nothing written.
+
+    ``counted``: dust per frame of the recordings the build has just written (their point
+    files are then not read back; :func:`dustdata.dataset.split_frames.frame_index`).
 
     Raises:
         SplitError: a recording's subset is not in the plan, or the result leaks.
         StoreError: the build cannot be read.
     """
-    index, subset_of = frame_index(build, dust_cache=Path(build) / SPLITS_DIR / DUST_CACHE)
+    index, subset_of = frame_index(build, dust_cache=Path(build) / SPLITS_DIR / DUST_CACHE, counted=counted)
     targets = dict(plan.targets)
     missing = sorted({subset for subset in subset_of.values() if subset not in targets})
     if missing:
@@ -488,9 +492,9 @@ def _list_entries(path: Path) -> list[tuple[int, tuple[str, int]]]:
     return entries
 
 
-def split_build(build: Path, plan: SplitPlan) -> Splits:
-    """Compute, check and write a build's split lists; warn about splits left empty."""
-    splits = compute_splits(build, plan)
+def split_build(build: Path, plan: SplitPlan, counted: CountedDust | None = None) -> Splits:
+    """Compute, check and write a build's split lists; warn about splits left empty (``counted``: compute_splits)."""
+    splits = compute_splits(build, plan, counted)
     write_splits(build, splits)
     for warning in splits.warnings:
         warnings.warn(warning, stacklevel=2)
