@@ -19,12 +19,13 @@ from dustdata.dataset.config import SPLIT_NAMES, load_config, shipped_schema
 from dustdata.dataset.split_search import Units, search
 from dustdata.dataset.splits import (
     DROPPED,
+    DUST_CACHE,
     SplitPlan,
     check_leakage,
     compute_splits,
     read_assignment,
 )
-from dustdata.errors import ConfigError, SplitError
+from dustdata.errors import ConfigError, SplitError, StoreError
 
 import split_builds
 
@@ -169,6 +170,24 @@ def test_dust_share_per_split_counts_the_points(built: Path) -> None:
             frame = part.column("frame").to_numpy()
             dust += int(np.count_nonzero(part.column("label").to_numpy()[frame == to_frame[name, source]] == 1))
         assert hall["splits"][split]["dust_points"] == dust > 0
+
+
+def test_split_takes_the_counts_a_build_hands_in_and_they_equal_a_recount(built: Path, tmp_path: Path) -> None:
+    copy = tmp_path / "out"
+    shutil.copytree(built, copy)
+    cache = copy / "splits" / DUST_CACHE
+    handed = json.loads(cache.read_text())["recordings"]  # the build wrote it from its workers' counts
+    cache.unlink()
+    plan = SplitPlan.from_config(load_config(built.parent / "dataset.toml"))
+    assert compute_splits(copy, plan).index.dust_cache["recordings"] == handed  # counted in the point files
+    cache.unlink(missing_ok=True)
+    (copy / "points" / "recording=h1" / "part-00000.parquet").write_bytes(b"not parquet")
+    frames = [row["frame"] for row in pq.read_table(copy / "frames.parquet").to_pylist() if row["recording"] == "h1"]
+    counted = {"h1": (handed["h1"]["fingerprint"], dict.fromkeys(frames, 7))}
+    index = compute_splits(copy, plan, counted).index  # the damaged point file is not read
+    assert index.dust[index.rows("h1")].tolist() == [7] * len(frames)
+    with pytest.raises(StoreError, match="recording=h1"):  # counts of another build of h1 are not taken
+        compute_splits(copy, plan, {"h1": ("another build", dict.fromkeys(frames, 7))})
 
 
 def test_rebuild_rewrites_no_list_and_split_command_reproduces_them(built: Path) -> None:
