@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import json
+import threading
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from test_build import build, make_dataset
 
-from dustdata.build import STATE_DIR, references, state, worker
+from dustdata.build import STATE_DIR, hashes, references, state, worker
 from dustdata.build.references import shared_sha256
 from dustdata.dataset.config import load_config
 from dustdata.dataset.integrity import file_sha256
@@ -15,8 +17,6 @@ from dustdata.dataset.integrity import file_sha256
 import build_scene
 
 if TYPE_CHECKING:
-    from pathlib import Path
-
     import pytest
 
 
@@ -106,3 +106,40 @@ def test_one_process_reads_a_shared_reference_once(tmp_path: Path, monkeypatch: 
     reference.write_bytes(b"changed")  # another size and time: read again
     assert state.hash_inputs(files, {}, cache.sha256([reference]))[0][0]["sha256"] == file_sha256(reference)
     assert read == [reference, own, own, reference, own]
+
+
+def test_hashes_worked_out_ahead_are_taken_and_a_changed_file_is_hashed_again(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    reference, own, files, alone, _ = _counted_inputs(tmp_path, monkeypatch)
+    folder = tmp_path / "ahead"
+    folder.mkdir()
+    stopped = threading.Event()
+    stopped.set()
+    hashes.hash_ahead(folder, [reference], stopped)  # told to stop: hashes nothing
+    assert list(folder.iterdir()) == []
+    hashes.hash_ahead(folder, [tmp_path / "missing.bin", reference], threading.Event())  # the missing file skipped
+    assert len(list(folder.iterdir())) == 1
+    read: list[Path] = []
+
+    def counting(path: Path) -> str:
+        read.append(path)
+        return file_sha256(path)
+
+    assert state.hash_inputs(files, {}, hashes.through_folder(folder, counting)) == alone
+    assert read == [own]  # the reference's hash was taken from the folder, the other file's left there
+    assert state.hash_inputs(files, {}, hashes.through_folder(folder, counting)) == alone
+    assert read == [own]
+    reference.write_bytes(b"changed")  # another size and time: hashed again
+    assert state.hash_inputs(files, {}, hashes.through_folder(folder, counting))[0][0]["sha256"] == file_sha256(
+        reference
+    )
+    assert read == [own, reference]
+
+
+def test_a_pool_build_records_the_hashes_of_a_one_job_build_and_removes_its_folder(tmp_path: Path) -> None:
+    config = make_dataset(tmp_path / "data")
+    assert build(config, tmp_path / "one", jobs=1).ok  # type: ignore[attr-defined]
+    assert build(config, tmp_path / "pool", jobs=2).ok  # type: ignore[attr-defined]
+    assert _recorded(tmp_path / "pool") == _recorded(tmp_path / "one")
+    assert [path.name for path in (tmp_path / "pool" / STATE_DIR).iterdir() if path.name.startswith(".")] == []

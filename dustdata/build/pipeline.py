@@ -28,7 +28,7 @@ import json
 import shutil
 import time
 from concurrent.futures.process import BrokenProcessPool
-from contextlib import contextmanager, suppress
+from contextlib import AbstractContextManager, contextmanager, nullcontext, suppress
 from dataclasses import replace
 from functools import partial
 from pathlib import Path
@@ -36,12 +36,20 @@ from typing import TYPE_CHECKING, Any
 
 from dustdata.build import STATE_DIR
 from dustdata.build.executors import default_jobs, run_tasks
+from dustdata.build.hashes import hashing_ahead, input_paths
 from dustdata.build.outputs import write_outputs
 from dustdata.build.progress import progress_sink
 from dustdata.build.publish import keep_last_good, publish
 from dustdata.build.references import ReferenceCache
 from dustdata.build.result import BuildResult, RecordingOutcome
-from dustdata.build.state import STORE_RECORD, cached_outcome, read_state, unchanged, write_store_record
+from dustdata.build.state import (
+    STORE_RECORD,
+    cached_outcome,
+    read_state,
+    state_path,
+    unchanged,
+    write_store_record,
+)
 from dustdata.build.worker import RecordingTask, build_recording, describe_error, reference_settings
 from dustdata.dataset.config import RecordingConfig, load_config
 from dustdata.dataset.label_keys import migrate_label_files
@@ -97,15 +105,20 @@ def build_dataset(
         planned = [_plan(recording, out, opener, force=force) for recording in config.recordings]
         tasks = [item for item in planned if isinstance(item, RecordingTask)]
         workers = min(jobs or default_jobs(), max(len(tasks), 1)) if executor == "local" else jobs
-        shared = None
+        shared = ahead = None
         if executor != "local" or (workers or 1) > 1:
             shared = temporary_sibling(out / STATE_DIR / "references")  # removed with the other temporaries
             tasks = _scheduled(tasks, shared, workers or default_jobs())
+        if executor == "local" and (workers or 1) > 1:
+            ahead = temporary_sibling(out / STATE_DIR / "hashes")
+            tasks = [replace(task, hash_folder=ahead) for task in tasks]
         with (
             progress_sink(
                 enabled=bool(tasks) and interactive() and executor == "local", pool=(workers or 1) > 1
             ) as sink,
             _removed_after(shared),
+            _removed_after(ahead),
+            _hashed_ahead(ahead, tasks, workers or 1),
         ):
             tasks = [_with_progress(task, sink) for task in tasks]
             results = run_tasks(
@@ -194,6 +207,29 @@ def _map_settings(recording: RecordingConfig) -> str:
 def _maps(recording: RecordingConfig) -> bool:
     """Whether the recording is labeled against a reference map (the model workers can share)."""
     return recording.params.prelabel.resolved_method(recording.kind) == "map"
+
+
+def _hashed_ahead(folder: Path | None, tasks: Sequence[RecordingTask], workers: int) -> AbstractContextManager[None]:
+    """Hash the raw inputs of the pool's later tasks, last first, while it runs (:mod:`dustdata.build.hashes`).
+
+    Only of tasks with nothing recorded to compare with (first or forced builds), whose
+    workers hash every input; not of the ``workers`` tasks that start the pool, which
+    their workers hash at once.
+    """
+    if folder is None:
+        return nullcontext()
+    later = [
+        task.recording
+        for task in tasks[workers:]
+        if task.force or not state_path(task.out, task.recording.name).is_file()
+    ]
+    paths = dict.fromkeys(
+        path
+        for recording in reversed(later)
+        for root in (recording.source.path, recording.reference.path)
+        for path in input_paths(root)
+    )
+    return hashing_ahead(folder, paths)
 
 
 @contextmanager

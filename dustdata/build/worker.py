@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from dustdata import __version__
+from dustdata.build.hashes import through_folder
 from dustdata.build.references import ReferenceCache, shared_sha256
 from dustdata.build.result import RecordingOutcome, Staged
 from dustdata.build.state import (
@@ -60,6 +61,8 @@ class RecordingTask:
     progress: Any = None
     #: where workers share the reference model other recordings of this build use too (None: not shared)
     reference_folder: Path | None = None
+    #: where the build process leaves input hashes it worked out ahead (:mod:`dustdata.build.hashes`)
+    hash_folder: Path | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -100,12 +103,16 @@ def _sha256(task: RecordingTask, sources: _Sources, references: ReferenceCache |
     """How to hash the recording's inputs: a shared reference's files through the task's folder or ``references``.
 
     Either way read once: by the first worker that needs them, or in this process's first recording against them.
+    Any file the build process hashed ahead is not read at all.
     """
+    hashed: Callable[[Path], str]
     if sources.reference is sources.data:
-        return file_sha256
-    if task.reference_folder is not None:
-        return shared_sha256(task.reference_folder, sources.reference.input_files())
-    return file_sha256 if references is None else references.sha256(sources.reference.input_files())
+        hashed = file_sha256
+    elif task.reference_folder is not None:
+        hashed = shared_sha256(task.reference_folder, sources.reference.input_files())
+    else:
+        hashed = file_sha256 if references is None else references.sha256(sources.reference.input_files())
+    return through_folder(task.hash_folder, hashed)
 
 
 def source_options(recording: RecordingConfig, spec: SourceSpec) -> dict[str, Any]:
