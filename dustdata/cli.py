@@ -117,19 +117,23 @@ def build(
 
     # a first or forced build runs every recording in the pool: its imports run beside the ones below
     start_fork_server(jobs, executor, every_recording=force or not (out / STATE_DIR).is_dir())
+    from dustdata.build.executors import end_fork_server  # noqa: PLC0415
     from dustdata.build.pipeline import build_dataset  # noqa: PLC0415
     from dustdata.views.exports import EXPORTERS  # noqa: PLC0415
 
-    result = build_dataset(
-        config,
-        out,
-        jobs=jobs,
-        executor=executor,
-        ray_address=ray_address,
-        force=force,
-        fail_fast=not keep_going,
-        exporters=EXPORTERS,
-    )
+    try:
+        result = build_dataset(
+            config,
+            out,
+            jobs=jobs,
+            executor=executor,
+            ray_address=ray_address,
+            force=force,
+            fail_fast=not keep_going,
+            exporters=EXPORTERS,
+        )
+    finally:
+        end_fork_server()  # this command runs no other pool: not kept for its teardown
     click.echo(result.describe())
     if not result.ok:
         for outcome in result.failed:

@@ -37,6 +37,29 @@ def test_fork_server_starts_only_for_a_first_build_in_a_local_pool_and_once() ->
     assert json.loads(completed.stdout) == [0, 0, 0, 1, 1]
 
 
+ENDED = """
+import json, time, psutil, multiprocessing.forkserver as forkserver
+from dustdata.build.executors import end_fork_server, run_tasks, start_fork_server
+
+start_fork_server(2)
+first = forkserver._forkserver._forkserver_pid
+end_fork_server()
+for _ in range(200):  # ended at once, not reaped (multiprocessing reaps it when it next needs a server)
+    if psutil.Process(first).status() == psutil.STATUS_ZOMBIE:
+        break
+    time.sleep(0.05)
+ended = psutil.Process(first).status() == psutil.STATUS_ZOMBIE
+results = run_tasks(abs, [-1, -2], jobs=2)  # a later pool gets a new server
+print(json.dumps([ended, forkserver._forkserver._forkserver_pid not in (None, first), results]))
+"""
+
+
+def test_an_ended_fork_server_is_gone_at_once_and_a_later_pool_starts_another() -> None:
+    completed = subprocess.run([sys.executable, "-c", ENDED], capture_output=True, text=True, check=False, timeout=120)
+    assert completed.returncode == 0, completed.stderr
+    assert json.loads(completed.stdout) == [True, True, [1, 2]]
+
+
 BUILD_PROCESS_IMPORTS = """
 import json, sys
 from pathlib import Path

@@ -13,6 +13,7 @@ from __future__ import annotations
 import multiprocessing
 import multiprocessing.forkserver
 import os
+import signal
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from contextlib import suppress
@@ -67,6 +68,22 @@ def start_fork_server(jobs: int | None, executor: str = "local", *, every_record
         return
     multiprocessing.get_context("forkserver").set_forkserver_preload(list(_PRELOAD))
     multiprocessing.forkserver.ensure_running()
+
+
+def end_fork_server() -> None:
+    """End the local pool's fork server now (SIGTERM: it holds no data), for a command that is done with pools.
+
+    Left to exit with the command, the server would first tear down its imported modules (a
+    tenth of a second or more) while it still holds the command's stdout and stderr open:
+    whatever reads them (a pipe, ``subprocess.run(capture_output=True)``) waits for it. Only
+    once the pool's workers have exited (they die with the server). A later pool in this
+    process starts a new server (:mod:`multiprocessing.forkserver` sees this one gone).
+    """
+    server = getattr(multiprocessing.forkserver, "_forkserver", None)
+    pid = getattr(server, "_forkserver_pid", None)
+    if isinstance(pid, int):
+        with suppress(OSError):
+            os.kill(pid, signal.SIGTERM)  # reaped by multiprocessing (next pool) or with this process
 
 
 def run_tasks(
