@@ -38,17 +38,13 @@ def test_fork_server_starts_only_for_a_first_build_in_a_local_pool_and_once() ->
 
 
 ENDED = """
-import json, time, psutil, multiprocessing.forkserver as forkserver
+import json, psutil, multiprocessing.forkserver as forkserver
 from dustdata.build.executors import end_fork_server, run_tasks, start_fork_server
 
 start_fork_server(2)
 first = forkserver._forkserver._forkserver_pid
 end_fork_server()
-for _ in range(200):  # ended at once, not reaped (multiprocessing reaps it when it next needs a server)
-    if psutil.Process(first).status() == psutil.STATUS_ZOMBIE:
-        break
-    time.sleep(0.05)
-ended = psutil.Process(first).status() == psutil.STATUS_ZOMBIE
+ended = psutil.Process(first).status() == psutil.STATUS_ZOMBIE  # gone on return, not reaped (multiprocessing does)
 results = run_tasks(abs, [-1, -2], jobs=2)  # a later pool gets a new server
 print(json.dumps([ended, forkserver._forkserver._forkserver_pid not in (None, first), results]))
 """

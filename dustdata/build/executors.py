@@ -83,7 +83,10 @@ def end_fork_server() -> None:
     pid = getattr(server, "_forkserver_pid", None)
     if isinstance(pid, int):
         with suppress(OSError):
-            os.kill(pid, signal.SIGTERM)  # reaped by multiprocessing (next pool) or with this process
+            os.kill(pid, signal.SIGTERM)
+            # gone before this returns (a pool started next must not reach it), yet not reaped:
+            # multiprocessing reaps it when it next needs a server, or it goes with this process
+            os.waitid(os.P_PID, pid, os.WEXITED | os.WNOWAIT)
 
 
 def run_tasks(
