@@ -43,7 +43,6 @@ Usage: .venv/bin/python benchmarks/build.py [--skip-simulator] [--jobs N] [--run
 from __future__ import annotations
 
 import argparse
-import ctypes
 import json
 import os
 import shutil
@@ -52,7 +51,6 @@ import sys
 import tempfile
 import time
 import tomllib
-from contextlib import suppress
 from pathlib import Path
 from statistics import median
 
@@ -60,10 +58,16 @@ ROOT = Path(__file__).resolve().parents[1]
 TESTS = ROOT / "tests"
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from processes import ProcessRun, alternate, best, compile_bytecode, least_cpu, middle, run_process  # noqa: E402
-
-#: ``prctl`` option: orphaned descendants are re-parented to this process (Linux).
-PR_SET_CHILD_SUBREAPER = 36
+from processes import (  # noqa: E402
+    adopt_orphans,
+    alternate,
+    best,
+    compile_bytecode,
+    least_cpu,
+    middle,
+    run_process,
+    run_tree,
+)
 
 #: Seconds of recording per sweep (the simulated sensors run at 10 Hz).
 SWEEP_S = 0.1
@@ -242,30 +246,6 @@ def kept_frames(out: Path) -> tuple[int, int, int]:
     frames = pq.read_table(out / "frames.parquet", columns=["n_points"])
     size = sum(path.stat().st_size for path in (out / "points").rglob("*.parquet"))
     return frames.num_rows, int(sum(frames.column("n_points").to_pylist())), size
-
-
-def adopt_orphans() -> None:
-    """Make this process the reaper of its orphaned descendants (Linux), so their CPU time is counted.
-
-    The local executor's workers are children of multiprocessing's fork server, which the
-    build never waits for: without this, ``wait4`` would report the build process alone.
-    """
-    with suppress(OSError, AttributeError):
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(PR_SET_CHILD_SUBREAPER, 1, 0, 0, 0)
-
-
-def run_tree(argv: list[str], env: dict[str, str] | None = None) -> ProcessRun:
-    """:func:`run_process` plus the CPU time of descendants left running when it exited (the fork server)."""
-    run = run_process(argv, env=env)
-    cpu = run.cpu_s
-    while True:
-        try:
-            _, _, usage = os.wait4(-1, 0)
-        except ChildProcessError:
-            break
-        cpu += usage.ru_utime + usage.ru_stime
-    return ProcessRun(run.wall_s, run.peak_rss_mib, run.stdout, cpu)
 
 
 def fresh(out: Path) -> Path:

@@ -8,10 +8,12 @@ from the kernel (``wait4``), not from sampling.
 from __future__ import annotations
 
 import compileall
+import ctypes
 import os
 import subprocess
 import tempfile
 import time
+from contextlib import suppress
 from dataclasses import dataclass
 from statistics import median
 from typing import TYPE_CHECKING
@@ -51,6 +53,34 @@ def run_process(argv: Sequence[str], *, env: dict[str, str] | None = None) -> Pr
             message = f"{' '.join(argv[:4])} ... failed ({child.returncode}):\n{errors.read()[-2000:]}"
             raise SystemExit(message)
     return ProcessRun(wall, usage.ru_maxrss / 1024, stdout, usage.ru_utime + usage.ru_stime)
+
+
+#: ``prctl`` option: orphaned descendants are re-parented to this process (Linux).
+PR_SET_CHILD_SUBREAPER = 36
+
+
+def adopt_orphans() -> None:
+    """Make this process the reaper of its orphaned descendants (Linux), so their CPU time is counted.
+
+    The local executor's workers are children of multiprocessing's fork server, which the
+    build never waits for: without this, ``wait4`` would report the build process alone.
+    """
+    with suppress(OSError, AttributeError):
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(PR_SET_CHILD_SUBREAPER, 1, 0, 0, 0)
+
+
+def run_tree(argv: list[str], env: dict[str, str] | None = None) -> ProcessRun:
+    """:func:`run_process` plus the CPU time of descendants left running when it exited (the fork server)."""
+    run = run_process(argv, env=env)
+    cpu = run.cpu_s
+    while True:
+        try:
+            _, _, usage = os.wait4(-1, 0)
+        except ChildProcessError:
+            break
+        cpu += usage.ru_utime + usage.ru_stime
+    return ProcessRun(run.wall_s, run.peak_rss_mib, run.stdout, cpu)
 
 
 def compile_bytecode(checkout: Path) -> None:

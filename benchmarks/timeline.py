@@ -12,7 +12,11 @@ worker to build it). From the log:
 - workers: per worker process, the recordings it ran and its busy seconds;
 - idle: core-seconds between the first recording's start and the last one's end that no
   worker used, and the part of it spent waiting for a map;
-- tail: from the last recording's end to the command's exit (splits, manifest, exports).
+- tail: from the last recording's end to the command's exit (splits, manifest, exports), that
+  is until its output closes: a process it leaves running with its stdout (the fork server)
+  counts, as it does for a pipe or ``subprocess.run(capture_output=True)``;
+- CPU: user + system seconds of every process of the command (this process adopts the fork
+  server's workers as a sub-reaper), what the machine's other load does not stretch.
 
 ``--against CHECKOUT`` alternates another commit's work tree. Outputs are not compared here
 (``benchmarks/build.py`` does that).
@@ -33,7 +37,7 @@ from pathlib import Path
 from statistics import median
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from processes import compile_bytecode, run_process
+from processes import adopt_orphans, compile_bytecode, run_tree
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -103,10 +107,11 @@ class Span:
 
 @dataclass(frozen=True)
 class Timeline:
-    """One whole build command, read from its log."""
+    """One whole build command, read from its log; ``cpu_s``: user + system of all its processes."""
 
     wall_s: float
     spans: list[Span]
+    cpu_s: float
 
     @property
     def recordings(self) -> list[Span]:
@@ -137,7 +142,7 @@ def run(checkout: Path, config: Path, out: Path, jobs: int, probe: Path) -> Time
     log = probe / "log.txt"
     log.unlink(missing_ok=True)
     env = {**os.environ, "PYTHONPATH": f"{probe}:{checkout}", "TIMELINE_LOG": str(log), "TIMELINE_T0": f"{time.time()}"}
-    finished = run_process(
+    finished = run_tree(
         # -P: dustdata from PYTHONPATH (the checkout), never from the working directory, which -m puts first
         [sys.executable, "-P", "-m", "dustdata", "build", str(config), "--out", str(out), "--jobs", str(jobs)],
         env=env,
@@ -146,13 +151,13 @@ def run(checkout: Path, config: Path, out: Path, jobs: int, probe: Path) -> Time
     for line in log.read_text().splitlines():
         pid, kind, name, start, end = line.split()
         spans.append(Span(int(pid), kind, name, float(start), float(end)))
-    return Timeline(finished.wall_s, spans)
+    return Timeline(finished.wall_s, spans, finished.cpu_s)
 
 
 def describe(label: str, timeline: Timeline, jobs: int) -> str:
     """One run in a few lines: start-up, each worker's recordings, idle core-seconds, tail."""
     head = (
-        f"{label}: {timeline.wall_s:.2f} s wall; start-up {timeline.startup_s():.2f} s, "
+        f"{label}: {timeline.wall_s:.2f} s wall, {timeline.cpu_s:.2f} CPU s; start-up {timeline.startup_s():.2f} s, "
         f"idle {timeline.idle_core_s(jobs):.2f} core-s while recordings ran, tail {timeline.tail_s():.2f} s"
     )
     lines = [head]
@@ -174,6 +179,7 @@ def main() -> None:
     parser.add_argument("--runs", type=int, default=3, help="alternated whole-command runs per checkout")
     parser.add_argument("--against", type=Path, help="another commit's work tree, alternated with this one")
     args = parser.parse_args()
+    adopt_orphans()  # the fork server's workers: their CPU time counts
     if not args.config.is_file():
         parser.error(f"{args.config}: no such config")
     checkouts = {"this": ROOT} | ({"against": args.against.resolve()} if args.against else {})
@@ -196,6 +202,7 @@ def main() -> None:
         )
         for what, values in (
             ("wall", [timeline.wall_s for timeline in timelines]),
+            ("CPU s (every process)", [timeline.cpu_s for timeline in timelines]),
             ("start-up", [timeline.startup_s() for timeline in timelines]),
             ("idle core-s", [timeline.idle_core_s(args.jobs) for timeline in timelines]),
             ("tail", [timeline.tail_s() for timeline in timelines]),
