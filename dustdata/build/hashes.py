@@ -8,7 +8,8 @@ file looks there first and hashes, and leaves there, only what it does not find.
 the same, only it runs on the core that was idle (and a worker's hash of a file the build
 process has not reached yet saves the build process that file). The hashing thread runs at
 the lowest priority (nice 19, Linux): on a machine with no idle core it yields to the fork
-server and the workers instead of slowing them, and it stops, mid-file, when the pool is done.
+server and the workers instead of slowing them; and the build stops it, mid-file, when the first
+recording is done: from then on its pool starts the tasks it was hashing for.
 
 Each hash is keyed by the file's resolved path, size and times, so a file changed since is
 hashed again; a hash is left only when the file did not change while it was being read.
@@ -121,8 +122,11 @@ def _hash_ahead_quietly(folder: Path, paths: list[Path], stop: threading.Event) 
 
 
 @contextmanager
-def hashing_ahead(folder: Path, paths: Iterable[Path]) -> Iterator[None]:
-    """Run :func:`hash_ahead` on a thread of its own while the block runs (hashing releases the GIL)."""
+def hashing_ahead(folder: Path, paths: Iterable[Path]) -> Iterator[Callable[[], None]]:
+    """Run :func:`hash_ahead` on a thread of its own until the block ends; yields the function that stops it sooner.
+
+    Hashing releases the GIL: the block runs on meanwhile.
+    """
     folder.mkdir(parents=True, exist_ok=True)
     stop = threading.Event()
     thread = threading.Thread(
@@ -130,7 +134,7 @@ def hashing_ahead(folder: Path, paths: Iterable[Path]) -> Iterator[None]:
     )
     thread.start()
     try:
-        yield
+        yield stop.set
     finally:
         stop.set()
         thread.join()

@@ -62,7 +62,7 @@ from dustdata.progress import interactive
 from dustdata.sources import open_source
 
 if TYPE_CHECKING:
-    from collections.abc import Callable, Iterator, Mapping, Sequence
+    from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 
     from dustdata.build.outputs import ExportWriter
     from dustdata.dataset.config import DatasetConfig
@@ -118,7 +118,7 @@ def build_dataset(
             ) as sink,
             _removed_after(shared),
             _removed_after(ahead),
-            _hashed_ahead(ahead, tasks, workers or 1),
+            _hashed_ahead(ahead, tasks, workers or 1) as stop_hashing_ahead,
         ):
             tasks = [_with_progress(task, sink) for task in tasks]
             results = run_tasks(
@@ -129,7 +129,7 @@ def build_dataset(
                 ray_address=ray_address,
                 failed=lambda outcome: outcome.failed,
                 fail_fast=fail_fast,
-                on_result=partial(publish, out),
+                on_result=partial(_published, out, stop_hashing_ahead),
                 error_result=_executor_failure,
             )
         by_name = {task.recording.name: result for task, result in zip(tasks, results, strict=True)}
@@ -209,27 +209,39 @@ def _maps(recording: RecordingConfig) -> bool:
     return recording.params.prelabel.resolved_method(recording.kind) == "map"
 
 
-def _hashed_ahead(folder: Path | None, tasks: Sequence[RecordingTask], workers: int) -> AbstractContextManager[None]:
-    """Hash the raw inputs of the pool's later tasks, last first, while it runs (:mod:`dustdata.build.hashes`).
+def _hashed_ahead(
+    folder: Path | None, tasks: Sequence[RecordingTask], workers: int
+) -> AbstractContextManager[Callable[[], None]]:
+    """Hash the raw inputs of the pool's later tasks, last first, while it starts (:mod:`dustdata.build.hashes`).
 
     Only of tasks with nothing recorded to compare with (first or forced builds), whose
-    workers hash every input; not of the ``workers`` tasks that start the pool, which
-    their workers hash at once.
+    workers hash every input; none of the files of the ``workers`` tasks that start the
+    pool, which their workers hash at once. Yields the function that stops it.
     """
     if folder is None:
-        return nullcontext()
+        return nullcontext(lambda: None)
+
+    def files(recordings: Iterable[RecordingConfig]) -> list[Path]:
+        return [
+            path
+            for recording in recordings
+            for root in (recording.source.path, recording.reference.path)
+            for path in input_paths(root)
+        ]
+
     later = [
         task.recording
         for task in tasks[workers:]
         if task.force or not state_path(task.out, task.recording.name).is_file()
     ]
-    paths = dict.fromkeys(
-        path
-        for recording in reversed(later)
-        for root in (recording.source.path, recording.reference.path)
-        for path in input_paths(root)
-    )
-    return hashing_ahead(folder, paths)
+    starting = set(files(task.recording for task in tasks[:workers]))
+    return hashing_ahead(folder, [path for path in dict.fromkeys(files(reversed(later))) if path not in starting])
+
+
+def _published(out: Path, stop_hashing_ahead: Callable[[], None], outcome: RecordingOutcome) -> RecordingOutcome:
+    """Publish a finished recording; hashing ahead stops: the pool starts the tasks it hashed for from now on."""
+    stop_hashing_ahead()
+    return publish(out, outcome)
 
 
 @contextmanager
