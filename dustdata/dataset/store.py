@@ -223,16 +223,15 @@ def _write_options(schema: pa.Schema) -> dict[str, Any]:
     }
 
 
-def _frame_batch(frame: Frame, schema: pa.Schema) -> pa.RecordBatch:
-    """The frame's points as one record batch in file order (zero-copy from its columns)."""
+def _frame_batch(frame: Frame, schema: pa.Schema, columns: Sequence[tuple[str, pa.DataType]]) -> pa.RecordBatch:
+    """The frame's points as one record batch in file order (zero-copy from its columns).
+
+    ``columns``: the schema's (name, type) pairs, looked up once per file, not per frame and column.
+    """
+    points = frame.points
     arrays = [
-        pa.array(
-            np.full(frame.n_points, frame.frame, dtype=np.uint32)
-            if schema_field.name == "frame"
-            else frame.points[schema_field.name],
-            type=schema_field.type,
-        )
-        for schema_field in schema
+        pa.array(np.full(frame.n_points, frame.frame, dtype=np.uint32) if name == "frame" else points[name], type=kind)
+        for name, kind in columns
     ]
     return pa.RecordBatch.from_arrays(arrays, schema=schema)
 
@@ -262,6 +261,7 @@ class RecordingWriter:
     rows: list[dict[str, Any]] = field(default_factory=list)
     _writer: pq.ParquetWriter | None = None
     _schema: pa.Schema | None = None
+    _columns: list[tuple[str, pa.DataType]] = field(default_factory=list)
     _tmp: Path | None = None
     _pending: list[pa.RecordBatch] = field(default_factory=list)
     _pending_points: int = 0
@@ -280,7 +280,8 @@ class RecordingWriter:
             raise StoreError(msg)
         if self._schema is None:
             self._schema = points_schema_for(frame)
-        self._pending.append(_frame_batch(frame, self._schema))
+            self._columns = [(schema_field.name, schema_field.type) for schema_field in self._schema]
+        self._pending.append(_frame_batch(frame, self._schema, self._columns))
         self._pending_points += frame.n_points
         self.rows.append(frame_row(frame))
         if self._pending_points >= self.row_group_points:
