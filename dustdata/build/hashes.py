@@ -141,7 +141,13 @@ def hashing_ahead(folder: Path, paths: Iterable[Path]) -> Iterator[Callable[[], 
 
 
 def input_paths(path: Path) -> list[Path]:
-    """The files of a recording's raw input: the file itself, or a folder's files (a ROS 2 bag), sorted."""
-    if path.is_dir():
-        return sorted(file for file in path.rglob("*") if file.is_file())
+    """The files of a recording's raw input: the file itself, or a folder's files (a ROS 2 bag), sorted.
+
+    Empty when it cannot be listed: the worker that opens it names the problem.
+    """
+    try:
+        if path.is_dir():
+            return sorted(file for file in path.rglob("*") if file.is_file())
+    except OSError:
+        return []
     return [path] if path.is_file() else []
