@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import json
 import threading
+from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from test_build import build, make_dataset
 
-from dustdata.build import STATE_DIR, hashes, references, state, worker
+from dustdata.build import STATE_DIR, hashes, pipeline, references, state, worker
 from dustdata.build.references import shared_sha256
 from dustdata.dataset.config import load_config
 from dustdata.dataset.integrity import file_sha256
@@ -143,3 +144,18 @@ def test_a_pool_build_records_the_hashes_of_a_one_job_build_and_removes_its_fold
     assert build(config, tmp_path / "pool", jobs=2).ok  # type: ignore[attr-defined]
     assert _recorded(tmp_path / "pool") == _recorded(tmp_path / "one")
     assert [path.name for path in (tmp_path / "pool" / STATE_DIR).iterdir() if path.name.startswith(".")] == []
+
+
+def test_the_build_process_hashes_ahead_the_later_tasks_inputs_last_first(tmp_path: Path) -> None:
+    config = load_config(make_dataset(tmp_path / "data"))
+    out = tmp_path / "out"
+    (out / STATE_DIR).mkdir(parents=True)
+    tasks = [worker.RecordingTask(recording, out) for recording in config.recordings]  # s1, s2, m1
+    raw = (tmp_path / "data" / "raw").resolve()
+    m1, s2 = [raw / "m1.scene", raw / "m1_clean.scene"], [raw / "s2.scene", raw / "s2_clean.scene"]
+    assert [path.resolve() for path in pipeline.ahead_paths(tasks, 1)] == m1 + s2  # s1 starts the pool
+    assert pipeline.ahead_paths(tasks, 3) == []  # every task starts it
+    (out / STATE_DIR / "m1.json").write_text("{}")  # built before: its worker compares with what it recorded
+    assert [path.resolve() for path in pipeline.ahead_paths(tasks, 1)] == s2
+    forced = [replace(task, force=True) for task in tasks]
+    assert [path.resolve() for path in pipeline.ahead_paths(forced, 1)] == m1 + s2

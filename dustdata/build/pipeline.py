@@ -212,14 +212,19 @@ def _maps(recording: RecordingConfig) -> bool:
 def _hashed_ahead(
     folder: Path | None, tasks: Sequence[RecordingTask], workers: int
 ) -> AbstractContextManager[Callable[[], None]]:
-    """Hash the raw inputs of the pool's later tasks, last first, while it starts (:mod:`dustdata.build.hashes`).
+    """Hash :func:`ahead_paths` while the pool starts (:mod:`dustdata.build.hashes`); yields what stops it."""
+    if folder is None:
+        return nullcontext(lambda: None)
+    return hashing_ahead(folder, ahead_paths(tasks, workers))
+
+
+def ahead_paths(tasks: Sequence[RecordingTask], workers: int) -> list[Path]:
+    """The raw input files the build process hashes ahead for a pool of ``workers``: the later tasks', last first.
 
     Only of tasks with nothing recorded to compare with (first or forced builds), whose
     workers hash every input; none of the files of the ``workers`` tasks that start the
-    pool, which their workers hash at once. Yields the function that stops it.
+    pool, which their workers hash at once.
     """
-    if folder is None:
-        return nullcontext(lambda: None)
 
     def files(recordings: Iterable[RecordingConfig]) -> list[Path]:
         return [
@@ -235,7 +240,7 @@ def _hashed_ahead(
         if task.force or not state_path(task.out, task.recording.name).is_file()
     ]
     starting = set(files(task.recording for task in tasks[:workers]))
-    return hashing_ahead(folder, [path for path in dict.fromkeys(files(reversed(later))) if path not in starting])
+    return [path for path in dict.fromkeys(files(reversed(later))) if path not in starting]
 
 
 def _published(out: Path, stop_hashing_ahead: Callable[[], None], outcome: RecordingOutcome) -> RecordingOutcome:
