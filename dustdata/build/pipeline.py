@@ -28,7 +28,7 @@ import json
 import shutil
 import time
 from concurrent.futures.process import BrokenProcessPool
-from contextlib import contextmanager, suppress
+from contextlib import AbstractContextManager, contextmanager, nullcontext, suppress
 from dataclasses import replace
 from functools import partial
 from pathlib import Path
@@ -36,12 +36,20 @@ from typing import TYPE_CHECKING, Any
 
 from dustdata.build import STATE_DIR
 from dustdata.build.executors import default_jobs, run_tasks
+from dustdata.build.hashes import hashing_ahead, input_paths
 from dustdata.build.outputs import write_outputs
 from dustdata.build.progress import progress_sink
 from dustdata.build.publish import keep_last_good, publish
 from dustdata.build.references import ReferenceCache
 from dustdata.build.result import BuildResult, RecordingOutcome
-from dustdata.build.state import STORE_RECORD, cached_outcome, read_state, unchanged, write_store_record
+from dustdata.build.state import (
+    STORE_RECORD,
+    cached_outcome,
+    read_state,
+    state_path,
+    unchanged,
+    write_store_record,
+)
 from dustdata.build.worker import RecordingTask, build_recording, describe_error, reference_settings
 from dustdata.dataset.config import RecordingConfig, load_config
 from dustdata.dataset.label_keys import migrate_label_files
@@ -54,7 +62,7 @@ from dustdata.progress import interactive
 from dustdata.sources import open_source
 
 if TYPE_CHECKING:
-    from collections.abc import Callable, Iterator, Mapping, Sequence
+    from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 
     from dustdata.build.outputs import ExportWriter
     from dustdata.dataset.config import DatasetConfig
@@ -97,15 +105,20 @@ def build_dataset(
         planned = [_plan(recording, out, opener, force=force) for recording in config.recordings]
         tasks = [item for item in planned if isinstance(item, RecordingTask)]
         workers = min(jobs or default_jobs(), max(len(tasks), 1)) if executor == "local" else jobs
-        shared = None
+        shared = ahead = None
         if executor != "local" or (workers or 1) > 1:
             shared = temporary_sibling(out / STATE_DIR / "references")  # removed with the other temporaries
             tasks = _scheduled(tasks, shared, workers or default_jobs())
+        if executor == "local" and (workers or 1) > 1:
+            ahead = temporary_sibling(out / STATE_DIR / "hashes")
+            tasks = [replace(task, hash_folder=ahead) for task in tasks]
         with (
             progress_sink(
                 enabled=bool(tasks) and interactive() and executor == "local", pool=(workers or 1) > 1
             ) as sink,
             _removed_after(shared),
+            _removed_after(ahead),
+            _hashed_ahead(ahead, tasks, workers or 1) as stop_hashing_ahead,
         ):
             tasks = [_with_progress(task, sink) for task in tasks]
             results = run_tasks(
@@ -116,7 +129,7 @@ def build_dataset(
                 ray_address=ray_address,
                 failed=lambda outcome: outcome.failed,
                 fail_fast=fail_fast,
-                on_result=partial(publish, out),
+                on_result=partial(_published, out, stop_hashing_ahead),
                 error_result=_executor_failure,
             )
         by_name = {task.recording.name: result for task, result in zip(tasks, results, strict=True)}
@@ -126,7 +139,7 @@ def build_dataset(
         )
         _assemble(out, config, outcomes)
         share_lock()  # the store is complete: exports read it under a shared lock, as any reader
-        notes = write_outputs(out, config, exporters)
+        notes = write_outputs(out, config, exporters, _counted_dust(outcomes))
     return BuildResult(
         out=out, config=config, outcomes=outcomes, seconds=time.monotonic() - started, notes=tuple(notes)
     )
@@ -194,6 +207,46 @@ def _map_settings(recording: RecordingConfig) -> str:
 def _maps(recording: RecordingConfig) -> bool:
     """Whether the recording is labeled against a reference map (the model workers can share)."""
     return recording.params.prelabel.resolved_method(recording.kind) == "map"
+
+
+def _hashed_ahead(
+    folder: Path | None, tasks: Sequence[RecordingTask], workers: int
+) -> AbstractContextManager[Callable[[], None]]:
+    """Hash :func:`ahead_paths` while the pool starts (:mod:`dustdata.build.hashes`); yields what stops it."""
+    if folder is None:
+        return nullcontext(lambda: None)
+    return hashing_ahead(folder, ahead_paths(tasks, workers))
+
+
+def ahead_paths(tasks: Sequence[RecordingTask], workers: int) -> list[Path]:
+    """The raw input files the build process hashes ahead for a pool of ``workers``: the later tasks', last first.
+
+    Only of tasks with nothing recorded to compare with (first or forced builds), whose
+    workers hash every input; none of the files of the ``workers`` tasks that start the
+    pool, which their workers hash at once.
+    """
+
+    def files(recordings: Iterable[RecordingConfig]) -> list[Path]:
+        return [
+            path
+            for recording in recordings
+            for root in (recording.source.path, recording.reference.path)
+            for path in input_paths(root)
+        ]
+
+    later = [
+        task.recording
+        for task in tasks[workers:]
+        if task.force or not state_path(task.out, task.recording.name).is_file()
+    ]
+    starting = set(files(task.recording for task in tasks[:workers]))
+    return [path for path in dict.fromkeys(files(reversed(later))) if path not in starting]
+
+
+def _published(out: Path, stop_hashing_ahead: Callable[[], None], outcome: RecordingOutcome) -> RecordingOutcome:
+    """Publish a finished recording; hashing ahead stops: the pool starts the tasks it hashed for from now on."""
+    stop_hashing_ahead()
+    return publish(out, outcome)
 
 
 @contextmanager
@@ -293,6 +346,18 @@ def _assemble(out: Path, config: DatasetConfig, outcomes: Sequence[RecordingOutc
     stale = {outcome.name: outcome.error for outcome in outcomes if outcome.stale and outcome.error is not None}
     write_manifest(out, manifest_document(config, summaries, failed, stale))
     write_store_record(out)
+
+
+def _counted_dust(outcomes: Sequence[RecordingOutcome]) -> dict[str, tuple[str, dict[int, int]]]:
+    """Dust per frame of the recordings this build wrote, as their workers counted it: the split reads no point file."""
+    return {
+        outcome.name: (
+            outcome.summary.fingerprint,
+            {row["frame"]: dust for row, dust in zip(outcome.rows, outcome.dust, strict=True)},
+        )
+        for outcome in outcomes
+        if outcome.summary is not None and not outcome.failed and len(outcome.dust) == len(outcome.rows) > 0
+    }
 
 
 def _plan(
