@@ -85,6 +85,10 @@ TRAJECTORY_SCHEMA = pa.schema(_TRAJECTORY_FIELDS)
 
 #: Sweeps buffered per Parquet row group.
 SWEEPS_PER_GROUP = 16
+#: Rows per batch when the dust and confounder keys are read: a batch's columns, masks and keys
+#: are the loader's transient (a few MB at this size). At 1 << 18 rows they set a 60 s build's
+#: peak RSS, 10-15 MiB above a 10 s one's (``benchmarks/build.py``); the time did not change.
+_BATCH_ROWS = 1 << 16
 
 
 class TruthWriter:
@@ -329,7 +333,7 @@ def _read_keys(
         needed.append("object")
     dust_parts: list[npt.NDArray[np.int64]] = []
     confounder_parts: list[npt.NDArray[np.int64]] = []
-    batches = file.iter_batches(batch_size=1 << 18, row_groups=groups, columns=needed, use_threads=False)
+    batches = file.iter_batches(batch_size=_BATCH_ROWS, row_groups=groups, columns=needed, use_threads=False)
     for batch in batches if groups else ():
         columns = {name: _numpy(batch.column(name)) for name in needed if name != "recording"}
         mine = _is_recording(batch.column("recording"), recording) if mixed and recording is not None else None
