@@ -87,78 +87,79 @@ def _pick_tf_pair(pairs: set[tuple[str, str]], origin: str) -> tuple[str, str]:
     raise OdometryError(f"{origin}: cannot tell the odometry transform in /tf among: {listing}")
 
 
+@dataclass(frozen=True, slots=True)
+class PoseTopic:
+    """Where a bag's sensor poses come from and how they are read: one for every way of reading them."""
+
+    topic: str
+    sensor_frame: str
+    use_receive_time: bool
+    base_to_sensor: npt.NDArray[np.float64] | None
+    strict: bool
+    origin: str
+
+    @property
+    def where(self) -> str:
+        """The bag and topic, for messages."""
+        return f"{self.origin}:{self.topic}"
+
+    def sensor_trajectory(
+        self, motion: Trajectory, static: list[Any], source: str, clock_offset_ns: int
+    ) -> BagTrajectory:
+        """``motion`` (``world <- base``) with the ``base <- sensor`` tail: the config's or ``static``'s (tf_static)."""
+        tail, how = _static_tail(
+            static, motion.child_frame, self.sensor_frame, self.base_to_sensor, strict=self.strict, origin=self.origin
+        )
+        return BagTrajectory(motion.with_tail(tail), self.topic, source, clock_offset_ns, how)
+
+
 def build_trajectory(
-    messages: Iterable[tuple[Connection, int, Any]],
-    *,
-    topic: str,
-    msgtype: str,
-    sensor_frame: str,
-    use_receive_time: bool,
-    base_to_sensor: npt.NDArray[np.float64] | None,
-    strict: bool,
-    origin: str,
+    messages: Iterable[tuple[Connection, int, Any]], *, msgtype: str, pose: PoseTopic
 ) -> BagTrajectory:
-    """The ``world <- sensor`` trajectory of the pose topic ``topic`` among ``(connection, receive_ns, message)``.
+    """The ``world <- sensor`` trajectory of ``pose.topic`` among ``(connection, receive_ns, message)``.
 
     Messages of any other topic are ``/tf_static`` ones, for the ``base_link <- sensor`` transform.
     """
-    where = f"{origin}:{topic}"
     samples: list[tuple[int, Any]] = []
     offsets: list[int] = []
     static: list[Any] = []
     for connection, receive_ns, message in messages:
-        if connection.topic != topic:
+        if connection.topic != pose.topic:
             static.extend(message.transforms)
             continue
         items = [message] if msgtype == ODOMETRY_TYPE else list(message.transforms)
         for item in items:
             stamp = stamp_ns(item.header.stamp)
             offsets.append(stamp - receive_ns)
-            samples.append((receive_ns if use_receive_time else stamp, item))
+            samples.append((receive_ns if pose.use_receive_time else stamp, item))
     if not samples:
-        raise OdometryError(f"{where}: no odometry messages")
+        raise OdometryError(f"{pose.where}: no odometry messages")
     if msgtype == ODOMETRY_TYPE:
-        motion = from_odometry_messages(samples, origin=where)
-        source = "odometry"
-    else:
-        pairs = {(item.header.frame_id.lstrip("/"), item.child_frame_id.lstrip("/")) for _, item in samples}
-        parent, child = _pick_tf_pair(pairs, where)
-        motion = from_tf(samples, parent=parent, child=child, origin=where)
-        source = "tf"
-    tail, how = _static_tail(static, motion.child_frame, sensor_frame, base_to_sensor, strict=strict, origin=origin)
-    return BagTrajectory(motion.with_tail(tail), topic, source, int(np.median(offsets)), how)
+        return pose.sensor_trajectory(
+            from_odometry_messages(samples, origin=pose.where), static, "odometry", int(np.median(offsets))
+        )
+    pairs = {(item.header.frame_id.lstrip("/"), item.child_frame_id.lstrip("/")) for _, item in samples}
+    parent, child = _pick_tf_pair(pairs, pose.where)
+    motion = from_tf(samples, parent=parent, child=child, origin=pose.where)
+    return pose.sensor_trajectory(motion, static, "tf", int(np.median(offsets)))
 
 
 def odometry_trajectory(
-    batch: OdometryBatch,
-    receive_ns: npt.NDArray[np.int64],
-    static: Iterable[Any],
-    *,
-    topic: str,
-    sensor_frame: str,
-    use_receive_time: bool,
-    base_to_sensor: npt.NDArray[np.float64] | None,
-    strict: bool,
-    origin: str,
+    batch: OdometryBatch, receive_ns: npt.NDArray[np.int64], static: Iterable[Any], *, pose: PoseTopic
 ) -> BagTrajectory:
     """The ``world <- sensor`` trajectory of Odometry messages read as arrays, as :func:`build_trajectory` makes it.
 
     ``static`` holds the ``/tf_static`` transforms for the ``base_link <- sensor`` transform.
     """
-    where = f"{origin}:{topic}"
     motion = Trajectory.from_arrays(
-        receive_ns if use_receive_time else batch.stamps_ns,
+        receive_ns if pose.use_receive_time else batch.stamps_ns,
         batch.positions,
         batch.orientations,
-        origin=where,
+        origin=pose.where,
         parent_frame=batch.frame_id or "odom",
         child_frame=batch.child_frame_id or "base_link",
     )
-    tail, how = _static_tail(
-        list(static), motion.child_frame, sensor_frame, base_to_sensor, strict=strict, origin=origin
-    )
-    offset_ns = int(np.median(batch.stamps_ns - receive_ns))
-    return BagTrajectory(motion.with_tail(tail), topic, "odometry", offset_ns, how)
+    return pose.sensor_trajectory(motion, list(static), "odometry", int(np.median(batch.stamps_ns - receive_ns)))
 
 
 def _check_clock(lidar_offset_ns: int, trajectory: BagTrajectory, *, lidar_topic: str | None, origin: str) -> None:

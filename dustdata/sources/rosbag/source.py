@@ -43,7 +43,13 @@ from dustdata.formats.ros.pointcloud2 import BeamTable
 from dustdata.sources.rosbag.clouds import CloudTopics, cloud_frames
 from dustdata.sources.rosbag.describe import plan_lines, topic_lines
 from dustdata.sources.rosbag.packets import packet_frames, sensor_info
-from dustdata.sources.rosbag.poses import BagTrajectory, build_trajectory, odometry_trajectory, posed_frames
+from dustdata.sources.rosbag.poses import (
+    BagTrajectory,
+    PoseTopic,
+    build_trajectory,
+    odometry_trajectory,
+    posed_frames,
+)
 from dustdata.sources.rosbag.topics import NO_ODOMETRY, TF_STATIC_TOPIC, plan_topics
 
 if TYPE_CHECKING:
@@ -195,27 +201,27 @@ class BagSource:
             return None
         # One pass for both topics: MCAP and split bags read every chunk whatever the topic.
         static_topic = TF_STATIC_TOPIC if self.base_to_sensor is None and plan.odometry != TF_STATIC_TOPIC else None
-        options: dict[str, Any] = {
-            "topic": plan.odometry,
-            "sensor_frame": self.sensor_frame,
-            "use_receive_time": self.time_source == "receive",
-            "base_to_sensor": self.base_to_sensor,
-            "strict": self.strict,
-            "origin": self.origin,
-        }
+        pose = PoseTopic(
+            topic=plan.odometry,
+            sensor_frame=self.sensor_frame,
+            use_receive_time=self.time_source == "receive",
+            base_to_sensor=self.base_to_sensor,
+            strict=self.strict,
+            origin=self.origin,
+        )
         if plan.odometry_type != ODOMETRY_TYPE:
             messages = self._messages(reader, plan.odometry, static_topic, sparse=True)
-            return build_trajectory(messages, msgtype=plan.odometry_type, **options)
+            return build_trajectory(messages, msgtype=plan.odometry_type, pose=pose)
         raws, static = self._odometry_bytes(reader, plan.odometry, static_topic)
         with read_errors(self.origin):
             batch = self._decoder.odometry_batch(reader, [raw for _, _, raw in raws])
             if batch is None:  # an unusual layout: every message decoded on its own
                 decoded = [(item, when, self._decoder.read(reader, raw, ODOMETRY_TYPE)) for item, when, raw in raws]
         if batch is None:
-            return build_trajectory([*static, *decoded], msgtype=ODOMETRY_TYPE, **options)
+            return build_trajectory([*static, *decoded], msgtype=ODOMETRY_TYPE, pose=pose)
         receive_ns = np.array([when for _, when, _ in raws], dtype=np.int64)
         transforms = [transform for _, _, message in static for transform in message.transforms]
-        return odometry_trajectory(batch, receive_ns, transforms, **options)
+        return odometry_trajectory(batch, receive_ns, transforms, pose=pose)
 
     def _odometry_bytes(
         self, reader: AnyReader, odometry: str, static_topic: str | None
