@@ -37,8 +37,8 @@ _CHUNK = 1 << 22
 _NICE = 19
 
 
-def _identity(path: Path) -> str:
-    """What a file's hash is valid for: its resolved path, size and times."""
+def file_identity(path: Path) -> str:
+    """What a file's hash is valid for: its resolved path, size and times (a file changed since has another)."""
     real = path.resolve()
     status = real.stat()
     return f"{real} {status.st_size} {status.st_mtime_ns} {status.st_ctime_ns}"
@@ -59,7 +59,7 @@ def _lookup(folder: Path, identity: str) -> str | None:
 def _leave(folder: Path, path: Path, identity: str, digest: str) -> None:
     """Leave ``digest`` in ``folder`` when the file is still what ``identity`` says (it did not change meanwhile)."""
     with suppress(OSError):
-        if _identity(path) == identity:
+        if file_identity(path) == identity:
             with atomic_path(_entry(folder, identity)) as tmp:
                 tmp.write_text(digest, encoding="ascii")
 
@@ -70,7 +70,7 @@ def through_folder(folder: Path | None, hashed: Callable[[Path], str]) -> Callab
         return hashed
 
     def sha256(path: Path) -> str:
-        identity = _identity(path)
+        identity = file_identity(path)
         known = _lookup(folder, identity)
         if known is not None:
             return known
@@ -88,7 +88,7 @@ def hash_ahead(folder: Path, paths: Iterable[Path], stop: threading.Event) -> No
     """
     for path in paths:
         with suppress(OSError):
-            identity = _identity(path)
+            identity = file_identity(path)
             if _lookup(folder, identity) is not None:
                 continue
             digest = _sha256_unless(stop, path)

@@ -26,6 +26,7 @@ from functools import partial
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeVar
 
+from dustdata.build.hashes import file_identity
 from dustdata.dataset.integrity import file_sha256
 from dustdata.files import atomic_path
 
@@ -159,8 +160,6 @@ def _hashed_once(
         real = path.resolve()
         if real not in resolved:
             return file_sha256(path)
-        status = real.stat()
-        identity = f"sha256 {real} {status.st_size} {status.st_mtime_ns} {status.st_ctime_ns}"
-        return through(identity, partial(file_sha256, path))
+        return through(f"sha256 {file_identity(real)}", partial(file_sha256, path))
 
     return sha256
