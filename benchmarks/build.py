@@ -29,7 +29,9 @@ settings (TOML values) changed, e.g. every cue off (``coherence=false``,
 ``reflectivity=false``, ``persistence=false``, ``second_return=false``,
 ``surface_model=false``, ``map_second_return=false``, ``map_solid=false``,
 ``map_coherence=false``; docs/prelabel.md): what the cues cost in real-time
-factor, printed as the change of the best whole command. The changed config is
+factor, printed as the change of the best whole command. ``--against-cues-off``
+is every on/off setting of the pre-labeler false at once: the build a free
+labeler could at best approach (the range test against the reference remains). The changed config is
 written into a temporary folder beside links to the config's own folder's
 entries (its recordings stay where they are). With ``--config`` only.
 
@@ -37,7 +39,7 @@ Each build runs in its own process; peak RSS is that of the largest process
 (the build or one worker) and of all of them together (sampled every 20 ms). Prints figures; asserts nothing.
 
 Usage: .venv/bin/python benchmarks/build.py [--skip-simulator] [--jobs N] [--runs 3] [--config TOML] [--against DIR]
-       [--against-set key=value ...]
+       [--against-set key=value ... | --against-cues-off]
 """
 
 from __future__ import annotations
@@ -51,6 +53,7 @@ import sys
 import tempfile
 import time
 import tomllib
+from dataclasses import fields
 from pathlib import Path
 from statistics import median
 
@@ -259,6 +262,13 @@ def checkout_env(checkout: Path) -> dict[str, str]:
     return {**os.environ, "PYTHONPATH": str(checkout)}
 
 
+def cues_off() -> list[str]:
+    """``name=false`` for every on/off setting of this checkout's pre-labeler (``PrelabelParams``' bool fields)."""
+    from dustdata.steps.prelabel.params import PrelabelParams  # noqa: PLC0415 - this checkout's
+
+    return [f"{field.name}=false" for field in fields(PrelabelParams) if field.type in ("bool", bool)]
+
+
 def with_prelabel_settings(config: Path, settings: list[str], folder: Path) -> Path:
     """``config`` with ``settings`` (``key=value``, TOML values) in its ``[defaults] prelabel`` table, in ``folder``.
 
@@ -390,7 +400,12 @@ def main() -> None:
         metavar="KEY=VALUE",
         help="[defaults] prelabel setting (TOML value) of a build of this checkout to alternate with; repeatable",
     )
+    parser.add_argument(
+        "--against-cues-off", action="store_true", help="--against-set with every on/off pre-label setting false"
+    )
     args = parser.parse_args()
+    if args.against_cues_off:
+        args.against_set = [*args.against_set, *cues_off()]
     if args.against_set and args.config is None:
         parser.error("--against-set needs --config (the settings are added to that config)")
     adopt_orphans()
