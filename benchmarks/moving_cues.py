@@ -6,13 +6,14 @@ frames, data frames and parameters. Then, ``--repeats`` times, builds each
 reference map again and labels the frames again (a fresh ``SolidObjects`` per
 recording, frames in order), timing each function below in thread CPU (a
 function's time includes the functions it calls). With ``--against CHECKOUT``
-the other checkout's ``moving.py``, ``moving_cues.py`` and ``moving_continuity.py`` (the rest of
-dustdata is this one's) are run too, alternating with this checkout's repeat
-by repeat, so both meet the same load. Prints per function the best and
-median over the repeats and a SHA-256 of every labeled frame's label, score
-and cue columns and of the reference maps' local surfaces: equal digests, the
-same bytes. Warm and without the build around it; the whole command's
-figures are ``step_profile.py``'s.
+the other checkout's ``moving.py``, ``moving_cues.py``, ``moving_components.py``,
+``moving_continuity.py`` and ``voxels.py`` (the rest of dustdata is this one's)
+are run too, alternating with this checkout's repeat by repeat, so both meet
+the same load. Prints per function the best and median over the repeats and a
+SHA-256 of every labeled frame's label, score and cue columns and of the
+reference maps' local surfaces: equal digests, the same bytes. Warm and
+without the build around it; the whole command's figures are
+``step_profile.py``'s.
 
 Usage: python benchmarks/moving_cues.py CONFIG [--repeats N] [--against CHECKOUT]
 """
@@ -43,8 +44,9 @@ TIMED = (
     ("moving_cues", "SolidObjects._persistent", "  _persistent"),
     ("moving_cues", "local_thickness", "    local_thickness"),
     ("moving_cues", "_thick_nearest", "    _thick_nearest"),
-    ("moving_cues", "_components", "  _components"),
-    ("moving_cues", "_neighbourhood_share", "  _neighbourhood_share"),
+    ("moving_components", "pairs_within", "  pairs_within (both pair searches)"),
+    ("moving_components", "components|_components", "  components (older: + its pair search)"),
+    ("moving_components", "neighbourhood_share|_neighbourhood_share", "  neighbourhood_share (older: + search)"),
     ("moving_cues", "vertical_surfaces", "  vertical_surfaces"),
     ("moving_cues", "solid_foreground", "  solid_foreground (static_cues)"),
     ("moving_cues", "behind_veil", "  behind_veil"),
@@ -115,11 +117,12 @@ def replay(modules: dict[str, ModuleType], recordings: list[Recorded]) -> str:
 def main() -> None:
     args = arguments(__doc__.splitlines()[0], "moving.py")
     recordings = recorded(record, args.config, "no moving recording was pre-labeled against a map")
-    from dustdata.steps.prelabel import moving, moving_cues  # noqa: PLC0415
+    from dustdata.steps.prelabel import moving, moving_components, moving_cues  # noqa: PLC0415
 
-    checkouts = {"this": {"moving": moving, "moving_cues": moving_cues}}
+    checkouts = {"this": {"moving": moving, "moving_cues": moving_cues, "moving_components": moving_components}}
     if args.against is not None:
-        checkouts["against"] = foreign(args.against, ("voxels", "moving_continuity", "moving_cues", "moving"))
+        names = ("voxels", "moving_continuity", "moving_components", "moving_cues", "moving")
+        checkouts["against"] = foreign(args.against, names)  # an older checkout has no moving_components
     seconds = {name: dict[str, float]() for name in checkouts}
     for name, modules in checkouts.items():
         install(modules, seconds[name], TIMED)

@@ -14,13 +14,8 @@ from test_prelabel_moving import cloud
 from dustdata.frame import UNKNOWN_INDEX, Frame
 from dustdata.steps.prelabel import LocalSurfaces, MovingReference, PrelabelParams
 from dustdata.steps.prelabel.moving import _ray_voxels, to_world, world_axes
-from dustdata.steps.prelabel.moving_cues import (
-    _NEAREST_FIRST_STEPS,
-    _components,
-    _neighbourhood_sums,
-    lowest_linked,
-    vertical_surfaces,
-)
+from dustdata.steps.prelabel.moving_components import components, lowest_linked
+from dustdata.steps.prelabel.moving_cues import _NEAREST_FIRST_STEPS, _neighbourhood_sums, vertical_surfaces
 from dustdata.steps.prelabel.voxels import (
     KEY_BITS,
     CellIndex,
@@ -172,7 +167,7 @@ def test_components_number_as_a_graph_of_every_link_does(seed: int) -> None:
     pairs = np.array(sorted(tree.query_pairs(0.2)), dtype=np.intp).reshape(-1, 2)
     graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(points), len(points)))
     expected = connected_components(graph, directed=False)[1]
-    component = _components(tree, 0.2)
+    component = components(len(points), tree.query_pairs(0.2, output_type="ndarray"))
     assert np.array_equal(component, expected)
     assert 1 < component.max() + 1 < len(points)  # merged, not all one
 

@@ -24,6 +24,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from dustdata.frame import UNKNOWN_INDEX
+from dustdata.steps.prelabel.moving_components import components, neighbourhood_share, pairs_within
 from dustdata.steps.prelabel.moving_continuity import ContinuedObjects, seen_through
 from dustdata.steps.prelabel.params import Cue
 from dustdata.steps.prelabel.static_cues import solid_foreground
@@ -444,7 +445,8 @@ class SolidObjects:
         params = self.params
         index = np.flatnonzero(candidates)
         decided = np.full(frame.n_points, Cue.NONE, dtype=np.uint8)
-        points = np.ascontiguousarray(axes.take(index, axis=1).T)  # rows for the k-d trees
+        candidate_axes = axes.take(index, axis=1)
+        points = np.ascontiguousarray(candidate_axes.T)  # rows for the k-d trees
         persistent, thick = self._persistent(points)
         self.history.append(points[~thick])
         if len(index) == 0:
@@ -454,8 +456,9 @@ class SolidObjects:
         if params.map_coherence:
             smooth = solid_foreground(frame, range_m, candidates, self.coherence_params)
             coherent = (smooth | vertical_surfaces(frame, candidates, params))[index]
-        tree = cKDTree(points)  # one tree for the components and the seed shares
-        component = _components(tree, params.component_link_m)
+        tree = cKDTree(points)  # one tree and one pair search for the components and the seed shares
+        linked, around = pairs_within(tree, candidate_axes, params.component_link_m, params.seed_radius_m)
+        component = components(len(index), linked)
         sizes = np.bincount(component)
         opaque = np.zeros(len(sizes), dtype=bool)
         see_through = seen_through(frame, index)  # the opaque test's and the continuity's: computed once
@@ -465,7 +468,7 @@ class SolidObjects:
         if params.map_behind_veil:
             veiled = behind_veil(frame, range_m, candidates, params)[index]
         direct = persistent | coherent | opaque[component] | veiled
-        share = _neighbourhood_share(tree, direct, params.seed_radius_m)
+        share = neighbourhood_share(len(index), around, direct)
         seeded = share >= params.component_seed_share
         solid = (np.bincount(component, weights=seeded) / sizes >= params.component_seed_share) | opaque
         cue = np.where(
@@ -571,57 +574,3 @@ def _scatter_floor(
     x, y, z = axes
     moments = np.stack([(a * b).sum(axis=0) for a, b in ((x, x), (y, y), (z, z), (x, y), (x, z), (y, z))])
     return smallest_eigenvalue(moments.T)
-
-
-def _components(tree: cKDTree, link_m: float) -> npt.NDArray[np.int32]:
-    """Connected-component id of each of the tree's points, points linked when closer than ``link_m``.
-
-    Numbered by their lowest point, as ``scipy.sparse.csgraph`` numbers them.
-    """
-    pairs = tree.query_pairs(link_m, output_type="ndarray")
-    root = lowest_linked(tree.n, pairs)
-    number = np.cumsum(root == np.arange(tree.n)) - 1  # the roots in order
-    labels: npt.NDArray[np.int32] = number.astype(np.int32).take(root)
-    return labels
-
-
-def lowest_linked(count: int, pairs: npt.NDArray[np.intp]) -> npt.NDArray[np.intp]:
-    """Per point, the lowest point it is linked to through ``pairs`` (rows of two points).
-
-    Union-find in whole-array passes: each root with a link to a lower root
-    hooks onto the lowest of them, then every pointer jumps to its root, until
-    no link joins two roots. A point's pointer only falls, so no cycle forms.
-    A sweep's few hundred candidates take a handful of rounds: cheaper than
-    building the sparse graph ``csgraph`` wants.
-    """
-    parent = np.arange(count, dtype=np.intp)
-    first, second = pairs[:, 0], pairs[:, 1]
-    while True:
-        left, right = parent.take(first), parent.take(second)
-        apart = np.flatnonzero(left != right)
-        if len(apart) == 0:
-            return parent
-        left, right = left.take(apart), right.take(apart)
-        np.minimum.at(parent, np.maximum(left, right), np.minimum(left, right))
-        while True:
-            jumped = parent.take(parent)
-            if np.array_equal(jumped, parent):
-                break
-            parent = jumped
-
-
-def _neighbourhood_share(tree: cKDTree, seeds: npt.NDArray[np.bool_], radius_m: float) -> npt.NDArray[np.float64]:
-    """Per point of the tree, the share of seeds among the points within ``radius_m`` (itself included).
-
-    A sparse, fragmented object (a dark-clad walker) is mostly seeds around
-    each of its points; a seed that happens to be in a dense plume is one of many.
-    """
-    if not seeds.any():
-        return np.zeros(tree.n)
-    pairs = tree.query_pairs(radius_m, output_type="ndarray")
-    counted = np.ones(tree.n) + np.bincount(pairs.ravel(), minlength=tree.n)
-    seeded = seeds.astype(np.float64)
-    seeded += np.bincount(pairs[:, 0], weights=seeds[pairs[:, 1]], minlength=tree.n)
-    seeded += np.bincount(pairs[:, 1], weights=seeds[pairs[:, 0]], minlength=tree.n)
-    share: npt.NDArray[np.float64] = seeded / counted
-    return share
