@@ -50,16 +50,17 @@ def pairs_within(
         near = tree.query_pairs(near_m, output_type="ndarray")
     else:
         squared = _squared_distances(axes, far)
-        if np.any(np.abs(squared - limit) <= band):
+        inside = np.flatnonzero(squared <= limit + band)
+        if np.any(squared.take(inside) >= limit - band):
             near = tree.query_pairs(near_m, output_type="ndarray")
         else:
-            near = far[squared <= limit]
+            near = far.take(inside, axis=0)  # a gather: several times faster than a boolean mask of rows
     return (near, far) if first_m <= second_m else (far, near)
 
 
 def _squared_distances(axes: npt.NDArray[np.float64], pairs: npt.NDArray[np.intp]) -> npt.NDArray[np.float64]:
-    """Squared distance of each pair, summed x, y, z as the k-d tree sums it."""
-    first, second = pairs[:, 0], pairs[:, 1]
+    """Squared distance of each pair, summed x, y, z as the k-d tree sums it (from 0: ``0 + a`` is ``a``)."""
+    first, second = np.ascontiguousarray(pairs.T)  # contiguous indices gather faster
     squared = np.zeros(len(pairs))
     for row in axes:
         step = row.take(first)

@@ -194,18 +194,22 @@ class CellIndex:
         """:func:`find_keys` of ``keys``, the keys of the cells ``(x_cells, y_cells, z_cells)``."""
         if self.bases is None:
             return find_keys(self.sorted_keys, keys)
-        x = x_cells - self.origin[0]
-        np.maximum(x, 0, out=x)  # outside the grid: a column on its edge (whose keys are not the one looked for)
-        np.minimum(x, self.shape[0] - 1, out=x)
-        y = y_cells - self.origin[1]
-        np.maximum(y, 0, out=y)
-        np.minimum(y, self.shape[1] - 1, out=y)
+        # outside the grid: a column on its edge, outside the slots: the last (neither holds the key looked for);
+        # one unsigned minimum clips both ends (a negative offset is a huge unsigned one)
+        x = np.subtract(x_cells, self.origin[0], dtype=np.int64)
+        _clip_below(x, self.shape[0])
+        y = np.subtract(y_cells, self.origin[1], dtype=np.int64)
+        _clip_below(y, self.shape[1])
         x *= self.shape[1]
         x += y
-        at = self.bases.take(x)
-        at = at + z_cells
-        np.maximum(at, 0, out=at)
-        np.minimum(at, len(self.slots) - 1, out=at)
+        at = np.add(self.bases.take(x), z_cells, dtype=np.int64)
+        _clip_below(at, len(self.slots))
         slot: npt.NDArray[np.intp] = self.slots.take(at)
         found: npt.NDArray[np.bool_] = self.sorted_keys.take(slot) == keys
         return slot, found
+
+
+def _clip_below(values: npt.NDArray[np.int64], size: int) -> None:
+    """Clip int64 ``values`` into ``[0, size)`` in place: negative ones to ``size - 1`` (any slot will do)."""
+    unsigned = values.view(np.uint64)
+    np.minimum(unsigned, np.uint64(size - 1), out=unsigned)
