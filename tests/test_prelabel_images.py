@@ -25,7 +25,6 @@ from dustdata.steps.prelabel.static_attached import Window
 from dustdata.steps.prelabel.static_cues import (
     Returns,
     _NeighbourPairs,
-    _pairs,
     _ridge_members,
     coherent_components,
     solid_foreground,
@@ -49,21 +48,69 @@ def circular(offset: np.ndarray, columns: int) -> np.ndarray:
     return np.minimum(wrapped, columns - wrapped)
 
 
-@pytest.mark.parametrize("second_share", [0.0, 0.3])
-def test_pairs_are_every_pair_of_returns_in_different_pixels_within_the_window_once(second_share: float) -> None:
+def pairs_by_brute_force(points: dict[str, np.ndarray], window: tuple[int, int], shape: tuple[int, int]) -> list:
+    """The pair search return by return and offset by offset: (looking, found) as its looks find them.
+
+    Every return looks at the later half of the window (in (ring, column)
+    order) at its own echo, second returns also at the whole window at the
+    first echo; a pixel two returns share holds the later one.
+    """
+    ring, column, echo = (points[name].astype(int) for name in ("ring", "column", "echo"))
+    held = {key: point for point, key in enumerate(zip(echo.tolist(), ring.tolist(), column.tolist(), strict=True))}
+    offsets = [
+        (d_ring, d_column)
+        for d_ring in range(-window[0], window[0] + 1)
+        for d_column in range(-window[1], window[1] + 1)
+    ]
+    centre = len(offsets) // 2
+    later, others = offsets[centre + 1 :], offsets[:centre] + offsets[centre + 1 :]
+    pairs = []
+    for point in range(len(ring)):
+        looks = [(echo[point], offset) for offset in later] + [(0, offset) for offset in others] * int(echo[point] == 1)
+        for plane, (d_ring, d_column) in looks:
+            if 0 <= ring[point] + d_ring < shape[0]:
+                found = held.get((plane, ring[point] + d_ring, (column[point] + d_column) % shape[1]))
+                if found is not None:
+                    pairs.append((point, found))
+    return pairs
+
+
+@pytest.mark.parametrize(("second_share", "shared"), [(0.0, 0), (0.3, 0), (0.3, 25)])
+def test_the_neighbour_counts_are_those_over_every_pair_the_search_finds(second_share: float, shared: int) -> None:
     rng = np.random.default_rng(3)
-    shape, window = (9, 24), (2, 3)
-    returns = scatter(rng, shape, 0.4, second_share)
-    ring, column, echo = returns.T
-    first, second, _ = _pairs(ring, column, echo, window, shape)
-    found = sorted(zip(np.minimum(first, second).tolist(), np.maximum(first, second).tolist(), strict=True))
-    near = (np.abs(ring[:, None] - ring[None, :]) <= window[0]) & (
-        circular(column[:, None] - column[None, :], shape[1]) <= window[1]
-    )
-    other_pixel = (ring[:, None] != ring[None, :]) | (column[:, None] != column[None, :])
-    expected = sorted(zip(*np.nonzero(np.triu(near & other_pixel, k=1)), strict=True))
-    assert found == [(int(a), int(b)) for a, b in expected]
-    assert len(expected) > 50
+    shape = (12, 64)
+    returns_at = scatter(rng, shape, 0.6, second_share)
+    returns_at = np.concatenate([returns_at, returns_at[rng.choice(len(returns_at), shared)]])  # pixels shared
+    ring, column, echo = returns_at.T
+    n_points = len(ring)
+    range_mm = np.rint(rng.choice([4.0, 4.05, 6.0], n_points) * 1000 + rng.integers(-90, 90, n_points))
+    reflectivity = rng.choice([10, 12, 40], n_points)
+    points = make_points(n_points, ring=ring, column=column, echo=echo, range_mm=range_mm, reflectivity=reflectivity)
+    params = PrelabelParams()
+    returns = Returns.of(Frame("r", 0, 0, 0, 1, points), np.arange(n_points), range_mm / 1000.0, params.reflectivity)
+    pairs = _NeighbourPairs(returns, params, shape)
+    point_range, log_reflectivity = returns.range_m, returns.log_reflectivity
+    tolerance = np.maximum(params.coherence_tol_abs_m, params.coherence_tol_rel * point_range)
+    agreeing, present, front = (np.zeros(n_points, dtype=np.intp) for _ in range(3))
+    found = pairs_by_brute_force(points, params.coherence_window, shape)
+    for first, second in found:
+        gap = np.abs(point_range[first] - point_range[second])
+        alike = np.abs(log_reflectivity[first] - log_reflectivity[second]) < params.reflectivity_tol
+        present[[first, second]] += 1
+        agreeing[first] += bool(gap < tolerance[first] and alike)
+        agreeing[second] += bool(gap < tolerance[second] and alike)
+        second_nearer = point_range[second] < point_range[first]
+        front[first] += bool(second_nearer and not gap < tolerance[first])
+        front[second] += bool(not second_nearer and not gap < tolerance[second])
+    found_agreeing, found_present = pairs.counts()
+    assert np.array_equal(found_agreeing, agreeing)
+    assert np.array_equal(found_present, present)
+    assert np.array_equal(pairs.second_at, np.flatnonzero(echo == 1))
+    assert np.array_equal(pairs.in_front(), front[echo == 1])
+    assert pairs.unique == (shared == 0)
+    assert len(found) > 5 * n_points
+    assert 0 < agreeing.sum() < 2 * len(found)
+    assert front[echo == 1].sum() > 10 or second_share == 0
 
 
 @pytest.mark.parametrize(("half", "columns"), [((1, 2), 16), ((2, 3), 40), ((1, 5), 4)])
@@ -99,7 +146,7 @@ def test_the_ridge_search_finds_the_same_runs_in_the_pair_search_image_as_in_its
     frame = Frame("r", 0, 0, 0, 1, points)
     params = PrelabelParams()
     returns = Returns.of(frame, np.arange(frame.n_points), points["range_mm"] / 1000.0, params.reflectivity)
-    _, _, indexed = _pairs(returns.ring, returns.column, returns.echo, params.coherence_window, (rings, columns))
+    indexed = _NeighbourPairs(returns, params, (rings, columns)).indexed
     shared = _ridge_members(returns, params, (rings, columns), indexed)
     own = _ridge_members(returns, params, (rings, columns))
     assert np.array_equal(shared, own)
@@ -213,32 +260,6 @@ def test_the_union_of_index_lists_is_numpys_unique() -> None:
         union = _union(lists)
         assert np.array_equal(union, np.unique(np.concatenate(lists)))
         assert union.dtype == np.intp
-
-
-def test_the_in_front_counts_from_the_close_pairs_are_those_over_every_pair() -> None:
-    rng = np.random.default_rng(23)
-    rings, columns = 12, 64
-    ring, column, echo = scatter(rng, (rings, columns), 0.6, 0.3).T
-    n_points = len(ring)
-    range_mm = np.rint(rng.choice([4.0, 4.05, 6.0], n_points) * 1000 + rng.integers(-90, 90, n_points))
-    points = make_points(n_points, ring=ring, column=column, echo=echo, range_mm=range_mm)
-    frame = Frame("r", 0, 0, 0, 1, points)
-    params = PrelabelParams()
-    returns = Returns.of(frame, np.arange(n_points), points["range_mm"] / 1000.0, params.reflectivity)
-    pairs = _NeighbourPairs(returns, params, (rings, columns))
-    first_range, second_range = returns.range_m[pairs.first], returns.range_m[pairs.second]
-    difference = np.abs(first_range - second_range)
-    expected = np.zeros(n_points, dtype=np.intp)
-    for first, second, gap, first_m, second_m in zip(
-        pairs.first, pairs.second, difference, first_range, second_range, strict=True
-    ):
-        if second_m < first_m and not gap < pairs.tolerance[first]:
-            expected[first] += 1
-        if not second_m < first_m and not gap < pairs.tolerance[second]:
-            expected[second] += 1
-    assert np.array_equal(pairs.in_front(), expected)
-    assert 0 < len(pairs.close) < len(pairs.first)
-    assert expected.sum() > 100
 
 
 def test_the_order_statistic_is_the_picked_rank_of_each_pixels_sorted_returns() -> None:

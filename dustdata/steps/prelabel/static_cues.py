@@ -13,7 +13,7 @@ import numpy as np
 from scipy import ndimage
 
 from dustdata.frame import UNKNOWN_INDEX
-from dustdata.steps.prelabel.pixel_images import IndexImage, dilated, indices, take_where
+from dustdata.steps.prelabel.pixel_images import IndexImage, dilated, indices, padded_image, take_where
 
 if TYPE_CHECKING:
     import numpy.typing as npt
@@ -196,7 +196,8 @@ def components_at(
     smooth = agreeing >= params.coherence_min_share * present
     behind = returns.echo == 1  # seen through whatever returned first in its pixel
     if static_rules and params.occlusion and not smooth[core & behind].all():
-        smooth |= behind & (agreeing >= params.occlusion_share * (present - pairs.in_front()))
+        at = pairs.second_at
+        smooth[at] |= agreeing.take(at) >= params.occlusion_share * (present.take(at) - pairs.in_front())
     core &= smooth
     member = core | (eligible & pairs.agree_with(core))
     if static_rules and params.ridge:
@@ -310,55 +311,19 @@ def _ridge_members(
     return member
 
 
-def _pairs(
-    ring: npt.NDArray[np.intp],
-    column: npt.NDArray[np.intp],
-    echo: npt.NDArray[np.intp],
-    window: tuple[int, int],
-    shape: tuple[int, int],
-) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.intp], IndexImage]:
-    """Every unordered pair of returns (indices) in different pixels within ``window`` (rings, columns) of each other.
-
-    Each return finds the neighbours of its own echo through half the window
-    (the other half is the same pairs seen from their other end), all in one
-    gather; second echoes, usually few, then find their first-echo neighbours
-    through the whole window. Also returns the index image it searched.
-    """
-    ring_half, column_half = window
-    rings, columns = shape
-    width = columns + 2 * column_half
-    indexed = IndexImage.of(ring, column, echo, window, shape, 2 if echo.any() else 1)
-    wrapped = indexed.image
-    window_offsets = np.arange(-ring_half, ring_half + 1)[:, np.newaxis] * width + np.arange(
-        -column_half, column_half + 1
-    )
-    offsets = window_offsets.ravel()
-    centre = len(offsets) // 2  # offsets in (ring, column) order: the later half pairs with the earlier
-    half, whole = offsets[centre + 1 :], np.concatenate((offsets[:centre], offsets[centre + 1 :]))
-    plane = (rings + 2 * ring_half) * width
-    own_echo = wrapped.take(indexed.pixel[:, np.newaxis] + half)
-    present = np.flatnonzero(own_echo >= 0)  # row by row: the pairs in the order of their first
-    firsts, seconds = [present // len(half)], [own_echo.ravel().take(present)]
-    which = indices(echo == 1)
-    if len(which):  # their first-echo neighbours, in the first echo's plane
-        first_echo = wrapped.take((indexed.pixel.take(which) - plane)[:, np.newaxis] + whole)
-        present = np.flatnonzero(first_echo >= 0)
-        firsts.append(which.take(present // len(whole)))
-        seconds.append(first_echo.ravel().take(present))
-    if len(firsts) == 1:  # first echoes only: nothing to join
-        return firsts[0], seconds[0].astype(np.intp), indexed
-    return np.concatenate(firsts), np.concatenate(seconds).astype(np.intp), indexed
-
-
 class _NeighbourPairs:
-    """Pairs of foreground returns within each other's ``coherence_window``, and which of them agree.
+    """Pairs of foreground returns within each other's ``coherence_window``: those close in range, and which agree.
 
-    Each unordered pair is found once, through half the window's offsets (the
-    other half is the same pair seen from its other end), in an index image of
-    both echoes, padded by the window (rings: nothing beyond; columns: wrapped
-    around), so one gather per offset and echo finds every neighbour present.
-    The range difference is symmetric; the tolerance is the point's own, so
-    each pair agrees in either direction. A solid surface returns at about one
+    Each unordered pair is looked at once: every return looks through half the
+    window's offsets at its own echo (the other half is the same pairs seen
+    from their other end), second returns also through the whole window at
+    the first echo, in images of both echoes padded by the window (rings:
+    nothing beyond; columns: wrapped around), so one gather per look gives the
+    neighbours' ranges as an (offset, return) block. Most pairs differ by more
+    than the tolerance of their farther end (the tolerance grows with range)
+    and agree for neither end: only the others are listed. The range
+    difference is symmetric; the tolerance is the point's own, so each pair
+    agrees in either direction. A solid surface returns at about one
     reflectivity (a dark coat, a hi-vis vest); dust returns vary with how much
     of the beam the particles fill, so two dust returns that agree in range by
     chance mostly differ in it (sources without reflectivity: all zero, all
@@ -367,21 +332,27 @@ class _NeighbourPairs:
 
     def __init__(self, returns: Returns, params: PrelabelParams, shape: tuple[int, int]) -> None:
         self.n_points = len(returns.echo)
-        self.first, self.second, self.indexed = _pairs(
-            returns.ring, returns.column, returns.echo, params.coherence_window, shape
-        )
-        point_range = returns.range_m
-        tolerance_abs, tolerance_rel = params.coherence_tol_abs_m, params.coherence_tol_rel
-        self.tolerance = np.maximum(tolerance_abs, tolerance_rel * point_range)
-        self.first_range, self.second_range = point_range.take(self.first), point_range.take(self.second)
-        self.difference = np.abs(self.first_range - self.second_range)
-        # the tolerance grows with range: a pair outside its farther end's agrees for neither end (most pairs)
-        farther = np.maximum(self.first_range, self.second_range)
-        close = indices(self.difference < np.maximum(tolerance_abs, tolerance_rel * farther))
-        first, second, difference = self.first.take(close), self.second.take(close), self.difference.take(close)
-        in_range = difference < self.tolerance.take(first), difference < self.tolerance.take(second)
-        self.close, self.close_in_range = close, in_range  # no pair outside them is within either end's tolerance
-        first_agrees, second_agrees = in_range
+        self.returns, self.window, self.shape = returns, params.coherence_window, shape
+        ring, column, echo, point_range = returns.ring, returns.column, returns.echo, returns.range_m
+        planes = 2 if echo.any() else 1
+        self.indexed = indexed = IndexImage.of(ring, column, echo, self.window, shape, planes)
+        self.unique = bool((indexed.image.take(indexed.pixel) == np.arange(self.n_points)).all())
+        if self.unique:  # each return holds its pixel
+            where = (echo, ring, column, self.window, shape)
+            self.range_image = padded_image(point_range, *where, np.nan, planes, indexed.pixel)
+        else:  # two share a pixel and echo: the range of the one the index image holds
+            self.range_image = np.append(point_range, np.float32(np.nan)).take(indexed.image)
+        self.tolerance = np.maximum(params.coherence_tol_abs_m, params.coherence_tol_rel * point_range)
+        self.second_at = indices(echo == 1)  # usually few
+        half, whole = self.offsets()
+        self.looks = [(half[:, np.newaxis] + indexed.pixel, np.arange(self.n_points))]  # (offset, point) pixels
+        if len(self.second_at):  # their first-echo neighbours, in the first echo's plane
+            self.looks.append(
+                ((whole - self.plane())[:, np.newaxis] + indexed.pixel.take(self.second_at), self.second_at)
+            )
+        close = [self._close(look, params) for look in self.looks]
+        first, second, difference = (np.concatenate(found) for found in zip(*close, strict=True))
+        first_agrees, second_agrees = difference < self.tolerance.take(first), difference < self.tolerance.take(second)
         if params.reflectivity:
             log_reflectivity = returns.log_reflectivity
             alike = np.abs(log_reflectivity.take(first) - log_reflectivity.take(second)) < params.reflectivity_tol
@@ -393,29 +364,107 @@ class _NeighbourPairs:
             (second.take(agreeing[1]), first.take(agreeing[1])),
         )
 
+    def _close(
+        self, look: tuple[npt.NDArray[np.intp], npt.NDArray[np.intp]], params: PrelabelParams
+    ) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.intp], npt.NDArray[np.float32]]:
+        """The pairs of a look within the tolerance of their farther end: (looking, found) points and range difference.
+
+        ``look`` holds the (offset, point) pixels looked at and the points looking.
+        """
+        at, looking = look
+        own_range = self.returns.range_m.take(looking)
+        neighbour_range = self.range_image.take(at)  # NaN: none
+        bound = np.maximum(neighbour_range, own_range)  # the farther end's tolerance
+        np.multiply(bound, params.coherence_tol_rel, out=bound)
+        np.maximum(bound, params.coherence_tol_abs_m, out=bound)
+        difference = np.subtract(neighbour_range, own_range, out=neighbour_range)
+        np.abs(difference, out=difference)
+        close = indices((difference < bound).ravel())  # NaN: never
+        point = close - close // len(looking) * len(looking)
+        found = self.indexed.image.take(at.ravel().take(close)).astype(np.intp)
+        return looking.take(point), found, difference.ravel().take(close)
+
+    def plane(self) -> int:
+        """Pixels of one echo's padded image."""
+        (ring_half, column_half), (rings, columns) = self.window, self.shape
+        return (rings + 2 * ring_half) * (columns + 2 * column_half)
+
+    def offsets(self) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.intp]]:
+        """Flat offsets of the window's later half (after its pixel in (ring, column) order) and all but its pixel."""
+        (ring_half, column_half), columns = self.window, self.shape[1]
+        window = np.arange(-ring_half, ring_half + 1)[:, np.newaxis] * (columns + 2 * column_half) + np.arange(
+            -column_half, column_half + 1
+        )
+        offsets = window.ravel()
+        centre = len(offsets) // 2
+        return offsets[centre + 1 :], np.concatenate((offsets[:centre], offsets[centre + 1 :]))
+
     def counts(self) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.intp]]:
         """Per point: neighbours that agree with it, and neighbours present."""
         size = self.n_points
         (first_end, _), (second_end, _) = self.agreeing
         agreeing = np.bincount(first_end, minlength=size) + np.bincount(second_end, minlength=size)
-        present = np.bincount(self.first, minlength=size) + np.bincount(self.second, minlength=size)
-        return agreeing, present
+        return agreeing, self._present() if self.unique else self._present_by_pairs()
+
+    def _present(self) -> npt.NDArray[np.intp]:
+        """Per point: the returns in other pixels of its window, both echoes (each return holds its pixel).
+
+        Each pair is then counted at both ends, as the looks find it: a box
+        sum of the index image's occupancy, columns then rings.
+        """
+        (ring_half, column_half), (rings, columns) = self.window, self.shape
+        occupied = (self.indexed.image >= 0).reshape(-1, rings + 2 * ring_half, columns + 2 * column_half)
+        both = occupied.sum(axis=0, dtype=np.uint8) if len(occupied) > 1 else occupied[0].view(np.uint8)
+        most = np.min_scalar_type(2 * (2 * ring_half + 1) * (2 * column_half + 1))  # a window's count fits
+        across = both[:, :columns].astype(most)  # integers: exact
+        for d_column in range(1, 2 * column_half + 1):
+            across += both[:, d_column : d_column + columns]
+        box = across[:rings].copy()
+        for d_ring in range(1, 2 * ring_half + 1):
+            box += across[d_ring : d_ring + rings]
+        returns = self.returns
+        own = both.ravel().take(self.indexed.pixel - returns.echo * self.plane())  # its pixel, both echoes
+        present: npt.NDArray[np.intp] = box.ravel().take(returns.ring * columns + returns.column).astype(np.intp)
+        present -= own
+        return present
+
+    def _present_by_pairs(self) -> npt.NDArray[np.intp]:
+        """Per point: the pairs it is in, as the looks find them (two returns share a pixel and echo)."""
+        present = np.zeros(self.n_points, dtype=np.intp)
+        for at, looking in self.looks:
+            found = self.indexed.image.take(at)
+            hit = found >= 0
+            present[looking] += hit.view(np.uint8).sum(axis=0, dtype=np.intp)
+            present += np.bincount(found.ravel().take(indices(hit.ravel())), minlength=self.n_points)
+        return present
 
     def in_front(self) -> npt.NDArray[np.intp]:
-        """Per point: neighbours nearer than it by more than its tolerance (dust in front of a surface hides it).
+        """Per second return (``second_at``): neighbours nearer than it by more than its tolerance.
 
-        Every nearer neighbour, less those within the tolerance (in range,
-        whatever the reflectivity): only the close pairs can be.
+        Dust in front of a surface hides it. The pairs as the looks find them:
+        a second return looks at the first echo and at the later half of its
+        own, where a nearer one counts; the second returns whose later half it
+        is in look at it, where one not farther counts.
         """
-        size = self.n_points
-        second_nearer = self.second_range < self.first_range
-        front: npt.NDArray[np.intp] = np.bincount(take_where(self.first, second_nearer), minlength=size)
-        front += np.bincount(take_where(self.second, ~second_nearer), minlength=size)
-        close_nearer = second_nearer.take(self.close)
-        first_in_range, second_in_range = self.close_in_range
-        close_first, close_second = self.first.take(self.close), self.second.take(self.close)
-        front -= np.bincount(take_where(close_first, close_nearer & first_in_range), minlength=size)
-        front -= np.bincount(take_where(close_second, ~close_nearer & second_in_range), minlength=size)
+        behind = self.second_at
+        if len(behind) == 0:
+            return np.zeros(0, dtype=np.intp)
+        point_range, tolerance = self.returns.range_m.take(behind), self.tolerance.take(behind)
+        half, _ = self.offsets()
+        own_look = half[:, np.newaxis] + self.indexed.pixel.take(behind)
+        front = np.zeros(len(behind), dtype=np.intp)
+        for at in (self.looks[1][0], own_look):
+            neighbour_range = self.range_image.take(at)  # NaN: never nearer
+            nearer = (neighbour_range < point_range) & ~(np.abs(neighbour_range - point_range) < tolerance)
+            front += nearer.view(np.uint8).sum(axis=0, dtype=np.intp)
+        found = self.indexed.image.take(own_look).ravel()  # second returns (their echo's plane)
+        hit = indices(found >= 0)
+        seen, looking = found.take(hit).astype(np.intp), behind.take(hit % len(behind))
+        seen_range, looking_range = self.returns.range_m.take(seen), self.returns.range_m.take(looking)
+        counted = (looking_range <= seen_range) & ~(np.abs(looking_range - seen_range) < self.tolerance.take(seen))
+        rank = np.zeros(self.n_points, dtype=np.intp)  # a second return's place in ``second_at``
+        rank[behind] = np.arange(len(behind))
+        front += np.bincount(rank.take(take_where(seen, counted)), minlength=len(behind))
         return front
 
     def agree_with(self, chosen: npt.NDArray[np.bool_]) -> npt.NDArray[np.bool_]:
