@@ -1,9 +1,10 @@
 """CPU of the static-sensor pre-label, function by function, warm and in-process: run as a script.
 
 Builds CONFIG once (``--jobs 1``, into a temporary folder) and keeps what the
-worker hands to each static recording's labeler: its reference, parameters
-and frames. Then, ``--repeats`` times, labels the frames again (a fresh
-``StaticLabeler`` per recording, frames in order), timing each function below
+worker hands to each static recording's reference and labeler: the reference
+frames, parameters and frames. Then, ``--repeats`` times, builds each
+reference again and labels the frames (a fresh ``StaticLabeler`` per
+recording, frames in order), timing each function below
 in thread CPU (a function's time includes the functions it calls). With
 ``--against CHECKOUT`` the other checkout's ``static.py``, ``static_cues.py``,
 ``static_sweeps.py``, ``static_attached.py`` and ``pixel_images.py`` (the rest
@@ -11,8 +12,8 @@ of dustdata is this one's, the references too) run as well, alternating with
 this checkout's repeat by repeat, so both meet the same load. ``--cues-off``
 also labels with every static cue off, each checkout (the range test alone):
 the floor the cues add to. Prints per function the best and median over the
-repeats and a SHA-256 of every labeled frame's label, score and cue columns:
-equal digests, the same bytes. Warm and without the build around it; the
+repeats and a SHA-256 of every reference's images and every labeled frame's
+label, score and cue columns: equal digests, the same bytes. Warm and without the build around it; the
 whole command's figures are ``step_profile.py``'s.
 
 Usage: python benchmarks/static_cues.py CONFIG [--repeats N] [--against CHECKOUT] [--cues-off]
@@ -34,6 +35,9 @@ if TYPE_CHECKING:
 
 #: The functions timed: (module, attribute path or paths, the first found timed, label).
 TIMED = (
+    ("static", "StaticReference.build", "StaticReference.build"),
+    ("static", "_order_statistic", "  _order_statistic"),
+    ("static", "_range_image", "  _range_image"),
     ("static", "StaticLabeler.__call__", "StaticLabeler (all of it)"),
     ("static", "_labeled", "  _labeled"),
     ("static", "_range_test", "    _range_test (also cues off)"),
@@ -59,6 +63,9 @@ TIMED = (
 #: of static_sweeps before).
 MODULES = ("pixel_images", "static_cues", "static_sweeps", "static_attached", "static")
 
+#: The reference's images, in the digest.
+REFERENCE_IMAGES = ("surface_m", "pixel_surface_m", "return_fraction", "hiding", "own_front_below_mm")
+
 #: Every static cue, off for ``--cues-off``.
 CUES = ("surface_match", "second_return", "coherence", "persistence", "persistent_components")
 CUES_REST = ("steady_foreground", "attached")
@@ -68,7 +75,7 @@ CUES_REST = ("steady_foreground", "attached")
 class Recorded:
     """One static recording as the worker labeled it."""
 
-    reference: Any
+    reference_frames: list[Any]
     params: Any
     frames: list[Any] = field(default_factory=list)
 
@@ -79,35 +86,45 @@ def record(config: Path) -> list[Recorded]:
     from dustdata.steps.prelabel import static  # noqa: PLC0415 - where the worker takes its labeler from
 
     recordings: list[Recorded] = []
-    labeler_class = static.StaticLabeler
+    labeler_class, reference_class = static.StaticLabeler, static.StaticReference
+    reference_frames: list[Any] = []  # of the reference built last: the worker labels with it next
+
+    class KeepingReference(reference_class):  # type: ignore[misc, valid-type]
+        @classmethod
+        def build(cls, frames: Any, params: Any) -> Any:
+            reference_frames[:] = list(frames)
+            return reference_class.build(iter(reference_frames), params)
 
     class Keeping(labeler_class):  # type: ignore[misc, valid-type]
         def __init__(self, reference: Any, params: Any) -> None:
             super().__init__(reference, params)
-            self.recorded = Recorded(reference, params)
+            self.recorded = Recorded(list(reference_frames), params)
             recordings.append(self.recorded)
 
         def __call__(self, frame: Any) -> Any:
             self.recorded.frames.append(frame)
             return super().__call__(frame)
 
-    static.StaticLabeler = Keeping
+    static.StaticLabeler, static.StaticReference = Keeping, KeepingReference
     try:
         with tempfile.TemporaryDirectory() as out:
             build_dataset(config, Path(out) / "build", jobs=1, force=True)
     finally:
-        static.StaticLabeler = labeler_class
+        static.StaticLabeler, static.StaticReference = labeler_class, reference_class
     return [recording for recording in recordings if recording.frames]
 
 
 def replay(static: ModuleType, recordings: list[Recorded], cues_off: bool = False) -> str:
-    """Label every recorded frame again, in order, with ``static``'s labeler; the digest of the results."""
+    """Build every reference and label every recorded frame again, in order, with ``static``'s; the digest of both."""
     digest = hashlib.sha256()
     for recording in recordings:
         params = recording.params
+        reference = static.StaticReference.build(iter(recording.reference_frames), params)
+        for image in REFERENCE_IMAGES:
+            digest.update(np.ascontiguousarray(getattr(reference, image)).tobytes())
         if cues_off:
             params = replace(params, **dict.fromkeys(CUES + CUES_REST, False))
-        labeler = static.StaticLabeler(recording.reference, params)
+        labeler = static.StaticLabeler(reference, params)
         for frame in recording.frames:
             labeled = labeler(frame)
             for column in ("label", "prelabel_score", "prelabel_cue"):

@@ -243,7 +243,7 @@ def _range_image(frame: Frame) -> npt.NDArray[np.uint16]:
     np.rint(range_cm, out=range_cm)
     np.clip(range_cm, 1, _MAX_CM, out=range_cm)
     image = np.zeros(2 * rings * columns, dtype=np.uint16)
-    image[pixel] = range_cm  # whole centimetres in [1, _MAX_CM]: exact in uint16
+    image[pixel] = range_cm.astype(np.uint16)  # whole centimetres in [1, _MAX_CM]: exact (cast first: faster)
     return image.reshape(2, rings, columns)
 
 
