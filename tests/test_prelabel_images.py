@@ -306,6 +306,29 @@ def test_the_range_image_holds_the_first_two_echoes_in_centimetres() -> None:
     assert (image == 65534).any()
 
 
+@pytest.mark.parametrize("unknown", ["ring", "column", "echo", "range_mm"])
+def test_the_range_image_leaves_out_a_single_return_without_a_pixel_or_range(unknown: str) -> None:
+    rng = np.random.default_rng(41)
+    rings, columns = 4, 10
+    ring, column = np.divmod(np.arange(rings * columns), columns)
+    range_mm = rng.integers(1000, 9000, rings * columns)
+    known = make_points(len(ring), ring=ring, column=column, echo=np.zeros_like(ring), range_mm=range_mm)
+    extra = {"ring": 1, "column": 2, "echo": 0, "range_mm": 5000} | {
+        unknown: {"ring": UNKNOWN_INDEX, "column": UNKNOWN_INDEX, "echo": 2, "range_mm": 0}[unknown]
+    }
+    extra_echo = extra["echo"] if unknown == "echo" else 1  # a second echo in a known pixel otherwise
+    points = make_points(
+        len(ring) + 1,
+        ring=np.append(ring, extra["ring"]),
+        column=np.append(column, extra["column"]),
+        echo=np.append(np.zeros_like(ring), extra_echo),
+        range_mm=np.append(range_mm, extra["range_mm"]),
+    )
+    image = _range_image(Frame("r", 0, 0, 0, 1, points))
+    assert np.array_equal(image, _range_image(Frame("r", 0, 0, 0, 1, known)))
+    assert image.shape == (2, rings, columns)
+
+
 def test_the_range_test_reads_each_point_by_its_cell_as_the_row_major_image() -> None:
     rng = np.random.default_rng(37)
     rings, columns = 8, 30

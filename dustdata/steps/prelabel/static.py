@@ -228,9 +228,10 @@ def _range_image(frame: Frame) -> npt.NDArray[np.uint16]:
     """
     points = frame.points
     ring, column, echo, range_mm = points["ring"], points["column"], points["echo"], points["range_mm"]
-    known = (ring != UNKNOWN_INDEX) & (column != UNKNOWN_INDEX) & (echo < 2) & (range_mm > 0)
-    if not known.all():  # usually all are: nothing to filter
-        at = indices(known)
+    if len(ring) and (  # usually every point is known: four reductions tell, no mask to build
+        max(int(ring.max()), int(column.max())) == UNKNOWN_INDEX or int(echo.max()) > 1 or int(range_mm.min()) == 0
+    ):
+        at = indices((ring != UNKNOWN_INDEX) & (column != UNKNOWN_INDEX) & (echo < 2) & (range_mm > 0))
         ring, column, echo, range_mm = ring.take(at), column.take(at), echo.take(at), range_mm.take(at)
     rings = int(ring.max()) + 1 if len(ring) else 1
     columns = int(column.max()) + 1 if len(column) else 1
