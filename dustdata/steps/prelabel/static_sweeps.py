@@ -271,13 +271,12 @@ def _steady_counts(
         if len(hidden):
             in_front = neighbour_range[:, :, hidden] < (point_range - tolerance)[hidden]
             found[:, :, hidden] &= ~in_front
-    if params.reflectivity:  # only where the range agrees (a few in ten): gathered there alone
+    if params.reflectivity:
         log_reflectivity = np.log(np.maximum(points["reflectivity"].take(index), 1).astype(np.float32))
-        flat_window = window.ravel()  # (offset, point)
-        for block, sweep in zip(agrees.reshape(len(sweeps), -1), sweeps, strict=True):
-            at = indices(block)
-            neighbour = history[sweep].log_reflectivity.take(flat_window.take(at))
-            block[at] = np.abs(neighbour - log_reflectivity.take(at % len(index))) < params.reflectivity_tol
+        neighbour_reflectivity = np.empty_like(neighbour_range)
+        for block, sweep in zip(neighbour_reflectivity, sweeps, strict=True):
+            history[sweep].log_reflectivity.take(window, out=block)
+        agrees &= np.abs(neighbour_reflectivity - log_reflectivity) < params.reflectivity_tol
     now = int(sweeps[0] == 0)  # blocks of this sweep (the first, when there) and of the earlier ones
     if now:  # this sweep: the point's own pixel (both echoes) is left out
         own = [len(offsets) // 4, len(offsets) // 2 + len(offsets) // 4]
