@@ -128,8 +128,6 @@ def test_dilation_marks_the_pixels_within_half_a_window_columns_wrapping_around(
     rng = np.random.default_rng(5)
     rings = 7
     marked = np.nonzero(rng.uniform(size=(rings, columns)) < 0.08)
-    if columns == 40:  # marks on a few rings only
-        marked = np.nonzero(rng.uniform(size=(rings, columns)) < 0.08 * (np.arange(rings) % 5 == 2)[:, np.newaxis])
     result = dilated(marked[0].astype(np.intp), marked[1].astype(np.intp), half, (rings, columns))
     ring, column = np.meshgrid(np.arange(rings), np.arange(columns), indexing="ij")
     expected = np.zeros((rings, columns), dtype=bool)

@@ -104,19 +104,9 @@ class IndexImage:
 def dilated(
     ring: npt.NDArray[np.intp], column: npt.NDArray[np.intp], half: tuple[int, int], shape: tuple[int, int]
 ) -> npt.NDArray[np.bool_]:
-    """The pixels within ``half`` (rings, columns) of a marked one (rings end at the image, columns wrap around).
-
-    Only the rings within reach of a mark are dilated (the marks of a sweep's
-    solid objects span about half of them), the others left empty.
-    """
+    """The pixels within ``half`` (rings, columns) of a marked one (rings end at the image, columns wrap around)."""
     ring_half, column_half = half
     rings, columns = shape
-    if len(ring):
-        lowest, highest = max(int(ring.min()) - ring_half, 0), min(int(ring.max()) + ring_half + 1, rings)
-        if highest - lowest < rings:
-            reached = np.zeros(shape, dtype=bool)
-            reached[lowest:highest] = dilated(ring - lowest, column, half, (highest - lowest, columns))
-            return reached
     if column_half > columns:  # a column appears more than once on a side: wrapped by index
         marked = np.zeros((rings + 2 * ring_half, columns), dtype=bool)
         marked[ring + ring_half, column] = True
