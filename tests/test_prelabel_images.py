@@ -75,18 +75,11 @@ def pairs_by_brute_force(points: dict[str, np.ndarray], window: tuple[int, int],
     return pairs
 
 
-@pytest.mark.parametrize(
-    ("second_share", "shared", "corner"),
-    [(0.0, 0, (0, 0)), (0.3, 0, (0, 0)), (0.3, 25, (0, 0)), (0.3, 0, (3, 20)), (0.3, 5, (2, 1))],
-)
-def test_the_neighbour_counts_are_those_over_every_pair_the_search_finds(
-    second_share: float, shared: int, corner: tuple[int, int]
-) -> None:
-    """Returns over the whole image, or in a part from ``corner`` on (at 1: a window wraps around)."""
+@pytest.mark.parametrize(("second_share", "shared"), [(0.0, 0), (0.3, 0), (0.3, 25)])
+def test_the_neighbour_counts_are_those_over_every_pair_the_search_finds(second_share: float, shared: int) -> None:
     rng = np.random.default_rng(3)
     shape = (12, 64)
-    part = (shape[0] - corner[0] - 2 * (corner[0] > 0), shape[1] - corner[1] - 20 * (corner[1] > 0))
-    returns_at = scatter(rng, part, 0.6, second_share) + np.array([*corner, 0])
+    returns_at = scatter(rng, shape, 0.6, second_share)
     returns_at = np.concatenate([returns_at, returns_at[rng.choice(len(returns_at), shared)]])  # pixels shared
     ring, column, echo = returns_at.T
     n_points = len(ring)
@@ -115,7 +108,6 @@ def test_the_neighbour_counts_are_those_over_every_pair_the_search_finds(
     assert np.array_equal(pairs.second_at, np.flatnonzero(echo == 1))
     assert np.array_equal(pairs.in_front(), front[echo == 1])
     assert pairs.unique == (shared == 0)
-    assert pairs.shape == (part[0], part[1] + 6 if corner[1] > 1 else shape[1])  # cropped: the returns' part
     assert len(found) > 5 * n_points
     assert 0 < agreeing.sum() < 2 * len(found)
     assert front[echo == 1].sum() > 10 or second_share == 0

@@ -332,10 +332,8 @@ class _NeighbourPairs:
 
     def __init__(self, returns: Returns, params: PrelabelParams, shape: tuple[int, int]) -> None:
         self.n_points = len(returns.echo)
-        self.returns, self.window = returns, params.coherence_window
-        self.ring, self.column, self.shape = self._cropped(returns.ring, returns.column, shape)
-        ring, column, shape = self.ring, self.column, self.shape
-        echo, point_range = returns.echo, returns.range_m
+        self.returns, self.window, self.shape = returns, params.coherence_window, shape
+        ring, column, echo, point_range = returns.ring, returns.column, returns.echo, returns.range_m
         planes = 2 if echo.any() else 1
         self.indexed = indexed = IndexImage.of(ring, column, echo, self.window, shape, planes)
         self.unique = bool((indexed.image.take(indexed.pixel) == np.arange(self.n_points)).all())
@@ -386,23 +384,6 @@ class _NeighbourPairs:
         found = self.indexed.image.take(at.ravel().take(close)).astype(np.intp)
         return looking.take(point), found, difference.ravel().take(close)
 
-    def _cropped(
-        self, ring: npt.NDArray[np.intp], column: npt.NDArray[np.intp], shape: tuple[int, int]
-    ) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.intp], tuple[int, int]]:
-        """The returns' rings and columns in the part of the ``shape`` image every window sees the same in, its shape.
-
-        The rings they are on, and their columns with a window's width of
-        empty columns on either side (then no window wraps around; where one
-        would, the whole width): about half the image, so the images built,
-        filled and summed over are half as large.
-        """
-        column_half, columns = self.window[1], shape[1]
-        lowest, highest = int(ring.min()), int(ring.max()) + 1
-        left, right = int(column.min()) - column_half, int(column.max()) + column_half + 1
-        if left < 0 or right > columns:  # a window wraps around: the whole width
-            left, right = 0, columns
-        return ring - lowest, column - left, (highest - lowest, right - left)
-
     def plane(self) -> int:
         """Pixels of one echo's padded image."""
         (ring_half, column_half), (rings, columns) = self.window, self.shape
@@ -441,8 +422,9 @@ class _NeighbourPairs:
         box = across[:rings].copy()
         for d_ring in range(1, 2 * ring_half + 1):
             box += across[d_ring : d_ring + rings]
-        own = both.ravel().take(self.indexed.pixel - self.returns.echo * self.plane())  # its pixel, both echoes
-        present: npt.NDArray[np.intp] = box.ravel().take(self.ring * columns + self.column).astype(np.intp)
+        returns = self.returns
+        own = both.ravel().take(self.indexed.pixel - returns.echo * self.plane())  # its pixel, both echoes
+        present: npt.NDArray[np.intp] = box.ravel().take(returns.ring * columns + returns.column).astype(np.intp)
         present -= own
         return present
 
