@@ -9,7 +9,7 @@ on the Frame itself.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -99,21 +99,8 @@ class Frame:
     attrs: Mapping[str, str] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        count = -1
-        for name, values in self.points.items():
-            if len(values) != count and count >= 0:
-                lengths = {name: len(values) for name, values in self.points.items()}
-                msg = f"frame {self.recording}#{self.frame}: point columns differ in length: {lengths}"
-                raise ValueError(msg)
-            count = len(values)
-            expected = KNOWN_COLUMNS.get(name)
-            # `is` first: a column of a canonical dtype holds numpy's one instance of it
-            if expected is not None and values.dtype is not expected and values.dtype != expected:
-                msg = f"frame {self.recording}#{self.frame}: column {name} is {values.dtype}, expected {expected}"
-                raise ValueError(msg)
-        if self.pose.shape != (4, 4):
-            msg = f"frame {self.recording}#{self.frame}: pose must be 4x4, got {self.pose.shape}"
-            raise ValueError(msg)
+        _check_columns(self, self.points)
+        _check_pose(self, self.pose)
 
     @property
     def n_points(self) -> int:
@@ -128,24 +115,27 @@ class Frame:
         A mask that keeps every point returns this frame (no copy); one that
         keeps a long first block of points copies that block whole (a mask
         drops few points, most often from the end: second returns, far ranges).
+        The columns are not checked again: picked alike, they keep their dtypes and one length.
         """
         chosen: npt.NDArray[Any] = np.asarray(mask)
         if chosen.dtype != np.bool_:
-            return replace(self, points={name: values[chosen] for name, values in self.points.items()})
+            return self._derived(points={name: values[chosen] for name, values in self.points.items()})
         kept = int(np.count_nonzero(chosen))
         if kept == len(chosen) == self.n_points:
             return self
         block = int(np.argmin(chosen))  # points before the first dropped one
         if block < len(chosen) // 2:
-            return replace(self, points={name: values[chosen] for name, values in self.points.items()})
+            return self._derived(points={name: values[chosen] for name, values in self.points.items()})
         rest = chosen[block:]
-        return replace(
-            self, points={name: _block_then(values, block, rest, kept) for name, values in self.points.items()}
+        return self._derived(
+            points={name: _block_then(values, block, rest, kept) for name, values in self.points.items()}
         )
 
     def with_points(self, **columns: npt.NDArray[Any]) -> Frame:
-        """Return a copy with columns added or replaced."""
-        return replace(self, points={**self.points, **columns})
+        """Return a copy with columns added or replaced (only those are checked: the others were)."""
+        kept = next((values for name, values in self.points.items() if name not in columns), None)
+        _check_columns(self, columns, -1 if kept is None else len(kept))
+        return self._derived(points={**self.points, **columns})
 
     def with_meta(
         self,
@@ -155,14 +145,51 @@ class Frame:
         pose: npt.NDArray[np.float64] | None = None,
         attrs: Mapping[str, str] | None = None,
     ) -> Frame:
-        """Return a copy with identity, pose or attributes changed."""
-        return replace(
-            self,
+        """Return a copy with identity, pose or attributes changed (a new pose is checked, the points are not)."""
+        if pose is not None:
+            _check_pose(self, pose)
+        return self._derived(
             recording=self.recording if recording is None else recording,
             frame=self.frame if frame is None else frame,
             pose=self.pose if pose is None else pose,
             attrs=self.attrs if attrs is None else attrs,
         )
+
+    def _derived(self, **changes: Any) -> Frame:
+        """A copy with ``changes``, without :meth:`__post_init__`: the caller checked what changes.
+
+        A frame is derived several times per sweep (selected, renumbered, labeled):
+        checking every column again each time cost more than the copy of the fields.
+        """
+        derived: Frame = object.__new__(Frame)
+        for name in _FIELD_NAMES:
+            object.__setattr__(derived, name, changes[name] if name in changes else getattr(self, name))
+        return derived
+
+
+#: The Frame's fields, in order (what :meth:`Frame._derived` copies).
+_FIELD_NAMES = tuple(item.name for item in fields(Frame))
+
+
+def _check_columns(frame: Frame, columns: Mapping[str, npt.NDArray[Any]], count: int = -1) -> None:
+    """Every column of ``columns`` has ``count`` values (-1: as many as the first) and its known dtype."""
+    for name, values in columns.items():
+        if len(values) != count and count >= 0:
+            lengths = {name: len(values) for name, values in {**frame.points, **columns}.items()}
+            msg = f"frame {frame.recording}#{frame.frame}: point columns differ in length: {lengths}"
+            raise ValueError(msg)
+        count = len(values)
+        expected = KNOWN_COLUMNS.get(name)
+        # `is` first: a column of a canonical dtype holds numpy's one instance of it
+        if expected is not None and values.dtype is not expected and values.dtype != expected:
+            msg = f"frame {frame.recording}#{frame.frame}: column {name} is {values.dtype}, expected {expected}"
+            raise ValueError(msg)
+
+
+def _check_pose(frame: Frame, pose: npt.NDArray[np.float64]) -> None:
+    if pose.shape != (4, 4):
+        msg = f"frame {frame.recording}#{frame.frame}: pose must be 4x4, got {pose.shape}"
+        raise ValueError(msg)
 
 
 def _block_then(values: npt.NDArray[Any], block: int, rest: npt.NDArray[np.bool_], kept: int) -> npt.NDArray[Any]:

@@ -24,6 +24,7 @@ if TYPE_CHECKING:
 EchoMode = Literal["first", "second", "merge"]
 #: Pixel images up to this many pixels per point of the frame pair returns by position, not by sorting.
 IMAGE_PIXELS_PER_POINT = 4
+_INT32_MAX = int(np.iinfo(np.int32).max)
 
 
 def pixel_keys(frame: Frame) -> npt.NDArray[np.int64]:
@@ -115,15 +116,15 @@ def _first_return_at_pixel(
     ring_first, column_first = ring[first], column[first]
     width = int(column_first.max()) + 1
     pixels = (int(ring_first.max()) + 1) * width
-    if pixels > IMAGE_PIXELS_PER_POINT * len(ring) + (1 << 16):
+    if pixels > min(IMAGE_PIXELS_PER_POINT * len(ring) + (1 << 16), _INT32_MAX):
         return _first_return_by_key(ring, column, first, second)
     second_ring, second_column = ring[second].astype(np.intp), column[second].astype(np.intp)
     second_pixel = second_ring * width + second_column
     inside = (second_pixel < pixels) & (second_column < width)
     wanted = np.zeros(pixels, dtype=bool)
     wanted[second_pixel[inside]] = True
-    first_pixel = ring_first.astype(np.intp)
-    first_pixel *= width
+    # int32 holds every pixel of an image this small (at most a few per point): half the bytes of intp
+    first_pixel = np.multiply(ring_first, width, dtype=np.int32)
     first_pixel += column_first
     candidate = np.flatnonzero(wanted.take(first_pixel))
     candidate_pixel, candidate_index = first_pixel[candidate], _index_of(first, candidate)

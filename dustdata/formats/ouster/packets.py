@@ -42,6 +42,32 @@ COLUMN_HEADER_DTYPES: dict[str, np.dtype[Any]] = {
 
 
 @dataclass(frozen=True)
+class HeaderField:
+    """One column header field of a run of packets: where it lies, worked out once for every sweep of that size.
+
+    ``index`` counts items of ``width`` bytes (bytes for 8-byte fields, which lie at 4-byte
+    boundaries); None when the header kind has no such field (zeros).
+    """
+
+    index: npt.NDArray[np.intp] | None
+    columns: int
+    width: int
+    dtype: np.dtype[Any]
+
+    def read(self, data: npt.NDArray[np.uint8]) -> npt.NDArray[Any]:
+        """The field's values in ``data`` (whole 32-bit words)."""
+        if self.index is None:
+            return np.zeros(self.columns, dtype=self.dtype)
+        if self.width == 2:
+            values = data.view("<u2").take(self.index)
+        elif self.width == 4:
+            values = data.view("<u4").take(self.index)
+        else:  # a little-endian 64-bit word at every byte offset, read at the field's
+            values = np.ndarray((max(len(data) - 7, 0),), "<u8", data, strides=(1,)).take(self.index)
+        return values.astype(self.dtype, copy=False)
+
+
+@dataclass(frozen=True)
 class PacketFormat:
     """Byte layout of one sensor's lidar packets; decodes batches of them with numpy."""
 
@@ -103,20 +129,19 @@ class PacketFormat:
 
         Non-legacy columns carry no frame id or encoder count: zeros, as the vendor reports.
         """
+        return self.header_field(column_offset, name).read(data)
+
+    def header_field(self, column_offset: npt.NDArray[np.intp], name: str) -> HeaderField:
+        """Where one column header field of the columns starting at ``column_offset`` lies (to read it often)."""
         dtype = COLUMN_HEADER_DTYPES[name]
         place = COLUMN_HEADER_FIELDS["legacy" if self.profile.header == "legacy" else "standard"].get(name)
         if place is None:
-            return np.zeros(len(column_offset), dtype=dtype)
+            return HeaderField(None, len(column_offset), 0, dtype)
         at, width = place
         start = column_offset + (at if at >= 0 else self.column_bytes + at)
-        if width == 2:
-            values = data.view("<u2").take(start >> 1)
-        else:  # 4 or 8 bytes at a 4-byte boundary: whole words
-            words = data.view("<u4")
-            values = words.take(start >> 2).astype(dtype)
-            if width == 8:
-                values |= words.take((start >> 2) + 1).astype(dtype) << dtype.type(32)
-        return values.astype(dtype, copy=False)
+        # 2 bytes at a 2-byte boundary, 4 at a 4-byte one: indices of whole items; 8 bytes: byte offsets
+        index = start >> 1 if width == 2 else start >> 2 if width == 4 else start
+        return HeaderField(index, len(column_offset), width, dtype)
 
     def column_headers(self, packets: npt.NDArray[np.uint8]) -> dict[str, npt.NDArray[Any]]:
         """Per-column header fields of a (packets, size) array, each shaped (packets, columns_per_packet)."""

@@ -23,7 +23,7 @@ if TYPE_CHECKING:
     import numpy.typing as npt
 
     from dustdata.formats.ouster.metadata import SensorInfo
-    from dustdata.formats.ouster.packets import Packet
+    from dustdata.formats.ouster.packets import HeaderField, Packet
     from dustdata.formats.ouster.profiles import Profile
 
 
@@ -244,7 +244,8 @@ class SweepAssembler:
         self._columns_layout = PixelLayout.of(info, "columns")
         self._in_order = np.arange(info.columns_per_frame, dtype=np.intp)
         self._window_columns = info.window_columns  # computed by the metadata on every call
-        self._arrival: dict[int, npt.NDArray[np.intp]] = {}  # column offsets by packet count (nearly always one)
+        # where the column headers read lie, by packet count (nearly always one)
+        self._headers: dict[int, tuple[HeaderField, HeaderField, HeaderField]] = {}
 
     def sweeps(self, groups: Iterable[tuple[int, list[Packet]]]) -> Iterator[RawSweep]:
         """Sweeps of a stream of packet groups; the newest is held back until the next arrives."""
@@ -295,14 +296,16 @@ class SweepAssembler:
         # One run of packets (all of a sweep, copied together by the reader) needs no join.
         data = np.frombuffer(packets[0] if len(packets) == 1 else b"".join(packets), dtype=np.uint8)
         count = len(data) // self.format.size
-        arrival = self._arrival.get(count)
-        if arrival is None:
-            arrival = self._arrival.setdefault(count, self.format.column_offsets(count))
-        measurement = self.format.column_header(data, arrival, "MEASUREMENT_ID").astype(np.intp)
+        headers = self._headers.get(count)
+        if headers is None:
+            arrival = self.format.column_offsets(count)
+            field_of = self.format.header_field
+            fields = field_of(arrival, "MEASUREMENT_ID"), field_of(arrival, "TIMESTAMP"), field_of(arrival, "STATUS")
+            headers = self._headers.setdefault(count, fields)
+        measurement = headers[0].read(data).astype(np.intp)
         if len(measurement) and int(measurement.max()) >= width:
             raise self._measurement_error(frame_id, measurement)
-        timestamp = self.format.column_header(data, arrival, "TIMESTAMP")
-        status = self.format.column_header(data, arrival, "STATUS")
+        timestamp, status = headers[1].read(data), headers[2].read(data)
         if len(measurement) == width and np.array_equal(measurement, self._in_order):
             # The common case: every column once, in order. Decoded in place.
             layout, duplicates = self._packets_layout, 0
