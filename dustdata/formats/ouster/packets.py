@@ -45,8 +45,8 @@ COLUMN_HEADER_DTYPES: dict[str, np.dtype[Any]] = {
 class HeaderField:
     """One column header field of a run of packets: where it lies, worked out once for every sweep of that size.
 
-    ``index`` counts items of ``width`` bytes (bytes for 8-byte fields, which lie at 4-byte
-    boundaries); None when the header kind has no such field (zeros).
+    ``index`` counts 16-bit items for 2-byte fields, else 32-bit words (an 8-byte field is two,
+    from a 4-byte boundary); None when the header kind has no such field (zeros).
     """
 
     index: npt.NDArray[np.intp] | None
@@ -59,12 +59,12 @@ class HeaderField:
         if self.index is None:
             return np.zeros(self.columns, dtype=self.dtype)
         if self.width == 2:
-            values = data.view("<u2").take(self.index)
-        elif self.width == 4:
-            values = data.view("<u4").take(self.index)
-        else:  # a little-endian 64-bit word at every byte offset, read at the field's
-            values = np.ndarray((max(len(data) - 7, 0),), "<u8", data, strides=(1,)).take(self.index)
-        return values.astype(self.dtype, copy=False)
+            return data.view("<u2").take(self.index).astype(self.dtype, copy=False)
+        words = data.view("<u4")
+        values = words.take(self.index).astype(self.dtype)
+        if self.width == 8:  # the high word after the low one (an unaligned 64-bit view would be copied whole)
+            values |= words.take(self.index + 1).astype(self.dtype) << self.dtype.type(32)
+        return values
 
 
 @dataclass(frozen=True)
@@ -139,9 +139,8 @@ class PacketFormat:
             return HeaderField(None, len(column_offset), 0, dtype)
         at, width = place
         start = column_offset + (at if at >= 0 else self.column_bytes + at)
-        # 2 bytes at a 2-byte boundary, 4 at a 4-byte one: indices of whole items; 8 bytes: byte offsets
-        index = start >> 1 if width == 2 else start >> 2 if width == 4 else start
-        return HeaderField(index, len(column_offset), width, dtype)
+        # indices of whole items: 2 bytes at a 2-byte boundary, else 32-bit words (8 bytes: two)
+        return HeaderField(start >> 1 if width == 2 else start >> 2, len(column_offset), width, dtype)
 
     def column_headers(self, packets: npt.NDArray[np.uint8]) -> dict[str, npt.NDArray[Any]]:
         """Per-column header fields of a (packets, size) array, each shaped (packets, columns_per_packet)."""
