@@ -65,13 +65,12 @@ def _repeated_second_returns(frame: Frame, valid: npt.NDArray[np.bool_], toleran
     not be left out: they share no pixel with a second return that has one.
     """
     points = frame.points
-    ring, column = points["ring"], points["column"]
-    is_second = points["echo"] != 0
-    second = np.flatnonzero(valid & is_second)
+    ring, column, echo = points["ring"], points["column"], points["echo"]
+    second, first_block = _second_returns(echo, valid)
     second = second[(ring[second] != UNKNOWN_INDEX) & (column[second] != UNKNOWN_INDEX)]
     if len(second) == 0:
         return np.empty(0, dtype=np.intp)
-    first = _taken(valid & ~is_second)
+    first = _taken(valid & (echo == 0)) if first_block is None else first_block
     if isinstance(first, slice) and first.start == first.stop:
         return np.empty(0, dtype=np.intp)
     paired_first = _first_return_at_pixel(ring, column, first, second)
@@ -80,6 +79,24 @@ def _repeated_second_returns(frame: Frame, valid: npt.NDArray[np.bool_], toleran
     gap = np.abs(range_mm[second[paired]].astype(np.int64) - range_mm[paired_first[paired]].astype(np.int64))
     repeated: npt.NDArray[np.intp] = second[paired][gap <= tolerance_mm]
     return repeated
+
+
+def _second_returns(
+    echo: npt.NDArray[np.uint8], valid: npt.NDArray[np.bool_]
+) -> tuple[npt.NDArray[np.intp], slice | None]:
+    """The valid second returns' indices, and the valid first returns as a slice when that is known at once.
+
+    Every point of a decoded sweep has a range (``valid`` all true) and its second returns
+    follow its first ones: the first returns are then the block before the second
+    returns, known from where those start, without combining masks over every point.
+    """
+    if not valid.all():
+        return np.flatnonzero(valid & (echo != 0)), None
+    second = np.flatnonzero(echo)
+    first_count = len(echo) - len(second)
+    # sorted and distinct, the second returns are the last len(second) points exactly when the first is there
+    after_first = not len(second) or int(second[0]) == first_count
+    return second, slice(0, first_count) if after_first else None
 
 
 def _taken(mask: npt.NDArray[np.bool_]) -> slice | npt.NDArray[np.intp]:
