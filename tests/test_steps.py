@@ -171,21 +171,27 @@ def _merged_by_pixel(
 
 @given(
     st.integers(1, 300),
-    st.sampled_from([3, 40, 70_000]),  # pixel spaces: crowded, sparse, too large for an image
+    # pixel spaces (rings, columns): crowded, sparse, too large for an image, an image past 16-bit pixels
+    st.sampled_from([(3, 3), (40, 40), (70_000, 70_000), (2, 33_000)]),
     st.booleans(),
     st.booleans(),  # every point has a range (a decoded sweep): the first returns found without masks
     st.integers(0, 2**32 - 1),
 )
 def test_merge_matches_the_rule_point_by_point(
-    points: int, extent: int, first_block: bool, every_range: bool, seed: int
+    points: int, extent: tuple[int, int], first_block: bool, every_range: bool, seed: int
 ) -> None:
     rng = np.random.default_rng(seed)
-    ring = rng.integers(0, min(extent, UNKNOWN_INDEX), points)
-    column = rng.integers(0, min(extent, UNKNOWN_INDEX), points)
+    ring = rng.integers(0, min(extent[0], UNKNOWN_INDEX), points)
+    column = rng.integers(0, min(extent[1], UNKNOWN_INDEX), points)
+    wide = extent == (2, 33_000) and points >= 2
+    if wide:  # first returns on both rings and in the widest column: 66,000 pixels
+        ring[:2], column[:2] = [0, 1], extent[1] - 1
     unknown = rng.random(points) < 0.05
     ring[unknown], column[rng.random(points) < 0.05] = UNKNOWN_INDEX, UNKNOWN_INDEX
     echo = np.sort(rng.integers(0, 2, points)) if first_block else rng.integers(0, 2, points)
     range_mm = np.where(rng.random(points) < (0.0 if every_range else 0.1), 0, rng.integers(1, 400, points))
+    if wide:
+        echo[:2], range_mm[:2] = 0, 1
     frame = frame_of(ring=ring, column=column, echo=echo, range_mm=range_mm)
     expected = _merged_by_pixel(ring.tolist(), column.tolist(), echo.tolist(), range_mm.tolist(), 60)
     assert echo_mask(frame, "merge", 60).tolist() == expected

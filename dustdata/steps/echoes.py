@@ -10,7 +10,7 @@ and are kept.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
@@ -92,7 +92,7 @@ def _second_returns(
     """
     if not valid.all():
         return np.flatnonzero(valid & (echo != 0)), None
-    second = np.flatnonzero(echo)
+    second = np.flatnonzero(echo != 0)  # nonzero of a bool mask: several times faster than of uint8
     first_count = len(echo) - len(second)
     # sorted and distinct, the second returns are the last len(second) points exactly when the first is there
     after_first = not len(second) or int(second[0]) == first_count
@@ -140,11 +140,10 @@ def _first_return_at_pixel(
     inside = (second_pixel < pixels) & (second_column < width)
     wanted = np.zeros(pixels, dtype=bool)
     wanted[second_pixel[inside]] = True
-    # int32 holds every pixel of an image this small (at most a few per point): half the bytes of intp
-    first_pixel = np.multiply(ring_first, width, dtype=np.int32)
-    first_pixel += column_first
+    first_pixel = _pixels(ring_first, column_first, width, pixels)
     candidate = np.flatnonzero(wanted.take(first_pixel))
-    candidate_pixel, candidate_index = first_pixel[candidate], _index_of(first, candidate)
+    candidate_pixel: npt.NDArray[Any] = first_pixel[candidate]
+    candidate_index = _index_of(first, candidate)
     image = np.full(pixels, -1, dtype=np.intp)
     image[candidate_pixel] = candidate_index
     if not np.array_equal(image[candidate_pixel], candidate_index):  # a pixel with two first returns
@@ -154,6 +153,20 @@ def _first_return_at_pixel(
     found = np.full(len(second), -1, dtype=np.intp)
     found[inside] = image[second_pixel[inside]]
     return found
+
+
+def _pixels(
+    ring: npt.NDArray[np.uint16], column: npt.NDArray[np.uint16], width: int, pixels: int
+) -> npt.NDArray[np.uint16] | npt.NDArray[np.intp]:
+    """``ring * width + column``, in uint16 when every pixel below ``pixels`` fits (a quarter of intp's bytes)."""
+    if pixels <= 1 << 16 and width < 1 << 16:
+        small: npt.NDArray[np.uint16] = np.multiply(ring, np.uint16(width), dtype=np.uint16)
+        small += column
+        return small
+    wide: npt.NDArray[np.intp] = ring.astype(np.intp)
+    wide *= width
+    wide += column
+    return wide
 
 
 def _first_return_by_key(
