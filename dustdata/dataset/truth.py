@@ -290,17 +290,23 @@ class _FrameKeys:
             inside = (ring < rings) & (column < columns) & (echo < echoes)
             table[((ring * columns + column) * echoes + echo)[inside]] |= 1 << bit
         points = self.frame.points
-        cells = np.multiply(points["ring"], columns, dtype=np.int32)  # below TABLE_CELLS_MAX: int32 holds every cell
+        # below TABLE_CELLS_MAX int32 holds every cell; uint16 when there are at most 65,536 (half the bytes)
+        cell_type = np.uint16 if len(table) <= 1 << 16 and columns < 1 << 16 else np.int32
+        cells = np.multiply(points["ring"], cell_type(columns), dtype=cell_type)
         cells += points["column"]
         if echoes > 1:  # else every point is a first return (echo 0)
-            cells *= echoes
+            cells *= cell_type(echoes)
             cells += points["echo"]
         looked = table.take(cells)
+        used = [bit for bit, run in enumerate(runs) if len(run)]
         found = []
-        for bit in range(len(runs)):
+        for bit, run in enumerate(runs):
+            if not len(run):  # no key: no point found, and no bit of the table to read
+                found.append(np.zeros(len(looked), dtype=bool))
+                continue
             shifted = looked >> bit if bit else looked
-            # The top bit needs no mask: no bit is set above it.
-            found.append((shifted if bit == len(runs) - 1 else shifted & 1).view(np.bool_))
+            # The top bit set needs no mask: no bit is set above it.
+            found.append((shifted if bit == used[-1] else shifted & 1).view(np.bool_))
         return found
 
 
