@@ -321,8 +321,11 @@ def test_load_skips_row_groups_without_dust_or_confounders(
 
 
 @pytest.mark.parametrize("dtype", [np.uint8, np.uint16, np.uint32, np.int16, np.float64])
-def test_objects_table_is_isin(dtype: type) -> None:
-    """The confounder objects looked up in a table answer as ``np.isin``, out-of-range wanted ids included."""
+@pytest.mark.parametrize(
+    "wanted",  # looked up in a table (three runs and more), compared (one or two runs), none
+    [[3, 17, 249, 300, -1], [7], [11, 8, 9, 10, 9], [5, 6, 20, 21, 22, 256], [249, 250, 251], [-1], []],
+)
+def test_objects_table_is_isin(dtype: type, wanted: list[int]) -> None:
+    """The confounder objects looked up answer as ``np.isin``, out-of-range wanted ids included."""
     values = np.random.default_rng(901).integers(0, 250, 5000).astype(dtype)
-    wanted = [3, 17, 249, 300, -1]
     np.testing.assert_array_equal(truth._on_objects(values, wanted), np.isin(values, wanted))

@@ -408,10 +408,32 @@ def _on_objects(objects: npt.NDArray[Any], wanted: list[int]) -> npt.NDArray[np.
     """
     if objects.dtype.kind != "u" or objects.dtype.itemsize > 2:
         return np.isin(objects, wanted)
+    values = sorted({value for value in wanted if 0 <= value < 1 << (8 * objects.dtype.itemsize)})
+    spans = _spans(values)
+    if len(spans) <= ONE_PASS_SPANS:  # a few comparisons cost less than a look-up per row
+        found = np.zeros(len(objects), dtype=bool)
+        for low, high in spans:
+            found |= objects == low if low == high else (objects >= low) & (objects <= high)
+        return found
     table = np.zeros(1 << (8 * objects.dtype.itemsize), dtype=bool)
-    table[[value for value in wanted if 0 <= value < len(table)]] = True
-    found: npt.NDArray[np.bool_] = table.take(objects)
-    return found
+    table[values] = True
+    looked: npt.NDArray[np.bool_] = table.take(objects)
+    return looked
+
+
+#: Most runs of consecutive wanted objects compared row by row (a truth file numbers its confounders in a row).
+ONE_PASS_SPANS = 2
+
+
+def _spans(values: list[int]) -> list[tuple[int, int]]:
+    """Sorted distinct ``values`` as runs of consecutive ones: (first, last) each."""
+    spans: list[tuple[int, int]] = []
+    for value in values:
+        if spans and value == spans[-1][1] + 1:
+            spans[-1] = (spans[-1][0], value)
+        else:
+            spans.append((value, value))
+    return spans
 
 
 def _numpy(column: pa.Array[Any]) -> npt.NDArray[Any]:
