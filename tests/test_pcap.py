@@ -686,24 +686,3 @@ def test_reassembly_honours_a_udp_length_shorter_than_the_fragments(tmp_path: Pa
     assert payloads == expected
     oracle, _ = general_path_only(path)
     assert [d.payload for d in oracle] == expected
-
-
-@pytest.mark.parametrize("seed", range(6))
-def test_rows_copied_by_stretches_equal_the_gathered_rows(seed: int) -> None:
-    # fragments evenly spaced but for a few records between them (IMU packets), or not at all
-    rng = np.random.default_rng(seed)
-    data = rng.integers(0, 256, 200_000, dtype=np.uint8)
-    size, count = int(rng.integers(1, 300)), int(rng.integers(1, 120))
-    gaps = np.full(count, size + int(rng.integers(0, 40)), dtype=np.int64)
-    inserted = rng.random(count) < [0.05, 0.3, 1.0, 0.0, 0.1, 0.02][seed]
-    gaps[inserted] += rng.integers(1, 200, int(inserted.sum()))
-    begins = np.cumsum(gaps) - gaps[0] + int(rng.integers(0, 500))
-    begins = begins[begins + size <= len(data)]
-    if seed == 3 and len(begins) > 2:  # out of order: gathered
-        begins[[0, 1]] = begins[[1, 0]]
-    out = np.zeros((len(begins), size + 5), dtype=np.uint8)
-    pcap_batch._copy_rows(out[:, 2 : 2 + size], data, begins)
-    expected = np.array([data[begin : begin + size] for begin in begins.tolist()], dtype=np.uint8)
-    assert np.array_equal(out[:, 2 : 2 + size], expected.reshape(len(begins), size))
-    assert not out[:, :2].any()
-    assert not out[:, 2 + size :].any()

@@ -17,7 +17,6 @@ order, with the same counts.
 from __future__ import annotations
 
 import contextlib
-import itertools
 import mmap
 import warnings
 from dataclasses import dataclass, fields, replace
@@ -546,35 +545,9 @@ def _join_alike(
     joined = np.empty((len(firsts), total), dtype=np.uint8)
     at = 0
     for piece, size in enumerate(sizes[0].tolist()):
-        _copy_rows(joined[:, at : at + size], bytes_view, begins[:, piece])
+        joined[:, at : at + size] = _rows(bytes_view, begins[:, piece], size)
         at += size
     return joined
-
-
-#: Most stretches of evenly spaced rows, per row, copied stretch by stretch (else gathered once, then copied).
-STRETCHES_PER_ROW = 1 / 16
-
-
-def _copy_rows(out: npt.NDArray[np.uint8], bytes_view: npt.NDArray[np.uint8], begins: npt.NDArray[np.int64]) -> None:
-    """``out[i] = bytes_view[begins[i] : begins[i] + out.shape[1]]`` for each row, in as few copies as it takes.
-
-    Rows that something came between (an IMU packet between a sensor's fragments) are not
-    evenly spaced as a whole, but in a few long stretches: each is copied through a view,
-    where gathering all the rows first copied every byte twice.
-    """
-    size = out.shape[1]
-    spacing = np.diff(begins)
-    # stretch k covers begins[cuts[k] : cuts[k + 1] + 1]: one spacing throughout (neighbours share a row)
-    cuts = [0, *(np.flatnonzero(spacing[1:] != spacing[:-1]) + 1).tolist(), len(spacing)]
-    fits = len(begins) > 1 and int(begins[-1]) + size <= len(bytes_view) and int(begins.min()) >= 0
-    if not fits or len(cuts) > 2 + STRETCHES_PER_ROW * len(begins) or int(spacing.min()) <= 0:
-        out[:] = _rows(bytes_view, begins, size)
-        return
-    for first, last in itertools.pairwise(cuts):
-        start, step = int(begins[first]), int(spacing[first])
-        out[first : last + 1] = np.lib.stride_tricks.as_strided(
-            bytes_view[start:], (last + 1 - first, size), (step, 1), writeable=False
-        )
 
 
 def _rows(bytes_view: npt.NDArray[np.uint8], begins: npt.NDArray[np.int64], size: int) -> npt.NDArray[np.uint8]:
