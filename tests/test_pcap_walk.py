@@ -158,3 +158,30 @@ def test_guesses_reach_past_a_window_of_breaks() -> None:
     lengths = ([1200, 300] * 700 + [77]) * 6 + [1200, 300] * 20 + [LIMIT + 1]
     _walk_all(_capture(lengths), 4 << 20, 2048, little_endian=True)
     _walk_all(_capture(lengths), 3 * 1532 + 16 + 77, 2048, little_endian=True)
+
+
+def test_an_imu_record_drifting_against_the_trains_is_not_searched_for_each_time(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """An IMU record after every sixth train, now and then after the seventh (a sensor's IMU drifts).
+
+    The pattern learnt holds six trains and the IMU record, and breaks the same way each
+    time the IMU record comes a train late: the phase the search found the first time is
+    tried first, and holds, so the records are found with few searches.
+    """
+    train = [1514, 1514, 1514, 1514, 1514, 1090]
+    lengths: list[int] = []
+    for index in range(400):
+        lengths += train * (7 if index % 4 == 3 else 6) + [90]
+    data = _capture(lengths)
+    searches: list[int] = []
+    search = RecordWalk._phase_held_longest
+
+    def counted(walk: RecordWalk, position: int, reach: int, bound: int) -> int:
+        searches.append(position)
+        return search(walk, position, reach, bound)
+
+    monkeypatch.setattr(RecordWalk, "_phase_held_longest", counted)
+    _walk_all(data, 4 << 20, 2048, little_endian=True)
+    late = 400 // 4  # each breaks the pattern
+    assert len(searches) < late // 4

@@ -50,6 +50,7 @@ class RecordWalk:
         self._pattern: list[int] = []  # record steps (16 + length) of one period
         self._phase = 0  # where in the pattern the next record is
         self._search = True  # the phase is not known: the next guess tries every one
+        self._resume_step = 0  # the last search's phase less the expected one (:meth:`_resumed_phase`)
         self._misses = 0  # guesses in a row that tried every phase and broke before MIN_GUESSED records
         self._held = 0  # records the pattern held since it last broke
         self._reach = MIN_REACH  # records the next guess checks, at most
@@ -105,7 +106,7 @@ class RecordWalk:
         phase, searched = self._phase, min(reach, MIN_REACH)  # searched: the records the phase search compares
         try_expected = search
         if search and self._unpack(self.data.data, position + 8)[0] != int(self._tiled_lengths[phase]):
-            phase, try_expected = self._phase_held_longest(position, searched, bound), False  # it breaks at once
+            phase, try_expected = self._resumed_phase(position, searched, bound), False  # it breaks at once
         guess, actual, wrong = self._checked(position, phase, reach, bound)
         if try_expected and (int(wrong[0]) if len(wrong) else len(guess)) < searched:
             phase = self._phase_held_longest(position, searched, bound)
@@ -141,6 +142,29 @@ class RecordWalk:
         actual = self._words[guess + 8]
         wrong = np.flatnonzero(actual != self._tiled_lengths[phase : phase + inside])
         return guess, actual, wrong
+
+    def _resumed_phase(self, position: int, reach: int, bound: int) -> int:
+        """The phase to go on in when the expected one breaks at once: the last search's step from it, if it holds.
+
+        A sensor's IMU packets drift against its lidar packets, so a pattern that holds one
+        breaks again and again the same way, and the search found the same step from the
+        expected phase each time: that phase is tried first, for the ``reach`` records a
+        search compares, and searched for only when one of them breaks it. Any phase whose
+        guesses are checked finds the same records (:meth:`_guess`); the one tried first only
+        saves the search.
+        """
+        period = len(self._pattern)
+        tried = (self._phase + self._resume_step) % period
+        guess = self._phase_starts[tried, :reach] + position
+        if (
+            len(guess)
+            and int(guess[-1]) < bound
+            and (self._words[guess + 8] == self._phase_lengths[tried, :reach]).all()
+        ):
+            return tried
+        found = self._phase_held_longest(position, reach, bound)
+        self._resume_step = (found - self._phase) % period
+        return found
 
     def _phase_held_longest(self, position: int, reach: int, bound: int) -> int:
         """The phase of the pattern whose guesses from ``position`` hold longest; of equal ones, the expected.
