@@ -290,17 +290,23 @@ class _FrameKeys:
             inside = (ring < rings) & (column < columns) & (echo < echoes)
             table[((ring * columns + column) * echoes + echo)[inside]] |= 1 << bit
         points = self.frame.points
-        cells = np.multiply(points["ring"], columns, dtype=np.int32)  # below TABLE_CELLS_MAX: int32 holds every cell
+        # below TABLE_CELLS_MAX int32 holds every cell; uint16 when there are at most 65,536 (half the bytes)
+        cell_type = np.uint16 if len(table) <= 1 << 16 and columns < 1 << 16 else np.int32
+        cells = np.multiply(points["ring"], cell_type(columns), dtype=cell_type)
         cells += points["column"]
         if echoes > 1:  # else every point is a first return (echo 0)
-            cells *= echoes
+            cells *= cell_type(echoes)
             cells += points["echo"]
         looked = table.take(cells)
+        used = [bit for bit, run in enumerate(runs) if len(run)]
         found = []
-        for bit in range(len(runs)):
+        for bit, run in enumerate(runs):
+            if not len(run):  # no key: no point found, and no bit of the table to read
+                found.append(np.zeros(len(looked), dtype=bool))
+                continue
             shifted = looked >> bit if bit else looked
-            # The top bit needs no mask: no bit is set above it.
-            found.append((shifted if bit == len(runs) - 1 else shifted & 1).view(np.bool_))
+            # The top bit set needs no mask: no bit is set above it.
+            found.append((shifted if bit == used[-1] else shifted & 1).view(np.bool_))
         return found
 
 
@@ -402,10 +408,32 @@ def _on_objects(objects: npt.NDArray[Any], wanted: list[int]) -> npt.NDArray[np.
     """
     if objects.dtype.kind != "u" or objects.dtype.itemsize > 2:
         return np.isin(objects, wanted)
+    values = sorted({value for value in wanted if 0 <= value < 1 << (8 * objects.dtype.itemsize)})
+    spans = _spans(values)
+    if len(spans) <= ONE_PASS_SPANS:  # a few comparisons cost less than a look-up per row
+        found = np.zeros(len(objects), dtype=bool)
+        for low, high in spans:
+            found |= objects == low if low == high else (objects >= low) & (objects <= high)
+        return found
     table = np.zeros(1 << (8 * objects.dtype.itemsize), dtype=bool)
-    table[[value for value in wanted if 0 <= value < len(table)]] = True
-    found: npt.NDArray[np.bool_] = table.take(objects)
-    return found
+    table[values] = True
+    looked: npt.NDArray[np.bool_] = table.take(objects)
+    return looked
+
+
+#: Most runs of consecutive wanted objects compared row by row (a truth file numbers its confounders in a row).
+ONE_PASS_SPANS = 2
+
+
+def _spans(values: list[int]) -> list[tuple[int, int]]:
+    """Sorted distinct ``values`` as runs of consecutive ones: (first, last) each."""
+    spans: list[tuple[int, int]] = []
+    for value in values:
+        if spans and value == spans[-1][1] + 1:
+            spans[-1] = (spans[-1][0], value)
+        else:
+            spans.append((value, value))
+    return spans
 
 
 def _numpy(column: pa.Array[Any]) -> npt.NDArray[Any]:

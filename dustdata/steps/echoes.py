@@ -10,7 +10,7 @@ and are kept.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
@@ -24,6 +24,7 @@ if TYPE_CHECKING:
 EchoMode = Literal["first", "second", "merge"]
 #: Pixel images up to this many pixels per point of the frame pair returns by position, not by sorting.
 IMAGE_PIXELS_PER_POINT = 4
+_INT32_MAX = int(np.iinfo(np.int32).max)
 
 
 def pixel_keys(frame: Frame) -> npt.NDArray[np.int64]:
@@ -64,13 +65,12 @@ def _repeated_second_returns(frame: Frame, valid: npt.NDArray[np.bool_], toleran
     not be left out: they share no pixel with a second return that has one.
     """
     points = frame.points
-    ring, column = points["ring"], points["column"]
-    is_second = points["echo"] != 0
-    second = np.flatnonzero(valid & is_second)
+    ring, column, echo = points["ring"], points["column"], points["echo"]
+    second, first_block = _second_returns(echo, valid)
     second = second[(ring[second] != UNKNOWN_INDEX) & (column[second] != UNKNOWN_INDEX)]
     if len(second) == 0:
         return np.empty(0, dtype=np.intp)
-    first = _taken(valid & ~is_second)
+    first = _taken(valid & (echo == 0)) if first_block is None else first_block
     if isinstance(first, slice) and first.start == first.stop:
         return np.empty(0, dtype=np.intp)
     paired_first = _first_return_at_pixel(ring, column, first, second)
@@ -79,6 +79,24 @@ def _repeated_second_returns(frame: Frame, valid: npt.NDArray[np.bool_], toleran
     gap = np.abs(range_mm[second[paired]].astype(np.int64) - range_mm[paired_first[paired]].astype(np.int64))
     repeated: npt.NDArray[np.intp] = second[paired][gap <= tolerance_mm]
     return repeated
+
+
+def _second_returns(
+    echo: npt.NDArray[np.uint8], valid: npt.NDArray[np.bool_]
+) -> tuple[npt.NDArray[np.intp], slice | None]:
+    """The valid second returns' indices, and the valid first returns as a slice when that is known at once.
+
+    Every point of a decoded sweep has a range (``valid`` all true) and its second returns
+    follow its first ones: the first returns are then the block before the second
+    returns, known from where those start, without combining masks over every point.
+    """
+    if not valid.all():
+        return np.flatnonzero(valid & (echo != 0)), None
+    second = np.flatnonzero(echo != 0)  # nonzero of a bool mask: several times faster than of uint8
+    first_count = len(echo) - len(second)
+    # sorted and distinct, the second returns are the last len(second) points exactly when the first is there
+    after_first = not len(second) or int(second[0]) == first_count
+    return second, slice(0, first_count) if after_first else None
 
 
 def _taken(mask: npt.NDArray[np.bool_]) -> slice | npt.NDArray[np.intp]:
@@ -115,18 +133,17 @@ def _first_return_at_pixel(
     ring_first, column_first = ring[first], column[first]
     width = int(column_first.max()) + 1
     pixels = (int(ring_first.max()) + 1) * width
-    if pixels > IMAGE_PIXELS_PER_POINT * len(ring) + (1 << 16):
+    if pixels > min(IMAGE_PIXELS_PER_POINT * len(ring) + (1 << 16), _INT32_MAX):
         return _first_return_by_key(ring, column, first, second)
     second_ring, second_column = ring[second].astype(np.intp), column[second].astype(np.intp)
     second_pixel = second_ring * width + second_column
     inside = (second_pixel < pixels) & (second_column < width)
     wanted = np.zeros(pixels, dtype=bool)
     wanted[second_pixel[inside]] = True
-    first_pixel = ring_first.astype(np.intp)
-    first_pixel *= width
-    first_pixel += column_first
+    first_pixel = _pixels(ring_first, column_first, width, pixels)
     candidate = np.flatnonzero(wanted.take(first_pixel))
-    candidate_pixel, candidate_index = first_pixel[candidate], _index_of(first, candidate)
+    candidate_pixel: npt.NDArray[Any] = first_pixel[candidate]
+    candidate_index = _index_of(first, candidate)
     image = np.full(pixels, -1, dtype=np.intp)
     image[candidate_pixel] = candidate_index
     if not np.array_equal(image[candidate_pixel], candidate_index):  # a pixel with two first returns
@@ -136,6 +153,20 @@ def _first_return_at_pixel(
     found = np.full(len(second), -1, dtype=np.intp)
     found[inside] = image[second_pixel[inside]]
     return found
+
+
+def _pixels(
+    ring: npt.NDArray[np.uint16], column: npt.NDArray[np.uint16], width: int, pixels: int
+) -> npt.NDArray[np.uint16] | npt.NDArray[np.intp]:
+    """``ring * width + column``, in uint16 when every pixel below ``pixels`` fits (a quarter of intp's bytes)."""
+    if pixels <= 1 << 16 and width < 1 << 16:
+        small: npt.NDArray[np.uint16] = np.multiply(ring, np.uint16(width), dtype=np.uint16)
+        small += column
+        return small
+    wide: npt.NDArray[np.intp] = ring.astype(np.intp)
+    wide *= width
+    wide += column
+    return wide
 
 
 def _first_return_by_key(
