@@ -12,7 +12,6 @@ import pyarrow.parquet as pq
 import pytest
 from test_build import CONFIG, build, make_dataset, tree_bytes
 
-from dustdata.dataset.integrity import HashedFile
 from dustdata.dataset.store import read_frames
 
 import build_scene
@@ -72,14 +71,14 @@ def test_missing_input_keeps_the_last_good_build(tmp_path: Path) -> None:
 
 def test_full_disk_during_force_keeps_the_last_good_build(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     config, out, before = built(tmp_path)
-    write = HashedFile.write  # what the point file's bytes go through on their way to the disk
+    write_table = pq.ParquetWriter.write_table
 
-    def full_disk(self: HashedFile, data: bytes) -> int:
-        if "recording=s1" in str(self.path):
+    def full_disk(self: pq.ParquetWriter, table: object, *args: object, **kwargs: object) -> None:
+        if "recording=s1" in str(self.where):
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
-        return write(self, data)
+        write_table(self, table, *args, **kwargs)
 
-    monkeypatch.setattr(HashedFile, "write", full_disk)
+    monkeypatch.setattr(pq.ParquetWriter, "write_table", full_disk)
     result = build(config, out, jobs=1, force=True)
     message = "recording=s1/part-00000.parquet: cannot write the point file: No space left on device"
     assert_kept_stale(result, out, before, "s1", message)

@@ -72,7 +72,6 @@ class HashedFile(io.RawIOBase):
     def __init__(self, path: Path) -> None:
         """Create (or truncate) ``path`` for writing."""
         super().__init__()
-        self.path = path
         self._file = path.open("wb")
         self._digest = hashlib.new(HASH_NAME)
         self._size = 0
