@@ -11,12 +11,10 @@ import pyarrow.dataset as ds
 import pyarrow.parquet as pq
 import pytest
 
-from dustdata.dataset.integrity import FileRecord, HashedFile
 from dustdata.dataset.store import (
     FRAMES_FILE,
     PART_NAME,
     POINT_FIELD_DOCS,
-    SINK_BUFFER_BYTES,
     RecordingWriter,
     iter_frames,
     new_store,
@@ -196,30 +194,6 @@ def test_a_failed_background_write_names_the_file(tmp_path: Path, monkeypatch: p
     match = r"part-00000\.parquet: cannot write the point file: No space left"
     with pytest.raises(StoreError, match=match), new_store(tmp_path / "s") as tmp:
         write_frames(tmp, write_recording(tmp, "rec", (frame(index, 150) for index in range(3))))
-    assert list(tmp_path.iterdir()) == []
-
-
-def test_the_writer_records_the_file_it_wrote(tmp_path: Path) -> None:
-    # hashed on the way (many row groups), not read back
-    with RecordingWriter(tmp_path, "rec", row_group_points=700) as writer:
-        for index in range(12):
-            writer.add(frame(index, 50_000 + index))
-        part = writer.finish()
-    assert part.stat().st_size > SINK_BUFFER_BYTES  # more than one hand-over to the hashing file
-    assert writer.record == FileRecord.of(part)
-    assert len(pq.read_table(part)) == sum(50_000 + index for index in range(12))
-
-
-def test_a_disk_that_fills_under_the_hashing_file_names_the_file(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    def full_disk(*_args: object) -> int:
-        raise OSError(28, "No space left on device")
-
-    monkeypatch.setattr(HashedFile, "write", full_disk)
-    match = r"part-00000\.parquet: cannot write the point file: No space left"
-    with pytest.raises(StoreError, match=match), new_store(tmp_path / "s") as tmp:
-        write_recording(tmp, "rec", (frame(index, 150) for index in range(3)))
     assert list(tmp_path.iterdir()) == []
 
 

@@ -129,13 +129,12 @@ def part_relative(name: str) -> str:
     return f"{POINTS_DIR}/recording={name}/{PART_NAME}"
 
 
-def record_partition(part: Path, name: str, record: FileRecord | None = None) -> dict[str, Any]:
+def record_partition(part: Path, name: str) -> dict[str, Any]:
     """The ``files`` entry of a state: size and SHA-256 of recording ``name``'s part file ``part``.
 
     ``part`` may be the file under its temporary name: the record keys it by where it is published.
-    ``record``: the file's as its writer took it while writing (else the file is read and hashed).
     """
-    return {part_relative(name): (record or FileRecord.of(part)).to_json()}
+    return {part_relative(name): FileRecord.of(part).to_json()}
 
 
 def recorded_files(state: dict[str, Any]) -> dict[str, FileRecord] | None:

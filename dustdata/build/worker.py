@@ -27,7 +27,7 @@ from dustdata.build.state import (
     verify_partition,
     worker_fields,
 )
-from dustdata.dataset.integrity import FileRecord, file_sha256
+from dustdata.dataset.integrity import file_sha256
 from dustdata.dataset.labels import ManualLabels, label_files
 from dustdata.dataset.manifest import RecordingSummary, TruthCounts
 from dustdata.dataset.store import RecordingWriter
@@ -161,7 +161,7 @@ def build_recording(task: RecordingTask, references: ReferenceCache | None = Non
                 with _dropped_on_error(written.part):
                     inputs, stats = hashed.result()
             summary.fingerprint, summary.inputs = recording_fingerprint(recording, inputs), inputs
-            return _built(recording, summary, written, _state(summary, written, stats), started)
+            return _built(recording, summary, written, _state(summary, written.part, stats), started)
         inputs, stats = hash_inputs(files, cached_stats, _sha256(task, sources, references))
         fingerprint = recording_fingerprint(recording, inputs)
         if previous.get("fingerprint") == fingerprint and verify_partition(task.out, recording.name, previous):
@@ -170,7 +170,7 @@ def build_recording(task: RecordingTask, references: ReferenceCache | None = Non
             return cached_outcome(recording.name, previous, Staged(refreshed))
         summary = _summary(recording, fingerprint=fingerprint, inputs=inputs)
         written = _build(task, summary, sources, references)
-        return _built(recording, summary, written, _state(summary, written, stats), started)
+        return _built(recording, summary, written, _state(summary, written.part, stats), started)
     except Exception as error:  # noqa: BLE001 - reported as this recording's failure
         return RecordingOutcome(recording.name, None, error=describe_error(error))
 
@@ -197,11 +197,10 @@ def _dropped_on_error(part: Path) -> Iterator[None]:
         raise
 
 
-def _state(summary: RecordingSummary, written: _Written, stats: dict[str, Any]) -> Staged:
+def _state(summary: RecordingSummary, part: Path, stats: dict[str, Any]) -> Staged:
     """The staged point file with the state to record for it."""
-    part = written.part
     with _dropped_on_error(part):
-        files = record_partition(part, summary.name, written.record)
+        files = record_partition(part, summary.name)
     state = {
         "tool": __version__,
         "fingerprint": summary.fingerprint,
@@ -214,12 +213,11 @@ def _state(summary: RecordingSummary, written: _Written, stats: dict[str, Any]) 
 
 @dataclass(frozen=True, slots=True)
 class _Written:
-    """A recording streamed into its staged point file: the file, its frame rows, each row's dust points, its record."""
+    """A recording streamed into its staged point file: the file, its frame rows, each row's dust points."""
 
     part: Path
     rows: list[dict[str, Any]]
     dust: tuple[int, ...]
-    record: FileRecord | None = None
 
 
 def _built(
@@ -267,7 +265,7 @@ def _build(
         manual.warn_unmatched()
         if task.progress is not None:
             task.progress.put((recording.name, 0, 0, 1.0, True))
-    return _Written(part, writer.rows, tuple(dust), writer.record)
+    return _Written(part, writer.rows, tuple(dust))
 
 
 class _CompleteCount:

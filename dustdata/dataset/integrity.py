@@ -22,7 +22,6 @@ disk at about the same rate (``benchmarks/check.py`` prints both).
 from __future__ import annotations
 
 import hashlib
-import io
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
@@ -30,8 +29,6 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     from collections.abc import Sequence
     from pathlib import Path
-
-    from _typeshed import ReadableBuffer
 
 #: Hash of the records (the key in their JSON form).
 HASH_NAME = "sha256"
@@ -60,43 +57,6 @@ class FileRecord:
     def from_json(cls, values: dict[str, Any]) -> FileRecord:
         """Inverse of :meth:`to_json`."""
         return cls(int(values["bytes"]), str(values[HASH_NAME]))
-
-
-class HashedFile(io.RawIOBase):
-    """A new file written front to back and hashed on the way: its :class:`FileRecord` without reading it back.
-
-    The writer of a point file records it as it writes it, on its encoder thread, instead of
-    reading the finished file again on the thread that waits for it.
-    """
-
-    def __init__(self, path: Path) -> None:
-        """Create (or truncate) ``path`` for writing."""
-        super().__init__()
-        self._file = path.open("wb")
-        self._digest = hashlib.new(HASH_NAME)
-        self._size = 0
-
-    def writable(self) -> bool:
-        """Yes: what Arrow's file wrapper asks before it writes."""
-        return True
-
-    def write(self, data: ReadableBuffer, /) -> int:
-        """Write all of ``data`` (a buffered file writes everything or raises) and hash it."""
-        view = memoryview(data)
-        self._file.write(view)
-        self._digest.update(view)
-        self._size += view.nbytes
-        return view.nbytes
-
-    def close(self) -> None:
-        """Close the file; :attr:`record` stays."""
-        self._file.close()
-        super().close()
-
-    @property
-    def record(self) -> FileRecord:
-        """Size and SHA-256 of what was written so far."""
-        return FileRecord(self._size, self._digest.hexdigest())
 
 
 @dataclass(frozen=True, slots=True)

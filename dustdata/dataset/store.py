@@ -25,7 +25,6 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from dustdata.dataset.integrity import FileRecord, HashedFile
 from dustdata.errors import StoreError
 from dustdata.files import atomic_path, replace_folder, temporary_sibling
 from dustdata.frame import OPTIONAL_POINT_COLUMNS, POINT_COLUMNS, TEMPORAL_K_MAX, Frame
@@ -42,8 +41,6 @@ PART_NAME = "part-00000.parquet"
 
 #: Rows per Parquet row group: large enough for fast scans, small enough to stream.
 ROW_GROUP_POINTS = 1 << 20
-#: Bytes the point file's writer gathers before it hands them to the hashing file (one Python call each).
-SINK_BUFFER_BYTES = 1 << 22
 
 _ARROW_TYPES: dict[str, pa.DataType] = {
     "uint8": pa.uint8(),
@@ -254,8 +251,7 @@ class RecordingWriter:
     encoding releases the GIL), one at a time and in order, so memory stays
     bounded by two row groups whatever the recording's length. :meth:`close` renames the
     finished file into place and returns the frame rows for ``frames.parquet``;
-    :meth:`finish` leaves it under its temporary name for the caller to rename. The file is
-    hashed as it is written (:attr:`record`), not read back once finished.
+    :meth:`finish` leaves it under its temporary name for the caller to rename.
     A file that fails to write is dropped and names itself in the error.
     """
 
@@ -263,16 +259,12 @@ class RecordingWriter:
     recording: str
     row_group_points: int = ROW_GROUP_POINTS
     rows: list[dict[str, Any]] = field(default_factory=list)
-    #: the finished file's size and SHA-256, as written (set by :meth:`finish`)
-    record: FileRecord | None = None
     _writer: pq.ParquetWriter | None = None
-    _sink: pa.NativeFile | None = None
     _schema: pa.Schema | None = None
     _columns: list[tuple[str, pa.DataType]] = field(default_factory=list)
     _tmp: Path | None = None
     _pending: list[pa.RecordBatch] = field(default_factory=list)
     _pending_points: int = 0
-    _hashed: HashedFile | None = None
     _thread: ThreadPoolExecutor | None = None
     _written: Future[None] | None = None
 
@@ -300,10 +292,7 @@ class RecordingWriter:
             assert self._schema is not None
             self.partition.mkdir(parents=True, exist_ok=True)
             self._tmp = temporary_sibling(self.partition / PART_NAME)
-            hashed = HashedFile(self._tmp)
-            self._sink = pa.BufferedOutputStream(pa.PythonFile(hashed, mode="w"), buffer_size=SINK_BUFFER_BYTES)
-            self._hashed = hashed
-            self._writer = pq.ParquetWriter(self._sink, self._schema, **_write_options(self._schema))
+            self._writer = pq.ParquetWriter(self._tmp, self._schema, **_write_options(self._schema))
         return self._writer
 
     @contextmanager
@@ -352,18 +341,9 @@ class RecordingWriter:
             self._stop()
         with self._writing():
             self._open().close()
-            self._close_sink()
         self._writer = None
         assert self._tmp is not None
-        assert self._hashed is not None
-        self.record = self._hashed.record
         return self._tmp
-
-    def _close_sink(self) -> None:
-        """Flush the buffered bytes into the hashing file and close both (the Parquet writer leaves them open)."""
-        sink, self._sink = self._sink, None
-        if sink is not None:
-            sink.close()
 
     def close(self) -> list[dict[str, Any]]:
         """Finish the file, rename it into place, return the frame rows."""
@@ -379,10 +359,6 @@ class RecordingWriter:
             with suppress(Exception):
                 self._writer.close()
             self._writer = None
-        with suppress(Exception):
-            self._close_sink()
-        if self._hashed is not None:
-            self._hashed.close()  # a sink that failed to close may have left it open
         if self._tmp is not None:
             with suppress(FileNotFoundError):
                 self._tmp.unlink()
