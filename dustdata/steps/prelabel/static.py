@@ -228,7 +228,9 @@ def _range_image(frame: Frame) -> npt.NDArray[np.uint16]:
     """
     points = frame.points
     ring, column, echo, range_mm = points["ring"], points["column"], points["echo"], points["range_mm"]
-    if len(ring) and (  # usually every point is known: four reductions tell, no mask to build
+    # usually every point is known: four reductions tell, no mask to build (UNKNOWN_INDEX is
+    # uint16's largest value, so a ring or column holds one exactly when its maximum is it)
+    if len(ring) and (
         max(int(ring.max()), int(column.max())) == UNKNOWN_INDEX or int(echo.max()) > 1 or int(range_mm.min()) == 0
     ):
         at = indices((ring != UNKNOWN_INDEX) & (column != UNKNOWN_INDEX) & (echo < 2) & (range_mm > 0))
